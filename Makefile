@@ -1,0 +1,35 @@
+# Every target creates .venv from nothing when it is missing (only python3 is needed).
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.levjax-installed
+OUT    ?= out
+
+.PHONY: demo test test-large bench lint format clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[plot,progress,dev]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(PY) examples/toy_regression.py --out $(OUT)
+
+test: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(PY) -m pytest -q
+
+test-large: $(STAMP)
+	$(PY) -m pytest -q -m large
+
+bench: $(STAMP)
+	$(PY) benchmarks/gp_lml.py
+
+format: $(STAMP)
+	$(VENV)/bin/ruff format .
+	$(VENV)/bin/ruff check --fix .
+
+clean:
+	rm -rf $(VENV) $(OUT) .pytest_cache .ruff_cache

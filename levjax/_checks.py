@@ -1,0 +1,86 @@
+"""Input validation shared by the public functions.
+
+Every check on *shapes* runs always (shapes are static under ``jit``/``vmap``). Checks on
+*values* (NaN/inf, ranges, positivity) run only when the array is concrete, i.e. when the
+public function is called eagerly; inside a user's ``jit`` the numerical guards documented
+on each function (flags, ``-inf``) take over, so that no check ever forces a device sync
+under tracing or raises a ``ConcretizationTypeError``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def is_concrete(*xs) -> bool:
+    """True when none of ``xs`` (arrays or pytrees of arrays) is a JAX tracer."""
+    leaves = jax.tree_util.tree_leaves(xs)
+    return not any(isinstance(leaf, jax.core.Tracer) for leaf in leaves)
+
+
+def float_dtype(*xs):
+    """The floating dtype the inputs promote to (float32 unless a float64 input asks for it)."""
+    dtypes = []
+    for x in xs:
+        if x is None:
+            continue
+        dt = jnp.result_type(x)
+        dtypes.append(dt if jnp.issubdtype(dt, jnp.floating) else jnp.float32)
+    if not dtypes:
+        return jnp.dtype(jnp.float32)
+    dt = jnp.result_type(*dtypes)
+    return dt if jnp.issubdtype(dt, jnp.floating) else jnp.dtype(jnp.float32)
+
+
+def as_array(name: str, x, ndim: tuple[int, ...], dtype=None):
+    """Convert ``x`` to a JAX array with one of the allowed ranks, or raise naming ``name``."""
+    if x is None:
+        raise ValueError(f"{name} must be an array, got None")
+    try:
+        arr = x if isinstance(x, jax.Array) else jnp.asarray(x)
+    except TypeError as err:
+        raise ValueError(f"{name} must be array-like: {err}") from None
+    if arr.ndim not in ndim:
+        allowed = " or ".join(str(d) for d in ndim)
+        raise ValueError(f"{name} must have {allowed} dimensions, got shape {tuple(arr.shape)}")
+    if dtype is not None:
+        arr = arr.astype(dtype)
+    return arr
+
+
+def check_finite(name: str, x) -> None:
+    """Raise if a concrete ``x`` holds NaN or inf."""
+    if is_concrete(x) and not bool(np.all(np.isfinite(np.asarray(x)))):
+        raise ValueError(f"{name} contains NaN or inf values")
+
+
+def check_leverage(name: str, gamma) -> None:
+    """Raise if a concrete leverage array has values outside [-1, 1] (or NaN)."""
+    if not is_concrete(gamma):
+        return
+    g = np.asarray(gamma)
+    if not np.all(np.isfinite(g)):
+        raise ValueError(f"{name} contains NaN or inf values")
+    if g.size and (g.min() < -1.0 or g.max() > 1.0):
+        raise ValueError(
+            f"{name} must lie in [-1, 1], got values in [{g.min():.4g}, {g.max():.4g}]"
+        )
+
+
+def check_positive(name: str, x) -> None:
+    """Raise if a concrete ``x`` has a non-positive (or non-finite) entry."""
+    if not is_concrete(x):
+        return
+    v = np.asarray(x)
+    if not np.all(np.isfinite(v)) or not np.all(v > 0):
+        raise ValueError(f"{name} must be positive and finite, got {v.tolist()}")
+
+
+def check_same_length(**arrays) -> None:
+    """Raise if the leading dimensions of the named arrays differ."""
+    lengths = {k: int(v.shape[0]) for k, v in arrays.items() if v is not None}
+    if len(set(lengths.values())) > 1:
+        desc = ", ".join(f"{k} has {n}" for k, n in lengths.items())
+        raise ValueError(f"inputs must have the same number of points (leading axis): {desc}")

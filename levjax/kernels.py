@@ -1,0 +1,94 @@
+r"""The squared-exponential kernel and the leveraged kernel of the paper (eq. 3-4).
+
+The leveraged kernel multiplies any PSD kernel by :math:`\cos(\tfrac{\pi}{2}(\gamma_i-\gamma_j))`.
+Identity 1 (DESIGN.md) writes that factor as an inner product of two-vectors,
+
+.. math::
+
+    \cos\!\big(\tfrac{\pi}{2}(\gamma_i - \gamma_j)\big) = u(\gamma_i)^\top u(\gamma_j),
+    \qquad u(\gamma) = \big(\cos\tfrac{\pi\gamma}{2}, \sin\tfrac{\pi\gamma}{2}\big),
+
+so the leveraged Gram matrix is :math:`K_{SE} \circ (U_1 U_2^\top)`: PSD for every
+:math:`\gamma` by construction (a Schur product of PSD matrices), and it needs ``n``
+cosines instead of ``n1 * n2``.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+
+def _scaled(x, lengthscale):
+    return x / jnp.asarray(lengthscale, x.dtype)
+
+
+def sq_dist(x1, x2):
+    """Pairwise squared Euclidean distances ``(n1, n2)`` (matmul form, clipped at zero)."""
+    n1 = jnp.sum(x1 * x1, axis=-1)
+    n2 = jnp.sum(x2 * x2, axis=-1)
+    return jnp.maximum(n1[:, None] + n2[None, :] - 2.0 * (x1 @ x2.T), 0.0)
+
+
+def se_kernel(x1, x2, amplitude, lengthscale):
+    r"""Squared-exponential Gram matrix.
+
+    .. math::
+
+        k(x, x') = g^2 \exp\!\big(-\lVert x - x'\rVert^2 / (2 l^2)\big)
+
+    Args:
+        x1: ``(n1, d)`` inputs.
+        x2: ``(n2, d)`` inputs.
+        amplitude: ``g`` (a scalar; the kernel's variance is ``g**2``).
+        lengthscale: ``l``, a scalar or a ``(d,)`` vector (automatic relevance
+            determination: one lengthscale per input dimension).
+
+    Returns:
+        ``(n1, n2)`` Gram matrix.
+    """
+    d2 = sq_dist(_scaled(x1, lengthscale), _scaled(x2, lengthscale))
+    return jnp.asarray(amplitude, x1.dtype) ** 2 * jnp.exp(-0.5 * d2)
+
+
+def leverage_factor(gamma):
+    r"""The rank-2 leverage feature :math:`u(\gamma) = (\cos(\pi\gamma/2), \sin(\pi\gamma/2))`.
+
+    Args:
+        gamma: leverages of any shape ``(...)``.
+
+    Returns:
+        ``(..., 2)`` array.
+    """
+    half = 0.5 * jnp.pi * jnp.asarray(gamma)
+    return jnp.stack([jnp.cos(half), jnp.sin(half)], axis=-1)
+
+
+def leverage_gram(gamma1, gamma2):
+    r"""The leverage factor matrix :math:`\cos(\tfrac{\pi}{2}(\gamma_i-\gamma_j))` ``(n1, n2)``,
+    computed as :math:`U_1 U_2^\top` (identity 1)."""
+    return leverage_factor(gamma1) @ leverage_factor(gamma2).T
+
+
+def leveraged_gram(x1, gamma1, x2, gamma2, amplitude, lengthscale):
+    r"""Leveraged squared-exponential Gram matrix (eq. 3).
+
+    .. math::
+
+        k_{lev}\big((x_i,\gamma_i),(x_j,\gamma_j)\big)
+            = \cos\!\big(\tfrac{\pi}{2}(\gamma_i - \gamma_j)\big)\, k_{SE}(x_i, x_j)
+            = u(\gamma_i)^\top u(\gamma_j)\, k_{SE}(x_i, x_j)
+
+    Args:
+        x1: ``(n1, d)`` inputs.
+        gamma1: ``(n1,)`` leverages in ``[-1, 1]``.
+        x2: ``(n2, d)`` inputs.
+        gamma2: ``(n2,)`` leverages in ``[-1, 1]``.
+        amplitude: ``g``.
+        lengthscale: ``l``, scalar or ``(d,)``.
+
+    Returns:
+        ``(n1, n2)`` Gram matrix.
+    """
+    return leverage_gram(gamma1, gamma2).astype(x1.dtype) * se_kernel(
+        x1, x2, amplitude, lengthscale
+    )

@@ -1,0 +1,117 @@
+"""Dense linear algebra that stays robust at the sizes a leveraged GP reaches.
+
+Up to ``DIRECT_MAX`` rows the factorisation is the backend's own Cholesky (LAPACK
+``potrf`` on CPU): fastest, and exactly what scipy runs. Beyond it, the multi-threaded
+OpenBLAS ``potrf`` that ships with numpy/scipy/jaxlib was found to segfault (n >= 16,000
+on a 2-core machine), so large matrices use a *blocked left-looking Cholesky*: the
+diagonal blocks (``block_size`` x ``block_size``) are small LAPACK calls, the update of
+each block column and its panel solve are XLA matrix products, and only the lower
+block-triangle is computed (n^3/3 flops, as ``potrf``). Triangular solves of large
+systems are blocked the same way.
+
+All functions are pure and jit-able; the block loop is unrolled at trace time over
+``ceil(n / block_size)`` blocks (a handful), never over rows.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+from jax import lax
+from jax.scipy.linalg import solve_triangular
+
+#: Largest matrix factorised by one backend Cholesky call; larger ones are blocked.
+DIRECT_MAX = 8192
+#: Default block size of the blocked algorithms.
+BLOCK_SIZE = 2048
+
+
+def _use_blocked(n: int, block_size: int | None) -> bool:
+    return block_size is not None or n > DIRECT_MAX
+
+
+def cholesky(a, *, block_size: int | None = None):
+    """Lower Cholesky factor ``L`` of a symmetric positive-definite matrix, ``a = L Lᵀ``.
+
+    Args:
+        a: ``(n, n)`` symmetric positive-definite matrix. Symmetry is assumed, not
+            enforced (no symmetrising pass): only the lower triangle is read.
+        block_size: force the blocked algorithm with this block size. By default matrices
+            up to :data:`DIRECT_MAX` rows use one backend call, larger ones blocks of
+            :data:`BLOCK_SIZE`.
+
+    Returns:
+        ``(n, n)`` lower-triangular ``L``. Like the backend, a matrix that is not
+        numerically positive definite yields NaNs in ``L``: callers test
+        ``jnp.isfinite(L).all()`` (the GP functions turn this into a flag or an error).
+    """
+    n = a.shape[-1]
+    if not _use_blocked(n, block_size):
+        return lax.linalg.cholesky(a, symmetrize_input=False)
+    b = min(block_size or BLOCK_SIZE, n)
+    nb = math.ceil(n / b)
+    eye_b = jnp.eye(b, dtype=a.dtype)
+    cols = []  # cols[j]: rows j*b: of block column j of L, shape (n - j*b, w_j)
+    for j in range(nb):
+        s, e = j * b, min((j + 1) * b, n)
+        w = e - s
+        c = a[s:, s:e]
+        if j > 0:  # left-looking update: c -= L[s:, :s] L[s:e, :s]ᵀ (one GEMM)
+            left = jnp.concatenate([cols[k][s - k * b :] for k in range(j)], axis=1)
+            c = c - left @ left[:w].T
+        ljj = lax.linalg.cholesky(c[:w], symmetrize_input=False)
+        if e < n:  # panel: X ljjᵀ = c[w:]  ->  X = c[w:] ljj⁻ᵀ (a small inverse, then a GEMM)
+            inv = solve_triangular(ljj, eye_b[:w, :w], lower=True)
+            cols.append(jnp.concatenate([ljj, c[w:] @ inv.T], axis=0))
+        else:
+            cols.append(ljj)
+    # Each block column padded with zeros above it; the diagonal blocks are already lower.
+    return jnp.concatenate([jnp.pad(col, ((k * b, 0), (0, 0))) for k, col in enumerate(cols)], 1)
+
+
+def solve_lower(l, rhs, *, block_size: int | None = None, trans: bool = False):
+    """Solve ``L X = rhs`` (or ``Lᵀ X = rhs`` with ``trans=True``) for lower-triangular ``L``.
+
+    Args:
+        l: ``(n, n)`` lower-triangular matrix.
+        rhs: ``(n,)`` or ``(n, k)`` right-hand side.
+        block_size: as in :func:`cholesky`.
+        trans: solve with ``Lᵀ`` instead of ``L``.
+
+    Returns:
+        ``X`` with the shape of ``rhs``.
+    """
+    n = l.shape[-1]
+    if not _use_blocked(n, block_size):
+        return solve_triangular(l, rhs, lower=True, trans=1 if trans else 0)
+    vec = rhs.ndim == 1
+    r = rhs[:, None] if vec else rhs
+    b = min(block_size or BLOCK_SIZE, n)
+    starts = list(range(0, n, b))
+    out = [None] * len(starts)
+    order = range(len(starts) - 1, -1, -1) if trans else range(len(starts))
+    for i in order:
+        s, e = starts[i], min(starts[i] + b, n)
+        acc = r[s:e]
+        if trans:  # Lᵀ is upper triangular: X_i = L_iiᵀ⁻¹ (r_i - L[later, i]ᵀ X_later)
+            if e < n:
+                acc = acc - l[e:, s:e].T @ jnp.concatenate(out[i + 1 :], axis=0)
+            out[i] = solve_triangular(l[s:e, s:e], acc, lower=True, trans=1)
+        else:
+            if s > 0:
+                acc = acc - l[s:e, :s] @ jnp.concatenate(out[:i], axis=0)
+            out[i] = solve_triangular(l[s:e, s:e], acc, lower=True)
+    x = jnp.concatenate(out, axis=0)
+    return x[:, 0] if vec else x
+
+
+def cho_solve(l, rhs, *, block_size: int | None = None):
+    """Solve ``(L Lᵀ) X = rhs`` given the lower Cholesky factor ``L``."""
+    z = solve_lower(l, rhs, block_size=block_size)
+    return solve_lower(l, z, block_size=block_size, trans=True)
+
+
+def chol_logdet(l):
+    """``log|L Lᵀ|`` from the lower Cholesky factor."""
+    return 2.0 * jnp.sum(jnp.log(jnp.diagonal(l, axis1=-2, axis2=-1)), axis=-1)

@@ -1,0 +1,54 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from levjax import gp, linalg
+
+
+def spd(n, seed=0):
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(n, 3))
+    return np.exp(-0.5 * ((x[:, None] - x[None]) ** 2).sum(-1)) + 1e-2 * np.eye(n)
+
+
+@pytest.mark.parametrize("n, block", [(50, 16), (64, 16), (130, 64), (97, 97)])
+def test_blocked_cholesky_and_solves_match_direct(n, block):
+    a = spd(n)
+    ref = np.linalg.cholesky(a)
+    l_blk = jax.jit(lambda a: linalg.cholesky(a, block_size=block))(jnp.asarray(a))
+    np.testing.assert_allclose(l_blk, ref, rtol=0, atol=1e-12)
+    assert np.all(np.triu(np.asarray(l_blk), 1) == 0)
+    rhs = np.random.default_rng(1).normal(size=(n, 3))
+    for trans in (False, True):
+        x = linalg.solve_lower(l_blk, rhs, block_size=block, trans=trans)
+        np.testing.assert_allclose((ref.T if trans else ref) @ x, rhs, atol=1e-10)
+    x = linalg.cho_solve(l_blk, rhs[:, 0], block_size=block)
+    assert x.shape == (n,)
+    np.testing.assert_allclose(a @ x, rhs[:, 0], atol=1e-10)
+    np.testing.assert_allclose(linalg.chol_logdet(l_blk), np.linalg.slogdet(a)[1], rtol=1e-12)
+
+
+def test_blocked_cholesky_flags_indefinite():
+    a = spd(40)
+    a[30, 30] = -5.0
+    l_blk = linalg.cholesky(jnp.asarray(a), block_size=16)
+    assert not bool(jnp.all(jnp.isfinite(jnp.diagonal(l_blk))))
+
+
+@pytest.mark.large
+def test_exact_leveraged_gp_at_20000_points():
+    """Paper limit was 4,000; the blocked path must factorise 20,000 without crashing."""
+    n = 20_000
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-5, 5, size=(n, 4))
+    y = np.stack([np.sin(x[:, 0]), np.cos(x[:, 1])], 1) + 0.1 * rng.normal(size=(n, 2))
+    gamma = np.where(rng.uniform(size=n) < 0.8, 1.0, -1.0)
+    params = gp.GPParams.create(1.0, 1.5, 0.1, dtype=jnp.float64)
+    lml = gp.log_marginal_likelihood(params, x, y, gamma)
+    assert np.isfinite(float(lml))
+    post = gp.posterior(params, x, y, gamma)
+    mean, var = gp.predict(post, x[:100])
+    assert np.all(np.isfinite(mean)) and np.all(var >= 0)
+    # Identity 2: the mean fits the sign-flipped targets, to about the noise level.
+    assert np.mean((np.asarray(mean) - y[:100] * gamma[:100, None]) ** 2) < 0.05
