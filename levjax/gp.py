@@ -187,22 +187,35 @@ def _raise_if_failed(ok, what: str) -> None:
 # --------------------------------------------------------------------------------------
 
 
-def noisy_gram(params: GPParams, x, gamma, jitter):
-    """``K_lev(x, x) + (σ² + ε g²) I`` — the matrix every GP quantity factorises."""
+def noisy_gram(params: GPParams, x, gamma, jitter, mask=None):
+    """``K_lev(x, x) + (σ² + ε g²) I`` — the matrix every GP quantity factorises.
+
+    ``mask`` (``(n,)`` bool, optional) marks real points; a padding point (False) gets a
+    unit diagonal and no covariance with anything, so it decouples exactly.
+    """
     u = leverage_factor(gamma).astype(x.dtype)
     k = se_kernel(x, x, params.amplitude, params.lengthscale) * (u @ u.T)
-    diag = params.noise**2 + jitter * params.amplitude**2
-    return k + diag * jnp.eye(x.shape[0], dtype=x.dtype)
+    diag = jnp.broadcast_to(params.noise**2 + jitter * params.amplitude**2, (x.shape[0],))
+    if mask is not None:
+        mf = mask.astype(x.dtype)
+        k = k * mf[:, None] * mf[None, :]
+        diag = jnp.where(mask, diag, 1.0)
+    return k + jnp.diag(diag)
 
 
-def _factor(params, x, y2, gamma, jitter):
-    chol = linalg.cholesky(noisy_gram(params, x, gamma, jitter))
+def _factor(params, x, gamma, jitter, mask=None):
+    chol = linalg.cholesky(noisy_gram(params, x, gamma, jitter, mask))
     ok = jnp.all(jnp.isfinite(jnp.diagonal(chol)))
     return chol, ok
 
 
-def _lml_from_chol(chol, ok, y2):
+def lml_from_chol(chol, ok, y2, num_points=None):
+    """LML and weights ``α = K⁻¹ y`` from a Cholesky factor (``-inf`` when ``ok`` is False).
+
+    ``num_points`` is the number of real points (padding excluded) for the constant term.
+    """
     n, p = y2.shape
+    n = n if num_points is None else num_points
     alpha = linalg.cho_solve(chol, y2)
     lml = (
         -0.5 * jnp.sum(alpha * y2)
@@ -212,15 +225,24 @@ def _lml_from_chol(chol, ok, y2):
     return jnp.where(ok, lml, -jnp.inf), alpha
 
 
+def masked_lml(params, x, y2, gamma, jitter, mask=None):
+    """Traceable LML of the real points of a (possibly padded) problem; ``y2`` is ``(n, p)``."""
+    if mask is not None:
+        y2 = jnp.where(mask[:, None], y2, 0.0)
+    chol, ok = _factor(params, x, gamma, jitter, mask)
+    num = None if mask is None else jnp.sum(mask).astype(y2.dtype)
+    return lml_from_chol(chol, ok, y2, num)[0]
+
+
 @jax.jit
 def _lml_impl(params, x, y2, gamma, jitter):
-    chol, ok = _factor(params, x, y2, gamma, jitter)
-    return _lml_from_chol(chol, ok, y2)[0], ok
+    chol, ok = _factor(params, x, gamma, jitter)
+    return lml_from_chol(chol, ok, y2)[0], ok
 
 
 @jax.jit
 def _posterior_impl(params, x, y2, gamma, jitter):
-    chol, ok = _factor(params, x, y2, gamma, jitter)
+    chol, ok = _factor(params, x, gamma, jitter)
     alpha = linalg.cho_solve(chol, y2)
     return chol, alpha, ok
 
@@ -350,15 +372,17 @@ def median_heuristic(x, y, *, max_points: int = 512) -> GPParams:
     return GPParams.create(amp, ls, 0.1 * amp)
 
 
-@partial(jax.jit, static_argnames=("steps",))
-def _fit_impl(raw0, x, y2, gamma, jitter, steps, learning_rate):
+def fit_core(raw0, x, y2, gamma, jitter, steps: int, learning_rate, mask=None):
+    """Traceable Adam maximisation of :func:`masked_lml` over log-hyperparameters.
+
+    Returns ``(params, lml_history (steps + 1,))``; vmap it to fit many problems at once.
+    """
     opt = optax.adam(learning_rate)
-    n = x.shape[0] * y2.shape[1]
+    n = x.shape[0] if mask is None else jnp.sum(mask)
+    n = n * y2.shape[1]
 
     def lml_of(raw):
-        params = GPParams.from_unconstrained(raw)
-        chol, ok = _factor(params, x, y2, gamma, jitter)
-        return _lml_from_chol(chol, ok, y2)[0]
+        return masked_lml(GPParams.from_unconstrained(raw), x, y2, gamma, jitter, mask)
 
     def step(carry, _):
         raw, state = carry
@@ -370,6 +394,9 @@ def _fit_impl(raw0, x, y2, gamma, jitter, steps, learning_rate):
     (raw, _), hist = jax.lax.scan(step, (raw0, opt.init(raw0)), None, length=steps)
     final = lml_of(raw)
     return GPParams.from_unconstrained(raw), jnp.concatenate([hist, final[None]])
+
+
+_fit_impl = jax.jit(fit_core, static_argnames=("steps",))
 
 
 def fit_hyperparameters(

@@ -43,12 +43,14 @@ def test_exact_leveraged_gp_at_20000_points():
     rng = np.random.default_rng(0)
     x = rng.uniform(-5, 5, size=(n, 4))
     y = np.stack([np.sin(x[:, 0]), np.cos(x[:, 1])], 1) + 0.1 * rng.normal(size=(n, 2))
-    gamma = np.where(rng.uniform(size=n) < 0.8, 1.0, -1.0)
+    gamma = np.where(rng.uniform(size=n) < 0.8, 1.0, 0.0)
     params = gp.GPParams.create(1.0, 1.5, 0.1, dtype=jnp.float64)
     lml = gp.log_marginal_likelihood(params, x, y, gamma)
     assert np.isfinite(float(lml))
     post = gp.posterior(params, x, y, gamma)
     mean, var = gp.predict(post, x[:100])
     assert np.all(np.isfinite(mean)) and np.all(var >= 0)
-    # Identity 2: the mean fits the sign-flipped targets, to about the noise level.
-    assert np.mean((np.asarray(mean) - y[:100] * gamma[:100, None]) ** 2) < 0.05
+    # Zero-leverage points drop out of a gamma* = 1 prediction: the mean recovers the clean
+    # function from the positive points alone.
+    clean = np.stack([np.sin(x[:100, 0]), np.cos(x[:100, 1])], 1)
+    assert np.mean((np.asarray(mean) - clean) ** 2) < 0.01
