@@ -54,3 +54,32 @@ def test_exact_leveraged_gp_at_20000_points():
     # function from the positive points alone.
     clean = np.stack([np.sin(x[:100, 0]), np.cos(x[:100, 1])], 1)
     assert np.mean((np.asarray(mean) - clean) ** 2) < 0.01
+
+
+_CONCURRENT_BATCHED_CHOLESKY = """
+import jax, jax.numpy as jnp
+@jax.jit
+def f(a, b):
+    return jnp.linalg.cholesky(a).sum() + jnp.linalg.cholesky(b).sum()
+a = jnp.eye(100)[None].repeat(20, 0) * 2.0
+for i in range(10):
+    f(a, a + 1e-3 * i).block_until_ready()
+print("ok")
+"""
+
+
+def test_installed_jax_does_not_deadlock_on_concurrent_batched_lapack():
+    """Guards the `jax<0.10` pin: jaxlib 0.10.x hangs here on a 2-core machine."""
+    import subprocess
+    import sys
+
+    try:
+        r = subprocess.run(
+            [sys.executable, "-c", _CONCURRENT_BATCHED_CHOLESKY],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"jax {jax.__version__}: two concurrent batched Choleskys deadlocked")
+    assert r.returncode == 0 and "ok" in r.stdout, r.stderr

@@ -1,0 +1,283 @@
+import os
+import subprocess
+import sys
+import textwrap
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from levjax import gp
+from levjax import leverage as lv
+
+PARAMS = gp.GPParams.create(1.0, 0.8, 0.2, dtype=jnp.float64)
+
+
+def random_problem(seed, G, m, p, d=2, equal=True):
+    rng = np.random.default_rng(seed)
+    if equal:
+        groups = np.repeat(np.arange(G), m)
+    else:  # unequal sizes, every group non-empty
+        groups = np.concatenate([np.arange(G), rng.integers(0, G, G * (m - 1))])
+    rng.shuffle(groups)
+    n = groups.size
+    x = rng.normal(size=(n, d))
+    y = rng.normal(size=(n, p)) if p > 1 else rng.normal(size=n)
+    gamma = rng.uniform(-1, 1, G)
+    return x, y, groups, gamma
+
+
+@pytest.mark.parametrize(
+    "seed, G, m, p, equal",
+    [(0, 4, 6, 2, True), (1, 5, 3, 1, False), (2, 3, 9, 3, False), (3, 12, 1, 2, True)],
+)
+def test_block_table_matches_naive(seed, G, m, p, equal):
+    x, y, groups, gamma = random_problem(seed, G, m, p, equal=equal)
+    block = lv.line_search_table(PARAMS, x, y, groups, gamma, 9)
+    naive = lv.line_search_table(PARAMS, x, y, groups, gamma, 9, method="naive")
+    assert block.shape == (G, 9)
+    np.testing.assert_allclose(block, naive, rtol=1e-8)
+    assert int(jnp.argmax(block)) == int(jnp.argmax(naive))
+    # The table entry at a group's current value is the current LML.
+    lml = gp.log_marginal_likelihood(PARAMS, x, y, gamma[groups])
+    here = lv.line_search_table(PARAMS, x, y, groups, gamma, jnp.array([gamma[1]]))[1, 0]
+    np.testing.assert_allclose(here, lml, rtol=1e-10)
+
+
+def test_incremental_updates_match_rebuild():
+    x, y, groups, _ = random_problem(4, 6, 5, 2, equal=False)
+    G = 6
+    index, mmask = lv._slots(groups, G)
+    prob = lv._problem(
+        PARAMS,
+        lv._to_slots(jnp.asarray(x), index),
+        lv._to_slots(jnp.asarray(y), index),
+        jnp.asarray(mmask),
+        1e-10,
+    )
+    rng = np.random.default_rng(5)
+    gamma = jnp.ones(G)
+    state = lv._block_init(prob, gamma)
+    move = jax.jit(lv._block_move)
+    for _ in range(25):  # many moves with no rebuild
+        b = int(rng.integers(G))
+        new = float(rng.uniform(-1, 1))
+        full = lv._block_init(prob, gamma.at[b].set(new))
+        state = move(prob, state, gamma, b, new, full.logdet)
+        gamma = gamma.at[b].set(new)
+    rebuilt = lv._block_init(prob, gamma)
+    for name in ("stack", "w", "alpha"):
+        a, r = getattr(state, name), getattr(rebuilt, name)
+        np.testing.assert_allclose(a, r, rtol=1e-8, atol=1e-8 * float(jnp.abs(r).max()))
+    # ... and the tables computed from the maintained state agree with a rebuild too.
+    cand = jnp.broadcast_to(jnp.linspace(-1, 1, 7), (G, 7))
+    t_upd = lv._block_candidates(prob, lv._block_pre(prob, state, gamma), cand)[0]
+    t_new = lv._naive_table(prob, gamma, cand)
+    np.testing.assert_allclose(t_upd, t_new, rtol=1e-8)
+
+
+@pytest.fixture(scope="module")
+def small():
+    x, y, groups, _ = random_problem(6, 5, 7, 2)
+    return x, y, groups
+
+
+def test_optimize_block_equals_naive_and_history(small):
+    x, y, groups = small
+    kw = dict(grid=11, refresh_every=3)
+    rb = lv.optimize(PARAMS, x, y, groups, **kw)
+    rn = lv.optimize(PARAMS, x, y, groups, method="naive", **kw)
+    np.testing.assert_allclose(rb.gamma, rn.gamma)
+    np.testing.assert_allclose(rb.lml, rn.lml, rtol=1e-10)
+    k = int(rb.num_iters)
+    assert k == int(rn.num_iters) and k >= 1 and bool(rb.converged)
+    hist = np.asarray(rb.lml_history)
+    assert hist.shape == (5 * 5 + 1,)
+    assert np.all(np.diff(hist) >= 0)
+    np.testing.assert_allclose(hist[k:], float(rb.lml), rtol=1e-9)
+    np.testing.assert_allclose(
+        rb.lml, gp.log_marginal_likelihood(PARAMS, x, y, rb.gamma[groups]), rtol=1e-10
+    )
+    np.testing.assert_allclose(rb.gamma_per_point, rb.gamma[groups])
+    # Stopped at the first iteration with no improvement: no coarse candidate beats it.
+    table = lv.line_search_table(PARAMS, x, y, groups, rb.gamma, 11, method="naive")
+    assert float(table.max()) <= float(rb.lml) + 1e-9 * abs(float(rb.lml))
+    chex.assert_tree_all_finite((rb.gamma, rb.lml))
+
+
+def test_max_iters_respected(small):
+    x, y, groups = small
+    r = lv.optimize(PARAMS, x, y, groups, grid=11, max_iters=1)
+    assert int(r.num_iters) == 1 and not bool(r.converged)
+    assert r.lml_history.shape == (2,)
+    r0 = lv.optimize(PARAMS, x, y, groups, grid=11, max_iters=0)
+    assert int(r0.num_iters) == 0
+    np.testing.assert_allclose(r0.gamma, 1.0)
+
+
+def planted(seed, m=15):
+    """14 clean groups, 3 with a shifted function, 3 with a reversed one."""
+    rng = np.random.default_rng(seed)
+    G = 20
+    groups = np.repeat(np.arange(G), m)
+    x = rng.uniform(-3, 3, size=(G * m, 1))
+    f = np.stack([np.sin(x[:, 0]), np.cos(x[:, 0])], 1)
+    y = f + 0.05 * rng.normal(size=f.shape)
+    shifted = (groups >= 14) & (groups < 17)
+    y[shifted] = np.stack([np.sin(x[shifted, 0] + 0.9), np.cos(x[shifted, 0] + 0.9)], 1)
+    y[groups >= 17] *= -1.0
+    return x, y, groups
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_planted_recovery(seed):
+    x, y, groups = planted(seed)
+    r = lv.optimize(None, x, y, groups)  # hyperparameters fitted at gamma = 1 first
+    g = np.asarray(r.gamma)
+    clean, shifted, reversed_ = g[:14], g[14:17], g[17:]
+    assert clean.min() >= 0.9, g
+    assert reversed_.max() <= 0.2, g
+    assert np.all((shifted > reversed_.max()) & (shifted < clean.min())), g
+    assert bool(r.converged)
+
+
+def test_per_datum_leverages():
+    rng = np.random.default_rng(7)
+    n = 30
+    x = rng.uniform(-2, 2, size=(n, 1))
+    y = np.sin(2 * x[:, 0])
+    y[:4] = -y[:4]  # four flipped points
+    groups = np.arange(n)
+    gamma = np.ones(n)
+    np.testing.assert_allclose(
+        lv.line_search_table(PARAMS, x, y, groups, gamma, 5),
+        lv.line_search_table(PARAMS, x, y, groups, gamma, 5, method="naive"),
+        rtol=1e-8,
+    )
+    params = gp.GPParams.create(1.0, 0.7, 0.05, dtype=jnp.float64)
+    r = lv.optimize(params, x, y, groups, grid=5)
+    assert np.all(np.asarray(r.gamma[:4]) < 0.5) and np.median(np.asarray(r.gamma[4:])) > 0.9
+
+
+def test_float32_runs():
+    x, y, groups = planted(0, m=6)
+    r = lv.optimize(
+        gp.GPParams.create(1.0, 1.0, 0.1, dtype=jnp.float32),
+        x.astype(np.float32),
+        y.astype(np.float32),
+        groups,
+        grid=11,
+    )
+    assert r.gamma.dtype == jnp.float32
+    chex.assert_tree_all_finite((r.gamma, r.lml))
+    assert np.asarray(r.gamma[17:]).max() < np.asarray(r.gamma[:14]).min()
+
+
+@pytest.fixture(scope="module")
+def parts():
+    """Three partitions of different sizes (padded with group id -1)."""
+    rng = np.random.default_rng(8)
+    P, G, m = 3, 4, 6
+    n = G * m
+    x = rng.normal(size=(P, n, 2))
+    y = rng.normal(size=(P, n, 2))
+    groups = np.stack([rng.permutation(np.repeat(np.arange(G), m)) for _ in range(P)])
+    groups[1, groups[1] == 3] = -1  # partition 1: only 3 groups
+    groups[2, :5] = -1  # partition 2: 5 padding points
+    return x, y, groups
+
+
+def test_optimize_partitions_equals_loop(parts):
+    x, y, groups = parts
+    out = lv.optimize_partitions(PARAMS, x, y, groups, grid=7)
+    assert out.gamma.shape == (3, 4)
+    for i in range(3):
+        keep = groups[i] >= 0
+        g_local = groups[i][keep]
+        ids = np.unique(g_local)
+        r = lv.optimize(
+            PARAMS, x[i][keep], y[i][keep], np.searchsorted(ids, g_local), grid=7, max_iters=20
+        )
+        np.testing.assert_allclose(out.gamma[i][ids], r.gamma, atol=1e-12)
+        np.testing.assert_allclose(out.lml[i], r.lml, rtol=1e-10)
+        np.testing.assert_allclose(out.gamma_per_point[i][keep], r.gamma_per_point)
+    np.testing.assert_allclose(out.gamma[1, 3], 1.0)  # the empty group is never moved
+
+
+def test_optimize_partitions_sharded_on_two_cpu_devices(parts, tmp_path):
+    x, y, groups = parts
+    ref = lv.optimize_partitions(PARAMS, x, y, groups, grid=7)
+    np.savez(tmp_path / "p.npz", x=x, y=y, groups=groups)
+    script = textwrap.dedent(
+        f"""
+        import jax, numpy as np
+        jax.config.update("jax_enable_x64", True)
+        assert jax.device_count() == 2, jax.devices()
+        from levjax import gp, leverage as lv
+        d = np.load({str(tmp_path / "p.npz")!r})
+        params = gp.GPParams.create(1.0, 0.8, 0.2, dtype=np.float64)
+        out = lv.optimize_partitions(params, d["x"], d["y"], d["groups"], grid=7)
+        np.save({str(tmp_path / "g.npy")!r}, np.asarray(out.gamma))
+        """
+    )
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    r = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    np.testing.assert_allclose(np.load(tmp_path / "g.npy"), ref.gamma, atol=1e-12)
+
+
+def test_partition_keeps_groups_whole():
+    rng = np.random.default_rng(9)
+    groups = np.repeat(np.arange(10), rng.integers(5, 15, 10))
+    n = groups.size
+    x, y = rng.normal(size=(n, 3)), rng.normal(size=(n, 2))
+    xp, yp, gp_, index = lv.partition(x, y, groups, size=n // 3, key=jax.random.PRNGKey(0))
+    assert xp.shape[0] == 3
+    seen = index[index >= 0]
+    assert sorted(seen.tolist()) == list(range(n))  # every point exactly once
+    for p in range(3):
+        rows = index[p][index[p] >= 0]
+        # a demonstrator is never split across partitions
+        for g in np.unique(groups[rows]):
+            assert np.all(np.isin(np.flatnonzero(groups == g), rows))
+        np.testing.assert_array_equal(xp[p][: rows.size], x[rows])
+        assert np.all(gp_[p][rows.size :] == -1)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(groups=np.array([0, 0, 1, 1, 2, 5])), r"empty"),
+        (dict(groups=np.array([0, 0, 1, 1, 2, 2]), num_groups=2), "num_groups is 2"),
+        (dict(groups=np.array([0, 0, 1, 1, -1, 2])), "group ids >= 0"),
+        (dict(groups=np.zeros(6, int)), "single group"),
+        (dict(groups=np.array([0, 1, 0])), r"shape \(6,\)"),
+        (dict(groups=np.array([0.5, 0, 1, 1, 2, 2])), "integer group ids"),
+        (dict(x=np.full((6, 2), np.nan)), "x contains NaN"),
+        (dict(y=np.zeros(5)), "leading axes"),
+        (dict(grid=4), "odd int"),
+        (dict(grid=np.array([0.0, 2.0])), r"grid must lie in \[-1, 1\]"),
+        (dict(method="fast"), "method must be"),
+    ],
+)
+def test_bad_inputs(kwargs, match):
+    args = dict(x=np.zeros((6, 2)), y=np.zeros(6), groups=np.array([0, 0, 1, 1, 2, 2]))
+    args.update(kwargs)
+    x, y, groups = args.pop("x"), args.pop("y"), args.pop("groups")
+    with pytest.raises(ValueError, match=match):
+        lv.optimize(PARAMS, x, y, groups, **args)
+
+
+def test_bad_table_inputs():
+    x, y, groups = np.zeros((6, 2)), np.zeros(6), np.array([0, 0, 1, 1, 2, 2])
+    with pytest.raises(ValueError, match=r"gamma_groups must have shape \(3,\)"):
+        lv.line_search_table(PARAMS, x, y, groups, np.ones(2))
+    with pytest.raises(ValueError, match=r"gamma_groups must lie in \[-1, 1\]"):
+        lv.line_search_table(PARAMS, x, y, groups, np.full(3, 1.5))
+    with pytest.raises(ValueError, match="groups must have shape"):
+        lv.optimize_partitions(PARAMS, np.zeros((2, 6, 2)), np.zeros((2, 6)), groups)
+    with pytest.raises(ValueError, match=r"groups\[1\] has a single group"):
+        g2 = np.stack([groups, np.array([0, 0, 0, -1, -1, -1])])
+        lv.optimize_partitions(PARAMS, np.zeros((2, 6, 2)), np.zeros((2, 6)), g2)
