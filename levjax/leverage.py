@@ -32,6 +32,7 @@ are never moved (their ``gamma`` stays ``+1``).
 
 from __future__ import annotations
 
+import functools
 from functools import partial
 from typing import NamedTuple
 
@@ -247,17 +248,19 @@ def _full_lml(prob: _Problem, gamma_groups):
 # --------------------------------------------------------------------------------------
 
 
-def _naive_table(prob: _Problem, gamma_groups, cand):
-    """``(G, K)`` LML with group g set to ``cand[g, k]``, one full factorisation each."""
-    G, K = cand.shape
-    gi = jnp.repeat(jnp.arange(G), K)
+def _naive_table(prob: _Problem, gamma_groups, cand, first_group=0):
+    """``(R, K)`` LML with group ``first_group + r`` set to ``cand[r, k]``, one full
+    factorisation each, mapped sequentially (``R = G`` and ``first_group = 0`` for the
+    whole table)."""
+    R, K = cand.shape
+    gi = first_group + jnp.repeat(jnp.arange(R), K)
 
     def one(args):
         g, v = args
         return _full_lml(prob, gamma_groups.at[g].set(v))
 
-    table = lax.map(one, (gi, cand.reshape(-1))).reshape(G, K)
-    valid = jnp.any(prob.member_mask, axis=1)
+    table = lax.map(one, (gi, cand.reshape(-1))).reshape(R, K)
+    valid = lax.dynamic_slice_in_dim(jnp.any(prob.member_mask, axis=1), first_group, R)
     return jnp.where(valid[:, None], table, -jnp.inf)
 
 
@@ -514,17 +517,20 @@ def _ascent(prob, grid, *, max_iters, refine, method, refresh_every, tol, init_g
     hist0 = jnp.full((max_iters + 1,), lml0, dtype)
 
     def cond(carry):
-        it, _, _, _, _, done = carry
+        it, _, _, _, _, done, _ = carry
         return (it < max_iters) & ~done
 
     def body(carry):
-        it, gamma, lml, hist, state, _ = carry
+        it, gamma, lml, hist, state, _, step = carry
         b, new, best_lml, coarse_best, logdet_new = propose(gamma, state)
         threshold = tol * jnp.maximum(1.0, jnp.abs(lml))
         # Converged when no *coarse* candidate improves; refining only polishes a real move.
         improve = (coarse_best > lml + threshold) & (new != gamma[b])
         if method == "block":
-            rebuild = ((it + 1) % refresh_every) == 0
+            # ``step`` counts loop trips and never depends on the data, so under vmap (many
+            # partitions) it stays unbatched and this remains a real branch, not a select
+            # that would rebuild every partition at every trip.
+            rebuild = ((step + 1) % refresh_every) == 0
             moved = lax.cond(
                 rebuild,
                 lambda: _block_init(prob, gamma.at[b].set(new)),
@@ -535,10 +541,11 @@ def _ascent(prob, grid, *, max_iters, refine, method, refresh_every, tol, init_g
         lml = jnp.where(improve, best_lml, lml)
         it = it + improve.astype(it.dtype)
         hist = jnp.where(improve, hist.at[it].set(lml), hist)
-        return it, gamma, lml, hist, state, ~improve
+        return it, gamma, lml, hist, state, ~improve, step + 1
 
-    carry0 = (jnp.zeros((), jnp.int32), gamma0, lml0, hist0, state0, jnp.zeros((), bool))
-    it, gamma, _, hist, _, done = lax.while_loop(cond, body, carry0)
+    zero = jnp.zeros((), jnp.int32)
+    carry0 = (zero, gamma0, lml0, hist0, state0, jnp.zeros((), bool), zero)
+    it, gamma, _, hist, _, done, _ = lax.while_loop(cond, body, carry0)
     final = _full_lml(prob, gamma)
     # Pad the history after the last move with the final value (monotone, plot-friendly).
     hist = jnp.where(jnp.arange(max_iters + 1) > it, hist[it], hist)
@@ -755,6 +762,39 @@ def optimize(
     return LeverageResult(*out)
 
 
+def _batched_core(shared, xb, yb, mmb, gb, *, vectorize, **static):
+    """``_optimize_core`` over a leading partition axis (``shared`` is broadcast):
+    ``vmap`` (one batched ascent) or ``lax.map`` (the partitions one after another)."""
+    params, grid, jitter, tol, ones = shared
+
+    def one(xi, yi, mi, gi):
+        return _optimize_core(params, xi, yi, mi, gi, grid, jitter, tol, ones, **static)
+
+    if vectorize == "vmap":
+        return jax.vmap(one)(xb, yb, mmb, gb)
+    return lax.map(lambda a: one(*a), (xb, yb, mmb, gb))
+
+
+_batched_impl = jax.jit(_batched_core, static_argnames=(*_STATIC, "vectorize"))
+
+
+@functools.lru_cache(maxsize=16)
+def _sharded_fn(devices: tuple, static: tuple):
+    """A jitted, ``shard_map``-ped ``_batched_core`` over ``devices`` (cached, so repeated
+    calls with the same configuration do not recompile)."""
+    from jax.sharding import Mesh
+    from jax.sharding import PartitionSpec as Spec
+
+    mesh = Mesh(np.array(devices), ("partitions",))
+    run = partial(_batched_core, **dict(static))
+    spec = Spec("partitions")
+
+    def fn(shared, *arrays):
+        return _shard_map(partial(run, shared), mesh, spec)(*arrays)
+
+    return jax.jit(fn)
+
+
 def _shard_map(fn, mesh, spec):
     """``shard_map`` without the replication check (the per-shard work is a plain vmap;
     the ascent's while-loop carries start unvarying, which that check rejects)."""
@@ -783,6 +823,7 @@ def optimize_partitions(
     tol: float | None = None,
     jitter=None,
     devices=None,
+    vectorize: str = "auto",
 ) -> LeverageResult:
     """:func:`optimize` on many independent partitions in one vmapped (and sharded) call.
 
@@ -794,9 +835,15 @@ def optimize_partitions(
             group id is ``-1`` is padding (see the module docs). Group ids are local to
             each partition, in ``[0, G)``; an id with no points in a partition is an empty
             group there (never moved, ``gamma = 1``).
-        devices: the devices to shard the partition axis over; default all of
-            ``jax.devices()``. With one device this is a plain vmap. ``P`` need not be a
-            multiple of the device count (padded with copies, then dropped).
+        devices: the devices to shard the partition axis over (``shard_map``); default
+            all of ``jax.devices()``. ``P`` need not be a multiple of the device count
+            (padded with copies, then dropped).
+        vectorize: how each device runs its partitions inside the one compiled call:
+            ``"vmap"`` (one batched ascent: fills an accelerator, but every partition
+            runs as many iterations as the slowest) or ``"map"`` (``lax.map``, one after
+            another, each stopping on its own: faster on CPU, where one partition already
+            keeps the cores busy). ``"auto"`` (default) picks ``"map"`` on CPU and
+            ``"vmap"`` elsewhere. Results are identical.
         others: as :func:`optimize`.
 
     Returns:
@@ -824,7 +871,12 @@ def optimize_partitions(
     max_iters = 5 * G if max_iters is None else int(max_iters)
     jit = gp.default_jitter(x.dtype) if jitter is None else float(jitter)
     tol = _default_tol(x.dtype) if tol is None else float(tol)
+    if vectorize == "auto":
+        vectorize = "map" if jax.default_backend() == "cpu" else "vmap"
+    if vectorize not in ("vmap", "map"):
+        raise ValueError(f"vectorize must be 'auto', 'vmap' or 'map', got {vectorize!r}")
     static = dict(
+        vectorize=vectorize,
         max_iters=max_iters,
         refine=bool(refine),
         method=method,
@@ -834,27 +886,17 @@ def optimize_partitions(
     grid = make_grid(grid, x.dtype)
     ones = jnp.ones((G,), x.dtype)
 
-    def run(xb, yb, mmb, gb):
-        f = partial(_optimize_core, **static)
-        return jax.vmap(f, in_axes=(None, 0, 0, 0, 0, None, None, None, None))(
-            params, xb, yb, mmb, gb, grid, jit, tol, ones
-        )
-
-    devices = list(jax.devices() if devices is None else devices)
+    devices = tuple(jax.devices() if devices is None else devices)
     arrays = [xs, ys, jnp.asarray(mmask), jnp.asarray(garr)]
+    shared = (params, grid, jit, tol, ones)
     if len(devices) > 1:
-        from jax.sharding import Mesh
-        from jax.sharding import PartitionSpec as Spec
-
         pad = (-P) % len(devices)
         if pad:
             arrays = [jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]) for a in arrays]
-        mesh = Mesh(np.array(devices), ("partitions",))
-        fn = _shard_map(run, mesh, Spec("partitions"))
-        out = jax.jit(fn)(*arrays)
+        out = _sharded_fn(devices, tuple(sorted(static.items())))(shared, *arrays)
         out = jax.tree_util.tree_map(lambda a: a[:P], out)
     else:
-        out = jax.jit(run)(*arrays)
+        out = _batched_impl(shared, *arrays, **static)
     return LeverageResult(*out)
 
 

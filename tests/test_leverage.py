@@ -189,9 +189,10 @@ def parts():
     return x, y, groups
 
 
-def test_optimize_partitions_equals_loop(parts):
+@pytest.mark.parametrize("vectorize", ["vmap", "map"])
+def test_optimize_partitions_equals_loop(parts, vectorize):
     x, y, groups = parts
-    out = lv.optimize_partitions(PARAMS, x, y, groups, grid=7)
+    out = lv.optimize_partitions(PARAMS, x, y, groups, grid=7, vectorize=vectorize)
     assert out.gamma.shape == (3, 4)
     for i in range(3):
         keep = groups[i] >= 0
@@ -218,7 +219,7 @@ def test_optimize_partitions_sharded_on_two_cpu_devices(parts, tmp_path):
         from levjax import gp, leverage as lv
         d = np.load({str(tmp_path / "p.npz")!r})
         params = gp.GPParams.create(1.0, 0.8, 0.2, dtype=np.float64)
-        out = lv.optimize_partitions(params, d["x"], d["y"], d["groups"], grid=7)
+        out = lv.optimize_partitions(params, d["x"], d["y"], d["groups"], grid=7, vectorize="vmap")
         np.save({str(tmp_path / "g.npy")!r}, np.asarray(out.gamma))
         """
     )

@@ -1,0 +1,182 @@
+"""Leverage optimisation: the block line search (identity 3) against the naive one.
+
+    python benchmarks/leverage.py           # the paper's partition: n = 2,000 (about 6 min)
+    python benchmarks/leverage.py --quick   # n = 500, 10 groups (under a minute)
+
+Rows (float64, p = 2 outputs, K = 21 grid values):
+1. one line-search table from scratch, naive (one n x n Cholesky per entry, ``lax.map``)
+   vs block;
+2. one coordinate-ascent iteration inside ``optimize`` (run time / iterations, refine
+   on) vs one naive iteration (= one naive table);
+3. the per-datum table (every point its own group, m = 1); the naive side is measured on
+   the first rows of the table and scaled linearly (it is a sequential ``lax.map``);
+4. one full ``optimize`` of a partition: compile and run seconds, iterations;
+5. ``optimize_partitions`` over 10 partitions in one call vs a Python loop of ``optimize``.
+Compile time is excluded from every run time and printed apart.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _util import table, timeit  # noqa: E402
+
+from levjax import gp  # noqa: E402
+from levjax import leverage as lv  # noqa: E402
+
+
+def demonstrations(seed, G, m, d=4):
+    """G demonstrators x m points: 70 % clean, 15 % shifted, 15 % reversed."""
+    rng = np.random.default_rng(seed)
+    groups = np.repeat(np.arange(G), m)
+    x = rng.uniform(-3, 3, size=(G * m, d))
+    y = np.stack([np.sin(x[:, 0]), np.cos(x[:, 1])], 1) + 0.1 * rng.normal(size=(G * m, 2))
+    n_shift, n_rev = int(round(0.15 * G)), int(round(0.15 * G))
+    first_bad = G - n_shift - n_rev
+    y[(groups >= first_bad) & (groups < first_bad + n_shift)] += 0.5
+    y[groups >= G - n_rev] *= -1
+    return x, y, groups
+
+
+def first_and_rest(fn, *args):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    run = timeit(fn, *args, repeat=1, warmup=0)
+    return max(first - run, 0.0), run
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="n = 500 instead of 2,000")
+    args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    G, m = (10, 50) if args.quick else (20, 100)
+    n_datum = 200 if args.quick else 1000
+    K = 21
+    params = gp.GPParams.create(1.0, 1.5, 0.1, dtype=jnp.float64)
+    x, y, groups = demonstrations(0, G, m)
+    gamma = np.ones(G)
+    rows = []
+
+    def tab(method):
+        return lambda: lv.line_search_table(params, x, y, groups, gamma, K, method=method)
+
+    ct_b, t_block = first_and_rest(tab("block"))
+    ct_n, t_naive = first_and_rest(tab("naive"))
+    np.testing.assert_allclose(tab("block")(), tab("naive")(), rtol=1e-8)
+    rows.append(
+        [
+            f"table from scratch, n={G * m}, G={G}, m={m}",
+            f"{t_naive:.2f}",
+            f"{t_block:.3f}",
+            f"{t_naive / t_block:.1f}x",
+            f"compile {ct_n:.1f} / {ct_b:.1f} s",
+        ]
+    )
+
+    def opt():
+        return lv.optimize(params, x, y, groups, grid=K)
+
+    ct_o, t_opt = first_and_rest(opt)
+    res = opt()
+    iters = int(res.num_iters)
+    per_iter = t_opt / max(iters, 1)
+    rows.append(
+        [
+            f"one ascent iteration (amortised over {iters})",
+            f"{t_naive:.2f}",
+            f"{per_iter:.3f}",
+            f"{t_naive / per_iter:.1f}x",
+            "naive iteration = one naive table",
+        ]
+    )
+
+    # Per-datum leverages (m = 1).
+    xd, yd, _ = demonstrations(1, n_datum, 1)
+    gd = np.arange(n_datum)
+    ones = np.ones(n_datum)
+    block_d = lambda: lv.line_search_table(params, xd, yd, gd, ones, K)  # noqa: E731
+    ct_d, t_block_d = first_and_rest(block_d)
+    # The naive table is a sequential lax.map over G*K entries: time the first rows.
+    sub = 20 if args.quick else 10
+    xs, ys = jnp.asarray(xd), jnp.asarray(yd)
+    index, mmask = lv._slots(gd, n_datum)
+    prob = lv._problem(params, xs, ys, jnp.asarray(mmask), gp.default_jitter(jnp.float64))
+    cand = jnp.broadcast_to(jnp.linspace(-1, 1, K), (n_datum, K))
+    naive_rows = jax.jit(lambda c: lv._naive_table(prob, jnp.ones(n_datum), c))
+    _, t_naive_sub = first_and_rest(naive_rows, cand[:sub])
+    t_naive_d = t_naive_sub * n_datum / sub
+    np.testing.assert_allclose(block_d()[:sub], naive_rows(cand[:sub]), rtol=1e-8)
+    rows.append(
+        [
+            f"per-datum table, n={n_datum} (m=1)",
+            f"{t_naive_d:.1f} (scaled from {sub} rows)",
+            f"{t_block_d:.3f}",
+            f"{t_naive_d / t_block_d:.0f}x",
+            f"compile {ct_d:.1f} s",
+        ]
+    )
+    print(
+        f"one full optimize, n={G * m}: compile {ct_o:.1f} s, run {t_opt:.2f} s, {iters} moves, "
+        f"converged={bool(res.converged)}, leverages {np.round(np.asarray(res.gamma), 2).tolist()}",
+        file=sys.stderr,
+    )
+    rows.append(
+        [
+            f"one full optimize, n={G * m}",
+            "-",
+            f"{t_opt:.2f}",
+            "-",
+            f"{iters} moves, compile {ct_o:.1f} s",
+        ]
+    )
+
+    # Ten partitions: one vmapped call vs a Python loop.
+    P = 10
+    data = [demonstrations(10 + i, G, m) for i in range(P)]
+    xp = np.stack([d[0] for d in data])
+    yp = np.stack([d[1] for d in data])
+    gp_ = np.stack([d[2] for d in data])
+
+    def batched(vectorize="vmap"):
+        return lv.optimize_partitions(params, xp, yp, gp_, grid=K, vectorize=vectorize)
+
+    def mapped():
+        return batched("map")
+
+    def looped():
+        return [lv.optimize(params, xp[i], yp[i], gp_[i], grid=K) for i in range(P)]
+
+    ct_p, t_batched = first_and_rest(batched)
+    ct_l, t_loop = first_and_rest(looped)
+    out = batched()
+    loop = looped()
+    same = all(np.allclose(out.gamma[i], loop[i].gamma) for i in range(P))
+    rows.append(
+        [
+            f"optimize_partitions, P={P} x n={G * m}",
+            f"{t_loop:.1f} (loop)",
+            f"{t_batched:.1f}",
+            f"{t_loop / t_batched:.2f}x",
+            f"same leverages: {same}; {jax.device_count()} device(s)",
+        ]
+    )
+    when = time.strftime("%Y-%m-%d")
+    print(
+        f"leverage optimisation, float64, p=2, K={K}, jax {jax.__version__}, "
+        f"{os.cpu_count()} cores, {when}"
+    )
+    print(table(["what", "naive / baseline s", "levjax s", "ratio", "note"], rows))
+
+
+if __name__ == "__main__":
+    main()
