@@ -1,0 +1,107 @@
+"""Demonstrator policies: safe, inexperienced and aggressive drivers (paper §IV).
+
+Every demonstrator is the same pure policy :func:`driver_policy` with its own
+:class:`DriverParams`, so a batch of demonstrators is a pytree with a leading axis and
+rollouts ``vmap`` over it. All three see only the features (front distances in the
+left / current / right lane and the lane deviation), like the learnt policies.
+
+* **safe** (mode 0): drives the lane centre; when the car ahead in its lane is closer
+  than its ``threshold``, changes to the adjacent lane with more free space.
+* **inexperienced** (mode 1): the same decisions, but aims ``offset`` metres to the right
+  of the lane centre (0.65-0.8 m: with 2.5 m-wide cars in 3.5 m lanes, riding about
+  1 m off centre already grazes cars in the next lane, which the paper's inexperienced
+  drivers do not do).
+* **aggressive** (mode 2): steers at the nearest car it can see ahead, in any lane, and
+  hits it; with no car in sight it keeps its lane.
+
+The desired heading is pure pursuit of the target lateral position at ``lookahead``
+metres, clipped to ``±max_angle``.
+"""
+
+from __future__ import annotations
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from levjax.sim.track import LANE_WIDTH
+
+SAFE, INEXPERIENCED, AGGRESSIVE = 0, 1, 2
+MODES = {"safe": SAFE, "inexperienced": INEXPERIENCED, "aggressive": AGGRESSIVE}
+MODE_NAMES = {v: k for k, v in MODES.items()}
+
+
+@flax.struct.dataclass
+class DriverParams:
+    """One demonstrator (or, with a leading axis, many).
+
+    Attributes:
+        mode: 0 safe, 1 inexperienced, 2 aggressive.
+        threshold: front distance (m) below which a lane change starts.
+        lookahead: pure-pursuit distance (m).
+        offset: aimed offset to the right of the lane centre (m; 0 unless inexperienced).
+        max_angle: largest desired heading (rad).
+        noise: standard deviation (rad) of execution noise used when collecting data.
+        prefer_left: tie-break when both adjacent lanes are equally free.
+    """
+
+    mode: jax.Array
+    threshold: jax.Array
+    lookahead: jax.Array
+    offset: jax.Array
+    max_angle: jax.Array
+    noise: jax.Array
+    prefer_left: jax.Array
+
+
+def driver_policy(params: DriverParams, feat):
+    """Desired heading ``(cos θ, sin θ)`` of a demonstrator from features ``(F >= 4,)``."""
+    f_left, f_centre, f_right, dev = feat[0], feat[1], feat[2], feat[3]
+    # Safe / inexperienced decision: stay, or move to the freer adjacent lane.
+    blocked = f_centre < params.threshold
+    left_better = (f_left > f_right) | ((f_left == f_right) & params.prefer_left)
+    go_left = blocked & left_better & (f_left > f_centre)
+    go_right = blocked & ~left_better & (f_right > f_centre)
+    careful = jnp.where(go_left, LANE_WIDTH, jnp.where(go_right, -LANE_WIDTH, 0.0))
+    careful = careful - params.offset
+    # Aggressive: towards the lane of the nearest visible car ahead.
+    front = jnp.stack([f_left, f_centre, f_right])
+    seen = (front > 0) & (front < 39.9)
+    nearest = jnp.argmin(jnp.where(seen, front, jnp.inf))
+    attack = jnp.where(jnp.any(seen), jnp.array([LANE_WIDTH, 0.0, -LANE_WIDTH])[nearest], 0.0)
+    target = jnp.where(params.mode == AGGRESSIVE, attack, careful)
+    theta = jnp.clip(
+        jnp.arctan2(target - dev, params.lookahead), -params.max_angle, params.max_angle
+    )
+    return jnp.stack([jnp.cos(theta), jnp.sin(theta)])
+
+
+def sample_demonstrators(key, mix: dict[str, int]) -> DriverParams:
+    """Draw demonstrators with individual parameters, e.g. ``{"safe": 14,
+    "inexperienced": 3, "aggressive": 3}``; ordered safe, inexperienced, aggressive.
+
+    Returns a :class:`DriverParams` with leading axis ``sum(mix.values())``.
+    """
+    unknown = set(mix) - set(MODES)
+    if unknown:
+        raise ValueError(f"unknown demonstrator modes {sorted(unknown)}; use {sorted(MODES)}")
+    counts = [int(mix.get(name, 0)) for name in ("safe", "inexperienced", "aggressive")]
+    if any(c < 0 for c in counts) or sum(counts) == 0:
+        raise ValueError(f"mix must hold non-negative counts, not all zero, got {mix}")
+    mode = jnp.concatenate([jnp.full((c,), i, jnp.int32) for i, c in enumerate(counts)])
+    n = mode.shape[0]
+    ks = jax.random.split(key, 6)
+    dtype = jnp.result_type(float)
+
+    def u(k, lo, hi):
+        return jax.random.uniform(k, (n,), dtype, lo, hi)
+
+    return DriverParams(
+        mode=mode,
+        threshold=u(ks[0], 30.0, 36.0),
+        lookahead=u(ks[1], 10.0, 13.0),
+        offset=jnp.where(mode == INEXPERIENCED, u(ks[2], 0.65, 0.8), 0.0),
+        max_angle=u(ks[3], 0.4, 0.5),
+        noise=u(ks[4], 0.02, 0.06),
+        prefer_left=jax.random.bernoulli(ks[5], 0.5, (n,)),
+    )

@@ -1,0 +1,195 @@
+r"""Track geometry in curvilinear (Frenet) coordinates.
+
+A track is a centreline of piecewise-constant curvature :math:`\kappa(s)` (straights and
+circular arcs) with three lanes of 3.5 m. A pose on the track is ``(s, d, ψ)``: arc length
+along the centreline, signed lateral offset (positive to the left) and heading relative
+to the centreline. Lane ``0`` is the right lane (``d = -3.5``), ``1`` the centre lane
+(``d = 0``), ``2`` the left lane (``d = +3.5``); the road edges are at ``d = ±5.25``.
+
+:func:`to_cartesian` maps ``(s, d, ψ)`` to ``(x, y, heading)`` exactly (arcs are
+integrated in closed form), for plots and for checking the dynamics.
+"""
+
+from __future__ import annotations
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+NUM_LANES = 3
+LANE_WIDTH = 3.5
+
+
+@flax.struct.dataclass
+class Track:
+    """A track: segments of constant curvature, with their start poses precomputed.
+
+    Attributes:
+        seg_start: ``(S,)`` arc length at which each segment starts (``seg_start[0] = 0``).
+        seg_kappa: ``(S,)`` curvature of each segment (1/m, positive = turning left).
+        seg_x, seg_y, seg_theta: ``(S,)`` Cartesian pose of the centreline at each start.
+        length: total arc length (m).
+        name: static label.
+    """
+
+    seg_start: jax.Array
+    seg_kappa: jax.Array
+    seg_x: jax.Array
+    seg_y: jax.Array
+    seg_theta: jax.Array
+    length: jax.Array
+    name: str = flax.struct.field(pytree_node=False, default="track")
+
+    @property
+    def num_lanes(self) -> int:
+        return NUM_LANES
+
+    @property
+    def lane_width(self) -> float:
+        return LANE_WIDTH
+
+    @property
+    def half_width(self) -> float:
+        return 0.5 * NUM_LANES * LANE_WIDTH
+
+
+def _arc(delta, kappa):
+    """Displacement of a unit-speed arc of length ``delta``, in the segment's start frame:
+    ``(Δ sinc-like S, Δ C)`` with ``S = sin(a)/a``, ``C = (1 - cos a)/a``, ``a = κΔ``."""
+    a = kappa * delta
+    small = jnp.abs(a) < 1e-6
+    a_safe = jnp.where(small, 1.0, a)
+    s_fac = jnp.where(small, 1.0 - a * a / 6.0, jnp.sin(a_safe) / a_safe)
+    c_fac = jnp.where(small, a / 2.0, (1.0 - jnp.cos(a_safe)) / a_safe)
+    return delta * s_fac, delta * c_fac
+
+
+def from_segments(lengths, curvatures, name: str = "track") -> Track:
+    """Build a :class:`Track` from segment lengths (m) and curvatures (1/m)."""
+    lengths = np.asarray(lengths, np.float64)
+    kappa = np.asarray(curvatures, np.float64)
+    if lengths.ndim != 1 or lengths.shape != kappa.shape or lengths.size == 0:
+        raise ValueError("lengths and curvatures must be non-empty 1-d arrays of equal size")
+    if np.any(lengths <= 0):
+        raise ValueError("segment lengths must be positive")
+    r_min = 1.0 / max(np.abs(kappa).max(), 1e-12)
+    if r_min < 2 * NUM_LANES * LANE_WIDTH:
+        raise ValueError(f"curvature radius {r_min:.1f} m is too tight for a 3-lane road")
+    starts = np.concatenate([[0.0], np.cumsum(lengths)[:-1]])
+    xs, ys, th = [0.0], [0.0], [0.0]
+    for length, k in zip(lengths[:-1], kappa[:-1], strict=True):  # setup over segments
+        ds, dc = (np.asarray(v) for v in _arc(length, k))
+        xs.append(xs[-1] + np.cos(th[-1]) * ds - np.sin(th[-1]) * dc)
+        ys.append(ys[-1] + np.sin(th[-1]) * ds + np.cos(th[-1]) * dc)
+        th.append(th[-1] + k * length)
+    f = jnp.float32 if not jax.config.jax_enable_x64 else jnp.float64
+    return Track(
+        jnp.asarray(starts, f),
+        jnp.asarray(kappa, f),
+        jnp.asarray(xs, f),
+        jnp.asarray(ys, f),
+        jnp.asarray(th, f),
+        jnp.asarray(lengths.sum(), f),
+        name,
+    )
+
+
+def straight(length: float = 1000.0) -> Track:
+    """A straight 3-lane track of the given length (m)."""
+    return from_segments([length], [0.0], name="straight")
+
+
+def curved(length: float = 1000.0, radius: float = 150.0, lead_in: float = 100.0) -> Track:
+    """S-curves: a straight lead-in, then arcs of alternating curvature ``±1/radius``,
+    each turning one radian (``radius`` m long), up to ``length`` m in total.
+
+    ``radius >= 100`` keeps 20 m/s drivable (lateral acceleration ≤ 4 m/s²).
+    """
+    if radius < 100.0:
+        raise ValueError(f"radius must be >= 100 m so that 20 m/s is drivable, got {radius}")
+    arcs = max(1, int(np.ceil((length - lead_in) / radius)))
+    lengths = [lead_in] + [radius] * arcs
+    lengths[-1] -= sum(lengths) - length
+    kappa = [0.0] + [(1.0 if i % 2 == 0 else -1.0) / radius for i in range(arcs)]
+    return from_segments(lengths, kappa, name="curved")
+
+
+def _segment(track: Track, s):
+    idx = jnp.sum(s[..., None] >= track.seg_start, axis=-1) - 1
+    return jnp.clip(idx, 0, track.seg_start.shape[0] - 1)
+
+
+def curvature(track: Track, s):
+    """Curvature ``κ(s)`` of the centreline (any shape of ``s``)."""
+    return track.seg_kappa[_segment(track, jnp.asarray(s))]
+
+
+def centreline(track: Track, s):
+    """Cartesian pose ``(x, y, θ)`` of the centreline at arc length ``s``."""
+    s = jnp.asarray(s)
+    i = _segment(track, s)
+    delta = s - track.seg_start[i]
+    k = track.seg_kappa[i]
+    th0 = track.seg_theta[i]
+    ds, dc = _arc(delta, k)
+    x = track.seg_x[i] + jnp.cos(th0) * ds - jnp.sin(th0) * dc
+    y = track.seg_y[i] + jnp.sin(th0) * ds + jnp.cos(th0) * dc
+    return x, y, th0 + k * delta
+
+
+def to_cartesian(track: Track, s, d, psi):
+    """Map Frenet ``(s, d, ψ)`` to Cartesian ``(x, y, heading)``."""
+    x, y, th = centreline(track, s)
+    return x - d * jnp.sin(th), y + d * jnp.cos(th), th + psi
+
+
+def lane_centre(lane):
+    """Lateral offset of a lane's centre (lane 0 = right, 1 = centre, 2 = left)."""
+    return (jnp.asarray(lane) - (NUM_LANES - 1) / 2) * LANE_WIDTH
+
+
+def lane_of(d):
+    """Index of the lane containing lateral offset ``d`` (clipped to the road)."""
+    return jnp.clip(jnp.round(d / LANE_WIDTH + (NUM_LANES - 1) / 2), 0, NUM_LANES - 1).astype(
+        jnp.int32
+    )
+
+
+def _wrap(a):
+    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
+
+
+def project(track: Track, x, y, heading):
+    """Inverse of :func:`to_cartesian`: the Frenet pose ``(s, d, ψ)`` of a Cartesian pose.
+
+    Closed form on every segment (a line or an arc); the segment whose arc-length
+    parameter falls inside it and that is nearest wins (the first and last segments
+    extend beyond the track's ends). Scalar inputs.
+    """
+    x0, y0, th0, k = track.seg_x, track.seg_y, track.seg_theta, track.seg_kappa
+    seg_len = jnp.diff(jnp.concatenate([track.seg_start, track.length[None]]))
+    px, py = x - x0, y - y0
+    tx, ty = jnp.cos(th0), jnp.sin(th0)
+    # straight segments
+    u_line = px * tx + py * ty
+    d_line = -px * ty + py * tx
+    # arcs: centre at p0 + n / κ
+    curved_ = jnp.abs(k) > 1e-12
+    k_safe = jnp.where(curved_, k, 1.0)
+    cx, cy = -ty / k_safe, tx / k_safe  # centre relative to p0
+    qx, qy = px - cx, py - cy
+    sg = jnp.sign(k_safe)
+    phi = jnp.arctan2(qx * sg, -qy * sg)
+    u_arc = _wrap(phi - th0) / k_safe
+    d_arc = sg * (1.0 / jnp.abs(k_safe) - jnp.hypot(qx, qy))
+    u = jnp.where(curved_, u_arc, u_line)
+    d = jnp.where(curved_, d_arc, d_line)
+    S = seg_len.shape[0]
+    lo = jnp.where(jnp.arange(S) == 0, -jnp.inf, -1e-6)
+    hi = jnp.where(jnp.arange(S) == S - 1, jnp.inf, seg_len + 1e-6)
+    inside = (u >= lo) & (u <= hi)
+    best = jnp.argmin(jnp.where(inside, jnp.abs(d), jnp.inf))
+    s = track.seg_start[best] + u[best]
+    psi = _wrap(heading - (th0[best] + k[best] * u[best]))
+    return s, d[best], psi

@@ -1,0 +1,287 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from levjax import sim
+from levjax.sim import env
+from levjax.sim import track as trk
+
+P = sim.SimParams()
+
+
+def const_policy(angle):
+    return lambda params, feat: jnp.array([jnp.cos(angle), jnp.sin(angle)])
+
+
+def test_straight_heading_zero_keeps_d_and_speed():
+    t = sim.straight(400.0)
+    sc = sim.make_scenario([], start_lane=2, max_cars=1)
+    tr = sim.rollout(const_policy(0.0), None, sc, t, P)
+    act = np.asarray(tr.active)
+    d = np.asarray(tr.states[:, 1])[act]
+    np.testing.assert_allclose(d, trk.LANE_WIDTH, atol=1e-5)
+    s = np.asarray(tr.states[:, 0])[act]
+    np.testing.assert_allclose(np.diff(s), P.speed * P.dt, rtol=1e-5)
+
+
+def test_curved_frenet_matches_cartesian_unicycle():
+    """Integrate (s, d, ψ) on the S-curves and, independently, the Cartesian unicycle
+    with the same angular velocities; the converted poses must agree."""
+    jax.config.update("jax_enable_x64", True)
+    try:
+        t = sim.curved(800.0)
+        rng = np.random.default_rng(0)
+        omegas = 0.05 * np.sin(np.arange(300) / 9.0) + curv_ff(t, rng)
+        state = env.reset(sim.make_scenario([], 1, max_cars=1), jnp.float64)
+        x, y, th = (float(v) for v in trk.to_cartesian(t, state.s, state.d, state.psi))
+        ref = [(x, y, th)]
+        poses = [(x, y, th)]
+        for w in omegas:  # test-side reference integration, not library code
+            nxt = env.integrate(state, jnp.float64(w), t, P)
+            state = env.State(nxt[0], nxt[1], nxt[2], state.done, state.collided, state.off_road)
+            poses.append(tuple(float(v) for v in trk.to_cartesian(t, *nxt)))
+            # exact Cartesian unicycle at constant speed and angular velocity over dt
+            x, y, th = ref[-1]
+            h = P.dt
+            if abs(w) < 1e-12:
+                x, y = x + P.speed * h * np.cos(th), y + P.speed * h * np.sin(th)
+            else:
+                r = P.speed / w
+                x, y = (
+                    x + r * (np.sin(th + w * h) - np.sin(th)),
+                    y - r * (np.cos(th + w * h) - np.cos(th)),
+                )
+            ref.append((x, y, th + w * h))
+        poses, ref = np.array(poses), np.array(ref)
+        np.testing.assert_allclose(poses[:, :2], ref[:, :2], atol=1e-6)
+        np.testing.assert_allclose(np.unwrap(poses[:, 2]), ref[:, 2], atol=1e-9)
+        # the Frenet state itself: back and forth through the projection
+        s_, d_, _ = trk.project(t, *(jnp.float64(v) for v in ref[-1]))
+        np.testing.assert_allclose(
+            [float(s_), float(d_)], [float(state.s), float(state.d)], atol=1e-6
+        )
+        # constant speed: Cartesian step lengths are all v dt (up to the arc's chord)
+        steps = np.linalg.norm(np.diff(ref[:, :2], axis=0), axis=1)
+        np.testing.assert_allclose(
+            np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1), steps, atol=1e-4
+        )
+    finally:
+        jax.config.update("jax_enable_x64", True)
+
+
+def curv_ff(t, rng):
+    s = np.arange(300) * P.speed * P.dt
+    return np.asarray(trk.curvature(t, s)) * P.speed
+
+
+def test_tracks_geometry():
+    c = sim.curved(1000.0, radius=150.0)
+    assert float(c.length) == pytest.approx(1000.0)
+    k = np.asarray(trk.curvature(c, jnp.array([50.0, 150.0, 300.0])))
+    np.testing.assert_allclose(k, [0.0, 1 / 150, -1 / 150], rtol=1e-6)
+    x, y, th = trk.centreline(c, jnp.array(250.0))  # end of the first arc
+    assert float(th) == pytest.approx(1.0, rel=1e-5)
+    assert float(x) == pytest.approx(100 + 150 * np.sin(1.0), rel=1e-5)
+    assert float(y) == pytest.approx(150 * (1 - np.cos(1.0)), rel=1e-5)
+    with pytest.raises(ValueError, match="radius"):
+        sim.curved(radius=50.0)
+
+
+def feats(s, d, cars, kind="front_back", psi=0.0):
+    state = env.State(jnp.array(s), jnp.array(d), jnp.array(psi), False, False, False)
+    sc = sim.make_scenario(cars, max_cars=max(len(cars), 1))
+    return np.asarray(sim.features(state, sc, P, kind))
+
+
+def test_features_hand_built():
+    L = P.car_length
+    # ego centre lane; cars ahead left 20 m, ahead centre 30 m, behind right 15 m
+    f = feats(100.0, 0.3, [(120.0, 2), (130.0, 1), (85.0, 0)])
+    np.testing.assert_allclose(f[:3], [20 - L, 30 - L, 40.0], atol=1e-5)  # front L, C, R
+    assert f[3] == pytest.approx(0.3)
+    np.testing.assert_allclose(f[4:], [40.0, 40.0, 15 - L], atol=1e-5)  # back L, C, R
+    # right lane: no lane to the right -> 0 (a wall); features relative to the ego's lane
+    f = feats(100.0, -3.5 - 0.4, [(110.0, 1)])
+    np.testing.assert_allclose(f[:4], [10 - L, 40.0, 0.0, -0.4], atol=1e-5)
+    assert f[6] == 0.0
+    # left lane: wall on the left; the range cap
+    f = feats(100.0, 3.5, [(300.0, 2)], kind="front")
+    assert f.shape == (4,)
+    np.testing.assert_allclose(f, [0.0, 40.0, 40.0, 0.0], atol=1e-5)
+    # the nearest of two cars counts; invalid slots are ignored
+    sc = sim.make_scenario([(150.0, 1), (120.0, 1)], max_cars=5)
+    st = env.State(jnp.array(100.0), jnp.array(0.0), jnp.array(0.0), False, False, False)
+    assert float(sim.features(st, sc, P)[1]) == pytest.approx(20 - L)
+    with pytest.raises(ValueError, match="kind"):
+        sim.features(st, sc, P, "rear")
+
+
+def test_collision_and_off_road_flags():
+    sc = sim.make_scenario([(100.0, 1)])
+    hit = env.State(jnp.array(96.0), jnp.array(1.0), jnp.array(0.0), False, False, False)
+    assert bool(sim.collides(hit, sc, P))  # |Δs| 4 < 4.9, |Δd| 1 < 2.5
+    side = hit.replace(d=jnp.array(2.6))
+    assert not bool(sim.collides(side, sc, P))
+    turned = side.replace(psi=jnp.array(0.5))  # the rotated box reaches further sideways
+    assert bool(sim.collides(turned, sc, P))
+    behind = hit.replace(s=jnp.array(94.0), d=jnp.array(0.0))
+    assert not bool(sim.collides(behind, sc, P))
+    # driving straight into the car: collision flagged once, then the episode stops
+    tr = sim.rollout(
+        const_policy(0.0), None, sim.make_scenario([(100.0, 1)], 1), sim.straight(300.0), P
+    )
+    col = np.asarray(tr.collision)
+    assert col.sum() == 1 and not np.asarray(tr.off_road).any()
+    k = int(np.argmax(col))
+    assert np.all(np.asarray(tr.active)[: k + 1]) and not np.any(np.asarray(tr.active)[k + 1 :])
+    # steering off the road: off-road flagged, no collision
+    tr = sim.rollout(
+        const_policy(0.3), None, sim.make_scenario([], 2, max_cars=1), sim.straight(300.0), P
+    )
+    assert np.asarray(tr.off_road).sum() == 1 and not np.asarray(tr.collision).any()
+
+
+@pytest.fixture(scope="module")
+def drivers():
+    return sim.sample_demonstrators(
+        jax.random.PRNGKey(1), {"safe": 4, "inexperienced": 4, "aggressive": 4}
+    )
+
+
+def test_batched_rollout_equals_loop(drivers):
+    t = sim.curved(400.0)
+    sc = sim.sample_scenarios(jax.random.PRNGKey(2), 4, 8, t)
+    keys = jax.random.split(jax.random.PRNGKey(3), 4)
+    dp = jax.tree_util.tree_map(lambda a: a[::3], drivers)  # one of each mode + 1
+    run = sim.make_batched_rollout(sim.driver_policy, kind="front_back", policy_axis=0)
+    batch = run(dp, sc, t, P, keys, 0.05)
+    for i in range(4):
+        one = sim.rollout(
+            sim.driver_policy,
+            jax.tree_util.tree_map(lambda a, i=i: a[i], dp),
+            jax.tree_util.tree_map(lambda a, i=i: a[i], sc),
+            t,
+            P,
+            kind="front_back",
+            key=keys[i],
+            exec_noise=0.05,
+        )
+        for name in ("states", "features", "actions", "collision", "active"):
+            np.testing.assert_allclose(getattr(batch, name)[i], getattr(one, name), atol=1e-4)
+
+
+def test_scenarios_follow_the_layout_rule():
+    t = sim.straight(1000.0)
+    sc = sim.sample_scenarios(jax.random.PRNGKey(4), 300, 30, t, max_cars=32)
+    valid = np.asarray(sc.car_valid)
+    assert np.all(valid.sum(1) == 30)
+    s, lane = np.asarray(sc.car_s), np.asarray(sc.car_lane)
+    assert s[valid].min() >= env.START_CLEAR - 1.5 and s[valid].max() <= 1000 - env.END_MARGIN + 1.5
+    for i in range(300):
+        rows = np.round((s[i][valid[i]] - 0.0) / 1.0)  # cars of a row are within ±1.5 m
+        order = np.argsort(s[i][valid[i]])
+        ss, ll = s[i][valid[i]][order], lane[i][valid[i]][order]
+        groups = np.split(np.arange(ss.size), np.flatnonzero(np.diff(ss) > 10.0) + 1)
+        prev_open = {0, 1, 2}
+        last = -np.inf
+        for g in groups:
+            assert ss[g].min() - last >= env.ROW_GAP - 3.0
+            last = ss[g].max()
+            blocked = set(ll[g].tolist())
+            assert len(blocked) == len(g) <= 2  # never three, no two cars in one lane
+            opened = {0, 1, 2} - blocked
+            assert all(any(abs(a - b) <= 1 for b in opened) for a in prev_open)
+            prev_open = opened
+        del rows
+    with pytest.raises(ValueError, match="num_cars"):
+        sim.sample_scenarios(jax.random.PRNGKey(0), 2, 100, t)
+
+
+def _planner_pass(t, sc):
+    """A planner with perfect knowledge of the layout (so it reads the state, and the test
+    drives ``env.step`` itself): it plans one open lane per row, each reachable from the
+    previous with at most one lane change, and steers to the next row's lane once it has
+    passed the current row."""
+    s_all, lane_all, valid = (np.asarray(a) for a in (sc.car_s, sc.car_lane, sc.car_valid))
+    order = np.argsort(np.where(valid, s_all, np.inf))
+    ss, ll = s_all[order][valid[order]], lane_all[order][valid[order]]
+    groups = np.split(np.arange(ss.size), np.flatnonzero(np.diff(ss) > 10.0) + 1) if ss.size else []
+    rows = [(ss[g].mean(), {0, 1, 2} - set(ll[g].tolist())) for g in groups]
+    # choose a lane per row by dynamic programming backwards (any feasible path)
+    feasible = [set(o) for _, o in rows]
+    for k in range(len(rows) - 2, -1, -1):
+        feasible[k] = {a for a in feasible[k] if any(abs(a - b) <= 1 for b in feasible[k + 1])}
+    lanes, cur = [], int(sc.start_lane)
+    for k in range(len(rows)):
+        cur = min(feasible[k], key=lambda a, c=cur: (abs(a - c), a))
+        lanes.append(cur)
+    row_s = np.array([r[0] for r in rows] + [np.inf])
+    target = np.array(lanes + [lanes[-1] if lanes else int(sc.start_lane)], float)
+
+    state = env.reset(sc)
+    for _ in range(env.num_steps(t, P)):
+        k = int(np.searchsorted(row_s + 6.0, float(state.s)))  # next row not yet passed
+        goal = float(trk.lane_centre(target[k]))
+        theta = np.clip(np.arctan2(goal - float(state.d), 10.0), -0.5, 0.5)
+        state = env.step(state, jnp.array([np.cos(theta), np.sin(theta)]), sc, t, P)
+        if bool(state.done):
+            break
+    return not bool(state.collided) and not bool(state.off_road)
+
+
+@pytest.mark.parametrize("make_track", [sim.straight, sim.curved])
+def test_perfect_planner_passes_every_layout(make_track):
+    t = make_track(1000.0)
+    sc = sim.sample_scenarios(jax.random.PRNGKey(5), 12, 30, t)
+    for i in range(12):
+        assert _planner_pass(t, jax.tree_util.tree_map(lambda a, i=i: a[i], sc)), i
+
+
+@pytest.fixture(scope="module", params=["straight", "curved"])
+def behaviour(request, drivers):
+    """Every demonstrator mode on 120 random scenarios with 5..30 cars."""
+    t = sim.straight(1000.0) if request.param == "straight" else sim.curved(1000.0)
+    n = 120
+    keys = jax.random.split(jax.random.PRNGKey(6), 6)
+    sc = [
+        sim.sample_scenarios(k, n // 6, c, t, max_cars=30)
+        for k, c in zip(keys, range(5, 31, 5), strict=True)
+    ]
+    sc = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *sc)
+    run = sim.make_batched_rollout(sim.driver_policy, policy_axis=0)
+    out = {}
+    for mode in range(3):
+        dp = jax.tree_util.tree_map(
+            lambda a, m=mode: jnp.resize(a[4 * m : 4 * m + 4], (n,) + a.shape[1:]), drivers
+        )
+        tr = run(dp, sc, t, P)
+        act = np.asarray(tr.active)
+        out[mode] = dict(
+            collided=np.asarray(tr.collision.any(1) | tr.off_road.any(1)),
+            dev=float((np.abs(np.asarray(tr.lane_dev)) * act).sum() / act.sum()),
+        )
+    return out
+
+
+def test_safe_drivers_never_collide_and_keep_the_centre(behaviour):
+    assert not behaviour[sim.SAFE]["collided"].any()
+    assert behaviour[sim.SAFE]["dev"] < 0.3
+
+
+def test_inexperienced_drivers_avoid_cars_but_ride_off_centre(behaviour):
+    assert not behaviour[sim.INEXPERIENCED]["collided"].any()
+    assert behaviour[sim.INEXPERIENCED]["dev"] >= 0.6
+
+
+def test_aggressive_drivers_collide_in_most_runs(behaviour):
+    assert behaviour[sim.AGGRESSIVE]["collided"].mean() > 0.8
+
+
+def test_sample_demonstrators_mix():
+    d = sim.sample_demonstrators(jax.random.PRNGKey(0), {"safe": 2, "aggressive": 1})
+    np.testing.assert_array_equal(d.mode, [0, 0, 2])
+    with pytest.raises(ValueError, match="unknown demonstrator modes"):
+        sim.sample_demonstrators(jax.random.PRNGKey(0), {"reckless": 1})
+    with pytest.raises(ValueError, match="non-negative"):
+        sim.sample_demonstrators(jax.random.PRNGKey(0), {"safe": 0})
