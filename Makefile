@@ -25,7 +25,9 @@ test-large: $(STAMP)
 	$(PY) -m pytest -q -m large
 
 bench: $(STAMP)
-	$(PY) benchmarks/gp_lml.py
+	$(PY) benchmarks/gp_lml.py --quick
+	$(PY) benchmarks/leverage.py --quick
+	$(PY) benchmarks/simulator.py --quick
 
 format: $(STAMP)
 	$(VENV)/bin/ruff format .

@@ -8,6 +8,7 @@ from levjax.sim import env
 from levjax.sim import track as trk
 
 P = sim.SimParams()
+STEP = jax.jit(env.step)
 
 
 def const_policy(angle):
@@ -220,11 +221,11 @@ def _planner_pass(t, sc):
     target = np.array(lanes + [lanes[-1] if lanes else int(sc.start_lane)], float)
 
     state = env.reset(sc)
-    for _ in range(env.num_steps(t, P)):
+    for _ in range(env.num_steps(t, P)):  # the planner reads the state: a test-side loop
         k = int(np.searchsorted(row_s + 6.0, float(state.s)))  # next row not yet passed
-        goal = float(trk.lane_centre(target[k]))
+        goal = (target[k] - 1) * trk.LANE_WIDTH
         theta = np.clip(np.arctan2(goal - float(state.d), 10.0), -0.5, 0.5)
-        state = env.step(state, jnp.array([np.cos(theta), np.sin(theta)]), sc, t, P)
+        state = STEP(state, jnp.array([np.cos(theta), np.sin(theta)]), sc, t, P)
         if bool(state.done):
             break
     return not bool(state.collided) and not bool(state.off_road)
@@ -233,8 +234,8 @@ def _planner_pass(t, sc):
 @pytest.mark.parametrize("make_track", [sim.straight, sim.curved])
 def test_perfect_planner_passes_every_layout(make_track):
     t = make_track(1000.0)
-    sc = sim.sample_scenarios(jax.random.PRNGKey(5), 12, 30, t)
-    for i in range(12):
+    sc = sim.sample_scenarios(jax.random.PRNGKey(5), 30, 30, t)
+    for i in range(30):
         assert _planner_pass(t, jax.tree_util.tree_map(lambda a, i=i: a[i], sc)), i
 
 
