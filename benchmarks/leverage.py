@@ -57,6 +57,14 @@ def first_and_rest(fn, *args):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="n = 500 instead of 2,000")
+    ap.add_argument(
+        "--vectorize",
+        nargs="+",
+        default=["map", "vmap"],
+        choices=["map", "vmap"],
+        help="which optimize_partitions strategies to time (default: both)",
+    )
+    ap.add_argument("--partitions-only", action="store_true", help="only the last row")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     G, m = (10, 50) if args.quick else (20, 100)
@@ -67,78 +75,81 @@ def main(argv=None):
     gamma = np.ones(G)
     rows = []
 
-    def tab(method):
-        return lambda: lv.line_search_table(params, x, y, groups, gamma, K, method=method)
+    if not args.partitions_only:
 
-    ct_b, t_block = first_and_rest(tab("block"))
-    ct_n, t_naive = first_and_rest(tab("naive"))
-    np.testing.assert_allclose(tab("block")(), tab("naive")(), rtol=1e-8)
-    rows.append(
-        [
-            f"table from scratch, n={G * m}, G={G}, m={m}",
-            f"{t_naive:.2f}",
-            f"{t_block:.3f}",
-            f"{t_naive / t_block:.1f}x",
-            f"compile {ct_n:.1f} / {ct_b:.1f} s",
-        ]
-    )
+        def tab(method):
+            return lambda: lv.line_search_table(params, x, y, groups, gamma, K, method=method)
 
-    def opt():
-        return lv.optimize(params, x, y, groups, grid=K)
+        ct_b, t_block = first_and_rest(tab("block"))
+        ct_n, t_naive = first_and_rest(tab("naive"))
+        np.testing.assert_allclose(tab("block")(), tab("naive")(), rtol=1e-8)
+        rows.append(
+            [
+                f"table from scratch, n={G * m}, G={G}, m={m}",
+                f"{t_naive:.2f}",
+                f"{t_block:.3f}",
+                f"{t_naive / t_block:.1f}x",
+                f"compile {ct_n:.1f} / {ct_b:.1f} s",
+            ]
+        )
 
-    ct_o, t_opt = first_and_rest(opt)
-    res = opt()
-    iters = int(res.num_iters)
-    per_iter = t_opt / max(iters, 1)
-    rows.append(
-        [
-            f"one ascent iteration (amortised over {iters})",
-            f"{t_naive:.2f}",
-            f"{per_iter:.3f}",
-            f"{t_naive / per_iter:.1f}x",
-            "naive iteration = one naive table",
-        ]
-    )
+        def opt():
+            return lv.optimize(params, x, y, groups, grid=K)
 
-    # Per-datum leverages (m = 1).
-    xd, yd, _ = demonstrations(1, n_datum, 1)
-    gd = np.arange(n_datum)
-    ones = np.ones(n_datum)
-    block_d = lambda: lv.line_search_table(params, xd, yd, gd, ones, K)  # noqa: E731
-    ct_d, t_block_d = first_and_rest(block_d)
-    # The naive table is a sequential lax.map over G*K entries: time the first rows.
-    sub = 20 if args.quick else 10
-    xs, ys = jnp.asarray(xd), jnp.asarray(yd)
-    index, mmask = lv._slots(gd, n_datum)
-    prob = lv._problem(params, xs, ys, jnp.asarray(mmask), gp.default_jitter(jnp.float64))
-    cand = jnp.broadcast_to(jnp.linspace(-1, 1, K), (n_datum, K))
-    naive_rows = jax.jit(lambda c: lv._naive_table(prob, jnp.ones(n_datum), c))
-    _, t_naive_sub = first_and_rest(naive_rows, cand[:sub])
-    t_naive_d = t_naive_sub * n_datum / sub
-    np.testing.assert_allclose(block_d()[:sub], naive_rows(cand[:sub]), rtol=1e-8)
-    rows.append(
-        [
-            f"per-datum table, n={n_datum} (m=1)",
-            f"{t_naive_d:.1f} (scaled from {sub} rows)",
-            f"{t_block_d:.3f}",
-            f"{t_naive_d / t_block_d:.0f}x",
-            f"compile {ct_d:.1f} s",
-        ]
-    )
-    print(
-        f"one full optimize, n={G * m}: compile {ct_o:.1f} s, run {t_opt:.2f} s, {iters} moves, "
-        f"converged={bool(res.converged)}, leverages {np.round(np.asarray(res.gamma), 2).tolist()}",
-        file=sys.stderr,
-    )
-    rows.append(
-        [
-            f"one full optimize, n={G * m}",
-            "-",
-            f"{t_opt:.2f}",
-            "-",
-            f"{iters} moves, compile {ct_o:.1f} s",
-        ]
-    )
+        ct_o, t_opt = first_and_rest(opt)
+        res = opt()
+        iters = int(res.num_iters)
+        per_iter = t_opt / max(iters, 1)
+        rows.append(
+            [
+                f"one ascent iteration (amortised over {iters})",
+                f"{t_naive:.2f}",
+                f"{per_iter:.3f}",
+                f"{t_naive / per_iter:.1f}x",
+                "naive iteration = one naive table",
+            ]
+        )
+
+        # Per-datum leverages (m = 1).
+        xd, yd, _ = demonstrations(1, n_datum, 1)
+        gd = np.arange(n_datum)
+        ones = np.ones(n_datum)
+        block_d = lambda: lv.line_search_table(params, xd, yd, gd, ones, K)  # noqa: E731
+        ct_d, t_block_d = first_and_rest(block_d)
+        # The naive table is a sequential lax.map over G*K entries: time the first rows.
+        sub = 20 if args.quick else 10
+        xs, ys = jnp.asarray(xd), jnp.asarray(yd)
+        index, mmask = lv._slots(gd, n_datum)
+        prob = lv._problem(params, xs, ys, jnp.asarray(mmask), gp.default_jitter(jnp.float64))
+        cand = jnp.broadcast_to(jnp.linspace(-1, 1, K), (n_datum, K))
+        naive_rows = jax.jit(lambda c: lv._naive_table(prob, jnp.ones(n_datum), c))
+        _, t_naive_sub = first_and_rest(naive_rows, cand[:sub])
+        t_naive_d = t_naive_sub * n_datum / sub
+        np.testing.assert_allclose(block_d()[:sub], naive_rows(cand[:sub]), rtol=1e-8)
+        rows.append(
+            [
+                f"per-datum table, n={n_datum} (m=1)",
+                f"{t_naive_d:.1f} (scaled from {sub} rows)",
+                f"{t_block_d:.3f}",
+                f"{t_naive_d / t_block_d:.0f}x",
+                f"compile {ct_d:.1f} s",
+            ]
+        )
+        print(
+            f"one full optimize, n={G * m}: compile {ct_o:.1f} s, run {t_opt:.2f} s, "
+            f"{iters} moves, converged={bool(res.converged)}, "
+            f"leverages {np.round(np.asarray(res.gamma), 2).tolist()}",
+            file=sys.stderr,
+        )
+        rows.append(
+            [
+                f"one full optimize, n={G * m}",
+                "-",
+                f"{t_opt:.2f}",
+                "-",
+                f"{iters} moves, compile {ct_o:.1f} s",
+            ]
+        )
 
     # Ten partitions: one vmapped call vs a Python loop.
     P = 10
@@ -156,20 +167,25 @@ def main(argv=None):
     def looped():
         return [lv.optimize(params, xp[i], yp[i], gp_[i], grid=K) for i in range(P)]
 
-    ct_p, t_batched = first_and_rest(batched)
-    ct_l, t_loop = first_and_rest(looped)
-    out = batched()
+    t_loop = timeit(looped, repeat=1, warmup=1)  # warm-up compiles ``optimize``
     loop = looped()
-    same = all(np.allclose(out.gamma[i], loop[i].gamma) for i in range(P))
-    rows.append(
-        [
-            f"optimize_partitions, P={P} x n={G * m}",
-            f"{t_loop:.1f} (loop)",
-            f"{t_batched:.1f}",
-            f"{t_loop / t_batched:.2f}x",
-            f"same leverages: {same}; {jax.device_count()} device(s)",
-        ]
-    )
+    for name, fn in (("map", mapped), ("vmap", batched)):
+        if name not in args.vectorize:
+            continue
+        ct_p, t_batched = first_and_rest(fn)
+        out = fn()
+        same = all(np.allclose(out.gamma[i], loop[i].gamma) for i in range(P))
+        iters = np.asarray(out.num_iters)
+        rows.append(
+            [
+                f"optimize_partitions({name}), P={P} x n={G * m}",
+                f"{t_loop:.1f} (loop)",
+                f"{t_batched:.1f}",
+                f"{t_loop / t_batched:.2f}x",
+                f"same leverages: {same}; moves {iters.min()}-{iters.max()}; "
+                f"compile {ct_p:.1f} s; {jax.device_count()} device(s)",
+            ]
+        )
     when = time.strftime("%Y-%m-%d")
     print(
         f"leverage optimisation, float64, p=2, K={K}, jax {jax.__version__}, "
