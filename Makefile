@@ -15,6 +15,7 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	$(PY) examples/toy_regression.py --out $(OUT)
+	$(PY) examples/driving.py --out $(OUT)
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
