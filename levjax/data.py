@@ -95,7 +95,6 @@ def _collect_core(key, scen, track, sim_params, *, mix, per_demonstrator, kind, 
 
 
 _STATIC = ("per_demonstrator", "kind", "T", "mix")
-_collect_impl = jax.jit(_collect_core, static_argnames=_STATIC)
 
 
 @partial(jax.jit, static_argnames=_STATIC)
@@ -138,23 +137,17 @@ def collect(
         :class:`Demonstrations` with ``n = per_demonstrator * sum(mix.values())`` rows,
         ordered by demonstrator (safe ones first, then inexperienced, then aggressive).
     """
-    mix_t = _check_collect_args(mix, per_demonstrator, kind, num_cars)
-    count = sum(v for _, v in mix_t) * _episodes(int(per_demonstrator))
-    k_sc, k = jax.random.split(key)
-    scen = env.sample_scenarios(k_sc, count, int(num_cars), track)
-    demos, enough = _collect_impl(
-        k,
-        scen,
+    parts = collect_partitions(
+        key,
+        1,
         track,
-        sim_params,
-        mix=mix_t,
-        per_demonstrator=int(per_demonstrator),
+        mix,
+        per_demonstrator=per_demonstrator,
         kind=kind,
-        T=env.num_steps(track, sim_params),
+        num_cars=num_cars,
+        sim_params=sim_params,
     )
-    if not bool(enough):
-        raise RuntimeError("a demonstrator ended its episodes before driving enough steps")
-    return demos
+    return jax.tree_util.tree_map(lambda a: a[0], parts)
 
 
 def collect_partitions(
