@@ -679,6 +679,21 @@ def line_search_table(
     return _table_impl(params.astype(x.dtype), xs, ys, mmask, gamma_groups, grid, jit, method)
 
 
+def _settings(G, dtype, max_iters, jitter, tol, refine, method, refresh_every, fit_steps):
+    """Resolve the defaults shared by :func:`optimize` and :func:`optimize_partitions`:
+    ``(jitter, tol, static keyword arguments of the compiled ascent)``."""
+    jit = gp.default_jitter(dtype) if jitter is None else float(jitter)
+    tol = _default_tol(dtype) if tol is None else float(tol)
+    static = dict(
+        max_iters=5 * G if max_iters is None else int(max_iters),
+        refine=bool(refine),
+        method=method,
+        refresh_every=int(refresh_every),
+        fit_steps=int(fit_steps),
+    )
+    return jit, tol, static
+
+
 def _check_options(method, max_iters, refresh_every):
     if method not in ("block", "naive"):
         raise ValueError(f"method must be 'block' or 'naive', got {method!r}")
@@ -740,9 +755,17 @@ def optimize(
     g, G = _validate_groups(groups, n, num_groups, allow_padding=False)
     params, fit_default = _resolve_params(params, x, y, d)
     index, mmask = _slots(g, G)
-    max_iters = 5 * G if max_iters is None else int(max_iters)
-    jit = gp.default_jitter(x.dtype) if jitter is None else float(jitter)
-    tol = _default_tol(x.dtype) if tol is None else float(tol)
+    jit, tol, static = _settings(
+        G,
+        x.dtype,
+        max_iters,
+        jitter,
+        tol,
+        refine,
+        method,
+        refresh_every,
+        fit_steps if (fit_params or fit_default) else 0,
+    )
     out = _optimize_impl(
         params,
         _to_slots(x, index),
@@ -753,11 +776,7 @@ def optimize(
         jit,
         tol,
         jnp.ones((G,), x.dtype),
-        max_iters=max_iters,
-        refine=bool(refine),
-        method=method,
-        refresh_every=int(refresh_every),
-        fit_steps=int(fit_steps) if (fit_params or fit_default) else 0,
+        **static,
     )
     return LeverageResult(*out)
 
@@ -868,21 +887,22 @@ def optimize_partitions(
     ys = jnp.stack([_to_slots(y[i], sl[0]) for i, sl in enumerate(slots)])
     real = garr >= 0
     params, fit_default = _resolve_params(params, np.asarray(x)[real], np.asarray(y)[real], d)
-    max_iters = 5 * G if max_iters is None else int(max_iters)
-    jit = gp.default_jitter(x.dtype) if jitter is None else float(jitter)
-    tol = _default_tol(x.dtype) if tol is None else float(tol)
     if vectorize == "auto":
         vectorize = "map" if jax.default_backend() == "cpu" else "vmap"
     if vectorize not in ("vmap", "map"):
         raise ValueError(f"vectorize must be 'auto', 'vmap' or 'map', got {vectorize!r}")
-    static = dict(
-        vectorize=vectorize,
-        max_iters=max_iters,
-        refine=bool(refine),
-        method=method,
-        refresh_every=int(refresh_every),
-        fit_steps=int(fit_steps) if (fit_params or fit_default) else 0,
+    jit, tol, static = _settings(
+        G,
+        x.dtype,
+        max_iters,
+        jitter,
+        tol,
+        refine,
+        method,
+        refresh_every,
+        fit_steps if (fit_params or fit_default) else 0,
     )
+    static["vectorize"] = vectorize
     grid = make_grid(grid, x.dtype)
     ones = jnp.ones((G,), x.dtype)
 
