@@ -298,6 +298,7 @@ def rollout_batch(
     keys=None,
     exec_noise=0.0,
     policy_axis: int | None = None,
+    num_steps_: int | None = None,
 ) -> Trajectory:
     """:func:`rollout` vmapped over a batch of scenarios (leading axis ``B``).
 
@@ -309,7 +310,17 @@ def rollout_batch(
     """
 
     def one(pp, sc, k):
-        return rollout(policy_fn, pp, sc, track, params, kind=kind, key=k, exec_noise=exec_noise)
+        return rollout(
+            policy_fn,
+            pp,
+            sc,
+            track,
+            params,
+            kind=kind,
+            key=k,
+            exec_noise=exec_noise,
+            num_steps_=num_steps_,
+        )
 
     if keys is None:
         return jax.vmap(lambda pp, sc: one(pp, sc, None), in_axes=(policy_axis, 0))(
@@ -326,29 +337,25 @@ def make_batched_rollout(policy_fn: PolicyFn, *, kind: str = "front", policy_axi
     """
     feature_dim(kind)
 
-    @partial(jax.jit, static_argnames=("T", "noisy"))
-    def _run(policy_params, scenarios, track, params, keys, exec_noise, T, noisy):
-        def one(pp, sc, k):
-            return rollout(
-                policy_fn,
-                pp,
-                sc,
-                track,
-                params,
-                kind=kind,
-                key=k if noisy else None,
-                exec_noise=exec_noise,
-                num_steps_=T,
-            )
-
-        return jax.vmap(one, in_axes=(policy_axis, 0, 0))(policy_params, scenarios, keys)
+    @partial(jax.jit, static_argnames=("T",))
+    def _run(policy_params, scenarios, track, params, keys, exec_noise, T):
+        return rollout_batch(
+            policy_fn,
+            policy_params,
+            scenarios,
+            track,
+            params,
+            kind=kind,
+            keys=keys,
+            exec_noise=exec_noise,
+            policy_axis=policy_axis,
+            num_steps_=T,
+        )
 
     def run(policy_params, scenarios, track, params=DEFAULT_PARAMS, keys=None, exec_noise=0.0):
-        B = scenarios.car_s.shape[0]
-        noisy = keys is not None
-        keys = jax.random.split(jax.random.PRNGKey(0), B) if keys is None else keys
-        T = num_steps(track, params)
-        return _run(policy_params, scenarios, track, params, keys, exec_noise, T, noisy)
+        return _run(
+            policy_params, scenarios, track, params, keys, exec_noise, num_steps(track, params)
+        )
 
     return run
 
