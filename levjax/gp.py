@@ -247,12 +247,18 @@ def _posterior_impl(params, x, y2, gamma, jitter):
     return chol, alpha, ok
 
 
-@partial(jax.jit, static_argnames=("include_noise", "vector_output"))
-def _predict_impl(post, x_star, gamma_star, include_noise, vector_output):
+def _cross_kernel(post, x_star, gamma_star):
+    """``k_*`` ``(n*, n)``: the leveraged kernel between test and training inputs."""
     p = post.params
     u_star = leverage_factor(gamma_star).astype(x_star.dtype)
     u = leverage_factor(post.gamma).astype(x_star.dtype)
-    k_star = se_kernel(x_star, post.x, p.amplitude, p.lengthscale) * (u_star @ u.T)
+    return se_kernel(x_star, post.x, p.amplitude, p.lengthscale) * (u_star @ u.T)
+
+
+@partial(jax.jit, static_argnames=("include_noise", "vector_output"))
+def _predict_impl(post, x_star, gamma_star, include_noise, vector_output):
+    p = post.params
+    k_star = _cross_kernel(post, x_star, gamma_star)
     mean = k_star @ post.alpha
     v = linalg.solve_lower(post.chol, k_star.T)
     var = p.amplitude**2 - jnp.sum(v * v, axis=0)
@@ -351,6 +357,17 @@ def predict(post: GPPosterior, x_star, gamma_star=1.0, *, include_noise: bool = 
     gamma_star = jnp.broadcast_to(jnp.asarray(gamma_star, post.x.dtype), (x_star.shape[0],))
     _checks.check_leverage("gamma_star", gamma_star)
     return _predict_impl(post, x_star, gamma_star, include_noise, post.vector_output)
+
+
+def mean_core(post: GPPosterior, x_star, gamma_star=1.0):
+    """Traceable posterior mean ``(n*, p)`` only (no checks, no variance): ``k_*ᵀ α``.
+
+    What a GP *policy* evaluates at every simulator step: ``O(n* n (d + p))``, against
+    :func:`predict`'s ``O(n* n²)`` for the variance.
+    """
+    x_star = jnp.asarray(x_star, post.x.dtype)
+    gamma_star = jnp.broadcast_to(jnp.asarray(gamma_star, x_star.dtype), (x_star.shape[0],))
+    return _cross_kernel(post, x_star, gamma_star) @ post.alpha
 
 
 def median_heuristic(x, y, *, max_points: int = 512) -> GPParams:

@@ -1,0 +1,327 @@
+r"""Every policy of the paper's comparison behind one interface, plus behaviour cloning.
+
+:func:`make_policy` ``(kind, x, y, gamma=None, ...) -> (policy_fn, policy_params)``
+trains any of :data:`KINDS` on demonstrations; ``policy_fn(policy_params, features)``
+takes raw features ``(F,)`` or a batch ``(B, F)`` and returns ``(cos θ, sin θ)``
+``(2,)`` / ``(B, 2)`` (not necessarily unit norm; only the angle is used). Every
+``policy_fn`` is a module-level pure function, so ``jax.jit``, ``vmap`` and
+:func:`levjax.sim.rollout` compile it once per kind.
+
+=================  ==============================================================
+kind               what
+=================  ==============================================================
+``gp``             original GP: posterior mean of a GP on all data (``γ = 1``)
+``leveraged_gp``   leveraged GP (paper §III-A): posterior mean at ``γ* = 1``
+``leveraged_dnn``  leveraged DNN (eq. 10, :mod:`levjax.nn`)
+``bc``             behaviour cloning: the same MLP with ``γ = 1`` (MSE) — not in the
+                   paper, the baseline a user would try first
+``knn``            k-nearest-neighbour regression on standardised features
+``robust_gp``      GP with a Student-t likelihood (EM on per-point noise precisions)
+=================  ==============================================================
+
+All GP-based policies and KNN standardise the inputs with the training statistics
+(stored in the policy): raw driving features mix metres of free space (0-40) with a
+lane deviation of about one metre, and one isotropic lengthscale cannot serve both.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from levjax import _checks, gp, linalg, nn
+from levjax.kernels import se_kernel, sq_dist
+
+#: kind -> does it use leverages?
+KINDS = {
+    "gp": False,
+    "leveraged_gp": True,
+    "leveraged_dnn": True,
+    "bc": False,
+    "knn": False,
+    "robust_gp": False,
+}
+
+#: Default number of neighbours of :func:`knn`.
+DEFAULT_K = 5
+
+
+def _rows(x):
+    """``(F,) -> ((1, F), True)``, ``(B, F) -> ((B, F), False)``."""
+    x = jnp.asarray(x)
+    return (x[None], True) if x.ndim == 1 else (x, False)
+
+
+def _prepare(x, y, gamma=None):
+    x = _checks.as_array("x", x, (2,))
+    y = _checks.as_array("y", y, (2,))
+    if gamma is not None:
+        gamma = _checks.as_array("gamma", gamma, (1,))
+    _checks.check_same_length(x=x, y=y, gamma=gamma)
+    if x.shape[0] == 0:
+        raise ValueError("x must hold at least one point, got 0")
+    _checks.check_finite("x", x)
+    _checks.check_finite("y", y)
+    if gamma is not None:
+        _checks.check_leverage("gamma", gamma)
+    dtype = _checks.float_dtype(x, y)
+    mean, std = nn.input_stats(x)
+    z = jnp.asarray((np.asarray(x, np.float64) - mean) / std, dtype)
+    return z, y.astype(dtype), gamma, jnp.asarray(mean, dtype), jnp.asarray(std, dtype)
+
+
+# --------------------------------------------------------------------------------------
+# GP policies
+# --------------------------------------------------------------------------------------
+
+
+@flax.struct.dataclass
+class GPPolicy:
+    """A GP posterior over standardised inputs (original, leveraged or robust GP).
+
+    Attributes:
+        posterior: :class:`levjax.gp.GPPosterior` (inputs standardised).
+        x_mean, x_std: ``(d,)`` training-input statistics.
+        weights: ``(n,)`` per-point noise precision weights (the robust GP's EM
+            weights; ones for the others): point ``i`` has noise variance
+            ``σ² / weights[i]``.
+    """
+
+    posterior: gp.GPPosterior
+    x_mean: jax.Array
+    x_std: jax.Array
+    weights: jax.Array
+
+
+def apply_gp(policy: GPPolicy, features):
+    """Posterior mean at ``γ* = 1`` for raw features ``(F,)`` or ``(B, F)``."""
+    x, single = _rows(features)
+    z = (x - policy.x_mean) / policy.x_std
+    out = gp.mean_core(policy.posterior, z)
+    return out[0] if single else out
+
+
+def fit_gp_params(
+    z, y, gamma=None, *, max_points: int = 1000, steps: int = 200, ard: bool = True
+) -> gp.GPParams:
+    """Fit GP hyperparameters by LML on at most ``max_points`` evenly strided points.
+
+    ``ard`` fits one lengthscale per input dimension. The fit is an ``O(m³)`` Adam loop
+    (:func:`levjax.gp.fit_hyperparameters`); the subset keeps it cheap for large ``n``.
+    """
+    z = np.asarray(z)
+    stride = max(1, z.shape[0] // int(max_points))
+    zs, ys = z[::stride][:max_points], np.asarray(y)[::stride][:max_points]
+    gs = None if gamma is None else np.asarray(gamma)[::stride][:max_points]
+    init = gp.median_heuristic(zs, ys)
+    if ard:
+        init = gp.GPParams.create(
+            init.amplitude, np.full((z.shape[1],), float(init.lengthscale)), init.noise
+        )
+    dtype = _checks.float_dtype(zs, ys)
+    return gp.fit_hyperparameters(zs, ys, gs, init=init.astype(dtype), steps=steps).params
+
+
+def _gp_policy(x, y, gamma, params, jitter, fit_options):
+    z, y, gamma, mean, std = _prepare(x, y, gamma)
+    if params is None:
+        params = fit_gp_params(z, y, gamma, **fit_options)
+    post = gp.posterior(params, z, y, gamma, jitter=jitter)
+    return GPPolicy(post, mean, std, jnp.ones((z.shape[0],), z.dtype))
+
+
+def gp_policy(x, y, *, params: gp.GPParams | None = None, jitter=None, **fit_options):
+    """The original GP policy: every demonstration counts as good (``γ = 1``).
+
+    Args:
+        x: ``(n, d)`` raw features; y: ``(n, p)`` outputs.
+        params: hyperparameters for the *standardised* inputs; default
+            :func:`fit_gp_params` (``fit_options`` are passed to it).
+    """
+    return _gp_policy(x, y, None, params, jitter, fit_options)
+
+
+def leveraged_gp_policy(
+    x, y, gamma, *, params: gp.GPParams | None = None, jitter=None, **fit_options
+):
+    """The leveraged GP policy: posterior mean at ``γ* = 1`` given per-point leverages."""
+    if gamma is None:
+        raise ValueError("gamma is required for a leveraged GP policy")
+    return _gp_policy(x, y, gamma, params, jitter, fit_options)
+
+
+@partial(jax.jit, static_argnames=("iters",))
+def _robust_core(params, z, y2, dof, iters, jitter):
+    n, p = y2.shape
+    dtype = z.dtype
+    kse = se_kernel(z, z, params.amplitude, params.lengthscale)
+    eps = jitter * params.amplitude**2
+    eye = jnp.eye(n, dtype=dtype)
+
+    def factor(w, s2):
+        noise = s2 / w
+        chol = linalg.cholesky(kse + jnp.diag(noise + eps))
+        return chol, noise
+
+    def em(carry, _):
+        w, s2 = carry
+        chol, noise = factor(w, s2)
+        alpha = linalg.cho_solve(chol, y2)
+        f = y2 - noise[:, None] * alpha  # K_SE α = y - D α
+        linv = linalg.solve_lower(chol, eye)
+        kinv_diag = jnp.sum(linv * linv, axis=0)
+        var_f = jnp.maximum(noise - noise**2 * kinv_diag, 0.0)  # posterior variance of f_i
+        r2 = jnp.sum((y2 - f) ** 2, axis=1) + p * var_f  # E‖y_i - f_i‖²
+        w = (dof + p) / (dof + r2 / s2)  # E-step: precision weights
+        s2 = jnp.sum(w * r2) / (n * p)  # M-step: the scale
+        return (w, s2), s2
+
+    (w, s2), _ = jax.lax.scan(
+        em, (jnp.ones((n,), dtype), params.noise.astype(dtype) ** 2), None, length=iters
+    )
+    chol, _ = factor(w, s2)
+    alpha = linalg.cho_solve(chol, y2)
+    ok = jnp.all(jnp.isfinite(jnp.diagonal(chol)))
+    return chol, alpha, ok, w, jnp.sqrt(s2)
+
+
+def robust_gp_policy(
+    x,
+    y,
+    *,
+    params: gp.GPParams | None = None,
+    dof: float = 4.0,
+    iters: int = 20,
+    jitter=None,
+    **fit_options,
+):
+    r"""A GP with a multivariate Student-t likelihood, fitted by EM.
+
+    The Student-t noise is a scale mixture of Gaussians,
+    :math:`y_i \mid f_i, w_i \sim \mathcal N(f_i, \sigma^2 / w_i)`,
+    :math:`w_i \sim \mathrm{Gamma}(\nu/2, \nu/2)`. EM alternates (Liu & Rubin, 1995,
+    "ML estimation of the t distribution using EM and its extensions, ECM and ECME",
+    *Statistica Sinica* 5) the E-step
+    :math:`w_i = (\nu + p) / (\nu + \mathbb E\lVert y_i - f_i\rVert^2 / \sigma^2)`,
+    with the expectation under the current Gaussian posterior of :math:`f` (posterior
+    mean residual plus :math:`p` times the posterior variance), and the M-step
+    :math:`\sigma^2 = \sum_i w_i \mathbb E\lVert y_i - f_i\rVert^2 / (np)`; the policy is
+    the GP posterior under the final heteroscedastic noise :math:`\sigma^2 / w_i`.
+    Points far from the fit get small weights, i.e. large noise, and stop pulling the
+    mean. (A Laplace or EP treatment of the same likelihood is Jylänki, Vanhatalo &
+    Vehtari, 2011, "Robust Gaussian process regression with a Student-t likelihood",
+    *JMLR* 12; EM is the simpler choice with the same fixed points for the weights.)
+
+    The kernel hyperparameters are fitted once with a Gaussian likelihood
+    (:func:`fit_gp_params`) unless ``params`` is given, and then held fixed; EM starts
+    from their noise level.
+
+    Args:
+        x: ``(n, d)`` raw features; y: ``(n, p)`` outputs.
+        params: hyperparameters for the standardised inputs (default: fitted).
+        dof: degrees of freedom ``ν > 0`` (small = heavier tails = more robust).
+        iters: EM iterations (each one ``O(n³)``).
+    """
+    if not dof > 0:
+        raise ValueError(f"dof must be positive, got {dof}")
+    if int(iters) < 1:
+        raise ValueError(f"iters must be >= 1, got {iters}")
+    z, y2, _, mean, std = _prepare(x, y)
+    if params is None:
+        params = fit_gp_params(z, y2, **fit_options)
+    gp.check_params(params, z.shape[1])
+    params = params.astype(z.dtype)
+    jit = gp.default_jitter(z.dtype) if jitter is None else float(jitter)
+    chol, alpha, ok, w, noise = _robust_core(
+        params, z, y2, jnp.asarray(dof, z.dtype), int(iters), jit
+    )
+    if not bool(ok):
+        raise gp.NotPositiveDefiniteError("robust_gp_policy: EM produced a singular Gram matrix")
+    params = params.replace(noise=noise)
+    post = gp.GPPosterior(params, z, jnp.ones((z.shape[0],), z.dtype), chol, alpha, ok)
+    return GPPolicy(post, mean, std, w)
+
+
+# --------------------------------------------------------------------------------------
+# k nearest neighbours
+# --------------------------------------------------------------------------------------
+
+
+@flax.struct.dataclass
+class KNNPolicy:
+    """k-nearest-neighbour regression: the mean output of the ``k`` nearest training
+    points in standardised feature space (Euclidean)."""
+
+    z: jax.Array
+    y: jax.Array
+    x_mean: jax.Array
+    x_std: jax.Array
+    k: int = flax.struct.field(pytree_node=False, default=DEFAULT_K)
+
+
+def apply_knn(policy: KNNPolicy, features):
+    """KNN prediction for raw features ``(F,)`` or ``(B, F)``."""
+    x, single = _rows(features)
+    z = ((x - policy.x_mean) / policy.x_std).astype(policy.z.dtype)
+    _, idx = jax.lax.top_k(-sq_dist(z, policy.z), policy.k)
+    out = jnp.mean(policy.y[idx], axis=-2)
+    return out[0] if single else out
+
+
+def knn_policy(x, y, *, k: int = DEFAULT_K) -> KNNPolicy:
+    """Fit (store) a KNN policy; ``k`` defaults to :data:`DEFAULT_K` = 5."""
+    z, y2, _, mean, std = _prepare(x, y)
+    if not 1 <= int(k) <= z.shape[0]:
+        raise ValueError(f"k must be in [1, {z.shape[0]}] (the number of points), got {k}")
+    return KNNPolicy(z, y2, mean, std, int(k))
+
+
+# --------------------------------------------------------------------------------------
+# One interface
+# --------------------------------------------------------------------------------------
+
+_NN_OPTIONS = ("hidden", "learning_rate", "epochs", "batch_size", "weight_decay", "progress")
+
+
+def make_policy(kind: str, x, y, gamma=None, *, key=None, **options):
+    """Train a policy of any :data:`KINDS` on demonstrations.
+
+    Args:
+        kind: one of :data:`KINDS`.
+        x: ``(n, d)`` raw features; y: ``(n, p)`` actions ``(cos, sin)``.
+        gamma: ``(n,)`` leverages: required by the leveraged kinds, refused by the others
+            (``KINDS[kind]`` says which).
+        key: PRNG key (the network kinds; default ``PRNGKey(0)``).
+        options: passed to the learner: :func:`levjax.nn.train` (``hidden``,
+            ``learning_rate``, ``epochs``, ``batch_size``, ``weight_decay``,
+            ``progress``), :func:`gp_policy` / :func:`leveraged_gp_policy` (``params``,
+            ``jitter``, fit options), :func:`robust_gp_policy` (``dof``, ``iters``, ...),
+            :func:`knn_policy` (``k``).
+
+    Returns:
+        ``(policy_fn, policy_params)`` with ``policy_fn(policy_params, features)``.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"unknown policy kind {kind!r}; use one of {sorted(KINDS)}")
+    if KINDS[kind] and gamma is None:
+        raise ValueError(f"gamma is required for kind {kind!r}")
+    if not KINDS[kind] and gamma is not None:
+        raise ValueError(f"kind {kind!r} does not use leverages; pass gamma=None")
+    if kind in ("leveraged_dnn", "bc"):
+        unknown = set(options) - set(_NN_OPTIONS)
+        if unknown:
+            raise ValueError(f"unknown options for {kind!r}: {sorted(unknown)}")
+        key = jax.random.PRNGKey(0) if key is None else key
+        policy, _ = nn.train(key, x, y, gamma, desc=kind, **options)
+        return nn.apply_policy, policy
+    if kind == "knn":
+        return apply_knn, knn_policy(x, y, **options)
+    if kind == "robust_gp":
+        return apply_gp, robust_gp_policy(x, y, **options)
+    if kind == "gp":
+        return apply_gp, gp_policy(x, y, **options)
+    return apply_gp, leveraged_gp_policy(x, y, gamma, **options)

@@ -1,0 +1,402 @@
+r"""Leveraged deep neural networks (paper §III-B): the leveraged cost, an MLP, training.
+
+The leveraged cost function (eq. 10) lets a network learn from demonstrations of mixed
+quality once their leverages :math:`\gamma_i \in [-1, 1]` are known (from
+:mod:`levjax.leverage`):
+
+.. math::
+
+    L(\theta) = \frac{1}{n} \sum_{i=1}^{n} |\gamma_i| \,
+        \lVert f_\theta(x_i) - \gamma_i y_i \rVert^2 + \lambda \lVert W \rVert^2
+
+A good demonstration (``γ = 1``) is fitted as it is, a bad one (``γ = -1``) is fitted
+with its output reversed, and a demonstration of unknown quality (``γ = 0``) is ignored.
+The regulariser is an l2 penalty on the weight matrices only (every flax ``kernel``),
+not on the biases: penalising biases would pull the outputs towards zero rather than
+towards smooth functions, which is the usual convention (weight decay on weights).
+
+A trained network is an :class:`MLPPolicy` pytree (parameters plus the input
+standardisation), so ``apply_policy(policy, features)`` takes *raw* features and plugs
+into :func:`levjax.sim.rollout` as ``policy_fn``. Training is pure: several seeds are a
+``vmap`` over keys (:func:`train` accepts a batch of keys), and the epochs run inside
+jitted ``lax.scan`` chunks.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from collections.abc import Callable, Sequence
+from functools import partial
+from pathlib import Path
+
+import flax.linen as fnn
+import flax.serialization
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from levjax import _checks
+
+FORMAT = "levjax.nn.MLPPolicy/1"
+
+
+class MLP(fnn.Module):
+    """Fully connected network: ``tanh`` hidden layers, a linear output of size ``out``."""
+
+    hidden: Sequence[int] = (256, 256)
+    out: int = 2
+
+    @fnn.compact
+    def __call__(self, x):
+        for width in self.hidden:
+            x = jnp.tanh(fnn.Dense(width)(x))
+        return fnn.Dense(self.out)(x)
+
+
+@flax.struct.dataclass
+class MLPPolicy:
+    """A trained network with the input standardisation it was trained with.
+
+    Attributes:
+        params: flax parameters of :class:`MLP`.
+        x_mean, x_std: ``(d,)`` statistics of the training inputs; the network sees
+            ``(x - x_mean) / x_std``.
+        hidden: static tuple of hidden widths.
+    """
+
+    params: dict
+    x_mean: jax.Array
+    x_std: jax.Array
+    hidden: tuple = flax.struct.field(pytree_node=False, default=(256, 256))
+
+
+def apply_policy(policy: MLPPolicy, x):
+    """Network output for raw inputs ``x`` ``(..., d)`` -> ``(..., p)``; jit/vmap-safe."""
+    z = (x - policy.x_mean) / policy.x_std
+    return MLP(tuple(policy.hidden), _out_dim(policy.params)).apply(
+        {"params": policy.params}, z.astype(policy.x_mean.dtype)
+    )
+
+
+def _out_dim(params) -> int:
+    last = params[f"Dense_{len(params) - 1}"]["bias"]
+    return int(last.shape[-1])
+
+
+def input_stats(x):
+    """Per-feature mean and standard deviation of ``x`` ``(n, d)`` as float64 NumPy
+    arrays (a constant feature gets std 1, so standardising never divides by zero)."""
+    xn = np.asarray(x, np.float64)
+    mean = xn.mean(0)
+    std = xn.std(0)
+    return mean, np.where(std > 1e-12 * np.maximum(1.0, np.abs(mean)), std, 1.0)
+
+
+def weight_norm(params) -> jax.Array:
+    """``‖W‖²``: the sum of squares of every ``kernel`` leaf (biases excluded)."""
+    leaves = jax.tree_util.tree_flatten_with_path(params)[0]
+    sq = [
+        jnp.sum(leaf**2)
+        for path, leaf in leaves
+        if getattr(path[-1], "key", getattr(path[-1], "name", None)) == "kernel"
+    ]
+    return sum(sq) if sq else jnp.zeros(())
+
+
+def leveraged_loss(
+    apply_fn: Callable, params, x, y, gamma, *, weight_decay: float = 0.0, weights=None
+):
+    r"""The leveraged cost (eq. 10).
+
+    .. math::
+
+        L(\theta) = \frac{1}{n}\sum_i |\gamma_i|\,\lVert f_\theta(x_i) - \gamma_i y_i\rVert^2
+            + \lambda \sum_{\text{layers}} \lVert W_\ell \rVert_F^2
+
+    Args:
+        apply_fn: ``apply_fn(params, x) -> (n, p)``.
+        params: the network parameters (a pytree; ``kernel`` leaves are penalised).
+        x: ``(n, d)`` inputs; y: ``(n, p)`` outputs; gamma: ``(n,)`` leverages.
+        weight_decay: ``λ``.
+        weights: optional ``(n,)`` 0/1 mask (minibatch padding); ``n`` then counts the
+            real points only.
+
+    Returns:
+        Scalar loss.
+    """
+    pred = apply_fn(params, x)
+    gamma = jnp.asarray(gamma, pred.dtype)
+    err = jnp.sum((pred - gamma[:, None] * y) ** 2, axis=-1)
+    w = jnp.abs(gamma)
+    if weights is None:
+        data = jnp.mean(w * err)
+    else:
+        data = jnp.sum(weights * w * err) / jnp.maximum(jnp.sum(weights), 1.0)
+    return data + weight_decay * weight_norm(params)
+
+
+# --------------------------------------------------------------------------------------
+# Training
+# --------------------------------------------------------------------------------------
+
+
+def _init(key, d, p, hidden, dtype):
+    model = MLP(tuple(hidden), p)
+    params = model.init(key, jnp.zeros((1, d), dtype))["params"]
+    return jax.tree_util.tree_map(lambda a: a.astype(dtype), params)
+
+
+def _train_chunk(carry, z, y, gamma, *, hidden, lr, weight_decay, batch_size, epochs):
+    """``epochs`` epochs of Adam from ``carry = (params, opt_state, key)``; traceable."""
+    model = MLP(tuple(hidden), y.shape[1])
+    opt = optax.adam(lr)
+    n = z.shape[0]
+
+    def apply_fn(params, xb):
+        return model.apply({"params": params}, xb)
+
+    def loss_fn(params, xb, yb, gb):
+        return leveraged_loss(apply_fn, params, xb, yb, gb, weight_decay=weight_decay)
+
+    grad_fn = jax.value_and_grad(loss_fn)
+
+    def update(params, state, xb, yb, gb):
+        loss, g = grad_fn(params, xb, yb, gb)
+        upd, state = opt.update(g, state, params)
+        return optax.apply_updates(params, upd), state, loss
+
+    def epoch(carry, _):
+        params, state, key = carry
+        if batch_size is None:
+            params, state, loss = update(params, state, z, y, gamma)
+            return (params, state, key), loss
+        key, k = jax.random.split(key)
+        nb = n // batch_size
+        perm = jax.random.permutation(k, n)[: nb * batch_size].reshape(nb, batch_size)
+
+        def mb(c, idx):
+            p_, s_ = c
+            p_, s_, loss = update(p_, s_, z[idx], y[idx], gamma[idx])
+            return (p_, s_), loss
+
+        (params, state), losses = jax.lax.scan(mb, (params, state), perm)
+        return (params, state, key), jnp.mean(losses)
+
+    return jax.lax.scan(epoch, carry, None, length=epochs)
+
+
+_STATIC = ("hidden", "weight_decay", "batch_size", "epochs")
+
+
+@partial(jax.jit, static_argnames=("hidden", "dtype"))
+def _start(keys, z, y, *, hidden, dtype, lr):
+    opt = optax.adam(lr)
+
+    def one(key):
+        k_init, k_data = jax.random.split(key)
+        params = _init(k_init, z.shape[1], y.shape[1], hidden, dtype)
+        return params, opt.init(params), k_data
+
+    return jax.vmap(one)(keys)
+
+
+@partial(jax.jit, static_argnames=_STATIC, donate_argnums=(0,))
+def _run_chunk(carry, z, y, gamma, lr, **static):
+    return jax.vmap(
+        lambda c: _train_chunk(c, z, y, gamma, lr=lr, **static),
+    )(carry)
+
+
+def _progress(total, enabled, desc):
+    if not enabled:
+        return None
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:  # the progress extra is optional
+        return None
+    return tqdm(total=total, desc=desc, unit="epoch", leave=False)
+
+
+def _as_key_batch(key):
+    """``(keys (S, ...), batched)``: accepts one PRNG key or a batch of them."""
+    key = jnp.asarray(key) if not isinstance(key, jax.Array) else key
+    typed = jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
+    single = key.ndim == (0 if typed else 1)
+    if not typed and (key.ndim not in (1, 2) or key.shape[-1] != 2):
+        raise ValueError(f"key must be a PRNG key or a batch of keys, got shape {key.shape}")
+    return (key[None] if single else key), not single
+
+
+def train(
+    key,
+    x,
+    y,
+    gamma=None,
+    *,
+    hidden: Sequence[int] = (256, 256),
+    learning_rate: float = 1e-2,
+    epochs: int = 1000,
+    batch_size: int | None = None,
+    weight_decay: float = 0.0,
+    dtype=jnp.float32,
+    chunk: int | None = None,
+    progress: bool = False,
+    desc: str = "train",
+):
+    """Train an :class:`MLP` on the leveraged cost with Adam.
+
+    Args:
+        key: a PRNG key, or a batch of ``S`` keys to train ``S`` networks at once (one
+            ``vmap``; every seed gets its own init and minibatch order).
+        x: ``(n, d)`` raw inputs (standardised internally; statistics kept in the policy).
+        y: ``(n, p)`` outputs.
+        gamma: ``(n,)`` leverages in ``[-1, 1]``; ``None`` means all ``+1`` (plain
+            behaviour cloning, i.e. mean squared error).
+        hidden: hidden layer widths (the paper: ``(256, 256)`` for 4-d, ``(512, 512)``
+            for 7-d features).
+        learning_rate: Adam's step size (the paper: 0.01).
+        epochs: passes over the data (the paper: 1,000).
+        batch_size: ``None`` for full-batch steps (one per epoch), or a minibatch size:
+            each epoch shuffles and takes ``n // batch_size`` full minibatches (the
+            ``n mod batch_size`` left over change every epoch).
+        weight_decay: ``λ`` of the l2 penalty on weights (not biases).
+        dtype: parameter and compute dtype (default float32, also under x64).
+        chunk: epochs per compiled ``lax.scan`` chunk (default: about 20 chunks); the
+            progress bar advances between chunks.
+        progress: show a tqdm bar (if tqdm is installed).
+
+    Returns:
+        ``(policy, loss_history)``: an :class:`MLPPolicy` and the ``(epochs,)`` training
+        loss (the mean minibatch loss of each epoch); with a batch of keys both have a
+        leading axis ``S``.
+    """
+    keys, batched = _as_key_batch(key)
+    x = _checks.as_array("x", x, (2,))
+    y = _checks.as_array("y", y, (2,))
+    if gamma is None:
+        gamma = jnp.ones((x.shape[0],))
+    gamma = _checks.as_array("gamma", gamma, (1,))
+    _checks.check_same_length(x=x, y=y, gamma=gamma)
+    n = x.shape[0]
+    if n == 0:
+        raise ValueError("x must hold at least one point, got 0")
+    _checks.check_finite("x", x)
+    _checks.check_finite("y", y)
+    _checks.check_leverage("gamma", gamma)
+    hidden = tuple(int(h) for h in hidden)
+    if not hidden or min(hidden) < 1:
+        raise ValueError(f"hidden must be a non-empty sequence of positive widths, got {hidden}")
+    if int(epochs) < 1:
+        raise ValueError(f"epochs must be >= 1, got {epochs}")
+    if batch_size is not None and not 1 <= int(batch_size) <= n:
+        raise ValueError(f"batch_size must be in [1, {n}] (the number of points), got {batch_size}")
+    if not learning_rate > 0:
+        raise ValueError(f"learning_rate must be positive, got {learning_rate}")
+    if weight_decay < 0:
+        raise ValueError(f"weight_decay must be >= 0, got {weight_decay}")
+    epochs = int(epochs)
+    chunk = max(1, math.ceil(epochs / 20)) if chunk is None else int(chunk)
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+
+    mean, std = input_stats(x)
+    z = jnp.asarray((np.asarray(x, np.float64) - mean) / std, dtype)
+    y = y.astype(dtype)
+    gamma = gamma.astype(dtype)
+    lr = jnp.asarray(learning_rate, dtype)
+    static = dict(
+        hidden=hidden,
+        weight_decay=float(weight_decay),
+        batch_size=None if batch_size is None else int(batch_size),
+    )
+
+    carry = _start(keys, z, y, hidden=hidden, dtype=jnp.dtype(dtype), lr=lr)
+    history = []
+    bar = _progress(epochs, progress, desc)
+    done = 0
+    while done < epochs:
+        e = min(chunk, epochs - done)
+        carry, losses = _run_chunk(carry, z, y, gamma, lr, epochs=e, **static)
+        history.append(losses)
+        done += e
+        if bar is not None:
+            bar.update(e)
+            bar.set_postfix(loss=f"{float(jnp.mean(losses[:, -1])):.4g}")
+    if bar is not None:
+        bar.close()
+    params = carry[0]
+    S = keys.shape[0]
+    policy = MLPPolicy(
+        params,
+        jnp.broadcast_to(jnp.asarray(mean, dtype), (S, x.shape[1])),
+        jnp.broadcast_to(jnp.asarray(std, dtype), (S, x.shape[1])),
+        hidden,
+    )
+    hist = jnp.concatenate(history, axis=1)
+    if not batched:
+        policy = jax.tree_util.tree_map(lambda a: a[0], policy)
+        hist = hist[0]
+    return policy, hist
+
+
+# --------------------------------------------------------------------------------------
+# Saving and loading (msgpack via flax.serialization; no pickle)
+# --------------------------------------------------------------------------------------
+
+
+def _atomic_write(path: Path, payload: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(payload)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save(path, policy: MLPPolicy) -> Path:
+    """Write ``policy`` to ``path`` (msgpack) atomically; an existing file is replaced only
+    once the new one is complete."""
+    if not isinstance(policy, MLPPolicy):
+        raise ValueError(f"policy must be an MLPPolicy, got {type(policy).__name__}")
+    path = Path(path)
+    state = {
+        "format": FORMAT,
+        "hidden": list(policy.hidden),
+        "x_mean": np.asarray(policy.x_mean),
+        "x_std": np.asarray(policy.x_std),
+        "params": jax.tree_util.tree_map(
+            np.asarray, flax.serialization.to_state_dict(policy.params)
+        ),
+    }
+    _atomic_write(path, flax.serialization.msgpack_serialize(state))
+    return path
+
+
+def load(path) -> MLPPolicy:
+    """Read a policy written by :func:`save` (raises ``ValueError`` on a bad file)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no policy file at {path}")
+    try:
+        state = flax.serialization.msgpack_restore(path.read_bytes())
+    except Exception as err:  # msgpack raises several types for corrupt data
+        raise ValueError(f"{path} is not a levjax policy file ({type(err).__name__})") from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a levjax policy file (format {FORMAT} expected)")
+    try:
+        hidden = tuple(int(h) for h in state["hidden"])
+        params = jax.tree_util.tree_map(jnp.asarray, dict(state["params"]))
+        mean, std = jnp.asarray(state["x_mean"]), jnp.asarray(state["x_std"])
+        expected = len(hidden) + 1
+        if len(params) != expected or mean.shape != std.shape:
+            raise ValueError("inconsistent layers")
+    except (KeyError, TypeError, ValueError) as err:
+        raise ValueError(f"{path} is a damaged levjax policy file: {err}") from None
+    return MLPPolicy(params, mean, std, hidden)

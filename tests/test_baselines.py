@@ -1,0 +1,151 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from levjax import baselines, gp, sim
+
+NN = dict(hidden=(16, 16), epochs=60)
+
+
+def _truth(x):
+    theta = 0.4 * np.tanh(x[:, 3] - 0.5 * x[:, 0] / 20)
+    return np.stack([np.cos(theta), np.sin(theta)], 1)
+
+
+@pytest.fixture(scope="module")
+def demos():
+    rng = np.random.default_rng(0)
+    x = np.column_stack([rng.uniform(0, 40, (160, 3)), rng.normal(0, 1, 160)])
+    y = _truth(x) + 0.02 * rng.normal(size=(160, 2))
+    gamma = np.where(np.arange(160) < 130, 1.0, 0.0)
+    return x, y, gamma
+
+
+@pytest.fixture(scope="module")
+def policies(demos):
+    x, y, gamma = demos
+    out = {}
+    for kind, uses in baselines.KINDS.items():
+        opts = NN if kind in ("leveraged_dnn", "bc") else {}
+        if kind in ("gp", "leveraged_gp", "robust_gp"):
+            opts = dict(steps=50)
+        if kind == "robust_gp":
+            opts["iters"] = 5
+        out[kind] = baselines.make_policy(
+            kind, x, y, gamma if uses else None, key=jax.random.PRNGKey(1), **opts
+        )
+    return out
+
+
+@pytest.mark.parametrize("kind", list(baselines.KINDS))
+def test_policy_interface(kind, policies, demos):
+    x, _, _ = demos
+    fn, params = policies[kind]
+    batch = jax.jit(fn)(params, x[:7])
+    assert batch.shape == (7, 2)
+    assert np.all(np.isfinite(batch)) and np.all(np.linalg.norm(batch, axis=1) > 1e-3)
+    one = jax.jit(fn)(params, x[2])
+    assert one.shape == (2,)
+    np.testing.assert_allclose(one, batch[2], rtol=1e-5, atol=1e-6)
+    vm = jax.vmap(fn, in_axes=(None, 0))(params, x[:7])
+    np.testing.assert_allclose(vm, batch, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["gp", "knn", "leveraged_dnn"])
+def test_policy_drives_in_simulator(kind, policies):
+    fn, params = policies[kind]
+    track = sim.straight(300.0)
+    scen = sim.make_scenario([(120.0, 1)], start_lane=1)
+    traj = jax.jit(lambda p: sim.rollout(fn, p, scen, track, kind="front", num_steps_=40))(params)
+    assert traj.actions.shape == (40, 2)
+    assert np.all(np.isfinite(traj.actions))
+
+
+def test_knn_equals_bruteforce_numpy(demos):
+    x, y, _ = demos
+    rng = np.random.default_rng(4)
+    q = np.column_stack([rng.uniform(0, 40, (25, 3)), rng.normal(0, 1, 25)])
+    mean, std = x.mean(0), x.std(0)
+    for k in (1, 3, 8):
+        pol = baselines.knn_policy(x, y, k=k)
+        got = baselines.apply_knn(pol, q)
+        d = np.sum((((q - mean) / std)[:, None, :] - ((x - mean) / std)[None, :, :]) ** 2, -1)
+        idx = np.argsort(d, axis=1, kind="stable")[:, :k]
+        np.testing.assert_allclose(got, y[idx].mean(1), rtol=1e-10)
+
+
+def test_leveraged_gp_policy_sign_flip(demos):
+    """Identity 2 through the policy: γ = ±1 equals the GP on (x, γ y)."""
+    x, y, _ = demos
+    gamma = np.where(np.arange(len(x)) % 4 == 0, -1.0, 1.0)
+    params = gp.GPParams.create(0.5, np.ones(4), 0.05)
+    lev = baselines.leveraged_gp_policy(x, y, gamma, params=params)
+    flip = baselines.gp_policy(x, gamma[:, None] * y, params=params)
+    np.testing.assert_allclose(
+        baselines.apply_gp(lev, x[:20]), baselines.apply_gp(flip, x[:20]), rtol=1e-8, atol=1e-10
+    )
+
+
+def test_leveraged_gp_ignores_zero_leverage_points(demos):
+    x, y, _ = demos
+    gamma = np.where(np.arange(len(x)) < 120, 1.0, 0.0)
+    y_bad = y.copy()
+    y_bad[120:] = -y_bad[120:]
+    params = gp.GPParams.create(0.5, np.ones(4), 0.05)
+    a = baselines.leveraged_gp_policy(x, y, gamma, params=params)
+    b = baselines.leveraged_gp_policy(x, y_bad, gamma, params=params)
+    np.testing.assert_allclose(baselines.apply_gp(a, x), baselines.apply_gp(b, x), atol=1e-10)
+
+
+def test_robust_gp_beats_gp_with_outliers():
+    rng = np.random.default_rng(5)
+    n = 200
+    x = rng.uniform(-3, 3, (n, 1))
+    clean = np.column_stack([np.sin(x[:, 0]), np.cos(x[:, 0])])
+    y = clean + 0.05 * rng.normal(size=(n, 2))
+    out = rng.choice(n, n // 5, replace=False)  # 20 % gross outliers
+    y[out] += rng.choice([-1.0, 1.0], (len(out), 2)) * rng.uniform(1.5, 3.0, (len(out), 2))
+    xt = np.linspace(-2.8, 2.8, 200)[:, None]
+    truth = np.column_stack([np.sin(xt[:, 0]), np.cos(xt[:, 0])])
+    plain = baselines.gp_policy(x, y)
+    robust = baselines.robust_gp_policy(x, y)
+    err_plain = np.sqrt(np.mean((baselines.apply_gp(plain, xt) - truth) ** 2))
+    err_robust = np.sqrt(np.mean((baselines.apply_gp(robust, xt) - truth) ** 2))
+    assert err_robust < 0.5 * err_plain
+    # the EM weights single out the outliers
+    w = np.asarray(robust.weights)
+    inliers = np.setdiff1d(np.arange(n), out)
+    assert np.median(w[out]) < 0.2 * np.median(w[inliers])
+
+
+def test_make_policy_errors(demos):
+    x, y, gamma = demos
+    with pytest.raises(ValueError, match="unknown policy kind"):
+        baselines.make_policy("svm", x, y)
+    with pytest.raises(ValueError, match="gamma is required"):
+        baselines.make_policy("leveraged_gp", x, y)
+    with pytest.raises(ValueError, match="does not use leverages"):
+        baselines.make_policy("knn", x, y, gamma)
+    with pytest.raises(ValueError, match="k must be"):
+        baselines.make_policy("knn", x, y, k=0)
+    with pytest.raises(ValueError, match="unknown options"):
+        baselines.make_policy("bc", x, y, k=3)
+    with pytest.raises(ValueError, match="gamma"):
+        baselines.make_policy("leveraged_gp", x, y, np.full(len(x), 2.0))
+    with pytest.raises(ValueError, match="dof"):
+        baselines.robust_gp_policy(x, y, dof=0.0)
+    xn = x.copy()
+    xn[0, 0] = np.inf
+    with pytest.raises(ValueError, match="x contains NaN"):
+        baselines.make_policy("gp", xn, y)
+
+
+def test_float32_policies(demos):
+    x, y, gamma = demos
+    x32, y32 = jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32)
+    pol = baselines.leveraged_gp_policy(x32, y32, gamma, steps=20)
+    out = baselines.apply_gp(pol, x32[:5])
+    assert out.dtype == jnp.float32 and np.all(np.isfinite(out))
+    knn = baselines.knn_policy(x32, y32)
+    assert baselines.apply_knn(knn, x32[:5]).dtype == jnp.float32

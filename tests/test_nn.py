@@ -1,0 +1,186 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from levjax import nn
+
+HIDDEN = (32, 32)
+
+
+@pytest.fixture(scope="module")
+def problem():
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-2, 2, (192, 3))
+    y = np.stack([np.sin(x[:, 0]) + 0.3 * x[:, 2], np.cos(x[:, 1]) * x[:, 0] / 2], 1)
+    return x, y
+
+
+@pytest.fixture(scope="module")
+def net(problem):
+    x, y = problem
+    model = nn.MLP(HIDDEN, 2)
+    params = model.init(jax.random.PRNGKey(1), jnp.zeros((1, 3)))["params"]
+
+    def apply_fn(p, xb):
+        return model.apply({"params": p}, xb)
+
+    return apply_fn, params
+
+
+def test_loss_gamma_one_is_mse(problem, net):
+    apply_fn, params = net
+    x, y = problem
+    mse = np.mean(np.sum((np.asarray(apply_fn(params, x)) - y) ** 2, 1))
+    loss = nn.leveraged_loss(apply_fn, params, x, y, np.ones(len(x)))
+    np.testing.assert_allclose(loss, mse, rtol=1e-6)
+
+
+def test_loss_gamma_minus_one_is_mse_against_minus_y(problem, net):
+    apply_fn, params = net
+    x, y = problem
+    a = nn.leveraged_loss(apply_fn, params, x, y, -np.ones(len(x)))
+    b = nn.leveraged_loss(apply_fn, params, x, -y, np.ones(len(x)))
+    np.testing.assert_allclose(a, b, rtol=1e-12)
+
+
+def test_loss_weighting_is_eq10(problem, net):
+    apply_fn, params = net
+    x, y = problem
+    gamma = np.random.default_rng(2).uniform(-1, 1, len(x))
+    pred = np.asarray(apply_fn(params, x))
+    ref = np.mean(np.abs(gamma) * np.sum((pred - gamma[:, None] * y) ** 2, 1))
+    lam = 1e-3
+    wn = sum(float(np.sum(np.asarray(v["kernel"]) ** 2)) for v in params.values())
+    loss = nn.leveraged_loss(apply_fn, params, x, y, gamma, weight_decay=lam)
+    np.testing.assert_allclose(loss, ref + lam * wn, rtol=1e-6)
+
+
+def test_weight_decay_skips_biases(net):
+    _, params = net
+    biased = jax.tree_util.tree_map_with_path(
+        lambda path, v: v + 5.0 if path[-1].key == "bias" else v, params
+    )
+    np.testing.assert_allclose(nn.weight_norm(biased), nn.weight_norm(params), rtol=1e-12)
+
+
+def test_gamma_zero_points_have_no_effect(problem, net):
+    apply_fn, params = net
+    x, y = problem
+    gamma = np.where(np.arange(len(x)) % 3 == 0, 0.0, 0.7)
+    y_garbage = y.copy()
+    y_garbage[gamma == 0] = 1e3  # what the ignored points say must not matter
+    x_garbage = x.copy()
+    x_garbage[gamma == 0] = -7.0
+
+    def loss(p, xx, yy):
+        return nn.leveraged_loss(apply_fn, p, xx, yy, gamma)
+
+    l1, g1 = jax.value_and_grad(loss)(params, x, y)
+    l2, g2 = jax.value_and_grad(loss)(params, x_garbage, y_garbage)
+    np.testing.assert_allclose(l1, l2, rtol=1e-12)
+    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-10), g1, g2)
+
+
+@pytest.fixture(scope="module")
+def trained(problem):
+    x, y = problem
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    policies, hist = nn.train(keys, x, y, hidden=HIDDEN, epochs=300, batch_size=64)
+    return keys, policies, hist
+
+
+def test_training_fits_smooth_function(problem, trained):
+    x, y = problem
+    _, policies, hist = trained
+    assert hist.shape == (2, 300)
+    assert np.all(hist[:, -1] < 0.05 * hist[:, 0])
+    single = jax.tree_util.tree_map(lambda a: a[0], policies)
+    rng = np.random.default_rng(9)
+    xt = rng.uniform(-1.8, 1.8, (100, 3))
+    yt = np.stack([np.sin(xt[:, 0]) + 0.3 * xt[:, 2], np.cos(xt[:, 1]) * xt[:, 0] / 2], 1)
+    err = np.mean(np.sum((np.asarray(nn.apply_policy(single, xt)) - yt) ** 2, 1))
+    assert err < 0.02
+
+
+def test_vmapped_seeds_equal_separate_training(problem, trained):
+    x, y = problem
+    keys, policies, hist = trained
+    for i in range(2):
+        pol, h = nn.train(keys[i], x, y, hidden=HIDDEN, epochs=300, batch_size=64, chunk=100)
+        np.testing.assert_allclose(h, hist[i], rtol=1e-4, atol=1e-6)
+        out_v = nn.apply_policy(jax.tree_util.tree_map(lambda a, i=i: a[i], policies), x)
+        np.testing.assert_allclose(nn.apply_policy(pol, x), out_v, rtol=1e-4, atol=1e-5)
+
+
+def test_full_batch_and_raw_inputs(problem):
+    x, y = problem
+    # raw inputs on a very different scale: standardisation inside the policy copes
+    xs = x * np.array([100.0, 0.01, 1.0]) + np.array([500.0, 0.0, -3.0])
+    pol, hist = nn.train(jax.random.PRNGKey(0), xs, y, hidden=HIDDEN, epochs=200)
+    assert hist.shape == (200,) and hist[-1] < 0.1 * hist[0]
+    np.testing.assert_allclose(pol.x_mean, xs.mean(0), rtol=1e-5)
+    # a single feature vector works (as in a rollout) and jit-compiles
+    out = jax.jit(nn.apply_policy)(pol, xs[0])
+    assert out.shape == (2,)
+    np.testing.assert_allclose(out, nn.apply_policy(pol, xs[:1])[0], rtol=1e-5, atol=1e-6)
+
+
+def test_leveraged_training_flips_negative_demonstrations(problem):
+    x, y = problem
+    gamma = np.where(x[:, 0] > 0, -1.0, 1.0)
+    y_obs = gamma[:, None] * y  # bad demonstrators do the opposite of the truth
+    pol, _ = nn.train(
+        jax.random.PRNGKey(0), x, y_obs, gamma, hidden=HIDDEN, epochs=300, batch_size=64
+    )
+    err = np.mean(np.sum((np.asarray(nn.apply_policy(pol, x)) - y) ** 2, 1))
+    assert err < 0.02
+
+
+def test_save_load_round_trip(tmp_path, trained, problem):
+    x, _ = problem
+    _, policies, _ = trained
+    pol = jax.tree_util.tree_map(lambda a: a[1], policies)
+    path = nn.save(tmp_path / "policy.msgpack", pol)
+    back = nn.load(path)
+    assert back.hidden == pol.hidden
+    np.testing.assert_array_equal(nn.apply_policy(back, x), nn.apply_policy(pol, x))
+    # a damaged file is refused and never half-overwrites a good one
+    bad = tmp_path / "bad.msgpack"
+    bad.write_bytes(b"not a policy")
+    with pytest.raises(ValueError, match="not a levjax policy"):
+        nn.load(bad)
+    with pytest.raises(FileNotFoundError):
+        nn.load(tmp_path / "missing.msgpack")
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(epochs=0), "epochs"),
+        (dict(batch_size=0), "batch_size"),
+        (dict(batch_size=10_000), "batch_size"),
+        (dict(hidden=()), "hidden"),
+        (dict(learning_rate=-1.0), "learning_rate"),
+        (dict(weight_decay=-1.0), "weight_decay"),
+    ],
+)
+def test_bad_options(problem, kwargs, match):
+    x, y = problem
+    with pytest.raises(ValueError, match=match):
+        nn.train(jax.random.PRNGKey(0), x, y, **kwargs)
+
+
+def test_bad_data(problem):
+    x, y = problem
+    key = jax.random.PRNGKey(0)
+    with pytest.raises(ValueError, match="gamma"):
+        nn.train(key, x, y, np.full(len(x), 1.5))
+    xn = x.copy()
+    xn[3, 1] = np.nan
+    with pytest.raises(ValueError, match="x contains NaN"):
+        nn.train(key, xn, y)
+    with pytest.raises(ValueError, match="same number of points"):
+        nn.train(key, x, y[:-1])
+    with pytest.raises(ValueError, match="key"):
+        nn.train(np.zeros(3), x, y)
