@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.levjax-installed
 OUT    ?= out
 
-.PHONY: demo test test-large bench lint format clean
+.PHONY: demo examples reproduce test test-large bench lint format clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -14,8 +14,14 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
+	$(VENV)/bin/levjax demo --out $(OUT)/demo
+
+examples: $(STAMP)
 	$(PY) examples/toy_regression.py --out $(OUT)
 	$(PY) examples/driving.py --out $(OUT)
+
+reproduce: $(STAMP)
+	$(VENV)/bin/levjax reproduce --scale paper --out $(OUT)/paper
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
@@ -29,6 +35,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/gp_lml.py --quick
 	$(PY) benchmarks/leverage.py --quick
 	$(PY) benchmarks/simulator.py --quick
+	$(PY) benchmarks/training.py --quick
 
 format: $(STAMP)
 	$(VENV)/bin/ruff format .

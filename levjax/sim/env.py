@@ -405,9 +405,14 @@ def sample_scenarios(key, num: int, num_cars: int, track: Track, *, max_cars: in
         )
     if max_cars < num_cars:
         raise ValueError(f"max_cars ({max_cars}) must be >= num_cars ({num_cars})")
+    return _sample_core(key, int(num), num_cars, max_cars, R_max, float(track.length))
+
+
+@partial(jax.jit, static_argnums=(1, 2, 3, 4, 5))
+def _sample_core(key, num, num_cars, max_cars, R_max, length):
     R = max(min(num_cars, R_max), 1)
     n2 = num_cars - min(num_cars, R_max)  # rows holding two cars
-    slack = float(track.length) - START_CLEAR - END_MARGIN - (R - 1) * ROW_GAP
+    slack = length - START_CLEAR - END_MARGIN - (R - 1) * ROW_GAP
     dtype = jnp.result_type(float)
 
     def one(k):

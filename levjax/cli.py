@@ -1,0 +1,118 @@
+"""The ``levjax`` command: ``levjax demo``, ``levjax reproduce``, ``levjax bench``.
+
+Run ``levjax <command> --help`` for the options. Errors a user can cause (an output
+directory that cannot be written, an unknown scale, a damaged cache file) print one
+line on stderr and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+BENCHMARKS = ("gp_lml.py", "leverage.py", "simulator.py", "training.py")
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="levjax",
+        description="Robust learning from demonstrations of mixed quality (leveraged GPs and "
+        "DNNs, IROS 2017): run the paper's driving experiments.",
+    )
+    sub = ap.add_subparsers(dest="command", required=True, metavar="command")
+
+    def common(p, default_out):
+        p.add_argument(
+            "--out", default=default_out, help=f"output directory (default: {default_out})"
+        )
+        p.add_argument("--seed", type=int, default=0, help="master PRNG seed (default: 0)")
+        p.add_argument(
+            "--fresh", action="store_true", help="ignore cached stages and recompute everything"
+        )
+        p.add_argument("--no-progress", action="store_true", help="no progress bars")
+        p.add_argument("--no-plots", action="store_true", help="skip the figures")
+
+    demo = sub.add_parser(
+        "demo",
+        help="the quick end-to-end run (the reduced 'demo' scale, a few minutes on 2 cores)",
+        description="Collect demonstrations, optimise leverages, train every policy and "
+        "score it on both tracks at the reduced 'demo' scale; writes results.json, "
+        "report.md and the figures into --out.",
+    )
+    common(demo, "out/demo")
+    rep = sub.add_parser(
+        "reproduce",
+        help="the paper's experiments at a chosen scale",
+        description="The whole §IV pipeline at --scale: 'paper' (20 x 2,000 "
+        "demonstrations, paper network sizes, 1,000 epochs, 30 runs per car count) or "
+        "'demo' (reduced). Finished stages are cached in OUT/cache and reused.",
+    )
+    rep.add_argument("--scale", default="paper", help="'paper' (default) or 'demo'")
+    common(rep, "out/paper")
+    bench = sub.add_parser(
+        "bench",
+        help="run the benchmark scripts' quick variants and print their tables",
+        description="Runs benchmarks/{" + ",".join(BENCHMARKS) + "} with --quick "
+        "(needs a source checkout: the scripts are not installed with the package).",
+    )
+    bench.add_argument(
+        "--only", choices=[b.removesuffix(".py") for b in BENCHMARKS], help="one benchmark only"
+    )
+    return ap
+
+
+def _fail(msg: str) -> int:
+    print(f"levjax: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def _run_pipeline(scale: str, args) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from levjax import experiment
+
+    try:
+        cfg = experiment.config_for(scale, seed=args.seed)
+        results = experiment.run(
+            cfg,
+            args.out,
+            fresh=args.fresh,
+            progress=not args.no_progress,
+            plots=not args.no_plots,
+        )
+    except (ValueError, OSError, experiment.CacheError) as err:
+        return _fail(str(err))
+    out = Path(args.out)
+    print(experiment.render_report(results))
+    files = ["results.json", "report.md", *results["figures"]]
+    print("wrote " + ", ".join(str(out / f) for f in files))
+    return 0
+
+
+def _bench(args) -> int:
+    root = Path(__file__).resolve().parent.parent / "benchmarks"
+    if not root.is_dir():
+        return _fail(f"benchmark scripts not found at {root} (run from a source checkout)")
+    names = BENCHMARKS if args.only is None else (args.only + ".py",)
+    for name in names:
+        print(f"\n## {name} --quick\n", flush=True)
+        rc = subprocess.call([sys.executable, str(root / name), "--quick"])
+        if rc:
+            return _fail(f"{name} failed with status {rc}")
+    return 0
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    if args.command == "demo":
+        return _run_pipeline("demo", args)
+    if args.command == "reproduce":
+        return _run_pipeline(args.scale, args)
+    return _bench(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,134 @@
+"""Scoring a policy in the simulator: collision ratio and lane deviation (paper §IV).
+
+:func:`evaluate` drives ``runs`` random scenarios for every car count in one batched,
+compiled rollout (scenarios of all car counts share one padded car axis), and returns
+per-car-count metrics:
+
+* **collision ratio**: the fraction of runs that end in a collision *or* off the road;
+* **lane deviation**: the mean absolute distance from the centre of the current lane
+  over the steps a run was active (averaged over runs).
+
+Car placements and the ego's start lane come from :func:`levjax.sim.sample_scenarios`
+(seeded by ``key``); the same key gives every policy the same scenarios.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from functools import lru_cache
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from levjax.sim import env
+from levjax.sim.track import Track
+
+DEFAULT_CAR_COUNTS = (5, 10, 15, 20, 25, 30)
+
+
+@flax.struct.dataclass
+class Scores:
+    """Metrics per car count (arrays of shape ``(C,)`` unless noted).
+
+    Attributes:
+        num_cars: the car counts.
+        collision_ratio: fraction of runs with a collision or leaving the road.
+        lane_deviation: mean absolute lane deviation (m) over active steps, run-averaged.
+        collided: ``(C, R)`` bool, per run (collision or off-road).
+        run_deviation: ``(C, R)`` per-run mean absolute lane deviation.
+        progress: ``(C, R)`` distance driven along the track (m).
+    """
+
+    num_cars: jax.Array
+    collision_ratio: jax.Array
+    lane_deviation: jax.Array
+    collided: jax.Array
+    run_deviation: jax.Array
+    progress: jax.Array
+
+    def as_dict(self) -> dict:
+        """Plain-Python version (for JSON)."""
+        return {k: np.asarray(v).tolist() for k, v in vars(self).items()}
+
+
+@lru_cache(maxsize=64)
+def _runner(policy_fn, kind: str):
+    return env.make_batched_rollout(policy_fn, kind=kind)
+
+
+def scenarios(key, track: Track, num_cars: Sequence[int], runs: int) -> env.Scenario:
+    """``runs`` scenarios per car count, stacked on one axis ``(C * runs,)`` with a shared
+    car axis of ``max(num_cars)`` slots (the evaluation grid's layouts)."""
+    counts = [int(c) for c in num_cars]
+    m = max(counts)
+    keys = jax.random.split(key, len(counts))
+    parts = [
+        env.sample_scenarios(k, int(runs), c, track, max_cars=m)
+        for k, c in zip(keys, counts, strict=True)
+    ]
+    return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)
+
+
+def evaluate(
+    policy_fn,
+    policy_params,
+    track: Track,
+    *,
+    num_cars: Sequence[int] = DEFAULT_CAR_COUNTS,
+    runs: int = 30,
+    key,
+    kind: str = "front",
+    sim_params: env.SimParams = env.DEFAULT_PARAMS,
+    return_trajectories: bool = False,
+):
+    """Score ``policy_fn(policy_params, features) -> (cos, sin)`` on ``track``.
+
+    Args:
+        policy_fn, policy_params: the policy (e.g. from :func:`levjax.baselines.make_policy`).
+        track: :func:`levjax.sim.straight` or :func:`levjax.sim.curved` (or any track).
+        num_cars: the car counts to test.
+        runs: random scenarios per car count.
+        key: PRNG key for the scenarios.
+        kind: the policy's feature kind, ``"front"`` or ``"front_back"``.
+        sim_params: simulator constants.
+        return_trajectories: also return the :class:`levjax.sim.Trajectory` batch
+            (leading axes ``(C, R, T)``).
+
+    Returns:
+        :class:`Scores` (and the trajectories when asked).
+    """
+    env.feature_dim(kind)
+    counts = [int(c) for c in np.atleast_1d(np.asarray(num_cars))]
+    if not counts:
+        raise ValueError("num_cars must hold at least one car count")
+    limit = 2 * env.max_rows(track)
+    if min(counts) < 0 or max(counts) > limit:
+        raise ValueError(f"num_cars must lie in [0, {limit}] for this track, got {counts}")
+    if int(runs) < 1:
+        raise ValueError(f"runs must be >= 1, got {runs}")
+    R, C = int(runs), len(counts)
+    scen = scenarios(key, track, counts, R)
+    traj = _runner(policy_fn, kind)(policy_params, scen, track, sim_params)
+    traj = jax.tree_util.tree_map(lambda a: a.reshape((C, R) + a.shape[1:]), traj)
+    scores = _scores(traj, jnp.asarray(counts))
+    return (scores, traj) if return_trajectories else scores
+
+
+@jax.jit
+def _scores(traj: env.Trajectory, counts):
+    collided = jnp.any(traj.collision | traj.off_road, axis=-1)
+    active = traj.active.astype(traj.lane_dev.dtype)
+    steps = jnp.maximum(jnp.sum(active, axis=-1), 1.0)
+    run_dev = jnp.sum(jnp.abs(traj.lane_dev) * active, axis=-1) / steps
+    s = traj.states[..., 0]
+    progress = jnp.max(jnp.where(traj.active, s, 0.0), axis=-1)
+    return Scores(
+        num_cars=counts,
+        collision_ratio=jnp.mean(collided.astype(run_dev.dtype), axis=-1),
+        lane_deviation=jnp.mean(run_dev, axis=-1),
+        collided=collided,
+        run_deviation=run_dev,
+        progress=progress,
+    )

@@ -1,0 +1,150 @@
+"""The paper's figures from an experiment's ``results`` dict (matplotlib, optional extra).
+
+:func:`all_figures` writes ``fig4_flow.png`` (demonstrator flow fields),
+``fig5_leverages.png`` (leverage per demonstrator, coloured by true mode),
+``fig6_metrics.png`` (collision ratio and lane deviation against the number of cars) and
+``fig7_trajectories.png`` (an example run of each policy on both tracks).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from levjax.experiment import LABELS, TRACKS, make_tracks
+from levjax.sim import track as trk
+
+MODE_COLOURS = {"safe": "tab:blue", "inexperienced": "tab:green", "aggressive": "tab:red"}
+POLICY_COLOURS = {
+    "original_gp": "tab:gray",
+    "leveraged_gp": "tab:blue",
+    "leveraged_dnn": "tab:red",
+    "leveraged_dnn_small": "tab:orange",
+    "knn": "tab:purple",
+    "robust_gp": "tab:brown",
+    "bc": "tab:olive",
+}
+
+
+def _plt():
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    return plt
+
+
+def all_figures(results: dict, out) -> list[str]:
+    """Write every figure into ``out``; returns the file names (empty without matplotlib)."""
+    plt = _plt()
+    if plt is None:
+        print("matplotlib is not installed (pip install 'levjax[plot]'): figures skipped")
+        return []
+    out = Path(out)
+    names = []
+    for fn in (flow_figure, leverage_figure, metrics_figure, trajectory_figure):
+        fig, name = fn(results, plt)
+        fig.savefig(out / name, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        names.append(name)
+    return names
+
+
+def flow_figure(results, plt):
+    flow = results["flow"]
+    s, d = np.asarray(flow["s"]), np.asarray(flow["d"])
+    S, D = np.meshgrid(s, d)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 3.6), sharey=True)
+    for ax, mode in zip(axes, ("safe", "inexperienced", "aggressive"), strict=True):
+        th = np.asarray(flow[mode])
+        ax.quiver(S, D, np.cos(th), np.sin(th), color=MODE_COLOURS[mode], scale=40, width=0.003)
+        cs, cd = flow["car"]
+        ax.add_patch(plt.Rectangle((cs - 2.45, cd - 1.25), 4.9, 2.5, color="k", alpha=0.6))
+        for y in (-5.25, 5.25):
+            ax.axhline(y, color="k", lw=1.5)
+        for y in (-1.75, 1.75):
+            ax.axhline(y, color="k", lw=0.8, ls="--")
+        ax.set_title(f"{mode} demonstrator")
+        ax.set_xlabel("s (m)")
+    axes[0].set_ylabel("d (m)")
+    fig.suptitle("Fig. 4: desired heading of each demonstrator mode (car ahead in the centre)")
+    return fig, "fig4_flow.png"
+
+
+def leverage_figure(results, plt):
+    kinds = list(results["leverage"])
+    fig, axes = plt.subplots(1, len(kinds), figsize=(7 * len(kinds), 3.6), squeeze=False)
+    for ax, kind in zip(axes[0], kinds, strict=True):
+        lev = results["leverage"][kind]
+        g, m = np.asarray(lev["gamma"]), np.asarray(lev["mode"])
+        idx = np.arange(g.size)
+        names = list(MODE_COLOURS)
+        for k, name in enumerate(names):
+            sel = m.ravel() == k
+            ax.scatter(idx[sel], g.ravel()[sel], s=14, c=MODE_COLOURS[name], label=name)
+        ax.axhline(0.0, color="k", lw=0.5)
+        ax.set_ylim(-1.05, 1.05)
+        ax.set_xlabel("demonstrator (all partitions)")
+        ax.set_ylabel("leverage γ")
+        ax.set_title(f"{kind} features")
+        ax.legend(loc="lower left", fontsize=8)
+    fig.suptitle("Fig. 5: optimised leverage of every demonstrator, coloured by true mode")
+    return fig, "fig5_leverages.png"
+
+
+def metrics_figure(results, plt):
+    kinds = list(results["scores"])
+    cars = results["config"]["car_counts"]
+    fig, axes = plt.subplots(
+        2, 2 * len(kinds), figsize=(5 * 2 * len(kinds), 7), squeeze=False, sharex=True
+    )
+    for j, kind in enumerate(kinds):
+        for t, t_name in enumerate(TRACKS):
+            col = 2 * j + t
+            for name, sc in results["scores"][kind].items():
+                kw = dict(color=POLICY_COLOURS.get(name), marker="o", ms=3, label=LABELS[name])
+                axes[0, col].plot(cars, sc[t_name]["collision_ratio"], **kw)
+                axes[1, col].plot(cars, sc[t_name]["lane_deviation"], **kw)
+            axes[0, col].set_title(f"{t_name} track, {kind}")
+            axes[0, col].set_ylim(-0.03, 1.03)
+            axes[1, col].set_xlabel("number of cars")
+    axes[0, 0].set_ylabel("collision ratio")
+    axes[1, 0].set_ylabel("lane deviation (m)")
+    axes[0, -1].legend(fontsize=7, loc="upper left")
+    fig.suptitle("Fig. 6: collision ratio and lane deviation against the number of cars")
+    return fig, "fig6_metrics.png"
+
+
+def trajectory_figure(results, plt):
+    kind = list(results["scores"])[0]
+    tracks = make_tracks(results["config"]["track_length"])
+    fig, axes = plt.subplots(2, 1, figsize=(13, 9))
+    for ax, t_name in zip(axes, TRACKS, strict=True):
+        track = tracks[t_name]
+        s = np.linspace(0.0, float(track.length), 600)
+        for d, style in ((-5.25, "k-"), (-1.75, "k--"), (1.75, "k--"), (5.25, "k-")):
+            x, y, _ = trk.to_cartesian(track, s, np.full_like(s, d), np.zeros_like(s))
+            ax.plot(x, y, style, lw=0.7 if "--" in style else 1.2)
+        first = next(iter(results["scores"][kind].values()))[t_name]["example"]
+        cs, cl = np.asarray(first["car_s"]), np.asarray(first["car_lane"])
+        if cs.size:
+            cx, cy, _ = trk.to_cartesian(
+                track, cs, np.asarray(trk.lane_centre(cl), float), np.zeros_like(cs)
+            )
+            ax.scatter(cx, cy, marker="s", s=40, c="k", label="cars")
+        for name, sc in results["scores"][kind].items():
+            ex = sc[t_name]["example"]
+            x, y, _ = trk.to_cartesian(
+                track, np.asarray(ex["s"]), np.asarray(ex["d"]), np.zeros(len(ex["s"]))
+            )
+            lab = LABELS[name] + (" (collided)" if ex["collided"] else "")
+            ax.plot(x, y, color=POLICY_COLOURS.get(name), lw=1.4, label=lab)
+        ax.set_aspect("equal")
+        ax.set_title(f"{t_name} track, {kind} features")
+        ax.legend(fontsize=7, loc="best")
+    fig.suptitle("Fig. 7: one run of every policy (same scenario)")
+    return fig, "fig7_trajectories.png"

@@ -1,0 +1,162 @@
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from levjax import cli, evaluate, experiment, sim
+
+TINY = experiment.Config(
+    scale="tiny",
+    kinds=("front",),
+    mix=(("safe", 3), ("inexperienced", 1), ("aggressive", 1)),
+    per_demonstrator=20,
+    collect_cars=6,
+    gp_partitions=2,
+    dnn_partitions=2,
+    track_length=400.0,
+    fit_points=60,
+    fit_steps=5,
+    hidden_front=(8, 8),
+    epochs=5,
+    robust_iters=2,
+    car_counts=(2, 4),
+    runs=2,
+    trajectory_cars=3,
+)
+
+FILES = ("results.json", "report.md", "fig4_flow.png", "fig5_leverages.png")
+FILES += ("fig6_metrics.png", "fig7_trajectories.png")
+
+
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny")
+    return out, experiment.run(TINY, out, progress=False)
+
+
+def test_pipeline_writes_every_output(first_run):
+    out, res = first_run
+    for name in FILES:
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    on_disk = json.loads((out / "results.json").read_text())
+    assert on_disk["config"]["scale"] == "tiny"
+    assert set(on_disk["versions"]) >= {"jax", "flax", "optax", "levjax"}
+    assert set(on_disk["scores"]["front"]) == set(experiment.POLICIES)
+    for sc in on_disk["scores"]["front"].values():
+        for t in experiment.TRACKS:
+            assert len(sc[t]["collision_ratio"]) == 2
+            assert all(0.0 <= v <= 1.0 for v in sc[t]["collision_ratio"])
+    lev = on_disk["leverage"]["front"]
+    assert np.asarray(lev["gamma"]).shape == (2, 5)
+    assert np.all(np.abs(lev["gamma"]) <= 1.0)
+    assert "Leveraged DNN" in (out / "report.md").read_text()
+    assert res["cache_hits"] == []
+
+
+def test_second_run_reuses_cache(first_run):
+    out, res = first_run
+    again = experiment.run(TINY, out, progress=False, plots=False)
+    stages = {h.split("-")[0] for h in again["cache_hits"]}
+    assert stages == {"demos", "leverage", "eval"}
+    assert len(again["cache_hits"]) == 2 + len(experiment.POLICIES)
+    assert again["scores"] == json.loads(json.dumps(res["scores"]))
+    # a changed evaluation setting re-evaluates but reuses data, leverages and networks
+    changed = dataclasses.replace(TINY, runs=3)
+    third = experiment.run(changed, out, progress=False, plots=False)
+    stages = [h.split("-")[0] for h in third["cache_hits"]]
+    assert stages.count("eval") == 0 and "demos" in stages and "leverage" in stages
+    assert stages.count("policy") == 3  # the three networks
+    assert len(third["scores"]["front"]["knn"]["straight"]["run_deviation"][0]) == 3
+
+
+def test_damaged_cache_is_one_clear_error(first_run, tmp_path):
+    out, _ = first_run
+    copy = tmp_path / "copy"
+    (copy / "cache").mkdir(parents=True)
+    for f in (out / "cache").iterdir():
+        (copy / "cache" / f.name).write_bytes(f.read_bytes())
+    victim = next((copy / "cache").glob("leverage-*.npz"))
+    victim.write_bytes(b"garbage")
+    with pytest.raises(experiment.CacheError, match="damaged"):
+        experiment.run(TINY, copy, progress=False, plots=False)
+    assert victim.read_bytes() == b"garbage"  # nothing the user has is deleted
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert cli.main(["reproduce", "--scale", "huge", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown scale" in err[0]
+    assert cli.main(["demo", "--out", str(blocker / "sub")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not writable" in err[0]
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    assert "reproduce" in capsys.readouterr().out
+
+
+def test_leverage_summary():
+    gamma = np.array([[1.0, 0.9, 0.5, -0.2], [0.8, 0.3, 0.6, 0.1]])
+    modes = np.array([[0, 0, 1, 2], [0, 2, 1, 2]])
+    s = experiment.leverage_summary(gamma, modes)
+    assert s["mode_recovered"] == pytest.approx(7 / 8)
+    assert s["good_vs_bad"] == 1.0
+    assert s["per_mode"]["safe"]["mean"] == pytest.approx(0.9)
+    assert s["per_mode"]["aggressive"]["count"] == 3
+
+
+def test_tracks_share_a_layout_and_straight_is_straight():
+    tr = experiment.make_tracks(1000.0)
+    assert tr["straight"].seg_start.shape == tr["curved"].seg_start.shape
+    s = np.linspace(0, 999, 50)
+    x, y, th = sim.to_cartesian(tr["straight"], s, np.full(50, 1.0), np.zeros(50))
+    np.testing.assert_allclose(x, s, atol=1e-9)
+    np.testing.assert_allclose(y, 1.0, atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def drivers():
+    d = sim.sample_demonstrators(jax.random.PRNGKey(0), {"safe": 1, "aggressive": 1})
+    return [jax.tree_util.tree_map(lambda a, i=i: a[i], d) for i in range(2)]
+
+
+def test_evaluate_scores_demonstrators(drivers):
+    track = sim.straight(400.0)
+    safe, aggressive = drivers
+    key = jax.random.PRNGKey(3)
+    s = evaluate.evaluate(sim.driver_policy, safe, track, num_cars=(2, 6), runs=4, key=key)
+    a = evaluate.evaluate(sim.driver_policy, aggressive, track, num_cars=(2, 6), runs=4, key=key)
+    np.testing.assert_array_equal(s.collision_ratio, [0.0, 0.0])
+    np.testing.assert_array_equal(a.collision_ratio, [1.0, 1.0])
+    assert np.all(s.lane_deviation < 0.3)
+    assert s.collided.shape == (2, 4)
+
+
+def test_evaluate_batched_equals_single_rollouts(drivers):
+    track = sim.straight(400.0)
+    safe = drivers[0]
+    key = jax.random.PRNGKey(5)
+    scores = evaluate.evaluate(sim.driver_policy, safe, track, num_cars=(1, 5), runs=3, key=key)
+    scen = evaluate.scenarios(key, track, (1, 5), 3)
+    for i in range(6):
+        one = jax.tree_util.tree_map(lambda a, i=i: a[i], scen)
+        traj = sim.rollout(sim.driver_policy, safe, one, track)
+        act = np.asarray(traj.active)
+        dev = np.abs(np.asarray(traj.lane_dev))[act].mean()
+        np.testing.assert_allclose(scores.run_deviation[i // 3, i % 3], dev, rtol=1e-5)
+        hit = bool(np.any(np.asarray(traj.collision) | np.asarray(traj.off_road)))
+        assert bool(scores.collided[i // 3, i % 3]) == hit
+
+
+def test_evaluate_bad_input(drivers):
+    track = sim.straight(400.0)
+    key = jax.random.PRNGKey(0)
+    with pytest.raises(ValueError, match="num_cars"):
+        evaluate.evaluate(sim.driver_policy, drivers[0], track, num_cars=(500,), key=key)
+    with pytest.raises(ValueError, match="runs"):
+        evaluate.evaluate(sim.driver_policy, drivers[0], track, num_cars=(2,), runs=0, key=key)
+    with pytest.raises(ValueError, match="kind"):
+        evaluate.evaluate(sim.driver_policy, drivers[0], track, num_cars=(2,), key=key, kind="side")
