@@ -284,7 +284,15 @@ def knn_policy(x, y, *, k: int = DEFAULT_K) -> KNNPolicy:
 # One interface
 # --------------------------------------------------------------------------------------
 
-_NN_OPTIONS = ("hidden", "learning_rate", "epochs", "batch_size", "weight_decay", "progress")
+_NN_OPTIONS = (
+    "hidden",
+    "learning_rate",
+    "epochs",
+    "batch_size",
+    "weight_decay",
+    "schedule",
+    "progress",
+)
 
 
 def make_policy(kind: str, x, y, gamma=None, *, key=None, **options):

@@ -13,8 +13,6 @@ ends. (So an aggressive driver's samples are its approaches to the cars it then 
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from functools import partial
 from pathlib import Path
 
@@ -23,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from levjax._io import atomic_write
 from levjax.sim import drivers as drv
 from levjax.sim import env
 from levjax.sim.track import Track
@@ -197,17 +196,10 @@ def save(path, demos: Demonstrations) -> Path:
     path = Path(path)
     if path.suffix != ".npz":
         path = path.with_suffix(".npz")
-    path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {k: np.asarray(getattr(demos, k)) for k in _FIELDS}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, schema_version=np.int64(SCHEMA_VERSION), **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(
+        path, lambda f: np.savez(f, schema_version=np.int64(SCHEMA_VERSION), **arrays)
+    )
 
 
 def load(path) -> Demonstrations:

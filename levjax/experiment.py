@@ -34,7 +34,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import platform
 import tempfile
 import time
@@ -46,6 +45,7 @@ import numpy as np
 
 from levjax import __version__, baselines, data, gp, leverage, nn
 from levjax import evaluate as ev
+from levjax._io import atomic_write
 from levjax.sim import drivers as drv
 from levjax.sim import env
 from levjax.sim import track as trk
@@ -86,7 +86,10 @@ class Config:
     policies: tuple = tuple(POLICIES)
     mix: tuple = (("safe", 14), ("inexperienced", 3), ("aggressive", 3))
     per_demonstrator: int = 100
-    collect_cars: int = 15
+    # Dense traffic when collecting: with 15 cars even a network trained on the safe
+    # demonstrators alone collided in 90 % of 30-car runs (states of dense rows are then
+    # missing from the data); collected with 30 cars it had no collision at 5-30 cars.
+    collect_cars: int = 30
     gp_partitions: int = 2
     dnn_partitions: int = 10
     track_length: float = 1000.0
@@ -98,6 +101,7 @@ class Config:
     epochs: int = 1000
     learning_rate: float = 1e-2
     batch_size: int | None = None
+    schedule: str = "constant"
     knn_k: int = baselines.DEFAULT_K
     robust_iters: int = 10
     car_counts: tuple = ev.DEFAULT_CAR_COUNTS
@@ -128,7 +132,9 @@ SCALES = {
         fit_steps=100,
         hidden_front=(64, 64),
         hidden_front_back=(64, 64),
-        epochs=300,
+        epochs=200,
+        batch_size=256,
+        schedule="cosine",
         robust_iters=5,
         car_counts=(5, 15, 30),
         runs=10,
@@ -161,34 +167,35 @@ class _Cache:
     def path(self, stage: str, key: str, suffix: str) -> Path:
         return self.root / f"{stage}-{key}{suffix}"
 
-    def load_npz(self, stage, key):
-        path = self.path(stage, key, ".npz")
+    def load(self, stage, key, suffix, loader):
+        """``loader(path)`` of a cached file, or None when absent (or the cache is off);
+        any failure to read it is a :class:`CacheError`."""
+        path = self.path(stage, key, suffix)
         if not (self.enabled and path.exists()):
             return None
         try:
-            with np.load(path, allow_pickle=False) as z:
-                out = {k: z[k] for k in z.files}
+            out = loader(path)
         except Exception as err:
             raise CacheError(_damaged(path, err)) from None
         self.hits.append(path.name)
         return out
+
+    def load_npz(self, stage, key):
+        return self.load(stage, key, ".npz", _read_npz)
 
     def save_npz(self, stage, key, **arrays):
-        _atomic(self.path(stage, key, ".npz"), lambda f: np.savez(f, **arrays))
+        atomic_write(self.path(stage, key, ".npz"), lambda f: np.savez(f, **arrays))
 
     def load_json(self, stage, key):
-        path = self.path(stage, key, ".json")
-        if not (self.enabled and path.exists()):
-            return None
-        try:
-            out = json.loads(path.read_text())
-        except Exception as err:
-            raise CacheError(_damaged(path, err)) from None
-        self.hits.append(path.name)
-        return out
+        return self.load(stage, key, ".json", lambda p: json.loads(p.read_text()))
 
     def save_json(self, stage, key, obj):
-        _atomic(self.path(stage, key, ".json"), lambda f: f.write(json.dumps(obj).encode()))
+        atomic_write(self.path(stage, key, ".json"), lambda f: f.write(json.dumps(obj).encode()))
+
+
+def _read_npz(path):
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
 
 
 def _damaged(path, err) -> str:
@@ -196,18 +203,6 @@ def _damaged(path, err) -> str:
         f"cache file {path} is damaged ({type(err).__name__}); delete it "
         "(or the whole cache folder) or re-run with --fresh"
     )
-
-
-def _atomic(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def check_output_dir(out) -> Path:
@@ -262,13 +257,8 @@ def collect_stage(cfg: Config, kind: str, tracks, cache: _Cache, log):
             data.SCHEMA_VERSION,
         ]
     )
-    path = cache.path("demos", key, ".npz")
-    if cache.enabled and path.exists():
-        try:
-            demos = data.load(path)
-        except ValueError as err:
-            raise CacheError(_damaged(path, err)) from None
-        cache.hits.append(path.name)
+    demos = cache.load("demos", key, ".npz", data.load)
+    if demos is not None:
         return demos, key
     P = cfg.num_partitions
     counts = {"straight": math.ceil(P / 2), "curved": P // 2}
@@ -292,7 +282,7 @@ def collect_stage(cfg: Config, kind: str, tracks, cache: _Cache, log):
             for f in ("x", "y", "demonstrator", "mode")
         )
     )
-    data.save(path, demos)
+    data.save(cache.path("demos", key, ".npz"), demos)
     return demos, key
 
 
@@ -394,21 +384,17 @@ def train_policy(cfg: Config, kind: str, name: str, demos, lev, lev_key, cache: 
             epochs=cfg.epochs,
             learning_rate=cfg.learning_rate,
             batch_size=cfg.batch_size,
+            schedule=cfg.schedule,
         )
         key = _digest(["policy", lev_key, name, opts, cfg.seed])
-        path = cache.path("policy", key, ".msgpack")
-        if cache.enabled and path.exists():
-            try:
-                policy = nn.load(path)
-            except ValueError as err:
-                raise CacheError(_damaged(path, err)) from None
-            cache.hits.append(path.name)
+        policy = cache.load("policy", key, ".msgpack", nn.load)
+        if policy is not None:
             return nn.apply_policy, policy, 0.0
         seed = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 100 + list(POLICIES).index(name))
         fn, policy = baselines.make_policy(
             mk, x, y, gamma, key=seed, progress=log, **{k: v for k, v in opts.items()}
         )
-        nn.save(path, policy)
+        nn.save(cache.path("policy", key, ".msgpack"), policy)
         return fn, policy, time.perf_counter() - t0
     # the GP family shares the hyperparameters fitted in the leverage stage
     z_params = _rescale_params(lev, x)
@@ -467,7 +453,7 @@ def _eval_key(cfg, lev_key, kind, name):
     mk, which = POLICIES[name]
     parts = cfg.gp_partitions if which == "gp" else cfg.dnn_partitions
     net = (
-        [cfg.hidden(kind), cfg.epochs, cfg.learning_rate, cfg.batch_size]
+        [cfg.hidden(kind), cfg.epochs, cfg.learning_rate, cfg.batch_size, cfg.schedule]
         if mk in ("leveraged_dnn", "bc")
         else [cfg.knn_k, cfg.robust_iters]
     )
@@ -601,9 +587,9 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
     results["flow"] = flow_fields()
     results["timings"]["total_s"] = time.perf_counter() - t_start
     results["cache_hits"] = list(cache.hits)
-    _atomic(out / "results.json", lambda f: f.write(json.dumps(results, indent=1).encode()))
+    atomic_write(out / "results.json", lambda f: f.write(json.dumps(results, indent=1).encode()))
     report = render_report(results)
-    _atomic(out / "report.md", lambda f: f.write(report.encode()))
+    atomic_write(out / "report.md", lambda f: f.write(report.encode()))
     results["figures"] = []
     if plots:
         from levjax import plots as plots_mod

@@ -25,8 +25,6 @@ jitted ``lax.scan`` chunks.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from collections.abc import Callable, Sequence
 from functools import partial
 from pathlib import Path
@@ -40,6 +38,7 @@ import numpy as np
 import optax
 
 from levjax import _checks
+from levjax._io import atomic_write
 
 FORMAT = "levjax.nn.MLPPolicy/1"
 
@@ -150,10 +149,18 @@ def _init(key, d, p, hidden, dtype):
     return jax.tree_util.tree_map(lambda a: a.astype(dtype), params)
 
 
-def _train_chunk(carry, z, y, gamma, *, hidden, lr, weight_decay, batch_size, epochs):
+def _optimizer(lr, schedule, total_steps):
+    if schedule == "cosine":
+        return optax.adam(optax.cosine_decay_schedule(lr, total_steps))
+    return optax.adam(lr)
+
+
+def _train_chunk(
+    carry, z, y, gamma, *, hidden, lr, weight_decay, batch_size, epochs, schedule, total_steps
+):
     """``epochs`` epochs of Adam from ``carry = (params, opt_state, key)``; traceable."""
     model = MLP(tuple(hidden), y.shape[1])
-    opt = optax.adam(lr)
+    opt = _optimizer(lr, schedule, total_steps)
     n = z.shape[0]
 
     def apply_fn(params, xb):
@@ -189,12 +196,12 @@ def _train_chunk(carry, z, y, gamma, *, hidden, lr, weight_decay, batch_size, ep
     return jax.lax.scan(epoch, carry, None, length=epochs)
 
 
-_STATIC = ("hidden", "weight_decay", "batch_size", "epochs")
+_STATIC = ("hidden", "weight_decay", "batch_size", "epochs", "schedule", "total_steps")
 
 
-@partial(jax.jit, static_argnames=("hidden", "dtype"))
-def _start(keys, z, y, *, hidden, dtype, lr):
-    opt = optax.adam(lr)
+@partial(jax.jit, static_argnames=("hidden", "dtype", "schedule", "total_steps"))
+def _start(keys, z, y, *, hidden, dtype, lr, schedule, total_steps):
+    opt = _optimizer(lr, schedule, total_steps)
 
     def one(key):
         k_init, k_data = jax.random.split(key)
@@ -242,6 +249,7 @@ def train(
     epochs: int = 1000,
     batch_size: int | None = None,
     weight_decay: float = 0.0,
+    schedule: str = "constant",
     dtype=jnp.float32,
     chunk: int | None = None,
     progress: bool = False,
@@ -264,6 +272,10 @@ def train(
             each epoch shuffles and takes ``n // batch_size`` full minibatches (the
             ``n mod batch_size`` left over change every epoch).
         weight_decay: ``λ`` of the l2 penalty on weights (not biases).
+        schedule: ``"constant"`` (the paper: Adam at ``learning_rate`` throughout) or
+            ``"cosine"`` (decays to 0 over the run: the last epochs settle the weights,
+            which matters for a driving policy, where a heading bias of 0.01 rad already
+            shifts the car by about 0.1 m in its lane).
         dtype: parameter and compute dtype (default float32, also under x64).
         chunk: epochs per compiled ``lax.scan`` chunk (default: about 20 chunks); the
             progress bar advances between chunks.
@@ -298,6 +310,8 @@ def train(
         raise ValueError(f"learning_rate must be positive, got {learning_rate}")
     if weight_decay < 0:
         raise ValueError(f"weight_decay must be >= 0, got {weight_decay}")
+    if schedule not in ("constant", "cosine"):
+        raise ValueError(f"schedule must be 'constant' or 'cosine', got {schedule!r}")
     epochs = int(epochs)
     chunk = max(1, math.ceil(epochs / 20)) if chunk is None else int(chunk)
     if chunk < 1:
@@ -308,13 +322,16 @@ def train(
     y = y.astype(dtype)
     gamma = gamma.astype(dtype)
     lr = jnp.asarray(learning_rate, dtype)
+    steps_per_epoch = 1 if batch_size is None else n // int(batch_size)
+    sched = dict(schedule=schedule, total_steps=epochs * steps_per_epoch)
     static = dict(
         hidden=hidden,
         weight_decay=float(weight_decay),
         batch_size=None if batch_size is None else int(batch_size),
+        **sched,
     )
 
-    carry = _start(keys, z, y, hidden=hidden, dtype=jnp.dtype(dtype), lr=lr)
+    carry = _start(keys, z, y, hidden=hidden, dtype=jnp.dtype(dtype), lr=lr, **sched)
     history = []
     bar = _progress(epochs, progress, desc)
     done = 0
@@ -348,18 +365,6 @@ def train(
 # --------------------------------------------------------------------------------------
 
 
-def _atomic_write(path: Path, payload: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(payload)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def save(path, policy: MLPPolicy) -> Path:
     """Write ``policy`` to ``path`` (msgpack) atomically; an existing file is replaced only
     once the new one is complete."""
@@ -375,8 +380,8 @@ def save(path, policy: MLPPolicy) -> Path:
             np.asarray, flax.serialization.to_state_dict(policy.params)
         ),
     }
-    _atomic_write(path, flax.serialization.msgpack_serialize(state))
-    return path
+    payload = flax.serialization.msgpack_serialize(state)
+    return atomic_write(path, lambda f: f.write(payload))
 
 
 def load(path) -> MLPPolicy:

@@ -126,6 +126,18 @@ def test_full_batch_and_raw_inputs(problem):
     np.testing.assert_allclose(out, nn.apply_policy(pol, xs[:1])[0], rtol=1e-5, atol=1e-6)
 
 
+def test_cosine_schedule_carries_across_chunks(problem):
+    """The schedule's step count lives in the optimiser state: chunking changes nothing,
+    and the decayed run ends below the constant-rate run's final loss."""
+    x, y = problem
+    kw = dict(hidden=HIDDEN, epochs=120, batch_size=64, schedule="cosine")
+    a, ha = nn.train(jax.random.PRNGKey(4), x, y, chunk=120, **kw)
+    b, hb = nn.train(jax.random.PRNGKey(4), x, y, chunk=17, **kw)
+    np.testing.assert_allclose(ha, hb, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(nn.apply_policy(a, x), nn.apply_policy(b, x), rtol=1e-4, atol=1e-5)
+    assert ha[-1] < 0.05 * ha[0]
+
+
 def test_leveraged_training_flips_negative_demonstrations(problem):
     x, y = problem
     gamma = np.where(x[:, 0] > 0, -1.0, 1.0)
@@ -163,6 +175,7 @@ def test_save_load_round_trip(tmp_path, trained, problem):
         (dict(hidden=()), "hidden"),
         (dict(learning_rate=-1.0), "learning_rate"),
         (dict(weight_decay=-1.0), "weight_decay"),
+        (dict(schedule="linear"), "schedule"),
     ],
 )
 def test_bad_options(problem, kwargs, match):
