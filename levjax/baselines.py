@@ -267,7 +267,9 @@ def apply_knn(policy: KNNPolicy, features):
     """KNN prediction for raw features ``(F,)`` or ``(B, F)``."""
     x, single = _rows(features)
     z = ((x - policy.x_mean) / policy.x_std).astype(policy.z.dtype)
-    _, idx = jax.lax.top_k(-sq_dist(z, policy.z), policy.k)
+    # selection in float32: XLA's CPU top_k is ~80x slower on float64 keys (measured:
+    # 68 s against 0.8 s for 180 rollouts x 501 steps over 4,000 points)
+    _, idx = jax.lax.top_k(-sq_dist(z, policy.z).astype(jnp.float32), policy.k)
     out = jnp.mean(policy.y[idx], axis=-2)
     return out[0] if single else out
 

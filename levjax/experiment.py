@@ -20,7 +20,8 @@ Stages, per feature kind (``front`` 4-d, ``front_back`` 7-d):
 2. **leverages**: features are standardised (statistics of all partitions),
    hyperparameters (one lengthscale per feature) are fitted once at ``γ = 1`` on
    ``fit_points`` points of the first partition, then every partition's demonstrator
-   leverages are optimised in one :func:`levjax.leverage.optimize_partitions` call;
+   leverages are optimised in one :func:`levjax.leverage.optimize_partitions` call,
+   with those lengthscales times ``leverage_smoothing`` (see :class:`Config`);
 3. **train** every policy of :data:`POLICIES` (the GP-family and KNN on the first
    ``gp_partitions`` partitions, the leveraged DNN and BC on the first
    ``dnn_partitions``, the DNN-small on the GP's data);
@@ -96,6 +97,12 @@ class Config:
     grid: int = 21
     fit_points: int = 1000
     fit_steps: int = 200
+    # The leverage ascent runs with the fitted lengthscales times this factor. Fitted at
+    # γ = 1, the lengthscales come out short enough to explain the demonstrators'
+    # disagreement as wiggles of one function, and the ascent then barely moves
+    # (measured at paper scale: aggressive γ 0.64-0.86 with factor 1, 0.0-0.1 with 4).
+    # The policies use the fitted hyperparameters themselves.
+    leverage_smoothing: float = 4.0
     hidden_front: tuple = (256, 256)
     hidden_front_back: tuple = (512, 512)
     epochs: int = 1000
@@ -292,7 +299,16 @@ def _standardise(x, mean, std):
 
 def leverage_stage(cfg: Config, kind: str, demos, demos_key, cache: _Cache):
     """Standardise, fit hyperparameters once, optimise all partitions' leverages."""
-    key = _digest(["leverage", demos_key, cfg.grid, cfg.fit_points, cfg.fit_steps])
+    key = _digest(
+        [
+            "leverage",
+            demos_key,
+            cfg.grid,
+            cfg.fit_points,
+            cfg.fit_steps,
+            cfg.leverage_smoothing,
+        ]
+    )
     hit = cache.load_npz("leverage", key)
     if hit is not None:
         try:
@@ -312,8 +328,9 @@ def leverage_stage(cfg: Config, kind: str, demos, demos_key, cache: _Cache):
         z[0], y[0], max_points=cfg.fit_points, steps=cfg.fit_steps, ard=True
     )
     G = sum(c for _, c in cfg.mix)
+    smooth = params.replace(lengthscale=params.lengthscale * cfg.leverage_smoothing)
     res = leverage.optimize_partitions(
-        params, z, y, np.asarray(demos.demonstrator), num_groups=G, grid=cfg.grid
+        smooth, z, y, np.asarray(demos.demonstrator), num_groups=G, grid=cfg.grid
     )
     out = {
         "gamma": np.asarray(res.gamma),
@@ -372,28 +389,34 @@ def _training_set(demos, lev, which: str, cfg: Config):
     return x.reshape(-1, d), y.reshape(-1, 2), g.reshape(-1)
 
 
+_NETWORKS = ("leveraged_dnn", "bc")
+
+
+def _net_options(cfg: Config, kind: str) -> dict:
+    """The :func:`levjax.nn.train` options of the network policies."""
+    return dict(
+        hidden=cfg.hidden(kind),
+        epochs=cfg.epochs,
+        learning_rate=cfg.learning_rate,
+        batch_size=cfg.batch_size,
+        schedule=cfg.schedule,
+    )
+
+
 def train_policy(cfg: Config, kind: str, name: str, demos, lev, lev_key, cache: _Cache, log):
     """Train (or load) policy ``name``; returns ``(policy_fn, params, seconds)``."""
     mk, which = POLICIES[name]
     x, y, g = _training_set(demos, lev, which, cfg)
     gamma = g if baselines.KINDS[mk] else None
     t0 = time.perf_counter()
-    if mk in ("leveraged_dnn", "bc"):
-        opts = dict(
-            hidden=cfg.hidden(kind),
-            epochs=cfg.epochs,
-            learning_rate=cfg.learning_rate,
-            batch_size=cfg.batch_size,
-            schedule=cfg.schedule,
-        )
+    if mk in _NETWORKS:
+        opts = _net_options(cfg, kind)
         key = _digest(["policy", lev_key, name, opts, cfg.seed])
         policy = cache.load("policy", key, ".msgpack", nn.load)
         if policy is not None:
             return nn.apply_policy, policy, 0.0
         seed = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 100 + list(POLICIES).index(name))
-        fn, policy = baselines.make_policy(
-            mk, x, y, gamma, key=seed, progress=log, **{k: v for k, v in opts.items()}
-        )
+        fn, policy = baselines.make_policy(mk, x, y, gamma, key=seed, progress=log, **opts)
         nn.save(cache.path("policy", key, ".msgpack"), policy)
         return fn, policy, time.perf_counter() - t0
     # the GP family shares the hyperparameters fitted in the leverage stage
@@ -416,7 +439,7 @@ def _rescale_params(lev, x):
     return p.replace(lengthscale=jnp.asarray(p.lengthscale) * jnp.asarray(lev["std"] / std))
 
 
-def evaluate_stage(cfg, kind, name, fn, policy, tracks, policy_key, cache):
+def evaluate_stage(cfg, kind, fn, policy, tracks):
     """Scores on both tracks (+ one example trajectory per track) for one policy."""
     out = {}
     for t_name in TRACKS:
@@ -453,9 +476,7 @@ def _eval_key(cfg, lev_key, kind, name):
     mk, which = POLICIES[name]
     parts = cfg.gp_partitions if which == "gp" else cfg.dnn_partitions
     net = (
-        [cfg.hidden(kind), cfg.epochs, cfg.learning_rate, cfg.batch_size, cfg.schedule]
-        if mk in ("leveraged_dnn", "bc")
-        else [cfg.knn_k, cfg.robust_iters]
+        list(_net_options(cfg, kind).values()) if mk in _NETWORKS else [cfg.knn_k, cfg.robust_iters]
     )
     return _digest(
         [
@@ -580,7 +601,7 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
                     cfg, kind, name, demos, lev, lev_key, cache, progress
                 )
                 t1 = time.perf_counter()
-                hit = evaluate_stage(cfg, kind, name, fn, policy, tracks, lev_key, cache)
+                hit = evaluate_stage(cfg, kind, fn, policy, tracks)
                 hit["train_s"], hit["eval_s"] = t_train, time.perf_counter() - t1
                 cache.save_json("eval", ekey, hit)
             scores[name] = hit
