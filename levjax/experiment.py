@@ -34,7 +34,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 import platform
 import tempfile
 import time
@@ -87,10 +86,12 @@ class Config:
     policies: tuple = tuple(POLICIES)
     mix: tuple = (("safe", 14), ("inexperienced", 3), ("aggressive", 3))
     per_demonstrator: int = 100
-    # Dense traffic when collecting: with 15 cars even a network trained on the safe
-    # demonstrators alone collided in 90 % of 30-car runs (states of dense rows are then
-    # missing from the data); collected with 30 cars it had no collision at 5-30 cars.
-    collect_cars: int = 30
+    # Traffic densities the partitions are collected at (cycled, see collection_plan).
+    # With 15 cars only, even a network trained on the safe demonstrators alone collided
+    # in 90 % of 30-car runs (dense rows missing from the data); with 30 cars only, a 7-d
+    # one drifted off the lane centre (0.64 m) on sparse roads; mixing densities fixed
+    # both (4-d: no collision at 5-30 cars; 7-d: 0.1-0.15 m lane deviation at 5 cars).
+    collect_cars: tuple = (10, 20, 30)
     gp_partitions: int = 2
     dnn_partitions: int = 10
     track_length: float = 1000.0
@@ -249,8 +250,16 @@ def _bar(iterable, desc, total=None, enabled=True):
     return iterable
 
 
+def collection_plan(cfg: Config) -> list[tuple[str, int]]:
+    """``(track, number of cars)`` of every partition: partition ``j`` is collected on
+    ``TRACKS[j % 2]`` with ``collect_cars[j % len(collect_cars)]`` cars, so any prefix of
+    partitions (the GP's 2 included) mixes both tracks and several traffic densities."""
+    cars = cfg.collect_cars
+    return [(TRACKS[j % 2], int(cars[j % len(cars)])) for j in range(cfg.num_partitions)]
+
+
 def collect_stage(cfg: Config, kind: str, tracks, cache: _Cache, log):
-    """Demonstrations ``(P, n, ...)``: partitions alternate straight / curved."""
+    """Demonstrations ``(P, n, ...)`` following :func:`collection_plan`."""
     key = _digest(
         [
             "collect",
@@ -267,25 +276,27 @@ def collect_stage(cfg: Config, kind: str, tracks, cache: _Cache, log):
     demos = cache.load("demos", key, ".npz", data.load)
     if demos is not None:
         return demos, key
-    P = cfg.num_partitions
-    counts = {"straight": math.ceil(P / 2), "curved": P // 2}
+    plan = collection_plan(cfg)
     k = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 1 if kind == "front" else 2)
     parts = {}
-    for i, name in enumerate(_bar(TRACKS, f"collect {kind}", enabled=log)):
-        if counts[name]:
-            parts[name] = data.collect_partitions(
-                jax.random.fold_in(k, i),
-                counts[name],
-                tracks[name],
-                dict(cfg.mix),
-                per_demonstrator=cfg.per_demonstrator,
-                kind=kind,
-                num_cars=cfg.collect_cars,
-            )
-    order = [(name, j) for j in range(P) for name in TRACKS if j < counts[name]][:P]
+    for i, (name, cars) in enumerate(_bar(sorted(set(plan)), f"collect {kind}", enabled=log)):
+        parts[name, cars] = data.collect_partitions(
+            jax.random.fold_in(k, i),
+            plan.count((name, cars)),
+            tracks[name],
+            dict(cfg.mix),
+            per_demonstrator=cfg.per_demonstrator,
+            kind=kind,
+            num_cars=cars,
+        )
+    used = dict.fromkeys(parts, 0)
+    order = []
+    for cell in plan:
+        order.append((cell, used[cell]))
+        used[cell] += 1
     demos = data.Demonstrations(
         *(
-            jnp.stack([getattr(parts[name], f)[j] for name, j in order])
+            jnp.stack([getattr(parts[cell], f)[j] for cell, j in order])
             for f in ("x", "y", "demonstrator", "mode")
         )
     )

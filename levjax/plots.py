@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from levjax.experiment import LABELS, TRACKS, make_tracks
+from levjax.experiment import LABELS, TRACKS
 from levjax.sim import track as trk
 
 MODE_COLOURS = {"safe": "tab:blue", "inexperienced": "tab:green", "aggressive": "tab:red"}
@@ -58,10 +58,12 @@ def flow_figure(results, plt):
     flow = results["flow"]
     s, d = np.asarray(flow["s"]), np.asarray(flow["d"])
     S, D = np.meshgrid(s, d)
-    fig, axes = plt.subplots(1, 3, figsize=(15, 3.6), sharey=True)
+    fig, axes = plt.subplots(1, 3, figsize=(16, 3.8), sharey=True)
     for ax, mode in zip(axes, ("safe", "inexperienced", "aggressive"), strict=True):
         th = np.asarray(flow[mode])
-        ax.quiver(S, D, np.cos(th), np.sin(th), color=MODE_COLOURS[mode], scale=40, width=0.003)
+        mesh = ax.pcolormesh(S, D, th, cmap="coolwarm", vmin=-0.5, vmax=0.5, shading="nearest")
+        sub = (slice(None), slice(None, None, 4))
+        ax.quiver(S[sub], D[sub], np.cos(th[sub]), np.sin(th[sub]), angles="xy", scale=25)
         cs, cd = flow["car"]
         ax.add_patch(plt.Rectangle((cs - 2.45, cd - 1.25), 4.9, 2.5, color="k", alpha=0.6))
         for y in (-5.25, 5.25):
@@ -71,7 +73,8 @@ def flow_figure(results, plt):
         ax.set_title(f"{mode} demonstrator")
         ax.set_xlabel("s (m)")
     axes[0].set_ylabel("d (m)")
-    fig.suptitle("Fig. 4: desired heading of each demonstrator mode (car ahead in the centre)")
+    fig.colorbar(mesh, ax=list(axes), label="desired heading (rad, + = left)", shrink=0.9)
+    fig.suptitle("Fig. 4: desired heading of each demonstrator mode (a car in the centre lane)")
     return fig, "fig4_flow.png"
 
 
@@ -120,31 +123,27 @@ def metrics_figure(results, plt):
 
 
 def trajectory_figure(results, plt):
+    """Each policy's example run in track coordinates (arc length s, lateral offset d):
+    the curved track's bends are taken out, so both tracks read the same way."""
     kind = list(results["scores"])[0]
-    tracks = make_tracks(results["config"]["track_length"])
-    fig, axes = plt.subplots(2, 1, figsize=(13, 9))
+    fig, axes = plt.subplots(2, 1, figsize=(14, 7), sharex=True)
+    length = results["config"]["track_length"]
     for ax, t_name in zip(axes, TRACKS, strict=True):
-        track = tracks[t_name]
-        s = np.linspace(0.0, float(track.length), 600)
         for d, style in ((-5.25, "k-"), (-1.75, "k--"), (1.75, "k--"), (5.25, "k-")):
-            x, y, _ = trk.to_cartesian(track, s, np.full_like(s, d), np.zeros_like(s))
-            ax.plot(x, y, style, lw=0.7 if "--" in style else 1.2)
+            ax.axhline(d, color="k", ls=style[1:], lw=0.7 if "--" in style else 1.2)
         first = next(iter(results["scores"][kind].values()))[t_name]["example"]
-        cs, cl = np.asarray(first["car_s"]), np.asarray(first["car_lane"])
-        if cs.size:
-            cx, cy, _ = trk.to_cartesian(
-                track, cs, np.asarray(trk.lane_centre(cl), float), np.zeros_like(cs)
-            )
-            ax.scatter(cx, cy, marker="s", s=40, c="k", label="cars")
+        for cs, cl in zip(first["car_s"], first["car_lane"], strict=True):
+            cd = float(trk.lane_centre(cl))
+            ax.add_patch(plt.Rectangle((cs - 2.45, cd - 1.25), 4.9, 2.5, color="k", alpha=0.6))
         for name, sc in results["scores"][kind].items():
             ex = sc[t_name]["example"]
-            x, y, _ = trk.to_cartesian(
-                track, np.asarray(ex["s"]), np.asarray(ex["d"]), np.zeros(len(ex["s"]))
-            )
             lab = LABELS[name] + (" (collided)" if ex["collided"] else "")
-            ax.plot(x, y, color=POLICY_COLOURS.get(name), lw=1.4, label=lab)
-        ax.set_aspect("equal")
-        ax.set_title(f"{t_name} track, {kind} features")
-        ax.legend(fontsize=7, loc="best")
-    fig.suptitle("Fig. 7: one run of every policy (same scenario)")
+            ax.plot(ex["s"], ex["d"], color=POLICY_COLOURS.get(name), lw=1.4, label=lab)
+        ax.set_xlim(0, length)
+        ax.set_ylim(-6, 6)
+        ax.set_ylabel("d (m)")
+        ax.set_title(f"{t_name} track, {kind} features ({len(first['car_s'])} cars)")
+    axes[-1].set_xlabel("s (m)")
+    axes[0].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    fig.suptitle("Fig. 7: one run of every policy (same scenario), in track coordinates")
     return fig, "fig7_trajectories.png"

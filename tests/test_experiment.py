@@ -12,7 +12,7 @@ TINY = experiment.Config(
     kinds=("front",),
     mix=(("safe", 3), ("inexperienced", 1), ("aggressive", 1)),
     per_demonstrator=20,
-    collect_cars=6,
+    collect_cars=(6, 3),
     gp_partitions=2,
     dnn_partitions=2,
     track_length=400.0,
@@ -96,6 +96,14 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit):
         cli.main(["--help"])
     assert "reproduce" in capsys.readouterr().out
+
+
+def test_collection_plan_mixes_tracks_and_densities():
+    cfg = dataclasses.replace(TINY, gp_partitions=2, dnn_partitions=6, collect_cars=(10, 20, 30))
+    plan = experiment.collection_plan(cfg)
+    assert plan[:2] == [("straight", 10), ("curved", 20)]
+    assert len(plan) == 6 and {t for t, _ in plan} == {"straight", "curved"}
+    assert sorted({c for _, c in plan}) == [10, 20, 30]
 
 
 def test_leverage_summary():
