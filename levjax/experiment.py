@@ -87,11 +87,12 @@ class Config:
     mix: tuple = (("safe", 14), ("inexperienced", 3), ("aggressive", 3))
     per_demonstrator: int = 100
     # Traffic densities the partitions are collected at (cycled, see collection_plan).
-    # With 15 cars only, even a network trained on the safe demonstrators alone collided
-    # in 90 % of 30-car runs (dense rows missing from the data); with 30 cars only, a 7-d
-    # one drifted off the lane centre (0.64 m) on sparse roads; mixing densities fixed
-    # both (4-d: no collision at 5-30 cars; 7-d: 0.1-0.15 m lane deviation at 5 cars).
-    collect_cars: tuple = (10, 20, 30)
+    # Dense traffic: with 15 cars even a network trained on the safe demonstrators alone
+    # collided in 90 % of 30-car runs (dense rows are missing from such data); with 30 it
+    # had no collision at 5-30 cars. Mixing (10, 20, 30) was worse at paper scale: on
+    # sparse roads the aggressive drivers seldom see a car, look safe (leverages up to
+    # 1.0, mean 0.49) and every policy collided more (leveraged GP 0.8-0.9 at 25-30 cars).
+    collect_cars: tuple = (30,)
     gp_partitions: int = 2
     dnn_partitions: int = 10
     track_length: float = 1000.0
@@ -279,7 +280,8 @@ def collect_stage(cfg: Config, kind: str, tracks, cache: _Cache, log):
     plan = collection_plan(cfg)
     k = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 1 if kind == "front" else 2)
     parts = {}
-    for i, (name, cars) in enumerate(_bar(sorted(set(plan)), f"collect {kind}", enabled=log)):
+    cells = list(dict.fromkeys(plan))  # first-appearance order
+    for i, (name, cars) in enumerate(_bar(cells, f"collect {kind}", enabled=log)):
         parts[name, cars] = data.collect_partitions(
             jax.random.fold_in(k, i),
             plan.count((name, cars)),
