@@ -84,3 +84,20 @@ def check_same_length(**arrays) -> None:
     if len(set(lengths.values())) > 1:
         desc = ", ".join(f"{k} has {n}" for k, n in lengths.items())
         raise ValueError(f"inputs must have the same number of points (leading axis): {desc}")
+
+
+def check_training_data(x, y, gamma=None):
+    """Validate ``x (n, d)``, ``y (n, p)`` and optional leverages ``gamma (n,)`` as a
+    learner receives them; returns the arrays (``gamma`` stays None if not given)."""
+    x = as_array("x", x, (2,))
+    y = as_array("y", y, (2,))
+    if gamma is not None:
+        gamma = as_array("gamma", gamma, (1,))
+    check_same_length(x=x, y=y, gamma=gamma)
+    if x.shape[0] == 0:
+        raise ValueError("x must hold at least one point, got 0")
+    check_finite("x", x)
+    check_finite("y", y)
+    if gamma is not None:
+        check_leverage("gamma", gamma)
+    return x, y, gamma

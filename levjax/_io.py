@@ -10,6 +10,19 @@ from pathlib import Path
 from typing import BinaryIO
 
 
+def progress(iterable=None, *, total=None, desc="", enabled=True, **kwargs):
+    """A tqdm bar when ``enabled`` and tqdm (the ``progress`` extra) is installed;
+    otherwise ``iterable`` itself (or None when there is no iterable to wrap)."""
+    if enabled:
+        try:
+            from tqdm.auto import tqdm
+        except ImportError:
+            pass
+        else:
+            return tqdm(iterable, total=total, desc=desc, leave=False, **kwargs)
+    return iterable
+
+
 def atomic_write(path, write: Callable[[BinaryIO], object]) -> Path:
     """Call ``write(f)`` on a temporary binary file next to ``path``, then rename it onto
     ``path``; on any failure the temporary file is removed and ``path`` is untouched."""

@@ -46,6 +46,9 @@ KINDS = {
     "robust_gp": False,
 }
 
+#: The kinds that train an :class:`levjax.nn.MLP` (the rest are GP-based or KNN).
+NETWORK_KINDS = ("leveraged_dnn", "bc")
+
 #: Default number of neighbours of :func:`knn`.
 DEFAULT_K = 5
 
@@ -57,21 +60,10 @@ def _rows(x):
 
 
 def _prepare(x, y, gamma=None):
-    x = _checks.as_array("x", x, (2,))
-    y = _checks.as_array("y", y, (2,))
-    if gamma is not None:
-        gamma = _checks.as_array("gamma", gamma, (1,))
-    _checks.check_same_length(x=x, y=y, gamma=gamma)
-    if x.shape[0] == 0:
-        raise ValueError("x must hold at least one point, got 0")
-    _checks.check_finite("x", x)
-    _checks.check_finite("y", y)
-    if gamma is not None:
-        _checks.check_leverage("gamma", gamma)
+    x, y, gamma = _checks.check_training_data(x, y, gamma)
     dtype = _checks.float_dtype(x, y)
-    mean, std = nn.input_stats(x)
-    z = jnp.asarray((np.asarray(x, np.float64) - mean) / std, dtype)
-    return z, y.astype(dtype), gamma, jnp.asarray(mean, dtype), jnp.asarray(std, dtype)
+    z, mean, std = nn.standardize(x, dtype)
+    return z, y.astype(dtype), gamma, mean, std
 
 
 # --------------------------------------------------------------------------------------
@@ -235,7 +227,7 @@ def robust_gp_policy(
         params = fit_gp_params(z, y2, **fit_options)
     gp.check_params(params, z.shape[1])
     params = params.astype(z.dtype)
-    jit = gp.default_jitter(z.dtype) if jitter is None else float(jitter)
+    jit = gp._jitter(z.dtype, jitter)
     chol, alpha, ok, w, noise = _robust_core(
         params, z, y2, jnp.asarray(dof, z.dtype), int(iters), jit
     )
@@ -321,7 +313,7 @@ def make_policy(kind: str, x, y, gamma=None, *, key=None, **options):
         raise ValueError(f"gamma is required for kind {kind!r}")
     if not KINDS[kind] and gamma is not None:
         raise ValueError(f"kind {kind!r} does not use leverages; pass gamma=None")
-    if kind in ("leveraged_dnn", "bc"):
+    if kind in NETWORK_KINDS:
         unknown = set(options) - set(_NN_OPTIONS)
         if unknown:
             raise ValueError(f"unknown options for {kind!r}: {sorted(unknown)}")

@@ -46,6 +46,7 @@ import numpy as np
 from levjax import __version__, baselines, data, gp, leverage, nn
 from levjax import evaluate as ev
 from levjax._io import atomic_write
+from levjax._io import progress as progress_bar
 from levjax.sim import drivers as drv
 from levjax.sim import env
 from levjax.sim import track as trk
@@ -240,17 +241,6 @@ def make_tracks(length: float) -> dict:
     return {"straight": straight, "curved": curved}
 
 
-def _bar(iterable, desc, total=None, enabled=True):
-    if enabled:
-        try:
-            from tqdm.auto import tqdm
-
-            return tqdm(iterable, desc=desc, total=total, leave=False)
-        except ImportError:
-            pass
-    return iterable
-
-
 def collection_plan(cfg: Config) -> list[tuple[str, int]]:
     """``(track, number of cars)`` of every partition: partition ``j`` is collected on
     ``TRACKS[j % 2]`` with ``collect_cars[j % len(collect_cars)]`` cars, so any prefix of
@@ -281,7 +271,7 @@ def collect_stage(cfg: Config, kind: str, tracks, cache: _Cache, log):
     k = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 1 if kind == "front" else 2)
     parts = {}
     cells = list(dict.fromkeys(plan))  # first-appearance order
-    for i, (name, cars) in enumerate(_bar(cells, f"collect {kind}", enabled=log)):
+    for i, (name, cars) in enumerate(progress_bar(cells, desc=f"collect {kind}", enabled=log)):
         parts[name, cars] = data.collect_partitions(
             jax.random.fold_in(k, i),
             plan.count((name, cars)),
@@ -304,10 +294,6 @@ def collect_stage(cfg: Config, kind: str, tracks, cache: _Cache, log):
     )
     data.save(cache.path("demos", key, ".npz"), demos)
     return demos, key
-
-
-def _standardise(x, mean, std):
-    return (np.asarray(x, np.float64) - mean) / std
 
 
 def leverage_stage(cfg: Config, kind: str, demos, demos_key, cache: _Cache):
@@ -335,7 +321,7 @@ def leverage_stage(cfg: Config, kind: str, demos, demos_key, cache: _Cache):
     t0 = time.perf_counter()
     x = np.asarray(demos.x, np.float64)
     mean, std = nn.input_stats(x.reshape(-1, x.shape[-1]))
-    z = _standardise(x, mean, std)
+    z = (x - mean) / std
     y = np.asarray(demos.y, np.float64)
     params = baselines.fit_gp_params(
         z[0], y[0], max_points=cfg.fit_points, steps=cfg.fit_steps, ard=True
@@ -402,9 +388,6 @@ def _training_set(demos, lev, which: str, cfg: Config):
     return x.reshape(-1, d), y.reshape(-1, 2), g.reshape(-1)
 
 
-_NETWORKS = ("leveraged_dnn", "bc")
-
-
 def _net_options(cfg: Config, kind: str) -> dict:
     """The :func:`levjax.nn.train` options of the network policies."""
     return dict(
@@ -422,7 +405,7 @@ def train_policy(cfg: Config, kind: str, name: str, demos, lev, lev_key, cache: 
     x, y, g = _training_set(demos, lev, which, cfg)
     gamma = g if baselines.KINDS[mk] else None
     t0 = time.perf_counter()
-    if mk in _NETWORKS:
+    if mk in baselines.NETWORK_KINDS:
         opts = _net_options(cfg, kind)
         key = _digest(["policy", lev_key, name, opts, cfg.seed])
         policy = cache.load("policy", key, ".msgpack", nn.load)
@@ -489,7 +472,9 @@ def _eval_key(cfg, lev_key, kind, name):
     mk, which = POLICIES[name]
     parts = cfg.gp_partitions if which == "gp" else cfg.dnn_partitions
     net = (
-        list(_net_options(cfg, kind).values()) if mk in _NETWORKS else [cfg.knn_k, cfg.robust_iters]
+        list(_net_options(cfg, kind).values())
+        if mk in baselines.NETWORK_KINDS
+        else [cfg.knn_k, cfg.robust_iters]
     )
     return _digest(
         [
@@ -606,7 +591,7 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
             },
         }
         scores = results["scores"].setdefault(kind, {})
-        for name in _bar(cfg.policies, f"policies {kind}", enabled=progress):
+        for name in progress_bar(cfg.policies, desc=f"policies {kind}", enabled=progress):
             ekey = _eval_key(cfg, lev_key, kind, name)
             hit = cache.load_json("eval", ekey)
             if hit is None:

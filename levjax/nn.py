@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from levjax import _checks
+from levjax import _checks, _io
 from levjax._io import atomic_write
 
 FORMAT = "levjax.nn.MLPPolicy/1"
@@ -93,6 +93,14 @@ def input_stats(x):
     mean = xn.mean(0)
     std = xn.std(0)
     return mean, np.where(std > 1e-12 * np.maximum(1.0, np.abs(mean)), std, 1.0)
+
+
+def standardize(x, dtype):
+    """``(z, mean, std)``: ``x`` standardised with :func:`input_stats` (statistics in
+    float64, all three returned as ``dtype`` arrays)."""
+    mean, std = input_stats(x)
+    z = (np.asarray(x, np.float64) - mean) / std
+    return jnp.asarray(z, dtype), jnp.asarray(mean, dtype), jnp.asarray(std, dtype)
 
 
 def weight_norm(params) -> jax.Array:
@@ -218,16 +226,6 @@ def _run_chunk(carry, z, y, gamma, lr, **static):
     )(carry)
 
 
-def _progress(total, enabled, desc):
-    if not enabled:
-        return None
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:  # the progress extra is optional
-        return None
-    return tqdm(total=total, desc=desc, unit="epoch", leave=False)
-
-
 def _as_key_batch(key):
     """``(keys (S, ...), batched)``: accepts one PRNG key or a batch of them."""
     key = jnp.asarray(key) if not isinstance(key, jax.Array) else key
@@ -287,18 +285,9 @@ def train(
         leading axis ``S``.
     """
     keys, batched = _as_key_batch(key)
-    x = _checks.as_array("x", x, (2,))
-    y = _checks.as_array("y", y, (2,))
-    if gamma is None:
-        gamma = jnp.ones((x.shape[0],))
-    gamma = _checks.as_array("gamma", gamma, (1,))
-    _checks.check_same_length(x=x, y=y, gamma=gamma)
+    x, y, gamma = _checks.check_training_data(x, y, gamma)
     n = x.shape[0]
-    if n == 0:
-        raise ValueError("x must hold at least one point, got 0")
-    _checks.check_finite("x", x)
-    _checks.check_finite("y", y)
-    _checks.check_leverage("gamma", gamma)
+    gamma = jnp.ones((n,)) if gamma is None else gamma
     hidden = tuple(int(h) for h in hidden)
     if not hidden or min(hidden) < 1:
         raise ValueError(f"hidden must be a non-empty sequence of positive widths, got {hidden}")
@@ -317,8 +306,7 @@ def train(
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
 
-    mean, std = input_stats(x)
-    z = jnp.asarray((np.asarray(x, np.float64) - mean) / std, dtype)
+    z, mean, std = standardize(x, dtype)
     y = y.astype(dtype)
     gamma = gamma.astype(dtype)
     lr = jnp.asarray(learning_rate, dtype)
@@ -333,7 +321,7 @@ def train(
 
     carry = _start(keys, z, y, hidden=hidden, dtype=jnp.dtype(dtype), lr=lr, **sched)
     history = []
-    bar = _progress(epochs, progress, desc)
+    bar = _io.progress(total=epochs, desc=desc, enabled=progress, unit="epoch")
     done = 0
     while done < epochs:
         e = min(chunk, epochs - done)
@@ -349,8 +337,8 @@ def train(
     S = keys.shape[0]
     policy = MLPPolicy(
         params,
-        jnp.broadcast_to(jnp.asarray(mean, dtype), (S, x.shape[1])),
-        jnp.broadcast_to(jnp.asarray(std, dtype), (S, x.shape[1])),
+        jnp.broadcast_to(mean, (S, x.shape[1])),
+        jnp.broadcast_to(std, (S, x.shape[1])),
         hidden,
     )
     hist = jnp.concatenate(history, axis=1)
