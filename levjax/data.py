@@ -51,16 +51,17 @@ class Demonstrations:
         return int(self.x.shape[-2])
 
 
-def _episodes(per_demonstrator: int) -> int:
-    return max(2, math.ceil(per_demonstrator / 20))
+def _episodes(per_demonstrator: int, num_counts: int = 1) -> int:
+    return max(2, math.ceil(per_demonstrator / 20), int(num_counts))
 
 
-def _collect_core(key, scen, track, sim_params, *, mix, per_demonstrator, kind, T):
+def _collect_core(
+    key, scen, track, sim_params, noise, *, mix, per_demonstrator, kind, T, offset, E
+):
     """``scen`` holds ``D * E`` scenarios (sampled outside: their count is static)."""
     k_drv, k_noise, k_pick = jax.random.split(key, 3)
-    demos = drv.sample_demonstrators(k_drv, dict(mix))
+    demos = drv.sample_demonstrators(k_drv, dict(mix), inexperienced_offset=offset)
     D = demos.mode.shape[0]
-    E = _episodes(per_demonstrator)
     params = jax.tree_util.tree_map(lambda a: jnp.repeat(a, E, axis=0), demos)
     keys = jax.random.split(k_noise, D * E)
 
@@ -73,7 +74,8 @@ def _collect_core(key, scen, track, sim_params, *, mix, per_demonstrator, kind, 
             sim_params,
             kind=kind,
             key=k,
-            exec_noise=dp.noise,
+            exec_noise=dp.noise * noise[0],
+            noise_corr=noise[1],
             num_steps_=T,
         )
 
@@ -93,59 +95,45 @@ def _collect_core(key, scen, track, sim_params, *, mix, per_demonstrator, kind, 
     return Demonstrations(x, y, who, mode), enough
 
 
-_STATIC = ("per_demonstrator", "kind", "T", "mix")
+_STATIC = ("per_demonstrator", "kind", "T", "mix", "offset", "E")
 
 
 @partial(jax.jit, static_argnames=_STATIC)
-def _partitions_impl(keys, scen, track, sim_params, **static):
-    return jax.vmap(lambda k, sc: _collect_core(k, sc, track, sim_params, **static))(keys, scen)
+def _partitions_impl(keys, scen, track, sim_params, noise, **static):
+    def one(k, sc):
+        return _collect_core(k, sc, track, sim_params, noise, **static)
+
+    return jax.vmap(one)(keys, scen)
 
 
-def _check_collect_args(mix, per_demonstrator, kind, num_cars):
-    env.feature_dim(kind)
-    if int(per_demonstrator) < 1:
-        raise ValueError(f"per_demonstrator must be >= 1, got {per_demonstrator}")
-    if int(num_cars) < 0:
-        raise ValueError(f"num_cars must be >= 0, got {num_cars}")
-    drv.sample_demonstrators(jax.random.PRNGKey(0), mix)  # validates the mix
-    return tuple(sorted((k, int(v)) for k, v in mix.items()))
+def _car_counts(num_cars) -> tuple[int, ...]:
+    counts = (num_cars,) if np.ndim(num_cars) == 0 else tuple(np.asarray(num_cars).tolist())
+    if not counts or any(int(c) != c or c < 0 for c in counts):
+        raise ValueError(
+            f"num_cars must be a count >= 0 or a non-empty list of them, got {num_cars}"
+        )
+    return tuple(int(c) for c in counts)
 
 
-def collect(
-    key,
-    track: Track,
-    mix: dict[str, int],
-    *,
-    per_demonstrator: int = 100,
-    kind: str = "front",
-    num_cars: int = 15,
-    sim_params: env.SimParams = env.DEFAULT_PARAMS,
-) -> Demonstrations:
+def collect(key, track: Track, mix: dict[str, int], **options) -> Demonstrations:
     """Collect ``per_demonstrator`` samples from each demonstrator of ``mix``, batched.
 
-    Args:
-        key: PRNG key.
-        track: where to drive.
-        mix: demonstrator counts, e.g. ``{"safe": 14, "inexperienced": 3, "aggressive": 3}``.
-        per_demonstrator: samples per demonstrator.
-        kind: ``"front"`` (4-d) or ``"front_back"`` (7-d) features.
-        num_cars: cars per scenario.
-        sim_params: simulator constants.
+    :func:`collect_partitions` with one partition (``options`` are its keywords).
 
     Returns:
         :class:`Demonstrations` with ``n = per_demonstrator * sum(mix.values())`` rows,
         ordered by demonstrator (safe ones first, then inexperienced, then aggressive).
+
+    Example:
+        >>> import jax
+        >>> from levjax import data, sim
+        >>> demos = data.collect(jax.random.PRNGKey(0), sim.straight(300.0),
+        ...                      {"safe": 2, "aggressive": 1}, per_demonstrator=10,
+        ...                      num_cars=(2, 4))
+        >>> demos.x.shape, demos.demonstrator.tolist()[::10], demos.mode.tolist()[::10]
+        ((30, 4), [0, 1, 2], [0, 0, 2])
     """
-    parts = collect_partitions(
-        key,
-        1,
-        track,
-        mix,
-        per_demonstrator=per_demonstrator,
-        kind=kind,
-        num_cars=num_cars,
-        sim_params=sim_params,
-    )
+    parts = collect_partitions(key, 1, track, mix, **options)
     return jax.tree_util.tree_map(lambda a: a[0], parts)
 
 
@@ -157,28 +145,86 @@ def collect_partitions(
     *,
     per_demonstrator: int = 100,
     kind: str = "front",
-    num_cars: int = 15,
+    num_cars=15,
+    start_offset: float = 0.0,
+    start_heading: float = 0.0,
+    inexperienced_offset=drv.INEXPERIENCED_OFFSET,
+    noise_scale: float = 1.0,
+    noise_time: float = 0.0,
     sim_params: env.SimParams = env.DEFAULT_PARAMS,
 ) -> Demonstrations:
     """``num_partitions`` independent data sets (the paper's 20 x 2,000), in one call.
+
+    Args:
+        key: PRNG key.
+        num_partitions: ``P``.
+        track: where to drive.
+        mix: demonstrator counts, e.g. ``{"safe": 14, "inexperienced": 3, "aggressive": 3}``.
+        per_demonstrator: samples per demonstrator.
+        kind: ``"front"`` (4-d) or ``"front_back"`` (7-d) features.
+        num_cars: cars per scenario, or a list of counts: then every demonstrator drives
+            episodes at each of them in turn (at least one episode per count), so each
+            demonstrator's data span the same traffic densities.
+        start_offset, start_heading: random start pose of every episode (see
+            :func:`levjax.sim.sample_scenarios`); 0 starts at the lane centre.
+        inexperienced_offset: ``(lo, hi)`` range of the inexperienced drivers' offset
+            (see :func:`levjax.sim.sample_demonstrators`).
+        noise_scale: multiplies every demonstrator's execution noise (DART strength).
+        noise_time: correlation time (s) of the execution noise; 0 = white noise, else
+            an AR(1) process with ``ρ = exp(-dt / noise_time)`` (see
+            :func:`levjax.sim.rollout`).
+        sim_params: simulator constants.
 
     Each partition has its own demonstrators (ids ``0..D-1`` local to it). Returns
     :class:`Demonstrations` with a leading partition axis ``P``.
     """
     if int(num_partitions) < 1:
         raise ValueError(f"num_partitions must be >= 1, got {num_partitions}")
-    mix_t = _check_collect_args(mix, per_demonstrator, kind, num_cars)
-    P = int(num_partitions)
-    count = sum(v for _, v in mix_t) * _episodes(int(per_demonstrator))
+    env.feature_dim(kind)
+    if int(per_demonstrator) < 1:
+        raise ValueError(f"per_demonstrator must be >= 1, got {per_demonstrator}")
+    counts = _car_counts(num_cars)
+    if not (float(noise_scale) >= 0 and float(noise_time) >= 0):
+        raise ValueError(
+            f"noise_scale and noise_time must be >= 0, got {noise_scale}, {noise_time}"
+        )
+    rho = math.exp(-float(sim_params.dt) / float(noise_time)) if noise_time > 0 else 0.0
+    offset = tuple(float(v) for v in inexperienced_offset)
+    demo0 = drv.sample_demonstrators(jax.random.PRNGKey(0), mix, inexperienced_offset=offset)
+    P, D = int(num_partitions), int(demo0.mode.shape[0])
+    E = _episodes(int(per_demonstrator), len(counts))
     k_sc, k = jax.random.split(key)
-    scen = env.sample_scenarios(k_sc, P * count, int(num_cars), track)
-    scen = jax.tree_util.tree_map(lambda a: a.reshape((P, count) + a.shape[1:]), scen)
-    static = dict(mix=mix_t, per_demonstrator=int(per_demonstrator), kind=kind)
+    # Episode e of every demonstrator drives counts[e % C] cars; all slots padded to max.
+    per_count = [
+        env.sample_scenarios(
+            jax.random.fold_in(k_sc, j) if len(counts) > 1 else k_sc,
+            P * D * E,
+            c,
+            track,
+            max_cars=max(counts),
+            start_offset=start_offset,
+            start_heading=start_heading,
+        )
+        for j, c in enumerate(counts)
+    ]
+    which = jnp.tile(jnp.arange(E) % len(counts), P * D)
+    scen = jax.tree_util.tree_map(
+        lambda *a: jnp.stack(a)[which, jnp.arange(P * D * E)].reshape((P, D * E) + a[0].shape[1:]),
+        *per_count,
+    )
+    static = dict(
+        mix=tuple(sorted((m, int(v)) for m, v in mix.items())),
+        per_demonstrator=int(per_demonstrator),
+        kind=kind,
+        offset=offset,
+        E=E,
+    )
     demos, enough = _partitions_impl(
         jax.random.split(k, P),
         scen,
         track,
         sim_params,
+        jnp.asarray([float(noise_scale), rho]),
         T=env.num_steps(track, sim_params),
         **static,
     )

@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from levjax import __version__, baselines, data, gp, leverage, nn
+from levjax import __version__, baselines, data, gp, leverage, nn, selection
 from levjax import evaluate as ev
 from levjax._io import atomic_write
 from levjax._io import progress as progress_bar
@@ -87,25 +87,32 @@ class Config:
     policies: tuple = tuple(POLICIES)
     mix: tuple = (("safe", 14), ("inexperienced", 3), ("aggressive", 3))
     per_demonstrator: int = 100
-    # Traffic densities the partitions are collected at (cycled, see collection_plan).
-    # Dense traffic: with 15 cars even a network trained on the safe demonstrators alone
-    # collided in 90 % of 30-car runs (dense rows are missing from such data); with 30 it
-    # had no collision at 5-30 cars. Mixing (10, 20, 30) was worse at paper scale: on
-    # sparse roads the aggressive drivers seldom see a car, look safe (leverages up to
-    # 1.0, mean 0.49) and every policy collided more (leveraged GP 0.8-0.9 at 25-30 cars).
+    # Traffic densities: every demonstrator's episodes cycle through these car counts
+    # (each partition holds all of them). Dense traffic: with 15 cars even a network
+    # trained on the safe demonstrators alone collided in 90 % of 30-car runs; with 30 it
+    # had no collision at 5-30 cars. (The previous design, one density per partition,
+    # was worse at paper scale: on sparse partitions the aggressive drivers seldom see
+    # a car and look safe.)
     collect_cars: tuple = (30,)
+    # DART-style execution noise of the demonstrators: x their own level, correlation
+    # time (s; 0 = white), and random start poses (m, rad) — all state-coverage levers.
+    noise_scale: float = 1.0
+    noise_time: float = 0.0
+    start_offset: float = 0.0
+    start_heading: float = 0.0
+    inexperienced_offset: tuple = drv.INEXPERIENCED_OFFSET
     gp_partitions: int = 2
     dnn_partitions: int = 10
     track_length: float = 1000.0
     grid: int = 21
     fit_points: int = 1000
     fit_steps: int = 200
-    # The leverage ascent runs with the fitted lengthscales times this factor. Fitted at
-    # γ = 1, the lengthscales come out short enough to explain the demonstrators'
-    # disagreement as wiggles of one function, and the ascent then barely moves
-    # (measured at paper scale: aggressive γ 0.64-0.86 with factor 1, 0.0-0.1 with 4).
-    # The policies use the fitted hyperparameters themselves.
-    leverage_smoothing: float = 4.0
+    # Hyperparameters of the leverage ascent: "cv" = the robust leave-one-demonstrator-
+    # out rule (levjax.selection.select_hyperparameters) on the first partition, "fit" =
+    # the LML fit at γ = 1 itself. Outputs are centred (their mean over all partitions
+    # removed) for the ascent: a leverage scales and flips the GP's function, so with
+    # the zero-mean prior and cos θ ≈ 1 any γ < 1 paid for the cos channel's mean.
+    leverage_rule: str = "cv"
     hidden_front: tuple = (256, 256)
     hidden_front_back: tuple = (512, 512)
     epochs: int = 1000
@@ -241,12 +248,29 @@ def make_tracks(length: float) -> dict:
     return {"straight": straight, "curved": curved}
 
 
-def collection_plan(cfg: Config) -> list[tuple[str, int]]:
-    """``(track, number of cars)`` of every partition: partition ``j`` is collected on
-    ``TRACKS[j % 2]`` with ``collect_cars[j % len(collect_cars)]`` cars, so any prefix of
-    partitions (the GP's 2 included) mixes both tracks and several traffic densities."""
-    cars = cfg.collect_cars
-    return [(TRACKS[j % 2], int(cars[j % len(cars)])) for j in range(cfg.num_partitions)]
+def collection_plan(cfg: Config) -> list[str]:
+    """The track of every partition: partition ``j`` is collected on ``TRACKS[j % 2]``, so
+    any prefix of partitions (the GP's 2 included) mixes both tracks."""
+    return [TRACKS[j % 2] for j in range(cfg.num_partitions)]
+
+
+def _collect_options(cfg: Config) -> dict:
+    return dict(
+        num_cars=tuple(int(c) for c in cfg.collect_cars),
+        noise_scale=cfg.noise_scale,
+        noise_time=cfg.noise_time,
+        start_offset=cfg.start_offset,
+        start_heading=cfg.start_heading,
+        inexperienced_offset=tuple(cfg.inexperienced_offset),
+    )
+
+
+def _collect_extras(cfg: Config) -> list:
+    """The collection settings beyond the first round's (absent from the cache key while
+    they keep their defaults, so earlier caches stay valid)."""
+    opts = _collect_options(cfg)
+    default = _collect_options(Config())
+    return [[k, v] for k, v in opts.items() if k != "num_cars" and v != default[k]]
 
 
 def collect_stage(cfg: Config, kind: str, tracks, cache: _Cache, log):
@@ -263,6 +287,7 @@ def collect_stage(cfg: Config, kind: str, tracks, cache: _Cache, log):
             cfg.track_length,
             data.SCHEMA_VERSION,
         ]
+        + _collect_extras(cfg)
     )
     demos = cache.load("demos", key, ".npz", data.load)
     if demos is not None:
@@ -271,15 +296,15 @@ def collect_stage(cfg: Config, kind: str, tracks, cache: _Cache, log):
     k = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 1 if kind == "front" else 2)
     parts = {}
     cells = list(dict.fromkeys(plan))  # first-appearance order
-    for i, (name, cars) in enumerate(progress_bar(cells, desc=f"collect {kind}", enabled=log)):
-        parts[name, cars] = data.collect_partitions(
+    for i, name in enumerate(progress_bar(cells, desc=f"collect {kind}", enabled=log)):
+        parts[name] = data.collect_partitions(
             jax.random.fold_in(k, i),
-            plan.count((name, cars)),
+            plan.count(name),
             tracks[name],
             dict(cfg.mix),
             per_demonstrator=cfg.per_demonstrator,
             kind=kind,
-            num_cars=cars,
+            **_collect_options(cfg),
         )
     used = dict.fromkeys(parts, 0)
     order = []
@@ -305,15 +330,18 @@ def leverage_stage(cfg: Config, kind: str, demos, demos_key, cache: _Cache):
             cfg.grid,
             cfg.fit_points,
             cfg.fit_steps,
-            cfg.leverage_smoothing,
+            cfg.leverage_rule,
         ]
     )
+    fields = ("gamma", "lml", "num_iters", "mean", "std", "cv_scores", "cv_best")
     hit = cache.load_npz("leverage", key)
     if hit is not None:
         try:
             params = gp.GPParams.create(hit["amplitude"], hit["lengthscale"], hit["noise"])
-            return {k: hit[k] for k in ("gamma", "lml", "num_iters", "mean", "std")} | {
+            lev_params = gp.GPParams.create(*(hit[f"lev_{k}"] for k in _PARAM_FIELDS))
+            return {k: hit[k] for k in fields} | {
                 "params": params,
+                "leverage_params": lev_params,
                 "seconds": float(hit["seconds"]),
             }, key
         except KeyError as err:
@@ -323,13 +351,17 @@ def leverage_stage(cfg: Config, kind: str, demos, demos_key, cache: _Cache):
     mean, std = nn.input_stats(x.reshape(-1, x.shape[-1]))
     z = (x - mean) / std
     y = np.asarray(demos.y, np.float64)
-    params = baselines.fit_gp_params(
-        z[0], y[0], max_points=cfg.fit_points, steps=cfg.fit_steps, ard=True
-    )
+    # the policies' hyperparameters (GP family): fitted at γ = 1 on the raw outputs
+    fit = dict(max_points=cfg.fit_points, steps=cfg.fit_steps, ard=True)
+    params = baselines.fit_gp_params(z[0], y[0], **fit)
+    lev_params, scores, best = leverage_hyperparameters(
+        z[0], y[0] - y.reshape(-1, y.shape[-1]).mean(0), np.asarray(demos.demonstrator[0]),
+        rule=cfg.leverage_rule, **fit,
+    )  # fmt: skip
     G = sum(c for _, c in cfg.mix)
-    smooth = params.replace(lengthscale=params.lengthscale * cfg.leverage_smoothing)
+    yc = y - y.reshape(-1, y.shape[-1]).mean(0)
     res = leverage.optimize_partitions(
-        smooth, z, y, np.asarray(demos.demonstrator), num_groups=G, grid=cfg.grid
+        lev_params, z, yc, np.asarray(demos.demonstrator), num_groups=G, grid=cfg.grid
     )
     out = {
         "gamma": np.asarray(res.gamma),
@@ -337,18 +369,38 @@ def leverage_stage(cfg: Config, kind: str, demos, demos_key, cache: _Cache):
         "num_iters": np.asarray(res.num_iters),
         "mean": mean,
         "std": std,
+        "cv_scores": scores,
+        "cv_best": np.asarray(best),
     }
     seconds = time.perf_counter() - t0
     cache.save_npz(
         "leverage",
         key,
-        amplitude=np.asarray(params.amplitude),
-        lengthscale=np.asarray(params.lengthscale),
-        noise=np.asarray(params.noise),
+        **{k: np.asarray(getattr(params, k)) for k in _PARAM_FIELDS},
+        **{f"lev_{k}": np.asarray(getattr(lev_params, k)) for k in _PARAM_FIELDS},
         seconds=np.asarray(seconds),
         **out,
     )
-    return out | {"params": params, "seconds": seconds}, key
+    return out | {"params": params, "leverage_params": lev_params, "seconds": seconds}, key
+
+
+_PARAM_FIELDS = ("amplitude", "lengthscale", "noise")
+
+
+def leverage_hyperparameters(z, yc, groups, *, rule: str, max_points: int, steps: int, ard=True):
+    """The leverage ascent's hyperparameters for centred outputs ``yc`` by ``rule``
+    (``"cv"`` or ``"fit"``); returns ``(params, cv score grid, chosen (a, b))`` (the grid
+    is empty for ``"fit"``)."""
+    base = baselines.fit_gp_params(z, yc, max_points=max_points, steps=steps, ard=ard)
+    if rule == "fit":
+        return base, np.zeros((0, 0)), (0, 0)
+    if rule != "cv":
+        raise ValueError(f"leverage_rule must be 'cv' or 'fit', got {rule!r}")
+    stride = max(1, z.shape[0] // int(max_points))
+    sel = selection.select_hyperparameters(
+        z[::stride], yc[::stride], np.asarray(groups)[::stride], base=base
+    )
+    return sel.params, sel.scores, sel.best
 
 
 def leverage_summary(gamma, modes) -> dict:
@@ -557,6 +609,8 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
     """
     for kind in cfg.kinds:
         env.feature_dim(kind)
+    if cfg.leverage_rule not in ("cv", "fit"):
+        raise ValueError(f"leverage_rule must be 'cv' or 'fit', got {cfg.leverage_rule!r}")
     unknown = set(cfg.policies) - set(POLICIES)
     if unknown:
         raise ValueError(f"unknown policies {sorted(unknown)}; use {sorted(POLICIES)}")
@@ -584,10 +638,14 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
             "gamma": np.asarray(lev["gamma"]).tolist(),
             "mode": modes.tolist(),
             "num_iters": np.asarray(lev["num_iters"]).tolist(),
-            "params": {
-                "amplitude": float(lev["params"].amplitude),
-                "lengthscale": np.asarray(lev["params"].lengthscale).tolist(),
-                "noise": float(lev["params"].noise),
+            "params": _params_dict(lev["params"]),
+            "leverage_params": _params_dict(lev["leverage_params"]),
+            "rule": {
+                "name": cfg.leverage_rule,
+                "lengthscale_scales": list(selection.DEFAULT_LENGTHSCALE_SCALES),
+                "noise_scales": list(selection.DEFAULT_NOISE_SCALES),
+                "scores": np.asarray(lev["cv_scores"]).tolist(),
+                "best": np.asarray(lev["cv_best"]).tolist(),
             },
         }
         scores = results["scores"].setdefault(kind, {})
@@ -615,6 +673,14 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
 
         results["figures"] = plots_mod.all_figures(results, out)
     return results
+
+
+def _params_dict(p) -> dict:
+    return {
+        "amplitude": float(p.amplitude),
+        "lengthscale": np.asarray(p.lengthscale).tolist(),
+        "noise": float(p.noise),
+    }
 
 
 def summary_rows(results) -> list[list[str]]:

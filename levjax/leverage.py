@@ -719,6 +719,7 @@ def optimize(
     refresh_every: int = 10,
     tol: float | None = None,
     jitter=None,
+    init_gamma=None,
 ) -> LeverageResult:
     """Optimise one leverage per group by coordinate ascent on the LML (one jitted loop).
 
@@ -745,6 +746,8 @@ def optimize(
         tol: a move must raise the LML by more than ``tol * max(1, |LML|)``; default
             ``1e-9`` (float64) / ``1e-5`` (float32).
         jitter: relative diagonal jitter.
+        init_gamma: ``(G,)`` leverages to start the ascent from; default all ``+1`` (the
+            paper's start).
 
     Returns:
         :class:`LeverageResult`.
@@ -755,6 +758,14 @@ def optimize(
     g, G = _validate_groups(groups, n, num_groups, allow_padding=False)
     params, fit_default = _resolve_params(params, x, y, d)
     index, mmask = _slots(g, G)
+    if init_gamma is None:
+        init = jnp.ones((G,), x.dtype)
+    else:
+        init = np.asarray(init_gamma, np.float64)
+        if init.shape != (G,):
+            raise ValueError(f"init_gamma must have shape ({G},), got {init.shape}")
+        _checks.check_leverage("init_gamma", init)
+        init = jnp.asarray(init, x.dtype)
     jit, tol, static = _settings(
         G,
         x.dtype,
@@ -775,7 +786,7 @@ def optimize(
         make_grid(grid, x.dtype),
         jit,
         tol,
-        jnp.ones((G,), x.dtype),
+        init,
         **static,
     )
     return LeverageResult(*out)

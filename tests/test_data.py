@@ -89,3 +89,29 @@ def test_save_failure_keeps_existing_file(demos, tmp_path):
     with pytest.raises(ZeroDivisionError):
         data.save(path, Broken())
     assert path.read_bytes() == before
+
+
+def test_collect_over_car_counts_random_starts_and_noise():
+    t = sim.straight(400.0)
+    kw = dict(per_demonstrator=20, num_cars=(0, 6), start_offset=1.0, start_heading=0.1)
+    a = data.collect(jax.random.PRNGKey(2), t, MIX, **kw)
+    assert a.x.shape == (100, 4)
+    # at 0 cars every front distance reads the sensor range or a wall, at 6 cars not
+    free = np.asarray(a.x[:, 1]) >= 39.9
+    assert 0.05 < free.mean() < 0.999
+    # correlated, stronger DART noise spreads the safe drivers' lane deviation
+    b = data.collect(jax.random.PRNGKey(2), t, MIX, **kw, noise_scale=2.0, noise_time=1.0)
+    safe = np.asarray(a.mode) == 0
+    assert np.asarray(b.x[safe, 3]).std() > 1.3 * np.asarray(a.x[safe, 3]).std()
+    # the inexperienced offset range is honoured: they ride further right when asked
+    c = data.collect(jax.random.PRNGKey(2), t, MIX, **kw, inexperienced_offset=(1.2, 1.2))
+    inexp = np.asarray(a.mode) == 1
+    assert np.asarray(c.x[inexp, 3]).mean() < np.asarray(a.x[inexp, 3]).mean() - 0.2
+    for bad, what in (
+        (dict(num_cars=()), "num_cars"),
+        (dict(num_cars=(2, -1)), "num_cars"),
+        (dict(noise_scale=-1.0), "noise_scale"),
+        (dict(inexperienced_offset=(0.5, 0.2)), "inexperienced_offset"),
+    ):
+        with pytest.raises(ValueError, match=what):
+            data.collect(jax.random.PRNGKey(0), t, MIX, per_demonstrator=5, **bad)

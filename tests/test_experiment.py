@@ -98,12 +98,13 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert "reproduce" in capsys.readouterr().out
 
 
-def test_collection_plan_mixes_tracks_and_densities():
-    cfg = dataclasses.replace(TINY, gp_partitions=2, dnn_partitions=6, collect_cars=(10, 20, 30))
+def test_collection_plan_mixes_tracks():
+    cfg = dataclasses.replace(TINY, gp_partitions=2, dnn_partitions=6)
     plan = experiment.collection_plan(cfg)
-    assert plan[:2] == [("straight", 10), ("curved", 20)]
-    assert len(plan) == 6 and {t for t, _ in plan} == {"straight", "curved"}
-    assert sorted({c for _, c in plan}) == [10, 20, 30]
+    assert plan[:2] == ["straight", "curved"] and len(plan) == 6
+    # every demonstrator of every partition drives each car count of collect_cars
+    opts = experiment._collect_options(cfg)
+    assert opts["num_cars"] == (6, 3)
 
 
 def test_leverage_summary():

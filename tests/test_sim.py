@@ -286,3 +286,48 @@ def test_sample_demonstrators_mix():
         sim.sample_demonstrators(jax.random.PRNGKey(0), {"reckless": 1})
     with pytest.raises(ValueError, match="non-negative"):
         sim.sample_demonstrators(jax.random.PRNGKey(0), {"safe": 0})
+
+
+def test_start_pose_and_random_starts():
+    t = sim.straight(300.0)
+    sc = sim.make_scenario([], start_lane=0, max_cars=1, start_d=0.4, start_psi=0.05)
+    st = env.reset(sc)
+    np.testing.assert_allclose([float(st.d), float(st.psi)], [-trk.LANE_WIDTH + 0.4, 0.05])
+    scen = sim.sample_scenarios(
+        jax.random.PRNGKey(3), 200, 4, t, start_offset=1.0, start_heading=0.1
+    )
+    d0, p0 = np.asarray(scen.start_d), np.asarray(scen.start_psi)
+    assert np.abs(d0).max() <= 1.0 and np.abs(p0).max() <= 0.1
+    assert d0.std() > 0.4 and p0.std() > 0.04  # uniform on ±1 m / ±0.1 rad
+    # the default start (and the layouts) are unchanged by the new options
+    a = sim.sample_scenarios(jax.random.PRNGKey(3), 20, 4, t)
+    b = sim.sample_scenarios(jax.random.PRNGKey(3), 20, 4, t, start_offset=1.0)
+    np.testing.assert_array_equal(np.asarray(a.car_s), np.asarray(b.car_s))
+    np.testing.assert_array_equal(np.asarray(a.start_lane), np.asarray(b.start_lane))
+    assert np.all(np.asarray(a.start_d) == 0) and np.all(np.asarray(a.start_psi) == 0)
+    for bad in (dict(start_offset=-0.1), dict(start_offset=1.75), dict(start_heading=2.0)):
+        with pytest.raises(ValueError, match="start_"):
+            sim.sample_scenarios(jax.random.PRNGKey(0), 2, 4, t, **bad)
+
+
+def test_correlated_execution_noise_sways_more_with_the_same_marginal():
+    """AR(1) noise: ρ = 0 is white; with ρ > 0 the perturbation keeps its standard
+    deviation but the ego drifts much further from its line."""
+    t = sim.straight(1000.0)
+    scen = sim.sample_scenarios(jax.random.PRNGKey(0), 64, 0, t, max_cars=1)
+    keys = jax.random.split(jax.random.PRNGKey(1), 64)
+
+    def keep_lane(params, feat):  # pure pursuit of the lane centre at 10 m
+        a = -jnp.arctan(feat[3] / 10.0)
+        return jnp.stack([jnp.cos(a), jnp.sin(a)])
+
+    run = jax.jit(
+        lambda rho: sim.rollout_batch(
+            keep_lane, None, scen, t, P, keys=keys, exec_noise=0.05, noise_corr=rho
+        )
+    )
+    white, red = run(0.0), run(0.9)
+    dev_w = np.asarray(white.lane_dev)[np.asarray(white.active)]
+    dev_r = np.asarray(red.lane_dev)[np.asarray(red.active)]
+    assert np.all(np.asarray(red.active[:, -2]))  # nobody left the road
+    assert dev_r.std() > 2.5 * dev_w.std()

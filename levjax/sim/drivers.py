@@ -76,12 +76,30 @@ def driver_policy(params: DriverParams, feat):
     return jnp.stack([jnp.cos(theta), jnp.sin(theta)])
 
 
-def sample_demonstrators(key, mix: dict[str, int]) -> DriverParams:
+#: Default range (m) of the inexperienced drivers' offset to the right of the centre.
+INEXPERIENCED_OFFSET = (0.65, 0.8)
+
+
+def sample_demonstrators(
+    key, mix: dict[str, int], *, inexperienced_offset=INEXPERIENCED_OFFSET
+) -> DriverParams:
     """Draw demonstrators with individual parameters, e.g. ``{"safe": 14,
     "inexperienced": 3, "aggressive": 3}``; ordered safe, inexperienced, aggressive.
 
+    Args:
+        key: PRNG key.
+        mix: demonstrator counts per mode.
+        inexperienced_offset: ``(lo, hi)``: each inexperienced driver aims a uniform
+            ``[lo, hi]`` metres right of its lane centre (``0 <= lo <= hi < 1.75``).
+
     Returns a :class:`DriverParams` with leading axis ``sum(mix.values())``.
     """
+    lo, hi = (float(v) for v in inexperienced_offset)
+    if not 0.0 <= lo <= hi < LANE_WIDTH / 2:
+        raise ValueError(
+            f"inexperienced_offset must be (lo, hi) with 0 <= lo <= hi < {LANE_WIDTH / 2}, "
+            f"got {inexperienced_offset}"
+        )
     unknown = set(mix) - set(MODES)
     if unknown:
         raise ValueError(f"unknown demonstrator modes {sorted(unknown)}; use {sorted(MODES)}")
@@ -100,7 +118,7 @@ def sample_demonstrators(key, mix: dict[str, int]) -> DriverParams:
         mode=mode,
         threshold=u(ks[0], 30.0, 36.0),
         lookahead=u(ks[1], 10.0, 13.0),
-        offset=jnp.where(mode == INEXPERIENCED, u(ks[2], 0.65, 0.8), 0.0),
+        offset=jnp.where(mode == INEXPERIENCED, u(ks[2], lo, hi), 0.0),
         max_angle=u(ks[3], 0.4, 0.5),
         noise=u(ks[4], 0.02, 0.06),
         prefer_left=jax.random.bernoulli(ks[5], 0.5, (n,)),

@@ -74,12 +74,16 @@ class Scenario:
         car_valid: ``(max_cars,)`` bool; invalid slots are ignored (so scenarios with
             different numbers of cars batch together).
         start_lane: int lane of the ego at ``s = 0``.
+        start_d: lateral offset (m) of the ego's start from that lane's centre (left > 0).
+        start_psi: heading (rad) of the ego's start relative to the lane.
     """
 
     car_s: jax.Array
     car_lane: jax.Array
     car_valid: jax.Array
     start_lane: jax.Array
+    start_d: jax.Array
+    start_psi: jax.Array
 
 
 @flax.struct.dataclass
@@ -119,10 +123,12 @@ def num_steps(track: Track, params: SimParams = DEFAULT_PARAMS) -> int:
 
 
 def reset(scenario: Scenario, dtype=jnp.float32) -> State:
-    """The ego at the start of the track, centred in its start lane, heading along it."""
+    """The ego at the start of the track: in its start lane, ``start_d`` off its centre,
+    at heading ``start_psi`` relative to it."""
     z = jnp.zeros((), dtype)
     f = jnp.zeros((), bool)
-    return State(z, lane_centre(scenario.start_lane).astype(dtype), z, f, f, f)
+    d = lane_centre(scenario.start_lane).astype(dtype) + jnp.asarray(scenario.start_d, dtype)
+    return State(z, d, jnp.asarray(scenario.start_psi, dtype), f, f, f)
 
 
 def feature_dim(kind: str) -> int:
@@ -238,6 +244,7 @@ def rollout(
     kind: str = "front",
     key=None,
     exec_noise=0.0,
+    noise_corr=0.0,
     num_steps_: int | None = None,
 ) -> Trajectory:
     """Drive one episode with ``policy_fn(policy_params, features) -> (cos, sin)``.
@@ -253,6 +260,11 @@ def rollout(
         exec_noise: standard deviation (rad) of a perturbation added to the *executed*
             heading; the trajectory records the policy's intended action (DART-style data
             collection: the data then include recovery states).
+        noise_corr: step-to-step correlation ``ρ ∈ [0, 1)`` of that perturbation, an
+            AR(1) process ``n_t = ρ n_{t-1} + sqrt(1 - ρ²) exec_noise ε_t`` (stationary
+            standard deviation ``exec_noise``; 0 = white noise). White noise averages
+            out within the heading controller's time constant; correlated noise makes
+            the ego sway across its lane, so demonstrators visit each other's states.
         num_steps_: episode length; default :func:`num_steps` of the track.
 
     Returns:
@@ -263,11 +275,18 @@ def rollout(
     dtype = jnp.result_type(float)
     keys = jax.random.split(jax.random.PRNGKey(0) if key is None else key, T)
 
-    def body(state, k):
+    rho = jnp.asarray(noise_corr, dtype)
+
+    def body(carry, k):
+        state, prev = carry
         feat = features(state, scenario, params, kind)
         act = jnp.asarray(policy_fn(policy_params, feat), dtype)
         theta = jnp.arctan2(act[1], act[0])
-        noise = exec_noise * jax.random.normal(k, (), dtype) if key is not None else 0.0
+        if key is None:
+            noise = jnp.zeros((), dtype)
+        else:
+            fresh = exec_noise * jax.random.normal(k, (), dtype)
+            noise = rho * prev + jnp.sqrt(1.0 - rho**2) * fresh
         executed = jnp.stack([jnp.cos(theta + noise), jnp.sin(theta + noise)])
         new = step(state, executed, scenario, track, params)
         active = ~state.done
@@ -281,9 +300,9 @@ def rollout(
             lane_dev,
             active,
         )
-        return new, out
+        return (new, noise), out
 
-    _, outs = lax.scan(body, reset(scenario, dtype), keys)
+    _, outs = lax.scan(body, (reset(scenario, dtype), jnp.zeros((), dtype)), keys)
     return Trajectory(*outs)
 
 
@@ -297,6 +316,7 @@ def rollout_batch(
     kind: str = "front",
     keys=None,
     exec_noise=0.0,
+    noise_corr=0.0,
     policy_axis: int | None = None,
     num_steps_: int | None = None,
 ) -> Trajectory:
@@ -319,6 +339,7 @@ def rollout_batch(
             kind=kind,
             key=k,
             exec_noise=exec_noise,
+            noise_corr=noise_corr,
             num_steps_=num_steps_,
         )
 
@@ -374,7 +395,16 @@ def max_rows(track: Track) -> int:
     return int((float(track.length) - START_CLEAR - END_MARGIN) // ROW_GAP) + 1
 
 
-def sample_scenarios(key, num: int, num_cars: int, track: Track, *, max_cars: int | None = None):
+def sample_scenarios(
+    key,
+    num: int,
+    num_cars: int,
+    track: Track,
+    *,
+    max_cars: int | None = None,
+    start_offset: float = 0.0,
+    start_heading: float = 0.0,
+):
     """Random passable layouts of ``num_cars`` static cars (``num`` of them, batched).
 
     The layout rule (uniform placement mostly measures the layout, not the policy): cars
@@ -392,6 +422,12 @@ def sample_scenarios(key, num: int, num_cars: int, track: Track, *, max_cars: in
         track: the track (its length sets how many rows fit).
         max_cars: car slots per scenario (default ``num_cars``); use the same value for
             scenarios with different car counts that must batch together.
+        start_offset: the ego starts uniformly within ``±start_offset`` metres of its
+            start lane's centre (``0 <= start_offset < LANE_WIDTH / 2``).
+        start_heading: ... and at a heading uniform in ``±start_heading`` rad
+            (``0 <= start_heading < π / 2``). Random starts make every demonstrator
+            sweep the lane while it recovers, so different demonstrators visit the same
+            states (what a leverage needs to compare them).
 
     Returns:
         :class:`Scenario` with leading axis ``num``.
@@ -405,11 +441,24 @@ def sample_scenarios(key, num: int, num_cars: int, track: Track, *, max_cars: in
         )
     if max_cars < num_cars:
         raise ValueError(f"max_cars ({max_cars}) must be >= num_cars ({num_cars})")
-    return _sample_core(key, int(num), num_cars, max_cars, R_max, float(track.length))
+    if not 0.0 <= float(start_offset) < LANE_WIDTH / 2:
+        raise ValueError(f"start_offset must be in [0, {LANE_WIDTH / 2}), got {start_offset}")
+    if not 0.0 <= float(start_heading) < jnp.pi / 2:
+        raise ValueError(f"start_heading must be in [0, pi/2), got {start_heading}")
+    return _sample_core(
+        key,
+        int(num),
+        num_cars,
+        max_cars,
+        R_max,
+        float(track.length),
+        float(start_offset),
+        float(start_heading),
+    )
 
 
-@partial(jax.jit, static_argnums=(1, 2, 3, 4, 5))
-def _sample_core(key, num, num_cars, max_cars, R_max, length):
+@partial(jax.jit, static_argnums=(1, 2, 3, 4, 5, 6, 7))
+def _sample_core(key, num, num_cars, max_cars, R_max, length, start_offset, start_heading):
     R = max(min(num_cars, R_max), 1)
     n2 = num_cars - min(num_cars, R_max)  # rows holding two cars
     slack = length - START_CLEAR - END_MARGIN - (R - 1) * ROW_GAP
@@ -417,6 +466,7 @@ def _sample_core(key, num, num_cars, max_cars, R_max, length):
 
     def one(k):
         k_pos, k_two, k_lane, k_start, k_jit = jax.random.split(k, 5)
+        k_d, k_psi = jax.random.fold_in(k_start, 1), jax.random.fold_in(k_start, 2)
         u = jnp.sort(jax.random.uniform(k_pos, (R,), dtype, 0.0, slack))
         row_s = START_CLEAR + jnp.arange(R, dtype=dtype) * ROW_GAP + u
         two = jnp.zeros((R,), bool).at[jax.random.permutation(k_two, R)[:n2]].set(True)
@@ -448,12 +498,21 @@ def _sample_core(key, num, num_cars, max_cars, R_max, length):
             valid = jnp.concatenate([valid, jnp.zeros((pad,), bool)])
             order = jnp.argsort(~valid, stable=True)
         start = jax.random.randint(k_start, (), 0, NUM_LANES)
-        return Scenario(car_s[order], car_lane[order], valid[order], start)
+        d0 = jax.random.uniform(k_d, (), dtype, -start_offset, start_offset)
+        psi0 = jax.random.uniform(k_psi, (), dtype, -start_heading, start_heading)
+        return Scenario(car_s[order], car_lane[order], valid[order], start, d0, psi0)
 
     return jax.vmap(one)(jax.random.split(key, num))
 
 
-def make_scenario(cars, start_lane: int = 1, *, max_cars: int | None = None) -> Scenario:
+def make_scenario(
+    cars,
+    start_lane: int = 1,
+    *,
+    max_cars: int | None = None,
+    start_d: float = 0.0,
+    start_psi: float = 0.0,
+) -> Scenario:
     """A hand-built scenario from ``[(s, lane), ...]`` (for tests and examples)."""
     cars = list(cars)
     m = len(cars) if max_cars is None else int(max_cars)
@@ -465,4 +524,11 @@ def make_scenario(cars, start_lane: int = 1, *, max_cars: int | None = None) -> 
         jnp.zeros((m,), jnp.int32).at[: len(cars)].set(jnp.asarray([c[1] for c in cars], jnp.int32))
     )
     valid = jnp.arange(m) < len(cars)
-    return Scenario(s, lane, valid, jnp.asarray(start_lane, jnp.int32))
+    return Scenario(
+        s,
+        lane,
+        valid,
+        jnp.asarray(start_lane, jnp.int32),
+        jnp.asarray(start_d, dtype),
+        jnp.asarray(start_psi, dtype),
+    )
