@@ -50,6 +50,13 @@ def _parser() -> argparse.ArgumentParser:
         "'demo' (reduced). Finished stages are cached in OUT/cache and reused.",
     )
     rep.add_argument("--scale", default="paper", help="'paper' (default) or 'demo'")
+    rep.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        help="run these seeds (each into OUT/seed-N) and write OUT/summary.{json,md} with "
+        "the mean and spread; replaces --seed",
+    )
     common(rep, "out/paper")
     bench = sub.add_parser(
         "bench",
@@ -74,8 +81,15 @@ def _run_pipeline(scale: str, args) -> int:
     jax.config.update("jax_enable_x64", True)
     from levjax import experiment
 
+    opts = dict(fresh=args.fresh, progress=not args.no_progress, plots=not args.no_plots)
+    seeds = getattr(args, "seeds", None)
     try:
         cfg = experiment.config_for(scale, seed=args.seed)
+        if seeds:
+            summary = experiment.run_seeds(cfg, seeds, args.out, **opts)
+            print(experiment.render_seed_summary(summary))
+            print(f"wrote {Path(args.out) / 'summary.json'}, {Path(args.out) / 'summary.md'}")
+            return 0
         results = experiment.run(
             cfg,
             args.out,

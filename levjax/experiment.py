@@ -17,11 +17,12 @@ Stages, per feature kind (``front`` 4-d, ``front_back`` 7-d):
 1. **collect** ``max(gp_partitions, dnn_partitions)`` partitions of 20 demonstrators
    (14 safe, 3 inexperienced, 3 aggressive by default), alternately on the straight and
    the curved track;
-2. **leverages**: features are standardised (statistics of all partitions),
-   hyperparameters (one lengthscale per feature) are fitted once at ``γ = 1`` on
-   ``fit_points`` points of the first partition, then every partition's demonstrator
-   leverages are optimised in one :func:`levjax.leverage.optimize_partitions` call,
-   with those lengthscales times ``leverage_smoothing`` (see :class:`Config`);
+2. **leverages**: features are standardised (statistics of all partitions) and outputs
+   centred (their mean removed); hyperparameters (one lengthscale per feature) are
+   chosen on ``fit_points`` points of the first partition by ``leverage_rule`` (default:
+   the robust leave-one-demonstrator-out rule of :mod:`levjax.selection`, no hand-set
+   factor), then every partition's demonstrator leverages are optimised in one
+   :func:`levjax.leverage.optimize_partitions` call;
 3. **train** every policy of :data:`POLICIES` (the GP-family and KNN on the first
    ``gp_partitions`` partitions, the leveraged DNN and BC on the first
    ``dnn_partitions``, the DNN-small on the GP's data);
@@ -94,10 +95,15 @@ class Config:
     # was worse at paper scale: on sparse partitions the aggressive drivers seldom see
     # a car and look safe.)
     collect_cars: tuple = (30,)
-    # DART-style execution noise of the demonstrators: x their own level, correlation
-    # time (s; 0 = white), and random start poses (m, rad) — all state-coverage levers.
-    noise_scale: float = 1.0
-    noise_time: float = 0.0
+    # DART-style execution noise of the demonstrators: x their own level and correlation
+    # time (s; 0 = white), and random start poses (m, rad) — state-coverage levers.
+    # Correlated noise (x 2, 1 s) makes every driver sway across its lane, so safe and
+    # inexperienced drivers visit the same lane deviations (measured on held-out seeds
+    # 10, 11 with the cv rule: safe 0.88-0.99 -> 1.00, aggressive -0.12..-0.03 ->
+    # -0.02..0.05; random starts changed nothing, cars 5-30 per demonstrator made the 4-d
+    # safe leverages worse: 0.66-0.85; see examples/fidelity.py and the README).
+    noise_scale: float = 2.0
+    noise_time: float = 1.0
     start_offset: float = 0.0
     start_heading: float = 0.0
     inexperienced_offset: tuple = drv.INEXPERIENCED_OFFSET
@@ -254,7 +260,8 @@ def collection_plan(cfg: Config) -> list[str]:
     return [TRACKS[j % 2] for j in range(cfg.num_partitions)]
 
 
-def _collect_options(cfg: Config) -> dict:
+def collect_options(cfg: Config) -> dict:
+    """The :func:`levjax.data.collect_partitions` keywords of ``cfg``'s collection."""
     return dict(
         num_cars=tuple(int(c) for c in cfg.collect_cars),
         noise_scale=cfg.noise_scale,
@@ -263,14 +270,6 @@ def _collect_options(cfg: Config) -> dict:
         start_heading=cfg.start_heading,
         inexperienced_offset=tuple(cfg.inexperienced_offset),
     )
-
-
-def _collect_extras(cfg: Config) -> list:
-    """The collection settings beyond the first round's (absent from the cache key while
-    they keep their defaults, so earlier caches stay valid)."""
-    opts = _collect_options(cfg)
-    default = _collect_options(Config())
-    return [[k, v] for k, v in opts.items() if k != "num_cars" and v != default[k]]
 
 
 def collect_stage(cfg: Config, kind: str, tracks, cache: _Cache, log):
@@ -282,12 +281,11 @@ def collect_stage(cfg: Config, kind: str, tracks, cache: _Cache, log):
             kind,
             cfg.mix,
             cfg.per_demonstrator,
-            cfg.collect_cars,
             cfg.num_partitions,
             cfg.track_length,
             data.SCHEMA_VERSION,
+            sorted(collect_options(cfg).items()),
         ]
-        + _collect_extras(cfg)
     )
     demos = cache.load("demos", key, ".npz", data.load)
     if demos is not None:
@@ -304,7 +302,7 @@ def collect_stage(cfg: Config, kind: str, tracks, cache: _Cache, log):
             dict(cfg.mix),
             per_demonstrator=cfg.per_demonstrator,
             kind=kind,
-            **_collect_options(cfg),
+            **collect_options(cfg),
         )
     used = dict.fromkeys(parts, 0)
     order = []
@@ -354,12 +352,11 @@ def leverage_stage(cfg: Config, kind: str, demos, demos_key, cache: _Cache):
     # the policies' hyperparameters (GP family): fitted at γ = 1 on the raw outputs
     fit = dict(max_points=cfg.fit_points, steps=cfg.fit_steps, ard=True)
     params = baselines.fit_gp_params(z[0], y[0], **fit)
-    lev_params, scores, best = leverage_hyperparameters(
-        z[0], y[0] - y.reshape(-1, y.shape[-1]).mean(0), np.asarray(demos.demonstrator[0]),
-        rule=cfg.leverage_rule, **fit,
-    )  # fmt: skip
-    G = sum(c for _, c in cfg.mix)
     yc = y - y.reshape(-1, y.shape[-1]).mean(0)
+    lev_params, scores, best = leverage_hyperparameters(
+        z[0], yc[0], np.asarray(demos.demonstrator[0]), rule=cfg.leverage_rule, **fit
+    )
+    G = sum(c for _, c in cfg.mix)
     res = leverage.optimize_partitions(
         lev_params, z, yc, np.asarray(demos.demonstrator), num_groups=G, grid=cfg.grid
     )
@@ -675,6 +672,98 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
     return results
 
 
+def run_seeds(cfg: Config, seeds, out, **options) -> dict:
+    """:func:`run` once per seed into ``out/seed-<s>/``, then the spread over seeds.
+
+    Writes ``out/summary.json`` and ``out/summary.md`` (mean, min and max over seeds of
+    every leverage statistic and every score cell); ``options`` go to :func:`run`.
+    Returns the summary dict.
+    """
+    seeds = [int(s) for s in seeds]
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be a non-empty list of distinct integers, got {seeds}")
+    out = check_output_dir(out)
+    runs = {s: run(dataclasses.replace(cfg, seed=s), out / f"seed-{s}", **options) for s in seeds}
+    summary = summarize_seeds(runs)
+    atomic_write(out / "summary.json", lambda f: f.write(json.dumps(summary, indent=1).encode()))
+    text = render_seed_summary(summary)
+    atomic_write(out / "summary.md", lambda f: f.write(text.encode()))
+    return summary
+
+
+def _spread(values) -> dict:
+    a = np.asarray(values, np.float64)
+    return {"mean": a.mean(0).tolist(), "min": a.min(0).tolist(), "max": a.max(0).tolist()}
+
+
+def summarize_seeds(runs: dict) -> dict:
+    """Mean / min / max over seeds of the per-seed results (``{seed: results}``)."""
+    first = next(iter(runs.values()))
+    out = {"seeds": list(runs), "config": first["config"], "leverage": {}, "scores": {}}
+    for kind in first["leverage"]:
+        levs = [r["leverage"][kind] for r in runs.values()]
+        out["leverage"][kind] = {
+            "per_mode": {
+                mode: _spread([lv["per_mode"][mode]["mean"] for lv in levs])
+                for mode in levs[0]["per_mode"]
+            },
+            "mode_recovered": _spread([lv["mode_recovered"] for lv in levs]),
+            "good_vs_bad": _spread([lv["good_vs_bad"] for lv in levs]),
+        }
+    for kind, per_policy in first["scores"].items():
+        for name in per_policy:
+            for t_name in TRACKS:
+                cells = [r["scores"][kind][name][t_name] for r in runs.values()]
+                out["scores"].setdefault(kind, {}).setdefault(name, {})[t_name] = {
+                    m: _spread([c[m] for c in cells]) for m in ("collision_ratio", "lane_deviation")
+                }
+    out["total_s"] = {s: r["timings"]["total_s"] for s, r in runs.items()}
+    return out
+
+
+def render_seed_summary(summary) -> str:
+    cfg = summary["config"]
+
+    def cell(sp, fmt="{:.2f}"):
+        m, lo, hi = (np.atleast_1d(sp[k]) for k in ("mean", "min", "max"))
+        return " ".join(
+            (fmt + " [" + fmt + "–" + fmt + "]").format(a, b, c)
+            for a, b, c in zip(m, lo, hi, strict=True)
+        )
+
+    lines = [
+        f"# levjax §IV over seeds {summary['seeds']} — scale `{cfg['scale']}`",
+        "",
+        "Each cell: mean over seeds [min–max].",
+        "",
+        "## Leverages per true mode (each seed's mean over its demonstrators)",
+        "",
+    ]
+    rows = []
+    for kind, lev in summary["leverage"].items():
+        for mode, sp in lev["per_mode"].items():
+            rows.append([kind, mode, cell(sp)])
+        rows.append([kind, "modes recovered", cell(lev["mode_recovered"])])
+        rows.append([kind, "safe vs not", cell(lev["good_vs_bad"])])
+    lines += [_md_table(["features", "mode", "mean γ"], rows), ""]
+    counts = " ".join(str(c) for c in cfg["car_counts"])
+    lines += ["## Collision ratio and lane deviation", "", f"Per number of cars ({counts}).", ""]
+    rows = []
+    for kind, per_policy in summary["scores"].items():
+        for t_name in TRACKS:
+            for name, sc in per_policy.items():
+                s = sc[t_name]
+                rows.append(
+                    [kind, t_name, LABELS[name], cell(s["collision_ratio"]),
+                     cell(s["lane_deviation"])]
+                )  # fmt: skip
+    lines += [
+        _md_table(["features", "track", "policy", "collision ratio", "lane deviation (m)"], rows),
+        "",
+    ]
+    return "\n".join(lines)
+
+
 def _params_dict(p) -> dict:
     return {
         "amplitude": float(p.amplitude),
@@ -740,6 +829,26 @@ def render_report(results) -> str:
     ]
     lines += [
         _md_table(["features", "modes recovered (thresholds 0.25 / 0.75)", "safe vs not"], rows),
+        "",
+    ]
+    rows = []
+    for kind, lev in results["leverage"].items():
+        rule = lev.get("rule", {})
+        p = lev.get("leverage_params", lev["params"])
+        choice = "-"
+        if rule.get("scores"):
+            i, j = rule["best"]
+            choice = (
+                f"lengthscales x {rule['lengthscale_scales'][i]:g}, "
+                f"noise x {rule['noise_scales'][j]:g}"
+            )
+        ls = " ".join(f"{v:.2f}" for v in np.atleast_1d(p["lengthscale"]))
+        rows.append([kind, rule.get("name", "-"), choice, ls, f"{p['noise']:.4f}"])
+    lines += [
+        "Hyperparameters of the leverage ascent (standardised inputs, centred outputs; "
+        "the rule's multipliers apply to the LML fit at γ = 1):",
+        "",
+        _md_table(["features", "rule", "rule's choice", "lengthscales", "noise"], rows),
         "",
     ]
     counts = " ".join(str(c) for c in cfg["car_counts"])

@@ -51,7 +51,15 @@ def test_pipeline_writes_every_output(first_run):
     lev = on_disk["leverage"]["front"]
     assert np.asarray(lev["gamma"]).shape == (2, 5)
     assert np.all(np.abs(lev["gamma"]) <= 1.0)
-    assert "Leveraged DNN" in (out / "report.md").read_text()
+    # the hyperparameter rule's grid and choice are recorded, and its choice was used
+    rule = lev["rule"]
+    scores = np.asarray(rule["scores"])
+    assert rule["name"] == "cv" and scores.shape == (6, 5)
+    i, j = rule["best"]
+    assert scores[i, j] == np.nanmax(scores)
+    assert lev["leverage_params"]["noise"] > 0
+    report = (out / "report.md").read_text()
+    assert "Leveraged DNN" in report and "rule's choice" in report
     assert res["cache_hits"] == []
 
 
@@ -103,7 +111,7 @@ def test_collection_plan_mixes_tracks():
     plan = experiment.collection_plan(cfg)
     assert plan[:2] == ["straight", "curved"] and len(plan) == 6
     # every demonstrator of every partition drives each car count of collect_cars
-    opts = experiment._collect_options(cfg)
+    opts = experiment.collect_options(cfg)
     assert opts["num_cars"] == (6, 3)
 
 
@@ -169,3 +177,31 @@ def test_evaluate_bad_input(drivers):
         evaluate.evaluate(sim.driver_policy, drivers[0], track, num_cars=(2,), runs=0, key=key)
     with pytest.raises(ValueError, match="kind"):
         evaluate.evaluate(sim.driver_policy, drivers[0], track, num_cars=(2,), key=key, kind="side")
+
+
+def test_leverage_rule_fit_and_bad_rule(tmp_path):
+    cfg = dataclasses.replace(TINY, leverage_rule="fit", policies=("leveraged_gp",))
+    res = experiment.run(cfg, tmp_path, progress=False, plots=False)
+    assert res["leverage"]["front"]["rule"]["name"] == "fit"
+    with pytest.raises(ValueError, match="leverage_rule"):
+        experiment.run(dataclasses.replace(TINY, leverage_rule="x4"), tmp_path, progress=False)
+
+
+def test_seed_summary_spreads(first_run):
+    """summary over seeds: mean / min / max per cell, from per-seed results."""
+    _, res = first_run
+    other = json.loads(json.dumps(res))
+    cr = other["scores"]["front"]["leveraged_gp"]["curved"]["collision_ratio"]
+    other["scores"]["front"]["leveraged_gp"]["curved"]["collision_ratio"] = [v + 0.5 for v in cr]
+    other["leverage"]["front"]["per_mode"]["safe"]["mean"] -= 0.2
+    summary = experiment.summarize_seeds({0: res, 1: other})
+    cell = summary["scores"]["front"]["leveraged_gp"]["curved"]["collision_ratio"]
+    np.testing.assert_allclose(cell["mean"], np.asarray(cr) + 0.25)
+    np.testing.assert_allclose(cell["min"], cr)
+    np.testing.assert_allclose(cell["max"], np.asarray(cr) + 0.5)
+    safe = summary["leverage"]["front"]["per_mode"]["safe"]
+    assert safe["max"] - safe["min"] == pytest.approx(0.2)
+    text = experiment.render_seed_summary(summary)
+    assert "seeds [0, 1]" in text and "Leveraged GP" in text
+    with pytest.raises(ValueError, match="seeds"):
+        experiment.run_seeds(TINY, [1, 1], "unused")
