@@ -248,7 +248,14 @@ def main(argv=None):
         names = list(CONDITIONS)
         if args.conditions:
             names = [names[i] for i in args.conditions]
-        results["conditions"] = study_conditions(seeds, kinds, args.partitions, True, names)
+        rows = study_conditions(seeds, kinds, args.partitions, True, names)
+        new = {(r["condition"], r["kind"], r["seed"]) for r in rows}
+        old = [
+            r
+            for r in results.get("conditions", [])
+            if (r["condition"], r["kind"], r["seed"]) not in new
+        ]
+        results["conditions"] = old + rows  # earlier cells of other conditions are kept
     if "grid" in only:
         results["grid"] = [study_grid(seeds[0], k, args.partitions, a_s, b_s, True) for k in kinds]
     if "offset" in only:

@@ -137,13 +137,12 @@ def group_cv_scores(params: gp.GPParams, x, y, groups, gamma=None, *, num_groups
     Example:
         >>> import jax.numpy as jnp
         >>> from levjax import gp, selection
-        >>> x = jnp.linspace(0.0, 3.0, 12)[:, None]
-        >>> y = jnp.sin(x[:, 0]).at[8:].multiply(-1.0)  # the last group is reversed
-        >>> groups = jnp.arange(12) % 3 + 3 * (jnp.arange(12) >= 8)
-        >>> s = selection.group_cv_scores(gp.GPParams.create(1.0, 1.0, 0.1), x, y,
-        ...                               groups % 4)
+        >>> x = jnp.linspace(0.0, 3.0, 16)[:, None]
+        >>> groups = jnp.arange(16) % 4  # four interleaved demonstrators
+        >>> y = jnp.where(groups == 2, -1.0, 1.0) * jnp.sin(x[:, 0])  # group 2 reversed
+        >>> s = selection.group_cv_scores(gp.GPParams.create(1.0, 1.0, 0.1), x, y, groups)
         >>> int(jnp.argmin(s))
-        3
+        2
     """
     x, y, g, G, index, mmask = _prepared(x, y, groups, num_groups)
     gp.check_params(params, x.shape[1])
