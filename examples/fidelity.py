@@ -199,9 +199,10 @@ def plot(results, out: Path):
                 ax.text(j, i, f"{val:.2f}", ha="center", va="center", fontsize=7)
             i, j = gr["rule_choice"]
             ax.add_patch(plt.Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, lw=2.5, ec="k"))
-            ax.set_title(f"{gr['kind']}: mean γ of the {m} (box: rule's choice)", fontsize=9)
+            ax.set_title(f"{gr['kind']}: mean γ, {m}", fontsize=9)
             ax.set_xlabel("noise x")
             ax.set_ylabel("lengthscales x")
+    fig.suptitle("Mean leverage per true mode over the rule's grid (box: the rule's choice)")
     fig.colorbar(im, ax=axes, shrink=0.6)
     files.append(out / "fidelity_grid.png")
     fig.savefig(files[-1], dpi=110)
@@ -230,6 +231,7 @@ def main(argv=None):
     ap.add_argument("--partitions", type=int, default=2)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--only", choices=["conditions", "grid", "offset"], nargs="+")
+    ap.add_argument("--offsets", type=float, nargs="+", help="inexperienced offsets (m)")
     ap.add_argument(
         "--conditions", type=int, nargs="+", help="indices into CONDITIONS (default: all)"
     )
@@ -241,6 +243,7 @@ def main(argv=None):
     a_s = (1.0, 4.0) if args.quick else (0.5, 1.0, 2.0, 4.0, 8.0)
     b_s = (0.25, 1.0) if args.quick else (0.125, 0.25, 0.5, 1.0, 2.0)
     offsets = (0.4, 1.0) if args.quick else (0.3, 0.5, 0.7, 0.9, 1.1)
+    offsets = tuple(args.offsets) if args.offsets else offsets
     only = set(args.only or ("conditions", "grid", "offset"))
     path = out / "fidelity.json"
     results = json.loads(path.read_text()) if path.exists() else {}
@@ -256,11 +259,13 @@ def main(argv=None):
             if (r["condition"], r["kind"], r["seed"]) not in new
         ]
         results["conditions"] = old + rows  # earlier cells of other conditions are kept
+        path.write_text(json.dumps(results, indent=1))  # each study saved when done
     if "grid" in only:
         results["grid"] = [study_grid(seeds[0], k, args.partitions, a_s, b_s, True) for k in kinds]
+        path.write_text(json.dumps(results, indent=1))
     if "offset" in only:
         results["offset"] = study_offset(seeds, "front", args.partitions, offsets, True)
-    path.write_text(json.dumps(results, indent=1))
+        path.write_text(json.dumps(results, indent=1))
     files = plot(results, out) if {"grid", "offset"} <= set(results) else []
     for r in results.get("conditions", []):
         pm = " ".join(f"{m} {v:.2f}" for m, v in r["per_mode"].items())
