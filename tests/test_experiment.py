@@ -205,3 +205,19 @@ def test_seed_summary_spreads(first_run):
     assert "seeds [0, 1]" in text and "Leveraged GP" in text
     with pytest.raises(ValueError, match="seeds"):
         experiment.run_seeds(TINY, [1, 1], "unused")
+
+
+def test_run_seeds_writes_each_seed_and_the_summary(tmp_path, capsys):
+    cfg = dataclasses.replace(TINY, policies=("knn",), car_counts=(2,), runs=1)
+    summary = experiment.run_seeds(cfg, [3, 4], tmp_path, progress=False, plots=False)
+    for s in (3, 4):
+        res = json.loads((tmp_path / f"seed-{s}" / "results.json").read_text())
+        assert res["seed"] == s
+    assert summary["seeds"] == [3, 4]
+    assert json.loads((tmp_path / "summary.json").read_text())["seeds"] == [3, 4]
+    assert "KNN" in (tmp_path / "summary.md").read_text()
+    # the CLI's --seeds path reports a bad scale as one line (exit status 2)
+    assert (
+        cli.main(["reproduce", "--scale", "nope", "--seeds", "0", "1", "--out", str(tmp_path)]) == 2
+    )
+    assert "unknown scale" in capsys.readouterr().err
