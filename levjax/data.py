@@ -52,7 +52,9 @@ class Demonstrations:
 
 
 def _episodes(per_demonstrator: int, num_counts: int = 1) -> int:
-    return max(2, math.ceil(per_demonstrator / 20), int(num_counts))
+    # at least 4: an aggressive driver under correlated DART noise can end 3 episodes
+    # within 50 steps (measured: the demo scale's 50 samples failed with 3)
+    return max(4, math.ceil(per_demonstrator / 20), int(num_counts))
 
 
 def _collect_core(
