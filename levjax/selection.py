@@ -113,6 +113,20 @@ def _cv_core(params, xs, ys, mmask, gamma_groups, jitter, G, m):
     return jnp.where(ok, out, -jnp.inf), count, jnp.where(mmask, pt, jnp.nan)
 
 
+@partial(jax.jit, static_argnames=("G", "m", "aggregate"))
+def _grid_scores(base, a, b, xs, ys, mmask, jitter, *, G, m, aggregate):
+    """The rule's criterion at every ``(a_k, b_k)``: one compiled ``lax.map`` over the grid
+    (sequential, so memory stays one ``n x n`` problem)."""
+    ones = jnp.ones((G,), xs.dtype)
+
+    def one(ab):
+        p = base.replace(lengthscale=base.lengthscale * ab[0], noise=base.noise * ab[1])
+        tot, cnt, pt = _cv_core(p, xs, ys, mmask, ones, jitter, G, m)
+        return jnp.nanmedian(pt) if aggregate == "point" else jnp.median(tot / cnt)
+
+    return jax.lax.map(one, jnp.stack([a, b], axis=1))
+
+
 def _prepared(x, y, groups, num_groups):
     x, y = leverage._prepare_xy(x, y)
     g, G = leverage._validate_groups(groups, x.shape[0], num_groups, allow_padding=False)
@@ -222,14 +236,21 @@ def select_hyperparameters(
     base = base.astype(x.dtype)
     jit = gp.default_jitter(x.dtype) if jitter is None else float(jitter)
     xs, ys, mm = leverage._to_slots(x, index), leverage._to_slots(y, index), jnp.asarray(mmask)
-    ones = jnp.ones((G,), x.dtype)
-    scores = np.empty((a_s.size, b_s.size))
-    for i, a in enumerate(a_s):  # A * B small n x n problems; each one compiled call
-        for j, b in enumerate(b_s):
-            p = base.replace(lengthscale=base.lengthscale * a, noise=base.noise * b)
-            tot, cnt, pt = _cv_core(p, xs, ys, mm, ones, jit, G, mmask.shape[1])
-            agg = jnp.nanmedian(pt) if aggregate == "point" else jnp.median(tot / cnt)
-            scores[i, j] = float(agg)
+    aa, bb = np.meshgrid(a_s, b_s, indexing="ij")
+    scores = np.asarray(
+        _grid_scores(
+            base,
+            jnp.asarray(aa.ravel(), x.dtype),
+            jnp.asarray(bb.ravel(), x.dtype),
+            xs,
+            ys,
+            mm,
+            jit,
+            G=G,
+            m=mmask.shape[1],
+            aggregate=aggregate,
+        )
+    ).reshape(aa.shape)
     flat = int(np.argmax(np.where(np.isfinite(scores), scores, -np.inf)))
     best = (flat // b_s.size, flat % b_s.size)
     chosen = base.replace(
