@@ -44,6 +44,7 @@ import numpy as np
 
 from levjax import _checks, gp, leverage, linalg
 from levjax.kernels import leverage_factor, se_kernel
+from levjax.leverage._problem import _prepare_xy, _slots, _to_slots, _validate_groups
 
 __all__ = [
     "DEFAULT_LENGTHSCALE_SCALES",
@@ -128,9 +129,9 @@ def _grid_scores(base, a, b, xs, ys, mmask, jitter, *, G, m, aggregate):
 
 
 def _prepared(x, y, groups, num_groups):
-    x, y = leverage._prepare_xy(x, y)
-    g, G = leverage._validate_groups(groups, x.shape[0], num_groups, allow_padding=False)
-    index, mmask = leverage._slots(g, G)
+    x, y = _prepare_xy(x, y)
+    g, G = _validate_groups(groups, x.shape[0], num_groups, allow_padding=False)
+    index, mmask = _slots(g, G)
     return x, y, g, G, index, mmask
 
 
@@ -167,8 +168,8 @@ def group_cv_scores(params: gp.GPParams, x, y, groups, gamma=None, *, num_groups
     jit = gp.default_jitter(x.dtype) if jitter is None else float(jitter)
     total, count, _ = _cv_core(
         params.astype(x.dtype),
-        leverage._to_slots(x, index),
-        leverage._to_slots(y, index),
+        _to_slots(x, index),
+        _to_slots(y, index),
         jnp.asarray(mmask),
         gam,
         jit,
@@ -235,7 +236,7 @@ def select_hyperparameters(
     gp.check_params(base, x.shape[1])
     base = base.astype(x.dtype)
     jit = gp.default_jitter(x.dtype) if jitter is None else float(jitter)
-    xs, ys, mm = leverage._to_slots(x, index), leverage._to_slots(y, index), jnp.asarray(mmask)
+    xs, ys, mm = _to_slots(x, index), _to_slots(y, index), jnp.asarray(mmask)
     aa, bb = np.meshgrid(a_s, b_s, indexing="ij")
     scores = np.asarray(
         _grid_scores(

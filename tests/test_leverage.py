@@ -9,8 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from levjax import gp
+from levjax import data, gp
 from levjax import leverage as lv
+from levjax.leverage import _blocks, _naive, _problem
 
 PARAMS = gp.GPParams.create(1.0, 0.8, 0.2, dtype=jnp.float64)
 
@@ -49,32 +50,32 @@ def test_block_table_matches_naive(seed, G, m, p, equal):
 def test_incremental_updates_match_rebuild():
     x, y, groups, _ = random_problem(4, 6, 5, 2, equal=False)
     G = 6
-    index, mmask = lv._slots(groups, G)
-    prob = lv._problem(
+    index, mmask = _problem._slots(groups, G)
+    prob = _problem._problem(
         PARAMS,
-        lv._to_slots(jnp.asarray(x), index),
-        lv._to_slots(jnp.asarray(y), index),
+        _problem._to_slots(jnp.asarray(x), index),
+        _problem._to_slots(jnp.asarray(y), index),
         jnp.asarray(mmask),
         1e-10,
     )
     rng = np.random.default_rng(5)
     gamma = jnp.ones(G)
-    state = lv._block_init(prob, gamma)
-    move = jax.jit(lv._block_move)
+    state = _blocks._block_init(prob, gamma)
+    move = jax.jit(_blocks._block_move)
     for _ in range(25):  # many moves with no rebuild
         b = int(rng.integers(G))
         new = float(rng.uniform(-1, 1))
-        full = lv._block_init(prob, gamma.at[b].set(new))
+        full = _blocks._block_init(prob, gamma.at[b].set(new))
         state = move(prob, state, gamma, b, new, full.logdet)
         gamma = gamma.at[b].set(new)
-    rebuilt = lv._block_init(prob, gamma)
+    rebuilt = _blocks._block_init(prob, gamma)
     for name in ("stack", "w", "alpha"):
         a, r = getattr(state, name), getattr(rebuilt, name)
         np.testing.assert_allclose(a, r, rtol=1e-8, atol=1e-8 * float(jnp.abs(r).max()))
     # ... and the tables computed from the maintained state agree with a rebuild too.
     cand = jnp.broadcast_to(jnp.linspace(-1, 1, 7), (G, 7))
-    t_upd = lv._block_candidates(prob, lv._block_pre(prob, state, gamma), cand)[0]
-    t_new = lv._naive_table(prob, gamma, cand)
+    t_upd = _blocks._block_candidates(prob, _blocks._block_pre(prob, state, gamma), cand)[0]
+    t_new = _naive._naive_table(prob, gamma, cand)
     np.testing.assert_allclose(t_upd, t_new, rtol=1e-8)
 
 
@@ -115,6 +116,29 @@ def test_max_iters_respected(small):
     r0 = lv.optimize(PARAMS, x, y, groups, grid=11, max_iters=0)
     assert int(r0.num_iters) == 0
     np.testing.assert_allclose(r0.gamma, 1.0)
+
+
+def test_ascent_options_equal_keywords_and_share_one_compilation(small):
+    x, y, groups = small
+    opts = lv.AscentOptions(grid=11, max_iters=3)
+    a = lv.optimize(PARAMS, x, y, groups, options=opts)
+    b = lv.optimize(PARAMS, x, y, groups, grid=11, max_iters=3)
+    c = lv.optimize(PARAMS, x, y, groups, options=opts.replace(grid=21), grid=11)
+    for r in (b, c):
+        np.testing.assert_array_equal(a.gamma, r.gamma)
+        np.testing.assert_array_equal(a.lml_history, r.lml_history)
+    # hashable and canonical: an explicit grid given as a list or an array is one key
+    g1 = lv.AscentOptions(grid=[-1, 0, 1]).checked()
+    g2 = lv.AscentOptions(grid=np.array([-1.0, 0.0, 1.0])).checked()
+    assert g1 == g2 and hash(g1) == hash(g2) and g1.grid == (-1.0, 0.0, 1.0)
+    r3 = lv.optimize(PARAMS, x, y, groups, grid=np.array([-1.0, 0.0, 1.0]), refine=False)
+    assert set(np.asarray(r3.gamma).tolist()) <= {-1.0, 0.0, 1.0}
+    with pytest.raises(ValueError, match=r"unknown ascent options \['gird'\]"):
+        lv.optimize(PARAMS, x, y, groups, gird=11)
+    with pytest.raises(ValueError, match="options must be an AscentOptions"):
+        lv.optimize(PARAMS, x, y, groups, options={"grid": 11})
+    with pytest.raises(ValueError, match="refresh_every must be >= 1"):
+        lv.optimize(PARAMS, x, y, groups, refresh_every=0)
 
 
 def planted(seed, m=15):
@@ -234,7 +258,7 @@ def test_partition_keeps_groups_whole():
     groups = np.repeat(np.arange(10), rng.integers(5, 15, 10))
     n = groups.size
     x, y = rng.normal(size=(n, 3)), rng.normal(size=(n, 2))
-    xp, yp, gp_, index = lv.partition(x, y, groups, size=n // 3, key=jax.random.PRNGKey(0))
+    xp, yp, gp_, index = data.partition(x, y, groups, size=n // 3, key=jax.random.PRNGKey(0))
     assert xp.shape[0] == 3
     seen = index[index >= 0]
     assert sorted(seen.tolist()) == list(range(n))  # every point exactly once

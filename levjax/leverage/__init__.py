@@ -1,0 +1,326 @@
+r"""Leverage optimisation (paper §III-A): estimate each demonstrator's quality, unsupervised.
+
+Every group (demonstrator) ``g`` has one leverage :math:`\gamma_g \in [-1, 1]`, shared by its
+points. Starting from all :math:`\gamma = +1`, coordinate ascent on the GP log marginal
+likelihood line-searches *every* group's leverage over a grid (the whole ``(G, K)`` table in
+one vmapped call), moves the single group whose best candidate raises the LML most, and
+stops when no candidate improves it.
+
+Two exact ways to compute the table (identity 3, derived in ``docs/design.md``):
+
+``method="naive"``
+    one ``n x n`` Cholesky per (group, candidate), mapped sequentially with ``lax.map``
+    (bounded memory, LAPACK speed): the reference.
+``method="block"`` (default)
+    with :math:`M = K^{-1}`, :math:`T_u = W_u M`, :math:`T_v = W_v M` (``W_u``, ``W_v`` the
+    cross-group SE kernel scaled by the other points' ``cos``/``sin`` factors), the Schur
+    complement of the group's block gives every candidate from one ``m x m`` Cholesky.
+    Inside :func:`optimize` a move changes only the moved group's rows and columns of
+    ``K`` (rank ``2m``), so ``M``, ``T_u``, ``T_v`` and ``α = M y`` are updated by
+    Woodbury in ``O(n² m)`` instead of being rebuilt in ``O(n³)``; they are rebuilt from
+    scratch every ``refresh_every`` moves so that round-off cannot accumulate.
+
+Partitions (divide and conquer) are independent problems: :func:`optimize_partitions`
+vmaps the whole ascent over a leading partition axis and, when several JAX devices
+exist, shards that axis across them with ``shard_map``.
+
+Padding scheme (partitions of different sizes): a point whose group id is ``-1`` is
+padding. It is decoupled exactly (unit diagonal, no covariance, zero target) and does not
+count in the LML; group ids that have no points in a partition are empty groups there and
+are never moved (their ``gamma`` stays ``+1``).
+"""
+
+from __future__ import annotations
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from levjax import _checks, gp
+from levjax.leverage._ascent import (
+    AscentOptions,
+    _optimize_impl,
+    _table_impl,
+    make_grid,
+    resolve_options,
+)
+from levjax.leverage._problem import _prepare_xy, _slots, _to_slots, _validate_groups
+from levjax.leverage._shard import _batched_impl, _sharded_fn
+
+__all__ = [
+    "AscentOptions",
+    "LeverageResult",
+    "line_search_table",
+    "make_grid",
+    "optimize",
+    "optimize_partitions",
+]
+
+
+@flax.struct.dataclass
+class LeverageResult:
+    """Result of :func:`optimize` (leading partition axis ``P`` for :func:`optimize_partitions`).
+
+    Attributes:
+        gamma: ``(G,)`` optimised leverage of each group.
+        gamma_per_point: ``(n,)`` each point's leverage (``+1`` for padding points).
+        lml: final log marginal likelihood (recomputed from scratch).
+        lml_history: ``(max_iters + 1,)`` LML at the start and after every move; entries
+            after the last move repeat the final value.
+        num_iters: number of moves made.
+        converged: True when the ascent stopped because no candidate improved the LML
+            (False when ``max_iters`` stopped it).
+        params: the GP hyperparameters used (fitted or given).
+    """
+
+    gamma: jax.Array
+    gamma_per_point: jax.Array
+    lml: jax.Array
+    lml_history: jax.Array
+    num_iters: jax.Array
+    converged: jax.Array
+    params: gp.GPParams
+
+
+def _resolve_params(params, x, y, d):
+    dtype = jnp.result_type(x)
+    if params is None:
+        x, y = np.asarray(x).reshape(-1, d), np.asarray(y)
+        return gp.median_heuristic(x, y).astype(dtype), True
+    gp.check_params(params, d)
+    return params.astype(dtype), False
+
+
+def line_search_table(
+    params: gp.GPParams,
+    x,
+    y,
+    groups,
+    gamma_groups,
+    grid=21,
+    *,
+    method: str = "block",
+    num_groups: int | None = None,
+    jitter=None,
+):
+    """The line-search table: LML if group ``g`` alone were set to ``grid[k]``.
+
+    Args:
+        params: GP hyperparameters.
+        x: ``(n, d)`` inputs; y: ``(n,)`` or ``(n, p)`` outputs.
+        groups: ``(n,)`` int group ids in ``[0, G)``, every group non-empty.
+        gamma_groups: ``(G,)`` current leverages.
+        grid: odd int ``K`` (``linspace(-1, 1, K)``) or a ``(K,)`` array of candidates.
+        method: ``"block"`` (identity 3, default) or ``"naive"`` (one ``n x n`` Cholesky
+            per entry, mapped sequentially).
+        num_groups: ``G``; default ``max(groups) + 1``.
+        jitter: relative diagonal jitter (:func:`levjax.gp.default_jitter`).
+
+    Returns:
+        ``(G, K)`` array of log marginal likelihoods.
+    """
+    if method not in ("block", "naive"):
+        raise ValueError(f"method must be 'block' or 'naive', got {method!r}")
+    x, y = _prepare_xy(x, y)
+    n, d = x.shape
+    g, G = _validate_groups(groups, n, num_groups, allow_padding=False)
+    gp.check_params(params, d)
+    gamma_groups = _checks.as_array("gamma_groups", gamma_groups, (1,), x.dtype)
+    if gamma_groups.shape[0] != G:
+        raise ValueError(f"gamma_groups must have shape ({G},), got {tuple(gamma_groups.shape)}")
+    _checks.check_leverage("gamma_groups", gamma_groups)
+    grid = make_grid(grid, x.dtype)
+    index, mmask = _slots(g, G)
+    xs, ys = _to_slots(x, index), _to_slots(y, index)
+    return _table_impl(
+        params.astype(x.dtype), xs, ys, mmask, gamma_groups, grid, _jitter(jitter, x.dtype), method
+    )
+
+
+def _jitter(jitter, dtype) -> float:
+    return gp.default_jitter(dtype) if jitter is None else float(jitter)
+
+
+def optimize(
+    params: gp.GPParams | None,
+    x,
+    y,
+    groups,
+    *,
+    options: AscentOptions | None = None,
+    num_groups: int | None = None,
+    fit_params: bool = False,
+    fit_steps: int = 200,
+    jitter=None,
+    init_gamma=None,
+    **ascent,
+) -> LeverageResult:
+    """Optimise one leverage per group by coordinate ascent on the LML (one jitted loop).
+
+    Args:
+        params: GP hyperparameters, or ``None`` to fit them (see ``fit_params``).
+        x: ``(n, d)`` inputs; y: ``(n,)`` or ``(n, p)`` outputs.
+        groups: ``(n,)`` int group ids in ``[0, G)``; every group non-empty, ``G >= 2``.
+            ``groups = arange(n)`` gives per-datum leverages.
+        options: how the ascent runs (:class:`AscentOptions`: grid, refine, max_iters,
+            method, refresh_every, tol); default ``AscentOptions()``.
+        num_groups: ``G``; default ``max(groups) + 1``.
+        fit_params: fit the hyperparameters by maximising the LML at ``γ = 1`` (all points
+            treated as good) *once, before the ascent* — the default when ``params`` is
+            ``None`` (starting from :func:`levjax.gp.median_heuristic`). They are then
+            held fixed during the ascent, so the leverages explain the disagreement
+            between groups instead of an inflated noise level.
+        fit_steps: Adam steps of that fit.
+        jitter: relative diagonal jitter (:func:`levjax.gp.default_jitter`).
+        init_gamma: ``(G,)`` leverages to start the ascent from; default all ``+1`` (the
+            paper's start).
+        **ascent: fields of :class:`AscentOptions` given as keywords (they replace those
+            of ``options``), e.g. ``grid=11, max_iters=40``.
+
+    Returns:
+        :class:`LeverageResult`.
+
+    Examples:
+        Two groups agree with ``sin x``; the third is reversed and gets a negative
+        leverage:
+
+        >>> import jax.numpy as jnp
+        >>> from levjax import gp, leverage
+        >>> x = jnp.tile(jnp.linspace(0.0, 3.0, 20), 3)
+        >>> groups = jnp.repeat(jnp.arange(3), 20)
+        >>> y = jnp.where(groups == 2, -1.0, 1.0) * jnp.sin(x)
+        >>> params = gp.GPParams(amplitude=1.0, lengthscale=1.0, noise=0.1)
+        >>> res = leverage.optimize(params, x, y, groups, grid=11)
+        >>> [round(float(g), 1) for g in res.gamma]
+        [1.0, 1.0, -1.0]
+        >>> bool(res.lml > res.lml_history[0])
+        True
+    """
+    options = resolve_options(options, ascent)
+    x, y = _prepare_xy(x, y)
+    n, d = x.shape
+    g, G = _validate_groups(groups, n, num_groups, allow_padding=False)
+    params, fit_default = _resolve_params(params, x, y, d)
+    index, mmask = _slots(g, G)
+    if init_gamma is None:
+        init = jnp.ones((G,), x.dtype)
+    else:
+        init = np.asarray(init_gamma, np.float64)
+        if init.shape != (G,):
+            raise ValueError(f"init_gamma must have shape ({G},), got {init.shape}")
+        _checks.check_leverage("init_gamma", init)
+        init = jnp.asarray(init, x.dtype)
+    out = _optimize_impl(
+        params,
+        _to_slots(x, index),
+        _to_slots(y, index),
+        jnp.asarray(mmask),
+        jnp.asarray(g),
+        _jitter(jitter, x.dtype),
+        init,
+        options=options,
+        fit_steps=int(fit_steps) if (fit_params or fit_default) else 0,
+    )
+    return LeverageResult(*out)
+
+
+def optimize_partitions(
+    params: gp.GPParams | None,
+    x,
+    y,
+    groups,
+    *,
+    options: AscentOptions | None = None,
+    num_groups: int | None = None,
+    fit_params: bool = False,
+    fit_steps: int = 200,
+    jitter=None,
+    devices=None,
+    vectorize: str = "auto",
+    **ascent,
+) -> LeverageResult:
+    """:func:`optimize` on many independent partitions in one vmapped (and sharded) call.
+
+    Args:
+        params: shared GP hyperparameters, or ``None`` to fit them on each partition
+            (vmapped) at ``γ = 1`` before its ascent.
+        x: ``(P, n, d)``; y: ``(P, n)`` or ``(P, n, p)``; groups: ``(P, n)`` int.
+            Partitions of different sizes are padded to a common ``n``: a point whose
+            group id is ``-1`` is padding (see the module docs). Group ids are local to
+            each partition, in ``[0, G)``; an id with no points in a partition is an empty
+            group there (never moved, ``gamma = 1``).
+        devices: the devices to shard the partition axis over (``shard_map``); default
+            all of ``jax.devices()``. ``P`` need not be a multiple of the device count
+            (padded with copies, then dropped).
+        vectorize: how each device runs its partitions inside the one compiled call:
+            ``"vmap"`` (one batched ascent: fills an accelerator, but every partition
+            runs as many iterations as the slowest) or ``"map"`` (``lax.map``, one after
+            another, each stopping on its own: faster on CPU, where one partition already
+            keeps the cores busy). ``"auto"`` (default) picks ``"map"`` on CPU and
+            ``"vmap"`` elsewhere. Results are identical.
+        options, num_groups, fit_params, fit_steps, jitter, **ascent: as :func:`optimize`.
+
+    Returns:
+        :class:`LeverageResult` with a leading partition axis ``P`` on every field.
+
+    Examples:
+        Two partitions of three groups each; partition 1 has its reversed group first
+        and one group padded away (id ``-1``):
+
+        >>> import jax.numpy as jnp
+        >>> from levjax import gp, leverage
+        >>> x = jnp.tile(jnp.linspace(0.0, 3.0, 20), 3)
+        >>> sign = jnp.array([[1.0, 1.0, -1.0], [-1.0, 1.0, 1.0]])
+        >>> groups = jnp.repeat(jnp.arange(3), 20)
+        >>> y = jnp.stack([sign[p][groups] * jnp.sin(x) for p in range(2)])
+        >>> groups = jnp.stack([groups, groups])
+        >>> params = gp.GPParams(amplitude=1.0, lengthscale=1.0, noise=0.1)
+        >>> res = leverage.optimize_partitions(params, jnp.stack([x, x]), y, groups, grid=11)
+        >>> res.gamma.shape
+        (2, 3)
+        >>> [[round(float(g), 1) for g in row] for row in res.gamma]
+        [[1.0, 1.0, -1.0], [-1.0, 1.0, 1.0]]
+    """
+    options = resolve_options(options, ascent)
+    x, y = _prepare_xy(x, y, lead=(0,))
+    P, n, d = x.shape
+    garr = np.asarray(groups)
+    if garr.shape != (P, n):
+        raise ValueError(f"groups must have shape ({P}, {n}), got {garr.shape}")
+    checked = [
+        _validate_groups(garr[i], n, num_groups, allow_padding=True, where=f"[{i}]")
+        for i in range(P)
+    ]
+    G = max(Gi for _, Gi in checked) if num_groups is None else int(num_groups)
+    m_max = max(int(np.bincount(gi[gi >= 0], minlength=G).max()) for gi, _ in checked)
+    slots = [_slots(gi, G, m_max) for gi, _ in checked]
+    mmask = np.stack([sl[1] for sl in slots])
+    garr = np.stack([gi for gi, _ in checked])
+    xs = jnp.stack([_to_slots(x[i], sl[0]) for i, sl in enumerate(slots)])
+    ys = jnp.stack([_to_slots(y[i], sl[0]) for i, sl in enumerate(slots)])
+    real = garr >= 0
+    params, fit_default = _resolve_params(params, np.asarray(x)[real], np.asarray(y)[real], d)
+    if vectorize == "auto":
+        vectorize = "map" if jax.default_backend() == "cpu" else "vmap"
+    if vectorize not in ("vmap", "map"):
+        raise ValueError(f"vectorize must be 'auto', 'vmap' or 'map', got {vectorize!r}")
+    static = dict(
+        options=options,
+        fit_steps=int(fit_steps) if (fit_params or fit_default) else 0,
+        vectorize=vectorize,
+    )
+    ones = jnp.ones((G,), x.dtype)
+
+    devices = tuple(jax.devices() if devices is None else devices)
+    arrays = [xs, ys, jnp.asarray(mmask), jnp.asarray(garr)]
+    shared = (params, _jitter(jitter, x.dtype), ones)
+    if len(devices) > 1:
+        pad = (-P) % len(devices)
+        if pad:
+            arrays = [jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]) for a in arrays]
+        out = _sharded_fn(devices, tuple(sorted(static.items())))(shared, *arrays)
+        out = jax.tree_util.tree_map(lambda a: a[:P], out)
+    else:
+        out = _batched_impl(shared, *arrays, **static)
+    return LeverageResult(*out)

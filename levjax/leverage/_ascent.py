@@ -1,0 +1,269 @@
+"""The coordinate ascent: line-search tables and one ``lax.while_loop`` of moves."""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from levjax import _checks, gp
+from levjax.leverage._blocks import _block_candidates, _block_init, _block_move, _block_pre
+from levjax.leverage._naive import _naive_table
+from levjax.leverage._problem import _full_lml, _problem
+
+__all__ = ["AscentOptions", "make_grid"]
+
+
+def make_grid(grid, dtype=jnp.float32):
+    """The candidate leverages: an int ``K`` gives ``linspace(-1, 1, K)``; arrays pass through."""
+    if isinstance(grid, int | np.integer):
+        if grid < 3 or grid % 2 == 0:
+            raise ValueError(f"grid must be an odd int >= 3 (to include -1, 0, +1), got {grid}")
+        return jnp.linspace(-1.0, 1.0, int(grid), dtype=dtype)
+    g = _checks.as_array("grid", grid, (1,), dtype)
+    if g.shape[0] < 1:
+        raise ValueError("grid must hold at least one value")
+    _checks.check_leverage("grid", g)
+    return g
+
+
+def _table_fn(prob, gamma_groups, method, state=None):
+    """Line-search functions for the current leverages.
+
+    Returns ``(table, single)``: ``table(cand (G, K))`` and ``single(b, values (K,))`` (one
+    group only), each giving ``(lml, log|K| after the move or None)``. The block
+    precomputation is done once and shared by both.
+    """
+    if method == "naive":
+
+        def single_naive(b, values):
+            lml = lax.map(lambda v: _full_lml(prob, gamma_groups.at[b].set(v)), values)
+            return lml, None
+
+        return (lambda cand: (_naive_table(prob, gamma_groups, cand), None)), single_naive
+    if state is None:
+        state = _block_init(prob, gamma_groups)
+    pre = _block_pre(prob, state, gamma_groups)
+
+    def table(cand):
+        lml, logdet_s = _block_candidates(prob, pre, cand)
+        return lml, pre.logdet_rr[:, None] + logdet_s
+
+    def single(b, values):
+        pre_b = jax.tree_util.tree_map(lambda a: lax.dynamic_slice_in_dim(a, b, 1), pre)
+        mm_b = lax.dynamic_slice_in_dim(prob.member_mask, b, 1)
+        lml, logdet_s = _block_candidates(prob, pre_b, values[None], mm_b)
+        return lml[0], pre_b.logdet_rr[0] + logdet_s[0]
+
+    return table, single
+
+
+@partial(jax.jit, static_argnames=("method",))
+def _table_impl(params, x, y2, member_mask, gamma_groups, grid, jitter, method):
+    prob = _problem(params, x, y2, member_mask, jitter)
+    cand = jnp.broadcast_to(grid, (member_mask.shape[0], grid.shape[0]))
+    return _table_fn(prob, gamma_groups, method)[0](cand)[0]
+
+
+def _refine_grid(best, grid, num):
+    """``num`` fine candidates spanning ± one coarse step around ``best`` (clipped)."""
+    h = 2.0 / max(grid.shape[0] - 1, 1) if grid.shape[0] > 1 else 0.1
+    offs = jnp.linspace(-1.0, 1.0, num, dtype=grid.dtype) * h
+    return jnp.clip(best + offs, -1.0, 1.0)
+
+
+def _ascent(prob, grid, *, max_iters, refine, method, refresh_every, tol, init_gamma):
+    """Coordinate ascent as one ``lax.while_loop``; traceable and vmappable.
+
+    Each iteration: the ``(G, K)`` table on the coarse grid picks the group ``b`` whose best
+    candidate raises the LML most. If that raises the LML by more than the tolerance the
+    move is made — with ``refine``, to the best of a fine grid around that candidate for
+    group ``b`` alone (the coarse value is on the fine grid, so this never does worse);
+    otherwise the loop stops (converged: no coarse candidate improves the LML).
+    """
+    G = prob.member_mask.shape[0]
+    dtype = prob.x.dtype
+    gamma0 = init_gamma.astype(dtype)
+    num_fine = 11
+    coarse = jnp.broadcast_to(grid, (G, grid.shape[0]))
+
+    def propose(gamma, state):
+        table_fn, single_fn = _table_fn(prob, gamma, method, state)
+        lml, logdet = table_fn(coarse)
+        flat = jnp.argmax(lml)
+        b, k = flat // lml.shape[1], flat % lml.shape[1]
+        best, new = lml[b, k], coarse[b, k]
+        logdet_new = None if logdet is None else logdet[b, k]
+        coarse_best = best
+        if refine:
+            values = _refine_grid(new, grid, num_fine)
+            lml_f, logdet_f = single_fn(b, values)
+            j = jnp.argmax(lml_f)
+            better = lml_f[j] > best
+            best = jnp.where(better, lml_f[j], best)
+            new = jnp.where(better, values[j], new)
+            if logdet_new is not None:
+                logdet_new = jnp.where(better, logdet_f[j], logdet_new)
+        return b, new, best, coarse_best, logdet_new
+
+    lml0 = _full_lml(prob, gamma0)
+    state0 = _block_init(prob, gamma0) if method == "block" else None
+    hist0 = jnp.full((max_iters + 1,), lml0, dtype)
+
+    def cond(carry):
+        it, _, _, _, _, done, _ = carry
+        return (it < max_iters) & ~done
+
+    def body(carry):
+        it, gamma, lml, hist, state, _, step = carry
+        b, new, best_lml, coarse_best, logdet_new = propose(gamma, state)
+        threshold = tol * jnp.maximum(1.0, jnp.abs(lml))
+        # Converged when no *coarse* candidate improves; refining only polishes a real move.
+        improve = (coarse_best > lml + threshold) & (new != gamma[b])
+        if method == "block":
+            # ``step`` counts loop trips and never depends on the data, so under vmap (many
+            # partitions) it stays unbatched and this remains a real branch, not a select
+            # that would rebuild every partition at every trip.
+            rebuild = ((step + 1) % refresh_every) == 0
+            moved = lax.cond(
+                rebuild,
+                lambda: _block_init(prob, gamma.at[b].set(new)),
+                lambda: _block_move(prob, state, gamma, b, new, logdet_new),
+            )
+            state = jax.tree_util.tree_map(lambda a, o: jnp.where(improve, a, o), moved, state)
+        gamma = jnp.where(improve, gamma.at[b].set(new), gamma)
+        lml = jnp.where(improve, best_lml, lml)
+        it = it + improve.astype(it.dtype)
+        hist = jnp.where(improve, hist.at[it].set(lml), hist)
+        return it, gamma, lml, hist, state, ~improve, step + 1
+
+    zero = jnp.zeros((), jnp.int32)
+    carry0 = (zero, gamma0, lml0, hist0, state0, jnp.zeros((), bool), zero)
+    it, gamma, _, hist, _, done, _ = lax.while_loop(cond, body, carry0)
+    final = _full_lml(prob, gamma)
+    # Pad the history after the last move with the final value (monotone, plot-friendly).
+    hist = jnp.where(jnp.arange(max_iters + 1) > it, hist[it], hist)
+    return gamma, final, hist, it, done
+
+
+def _default_tol(dtype):
+    return 1e-9 if jnp.dtype(dtype) == jnp.float64 else 1e-5
+
+
+class AscentOptions(NamedTuple):
+    """How the coordinate ascent runs: one hashable value, a static argument of the
+    compiled ascent (two equal options share one compilation).
+
+    Attributes:
+        grid: odd int ``K`` (evenly spaced on ``[-1, 1]``, including -1, 0, +1) or a
+            tuple of explicit candidates in ``[-1, 1]``.
+        refine: after the coarse table has chosen the group to move and its value, also
+            line-search that group on a finer grid (11 points spanning ± one coarse step).
+        max_iters: cap on the number of moves; ``None`` means ``5 * G``.
+        method: ``"block"`` (identity 3, default) or ``"naive"`` (reference; slow).
+        refresh_every: rebuild the block state from scratch after this many moves.
+        tol: a move must raise the LML by more than ``tol * max(1, |LML|)``; ``None``
+            means ``1e-9`` (float64) / ``1e-5`` (float32).
+
+    Examples:
+        >>> from levjax.leverage import AscentOptions
+        >>> AscentOptions(grid=11, max_iters=40).replace(method="naive").method
+        'naive'
+        >>> AscentOptions(grid=[-1, 0, 1]).checked().grid
+        (-1.0, 0.0, 1.0)
+    """
+
+    grid: int | tuple = 21
+    refine: bool = True
+    max_iters: int | None = None
+    method: str = "block"
+    refresh_every: int = 10
+    tol: float | None = None
+
+    def replace(self, **changes) -> AscentOptions:
+        """A copy with ``changes`` (unknown names raise ``ValueError`` naming them)."""
+        unknown = sorted(set(changes) - set(self._fields))
+        if unknown:
+            raise ValueError(f"unknown ascent options {unknown}; use {list(self._fields)}")
+        return self._replace(**changes)
+
+    def checked(self) -> AscentOptions:
+        """Validated, with ``grid`` as an int or a tuple of floats (hashable)."""
+        if self.method not in ("block", "naive"):
+            raise ValueError(f"method must be 'block' or 'naive', got {self.method!r}")
+        if self.max_iters is not None and int(self.max_iters) < 0:
+            raise ValueError(f"max_iters must be >= 0, got {self.max_iters}")
+        if int(self.refresh_every) < 1:
+            raise ValueError(f"refresh_every must be >= 1, got {self.refresh_every}")
+        grid = self.grid
+        if isinstance(grid, int | np.integer):
+            make_grid(int(grid))  # validates
+            grid = int(grid)
+        else:
+            g = np.asarray(grid, np.float64).reshape(-1)
+            if g.size < 1:
+                raise ValueError("grid must hold at least one value")
+            _checks.check_leverage("grid", g)
+            grid = tuple(float(v) for v in g)
+        return AscentOptions(
+            grid=grid,
+            refine=bool(self.refine),
+            max_iters=None if self.max_iters is None else int(self.max_iters),
+            method=self.method,
+            refresh_every=int(self.refresh_every),
+            tol=None if self.tol is None else float(self.tol),
+        )
+
+
+def resolve_options(options: AscentOptions | None, overrides: dict) -> AscentOptions:
+    """``options`` (default :class:`AscentOptions`) with keyword ``overrides``, checked."""
+    if options is not None and not isinstance(options, AscentOptions):
+        raise ValueError(f"options must be an AscentOptions, got {type(options).__name__}")
+    return (options or AscentOptions()).replace(**overrides).checked()
+
+
+def _optimize_core(
+    params,
+    x,
+    y2,
+    member_mask,
+    groups,
+    jitter,
+    init_gamma,
+    *,
+    options: AscentOptions,
+    fit_steps: int,
+):
+    """Fit (optionally), then ascend, one problem in slot layout; traceable."""
+    if fit_steps:
+        ones = jnp.ones((x.shape[0],), x.dtype)
+        mask = member_mask.reshape(-1)
+        params, _ = gp.fit_core(
+            params.to_unconstrained(), x, y2, ones, jitter, fit_steps, 0.05, mask
+        )
+    prob = _problem(params, x, y2, member_mask, jitter)
+    dtype = x.dtype
+    tol = _default_tol(dtype) if options.tol is None else options.tol
+    max_iters = 5 * member_mask.shape[0] if options.max_iters is None else options.max_iters
+    out = _ascent(
+        prob,
+        make_grid(options.grid, dtype),
+        max_iters=max_iters,
+        refine=options.refine,
+        method=options.method,
+        refresh_every=options.refresh_every,
+        tol=tol,
+        init_gamma=init_gamma,
+    )
+    gamma, final, hist, it, done = out
+    # Each original point's leverage (``groups`` in the caller's order; -1 = padding -> 1).
+    gpt = jnp.where(groups >= 0, gamma[jnp.maximum(groups, 0)], 1.0)
+    return gamma, gpt, final, hist, it, done, params
+
+
+_STATIC = ("options", "fit_steps")
+_optimize_impl = jax.jit(_optimize_core, static_argnames=_STATIC)
