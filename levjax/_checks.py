@@ -13,6 +13,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+__all__ = [
+    "as_array",
+    "check_finite",
+    "check_leverage",
+    "check_positive",
+    "check_same_length",
+    "check_training_data",
+    "float_dtype",
+    "is_concrete",
+]
+
 
 def is_concrete(*xs) -> bool:
     """True when none of ``xs`` (arrays or pytrees of arrays) is a JAX tracer."""

@@ -9,6 +9,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
 
+__all__ = ["atomic_write", "progress"]
+
 
 def progress(iterable=None, *, total=None, desc="", enabled=True, **kwargs):
     """A tqdm bar when ``enabled`` and tqdm (the ``progress`` extra) is installed;

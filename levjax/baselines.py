@@ -36,6 +36,22 @@ import numpy as np
 from levjax import _checks, gp, linalg, nn
 from levjax.kernels import se_kernel, sq_dist
 
+__all__ = [
+    "DEFAULT_K",
+    "KINDS",
+    "NETWORK_KINDS",
+    "GPPolicy",
+    "KNNPolicy",
+    "apply_gp",
+    "apply_knn",
+    "fit_gp_params",
+    "gp_policy",
+    "knn_policy",
+    "leveraged_gp_policy",
+    "make_policy",
+    "robust_gp_policy",
+]
+
 #: kind -> does it use leverages?
 KINDS = {
     "gp": False,

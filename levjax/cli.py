@@ -12,6 +12,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+__all__ = ["main"]
+
 BENCHMARKS = ("gp_lml.py", "leverage.py", "simulator.py", "training.py")
 
 

@@ -25,6 +25,8 @@ import numpy as np
 from levjax.sim import env
 from levjax.sim.track import Track
 
+__all__ = ["DEFAULT_CAR_COUNTS", "Scores", "evaluate", "scenarios"]
+
 DEFAULT_CAR_COUNTS = (5, 10, 15, 20, 25, 30)
 
 

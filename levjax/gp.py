@@ -32,6 +32,21 @@ import optax
 from levjax import _checks, linalg
 from levjax.kernels import leverage_factor, se_kernel
 
+__all__ = [
+    "FitResult",
+    "GPParams",
+    "GPPosterior",
+    "NotPositiveDefiniteError",
+    "check_params",
+    "default_jitter",
+    "fit_hyperparameters",
+    "log_marginal_likelihood",
+    "median_heuristic",
+    "noisy_gram",
+    "posterior",
+    "predict",
+]
+
 
 class NotPositiveDefiniteError(ValueError):
     """The noisy Gram matrix could not be Cholesky-factorised even with jitter."""

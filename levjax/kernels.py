@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+__all__ = ["leverage_factor", "leverage_gram", "leveraged_gram", "se_kernel", "sq_dist"]
+
 
 def _scaled(x, lengthscale):
     return x / jnp.asarray(lengthscale, x.dtype)

@@ -21,6 +21,8 @@ import jax.numpy as jnp
 from jax import lax
 from jax.scipy.linalg import solve_triangular
 
+__all__ = ["BLOCK_SIZE", "DIRECT_MAX", "cho_solve", "chol_logdet", "cholesky", "solve_lower"]
+
 #: Largest matrix factorised by one backend Cholesky call; larger ones are blocked.
 DIRECT_MAX = 8192
 #: Default block size of the blocked algorithms.

@@ -40,6 +40,20 @@ import optax
 from levjax import _checks, _io
 from levjax._io import atomic_write
 
+__all__ = [
+    "FORMAT",
+    "MLP",
+    "MLPPolicy",
+    "apply_policy",
+    "input_stats",
+    "leveraged_loss",
+    "load",
+    "save",
+    "standardize",
+    "train",
+    "weight_norm",
+]
+
 FORMAT = "levjax.nn.MLPPolicy/1"
 
 

@@ -12,8 +12,18 @@ from pathlib import Path
 
 import numpy as np
 
-from levjax.experiment import LABELS, TRACKS
+from levjax.experiment.names import LABELS, TRACKS
 from levjax.sim import track as trk
+
+__all__ = [
+    "MODE_COLOURS",
+    "POLICY_COLOURS",
+    "all_figures",
+    "flow_figure",
+    "leverage_figure",
+    "metrics_figure",
+    "trajectory_figure",
+]
 
 MODE_COLOURS = {"safe": "tab:blue", "inexperienced": "tab:green", "aggressive": "tab:red"}
 POLICY_COLOURS = {

@@ -26,6 +26,18 @@ import jax.numpy as jnp
 
 from levjax.sim.track import LANE_WIDTH
 
+__all__ = [
+    "AGGRESSIVE",
+    "INEXPERIENCED",
+    "INEXPERIENCED_OFFSET",
+    "MODES",
+    "MODE_NAMES",
+    "SAFE",
+    "DriverParams",
+    "driver_policy",
+    "sample_demonstrators",
+]
+
 SAFE, INEXPERIENCED, AGGRESSIVE = 0, 1, 2
 MODES = {"safe": SAFE, "inexperienced": INEXPERIENCED, "aggressive": AGGRESSIVE}
 MODE_NAMES = {v: k for k, v in MODES.items()}

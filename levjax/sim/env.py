@@ -45,6 +45,30 @@ from levjax.sim.track import (
     to_cartesian,
 )
 
+__all__ = [
+    "DEFAULT_PARAMS",
+    "FEATURE_KINDS",
+    "Scenario",
+    "SimParams",
+    "State",
+    "Trajectory",
+    "collides",
+    "controller",
+    "feature_dim",
+    "features",
+    "integrate",
+    "is_off_road",
+    "make_batched_rollout",
+    "make_scenario",
+    "max_rows",
+    "num_steps",
+    "reset",
+    "rollout",
+    "rollout_batch",
+    "sample_scenarios",
+    "step",
+]
+
 FEATURE_KINDS = {"front": 4, "front_back": 7}
 
 

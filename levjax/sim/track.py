@@ -17,6 +17,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+__all__ = [
+    "LANE_WIDTH",
+    "NUM_LANES",
+    "Track",
+    "centreline",
+    "curvature",
+    "curved",
+    "from_segments",
+    "lane_centre",
+    "lane_of",
+    "project",
+    "straight",
+    "to_cartesian",
+]
+
 NUM_LANES = 3
 LANE_WIDTH = 3.5
 

@@ -1,0 +1,87 @@
+"""The paper's §IV pipeline: collect → leverages → train → evaluate → report.
+
+Modules: :mod:`~levjax.experiment.config` (:class:`Config`, :data:`SCALES`),
+:mod:`~levjax.experiment.stages` (one function per stage), :mod:`~levjax.experiment.cache`,
+:mod:`~levjax.experiment.pipeline` (:func:`run`, :func:`run_seeds`),
+:mod:`~levjax.experiment.report` (markdown), :mod:`~levjax.experiment.figures` (PNG; reads
+only a results dict, so it imports no learner), :mod:`~levjax.experiment.flow` (Fig. 4 data).
+Names are imported from their submodule on first use, so ``import levjax.experiment.figures``
+loads neither the learners nor the simulator.
+
+:func:`run` executes every stage for a :class:`Config` and writes into ``out``:
+
+* ``results.json`` — every number, the config, the seeds, the library versions, timings;
+* ``report.md`` — the tables;
+* ``fig4_flow.png``, ``fig5_leverages.png``, ``fig6_metrics.png``,
+  ``fig7_trajectories.png`` — the paper's figures (when matplotlib is installed);
+* ``cache/`` — intermediate results (demonstrations, leverages, trained networks,
+  evaluations), each file named by a hash of exactly the configuration it depends on.
+  A re-run with the same config loads them instead of recomputing; a changed setting
+  recomputes the stages that depend on it (and only those). Cache files are written
+  atomically, loaded without pickle, and a damaged one raises :class:`CacheError`.
+
+Stages, per feature kind (``front`` 4-d, ``front_back`` 7-d):
+
+1. **collect** ``max(gp_partitions, dnn_partitions)`` partitions of 20 demonstrators
+   (14 safe, 3 inexperienced, 3 aggressive by default), alternately on the straight and
+   the curved track;
+2. **leverages**: features are standardised (statistics of all partitions) and outputs
+   centred (their mean removed); hyperparameters (one lengthscale per feature) are
+   chosen on ``fit_points`` points of the first partition by ``leverage_rule`` (default:
+   the robust leave-one-demonstrator-out rule of :mod:`levjax.selection`, no hand-set
+   factor), then every partition's demonstrator leverages are optimised in one
+   :func:`levjax.leverage.optimize_partitions` call;
+3. **train** every policy of :data:`POLICIES` (the GP-family and KNN on the first
+   ``gp_partitions`` partitions, the leveraged DNN and BC on the first
+   ``dnn_partitions``, the DNN-small on the GP's data);
+4. **evaluate** each policy on both tracks over ``car_counts`` x ``runs`` random
+   scenarios (the same scenarios for every policy).
+"""
+
+from __future__ import annotations
+
+import importlib
+
+#: public name -> submodule that defines it
+_EXPORTS = {
+    "POLICIES": "names",
+    "LABELS": "names",
+    "TRACKS": "names",
+    "Config": "config",
+    "SCALES": "config",
+    "config_for": "config",
+    "CacheError": "cache",
+    "check_output_dir": "cache",
+    "collect_options": "stages",
+    "collect_stage": "stages",
+    "collection_plan": "stages",
+    "evaluate_stage": "stages",
+    "leverage_hyperparameters": "stages",
+    "leverage_stage": "stages",
+    "leverage_summary": "stages",
+    "make_tracks": "stages",
+    "train_policy": "stages",
+    "flow_fields": "flow",
+    "run": "pipeline",
+    "run_seeds": "pipeline",
+    "versions": "pipeline",
+    "render_report": "report",
+    "render_seed_summary": "report",
+    "summarize_seeds": "report",
+    "summary_rows": "report",
+    "all_figures": "figures",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))

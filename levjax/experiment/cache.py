@@ -1,0 +1,82 @@
+"""The stage cache: files named by a hash of exactly what they depend on, written
+atomically, loaded without pickle."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from levjax._io import atomic_write
+
+__all__ = ["CacheError", "check_output_dir"]
+
+
+class CacheError(RuntimeError):
+    """A cache file exists but cannot be read."""
+
+
+def _digest(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+class _Cache:
+    def __init__(self, root: Path, enabled: bool = True):
+        self.root, self.enabled = root, enabled
+        root.mkdir(parents=True, exist_ok=True)
+        self.hits: list[str] = []
+
+    def path(self, stage: str, key: str, suffix: str) -> Path:
+        return self.root / f"{stage}-{key}{suffix}"
+
+    def load(self, stage, key, suffix, loader):
+        """``loader(path)`` of a cached file, or None when absent (or the cache is off);
+        any failure to read it is a :class:`CacheError`."""
+        path = self.path(stage, key, suffix)
+        if not (self.enabled and path.exists()):
+            return None
+        try:
+            out = loader(path)
+        except Exception as err:
+            raise CacheError(_damaged(path, err)) from None
+        self.hits.append(path.name)
+        return out
+
+    def load_npz(self, stage, key):
+        return self.load(stage, key, ".npz", _read_npz)
+
+    def save_npz(self, stage, key, **arrays):
+        atomic_write(self.path(stage, key, ".npz"), lambda f: np.savez(f, **arrays))
+
+    def load_json(self, stage, key):
+        return self.load(stage, key, ".json", lambda p: json.loads(p.read_text()))
+
+    def save_json(self, stage, key, obj):
+        atomic_write(self.path(stage, key, ".json"), lambda f: f.write(json.dumps(obj).encode()))
+
+
+def _read_npz(path):
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _damaged(path, err) -> str:
+    return (
+        f"cache file {path} is damaged ({type(err).__name__}); delete it "
+        "(or the whole cache folder) or re-run with --fresh"
+    )
+
+
+def check_output_dir(out) -> Path:
+    """Create ``out`` if needed and make sure it is writable (``OSError`` otherwise)."""
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".probe"):
+            pass
+    except OSError as err:
+        raise OSError(f"output directory {out} is not writable: {err.strerror or err}") from None
+    return out

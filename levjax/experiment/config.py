@@ -1,0 +1,107 @@
+"""The pipeline's configuration: :class:`Config`, the built-in :data:`SCALES`."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+from levjax import baselines
+from levjax import evaluate as ev
+from levjax.experiment.names import POLICIES
+from levjax.sim import drivers as drv
+
+__all__ = ["SCALES", "Config", "config_for"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Everything the pipeline depends on (all JSON-able)."""
+
+    scale: str = "paper"
+    seed: int = 0
+    kinds: tuple = ("front", "front_back")
+    policies: tuple = tuple(POLICIES)
+    mix: tuple = (("safe", 14), ("inexperienced", 3), ("aggressive", 3))
+    per_demonstrator: int = 100
+    # Traffic densities: every demonstrator's episodes cycle through these car counts
+    # (each partition holds all of them). Dense traffic: with 15 cars even a network
+    # trained on the safe demonstrators alone collided in 90 % of 30-car runs; with 30 it
+    # had no collision at 5-30 cars. (The previous design, one density per partition,
+    # was worse at paper scale: on sparse partitions the aggressive drivers seldom see
+    # a car and look safe.)
+    collect_cars: tuple = (30,)
+    # DART-style execution noise of the demonstrators: x their own level and correlation
+    # time (s; 0 = white), and random start poses (m, rad) — state-coverage levers.
+    # Correlated noise (x 2, 1 s) makes every driver sway across its lane, so safe and
+    # inexperienced drivers visit the same lane deviations (measured on held-out seeds
+    # 10, 11 with the cv rule: safe 0.88-0.99 -> 1.00, aggressive -0.12..-0.03 ->
+    # -0.02..0.05; random starts changed nothing, cars 5-30 per demonstrator made the 4-d
+    # safe leverages worse: 0.66-0.85; see examples/fidelity.py and the README).
+    noise_scale: float = 2.0
+    noise_time: float = 1.0
+    start_offset: float = 0.0
+    start_heading: float = 0.0
+    inexperienced_offset: tuple = drv.INEXPERIENCED_OFFSET
+    gp_partitions: int = 2
+    dnn_partitions: int = 10
+    track_length: float = 1000.0
+    grid: int = 21
+    fit_points: int = 1000
+    fit_steps: int = 200
+    # Hyperparameters of the leverage ascent: "cv" = the robust leave-one-demonstrator-
+    # out rule (levjax.selection.select_hyperparameters) on the first partition, "fit" =
+    # the LML fit at γ = 1 itself. Outputs are centred (their mean over all partitions
+    # removed) for the ascent: a leverage scales and flips the GP's function, so with
+    # the zero-mean prior and cos θ ≈ 1 any γ < 1 paid for the cos channel's mean.
+    leverage_rule: str = "cv"
+    hidden_front: tuple = (256, 256)
+    hidden_front_back: tuple = (512, 512)
+    epochs: int = 1000
+    learning_rate: float = 1e-2
+    batch_size: int | None = None
+    schedule: str = "constant"
+    knn_k: int = baselines.DEFAULT_K
+    robust_iters: int = 10
+    car_counts: tuple = ev.DEFAULT_CAR_COUNTS
+    runs: int = 30
+    trajectory_cars: int = 20
+
+    def hidden(self, kind: str) -> tuple:
+        return tuple(self.hidden_front if kind == "front" else self.hidden_front_back)
+
+    @property
+    def num_partitions(self) -> int:
+        return max(self.gp_partitions, self.dnn_partitions)
+
+    def as_dict(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+
+#: The built-in scales. ``demo`` is a reduced run (fewer and smaller partitions, fewer
+#: epochs and runs) that finishes in a few minutes on 2 CPU cores; ``paper`` is §IV.
+SCALES = {
+    "paper": Config(),
+    "demo": Config(
+        scale="demo",
+        per_demonstrator=50,
+        gp_partitions=2,
+        dnn_partitions=4,
+        fit_points=500,
+        fit_steps=100,
+        hidden_front=(64, 64),
+        hidden_front_back=(64, 64),
+        epochs=200,
+        batch_size=256,
+        schedule="cosine",
+        robust_iters=5,
+        car_counts=(5, 15, 30),
+        runs=10,
+    ),
+}
+
+
+def config_for(scale: str, **overrides) -> Config:
+    """The :data:`SCALES` entry ``scale`` with fields replaced by ``overrides``."""
+    if scale not in SCALES:
+        raise ValueError(f"unknown scale {scale!r}; use one of {sorted(SCALES)}")
+    return dataclasses.replace(SCALES[scale], **overrides)

@@ -1,0 +1,149 @@
+"""The whole pipeline, one seed or several."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+import time
+
+import jax
+import numpy as np
+
+from levjax import __version__, selection
+from levjax._io import atomic_write
+from levjax._io import progress as progress_bar
+from levjax.experiment.cache import _Cache, check_output_dir
+from levjax.experiment.config import Config
+from levjax.experiment.flow import flow_fields
+from levjax.experiment.names import POLICIES
+from levjax.experiment.report import (
+    _params_dict,
+    render_report,
+    render_seed_summary,
+    summarize_seeds,
+)
+from levjax.experiment.stages import (
+    _eval_key,
+    collect_stage,
+    evaluate_stage,
+    leverage_stage,
+    leverage_summary,
+    make_tracks,
+    train_policy,
+)
+from levjax.sim import env
+
+__all__ = ["run", "run_seeds", "versions"]
+
+
+def versions() -> dict:
+    import flax
+    import optax
+
+    return {
+        "levjax": __version__,
+        "jax": jax.__version__,
+        "flax": flax.__version__,
+        "optax": optax.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+        "backend": jax.default_backend(),
+    }
+
+
+def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: bool = True):
+    """Run the pipeline for ``cfg`` into ``out``; returns the results dict.
+
+    Args:
+        cfg: the configuration (:func:`config_for` builds the built-in scales).
+        out: output directory (created; must be writable).
+        fresh: ignore the cache (recompute and overwrite cache entries).
+        progress: tqdm bars for the stages (if tqdm is installed).
+        plots: write the figures (needs matplotlib; skipped with a note otherwise).
+    """
+    for kind in cfg.kinds:
+        env.feature_dim(kind)
+    if cfg.leverage_rule not in ("cv", "fit"):
+        raise ValueError(f"leverage_rule must be 'cv' or 'fit', got {cfg.leverage_rule!r}")
+    unknown = set(cfg.policies) - set(POLICIES)
+    if unknown:
+        raise ValueError(f"unknown policies {sorted(unknown)}; use {sorted(POLICIES)}")
+    out = check_output_dir(out)
+    cache = _Cache(out / "cache", enabled=not fresh)
+    tracks = make_tracks(cfg.track_length)
+    t_start = time.perf_counter()
+    results = {
+        "config": cfg.as_dict(),
+        "seed": cfg.seed,
+        "versions": versions(),
+        "leverage": {},
+        "scores": {},
+        "timings": {},
+    }
+    for kind in cfg.kinds:
+        timings = results["timings"].setdefault(kind, {})
+        t0 = time.perf_counter()
+        demos, demos_key = collect_stage(cfg, kind, tracks, cache, progress)
+        timings["collect_s"] = time.perf_counter() - t0
+        lev, lev_key = leverage_stage(cfg, kind, demos, demos_key, cache)
+        timings["leverage_s"] = lev["seconds"]
+        modes = np.asarray(demos.mode[:, :: cfg.per_demonstrator])
+        results["leverage"][kind] = leverage_summary(lev["gamma"], modes) | {
+            "gamma": np.asarray(lev["gamma"]).tolist(),
+            "mode": modes.tolist(),
+            "num_iters": np.asarray(lev["num_iters"]).tolist(),
+            "params": _params_dict(lev["params"]),
+            "leverage_params": _params_dict(lev["leverage_params"]),
+            "rule": {
+                "name": cfg.leverage_rule,
+                "lengthscale_scales": list(selection.DEFAULT_LENGTHSCALE_SCALES),
+                "noise_scales": list(selection.DEFAULT_NOISE_SCALES),
+                "scores": np.asarray(lev["cv_scores"]).tolist(),
+                "best": np.asarray(lev["cv_best"]).tolist(),
+            },
+        }
+        scores = results["scores"].setdefault(kind, {})
+        for name in progress_bar(cfg.policies, desc=f"policies {kind}", enabled=progress):
+            ekey = _eval_key(cfg, lev_key, kind, name)
+            hit = cache.load_json("eval", ekey)
+            if hit is None:
+                fn, policy, t_train = train_policy(
+                    cfg, kind, name, demos, lev, lev_key, cache, progress
+                )
+                t1 = time.perf_counter()
+                hit = evaluate_stage(cfg, kind, fn, policy, tracks)
+                hit["train_s"], hit["eval_s"] = t_train, time.perf_counter() - t1
+                cache.save_json("eval", ekey, hit)
+            scores[name] = hit
+    results["flow"] = flow_fields()
+    results["timings"]["total_s"] = time.perf_counter() - t_start
+    results["cache_hits"] = list(cache.hits)
+    atomic_write(out / "results.json", lambda f: f.write(json.dumps(results, indent=1).encode()))
+    report = render_report(results)
+    atomic_write(out / "report.md", lambda f: f.write(report.encode()))
+    results["figures"] = []
+    if plots:
+        from levjax.experiment import figures as plots_mod
+
+        results["figures"] = plots_mod.all_figures(results, out)
+    return results
+
+
+def run_seeds(cfg: Config, seeds, out, **options) -> dict:
+    """:func:`run` once per seed into ``out/seed-<s>/``, then the spread over seeds.
+
+    Writes ``out/summary.json`` and ``out/summary.md`` (mean, min and max over seeds of
+    every leverage statistic and every score cell); ``options`` go to :func:`run`.
+    Returns the summary dict.
+    """
+    seeds = [int(s) for s in seeds]
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be a non-empty list of distinct integers, got {seeds}")
+    out = check_output_dir(out)
+    runs = {s: run(dataclasses.replace(cfg, seed=s), out / f"seed-{s}", **options) for s in seeds}
+    summary = summarize_seeds(runs)
+    atomic_write(out / "summary.json", lambda f: f.write(json.dumps(summary, indent=1).encode()))
+    text = render_seed_summary(summary)
+    atomic_write(out / "summary.md", lambda f: f.write(text.encode()))
+    return summary

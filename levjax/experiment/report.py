@@ -1,0 +1,197 @@
+"""The markdown report and the summary over seeds."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from levjax.experiment.names import LABELS, TRACKS
+
+__all__ = ["render_report", "render_seed_summary", "summarize_seeds", "summary_rows"]
+
+
+def _spread(values) -> dict:
+    a = np.asarray(values, np.float64)
+    return {"mean": a.mean(0).tolist(), "min": a.min(0).tolist(), "max": a.max(0).tolist()}
+
+
+def summarize_seeds(runs: dict) -> dict:
+    """Mean / min / max over seeds of the per-seed results (``{seed: results}``)."""
+    first = next(iter(runs.values()))
+    out = {"seeds": list(runs), "config": first["config"], "leverage": {}, "scores": {}}
+    for kind in first["leverage"]:
+        levs = [r["leverage"][kind] for r in runs.values()]
+        out["leverage"][kind] = {
+            "per_mode": {
+                mode: _spread([lv["per_mode"][mode]["mean"] for lv in levs])
+                for mode in levs[0]["per_mode"]
+            },
+            "mode_recovered": _spread([lv["mode_recovered"] for lv in levs]),
+            "good_vs_bad": _spread([lv["good_vs_bad"] for lv in levs]),
+        }
+    for kind, per_policy in first["scores"].items():
+        for name in per_policy:
+            for t_name in TRACKS:
+                cells = [r["scores"][kind][name][t_name] for r in runs.values()]
+                out["scores"].setdefault(kind, {}).setdefault(name, {})[t_name] = {
+                    m: _spread([c[m] for c in cells]) for m in ("collision_ratio", "lane_deviation")
+                }
+    out["total_s"] = {s: r["timings"]["total_s"] for s, r in runs.items()}
+    return out
+
+
+def render_seed_summary(summary) -> str:
+    cfg = summary["config"]
+
+    def cell(sp, fmt="{:.2f}"):
+        m, lo, hi = (np.atleast_1d(sp[k]) for k in ("mean", "min", "max"))
+        return " ".join(
+            (fmt + " [" + fmt + "–" + fmt + "]").format(a, b, c)
+            for a, b, c in zip(m, lo, hi, strict=True)
+        )
+
+    lines = [
+        f"# levjax §IV over seeds {summary['seeds']} — scale `{cfg['scale']}`",
+        "",
+        "Each cell: mean over seeds [min–max].",
+        "",
+        "## Leverages per true mode (each seed's mean over its demonstrators)",
+        "",
+    ]
+    rows = []
+    for kind, lev in summary["leverage"].items():
+        for mode, sp in lev["per_mode"].items():
+            rows.append([kind, mode, cell(sp)])
+        rows.append([kind, "modes recovered", cell(lev["mode_recovered"])])
+        rows.append([kind, "safe vs not", cell(lev["good_vs_bad"])])
+    lines += [_md_table(["features", "mode", "mean γ"], rows), ""]
+    counts = " ".join(str(c) for c in cfg["car_counts"])
+    lines += ["## Collision ratio and lane deviation", "", f"Per number of cars ({counts}).", ""]
+    rows = []
+    for kind, per_policy in summary["scores"].items():
+        for t_name in TRACKS:
+            for name, sc in per_policy.items():
+                s = sc[t_name]
+                rows.append(
+                    [kind, t_name, LABELS[name], cell(s["collision_ratio"]),
+                     cell(s["lane_deviation"])]
+                )  # fmt: skip
+    lines += [
+        _md_table(["features", "track", "policy", "collision ratio", "lane deviation (m)"], rows),
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _params_dict(p) -> dict:
+    return {
+        "amplitude": float(p.amplitude),
+        "lengthscale": np.asarray(p.lengthscale).tolist(),
+        "noise": float(p.noise),
+    }
+
+
+def summary_rows(results) -> list[list[str]]:
+    """One row per (kind, track, policy): collision ratio and lane deviation per car count."""
+    rows = []
+    for kind, per_policy in results["scores"].items():
+        for t_name in TRACKS:
+            for name, sc in per_policy.items():
+                s = sc[t_name]
+                rows.append(
+                    [
+                        kind,
+                        t_name,
+                        LABELS[name],
+                        " ".join(f"{v:.2f}" for v in s["collision_ratio"]),
+                        " ".join(f"{v:.2f}" for v in s["lane_deviation"]),
+                    ]
+                )
+    return rows
+
+
+def _md_table(headers, rows) -> str:
+    lines = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
+    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def render_report(results) -> str:
+    cfg = results["config"]
+    lines = [
+        f"# levjax reproduction of the paper's §IV — scale `{cfg['scale']}`",
+        "",
+        f"Seed {cfg['seed']}; {max(cfg['gp_partitions'], cfg['dnn_partitions'])} "
+        f"partitions of {sum(c for _, c in cfg['mix'])} demonstrators x "
+        f"{cfg['per_demonstrator']} samples ({', '.join(f'{c} {m}' for m, c in cfg['mix'])}); "
+        f"GP-family on {cfg['gp_partitions']} partitions, DNN/BC on {cfg['dnn_partitions']}; "
+        f"{cfg['epochs']} epochs; {cfg['runs']} runs per car count.",
+        "",
+    ]
+    if cfg["scale"] != "paper":
+        lines += [
+            f"**This is the reduced `{cfg['scale']}` scale, not the paper's setting.**",
+            "",
+        ]
+    lines += ["## Leverages per true mode", ""]
+    rows = []
+    for kind, lev in results["leverage"].items():
+        for mode, st in lev["per_mode"].items():
+            rows.append(
+                [kind, mode, st["count"], f"{st['mean']:.2f}", f"{st['std']:.2f}",
+                 f"{st['min']:.2f}", f"{st['max']:.2f}"]
+            )  # fmt: skip
+    lines += [_md_table(["features", "mode", "n", "mean γ", "std", "min", "max"], rows), ""]
+    rows = [
+        [k, f"{v['mode_recovered']:.2f}", f"{v['good_vs_bad']:.2f}"]
+        for k, v in results["leverage"].items()
+    ]
+    lines += [
+        _md_table(["features", "modes recovered (thresholds 0.25 / 0.75)", "safe vs not"], rows),
+        "",
+    ]
+    rows = []
+    for kind, lev in results["leverage"].items():
+        rule = lev.get("rule", {})
+        p = lev.get("leverage_params", lev["params"])
+        choice = "-"
+        if rule.get("scores"):
+            i, j = rule["best"]
+            choice = (
+                f"lengthscales x {rule['lengthscale_scales'][i]:g}, "
+                f"noise x {rule['noise_scales'][j]:g}"
+            )
+        ls = " ".join(f"{v:.2f}" for v in np.atleast_1d(p["lengthscale"]))
+        rows.append([kind, rule.get("name", "-"), choice, ls, f"{p['noise']:.4f}"])
+    lines += [
+        "Hyperparameters of the leverage ascent (standardised inputs, centred outputs; "
+        "the rule's multipliers apply to the LML fit at γ = 1):",
+        "",
+        _md_table(["features", "rule", "rule's choice", "lengthscales", "noise"], rows),
+        "",
+    ]
+    counts = " ".join(str(c) for c in cfg["car_counts"])
+    lines += [
+        "## Collision ratio and lane deviation",
+        "",
+        f"Values per number of cars ({counts}).",
+        "",
+        _md_table(
+            ["features", "track", "policy", "collision ratio", "lane deviation (m)"],
+            summary_rows(results),
+        ),
+        "",
+        "## Timings (s)",
+        "",
+    ]
+    rows = []
+    for kind, per_policy in results["scores"].items():
+        t = results["timings"][kind]
+        rows.append([kind, "collect", f"{t['collect_s']:.1f}"])
+        rows.append([kind, "leverages", f"{t['leverage_s']:.1f}"])
+        for name, sc in per_policy.items():
+            rows.append(
+                [kind, f"{LABELS[name]} train / eval", f"{sc['train_s']:.1f} / {sc['eval_s']:.1f}"]
+            )
+    lines += [_md_table(["features", "stage", "seconds"], rows), ""]
+    lines += [f"Total: {results['timings']['total_s']:.1f} s (cached stages count 0).", ""]
+    return "\n".join(lines)
