@@ -5,12 +5,12 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.levjax-installed
 OUT    ?= out
 
-.PHONY: demo examples reproduce test test-large bench lint format clean
+.PHONY: demo examples reproduce test test-large bench docs lint format clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[plot,progress,dev]'
+	$(PY) -m pip install --quiet -e '.[plot,progress,dev,docs]'
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -26,7 +26,12 @@ reproduce: $(STAMP)
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mkdocs build --strict --quiet --site-dir $(OUT)/site
 	$(PY) -m pytest -q
+
+# the API reference and design notes, as a static site in $(OUT)/site
+docs: $(STAMP)
+	$(VENV)/bin/mkdocs build --strict --site-dir $(OUT)/site
 
 test-large: $(STAMP)
 	$(PY) -m pytest -q -m large

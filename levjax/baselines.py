@@ -322,6 +322,21 @@ def make_policy(kind: str, x, y, gamma=None, *, key=None, **options):
 
     Returns:
         ``(policy_fn, policy_params)`` with ``policy_fn(policy_params, features)``.
+
+    Examples:
+        Every learner returns ``(policy_fn, params)`` with the same call:
+
+        >>> import jax.numpy as jnp
+        >>> from levjax import baselines
+        >>> x = jnp.linspace(-1.0, 1.0, 40)[:, None]
+        >>> y = jnp.concatenate([jnp.cos(x), jnp.sin(x)], axis=1)
+        >>> gamma = jnp.where(jnp.arange(40) < 30, 1.0, -1.0)  # the last 10 reversed
+        >>> fn, policy = baselines.make_policy("leveraged_gp", x, gamma[:, None] * y, gamma)
+        >>> bool(jnp.allclose(fn(policy, x[:5]), y[:5], atol=0.05))
+        True
+        >>> fn, policy = baselines.make_policy("knn", x, y, k=3)
+        >>> fn(policy, x[:5]).shape
+        (5, 2)
     """
     if kind not in KINDS:
         raise ValueError(f"unknown policy kind {kind!r}; use one of {sorted(KINDS)}")

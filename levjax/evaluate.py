@@ -100,6 +100,15 @@ def evaluate(
 
     Returns:
         :class:`Scores` (and the trajectories when asked).
+
+    Examples:
+        >>> import jax, jax.numpy as jnp
+        >>> from levjax import evaluate, sim
+        >>> keep_lane = lambda params, feats: jnp.array([1.0, 0.0])
+        >>> scores = evaluate.evaluate(keep_lane, None, sim.straight(300.0), num_cars=(0, 4),
+        ...                            runs=5, key=jax.random.PRNGKey(0))
+        >>> scores.num_cars.tolist(), scores.collided.shape, float(scores.collision_ratio[0])
+        ([0, 4], (2, 5), 0.0)
     """
     env.feature_dim(kind)
     counts = [int(c) for c in np.atleast_1d(np.asarray(num_cars))]

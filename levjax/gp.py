@@ -311,6 +311,22 @@ def log_marginal_likelihood(params: GPParams, x, y, gamma=None, *, jitter=None):
     Raises:
         ValueError: bad shapes or values (named in the message).
         NotPositiveDefiniteError: eager call whose matrix cannot be factorised.
+
+    Examples:
+        Flipping some targets lowers the LML of an ordinary GP; giving those points
+        leverage ``-1`` restores it exactly (identity 2):
+
+        >>> import jax.numpy as jnp
+        >>> from levjax import gp
+        >>> x = jnp.linspace(0.0, 3.0, 8)
+        >>> params = gp.GPParams(amplitude=1.0, lengthscale=1.0, noise=0.05)
+        >>> gamma = jnp.where(jnp.arange(8) % 2 == 0, 1.0, -1.0)
+        >>> lml = gp.log_marginal_likelihood(params, x, jnp.sin(x))
+        >>> bool(gp.log_marginal_likelihood(params, x, gamma * jnp.sin(x)) < lml)
+        True
+        >>> restored = gp.log_marginal_likelihood(params, x, gamma * jnp.sin(x), gamma)
+        >>> bool(jnp.allclose(restored, lml, rtol=1e-4))
+        True
     """
     params, x, y2, gamma, _ = prepare(params, x, y, gamma)
     if y2 is None:
@@ -329,6 +345,16 @@ def posterior(params: GPParams, x, y, gamma=None, *, jitter=None) -> GPPosterior
         ValueError: bad shapes or values.
         NotPositiveDefiniteError: eager call whose matrix cannot be factorised (under
             tracing, check ``post.ok`` instead).
+
+    Examples:
+        >>> import jax.numpy as jnp
+        >>> from levjax import gp
+        >>> x = jnp.linspace(0.0, 3.0, 8)
+        >>> params = gp.GPParams(amplitude=1.0, lengthscale=1.0, noise=0.05)
+        >>> post = gp.posterior(params, x, jnp.sin(x))
+        >>> mean, var = gp.predict(post, jnp.array([1.5]))
+        >>> round(float(mean[0]), 2), bool(var[0] < 0.01)
+        (1.0, True)
     """
     params, x, y2, gamma, vector_output = prepare(params, x, y, gamma)
     if y2 is None:
@@ -356,6 +382,17 @@ def predict(post: GPPosterior, x_star, gamma_star=1.0, *, include_noise: bool = 
     Returns:
         ``mean`` ``(n*, p)`` (``(n*,)`` if ``y`` was a vector) and ``variance`` ``(n*,)``
         (shared by the outputs).
+
+    Examples:
+        A point with leverage ``0`` does not inform a positive query:
+
+        >>> import jax.numpy as jnp
+        >>> from levjax import gp
+        >>> params = gp.GPParams(amplitude=1.0, lengthscale=1.0, noise=0.1)
+        >>> post = gp.posterior(params, jnp.array([0.0]), jnp.array([2.0]), jnp.array([0.0]))
+        >>> mean, var = gp.predict(post, jnp.array([0.0]))
+        >>> round(float(mean[0]), 4) + 0.0, round(float(var[0]), 4)
+        (0.0, 1.0)
     """
     if not isinstance(post, GPPosterior):
         raise ValueError(f"post must be a GPPosterior, got {type(post).__name__}")

@@ -1,7 +1,7 @@
 r"""The squared-exponential kernel and the leveraged kernel of the paper (eq. 3-4).
 
 The leveraged kernel multiplies any PSD kernel by :math:`\cos(\tfrac{\pi}{2}(\gamma_i-\gamma_j))`.
-Identity 1 (DESIGN.md) writes that factor as an inner product of two-vectors,
+Identity 1 (docs/design.md) writes that factor as an inner product of two-vectors,
 
 .. math::
 
@@ -90,6 +90,18 @@ def leveraged_gram(x1, gamma1, x2, gamma2, amplitude, lengthscale):
 
     Returns:
         ``(n1, n2)`` Gram matrix.
+
+    Examples:
+        Equal leverages correlate as in an ordinary GP, opposite ones anti-correlate,
+        ``0`` against ``±1`` not at all:
+
+        >>> import jax.numpy as jnp, numpy as np
+        >>> from levjax import kernels
+        >>> x = jnp.zeros((3, 1))
+        >>> gamma = jnp.array([1.0, -1.0, 0.0])
+        >>> K = kernels.leveraged_gram(x, gamma, x, gamma, 1.0, 1.0)
+        >>> (np.round(np.asarray(K), 3) + 0.0).tolist()
+        [[1.0, -1.0, 0.0], [-1.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
     """
     return leverage_gram(gamma1, gamma2).astype(x1.dtype) * se_kernel(
         x1, x2, amplitude, lengthscale

@@ -297,6 +297,17 @@ def train(
         ``(policy, loss_history)``: an :class:`MLPPolicy` and the ``(epochs,)`` training
         loss (the mean minibatch loss of each epoch); with a batch of keys both have a
         leading axis ``S``.
+
+    Examples:
+        >>> import jax, jax.numpy as jnp
+        >>> from levjax import nn
+        >>> x = jnp.linspace(-1.0, 1.0, 64)[:, None]
+        >>> y = jnp.concatenate([jnp.cos(x), jnp.sin(x)], axis=1)
+        >>> policy, loss = nn.train(jax.random.PRNGKey(0), x, y, hidden=(16,), epochs=300)
+        >>> loss.shape, bool(loss[-1] < 0.01 * loss[0])
+        ((300,), True)
+        >>> nn.apply_policy(policy, x[:3]).shape
+        (3, 2)
     """
     keys, batched = _as_key_batch(key)
     x, y, gamma = _checks.check_training_data(x, y, gamma)

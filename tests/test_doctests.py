@@ -4,11 +4,16 @@ import doctest
 
 import pytest
 
-from levjax import data, leverage, selection
+from levjax import baselines, data, evaluate, gp, kernels, leverage, nn, selection
 from levjax.leverage import _ascent
+from levjax.sim import env
 
 
-@pytest.mark.parametrize("module", [selection, data, leverage, _ascent], ids=lambda m: m.__name__)
+@pytest.mark.parametrize(
+    "module",
+    [kernels, gp, leverage, _ascent, selection, nn, baselines, env, data, evaluate],
+    ids=lambda m: m.__name__,
+)
 def test_docstring_examples(module):
     result = doctest.testmod(module, optionflags=doctest.NORMALIZE_WHITESPACE)
     assert result.attempted > 0 and result.failed == 0

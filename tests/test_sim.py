@@ -116,6 +116,11 @@ def test_features_hand_built():
     assert float(sim.features(st, sc, P)[1]) == pytest.approx(20 - L)
     with pytest.raises(ValueError, match="kind"):
         sim.features(st, sc, P, "rear")
+    # a scenario with no car slots at all: every existing lane reads the sensor range
+    empty = sim.make_scenario([])
+    np.testing.assert_allclose(
+        sim.features(st, empty, P, "front_back"), [40, 40, 40, 0, 40, 40, 40]
+    )
 
 
 def test_collision_and_off_road_flags():

@@ -217,6 +217,7 @@ def optimize(
         _to_slots(y, index),
         jnp.asarray(mmask),
         jnp.asarray(g),
+        make_grid(options.grid, x.dtype),
         _jitter(jitter, x.dtype),
         init,
         options=options,
@@ -314,7 +315,7 @@ def optimize_partitions(
 
     devices = tuple(jax.devices() if devices is None else devices)
     arrays = [xs, ys, jnp.asarray(mmask), jnp.asarray(garr)]
-    shared = (params, _jitter(jitter, x.dtype), ones)
+    shared = (params, make_grid(options.grid, x.dtype), _jitter(jitter, x.dtype), ones)
     if len(devices) > 1:
         pad = (-P) % len(devices)
         if pad:

@@ -232,6 +232,7 @@ def _optimize_core(
     y2,
     member_mask,
     groups,
+    grid,
     jitter,
     init_gamma,
     *,
@@ -251,7 +252,7 @@ def _optimize_core(
     max_iters = 5 * member_mask.shape[0] if options.max_iters is None else options.max_iters
     out = _ascent(
         prob,
-        make_grid(options.grid, dtype),
+        grid,
         max_iters=max_iters,
         refine=options.refine,
         method=options.method,

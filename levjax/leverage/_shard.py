@@ -18,10 +18,10 @@ __all__: list[str] = []
 def _batched_core(shared, xb, yb, mmb, gb, *, vectorize, **static):
     """``_optimize_core`` over a leading partition axis (``shared`` is broadcast):
     ``vmap`` (one batched ascent) or ``lax.map`` (the partitions one after another)."""
-    params, jitter, ones = shared
+    params, grid, jitter, ones = shared
 
     def one(xi, yi, mi, gi):
-        return _optimize_core(params, xi, yi, mi, gi, jitter, ones, **static)
+        return _optimize_core(params, xi, yi, mi, gi, grid, jitter, ones, **static)
 
     if vectorize == "vmap":
         return jax.vmap(one)(xb, yb, mmb, gb)

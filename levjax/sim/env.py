@@ -4,7 +4,7 @@ gymnax style: :class:`SimParams` and :class:`Scenario` are pytrees of (traceable
 the track is a pytree too, and every function is pure, so ``vmap`` batches scenarios,
 keys and policy parameters alike. A rollout is a ``lax.scan`` over time steps.
 
-Dynamics (exact unicycle in Frenet coordinates, DESIGN.md):
+Dynamics (exact unicycle in Frenet coordinates, docs/design.md):
 
 .. math::
 
@@ -162,7 +162,7 @@ def feature_dim(kind: str) -> int:
 
 
 def features(state: State, scenario: Scenario, params: SimParams = DEFAULT_PARAMS, kind="front"):
-    """Policy inputs, relative to the ego's current lane (DESIGN.md).
+    """Policy inputs, relative to the ego's current lane (conventions: docs/design.md).
 
     ``"front"`` (4-d): ``(d_L^F, d_C^F, d_R^F, d_dev)`` — the free distance to the nearest car
     ahead in the left / current / right lane (bumper to bumper, capped at the sensor
@@ -177,13 +177,13 @@ def features(state: State, scenario: Scenario, params: SimParams = DEFAULT_PARAM
     gap = scenario.car_s - state.s  # centre to centre, (C,)
     rng = jnp.asarray(params.sensor_range, state.d.dtype)
     ahead = jnp.where(in_lane & (gap > 0), gap - params.car_length, jnp.inf)
-    front = jnp.clip(jnp.min(ahead, axis=1), 0.0, rng)
+    front = jnp.clip(jnp.min(ahead, axis=1, initial=jnp.inf), 0.0, rng)  # no car: range
     exists = (lane + jnp.array([1, 0, -1]) >= 0) & (lane + jnp.array([1, 0, -1]) < NUM_LANES)
     front = jnp.where(exists, front, 0.0)
     if kind == "front":
         return jnp.concatenate([front, dev[None]]).astype(state.d.dtype)
     behind = jnp.where(in_lane & (gap <= 0), -gap - params.car_length, jnp.inf)
-    back = jnp.where(exists, jnp.clip(jnp.min(behind, axis=1), 0.0, rng), 0.0)
+    back = jnp.where(exists, jnp.clip(jnp.min(behind, axis=1, initial=jnp.inf), 0.0, rng), 0.0)
     return jnp.concatenate([front, dev[None], back]).astype(state.d.dtype)
 
 
@@ -293,6 +293,18 @@ def rollout(
 
     Returns:
         :class:`Trajectory` with ``T`` steps.
+
+    Examples:
+        A policy that always aims along the lane, on an empty straight road:
+
+        >>> import jax.numpy as jnp
+        >>> from levjax import sim
+        >>> keep_lane = lambda params, feats: jnp.array([1.0, 0.0])
+        >>> traj = sim.rollout(keep_lane, None, sim.make_scenario([]), sim.straight(200.0))
+        >>> traj.states.shape, traj.features.shape
+        ((101, 3), (101, 4))
+        >>> bool(traj.collision.any() | traj.off_road.any()), float(abs(traj.lane_dev).max())
+        (False, 0.0)
     """
     T = num_steps(track, params) if num_steps_ is None else int(num_steps_)
     feature_dim(kind)
