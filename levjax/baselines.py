@@ -193,8 +193,7 @@ def _robust_core(params, z, y2, dof, iters, jitter):
     )
     chol, _ = factor(w, s2)
     alpha = linalg.cho_solve(chol, y2)
-    ok = jnp.all(jnp.isfinite(jnp.diagonal(chol)))
-    return chol, alpha, ok, w, jnp.sqrt(s2)
+    return chol, alpha, linalg.chol_ok(chol), w, jnp.sqrt(s2)
 
 
 def robust_gp_policy(
@@ -243,7 +242,7 @@ def robust_gp_policy(
         params = fit_gp_params(z, y2, **fit_options)
     gp.check_params(params, z.shape[1])
     params = params.astype(z.dtype)
-    jit = gp._jitter(z.dtype, jitter)
+    jit = gp.resolve_jitter(jitter, z.dtype)
     chol, alpha, ok, w, noise = _robust_core(
         params, z, y2, jnp.asarray(dof, z.dtype), int(iters), jit
     )

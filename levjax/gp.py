@@ -42,9 +42,11 @@ __all__ = [
     "fit_hyperparameters",
     "log_marginal_likelihood",
     "median_heuristic",
+    "noise_variance",
     "noisy_gram",
     "posterior",
     "predict",
+    "resolve_jitter",
 ]
 
 
@@ -185,8 +187,14 @@ def prepare(params, x, y=None, gamma=None):
     return params.astype(dtype), x, y, gamma, vector_output
 
 
-def _jitter(dtype, jitter):
+def resolve_jitter(jitter, dtype) -> float:
+    """``jitter`` as a float, or :func:`default_jitter` of ``dtype`` when it is ``None``."""
     return default_jitter(dtype) if jitter is None else float(jitter)
+
+
+def noise_variance(params: GPParams, jitter):
+    """The diagonal every noisy Gram matrix adds: ``σ² + ε g²`` (``ε`` the relative jitter)."""
+    return params.noise**2 + jitter * params.amplitude**2
 
 
 def _raise_if_failed(ok, what: str) -> None:
@@ -210,7 +218,7 @@ def noisy_gram(params: GPParams, x, gamma, jitter, mask=None):
     """
     u = leverage_factor(gamma).astype(x.dtype)
     k = se_kernel(x, x, params.amplitude, params.lengthscale) * (u @ u.T)
-    diag = jnp.broadcast_to(params.noise**2 + jitter * params.amplitude**2, (x.shape[0],))
+    diag = jnp.broadcast_to(noise_variance(params, jitter), (x.shape[0],))
     if mask is not None:
         mf = mask.astype(x.dtype)
         k = k * mf[:, None] * mf[None, :]
@@ -220,8 +228,7 @@ def noisy_gram(params: GPParams, x, gamma, jitter, mask=None):
 
 def _factor(params, x, gamma, jitter, mask=None):
     chol = linalg.cholesky(noisy_gram(params, x, gamma, jitter, mask))
-    ok = jnp.all(jnp.isfinite(jnp.diagonal(chol)))
-    return chol, ok
+    return chol, linalg.chol_ok(chol)
 
 
 def lml_from_chol(chol, ok, y2, num_points=None):
@@ -331,7 +338,7 @@ def log_marginal_likelihood(params: GPParams, x, y, gamma=None, *, jitter=None):
     params, x, y2, gamma, _ = prepare(params, x, y, gamma)
     if y2 is None:
         raise ValueError("y must be an array, got None")
-    lml, ok = _lml_impl(params, x, y2, gamma, _jitter(x.dtype, jitter))
+    lml, ok = _lml_impl(params, x, y2, gamma, resolve_jitter(jitter, x.dtype))
     _raise_if_failed(ok, "log_marginal_likelihood")
     return lml
 
@@ -359,7 +366,7 @@ def posterior(params: GPParams, x, y, gamma=None, *, jitter=None) -> GPPosterior
     params, x, y2, gamma, vector_output = prepare(params, x, y, gamma)
     if y2 is None:
         raise ValueError("y must be an array, got None")
-    chol, alpha, ok = _posterior_impl(params, x, y2, gamma, _jitter(x.dtype, jitter))
+    chol, alpha, ok = _posterior_impl(params, x, y2, gamma, resolve_jitter(jitter, x.dtype))
     _raise_if_failed(ok, "posterior")
     return GPPosterior(params, x, gamma, chol, alpha, ok, vector_output)
 
@@ -507,7 +514,7 @@ def fit_hyperparameters(
         x,
         y2,
         gamma,
-        _jitter(x.dtype, jitter),
+        resolve_jitter(jitter, x.dtype),
         int(steps),
         jnp.asarray(learning_rate, x.dtype),
     )

@@ -21,7 +21,15 @@ import jax.numpy as jnp
 from jax import lax
 from jax.scipy.linalg import solve_triangular
 
-__all__ = ["BLOCK_SIZE", "DIRECT_MAX", "cho_solve", "chol_logdet", "cholesky", "solve_lower"]
+__all__ = [
+    "BLOCK_SIZE",
+    "DIRECT_MAX",
+    "cho_solve",
+    "chol_logdet",
+    "chol_ok",
+    "cholesky",
+    "solve_lower",
+]
 
 #: Largest matrix factorised by one backend Cholesky call; larger ones are blocked.
 DIRECT_MAX = 8192
@@ -112,6 +120,12 @@ def cho_solve(l, rhs, *, block_size: int | None = None):
     """Solve ``(L Lᵀ) X = rhs`` given the lower Cholesky factor ``L``."""
     z = solve_lower(l, rhs, block_size=block_size)
     return solve_lower(l, z, block_size=block_size, trans=True)
+
+
+def chol_ok(l):
+    """Whether a (batch of) Cholesky factor(s) succeeded: every diagonal entry is finite
+    (a failed factorisation leaves NaN there). Shape ``l.shape[:-2]``."""
+    return jnp.all(jnp.isfinite(jnp.diagonal(l, axis1=-2, axis2=-1)), axis=-1)
 
 
 def chol_logdet(l):

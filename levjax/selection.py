@@ -43,7 +43,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from levjax import _checks, gp, leverage, linalg
-from levjax.kernels import leverage_factor, se_kernel
 from levjax.leverage._problem import _prepare_xy, _slots, _to_slots, _validate_groups
 
 __all__ = [
@@ -84,15 +83,10 @@ class Selection(NamedTuple):
 def _cv_core(params, xs, ys, mmask, gamma_groups, jitter, G, m):
     """Per-group held-out log density (summed over the group's points) in slot layout."""
     mask = mmask.reshape(-1)
-    mf = mask.astype(xs.dtype)
-    u = leverage_factor(jnp.repeat(gamma_groups, m)).astype(xs.dtype)
-    lev = u @ u.T
-    k = se_kernel(xs, xs, params.amplitude, params.lengthscale) * lev * mf[:, None] * mf[None, :]
-    nd = params.noise**2 + jitter * params.amplitude**2
-    k = k + jnp.diag(jnp.where(mask, nd, 1.0))
+    k = gp.noisy_gram(params, xs, jnp.repeat(gamma_groups, m), jitter, mask)
     y2 = jnp.where(mask[:, None], ys, 0.0)
     chol = linalg.cholesky(k)
-    ok = jnp.all(jnp.isfinite(jnp.diagonal(chol)))
+    ok = linalg.chol_ok(chol)
     minv = linalg.cho_solve(chol, jnp.eye(k.shape[0], dtype=k.dtype))
     alpha = minv @ y2
     p = y2.shape[1]
@@ -165,7 +159,7 @@ def group_cv_scores(params: gp.GPParams, x, y, groups, gamma=None, *, num_groups
     if gam.shape != (G,):
         raise ValueError(f"gamma must have shape ({G},), got {tuple(gam.shape)}")
     _checks.check_leverage("gamma", np.asarray(gam))
-    jit = gp.default_jitter(x.dtype) if jitter is None else float(jitter)
+    jit = gp.resolve_jitter(jitter, x.dtype)
     total, count, _ = _cv_core(
         params.astype(x.dtype),
         _to_slots(x, index),
@@ -235,7 +229,7 @@ def select_hyperparameters(
         base = baselines.fit_gp_params(x, y, max_points=fit_points, steps=fit_steps)
     gp.check_params(base, x.shape[1])
     base = base.astype(x.dtype)
-    jit = gp.default_jitter(x.dtype) if jitter is None else float(jitter)
+    jit = gp.resolve_jitter(jitter, x.dtype)
     xs, ys, mm = _to_slots(x, index), _to_slots(y, index), jnp.asarray(mmask)
     aa, bb = np.meshgrid(a_s, b_s, indexing="ij")
     scores = np.asarray(

@@ -83,3 +83,11 @@ def test_installed_jax_does_not_deadlock_on_concurrent_batched_lapack():
     except subprocess.TimeoutExpired:
         pytest.fail(f"jax {jax.__version__}: two concurrent batched Choleskys deadlocked")
     assert r.returncode == 0 and "ok" in r.stdout, r.stderr
+
+
+def test_chol_ok_flags_failed_factorisations_per_batch_entry():
+    good = jnp.eye(3) * 2.0
+    bad = jnp.array([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # indefinite
+    chol = jnp.linalg.cholesky(jnp.stack([good, bad]))
+    assert linalg.chol_ok(chol).tolist() == [True, False]
+    assert bool(linalg.chol_ok(linalg.cholesky(good)))

@@ -134,12 +134,15 @@ def line_search_table(
     index, mmask = _slots(g, G)
     xs, ys = _to_slots(x, index), _to_slots(y, index)
     return _table_impl(
-        params.astype(x.dtype), xs, ys, mmask, gamma_groups, grid, _jitter(jitter, x.dtype), method
+        params.astype(x.dtype),
+        xs,
+        ys,
+        mmask,
+        gamma_groups,
+        grid,
+        gp.resolve_jitter(jitter, x.dtype),
+        method,
     )
-
-
-def _jitter(jitter, dtype) -> float:
-    return gp.default_jitter(dtype) if jitter is None else float(jitter)
 
 
 def optimize(
@@ -218,7 +221,7 @@ def optimize(
         jnp.asarray(mmask),
         jnp.asarray(g),
         make_grid(options.grid, x.dtype),
-        _jitter(jitter, x.dtype),
+        gp.resolve_jitter(jitter, x.dtype),
         init,
         options=options,
         fit_steps=int(fit_steps) if (fit_params or fit_default) else 0,
@@ -315,7 +318,7 @@ def optimize_partitions(
 
     devices = tuple(jax.devices() if devices is None else devices)
     arrays = [xs, ys, jnp.asarray(mmask), jnp.asarray(garr)]
-    shared = (params, make_grid(options.grid, x.dtype), _jitter(jitter, x.dtype), ones)
+    shared = (params, make_grid(options.grid, x.dtype), gp.resolve_jitter(jitter, x.dtype), ones)
     if len(devices) > 1:
         pad = (-P) % len(devices)
         if pad:

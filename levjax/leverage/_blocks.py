@@ -146,7 +146,7 @@ def _block_candidates(prob: _Problem, pre: _Pre, cand, member_mask=None):
     p = prob.y.shape[1]
     lml = -0.5 * (pre.yay[:, None] + quad) - 0.5 * p * (pre.logdet_rr[:, None] + logdet_s)
     lml = lml + _lml_const(prob)
-    ok = jnp.all(jnp.isfinite(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)
+    ok = linalg.chol_ok(chol)
     valid = jnp.any(mm, axis=1)[:, None]
     return jnp.where(valid & ok, lml, -jnp.inf), logdet_s
 

@@ -107,7 +107,7 @@ def _problem(params, x, y2, member_mask, jitter):
     mask = member_mask.reshape(-1)
     mf = mask.astype(x.dtype)
     kse = se_kernel(x, x, params.amplitude, params.lengthscale) * mf[:, None] * mf[None, :]
-    nd = params.noise**2 + jitter * params.amplitude**2
+    nd = gp.noise_variance(params, jitter)
     diag = jnp.where(mask, nd, 1.0).astype(x.dtype)
     y2 = jnp.where(mask[:, None], y2, 0.0)
     return _Problem(x, y2, member_mask, kse, diag)
@@ -135,8 +135,7 @@ def _lml_const(prob):
 def _full_lml(prob: _Problem, gamma_groups):
     _, c, s = _point_factors(prob, gamma_groups)
     chol = linalg.cholesky(_gram(prob, c, s))
-    ok = jnp.all(jnp.isfinite(jnp.diagonal(chol)))
-    return gp.lml_from_chol(chol, ok, prob.y, _num_points(prob))[0]
+    return gp.lml_from_chol(chol, linalg.chol_ok(chol), prob.y, _num_points(prob))[0]
 
 
 def _prepare_xy(x, y, lead: tuple[int, ...] = ()):
