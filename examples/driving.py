@@ -56,16 +56,18 @@ def main(argv=None) -> dict:
         return summary
     fig, ax = plt.subplots(figsize=(11, 5))
     s = jnp.linspace(0.0, float(track.length), 800)
-    for d, style in ((-5.25, "k-"), (-1.75, "k--"), (1.75, "k--"), (5.25, "k-")):
+    edges, dividers = sim.lane_lines()
+    for d, style in [(d, "k-") for d in edges] + [(d, "k--") for d in dividers]:
         x, y, _ = sim.to_cartesian(track, s, jnp.full_like(s, d), jnp.zeros_like(s))
         ax.plot(x, y, style, lw=0.8 if style == "k--" else 1.2)
     sc0 = jax.tree_util.tree_map(lambda a: np.asarray(a[0]), scenario)
     for cs, cl in zip(sc0.car_s[sc0.car_valid], sc0.car_lane[sc0.car_valid], strict=True):
         x, y, th = (float(v) for v in sim.to_cartesian(track, cs, sim.lane_centre(cl), 0.0))
+        corner_x, corner_y, length, width = sim.car_box(x, y)
         rect = matplotlib.patches.Rectangle(
-            (x - 2.45, y - 1.25),
-            4.9,
-            2.5,
+            (corner_x, corner_y),
+            length,
+            width,
             angle=np.degrees(th),
             rotation_point="center",
             color="0.4",

@@ -21,10 +21,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from levjax import sim
 from levjax._io import atomic_write
-from levjax.sim import drivers as drv
-from levjax.sim import env
-from levjax.sim.track import Track
+from levjax.sim import Track
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -68,18 +67,18 @@ def _episodes(per_demonstrator: int, num_counts: int = 1) -> int:
 
 
 def _collect_core(
-    key, scen, track, sim_params, noise, *, mix, per_demonstrator, kind, T, offset, E
+    key, scen, track, sim_params, noise, *, mix, per_demonstrator, kind, T, offset, tie, E
 ):
     """``scen`` holds ``D * E`` scenarios (sampled outside: their count is static)."""
     k_drv, k_noise, k_pick = jax.random.split(key, 3)
-    demos = drv.sample_demonstrators(k_drv, dict(mix), inexperienced_offset=offset)
+    demos = sim.sample_demonstrators(k_drv, dict(mix), inexperienced_offset=offset, tie_break=tie)
     D = demos.mode.shape[0]
     params = jax.tree_util.tree_map(lambda a: jnp.repeat(a, E, axis=0), demos)
     keys = jax.random.split(k_noise, D * E)
 
     def one(dp, sc, k):
-        return env.rollout(
-            drv.driver_policy,
+        return sim.rollout(
+            sim.driver_policy,
             dp,
             sc,
             track,
@@ -107,7 +106,7 @@ def _collect_core(
     return Demonstrations(x, y, who, mode), enough
 
 
-_STATIC = ("per_demonstrator", "kind", "T", "mix", "offset", "E")
+_STATIC = ("per_demonstrator", "kind", "T", "mix", "offset", "tie", "E")
 
 
 @partial(jax.jit, static_argnames=_STATIC)
@@ -160,10 +159,11 @@ def collect_partitions(
     num_cars=15,
     start_offset: float = 0.0,
     start_heading: float = 0.0,
-    inexperienced_offset=drv.INEXPERIENCED_OFFSET,
+    inexperienced_offset=sim.INEXPERIENCED_OFFSET,
+    tie_break: str = "left",
     noise_scale: float = 1.0,
     noise_time: float = 0.0,
-    sim_params: env.SimParams = env.DEFAULT_PARAMS,
+    sim_params: sim.SimParams = sim.DEFAULT_PARAMS,
 ) -> Demonstrations:
     """``num_partitions`` independent data sets (the paper's 20 x 2,000), in one call.
 
@@ -181,6 +181,8 @@ def collect_partitions(
             :func:`levjax.sim.sample_scenarios`); 0 starts at the lane centre.
         inexperienced_offset: ``(lo, hi)`` range of the inexperienced drivers' offset
             (see :func:`levjax.sim.sample_demonstrators`).
+        tie_break: the demonstrators' choice between two equally free lanes
+            (see :func:`levjax.sim.sample_demonstrators`).
         noise_scale: multiplies every demonstrator's execution noise (DART strength).
         noise_time: correlation time (s) of the execution noise; 0 = white noise, else
             an AR(1) process with ``ρ = exp(-dt / noise_time)`` (see
@@ -192,7 +194,7 @@ def collect_partitions(
     """
     if int(num_partitions) < 1:
         raise ValueError(f"num_partitions must be >= 1, got {num_partitions}")
-    env.feature_dim(kind)
+    sim.feature_dim(kind)
     if int(per_demonstrator) < 1:
         raise ValueError(f"per_demonstrator must be >= 1, got {per_demonstrator}")
     counts = _car_counts(num_cars)
@@ -202,13 +204,15 @@ def collect_partitions(
         )
     rho = math.exp(-float(sim_params.dt) / float(noise_time)) if noise_time > 0 else 0.0
     offset = tuple(float(v) for v in inexperienced_offset)
-    demo0 = drv.sample_demonstrators(jax.random.PRNGKey(0), mix, inexperienced_offset=offset)
+    demo0 = sim.sample_demonstrators(
+        jax.random.PRNGKey(0), mix, inexperienced_offset=offset, tie_break=tie_break
+    )
     P, D = int(num_partitions), int(demo0.mode.shape[0])
     E = _episodes(int(per_demonstrator), len(counts))
     k_sc, k = jax.random.split(key)
     # Episode e of every demonstrator drives counts[e % C] cars; all slots padded to max.
     per_count = [
-        env.sample_scenarios(
+        sim.sample_scenarios(
             jax.random.fold_in(k_sc, j) if len(counts) > 1 else k_sc,
             P * D * E,
             c,
@@ -229,6 +233,7 @@ def collect_partitions(
         per_demonstrator=int(per_demonstrator),
         kind=kind,
         offset=offset,
+        tie=tie_break,
         E=E,
     )
     demos, enough = _partitions_impl(
@@ -237,7 +242,7 @@ def collect_partitions(
         track,
         sim_params,
         jnp.asarray([float(noise_scale), rho]),
-        T=env.num_steps(track, sim_params),
+        T=sim.num_steps(track, sim_params),
         **static,
     )
     if not bool(jnp.all(enough)):

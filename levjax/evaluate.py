@@ -22,8 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from levjax.sim import env
-from levjax.sim.track import Track
+from levjax import sim
+from levjax.sim import Track
 
 __all__ = ["DEFAULT_CAR_COUNTS", "Scores", "evaluate", "scenarios"]
 
@@ -57,17 +57,17 @@ class Scores:
 
 @lru_cache(maxsize=64)
 def _runner(policy_fn, kind: str):
-    return env.make_batched_rollout(policy_fn, kind=kind)
+    return sim.make_batched_rollout(policy_fn, kind=kind)
 
 
-def scenarios(key, track: Track, num_cars: Sequence[int], runs: int) -> env.Scenario:
+def scenarios(key, track: Track, num_cars: Sequence[int], runs: int) -> sim.Scenario:
     """``runs`` scenarios per car count, stacked on one axis ``(C * runs,)`` with a shared
     car axis of ``max(num_cars)`` slots (the evaluation grid's layouts)."""
     counts = [int(c) for c in num_cars]
     m = max(counts)
     keys = jax.random.split(key, len(counts))
     parts = [
-        env.sample_scenarios(k, int(runs), c, track, max_cars=m)
+        sim.sample_scenarios(k, int(runs), c, track, max_cars=m)
         for k, c in zip(keys, counts, strict=True)
     ]
     return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)
@@ -82,7 +82,7 @@ def evaluate(
     runs: int = 30,
     key,
     kind: str = "front",
-    sim_params: env.SimParams = env.DEFAULT_PARAMS,
+    sim_params: sim.SimParams = sim.DEFAULT_PARAMS,
     return_trajectories: bool = False,
 ):
     """Score ``policy_fn(policy_params, features) -> (cos, sin)`` on ``track``.
@@ -110,11 +110,11 @@ def evaluate(
         >>> scores.num_cars.tolist(), scores.collided.shape, float(scores.collision_ratio[0])
         ([0, 4], (2, 5), 0.0)
     """
-    env.feature_dim(kind)
+    sim.feature_dim(kind)
     counts = [int(c) for c in np.atleast_1d(np.asarray(num_cars))]
     if not counts:
         raise ValueError("num_cars must hold at least one car count")
-    limit = 2 * env.max_rows(track)
+    limit = 2 * sim.max_rows(track)
     if min(counts) < 0 or max(counts) > limit:
         raise ValueError(f"num_cars must lie in [0, {limit}] for this track, got {counts}")
     if int(runs) < 1:
@@ -128,7 +128,7 @@ def evaluate(
 
 
 @jax.jit
-def _scores(traj: env.Trajectory, counts):
+def _scores(traj: sim.Trajectory, counts):
     collided = jnp.any(traj.collision | traj.off_road, axis=-1)
     active = traj.active.astype(traj.lane_dev.dtype)
     steps = jnp.maximum(jnp.sum(active, axis=-1), 1.0)

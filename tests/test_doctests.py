@@ -6,12 +6,12 @@ import pytest
 
 from levjax import baselines, data, evaluate, gp, kernels, leverage, nn, selection
 from levjax.leverage import _ascent
-from levjax.sim import env
+from levjax.sim import drivers, env
 
 
 @pytest.mark.parametrize(
     "module",
-    [kernels, gp, leverage, _ascent, selection, nn, baselines, env, data, evaluate],
+    [kernels, gp, leverage, _ascent, selection, nn, baselines, env, drivers, data, evaluate],
     ids=lambda m: m.__name__,
 )
 def test_docstring_examples(module):

@@ -336,3 +336,38 @@ def test_correlated_execution_noise_sways_more_with_the_same_marginal():
     dev_r = np.asarray(red.lane_dev)[np.asarray(red.active)]
     assert np.all(np.asarray(red.active[:, -2]))  # nobody left the road
     assert dev_r.std() > 2.5 * dev_w.std()
+
+
+def test_geometry_helpers_and_typical_drivers():
+    edges, dividers = sim.lane_lines()
+    assert edges == (-5.25, 5.25) and dividers == (-1.75, 1.75)
+    # dividers sit half a lane from the neighbouring lane centres
+    centres = [float(sim.lane_centre(k)) for k in range(sim.NUM_LANES)]
+    np.testing.assert_allclose(np.diff(centres) / 2 + centres[:-1], dividers)
+    assert sim.car_box(100.0, 0.0) == (100.0 - P.car_length / 2, -P.car_width / 2, 4.9, 2.5)
+    drawn = sim.sample_demonstrators(jax.random.PRNGKey(0), {"safe": 50, "inexperienced": 50})
+    typical = sim.DriverParams.typical("safe", noise=np.mean(sim.RANGES["noise"]))
+    for name, (lo, hi) in sim.RANGES.items():
+        vals = np.asarray(getattr(drawn, name))
+        assert lo <= vals.min() and vals.max() <= hi
+        assert float(getattr(typical, name)) == pytest.approx(0.5 * (lo + hi))
+    inexp = sim.DriverParams.typical(sim.INEXPERIENCED)
+    assert float(inexp.offset) == pytest.approx(np.mean(sim.INEXPERIENCED_OFFSET))
+    assert float(sim.DriverParams.typical("aggressive").offset) == 0.0
+    for bad in (7, "reckless"):
+        with pytest.raises(ValueError, match="mode must be"):
+            sim.DriverParams.typical(bad)
+
+
+def test_tie_break_convention():
+    key, mix = jax.random.PRNGKey(3), {"safe": 40}
+    # a car 20 m ahead in the centre lane, both neighbours free: the tie
+    feat = jnp.array([40.0, 20.0, 40.0, 0.0])
+    for tie, sign in (("left", 1.0), ("right", -1.0)):
+        drivers = sim.sample_demonstrators(key, mix, tie_break=tie)
+        act = jax.vmap(sim.driver_policy, in_axes=(0, None))(drivers, feat)
+        assert np.all(np.sign(np.asarray(act[:, 1])) == sign), tie
+    coin = sim.sample_demonstrators(key, mix, tie_break="random").prefer_left
+    assert 0 < int(np.sum(coin)) < 40  # bimodal: some go left, some right
+    with pytest.raises(ValueError, match="tie_break must be one of"):
+        sim.sample_demonstrators(key, mix, tie_break="middle")

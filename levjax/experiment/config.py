@@ -5,10 +5,9 @@ from __future__ import annotations
 import dataclasses
 import json
 
-from levjax import baselines
+from levjax import baselines, sim
 from levjax import evaluate as ev
 from levjax.experiment.names import POLICIES
-from levjax.sim import drivers as drv
 
 __all__ = ["SCALES", "Config", "config_for"]
 
@@ -41,7 +40,12 @@ class Config:
     noise_time: float = 1.0
     start_offset: float = 0.0
     start_heading: float = 0.0
-    inexperienced_offset: tuple = drv.INEXPERIENCED_OFFSET
+    inexperienced_offset: tuple = sim.INEXPERIENCED_OFFSET
+    # Every demonstrator overtakes on the left when both neighbours are free: with a
+    # per-demonstrator coin ("random") the labels are bimodal there and every learned
+    # policy averages them into driving straight on (measured: the cause of the 7-d and
+    # seed-2 collisions; docs/leverage-fidelity.md).
+    tie_break: str = "left"
     gp_partitions: int = 2
     dnn_partitions: int = 10
     track_length: float = 1000.0

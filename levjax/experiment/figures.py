@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from levjax import sim
 from levjax.experiment.names import LABELS, TRACKS
-from levjax.sim import track as trk
 
 __all__ = [
     "MODE_COLOURS",
@@ -48,6 +48,11 @@ def _plt():
     return plt
 
 
+def _car(ax, plt, s, d):
+    corner_s, corner_d, length, width = sim.car_box(s, d)
+    ax.add_patch(plt.Rectangle((corner_s, corner_d), length, width, color="k", alpha=0.6))
+
+
 def all_figures(results: dict, out) -> list[str]:
     """Write every figure into ``out``; returns the file names (empty without matplotlib)."""
     plt = _plt()
@@ -75,10 +80,11 @@ def flow_figure(results, plt):
         sub = (slice(None), slice(None, None, 4))
         ax.quiver(S[sub], D[sub], np.cos(th[sub]), np.sin(th[sub]), angles="xy", scale=25)
         cs, cd = flow["car"]
-        ax.add_patch(plt.Rectangle((cs - 2.45, cd - 1.25), 4.9, 2.5, color="k", alpha=0.6))
-        for y in (-5.25, 5.25):
+        _car(ax, plt, cs, cd)
+        edges, dividers = sim.lane_lines()
+        for y in edges:
             ax.axhline(y, color="k", lw=1.5)
-        for y in (-1.75, 1.75):
+        for y in dividers:
             ax.axhline(y, color="k", lw=0.8, ls="--")
         ax.set_title(f"{mode} demonstrator")
         ax.set_xlabel("s (m)")
@@ -139,12 +145,14 @@ def trajectory_figure(results, plt):
     fig, axes = plt.subplots(2, 1, figsize=(14, 7), sharex=True)
     length = results["config"]["track_length"]
     for ax, t_name in zip(axes, TRACKS, strict=True):
-        for d, style in ((-5.25, "k-"), (-1.75, "k--"), (1.75, "k--"), (5.25, "k-")):
-            ax.axhline(d, color="k", ls=style[1:], lw=0.7 if "--" in style else 1.2)
+        edges, dividers = sim.lane_lines()
+        for d in edges:
+            ax.axhline(d, color="k", ls="-", lw=1.2)
+        for d in dividers:
+            ax.axhline(d, color="k", ls="--", lw=0.7)
         first = next(iter(results["scores"][kind].values()))[t_name]["example"]
         for cs, cl in zip(first["car_s"], first["car_lane"], strict=True):
-            cd = float(trk.lane_centre(cl))
-            ax.add_patch(plt.Rectangle((cs - 2.45, cd - 1.25), 4.9, 2.5, color="k", alpha=0.6))
+            _car(ax, plt, cs, float(sim.lane_centre(cl)))
         for name, sc in results["scores"][kind].items():
             ex = sc[t_name]["example"]
             lab = LABELS[name] + (" (collided)" if ex["collided"] else "")

@@ -10,7 +10,7 @@ import time
 import jax
 import numpy as np
 
-from levjax import __version__, selection
+from levjax import __version__, selection, sim
 from levjax._io import atomic_write
 from levjax._io import progress as progress_bar
 from levjax.experiment.cache import _Cache, check_output_dir
@@ -32,7 +32,6 @@ from levjax.experiment.stages import (
     make_tracks,
     train_policy,
 )
-from levjax.sim import env
 
 __all__ = ["run", "run_seeds", "versions"]
 
@@ -63,7 +62,7 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
         plots: write the figures (needs matplotlib; skipped with a note otherwise).
     """
     for kind in cfg.kinds:
-        env.feature_dim(kind)
+        sim.feature_dim(kind)
     if cfg.leverage_rule not in ("cv", "fit"):
         raise ValueError(f"leverage_rule must be 'cv' or 'fit', got {cfg.leverage_rule!r}")
     unknown = set(cfg.policies) - set(POLICIES)

@@ -8,14 +8,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from levjax import baselines, data, gp, leverage, nn, selection
+from levjax import baselines, data, gp, leverage, nn, selection, sim
 from levjax import evaluate as ev
 from levjax._io import progress as progress_bar
 from levjax.experiment.cache import CacheError, _Cache, _damaged, _digest
 from levjax.experiment.config import Config
 from levjax.experiment.names import POLICIES, TRACKS
-from levjax.sim import drivers as drv
-from levjax.sim import track as trk
 
 __all__ = [
     "collect_options",
@@ -33,9 +31,9 @@ __all__ = [
 def make_tracks(length: float) -> dict:
     """The straight and the curved track, with the same segment layout so that one
     compiled rollout serves both (the straight one is split into zero-curvature pieces)."""
-    curved = trk.curved(length)
+    curved = sim.curved(length)
     pieces = np.diff(np.append(np.asarray(curved.seg_start), float(curved.length)))
-    straight = trk.from_segments(pieces, np.zeros_like(pieces), name="straight")
+    straight = sim.from_segments(pieces, np.zeros_like(pieces), name="straight")
     return {"straight": straight, "curved": curved}
 
 
@@ -54,6 +52,7 @@ def collect_options(cfg: Config) -> dict:
         start_offset=cfg.start_offset,
         start_heading=cfg.start_heading,
         inexperienced_offset=tuple(cfg.inexperienced_offset),
+        tie_break=cfg.tie_break,
     )
 
 
@@ -195,7 +194,7 @@ def leverage_summary(gamma, modes) -> dict:
     """
     gamma, modes = np.asarray(gamma, np.float64), np.asarray(modes)
     per_mode = {}
-    for name, m in drv.MODES.items():
+    for name, m in sim.MODES.items():
         g = gamma[modes == m]
         if g.size:
             per_mode[name] = {
@@ -209,7 +208,7 @@ def leverage_summary(gamma, modes) -> dict:
     return {
         "per_mode": per_mode,
         "mode_recovered": float(np.mean(pred == modes)),
-        "good_vs_bad": float(np.mean((gamma > 0.75) == (modes == drv.SAFE))),
+        "good_vs_bad": float(np.mean((gamma > 0.75) == (modes == sim.SAFE))),
     }
 
 

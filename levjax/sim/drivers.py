@@ -24,6 +24,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+from levjax.sim.env import DEFAULT_PARAMS
 from levjax.sim.track import LANE_WIDTH
 
 __all__ = [
@@ -32,7 +33,9 @@ __all__ = [
     "INEXPERIENCED_OFFSET",
     "MODES",
     "MODE_NAMES",
+    "RANGES",
     "SAFE",
+    "TIE_BREAKS",
     "DriverParams",
     "driver_policy",
     "sample_demonstrators",
@@ -65,6 +68,39 @@ class DriverParams:
     noise: jax.Array
     prefer_left: jax.Array
 
+    @classmethod
+    def typical(cls, mode: str | int, *, noise: float = 0.0) -> DriverParams:
+        """The middle of every range :func:`sample_demonstrators` draws from, for one
+        mode (``"safe"``, ``"inexperienced"``, ``"aggressive"`` or its int).
+
+        Examples:
+            >>> from levjax.sim import DriverParams
+            >>> p = DriverParams.typical("inexperienced")
+            >>> float(p.threshold), round(float(p.offset), 3), float(p.noise)
+            (33.0, 0.725, 0.0)
+        """
+        m = MODES.get(mode, -1) if isinstance(mode, str) else int(mode)
+        if m not in MODE_NAMES:
+            raise ValueError(f"mode must be one of {sorted(MODES)} or 0, 1, 2, got {mode!r}")
+
+        def mid(r):
+            return jnp.asarray(0.5 * (r[0] + r[1]))
+
+        return cls(
+            mode=jnp.asarray(m, jnp.int32),
+            threshold=mid(RANGES["threshold"]),
+            lookahead=mid(RANGES["lookahead"]),
+            offset=mid(INEXPERIENCED_OFFSET) if m == INEXPERIENCED else jnp.asarray(0.0),
+            max_angle=mid(RANGES["max_angle"]),
+            noise=jnp.asarray(float(noise)),
+            prefer_left=jnp.asarray(True),
+        )
+
+
+#: A car ahead counts as seen when its free distance is below the sensor range (a
+#: reading of exactly the range means nothing is there); 0.1 m of margin.
+_SEEN_BELOW = DEFAULT_PARAMS.sensor_range - 0.1
+
 
 def driver_policy(params: DriverParams, feat):
     """Desired heading ``(cos θ, sin θ)`` of a demonstrator from features ``(F >= 4,)``."""
@@ -78,7 +114,7 @@ def driver_policy(params: DriverParams, feat):
     careful = careful - params.offset
     # Aggressive: towards the lane of the nearest visible car ahead.
     front = jnp.stack([f_left, f_centre, f_right])
-    seen = (front > 0) & (front < 39.9)
+    seen = (front > 0) & (front < _SEEN_BELOW)
     nearest = jnp.argmin(jnp.where(seen, front, jnp.inf))
     attack = jnp.where(jnp.any(seen), jnp.array([LANE_WIDTH, 0.0, -LANE_WIDTH])[nearest], 0.0)
     target = jnp.where(params.mode == AGGRESSIVE, attack, careful)
@@ -91,9 +127,25 @@ def driver_policy(params: DriverParams, feat):
 #: Default range (m) of the inexperienced drivers' offset to the right of the centre.
 INEXPERIENCED_OFFSET = (0.65, 0.8)
 
+#: The uniform ranges each demonstrator's own parameters are drawn from.
+RANGES = {
+    "threshold": (30.0, 36.0),  # m
+    "lookahead": (10.0, 13.0),  # m
+    "max_angle": (0.4, 0.5),  # rad
+    "noise": (0.02, 0.06),  # rad
+}
+
+
+#: How demonstrators choose between two equally free adjacent lanes.
+TIE_BREAKS = ("left", "right", "random")
+
 
 def sample_demonstrators(
-    key, mix: dict[str, int], *, inexperienced_offset=INEXPERIENCED_OFFSET
+    key,
+    mix: dict[str, int],
+    *,
+    inexperienced_offset=INEXPERIENCED_OFFSET,
+    tie_break: str = "left",
 ) -> DriverParams:
     """Draw demonstrators with individual parameters, e.g. ``{"safe": 14,
     "inexperienced": 3, "aggressive": 3}``; ordered safe, inexperienced, aggressive.
@@ -103,6 +155,14 @@ def sample_demonstrators(
         mix: demonstrator counts per mode.
         inexperienced_offset: ``(lo, hi)``: each inexperienced driver aims a uniform
             ``[lo, hi]`` metres right of its lane centre (``0 <= lo <= hi < 1.75``).
+        tie_break: which lane every demonstrator takes when a car blocks its lane and
+            both neighbours are equally free: ``"left"`` (default: overtake on the left,
+            one convention for all), ``"right"``, or ``"random"`` (each demonstrator
+            its own, a fair coin). With ``"random"`` the demonstrations are bimodal in
+            exactly those states — half swerve left, half right — and any regression
+            policy (GP mean, network under squared loss) averages the two into driving
+            straight on: measured at paper scale, that was the cause of most collisions
+            of the learned policies (docs/leverage-fidelity.md).
 
     Returns a :class:`DriverParams` with leading axis ``sum(mix.values())``.
     """
@@ -112,6 +172,8 @@ def sample_demonstrators(
             f"inexperienced_offset must be (lo, hi) with 0 <= lo <= hi < {LANE_WIDTH / 2}, "
             f"got {inexperienced_offset}"
         )
+    if tie_break not in TIE_BREAKS:
+        raise ValueError(f"tie_break must be one of {TIE_BREAKS}, got {tie_break!r}")
     unknown = set(mix) - set(MODES)
     if unknown:
         raise ValueError(f"unknown demonstrator modes {sorted(unknown)}; use {sorted(MODES)}")
@@ -128,10 +190,14 @@ def sample_demonstrators(
 
     return DriverParams(
         mode=mode,
-        threshold=u(ks[0], 30.0, 36.0),
-        lookahead=u(ks[1], 10.0, 13.0),
+        threshold=u(ks[0], *RANGES["threshold"]),
+        lookahead=u(ks[1], *RANGES["lookahead"]),
         offset=jnp.where(mode == INEXPERIENCED, u(ks[2], lo, hi), 0.0),
-        max_angle=u(ks[3], 0.4, 0.5),
-        noise=u(ks[4], 0.02, 0.06),
-        prefer_left=jax.random.bernoulli(ks[5], 0.5, (n,)),
+        max_angle=u(ks[3], *RANGES["max_angle"]),
+        noise=u(ks[4], *RANGES["noise"]),
+        prefer_left=(
+            jax.random.bernoulli(ks[5], 0.5, (n,))
+            if tie_break == "random"
+            else jnp.full((n,), tie_break == "left")
+        ),
     )

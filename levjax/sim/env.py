@@ -52,6 +52,7 @@ __all__ = [
     "SimParams",
     "State",
     "Trajectory",
+    "car_box",
     "collides",
     "controller",
     "feature_dim",
@@ -201,6 +202,13 @@ def collides(state: State, scenario: Scenario, params: SimParams = DEFAULT_PARAM
     dd = jnp.abs(lane_centre(scenario.car_lane) - state.d)
     hit = (ds < ext_s + 0.5 * params.car_length) & (dd < ext_d + 0.5 * params.car_width)
     return jnp.any(hit & scenario.car_valid)
+
+
+def car_box(s, d, params: SimParams = DEFAULT_PARAMS):
+    """A car's rectangle centred at ``(s, d)`` as ``(corner_s, corner_d, length, width)``
+    (for drawing; the ego and the static cars share this size)."""
+    length, width = float(params.car_length), float(params.car_width)
+    return float(s) - length / 2, float(d) - width / 2, length, width
 
 
 def is_off_road(state: State, track: Track):

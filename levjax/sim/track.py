@@ -26,6 +26,7 @@ __all__ = [
     "curved",
     "from_segments",
     "lane_centre",
+    "lane_lines",
     "lane_of",
     "project",
     "straight",
@@ -162,6 +163,15 @@ def to_cartesian(track: Track, s, d, psi):
 def lane_centre(lane):
     """Lateral offset of a lane's centre (lane 0 = right, 1 = centre, 2 = left)."""
     return (jnp.asarray(lane) - (NUM_LANES - 1) / 2) * LANE_WIDTH
+
+
+def lane_lines():
+    """Lateral offsets (m) of the road's lines: ``(edges, dividers)``, each a tuple from
+    right to left (``(-5.25, 5.25)`` and ``(-1.75, 1.75)`` for 3 lanes of 3.5 m)."""
+    half = NUM_LANES * LANE_WIDTH / 2
+    edges = (-half, half)
+    dividers = tuple(-half + LANE_WIDTH * k for k in range(1, NUM_LANES))
+    return edges, dividers
 
 
 def lane_of(d):
