@@ -4,7 +4,7 @@ Collection (DART-style): every demonstrator drives its own random scenarios whil
 *executed* heading carries small random perturbations (its ``noise``); what is recorded
 is its *intended* heading in the states it actually visited, so the data include
 recovery states. An episode ends at a collision or when leaving the road (as in
-:mod:`levjax.sim.env`), and the demonstrator then starts a fresh episode in a new random
+:mod:`levjax.sim.rollouts`), and the demonstrator then starts a fresh episode in a new random
 scenario: each demonstrator drives ``episodes`` episodes and contributes
 ``per_demonstrator`` samples drawn uniformly from all the steps it drove before those
 ends. (So an aggressive driver's samples are its approaches to the cars it then hits.)
@@ -87,7 +87,7 @@ def _collect_core(
             key=k,
             exec_noise=dp.noise * noise[0],
             noise_corr=noise[1],
-            num_steps_=T,
+            horizon=T,
         )
 
     traj = jax.vmap(one)(params, scen, keys)

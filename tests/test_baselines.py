@@ -57,7 +57,7 @@ def test_policy_drives_in_simulator(kind, policies):
     fn, params = policies[kind]
     track = sim.straight(300.0)
     scen = sim.make_scenario([(120.0, 1)], start_lane=1)
-    traj = jax.jit(lambda p: sim.rollout(fn, p, scen, track, kind="front", num_steps_=40))(params)
+    traj = jax.jit(lambda p: sim.rollout(fn, p, scen, track, kind="front", horizon=40))(params)
     assert traj.actions.shape == (40, 2)
     assert np.all(np.isfinite(traj.actions))
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from levjax import sim
-from levjax.sim import env
+from levjax.sim import env, scenarios
 from levjax.sim import track as trk
 
 P = sim.SimParams()
@@ -183,7 +183,10 @@ def test_scenarios_follow_the_layout_rule():
     valid = np.asarray(sc.car_valid)
     assert np.all(valid.sum(1) == 30)
     s, lane = np.asarray(sc.car_s), np.asarray(sc.car_lane)
-    assert s[valid].min() >= env.START_CLEAR - 1.5 and s[valid].max() <= 1000 - env.END_MARGIN + 1.5
+    assert (
+        s[valid].min() >= scenarios.START_CLEAR - 1.5
+        and s[valid].max() <= 1000 - scenarios.END_MARGIN + 1.5
+    )
     for i in range(300):
         rows = np.round((s[i][valid[i]] - 0.0) / 1.0)  # cars of a row are within ±1.5 m
         order = np.argsort(s[i][valid[i]])
@@ -192,7 +195,7 @@ def test_scenarios_follow_the_layout_rule():
         prev_open = {0, 1, 2}
         last = -np.inf
         for g in groups:
-            assert ss[g].min() - last >= env.ROW_GAP - 3.0
+            assert ss[g].min() - last >= scenarios.ROW_GAP - 3.0
             last = ss[g].max()
             blocked = set(ll[g].tolist())
             assert len(blocked) == len(g) <= 2  # never three, no two cars in one lane

@@ -29,16 +29,12 @@ from levjax.sim.env import (
     collides,
     feature_dim,
     features,
-    make_batched_rollout,
-    make_scenario,
-    max_rows,
     num_steps,
     reset,
-    rollout,
-    rollout_batch,
-    sample_scenarios,
     step,
 )
+from levjax.sim.rollouts import PolicyFn, make_batched_rollout, rollout, rollout_batch
+from levjax.sim.scenarios import make_scenario, max_rows, sample_scenarios
 from levjax.sim.track import (
     LANE_WIDTH,
     NUM_LANES,
@@ -61,6 +57,7 @@ __all__ = [
     "INEXPERIENCED_OFFSET",
     "LANE_WIDTH",
     "MODES",
+    "PolicyFn",
     "MODE_NAMES",
     "NUM_LANES",
     "RANGES",

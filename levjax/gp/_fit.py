@@ -1,0 +1,106 @@
+"""Hyperparameters from the data: a median heuristic and an Adam fit of the LML."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from levjax import _checks
+from levjax.gp._core import masked_lml
+from levjax.gp._params import FitResult, GPParams, prepare, resolve_jitter
+
+__all__: list[str] = []
+
+
+def median_heuristic(x, y, *, max_points: int = 512) -> GPParams:
+    """Initial hyperparameters from the data.
+
+    ``lengthscale`` = median pairwise distance (on at most ``max_points`` evenly strided
+    points), ``amplitude`` = standard deviation of ``y``, ``noise`` = 0.1 x amplitude.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    x = x[:, None] if x.ndim == 1 else x
+    y = np.asarray(y, dtype=np.float64)
+    xs = x[:: max(1, x.shape[0] // max_points)][:max_points]
+    d2 = np.sum((xs[:, None, :] - xs[None, :, :]) ** 2, axis=-1)
+    iu = np.triu_indices(xs.shape[0], k=1)
+    dist = np.sqrt(d2[iu]) if iu[0].size else np.ones(1)
+    ls = float(np.median(dist[dist > 0])) if np.any(dist > 0) else 1.0
+    amp = float(np.std(y))
+    amp = amp if amp > 0 else 1.0
+    return GPParams.create(amp, ls, 0.1 * amp)
+
+
+def fit_core(raw0, x, y2, gamma, jitter, steps: int, learning_rate, mask=None):
+    """Traceable Adam maximisation of :func:`masked_lml` over log-hyperparameters.
+
+    Returns ``(params, lml_history (steps + 1,))``; vmap it to fit many problems at once.
+    """
+    opt = optax.adam(learning_rate)
+    n = x.shape[0] if mask is None else jnp.sum(mask)
+    n = n * y2.shape[1]
+
+    def lml_of(raw):
+        return masked_lml(GPParams.from_unconstrained(raw), x, y2, gamma, jitter, mask)
+
+    def step(carry, _):
+        raw, state = carry
+        lml, g = jax.value_and_grad(lml_of)(raw)
+        g = jax.tree_util.tree_map(lambda v: -v / n, g)
+        updates, state = opt.update(g, state, raw)
+        return (optax.apply_updates(raw, updates), state), lml
+
+    (raw, _), hist = jax.lax.scan(step, (raw0, opt.init(raw0)), None, length=steps)
+    final = lml_of(raw)
+    return GPParams.from_unconstrained(raw), jnp.concatenate([hist, final[None]])
+
+
+_fit_impl = jax.jit(fit_core, static_argnames=("steps",))
+
+
+def fit_hyperparameters(
+    x,
+    y,
+    gamma=None,
+    *,
+    init: GPParams | None = None,
+    steps: int = 200,
+    learning_rate: float = 0.05,
+    jitter=None,
+) -> FitResult:
+    """Maximise the LML over ``(amplitude, lengthscale, noise)`` with Adam in log space.
+
+    The whole optimisation is one jitted ``lax.scan``.
+
+    Args:
+        x, y, gamma: the data (see :func:`log_marginal_likelihood`).
+        init: starting :class:`GPParams`; default :func:`median_heuristic`. A ``(d,)``
+            lengthscale in ``init`` fits one lengthscale per input dimension.
+        steps: Adam steps.
+        learning_rate: Adam learning rate (on log-parameters).
+        jitter: relative diagonal jitter.
+
+    Returns:
+        :class:`FitResult` with the fitted params and the LML trace ``(steps + 1,)``.
+    """
+    if init is None:
+        _checks.check_finite("x", np.asarray(x, dtype=np.float64))
+        _checks.check_finite("y", np.asarray(y, dtype=np.float64))
+        init = median_heuristic(x, y)
+    params, x, y2, gamma, _ = prepare(init, x, y, gamma)
+    if y2 is None:
+        raise ValueError("y must be an array, got None")
+    if int(steps) < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    fitted, hist = _fit_impl(
+        params.to_unconstrained(),
+        x,
+        y2,
+        gamma,
+        resolve_jitter(jitter, x.dtype),
+        int(steps),
+        jnp.asarray(learning_rate, x.dtype),
+    )
+    return FitResult(fitted, hist)

@@ -1,0 +1,186 @@
+"""Rollouts: one episode as a ``lax.scan`` over time steps, batches as its ``vmap``."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from levjax.sim.env import (
+    DEFAULT_PARAMS,
+    Scenario,
+    SimParams,
+    Trajectory,
+    feature_dim,
+    features,
+    num_steps,
+    reset,
+    step,
+)
+from levjax.sim.track import Track, lane_centre, lane_of
+
+__all__ = ["PolicyFn", "make_batched_rollout", "rollout", "rollout_batch"]
+
+PolicyFn = Callable[..., jax.Array]
+
+
+def rollout(
+    policy_fn: PolicyFn,
+    policy_params,
+    scenario: Scenario,
+    track: Track,
+    params: SimParams = DEFAULT_PARAMS,
+    *,
+    kind: str = "front",
+    key=None,
+    exec_noise=0.0,
+    noise_corr=0.0,
+    horizon: int | None = None,
+) -> Trajectory:
+    """Drive one episode with ``policy_fn(policy_params, features) -> (cos, sin)``.
+
+    Args:
+        policy_fn: any pure function of ``(policy_params, features (F,))`` returning the
+            desired heading relative to the lane as ``(cos θ, sin θ)`` (need not be unit
+            norm: only its angle is used).
+        policy_params: a pytree passed through to ``policy_fn``.
+        scenario, track, params: the world.
+        kind: ``"front"`` or ``"front_back"`` features.
+        key: PRNG key for execution noise (required when ``exec_noise > 0``).
+        exec_noise: standard deviation (rad) of a perturbation added to the *executed*
+            heading; the trajectory records the policy's intended action (DART-style data
+            collection: the data then include recovery states).
+        noise_corr: step-to-step correlation ``ρ ∈ [0, 1)`` of that perturbation, an
+            AR(1) process ``n_t = ρ n_{t-1} + sqrt(1 - ρ²) exec_noise ε_t`` (stationary
+            standard deviation ``exec_noise``; 0 = white noise). White noise averages
+            out within the heading controller's time constant; correlated noise makes
+            the ego sway across its lane, so demonstrators visit each other's states.
+        horizon: episode length; default :func:`num_steps` of the track.
+
+    Returns:
+        :class:`Trajectory` with ``T`` steps.
+
+    Examples:
+        A policy that always aims along the lane, on an empty straight road:
+
+        >>> import jax.numpy as jnp
+        >>> from levjax import sim
+        >>> keep_lane = lambda params, feats: jnp.array([1.0, 0.0])
+        >>> traj = sim.rollout(keep_lane, None, sim.make_scenario([]), sim.straight(200.0))
+        >>> traj.states.shape, traj.features.shape
+        ((101, 3), (101, 4))
+        >>> bool(traj.collision.any() | traj.off_road.any()), float(abs(traj.lane_dev).max())
+        (False, 0.0)
+    """
+    T = num_steps(track, params) if horizon is None else int(horizon)
+    feature_dim(kind)
+    dtype = jnp.result_type(float)
+    keys = jax.random.split(jax.random.PRNGKey(0) if key is None else key, T)
+
+    rho = jnp.asarray(noise_corr, dtype)
+
+    def body(carry, k):
+        state, prev = carry
+        feat = features(state, scenario, params, kind)
+        act = jnp.asarray(policy_fn(policy_params, feat), dtype)
+        theta = jnp.arctan2(act[1], act[0])
+        if key is None:
+            noise = jnp.zeros((), dtype)
+        else:
+            fresh = exec_noise * jax.random.normal(k, (), dtype)
+            noise = rho * prev + jnp.sqrt(1.0 - rho**2) * fresh
+        executed = jnp.stack([jnp.cos(theta + noise), jnp.sin(theta + noise)])
+        new = step(state, executed, scenario, track, params)
+        active = ~state.done
+        lane_dev = state.d - lane_centre(lane_of(state.d))
+        out = (
+            jnp.stack([state.s, state.d, state.psi]),
+            feat,
+            act,
+            new.collided & active,
+            new.off_road & active,
+            lane_dev,
+            active,
+        )
+        return (new, noise), out
+
+    _, outs = lax.scan(body, (reset(scenario, dtype), jnp.zeros((), dtype)), keys)
+    return Trajectory(*outs)
+
+
+def rollout_batch(
+    policy_fn: PolicyFn,
+    policy_params,
+    scenarios: Scenario,
+    track: Track,
+    params: SimParams = DEFAULT_PARAMS,
+    *,
+    kind: str = "front",
+    keys=None,
+    exec_noise=0.0,
+    noise_corr=0.0,
+    policy_axis: int | None = None,
+    horizon: int | None = None,
+) -> Trajectory:
+    """:func:`rollout` vmapped over a batch of scenarios (leading axis ``B``).
+
+    ``keys`` ``(B, 2)`` gives each rollout its own noise; ``policy_axis=0`` also batches
+    ``policy_params`` (e.g. one trained network per seed, one demonstrator per rollout).
+    Returns a :class:`Trajectory` with leading axes ``(B, T)``. Jit it at the call site
+    (``jax.jit(rollout_batch, static_argnums=(0,), static_argnames=("kind",))``) or use
+    :func:`make_batched_rollout`.
+    """
+
+    def one(pp, sc, k):
+        return rollout(
+            policy_fn,
+            pp,
+            sc,
+            track,
+            params,
+            kind=kind,
+            key=k,
+            exec_noise=exec_noise,
+            noise_corr=noise_corr,
+            horizon=horizon,
+        )
+
+    if keys is None:
+        return jax.vmap(lambda pp, sc: one(pp, sc, None), in_axes=(policy_axis, 0))(
+            policy_params, scenarios
+        )
+    return jax.vmap(one, in_axes=(policy_axis, 0, 0))(policy_params, scenarios, keys)
+
+
+def make_batched_rollout(policy_fn: PolicyFn, *, kind: str = "front", policy_axis=None):
+    """A compiled batched rollout for one policy function.
+
+    Returns ``run(policy_params, scenarios, track, params=SimParams(), keys=None,
+    exec_noise=0.0) -> Trajectory`` (leading axes ``(B, T)``); compiled once per shape.
+    """
+    feature_dim(kind)
+
+    @partial(jax.jit, static_argnames=("T",))
+    def _run(policy_params, scenarios, track, params, keys, exec_noise, T):
+        return rollout_batch(
+            policy_fn,
+            policy_params,
+            scenarios,
+            track,
+            params,
+            kind=kind,
+            keys=keys,
+            exec_noise=exec_noise,
+            policy_axis=policy_axis,
+            horizon=T,
+        )
+
+    def run(policy_params, scenarios, track, params=DEFAULT_PARAMS, keys=None, exec_noise=0.0):
+        return _run(
+            policy_params, scenarios, track, params, keys, exec_noise, num_steps(track, params)
+        )
+
+    return run

@@ -1,0 +1,168 @@
+"""Scenarios: random passable layouts of static cars, and hand-made ones."""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from levjax.sim.env import (
+    Scenario,
+)
+from levjax.sim.track import LANE_WIDTH, NUM_LANES, Track
+
+__all__ = ["END_MARGIN", "ROW_GAP", "START_CLEAR", "make_scenario", "max_rows", "sample_scenarios"]
+
+# --------------------------------------------------------------------------------------
+# Scenarios
+# --------------------------------------------------------------------------------------
+
+#: Layout rule constants (m): the start is clear for ``START_CLEAR``, no car in the last
+#: ``END_MARGIN``, and consecutive rows of cars are at least ``ROW_GAP`` apart.
+START_CLEAR, END_MARGIN, ROW_GAP = 60.0, 30.0, 55.0
+
+
+def max_rows(track: Track) -> int:
+    """How many rows of cars fit on ``track`` under the layout rule."""
+    return int((float(track.length) - START_CLEAR - END_MARGIN) // ROW_GAP) + 1
+
+
+def sample_scenarios(
+    key,
+    num: int,
+    num_cars: int,
+    track: Track,
+    *,
+    max_cars: int | None = None,
+    start_offset: float = 0.0,
+    start_heading: float = 0.0,
+):
+    """Random passable layouts of ``num_cars`` static cars (``num`` of them, batched).
+
+    The layout rule (uniform placement mostly measures the layout, not the policy): cars
+    stand in *rows* at least ``ROW_GAP`` = 55 m apart along the track (after a clear
+    ``START_CLEAR`` = 60 m start), one or two cars per row, never three; a two-car row
+    leaves one lane open, and that lane is adjacent to (or equal to) every lane that was
+    open in the previous row. So a driver in any lane that was open has an open lane at
+    most one lane change away, and has a whole row gap to make that change: every
+    layout is passable with at most one lane change between rows.
+
+    Args:
+        key: PRNG key.
+        num: number of scenarios.
+        num_cars: cars per scenario (``0 <= num_cars <= 2 * max_rows(track)``).
+        track: the track (its length sets how many rows fit).
+        max_cars: car slots per scenario (default ``num_cars``); use the same value for
+            scenarios with different car counts that must batch together.
+        start_offset: the ego starts uniformly within ``±start_offset`` metres of its
+            start lane's centre (``0 <= start_offset < LANE_WIDTH / 2``).
+        start_heading: ... and at a heading uniform in ``±start_heading`` rad
+            (``0 <= start_heading < π / 2``). Random starts make every demonstrator
+            sweep the lane while it recovers, so different demonstrators visit the same
+            states (what a leverage needs to compare them).
+
+    Returns:
+        :class:`Scenario` with leading axis ``num``.
+    """
+    num_cars, max_cars = int(num_cars), int(num_cars if max_cars is None else max_cars)
+    R_max = max_rows(track)
+    if num_cars < 0 or num_cars > 2 * R_max:
+        raise ValueError(
+            f"num_cars must be in [0, {2 * R_max}] for a {float(track.length):.0f} m track, "
+            f"got {num_cars}"
+        )
+    if max_cars < num_cars:
+        raise ValueError(f"max_cars ({max_cars}) must be >= num_cars ({num_cars})")
+    if not 0.0 <= float(start_offset) < LANE_WIDTH / 2:
+        raise ValueError(f"start_offset must be in [0, {LANE_WIDTH / 2}), got {start_offset}")
+    if not 0.0 <= float(start_heading) < jnp.pi / 2:
+        raise ValueError(f"start_heading must be in [0, pi/2), got {start_heading}")
+    return _sample_core(
+        key,
+        int(num),
+        num_cars,
+        max_cars,
+        R_max,
+        float(track.length),
+        float(start_offset),
+        float(start_heading),
+    )
+
+
+@partial(jax.jit, static_argnums=(1, 2, 3, 4, 5, 6, 7))
+def _sample_core(key, num, num_cars, max_cars, R_max, length, start_offset, start_heading):
+    R = max(min(num_cars, R_max), 1)
+    n2 = num_cars - min(num_cars, R_max)  # rows holding two cars
+    slack = length - START_CLEAR - END_MARGIN - (R - 1) * ROW_GAP
+    dtype = jnp.result_type(float)
+
+    def one(k):
+        k_pos, k_two, k_lane, k_start, k_jit = jax.random.split(k, 5)
+        k_d, k_psi = jax.random.fold_in(k_start, 1), jax.random.fold_in(k_start, 2)
+        u = jnp.sort(jax.random.uniform(k_pos, (R,), dtype, 0.0, slack))
+        row_s = START_CLEAR + jnp.arange(R, dtype=dtype) * ROW_GAP + u
+        two = jnp.zeros((R,), bool).at[jax.random.permutation(k_two, R)[:n2]].set(True)
+
+        def row(prev_open, inp):
+            is_two, kk = inp
+            k1, k2 = jax.random.split(kk)
+            lanes = jnp.arange(NUM_LANES)
+            # two-car row: the open lane o must be within one lane of every open lane before
+            ok = ~jnp.any(prev_open[None, :] & (jnp.abs(lanes[None, :] - lanes[:, None]) > 1), 1)
+            o = jax.random.categorical(k1, jnp.where(ok, 0.0, -jnp.inf))
+            b = jax.random.randint(k2, (), 0, NUM_LANES)
+            open_ = jnp.where(is_two, lanes == o, lanes != b)
+            blocked = jnp.sort(jnp.where(open_, NUM_LANES, lanes))[:2]  # blocked lanes first
+            return open_, (blocked, jnp.stack([jnp.ones((), bool), is_two]))
+
+        _, (lanes2, valid2) = lax.scan(
+            row, jnp.ones((NUM_LANES,), bool), (two, jax.random.split(k_lane, R))
+        )
+        jitter = jax.random.uniform(k_jit, (R, 2), dtype, -1.5, 1.5)
+        car_s = (row_s[:, None] + jitter).reshape(-1)
+        car_lane = lanes2.reshape(-1).astype(jnp.int32)
+        valid = valid2.reshape(-1) & (num_cars > 0)
+        order = jnp.argsort(~valid, stable=True)[:max_cars] if 2 * R >= max_cars else None
+        if order is None:  # more slots than candidates: pad with invalid cars
+            pad = max_cars - 2 * R
+            car_s = jnp.concatenate([car_s, jnp.zeros((pad,), dtype)])
+            car_lane = jnp.concatenate([car_lane, jnp.zeros((pad,), jnp.int32)])
+            valid = jnp.concatenate([valid, jnp.zeros((pad,), bool)])
+            order = jnp.argsort(~valid, stable=True)
+        start = jax.random.randint(k_start, (), 0, NUM_LANES)
+        d0 = jax.random.uniform(k_d, (), dtype, -start_offset, start_offset)
+        psi0 = jax.random.uniform(k_psi, (), dtype, -start_heading, start_heading)
+        return Scenario(car_s[order], car_lane[order], valid[order], start, d0, psi0)
+
+    return jax.vmap(one)(jax.random.split(key, num))
+
+
+def make_scenario(
+    cars,
+    start_lane: int = 1,
+    *,
+    max_cars: int | None = None,
+    start_d: float = 0.0,
+    start_psi: float = 0.0,
+) -> Scenario:
+    """A hand-built scenario from ``[(s, lane), ...]`` (for tests and examples)."""
+    cars = list(cars)
+    m = len(cars) if max_cars is None else int(max_cars)
+    if m < len(cars):
+        raise ValueError(f"max_cars ({m}) must be >= the number of cars ({len(cars)})")
+    dtype = jnp.result_type(float)
+    s = jnp.zeros((m,), dtype).at[: len(cars)].set(jnp.asarray([c[0] for c in cars], dtype))
+    lane = (
+        jnp.zeros((m,), jnp.int32).at[: len(cars)].set(jnp.asarray([c[1] for c in cars], jnp.int32))
+    )
+    valid = jnp.arange(m) < len(cars)
+    return Scenario(
+        s,
+        lane,
+        valid,
+        jnp.asarray(start_lane, jnp.int32),
+        jnp.asarray(start_d, dtype),
+        jnp.asarray(start_psi, dtype),
+    )
