@@ -1,4 +1,7 @@
-"""The ``levjax`` command: ``levjax demo``, ``levjax reproduce``, ``levjax bench``.
+"""The ``levjax`` command: ``levjax demo`` and ``levjax reproduce``.
+
+The benchmarks are scripts in the source checkout (``benchmarks/``, ``make bench``), not
+part of the installed package, so they have no subcommand.
 
 Run ``levjax <command> --help`` for the options. Errors a user can cause (an output
 directory that cannot be written, an unknown scale, a damaged cache file) print one
@@ -8,14 +11,10 @@ line on stderr and exit with status 2.
 from __future__ import annotations
 
 import argparse
-import subprocess
 import sys
 from pathlib import Path
 
 __all__ = ["main"]
-
-BENCHMARKS = ("gp_lml.py", "leverage.py", "simulator.py", "training.py")
-
 
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
@@ -60,15 +59,6 @@ def _parser() -> argparse.ArgumentParser:
         "the mean and spread; replaces --seed",
     )
     common(rep, "out/paper")
-    bench = sub.add_parser(
-        "bench",
-        help="run the benchmark scripts' quick variants and print their tables",
-        description="Runs benchmarks/{" + ",".join(BENCHMARKS) + "} with --quick "
-        "(needs a source checkout: the scripts are not installed with the package).",
-    )
-    bench.add_argument(
-        "--only", choices=[b.removesuffix(".py") for b in BENCHMARKS], help="one benchmark only"
-    )
     return ap
 
 
@@ -99,7 +89,7 @@ def _run_pipeline(scale: str, args) -> int:
             progress=not args.no_progress,
             plots=not args.no_plots,
         )
-    except (ValueError, OSError, experiment.CacheError) as err:
+    except (ValueError, OSError, RuntimeError, experiment.CacheError) as err:
         return _fail(str(err))
     out = Path(args.out)
     print(experiment.render_report(results))
@@ -108,26 +98,11 @@ def _run_pipeline(scale: str, args) -> int:
     return 0
 
 
-def _bench(args) -> int:
-    root = Path(__file__).resolve().parent.parent / "benchmarks"
-    if not root.is_dir():
-        return _fail(f"benchmark scripts not found at {root} (run from a source checkout)")
-    names = BENCHMARKS if args.only is None else (args.only + ".py",)
-    for name in names:
-        print(f"\n## {name} --quick\n", flush=True)
-        rc = subprocess.call([sys.executable, str(root / name), "--quick"])
-        if rc:
-            return _fail(f"{name} failed with status {rc}")
-    return 0
-
-
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "demo":
         return _run_pipeline("demo", args)
-    if args.command == "reproduce":
-        return _run_pipeline(args.scale, args)
-    return _bench(args)
+    return _run_pipeline(args.scale, args)
 
 
 if __name__ == "__main__":
