@@ -304,15 +304,15 @@ _NN_OPTIONS = (
 )
 
 
-def make_policy(kind: str, x, y, gamma=None, *, key=None, **options):
+def make_policy(learner: str, x, y, gamma=None, *, key=None, **options):
     """Train a policy of any :data:`KINDS` on demonstrations.
 
     Args:
-        kind: one of :data:`KINDS`.
+        learner: one of :data:`KINDS` (the learner, e.g. ``"leveraged_dnn"``).
         x: ``(n, d)`` raw features; y: ``(n, p)`` actions ``(cos, sin)``.
-        gamma: ``(n,)`` leverages: required by the leveraged kinds, refused by the others
-            (``KINDS[kind]`` says which).
-        key: PRNG key (the network kinds; default ``PRNGKey(0)``).
+        gamma: ``(n,)`` leverages: required by the leveraged learners, refused by the others
+            (``KINDS[learner]`` says which).
+        key: PRNG key (the network learners; default ``PRNGKey(0)``).
         options: passed to the learner: :func:`levjax.nn.train` (``hidden``,
             ``learning_rate``, ``epochs``, ``batch_size``, ``weight_decay``,
             ``progress``), :func:`gp_policy` / :func:`leveraged_gp_policy` (``params``,
@@ -337,23 +337,23 @@ def make_policy(kind: str, x, y, gamma=None, *, key=None, **options):
         >>> fn(policy, x[:5]).shape
         (5, 2)
     """
-    if kind not in KINDS:
-        raise ValueError(f"unknown policy kind {kind!r}; use one of {sorted(KINDS)}")
-    if KINDS[kind] and gamma is None:
-        raise ValueError(f"gamma is required for kind {kind!r}")
-    if not KINDS[kind] and gamma is not None:
-        raise ValueError(f"kind {kind!r} does not use leverages; pass gamma=None")
-    if kind in NETWORK_KINDS:
+    if learner not in KINDS:
+        raise ValueError(f"unknown learner {learner!r}; use one of {sorted(KINDS)}")
+    if KINDS[learner] and gamma is None:
+        raise ValueError(f"gamma is required for learner {learner!r}")
+    if not KINDS[learner] and gamma is not None:
+        raise ValueError(f"learner {learner!r} does not use leverages; pass gamma=None")
+    if learner in NETWORK_KINDS:
         unknown = set(options) - set(_NN_OPTIONS)
         if unknown:
-            raise ValueError(f"unknown options for {kind!r}: {sorted(unknown)}")
+            raise ValueError(f"unknown options for {learner!r}: {sorted(unknown)}")
         key = jax.random.PRNGKey(0) if key is None else key
-        policy, _ = nn.train(key, x, y, gamma, desc=kind, **options)
-        return nn.apply_policy, policy
-    if kind == "knn":
+        policy, _ = nn.train(key, x, y, gamma, desc=learner, **options)
+        return nn.apply_mlp, policy
+    if learner == "knn":
         return apply_knn, knn_policy(x, y, **options)
-    if kind == "robust_gp":
+    if learner == "robust_gp":
         return apply_gp, robust_gp_policy(x, y, **options)
-    if kind == "gp":
+    if learner == "gp":
         return apply_gp, gp_policy(x, y, **options)
     return apply_gp, leveraged_gp_policy(x, y, gamma, **options)

@@ -16,6 +16,7 @@ from pathlib import Path
 
 __all__ = ["main"]
 
+
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="levjax",

@@ -16,7 +16,7 @@ not on the biases: penalising biases would pull the outputs towards zero rather 
 towards smooth functions, which is the usual convention (weight decay on weights).
 
 A trained network is an :class:`MLPPolicy` pytree (parameters plus the input
-standardisation), so ``apply_policy(policy, features)`` takes *raw* features and plugs
+standardisation), so ``apply_mlp(policy, features)`` takes *raw* features and plugs
 into :func:`levjax.sim.rollout` as ``policy_fn``. Training is pure: several seeds are a
 ``vmap`` over keys (:func:`train` accepts a batch of keys), and the epochs run inside
 jitted ``lax.scan`` chunks.
@@ -44,6 +44,7 @@ __all__ = [
     "FORMAT",
     "MLP",
     "MLPPolicy",
+    "apply_mlp",
     "apply_policy",
     "input_stats",
     "leveraged_loss",
@@ -87,12 +88,16 @@ class MLPPolicy:
     hidden: tuple = flax.struct.field(pytree_node=False, default=(256, 256))
 
 
-def apply_policy(policy: MLPPolicy, x):
+def apply_mlp(policy: MLPPolicy, x):
     """Network output for raw inputs ``x`` ``(..., d)`` -> ``(..., p)``; jit/vmap-safe."""
     z = (x - policy.x_mean) / policy.x_std
     return MLP(tuple(policy.hidden), _out_dim(policy.params)).apply(
         {"params": policy.params}, z.astype(policy.x_mean.dtype)
     )
+
+
+#: The earlier name of :func:`apply_mlp`.
+apply_policy = apply_mlp
 
 
 def _out_dim(params) -> int:
@@ -306,7 +311,7 @@ def train(
         >>> policy, loss = nn.train(jax.random.PRNGKey(0), x, y, hidden=(16,), epochs=300)
         >>> loss.shape, bool(loss[-1] < 0.01 * loss[0])
         ((300,), True)
-        >>> nn.apply_policy(policy, x[:3]).shape
+        >>> nn.apply_mlp(policy, x[:3]).shape
         (3, 2)
     """
     keys, batched = _as_key_batch(key)

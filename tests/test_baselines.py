@@ -121,7 +121,7 @@ def test_robust_gp_beats_gp_with_outliers():
 
 def test_make_policy_errors(demos):
     x, y, gamma = demos
-    with pytest.raises(ValueError, match="unknown policy kind"):
+    with pytest.raises(ValueError, match="unknown learner"):
         baselines.make_policy("svm", x, y)
     with pytest.raises(ValueError, match="gamma is required"):
         baselines.make_policy("leveraged_gp", x, y)

@@ -99,7 +99,7 @@ def test_training_fits_smooth_function(problem, trained):
     rng = np.random.default_rng(9)
     xt = rng.uniform(-1.8, 1.8, (100, 3))
     yt = np.stack([np.sin(xt[:, 0]) + 0.3 * xt[:, 2], np.cos(xt[:, 1]) * xt[:, 0] / 2], 1)
-    err = np.mean(np.sum((np.asarray(nn.apply_policy(single, xt)) - yt) ** 2, 1))
+    err = np.mean(np.sum((np.asarray(nn.apply_mlp(single, xt)) - yt) ** 2, 1))
     assert err < 0.02
 
 
@@ -109,8 +109,8 @@ def test_vmapped_seeds_equal_separate_training(problem, trained):
     for i in range(2):
         pol, h = nn.train(keys[i], x, y, hidden=HIDDEN, epochs=300, batch_size=64, chunk=100)
         np.testing.assert_allclose(h, hist[i], rtol=1e-4, atol=1e-6)
-        out_v = nn.apply_policy(jax.tree_util.tree_map(lambda a, i=i: a[i], policies), x)
-        np.testing.assert_allclose(nn.apply_policy(pol, x), out_v, rtol=1e-4, atol=1e-5)
+        out_v = nn.apply_mlp(jax.tree_util.tree_map(lambda a, i=i: a[i], policies), x)
+        np.testing.assert_allclose(nn.apply_mlp(pol, x), out_v, rtol=1e-4, atol=1e-5)
 
 
 def test_full_batch_and_raw_inputs(problem):
@@ -121,9 +121,9 @@ def test_full_batch_and_raw_inputs(problem):
     assert hist.shape == (200,) and hist[-1] < 0.1 * hist[0]
     np.testing.assert_allclose(pol.x_mean, xs.mean(0), rtol=1e-5)
     # a single feature vector works (as in a rollout) and jit-compiles
-    out = jax.jit(nn.apply_policy)(pol, xs[0])
+    out = jax.jit(nn.apply_mlp)(pol, xs[0])
     assert out.shape == (2,)
-    np.testing.assert_allclose(out, nn.apply_policy(pol, xs[:1])[0], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(out, nn.apply_mlp(pol, xs[:1])[0], rtol=1e-5, atol=1e-6)
 
 
 def test_cosine_schedule_carries_across_chunks(problem):
@@ -134,7 +134,7 @@ def test_cosine_schedule_carries_across_chunks(problem):
     a, ha = nn.train(jax.random.PRNGKey(4), x, y, chunk=120, **kw)
     b, hb = nn.train(jax.random.PRNGKey(4), x, y, chunk=17, **kw)
     np.testing.assert_allclose(ha, hb, rtol=1e-4, atol=1e-6)
-    np.testing.assert_allclose(nn.apply_policy(a, x), nn.apply_policy(b, x), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(nn.apply_mlp(a, x), nn.apply_mlp(b, x), rtol=1e-4, atol=1e-5)
     assert ha[-1] < 0.05 * ha[0]
 
 
@@ -145,7 +145,7 @@ def test_leveraged_training_flips_negative_demonstrations(problem):
     pol, _ = nn.train(
         jax.random.PRNGKey(0), x, y_obs, gamma, hidden=HIDDEN, epochs=300, batch_size=64
     )
-    err = np.mean(np.sum((np.asarray(nn.apply_policy(pol, x)) - y) ** 2, 1))
+    err = np.mean(np.sum((np.asarray(nn.apply_mlp(pol, x)) - y) ** 2, 1))
     assert err < 0.02
 
 
@@ -156,7 +156,7 @@ def test_save_load_round_trip(tmp_path, trained, problem):
     path = nn.save(tmp_path / "policy.msgpack", pol)
     back = nn.load(path)
     assert back.hidden == pol.hidden
-    np.testing.assert_array_equal(nn.apply_policy(back, x), nn.apply_policy(pol, x))
+    np.testing.assert_array_equal(nn.apply_mlp(back, x), nn.apply_mlp(pol, x))
     # a damaged file is refused and never half-overwrites a good one
     bad = tmp_path / "bad.msgpack"
     bad.write_bytes(b"not a policy")

@@ -243,7 +243,7 @@ def train_policy(cfg: Config, kind: str, name: str, demos, lev, lev_key, cache: 
         key = _digest(["policy", lev_key, name, opts, cfg.seed])
         policy = cache.load("policy", key, ".msgpack", nn.load)
         if policy is not None:
-            return nn.apply_policy, policy, 0.0
+            return nn.apply_mlp, policy, 0.0
         seed = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 100 + list(POLICIES).index(name))
         fn, policy = baselines.make_policy(mk, x, y, gamma, key=seed, progress=log, **opts)
         nn.save(cache.path("policy", key, ".msgpack"), policy)
