@@ -13,6 +13,7 @@ nav:
       - levjax.gp: api/gp.md
       - levjax.leverage: api/leverage.md
       - levjax.selection: api/selection.md
+      - levjax.preprocessing: api/preprocessing.md
       - levjax.nn: api/nn.md
       - levjax.baselines: api/baselines.md
       - levjax.sim: api/sim.md

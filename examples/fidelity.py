@@ -32,7 +32,7 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-from levjax import baselines, data, experiment, leverage, nn, selection  # noqa: E402
+from levjax import baselines, data, experiment, leverage, preprocessing, selection  # noqa: E402
 from levjax._io import progress  # noqa: E402
 
 MIX = {"safe": 14, "inexperienced": 3, "aggressive": 3}
@@ -82,7 +82,7 @@ def collect(seed, kind, partitions, opts):
 def prepared(demos):
     x = np.asarray(demos.x, np.float64)
     y = np.asarray(demos.y, np.float64)
-    mean, std = nn.input_stats(x.reshape(-1, x.shape[-1]))
+    mean, std = preprocessing.input_stats(x.reshape(-1, x.shape[-1]))
     return (x - mean) / std, y, np.asarray(demos.demonstrator), np.asarray(demos.mode[:, ::100])
 
 

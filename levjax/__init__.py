@@ -3,19 +3,18 @@
 The library is a set of subpackages, each one concept, imported on first use
 (``import levjax; levjax.gp.posterior`` works, and ``import levjax`` itself loads no JAX):
 
-========================  ==============================================================
-:mod:`levjax.kernels`     SE kernel, leverage factors, the leveraged Gram matrix
-:mod:`levjax.linalg`      Cholesky and triangular solves (blocked beyond LAPACK's reach)
-:mod:`levjax.gp`          leveraged GP: hyperparameters, LML, posterior, fitting
-:mod:`levjax.leverage`    leverage optimisation: coordinate ascent, partitions, sharding
-:mod:`levjax.selection`   hyperparameters for the ascent: leave-demonstrators-out rule
-:mod:`levjax.nn`          leveraged DNN: the cost (eq. 10), training, policy files
-:mod:`levjax.baselines`   every policy behind one ``make_policy`` (GP, KNN, robust GP, BC)
-:mod:`levjax.sim`         the vectorised track-driving simulator and its demonstrators
-:mod:`levjax.data`        demonstrations: collection, files, partitioning by demonstrator
-:mod:`levjax.evaluate`    collision ratio and lane deviation over batched rollouts
-:mod:`levjax.experiment`  the paper's §IV pipeline, report and figures (not imported here)
-========================  ==============================================================
+* :mod:`levjax.kernels` — SE kernel, leverage factors, the leveraged Gram matrix
+* :mod:`levjax.linalg` — Cholesky and triangular solves (blocked beyond LAPACK's reach)
+* :mod:`levjax.gp` — leveraged GP: hyperparameters, LML, posterior, fitting
+* :mod:`levjax.leverage` — leverage optimisation: coordinate ascent, partitions, sharding
+* :mod:`levjax.selection` — hyperparameters for the ascent: leave-demonstrators-out rule
+* :mod:`levjax.preprocessing` — the input standardisation every policy shares
+* :mod:`levjax.nn` — leveraged DNN: the cost (eq. 10), training, policy files
+* :mod:`levjax.baselines` — every policy behind one ``make_policy`` (GP, KNN, robust GP, BC)
+* :mod:`levjax.sim` — the vectorised track-driving simulator and its demonstrators
+* :mod:`levjax.data` — demonstrations: collection, files, partitioning by demonstrator
+* :mod:`levjax.evaluate` — collision ratio and lane deviation over batched rollouts
+* :mod:`levjax.experiment` — the paper's §IV pipeline, report and figures (not imported here)
 
 Arrows point one way: ``kernels, linalg -> gp -> leverage -> selection``;
 ``gp, nn -> baselines``; ``sim -> data, evaluate``; all of them ``-> experiment -> cli``.
@@ -38,6 +37,7 @@ SUBPACKAGES = (
     "leverage",
     "linalg",
     "nn",
+    "preprocessing",
     "selection",
     "sim",
 )

@@ -35,6 +35,7 @@ import numpy as np
 
 from levjax import _checks, gp, linalg, nn
 from levjax.kernels import se_kernel, sq_dist
+from levjax.preprocessing import Standardizer, standardize
 
 __all__ = [
     "DEFAULT_K",
@@ -78,8 +79,8 @@ def _rows(x):
 def _prepare(x, y, gamma=None):
     x, y, gamma = _checks.check_training_data(x, y, gamma)
     dtype = _checks.float_dtype(x, y)
-    z, mean, std = nn.standardize(x, dtype)
-    return z, y.astype(dtype), gamma, mean, std
+    z, scaler = standardize(x, dtype)
+    return z, y.astype(dtype), gamma, scaler
 
 
 # --------------------------------------------------------------------------------------
@@ -93,23 +94,21 @@ class GPPolicy:
 
     Attributes:
         posterior: :class:`levjax.gp.GPPosterior` (inputs standardised).
-        x_mean, x_std: ``(d,)`` training-input statistics.
+        scaler: the :class:`levjax.preprocessing.Standardizer` of the training inputs.
         weights: ``(n,)`` per-point noise precision weights (the robust GP's EM
             weights; ones for the others): point ``i`` has noise variance
             ``σ² / weights[i]``.
     """
 
     posterior: gp.GPPosterior
-    x_mean: jax.Array
-    x_std: jax.Array
+    scaler: Standardizer
     weights: jax.Array
 
 
 def apply_gp(policy: GPPolicy, features):
     """Posterior mean at ``γ* = 1`` for raw features ``(F,)`` or ``(B, F)``."""
     x, single = _rows(features)
-    z = (x - policy.x_mean) / policy.x_std
-    out = gp.mean_core(policy.posterior, z)
+    out = gp.mean_core(policy.posterior, policy.scaler(x))
     return out[0] if single else out
 
 
@@ -135,11 +134,11 @@ def fit_gp_params(
 
 
 def _gp_policy(x, y, gamma, params, jitter, fit_options):
-    z, y, gamma, mean, std = _prepare(x, y, gamma)
+    z, y, gamma, scaler = _prepare(x, y, gamma)
     if params is None:
         params = fit_gp_params(z, y, gamma, **fit_options)
     post = gp.posterior(params, z, y, gamma, jitter=jitter)
-    return GPPolicy(post, mean, std, jnp.ones((z.shape[0],), z.dtype))
+    return GPPolicy(post, scaler, jnp.ones((z.shape[0],), z.dtype))
 
 
 def gp_policy(x, y, *, params: gp.GPParams | None = None, jitter=None, **fit_options):
@@ -237,7 +236,7 @@ def robust_gp_policy(
         raise ValueError(f"dof must be positive, got {dof}")
     if int(iters) < 1:
         raise ValueError(f"iters must be >= 1, got {iters}")
-    z, y2, _, mean, std = _prepare(x, y)
+    z, y2, _, scaler = _prepare(x, y)
     if params is None:
         params = fit_gp_params(z, y2, **fit_options)
     gp.check_params(params, z.shape[1])
@@ -250,7 +249,7 @@ def robust_gp_policy(
         raise gp.NotPositiveDefiniteError("robust_gp_policy: EM produced a singular Gram matrix")
     params = params.replace(noise=noise)
     post = gp.GPPosterior(params, z, jnp.ones((z.shape[0],), z.dtype), chol, alpha, ok)
-    return GPPolicy(post, mean, std, w)
+    return GPPolicy(post, scaler, w)
 
 
 # --------------------------------------------------------------------------------------
@@ -265,15 +264,14 @@ class KNNPolicy:
 
     z: jax.Array
     y: jax.Array
-    x_mean: jax.Array
-    x_std: jax.Array
+    scaler: Standardizer
     k: int = flax.struct.field(pytree_node=False, default=DEFAULT_K)
 
 
 def apply_knn(policy: KNNPolicy, features):
     """KNN prediction for raw features ``(F,)`` or ``(B, F)``."""
     x, single = _rows(features)
-    z = ((x - policy.x_mean) / policy.x_std).astype(policy.z.dtype)
+    z = policy.scaler(x).astype(policy.z.dtype)
     # selection in float32: XLA's CPU top_k is ~80x slower on float64 keys (measured:
     # 68 s against 0.8 s for 180 rollouts x 501 steps over 4,000 points)
     _, idx = jax.lax.top_k(-sq_dist(z, policy.z).astype(jnp.float32), policy.k)
@@ -283,10 +281,10 @@ def apply_knn(policy: KNNPolicy, features):
 
 def knn_policy(x, y, *, k: int = DEFAULT_K) -> KNNPolicy:
     """Fit (store) a KNN policy; ``k`` defaults to :data:`DEFAULT_K` = 5."""
-    z, y2, _, mean, std = _prepare(x, y)
+    z, y2, _, scaler = _prepare(x, y)
     if not 1 <= int(k) <= z.shape[0]:
         raise ValueError(f"k must be in [1, {z.shape[0]}] (the number of points), got {k}")
-    return KNNPolicy(z, y2, mean, std, int(k))
+    return KNNPolicy(z, y2, scaler, int(k))
 
 
 # --------------------------------------------------------------------------------------

@@ -39,6 +39,7 @@ import optax
 
 from levjax import _checks, _io
 from levjax._io import atomic_write
+from levjax.preprocessing import Standardizer, standardize
 
 __all__ = [
     "FORMAT",
@@ -46,11 +47,9 @@ __all__ = [
     "MLPPolicy",
     "apply_mlp",
     "apply_policy",
-    "input_stats",
     "leveraged_loss",
     "load",
     "save",
-    "standardize",
     "train",
     "weight_norm",
 ]
@@ -77,20 +76,27 @@ class MLPPolicy:
 
     Attributes:
         params: flax parameters of :class:`MLP`.
-        x_mean, x_std: ``(d,)`` statistics of the training inputs; the network sees
-            ``(x - x_mean) / x_std``.
+        scaler: the :class:`levjax.preprocessing.Standardizer` of the training inputs;
+            the network sees ``scaler(x)``.
         hidden: static tuple of hidden widths.
     """
 
     params: dict
-    x_mean: jax.Array
-    x_std: jax.Array
+    scaler: Standardizer
     hidden: tuple = flax.struct.field(pytree_node=False, default=(256, 256))
+
+    @property
+    def x_mean(self):
+        return self.scaler.mean
+
+    @property
+    def x_std(self):
+        return self.scaler.std
 
 
 def apply_mlp(policy: MLPPolicy, x):
     """Network output for raw inputs ``x`` ``(..., d)`` -> ``(..., p)``; jit/vmap-safe."""
-    z = (x - policy.x_mean) / policy.x_std
+    z = policy.scaler(x)
     return MLP(tuple(policy.hidden), _out_dim(policy.params)).apply(
         {"params": policy.params}, z.astype(policy.x_mean.dtype)
     )
@@ -103,23 +109,6 @@ apply_policy = apply_mlp
 def _out_dim(params) -> int:
     last = params[f"Dense_{len(params) - 1}"]["bias"]
     return int(last.shape[-1])
-
-
-def input_stats(x):
-    """Per-feature mean and standard deviation of ``x`` ``(n, d)`` as float64 NumPy
-    arrays (a constant feature gets std 1, so standardising never divides by zero)."""
-    xn = np.asarray(x, np.float64)
-    mean = xn.mean(0)
-    std = xn.std(0)
-    return mean, np.where(std > 1e-12 * np.maximum(1.0, np.abs(mean)), std, 1.0)
-
-
-def standardize(x, dtype):
-    """``(z, mean, std)``: ``x`` standardised with :func:`input_stats` (statistics in
-    float64, all three returned as ``dtype`` arrays)."""
-    mean, std = input_stats(x)
-    z = (np.asarray(x, np.float64) - mean) / std
-    return jnp.asarray(z, dtype), jnp.asarray(mean, dtype), jnp.asarray(std, dtype)
 
 
 def weight_norm(params) -> jax.Array:
@@ -336,7 +325,7 @@ def train(
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
 
-    z, mean, std = standardize(x, dtype)
+    z, scaler = standardize(x, dtype)
     y = y.astype(dtype)
     gamma = gamma.astype(dtype)
     lr = jnp.asarray(learning_rate, dtype)
@@ -365,12 +354,8 @@ def train(
         bar.close()
     params = carry[0]
     S = keys.shape[0]
-    policy = MLPPolicy(
-        params,
-        jnp.broadcast_to(mean, (S, x.shape[1])),
-        jnp.broadcast_to(std, (S, x.shape[1])),
-        hidden,
-    )
+    batch = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (S, x.shape[1])), scaler)
+    policy = MLPPolicy(params, batch, hidden)
     hist = jnp.concatenate(history, axis=1)
     if not batched:
         policy = jax.tree_util.tree_map(lambda a: a[0], policy)
@@ -422,4 +407,4 @@ def load(path) -> MLPPolicy:
             raise ValueError("inconsistent layers")
     except (KeyError, TypeError, ValueError) as err:
         raise ValueError(f"{path} is a damaged levjax policy file: {err}") from None
-    return MLPPolicy(params, mean, std, hidden)
+    return MLPPolicy(params, Standardizer(mean, std), hidden)

@@ -4,14 +4,27 @@ import doctest
 
 import pytest
 
-from levjax import baselines, data, evaluate, gp, kernels, leverage, nn, selection
+from levjax import baselines, data, evaluate, gp, kernels, leverage, nn, preprocessing, selection
 from levjax.leverage import _ascent
 from levjax.sim import drivers, rollouts
 
 
 @pytest.mark.parametrize(
     "module",
-    [kernels, gp, leverage, _ascent, selection, nn, baselines, rollouts, drivers, data, evaluate],
+    [
+        kernels,
+        gp,
+        leverage,
+        _ascent,
+        selection,
+        preprocessing,
+        nn,
+        baselines,
+        rollouts,
+        drivers,
+        data,
+        evaluate,
+    ],
     ids=lambda m: m.__name__,
 )
 def test_docstring_examples(module):

@@ -119,7 +119,7 @@ def test_full_batch_and_raw_inputs(problem):
     xs = x * np.array([100.0, 0.01, 1.0]) + np.array([500.0, 0.0, -3.0])
     pol, hist = nn.train(jax.random.PRNGKey(0), xs, y, hidden=HIDDEN, epochs=200)
     assert hist.shape == (200,) and hist[-1] < 0.1 * hist[0]
-    np.testing.assert_allclose(pol.x_mean, xs.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(pol.scaler.mean, xs.mean(0), rtol=1e-5)
     # a single feature vector works (as in a rollout) and jit-compiles
     out = jax.jit(nn.apply_mlp)(pol, xs[0])
     assert out.shape == (2,)

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from levjax import baselines, data, gp, leverage, nn, selection, sim
+from levjax import baselines, data, gp, leverage, nn, preprocessing, selection, sim
 from levjax import evaluate as ev
 from levjax._io import progress as progress_bar
 from levjax.experiment.cache import CacheError, _Cache, _damaged, _digest
@@ -130,7 +130,7 @@ def leverage_stage(cfg: Config, kind: str, demos, demos_key, cache: _Cache):
             raise CacheError(_damaged(cache.path("leverage", key, ".npz"), err)) from None
     t0 = time.perf_counter()
     x = np.asarray(demos.x, np.float64)
-    mean, std = nn.input_stats(x.reshape(-1, x.shape[-1]))
+    mean, std = preprocessing.input_stats(x.reshape(-1, x.shape[-1]))
     z = (x - mean) / std
     y = np.asarray(demos.y, np.float64)
     # the policies' hyperparameters (GP family): fitted at γ = 1 on the raw outputs
@@ -263,7 +263,7 @@ def train_policy(cfg: Config, kind: str, name: str, demos, lev, lev_key, cache: 
 def _rescale_params(lev, x):
     """The leverage stage's hyperparameters (for globally standardised features) in the
     units of this training set's own standardisation."""
-    _, std = nn.input_stats(x)
+    _, std = preprocessing.input_stats(x)
     p = lev["params"]
     return p.replace(lengthscale=jnp.asarray(p.lengthscale) * jnp.asarray(lev["std"] / std))
 
