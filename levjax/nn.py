@@ -112,13 +112,14 @@ def _out_dim(params) -> int:
 
 
 def weight_norm(params) -> jax.Array:
-    """``‖W‖²``: the sum of squares of every ``kernel`` leaf (biases excluded)."""
+    """``‖W‖²``: the sum of squares of every ``kernel`` leaf (biases excluded); a bare
+    array (e.g. the weights of a user's own linear model) counts as one kernel."""
     leaves = jax.tree_util.tree_flatten_with_path(params)[0]
-    sq = [
-        jnp.sum(leaf**2)
-        for path, leaf in leaves
-        if getattr(path[-1], "key", getattr(path[-1], "name", None)) == "kernel"
-    ]
+
+    def name(path):
+        return getattr(path[-1], "key", getattr(path[-1], "name", None)) if path else "kernel"
+
+    sq = [jnp.sum(leaf**2) for path, leaf in leaves if name(path) == "kernel"]
     return sum(sq) if sq else jnp.zeros(())
 
 

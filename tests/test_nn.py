@@ -64,6 +64,16 @@ def test_weight_decay_skips_biases(net):
     np.testing.assert_allclose(nn.weight_norm(biased), nn.weight_norm(params), rtol=1e-12)
 
 
+def test_loss_accepts_a_bare_array_of_weights(problem):
+    # a user's own linear model: params is one (d, p) array, no flax dict
+    x, y = problem
+    gamma = jnp.linspace(-1.0, 1.0, x.shape[0])
+    w = jnp.ones((x.shape[1], y.shape[1]))
+    loss = nn.leveraged_loss(lambda p, xb: xb @ p, w, x, y, gamma, weight_decay=0.5)
+    bare = nn.leveraged_loss(lambda p, xb: xb @ p, w, x, y, gamma)
+    np.testing.assert_allclose(loss - bare, 0.5 * float(jnp.sum(w**2)), rtol=1e-5)
+
+
 def test_gamma_zero_points_have_no_effect(problem, net):
     apply_fn, params = net
     x, y = problem
