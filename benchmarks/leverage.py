@@ -31,6 +31,7 @@ from _util import table, timeit  # noqa: E402
 
 from levjax import gp  # noqa: E402
 from levjax import leverage as lv  # noqa: E402
+from levjax.leverage import _naive, _problem  # noqa: E402
 
 
 def demonstrations(seed, G, m, d=4):
@@ -119,10 +120,10 @@ def main(argv=None):
         # The naive table is a sequential lax.map over G*K entries: time the first rows.
         sub = 20 if args.quick else 10
         xs, ys = jnp.asarray(xd), jnp.asarray(yd)
-        index, mmask = lv._slots(gd, n_datum)
-        prob = lv._problem(params, xs, ys, jnp.asarray(mmask), gp.default_jitter(jnp.float64))
+        index, mmask = _problem._slots(gd, n_datum)
+        prob = _problem._problem(params, xs, ys, jnp.asarray(mmask), gp.default_jitter(jnp.float64))
         cand = jnp.broadcast_to(jnp.linspace(-1, 1, K), (n_datum, K))
-        naive_rows = jax.jit(lambda c: lv._naive_table(prob, jnp.ones(n_datum), c))
+        naive_rows = jax.jit(lambda c: _naive._naive_table(prob, jnp.ones(n_datum), c))
         _, t_naive_sub = first_and_rest(naive_rows, cand[:sub])
         t_naive_d = t_naive_sub * n_datum / sub
         np.testing.assert_allclose(block_d()[:sub], naive_rows(cand[:sub]), rtol=1e-8)

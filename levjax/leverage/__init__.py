@@ -16,9 +16,10 @@ Two exact ways to compute the table (identity 3, derived in ``docs/design.md``):
     cross-group SE kernel scaled by the other points' ``cos``/``sin`` factors), the Schur
     complement of the group's block gives every candidate from one ``m x m`` Cholesky.
     Inside :func:`optimize` a move changes only the moved group's rows and columns of
-    ``K`` (rank ``2m``), so ``M``, ``T_u``, ``T_v`` and ``α = M y`` are updated by
-    Woodbury in ``O(n² m)`` instead of being rebuilt in ``O(n³)``; they are rebuilt from
-    scratch every ``refresh_every`` moves so that round-off cannot accumulate.
+    ``K`` (rank ``2m``), so ``M``, ``T_u``, ``T_v`` and ``α = M y`` are updated exactly
+    (remove the group's couplings, add them back with the new leverage) in ``O(n² m)``
+    instead of being rebuilt in ``O(n³)``; they are rebuilt from scratch every
+    ``refresh_every`` moves so that round-off cannot accumulate.
 
 Partitions (divide and conquer) are independent problems: :func:`optimize_partitions`
 vmaps the whole ascent over a leading partition axis and, when several JAX devices
@@ -28,6 +29,10 @@ Padding scheme (partitions of different sizes): a point whose group id is ``-1``
 padding. It is decoupled exactly (unit diagonal, no covariance, zero target) and does not
 count in the LML; group ids that have no points in a partition are empty groups there and
 are never moved (their ``gamma`` stays ``+1``).
+
+Inside the package: ``_problem`` (slot layout, group checks, full LML), ``_naive`` (the
+reference table), ``_blocks`` (identity 3 and the move update), ``_ascent``
+(:class:`AscentOptions`, the ``lax.while_loop``), ``_shard`` (many partitions per call).
 """
 
 from __future__ import annotations
