@@ -192,23 +192,20 @@ class AscentOptions(NamedTuple):
         return self._replace(**changes)
 
     def checked(self) -> AscentOptions:
-        """Validated, with ``grid`` as an int or a tuple of floats (hashable)."""
+        """Options checked, with ``grid`` as an int or a tuple of floats (hashable)."""
         if self.method not in ("block", "naive"):
             raise ValueError(f"method must be 'block' or 'naive', got {self.method!r}")
         if self.max_iters is not None and int(self.max_iters) < 0:
             raise ValueError(f"max_iters must be >= 0, got {self.max_iters}")
         if int(self.refresh_every) < 1:
             raise ValueError(f"refresh_every must be >= 1, got {self.refresh_every}")
+        # canonical and hashable; the values are validated by make_grid when the
+        # ascent builds the grid (one check, not two)
         grid = self.grid
         if isinstance(grid, int | np.integer):
-            make_grid(int(grid))  # validates
             grid = int(grid)
         else:
-            g = np.asarray(grid, np.float64).reshape(-1)
-            if g.size < 1:
-                raise ValueError("grid must hold at least one value")
-            _checks.check_leverage("grid", g)
-            grid = tuple(float(v) for v in g)
+            grid = tuple(float(v) for v in np.asarray(grid, np.float64).reshape(-1))
         return AscentOptions(
             grid=grid,
             refine=bool(self.refine),
