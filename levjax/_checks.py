@@ -9,6 +9,8 @@ under tracing or raises a ``ConcretizationTypeError``.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,9 +21,10 @@ __all__ = [
     "check_leverage",
     "check_positive",
     "check_same_length",
-    "check_training_data",
     "float_dtype",
     "is_concrete",
+    "training_data",
+    "TrainingData",
 ]
 
 
@@ -94,21 +97,58 @@ def check_same_length(**arrays) -> None:
     lengths = {k: int(v.shape[0]) for k, v in arrays.items() if v is not None}
     if len(set(lengths.values())) > 1:
         desc = ", ".join(f"{k} has {n}" for k, n in lengths.items())
-        raise ValueError(f"inputs must have the same number of points (leading axis): {desc}")
+        raise ValueError(f"inputs must have the same number of points (leading axes): {desc}")
 
 
-def check_training_data(x, y, gamma=None):
-    """Validate ``x (n, d)``, ``y (n, p)`` and optional leverages ``gamma (n,)`` as a
-    learner receives them; returns the arrays (``gamma`` stays None if not given)."""
-    x = as_array("x", x, (2,))
-    y = as_array("y", y, (2,))
+class TrainingData(NamedTuple):
+    """Validated learner inputs (see :func:`training_data`)."""
+
+    x: jax.Array
+    y: jax.Array | None
+    gamma: jax.Array | None
+    vector_output: bool
+
+
+def training_data(x, y=None, gamma=None, *, lead: int = 0, vectors: bool = False):
+    """The one validation of a learner's inputs: every learner, GP and leverage function
+    calls it.
+
+    ``x`` ``(*L, n, d)``, ``y`` ``(*L, n, p)`` (optional) and leverages ``gamma``
+    ``(*L, n)`` (optional), with ``lead`` leading batch axes ``L`` (e.g. partitions).
+    With ``vectors=True`` a 1-d ``x`` or ``y`` per batch entry is a single column
+    (``vector_output`` then says whether ``y`` was one). The leading axes and ``n`` must
+    agree, ``n >= 1``, values finite, leverages in ``[-1, 1]``. ``x`` and ``y`` are
+    converted to the floating dtype they promote to and ``gamma`` to the same; absent
+    ones stay None.
+    """
+    ranks = (lead + 1, lead + 2) if vectors else (lead + 2,)
+    x = as_array("x", x, ranks)
+    if x.ndim == lead + 1:
+        x = x[..., None]
+    vector_output = False
+    if y is not None:
+        y = as_array("y", y, ranks)
+        vector_output = y.ndim == lead + 1
+        if vector_output:
+            y = y[..., None]
     if gamma is not None:
-        gamma = as_array("gamma", gamma, (1,))
-    check_same_length(x=x, y=y, gamma=gamma)
-    if x.shape[0] == 0:
+        gamma = as_array("gamma", gamma, (lead + 1,))
+    named = {k: v for k, v in (("x", x), ("y", y), ("gamma", gamma)) if v is not None}
+    shapes = {k: tuple(v.shape[: lead + 1]) for k, v in named.items()}
+    if len(set(shapes.values())) > 1:
+        desc = ", ".join(f"{k} {tuple(v.shape)}" for k, v in named.items())
+        if lead:
+            raise ValueError(f"x and y must agree in their leading axes, got {desc}")
+        raise ValueError(f"inputs must have the same number of points (leading axes): {desc}")
+    if x.shape[lead] == 0:
         raise ValueError("x must hold at least one point, got 0")
+    dtype = float_dtype(x, y)
+    x = x.astype(dtype)
     check_finite("x", x)
-    check_finite("y", y)
+    if y is not None:
+        y = y.astype(dtype)
+        check_finite("y", y)
     if gamma is not None:
+        gamma = gamma.astype(dtype)
         check_leverage("gamma", gamma)
-    return x, y, gamma
+    return TrainingData(x, y, gamma, vector_output)

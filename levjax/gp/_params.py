@@ -120,35 +120,17 @@ def check_params(params: GPParams, d: int | None = None) -> None:
 
 
 def prepare(params, x, y=None, gamma=None):
-    """Validate and convert the GP inputs to one floating dtype.
+    """Validate and convert the GP inputs to one floating dtype
+    (:func:`levjax._checks.training_data`, plus the hyperparameters' shapes).
 
-    Returns ``(params, x (n, d), y2 (n, p) or None, gamma (n,), vector_output)``.
+    Returns ``(params, x (n, d), y2 (n, p) or None, gamma (n,), vector_output)``;
+    ``gamma`` defaults to ones.
     """
-    x = _checks.as_array("x", x, (1, 2))
-    if x.ndim == 1:
-        x = x[:, None]
-    if y is not None:
-        y = _checks.as_array("y", y, (1, 2))
-    if gamma is not None:
-        gamma = _checks.as_array("gamma", gamma, (1,))
-    _checks.check_same_length(x=x, y=y, gamma=gamma)
-    if x.shape[0] == 0:
-        raise ValueError("x must hold at least one point, got 0")
+    x, y, gamma, vector_output = _checks.training_data(x, y, gamma, vectors=True)
     check_params(params, x.shape[1])
-    dtype = _checks.float_dtype(x, y)
-    x = x.astype(dtype)
-    _checks.check_finite("x", x)
-    vector_output = False
-    if y is not None:
-        vector_output = y.ndim == 1
-        y = (y[:, None] if vector_output else y).astype(dtype)
-        _checks.check_finite("y", y)
     if gamma is None:
-        gamma = jnp.ones((x.shape[0],), dtype)
-    else:
-        gamma = gamma.astype(dtype)
-        _checks.check_leverage("gamma", gamma)
-    return params.astype(dtype), x, y, gamma, vector_output
+        gamma = jnp.ones((x.shape[0],), x.dtype)
+    return params.astype(x.dtype), x, y, gamma, vector_output
 
 
 def resolve_jitter(jitter, dtype) -> float:

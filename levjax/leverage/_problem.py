@@ -139,20 +139,6 @@ def _full_lml(prob: _Problem, gamma_groups):
 
 
 def _prepare_xy(x, y, lead: tuple[int, ...] = ()):
-    nd = len(lead)
-    x = _checks.as_array("x", x, (nd + 1, nd + 2))
-    if x.ndim == nd + 1:
-        x = x[..., None]
-    y = _checks.as_array("y", y, (nd + 1, nd + 2))
-    if y.ndim == nd + 1:
-        y = y[..., None]
-    if x.shape[: nd + 1] != y.shape[: nd + 1]:
-        raise ValueError(
-            "x and y must agree in their leading axes, "
-            f"got x {tuple(x.shape)} and y {tuple(y.shape)}"
-        )
-    dtype = _checks.float_dtype(x, y)
-    x, y = x.astype(dtype), y.astype(dtype)
-    _checks.check_finite("x", x)
-    _checks.check_finite("y", y)
+    """``x``, ``y`` validated and converted (:func:`levjax._checks.training_data`)."""
+    x, y, _, _ = _checks.training_data(x, y, lead=len(lead), vectors=True)
     return x, y

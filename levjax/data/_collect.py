@@ -1,0 +1,345 @@
+"""Collecting demonstrations in the simulator: built-in and user-defined demonstrators."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from functools import partial
+from typing import Any
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from levjax import sim
+from levjax.sim import Track
+
+__all__ = ["Demonstrations", "Demonstrator", "collect", "collect_partitions", "mode_names"]
+
+#: The names of the built-in modes, by id.
+BUILTIN_NAMES = tuple(sim.MODE_NAMES[i] for i in sorted(sim.MODE_NAMES))
+
+
+@flax.struct.dataclass
+class Demonstrations:
+    """Demonstrations (optionally with a leading partition axis ``P``).
+
+    Attributes:
+        x: ``(n, d)`` features.
+        y: ``(n, 2)`` ``(cos, sin)`` of the demonstrator's intended heading.
+        demonstrator: ``(n,)`` int demonstrator id (the group for leverage optimisation).
+        mode: ``(n,)`` int true mode, an index into ``mode_names``: for evaluation only;
+            no learning code reads it.
+        mode_names: static; the name of every mode id: the built-in ``("safe",
+            "inexperienced", "aggressive")`` followed by the labels of any user-defined
+            :class:`Demonstrator` types.
+    """
+
+    x: jax.Array
+    y: jax.Array
+    demonstrator: jax.Array
+    mode: jax.Array
+    mode_names: tuple = flax.struct.field(pytree_node=False, default=BUILTIN_NAMES)
+
+    @property
+    def num_demonstrations(self) -> int:
+        return int(self.x.shape[-2])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Demonstrator:
+    """A user-defined demonstrator type, collected beside the built-in ones.
+
+    Attributes:
+        mode: its label (a new name gets the next mode id; a built-in name shares that
+            mode's id).
+        policy_fn: ``policy_fn(params, features) -> (cos θ, sin θ)`` as for
+            :func:`levjax.sim.rollout`, or with ``step_info=True``
+            ``policy_fn(params, features, key=..., step=...)``: a fresh PRNG key and the
+            step index every step (for random or time-dependent drivers).
+        params: a pytree whose leaves have a leading axis ``D``: one entry per
+            demonstrator of this type (the same ``D`` demonstrators drive in every
+            partition, each in its own scenarios).
+        noise: execution-noise standard deviation (rad), a scalar or ``(D,)``; it is
+            multiplied by ``noise_scale`` like the built-in drivers' own levels.
+        step_info: pass ``key`` and ``step`` to ``policy_fn``.
+    """
+
+    mode: str
+    policy_fn: Callable
+    params: Any
+    noise: Any = 0.0
+    step_info: bool = False
+
+    @property
+    def count(self) -> int:
+        leaves = jax.tree_util.tree_leaves(self.params)
+        if not leaves:
+            raise ValueError(f"Demonstrator {self.mode!r}: params must hold at least one array")
+        sizes = {int(np.shape(a)[0]) if np.ndim(a) else -1 for a in leaves}
+        if len(sizes) != 1 or -1 in sizes or 0 in sizes:
+            raise ValueError(
+                f"Demonstrator {self.mode!r}: every leaf of params needs the same leading "
+                f"axis D >= 1 (one entry per demonstrator), got leading sizes {sorted(sizes)}"
+            )
+        return sizes.pop()
+
+
+def mode_names(demonstrators=()) -> tuple:
+    """The ``mode_names`` of data collected with these user-defined demonstrators."""
+    names = list(BUILTIN_NAMES)
+    for dm in demonstrators:
+        if dm.mode not in names:
+            names.append(dm.mode)
+    return tuple(names)
+
+
+def _episodes(per_demonstrator: int, num_counts: int = 1) -> int:
+    # at least 4: an aggressive driver under correlated DART noise can end 3 episodes
+    # within 50 steps (measured: the demo scale's 50 samples failed with 3)
+    return max(4, math.ceil(per_demonstrator / 20), int(num_counts))
+
+
+def _drive(fn, params, scen, keys, exec_noise, *, track, sim_params, rho, features, T, info):
+    def one(pp, sc, k, sd):
+        return sim.rollout(
+            fn,
+            pp,
+            sc,
+            track,
+            sim_params,
+            features=features,
+            key=k,
+            exec_noise=sd,
+            noise_corr=rho,
+            horizon=T,
+            step_info=info,
+        )
+
+    return jax.vmap(one)(params, scen, keys, exec_noise)
+
+
+def _pick(key, traj, D, per_demonstrator):
+    """``per_demonstrator`` active steps of each of ``D`` demonstrators, uniformly."""
+    F = traj.features.shape[-1]
+    feats = traj.features.reshape(D, -1, F)
+    acts = traj.actions.reshape(D, -1, 2)
+    active = traj.active.reshape(D, -1)
+    # Uniform sample without replacement among active steps (Gumbel top-k).
+    score = jax.random.uniform(key, active.shape) + jnp.where(active, 0.0, -jnp.inf)
+    _, idx = jax.lax.top_k(score, per_demonstrator)
+    enough = jnp.all(jnp.take_along_axis(active, idx, axis=1))
+    x = jnp.take_along_axis(feats, idx[..., None], axis=1).reshape(D * per_demonstrator, F)
+    y = jnp.take_along_axis(acts, idx[..., None], axis=1).reshape(D * per_demonstrator, 2)
+    return x, y, enough
+
+
+def _collect_core(key, scen, scen_c, track, sim_params, noise, custom, *, groups, **static):
+    """One partition. ``scen`` holds the built-in drivers' ``D * E`` scenarios, ``scen_c``
+    the user-defined ones' (sampled outside: their count is static)."""
+    mix, per, E, offset, tie = (static.pop(k) for k in ("mix", "per", "E", "offset", "tie"))
+    drive = partial(_drive, track=track, sim_params=sim_params, rho=noise[1], **static)
+    k_drv, k_noise, k_pick = jax.random.split(key, 3)
+    xs, ys, modes, oks = [], [], [], []
+    if mix:
+        demos = sim.sample_demonstrators(
+            k_drv, dict(mix), inexperienced_offset=offset, tie_break=tie
+        )
+        D = demos.mode.shape[0]
+        params = jax.tree_util.tree_map(lambda a: jnp.repeat(a, E, axis=0), demos)
+        keys = jax.random.split(k_noise, D * E)
+        traj = drive(sim.driver_policy, params, scen, keys, params.noise * noise[0], info=False)
+        x, y, ok = _pick(k_pick, traj, D, per)
+        xs, ys, modes, oks = [x], [y], [jnp.repeat(demos.mode, per)], [ok]
+    start = 0
+    for i, ((fn, info, D, mode_id), (pp, sd)) in enumerate(zip(groups, custom, strict=True)):
+        params = jax.tree_util.tree_map(lambda a: jnp.repeat(a, E, axis=0), pp)
+        sc = jax.tree_util.tree_map(lambda a, s=start, n=D * E: a[s : s + n], scen_c)
+        start += D * E
+        keys = jax.random.split(jax.random.fold_in(k_noise, i + 1), D * E)
+        traj = drive(fn, params, sc, keys, jnp.repeat(sd, E) * noise[0], info=info)
+        x, y, ok = _pick(jax.random.fold_in(k_pick, i + 1), traj, D, per)
+        xs.append(x)
+        ys.append(y)
+        modes.append(jnp.full((D * per,), mode_id, jnp.int32))
+        oks.append(ok)
+    x, y, mode = jnp.concatenate(xs), jnp.concatenate(ys), jnp.concatenate(modes)
+    who = jnp.repeat(jnp.arange(x.shape[0] // per, dtype=jnp.int32), per)
+    return Demonstrations(x, y, who, mode), jnp.all(jnp.stack(oks))
+
+
+_STATIC = ("per", "features", "T", "mix", "offset", "tie", "E", "groups")
+
+
+@partial(jax.jit, static_argnames=_STATIC)
+def _partitions_impl(keys, scen, scen_c, track, sim_params, noise, custom, **static):
+    def one(k, sc, scc):
+        return _collect_core(k, sc, scc, track, sim_params, noise, custom, **static)
+
+    return jax.vmap(one)(keys, scen, scen_c)
+
+
+def _car_counts(num_cars) -> tuple[int, ...]:
+    counts = (num_cars,) if np.ndim(num_cars) == 0 else tuple(np.asarray(num_cars).tolist())
+    if not counts or any(int(c) != c or c < 0 for c in counts):
+        raise ValueError(
+            f"num_cars must be a count >= 0 or a non-empty list of them, got {num_cars}"
+        )
+    return tuple(int(c) for c in counts)
+
+
+def collect(key, track: Track, mix: dict[str, int], **options) -> Demonstrations:
+    """Collect ``per_demonstrator`` samples from each demonstrator of ``mix``, batched.
+
+    :func:`collect_partitions` with one partition (``options`` are its keywords).
+
+    Returns:
+        :class:`Demonstrations` with ``n = per_demonstrator * D`` rows, ordered by
+        demonstrator (safe ones first, then inexperienced, aggressive, then every
+        user-defined :class:`Demonstrator` in the order given).
+
+    Example:
+        >>> import jax
+        >>> from levjax import data, sim
+        >>> demos = data.collect(jax.random.PRNGKey(0), sim.straight(300.0),
+        ...                      {"safe": 2, "aggressive": 1}, per_demonstrator=10,
+        ...                      num_cars=(2, 4))
+        >>> demos.x.shape, demos.demonstrator.tolist()[::10], demos.mode.tolist()[::10]
+        ((30, 4), [0, 1, 2], [0, 0, 2])
+    """
+    parts = collect_partitions(key, 1, track, mix, **options)
+    return jax.tree_util.tree_map(lambda a: a[0], parts)
+
+
+def _scenarios(key, P, D, E, counts, track, start_offset, start_heading):
+    """``(P, D * E)`` scenarios; episode ``e`` of every demonstrator has ``counts[e % C]``
+    cars, all padded to ``max(counts)`` slots."""
+    per_count = [
+        sim.sample_scenarios(
+            jax.random.fold_in(key, j) if len(counts) > 1 else key,
+            P * D * E,
+            c,
+            track,
+            max_cars=max(counts),
+            start_offset=start_offset,
+            start_heading=start_heading,
+        )
+        for j, c in enumerate(counts)
+    ]
+    which = jnp.tile(jnp.arange(E) % len(counts), P * D)
+    return jax.tree_util.tree_map(
+        lambda *a: jnp.stack(a)[which, jnp.arange(P * D * E)].reshape((P, D * E) + a[0].shape[1:]),
+        *per_count,
+    )
+
+
+def collect_partitions(
+    key,
+    num_partitions: int,
+    track: Track,
+    mix: dict[str, int],
+    *,
+    demonstrators=(),
+    per_demonstrator: int = 100,
+    features: str = "front",
+    num_cars=15,
+    start_offset: float = 0.0,
+    start_heading: float = 0.0,
+    inexperienced_offset=sim.INEXPERIENCED_OFFSET,
+    tie_break: str = "left",
+    noise_scale: float = 1.0,
+    noise_time: float = 0.0,
+    sim_params: sim.SimParams = sim.DEFAULT_PARAMS,
+) -> Demonstrations:
+    """``num_partitions`` independent data sets (the paper's 20 x 2,000), in one call.
+
+    Args:
+        key: PRNG key.
+        num_partitions: ``P``.
+        track: where to drive.
+        mix: built-in demonstrator counts, e.g. ``{"safe": 14, "inexperienced": 3,
+            "aggressive": 3}`` (may be empty when ``demonstrators`` is not).
+        demonstrators: user-defined :class:`Demonstrator` types driving beside them.
+        per_demonstrator: samples per demonstrator.
+        features: ``"front"`` (4-d) or ``"front_back"`` (7-d) features.
+        num_cars: cars per scenario, or a list of counts: then every demonstrator drives
+            episodes at each of them in turn (at least one episode per count), so each
+            demonstrator's data span the same traffic densities.
+        start_offset, start_heading: random start pose of every episode (see
+            :func:`levjax.sim.sample_scenarios`); 0 starts at the lane centre.
+        inexperienced_offset: ``(lo, hi)`` range of the inexperienced drivers' offset
+            (see :func:`levjax.sim.sample_demonstrators`).
+        tie_break: the built-in demonstrators' choice between two equally free lanes
+            (see :func:`levjax.sim.sample_demonstrators`).
+        noise_scale: multiplies every demonstrator's execution noise (DART strength).
+        noise_time: correlation time (s) of the execution noise; 0 = white noise, else
+            an AR(1) process with ``ρ = exp(-dt / noise_time)`` (see
+            :func:`levjax.sim.rollout`).
+        sim_params: simulator constants.
+
+    Each partition has its own built-in demonstrators (ids ``0..D-1`` local to it; the
+    user-defined ones follow them). Returns :class:`Demonstrations` with a leading
+    partition axis ``P``. Adding user-defined demonstrators leaves the built-in ones'
+    data unchanged (they draw from their own random streams).
+    """
+    if int(num_partitions) < 1:
+        raise ValueError(f"num_partitions must be >= 1, got {num_partitions}")
+    sim.feature_dim(features)
+    if int(per_demonstrator) < 1:
+        raise ValueError(f"per_demonstrator must be >= 1, got {per_demonstrator}")
+    counts = _car_counts(num_cars)
+    if not (float(noise_scale) >= 0 and float(noise_time) >= 0):
+        raise ValueError(
+            f"noise_scale and noise_time must be >= 0, got {noise_scale}, {noise_time}"
+        )
+    demonstrators = tuple(demonstrators)
+    for dm in demonstrators:
+        if not isinstance(dm, Demonstrator):
+            raise ValueError(f"demonstrators must be Demonstrator objects, got {type(dm).__name__}")
+    rho = math.exp(-float(sim_params.dt) / float(noise_time)) if noise_time > 0 else 0.0
+    offset = tuple(float(v) for v in inexperienced_offset)
+    mix = {m: int(v) for m, v in mix.items() if int(v) != 0 or m not in sim.MODES}
+    if mix or not demonstrators:
+        demo0 = sim.sample_demonstrators(
+            jax.random.PRNGKey(0), mix, inexperienced_offset=offset, tie_break=tie_break
+        )
+        D = int(demo0.mode.shape[0])
+    else:
+        D = 0
+    names = mode_names(demonstrators)
+    groups, custom = [], []
+    for dm in demonstrators:
+        n = dm.count
+        sd = jnp.broadcast_to(jnp.asarray(dm.noise, jnp.result_type(float)), (n,))
+        groups.append((dm.policy_fn, bool(dm.step_info), n, names.index(dm.mode)))
+        custom.append((dm.params, sd))
+    P = int(num_partitions)
+    E = _episodes(int(per_demonstrator), len(counts))
+    k_sc, k = jax.random.split(key)
+    start = (start_offset, start_heading)
+    scen = _scenarios(k_sc, P, D, E, counts, track, *start) if D else None
+    Dc = sum(g[2] for g in groups)
+    k_c = jax.random.fold_in(k_sc, 7919)  # the user-defined demonstrators' own stream
+    scen_c = _scenarios(k_c, P, Dc, E, counts, track, *start) if Dc else None
+    demos, enough = _partitions_impl(
+        jax.random.split(k, P),
+        scen,
+        scen_c,
+        track,
+        sim_params,
+        jnp.asarray([float(noise_scale), rho]),
+        tuple(custom),
+        T=sim.num_steps(track, sim_params),
+        mix=tuple(sorted(mix.items())),
+        per=int(per_demonstrator),
+        features=features,
+        offset=offset,
+        tie=tie_break,
+        E=E,
+        groups=tuple(groups),
+    )
+    if not bool(jnp.all(enough)):
+        raise RuntimeError("a demonstrator ended its episodes before driving enough steps")
+    return demos.replace(mode_names=names)
