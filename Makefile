@@ -10,7 +10,7 @@ OUT    ?= out
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[plot,progress,dev,docs]'
+	$(PY) -m pip install --quiet -e '.[plot,progress,dev,docs,gym]'
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -41,6 +41,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/leverage.py --quick
 	$(PY) benchmarks/simulator.py --quick
 	$(PY) benchmarks/training.py --quick
+	$(PY) benchmarks/gym_env.py --quick
 
 format: $(STAMP)
 	$(VENV)/bin/ruff format .

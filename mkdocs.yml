@@ -19,6 +19,9 @@ nav:
       - levjax.sim: api/sim.md
       - levjax.data: api/data.md
       - levjax.evaluate: api/evaluate.md
+      - levjax.policies: api/policies.md
+      - levjax.recipes: api/recipes.md
+      - levjax.gym: api/gym.md
       - levjax.experiment: api/experiment.md
 plugins:
   - search

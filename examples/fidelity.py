@@ -71,7 +71,7 @@ def collect(seed, kind, partitions, opts):
             1,
             tracks[experiment.TRACKS[j % 2]],
             MIX,
-            kind=kind,
+            features=kind,
             **opts,
         )
         for j in range(partitions)

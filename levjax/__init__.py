@@ -14,10 +14,14 @@ The library is a set of subpackages, each one concept, imported on first use
 * :mod:`levjax.sim` — the vectorised track-driving simulator and its demonstrators
 * :mod:`levjax.data` — demonstrations: collection, files, partitioning by demonstrator
 * :mod:`levjax.evaluate` — collision ratio and lane deviation over batched rollouts
+* :mod:`levjax.policies` — trained policies as files, with their contract (a card)
+* :mod:`levjax.recipes` — the pipeline's leverage recipe for anyone's data
+* :mod:`levjax.gym` — Gymnasium environments (the ``gym`` extra; not imported here)
 * :mod:`levjax.experiment` — the paper's §IV pipeline, report and figures (not imported here)
 
 Arrows point one way: ``kernels, linalg -> gp -> leverage -> selection``;
-``gp, nn -> baselines``; ``sim -> data, evaluate``; all of them ``-> experiment -> cli``.
+``gp, nn -> baselines``; ``sim -> data, evaluate``; ``baselines, selection -> recipes``;
+``sim -> gym``; all of them ``-> experiment -> cli``.
 """
 
 from __future__ import annotations
@@ -37,7 +41,9 @@ SUBPACKAGES = (
     "leverage",
     "linalg",
     "nn",
+    "policies",
     "preprocessing",
+    "recipes",
     "selection",
     "sim",
 )

@@ -1,14 +1,14 @@
 r"""Every policy of the paper's comparison behind one interface, plus behaviour cloning.
 
-:func:`make_policy` ``(kind, x, y, gamma=None, ...) -> (policy_fn, policy_params)``
-trains any of :data:`KINDS` on demonstrations; ``policy_fn(policy_params, features)``
+:func:`make_policy` ``(learner, x, y, gamma=None, ...) -> (policy_fn, policy_params)``
+trains any of :data:`LEARNERS` on demonstrations; ``policy_fn(policy_params, features)``
 takes raw features ``(F,)`` or a batch ``(B, F)`` and returns ``(cos θ, sin θ)``
 ``(2,)`` / ``(B, 2)`` (not necessarily unit norm; only the angle is used). Every
 ``policy_fn`` is a module-level pure function, so ``jax.jit``, ``vmap`` and
-:func:`levjax.sim.rollout` compile it once per kind.
+:func:`levjax.sim.rollout` compile it once per learner.
 
 =================  ==============================================================
-kind               what
+learner            what
 =================  ==============================================================
 ``gp``             original GP: posterior mean of a GP on all data (``γ = 1``)
 ``leveraged_gp``   leveraged GP (paper §III-A): posterior mean at ``γ* = 1``
@@ -40,7 +40,9 @@ from levjax.preprocessing import Standardizer, standardize
 __all__ = [
     "DEFAULT_K",
     "KINDS",
+    "LEARNERS",
     "NETWORK_KINDS",
+    "NETWORK_LEARNERS",
     "GPPolicy",
     "KNNPolicy",
     "apply_gp",
@@ -53,8 +55,8 @@ __all__ = [
     "robust_gp_policy",
 ]
 
-#: kind -> does it use leverages?
-KINDS = {
+#: learner -> does it use leverages?
+LEARNERS = {
     "gp": False,
     "leveraged_gp": True,
     "leveraged_dnn": True,
@@ -63,8 +65,11 @@ KINDS = {
     "robust_gp": False,
 }
 
-#: The kinds that train an :class:`levjax.nn.MLP` (the rest are GP-based or KNN).
-NETWORK_KINDS = ("leveraged_dnn", "bc")
+#: The learners that train an :class:`levjax.nn.MLP` (the rest are GP-based or KNN).
+NETWORK_LEARNERS = ("leveraged_dnn", "bc")
+
+#: Deprecated names of :data:`LEARNERS` and :data:`NETWORK_LEARNERS`.
+KINDS, NETWORK_KINDS = LEARNERS, NETWORK_LEARNERS
 
 #: Default number of neighbours of :func:`knn`.
 DEFAULT_K = 5
@@ -77,10 +82,9 @@ def _rows(x):
 
 
 def _prepare(x, y, gamma=None):
-    x, y, gamma = _checks.check_training_data(x, y, gamma)
-    dtype = _checks.float_dtype(x, y)
-    z, scaler = standardize(x, dtype)
-    return z, y.astype(dtype), gamma, scaler
+    x, y, gamma, _ = _checks.training_data(x, y, gamma)
+    z, scaler = standardize(x, x.dtype)
+    return z, y, gamma, scaler
 
 
 # --------------------------------------------------------------------------------------
@@ -105,8 +109,9 @@ class GPPolicy:
     weights: jax.Array
 
 
-def apply_gp(policy: GPPolicy, features):
-    """Posterior mean at ``γ* = 1`` for raw features ``(F,)`` or ``(B, F)``."""
+def apply_gp(policy: GPPolicy, features, key=None, step=None):
+    """Posterior mean at ``γ* = 1`` for raw features ``(F,)`` or ``(B, F)`` (``key`` and
+    ``step`` are accepted and ignored)."""
     x, single = _rows(features)
     out = gp.mean_core(policy.posterior, policy.scaler(x))
     return out[0] if single else out
@@ -268,8 +273,9 @@ class KNNPolicy:
     k: int = flax.struct.field(pytree_node=False, default=DEFAULT_K)
 
 
-def apply_knn(policy: KNNPolicy, features):
-    """KNN prediction for raw features ``(F,)`` or ``(B, F)``."""
+def apply_knn(policy: KNNPolicy, features, key=None, step=None):
+    """KNN prediction for raw features ``(F,)`` or ``(B, F)`` (``key`` and ``step`` are
+    accepted and ignored)."""
     x, single = _rows(features)
     z = policy.scaler(x).astype(policy.z.dtype)
     # selection in float32: XLA's CPU top_k is ~80x slower on float64 keys (measured:
@@ -303,13 +309,13 @@ _NN_OPTIONS = (
 
 
 def make_policy(learner: str, x, y, gamma=None, *, key=None, **options):
-    """Train a policy of any :data:`KINDS` on demonstrations.
+    """Train a policy of any :data:`LEARNERS` on demonstrations.
 
     Args:
-        learner: one of :data:`KINDS` (the learner, e.g. ``"leveraged_dnn"``).
+        learner: one of :data:`LEARNERS` (the learner, e.g. ``"leveraged_dnn"``).
         x: ``(n, d)`` raw features; y: ``(n, p)`` actions ``(cos, sin)``.
         gamma: ``(n,)`` leverages: required by the leveraged learners, refused by the others
-            (``KINDS[learner]`` says which).
+            (``LEARNERS[learner]`` says which).
         key: PRNG key (the network learners; default ``PRNGKey(0)``).
         options: passed to the learner: :func:`levjax.nn.train` (``hidden``,
             ``learning_rate``, ``epochs``, ``batch_size``, ``weight_decay``,
@@ -335,13 +341,13 @@ def make_policy(learner: str, x, y, gamma=None, *, key=None, **options):
         >>> fn(policy, x[:5]).shape
         (5, 2)
     """
-    if learner not in KINDS:
-        raise ValueError(f"unknown learner {learner!r}; use one of {sorted(KINDS)}")
-    if KINDS[learner] and gamma is None:
+    if learner not in LEARNERS:
+        raise ValueError(f"unknown learner {learner!r}; use one of {sorted(LEARNERS)}")
+    if LEARNERS[learner] and gamma is None:
         raise ValueError(f"gamma is required for learner {learner!r}")
-    if not KINDS[learner] and gamma is not None:
+    if not LEARNERS[learner] and gamma is not None:
         raise ValueError(f"learner {learner!r} does not use leverages; pass gamma=None")
-    if learner in NETWORK_KINDS:
+    if learner in NETWORK_LEARNERS:
         unknown = set(options) - set(_NN_OPTIONS)
         if unknown:
             raise ValueError(f"unknown options for {learner!r}: {sorted(unknown)}")

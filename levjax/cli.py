@@ -1,4 +1,11 @@
-"""The ``levjax`` command: ``levjax demo`` and ``levjax reproduce``.
+"""The ``levjax`` command: ``demo``, ``reproduce``, ``evaluate`` and ``leverages``.
+
+* ``levjax demo`` / ``levjax reproduce``: the paper's pipeline (:mod:`levjax.experiment`);
+* ``levjax evaluate POLICY_FILE``: score a saved policy (:mod:`levjax.policies`) on a
+  track; with the pipeline's ``--seed``, ``--cars`` and ``--runs`` the numbers are the
+  pipeline's own;
+* ``levjax leverages DATA --out FILE``: per-demonstrator leverages of your own
+  demonstrations (:func:`levjax.recipes.estimate_leverages`).
 
 The benchmarks are scripts in the source checkout (``benchmarks/``, ``make bench``), not
 part of the installed package, so they have no subcommand.
@@ -60,6 +67,47 @@ def _parser() -> argparse.ArgumentParser:
         "the mean and spread; replaces --seed",
     )
     common(rep, "out/paper")
+
+    ev = sub.add_parser(
+        "evaluate",
+        help="score a saved policy file on a track",
+        description="Collision ratio and lane deviation of a policy saved by the pipeline "
+        "(OUT/policies/*.npz) or by levjax.policies.save, over --runs random scenarios "
+        "per car count. The scenarios depend only on --seed and the track, so the "
+        "pipeline's --seed, --cars and --runs reproduce its scores exactly.",
+    )
+    ev.add_argument("policy", help="the policy file (.npz)")
+    ev.add_argument("--track", choices=("straight", "curved"), default="straight")
+    ev.add_argument(
+        "--cars",
+        type=int,
+        nargs="+",
+        default=None,
+        help="car counts (default: the pipeline's, from the policy's card, else 5 10 ... 30); "
+        "at most 2 per 55 m row: 34 on the 1,000 m track",
+    )
+    ev.add_argument("--runs", type=int, default=None, help="scenarios per car count")
+    ev.add_argument("--seed", type=int, default=None, help="scenario seed (default: the card's)")
+    ev.add_argument(
+        "--length", type=float, default=None, help="track length in m (default: the card's)"
+    )
+    ev.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+    lv = sub.add_parser(
+        "leverages",
+        help="estimate per-demonstrator leverages of your own demonstrations",
+        description="DATA is a .npz with arrays x (n, d), y (n, p) and demonstrator (n,), "
+        "or a .csv with a 'demonstrator' column, inputs x0, x1, ... and outputs y0, y1, "
+        "... . Writes --out as JSON (demonstrator, leverage, hyperparameters, rule) and a "
+        "histogram PNG beside it (if matplotlib is installed).",
+    )
+    lv.add_argument("data", help="the demonstrations (.npz or .csv)")
+    lv.add_argument("--out", required=True, help="the JSON file to write")
+    lv.add_argument("--rule", choices=("cv", "fit"), default="cv", help="hyperparameter rule")
+    lv.add_argument("--max-points", type=int, default=1000, help="points for the rule")
+    lv.add_argument("--steps", type=int, default=200, help="likelihood-fit steps")
+    lv.add_argument("--grid", type=int, default=21, help="leverage grid size")
+    lv.add_argument("--no-plot", action="store_true", help="skip the histogram")
     return ap
 
 
@@ -99,10 +147,137 @@ def _run_pipeline(scale: str, args) -> int:
     return 0
 
 
+def _evaluate(args) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import json
+
+    from levjax import evaluate, experiment, policies, sim
+
+    try:
+        fn, params, card = policies.load(args.policy)
+        if card.features not in sim.FEATURE_SETS:
+            raise ValueError(
+                f"{args.policy}: its features {card.features!r} are not the simulator's"
+            )
+        ex = card.extra
+        seed = args.seed if args.seed is not None else int(ex.get("seed", 0))
+        cars = args.cars or ex.get("car_counts") or list(evaluate.DEFAULT_CAR_COUNTS)
+        runs = args.runs if args.runs is not None else int(ex.get("runs", 30))
+        length = args.length if args.length is not None else float(ex.get("track_length", 1000.0))
+        if not length > 0:
+            raise ValueError(f"--length must be positive, got {length}")
+        track = experiment.make_tracks(length)[args.track]
+        scores = evaluate.evaluate(
+            fn,
+            params,
+            track,
+            num_cars=cars,
+            runs=runs,
+            key=experiment.evaluation_key(seed, args.track),
+            features=card.features,
+            sim_params=sim.SimParams(**card.sim_params),
+        )
+    except (ValueError, OSError) as err:
+        return _fail(str(err))
+    out = scores.as_dict() | {
+        "policy": str(args.policy),
+        "learner": card.learner,
+        "features": card.features,
+        "track": args.track,
+        "seed": seed,
+        "runs": runs,
+    }
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(
+        f"{args.policy}: {card.learner} on {card.features} features, {args.track} track, "
+        f"seed {seed}, {runs} runs per car count"
+    )
+    print("| cars | collision ratio | lane deviation (m) |\n|---:|---:|---:|")
+    for c, cr, ld in zip(
+        out["num_cars"], out["collision_ratio"], out["lane_deviation"], strict=True
+    ):
+        print(f"| {c} | {cr:.2f} | {ld:.3f} |")
+    return 0
+
+
+def _leverages(args) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import json
+
+    import numpy as np
+
+    from levjax import data, recipes
+    from levjax._io import atomic_write
+
+    out = Path(args.out)
+    try:
+        if out.suffix != ".json":
+            raise ValueError(f"--out must be a .json file, got {out.name!r}")
+        if min(args.max_points, args.steps, args.grid) < 1:
+            raise ValueError("--max-points, --steps and --grid must be >= 1")
+        table = data.load_table(args.data)
+        est = recipes.estimate_leverages(
+            table.x,
+            table.y,
+            table.groups,
+            num_groups=len(table.labels) // (table.x.shape[0] if table.x.ndim == 3 else 1),
+            rule=args.rule,
+            max_points=args.max_points,
+            steps=args.steps,
+            grid=args.grid,
+        )
+        labels = [v.item() for v in table.labels]
+        G = est.gamma.shape[-1]
+        g = table.groups.reshape(-1, table.groups.shape[-1])
+        points = np.stack([np.bincount(r, minlength=G) for r in g]).ravel()
+        result = {
+            "demonstrator": labels,
+            "leverage": np.asarray(est.gamma, np.float64).ravel().tolist(),
+            "points": points.tolist(),
+            "rule": args.rule,
+            "hyperparameters": {
+                "amplitude": float(est.params.amplitude),
+                "lengthscale": np.atleast_1d(np.asarray(est.params.lengthscale)).tolist(),
+                "noise": float(est.params.noise),
+                "note": "for standardised inputs and centred outputs",
+            },
+            "lml": np.asarray(est.lml).tolist(),
+            "num_iters": np.asarray(est.num_iters).tolist(),
+            "source": str(args.data),
+            "seconds": est.seconds,
+        }
+        atomic_write(out, lambda f: f.write(json.dumps(result, indent=1).encode()))
+    except (ValueError, OSError, RuntimeError) as err:
+        return _fail(str(err))
+    files = [str(out)]
+    if not args.no_plot:
+        from levjax.experiment.figures import leverage_histogram
+
+        png = leverage_histogram(result["leverage"], out.with_suffix(".png"))
+        if png is None:
+            print("matplotlib is not installed (pip install 'levjax[plot]'): no histogram")
+        else:
+            files.append(str(png))
+    for label, g in zip(labels, result["leverage"], strict=True):
+        print(f"{label}\t{g:+.3f}")
+    print("wrote " + ", ".join(files))
+    return 0
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "demo":
         return _run_pipeline("demo", args)
+    if args.command == "evaluate":
+        return _evaluate(args)
+    if args.command == "leverages":
+        return _leverages(args)
     return _run_pipeline(args.scale, args)
 
 

@@ -56,8 +56,8 @@ class Scores:
 
 
 @lru_cache(maxsize=64)
-def _runner(policy_fn, kind: str):
-    return sim.make_batched_rollout(policy_fn, kind=kind)
+def _runner(policy_fn, features: str):
+    return sim.make_batched_rollout(policy_fn, features=features)
 
 
 def scenarios(key, track: Track, num_cars: Sequence[int], runs: int) -> sim.Scenario:
@@ -81,7 +81,7 @@ def evaluate(
     num_cars: Sequence[int] = DEFAULT_CAR_COUNTS,
     runs: int = 30,
     key,
-    kind: str = "front",
+    features: str = "front",
     sim_params: sim.SimParams = sim.DEFAULT_PARAMS,
     return_trajectories: bool = False,
 ):
@@ -90,10 +90,12 @@ def evaluate(
     Args:
         policy_fn, policy_params: the policy (e.g. from :func:`levjax.baselines.make_policy`).
         track: :func:`levjax.sim.straight` or :func:`levjax.sim.curved` (or any track).
-        num_cars: the car counts to test.
+        num_cars: the car counts to test: each in ``[0, 2 * sim.max_rows(track)]`` —
+            cars stand in rows at least 55 m apart, at most two per row, so 34 on the
+            1,000 m tracks (:func:`levjax.sim.sample_scenarios`).
         runs: random scenarios per car count.
         key: PRNG key for the scenarios.
-        kind: the policy's feature kind, ``"front"`` or ``"front_back"``.
+        features: the policy's feature set, ``"front"`` or ``"front_back"``.
         sim_params: simulator constants.
         return_trajectories: also return the :class:`levjax.sim.Trajectory` batch
             (leading axes ``(C, R, T)``).
@@ -110,18 +112,21 @@ def evaluate(
         >>> scores.num_cars.tolist(), scores.collided.shape, float(scores.collision_ratio[0])
         ([0, 4], (2, 5), 0.0)
     """
-    sim.feature_dim(kind)
+    sim.feature_dim(features)
     counts = [int(c) for c in np.atleast_1d(np.asarray(num_cars))]
     if not counts:
         raise ValueError("num_cars must hold at least one car count")
     limit = 2 * sim.max_rows(track)
     if min(counts) < 0 or max(counts) > limit:
-        raise ValueError(f"num_cars must lie in [0, {limit}] for this track, got {counts}")
+        raise ValueError(
+            f"num_cars must lie in [0, {limit}] for this track (at most 2 cars in each of its "
+            f"sim.max_rows(track) = {limit // 2} rows), got {counts}"
+        )
     if int(runs) < 1:
         raise ValueError(f"runs must be >= 1, got {runs}")
     R, C = int(runs), len(counts)
     scen = scenarios(key, track, counts, R)
-    traj = _runner(policy_fn, kind)(policy_params, scen, track, sim_params)
+    traj = _runner(policy_fn, features)(policy_params, scen, track, sim_params)
     traj = jax.tree_util.tree_map(lambda a: a.reshape((C, R) + a.shape[1:]), traj)
     scores = _scores(traj, jnp.asarray(counts))
     return (scores, traj) if return_trajectories else scores

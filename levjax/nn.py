@@ -94,8 +94,9 @@ class MLPPolicy:
         return self.scaler.std
 
 
-def apply_mlp(policy: MLPPolicy, x):
-    """Network output for raw inputs ``x`` ``(..., d)`` -> ``(..., p)``; jit/vmap-safe."""
+def apply_mlp(policy: MLPPolicy, x, key=None, step=None):
+    """Network output for raw inputs ``x`` ``(..., d)`` -> ``(..., p)``; jit/vmap-safe
+    (``key`` and ``step`` are accepted and ignored)."""
     z = policy.scaler(x)
     return MLP(tuple(policy.hidden), _out_dim(policy.params)).apply(
         {"params": policy.params}, z.astype(policy.x_mean.dtype)
@@ -305,7 +306,7 @@ def train(
         (3, 2)
     """
     keys, batched = _as_key_batch(key)
-    x, y, gamma = _checks.check_training_data(x, y, gamma)
+    x, y, gamma, _ = _checks.training_data(x, y, gamma)
     n = x.shape[0]
     gamma = jnp.ones((n,)) if gamma is None else gamma
     hidden = tuple(int(h) for h in hidden)

@@ -26,7 +26,7 @@ def demos():
 def policies(demos):
     x, y, gamma = demos
     out = {}
-    for kind, uses in baselines.KINDS.items():
+    for kind, uses in baselines.LEARNERS.items():
         opts = NN if kind in ("leveraged_dnn", "bc") else {}
         if kind in ("gp", "leveraged_gp", "robust_gp"):
             opts = dict(steps=50)
@@ -38,7 +38,7 @@ def policies(demos):
     return out
 
 
-@pytest.mark.parametrize("kind", list(baselines.KINDS))
+@pytest.mark.parametrize("kind", list(baselines.LEARNERS))
 def test_policy_interface(kind, policies, demos):
     x, _, _ = demos
     fn, params = policies[kind]
@@ -57,7 +57,7 @@ def test_policy_drives_in_simulator(kind, policies):
     fn, params = policies[kind]
     track = sim.straight(300.0)
     scen = sim.make_scenario([(120.0, 1)], start_lane=1)
-    traj = jax.jit(lambda p: sim.rollout(fn, p, scen, track, kind="front", horizon=40))(params)
+    traj = jax.jit(lambda p: sim.rollout(fn, p, scen, track, features="front", horizon=40))(params)
     assert traj.actions.shape == (40, 2)
     assert np.all(np.isfinite(traj.actions))
 

@@ -1,4 +1,8 @@
+import subprocess
+import sys
+
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -32,13 +36,13 @@ def test_collect_partitions_and_front_back():
         sim.curved(400.0),
         MIX,
         per_demonstrator=10,
-        kind="front_back",
+        features="front_back",
         num_cars=4,
     )
     assert parts.x.shape == (2, 50, 7) and parts.demonstrator.shape == (2, 50)
     assert not np.allclose(np.asarray(parts.x[0]), np.asarray(parts.x[1]))
-    with pytest.raises(ValueError, match="kind"):
-        data.collect(jax.random.PRNGKey(0), sim.straight(), MIX, kind="side")
+    with pytest.raises(ValueError, match="features"):
+        data.collect(jax.random.PRNGKey(0), sim.straight(), MIX, features="side")
 
 
 def test_save_load_round_trip(demos, tmp_path):
@@ -115,3 +119,135 @@ def test_collect_over_car_counts_random_starts_and_noise():
     ):
         with pytest.raises(ValueError, match=what):
             data.collect(jax.random.PRNGKey(0), t, MIX, per_demonstrator=5, **bad)
+
+
+# user-defined demonstrators --------------------------------------------------------
+
+
+def weaver(params, features, key=None, step=None):
+    """A time-dependent and random driver: sways with the step index, jitters by key."""
+    theta = params["amp"] * jnp.sin(0.3 * step) + 0.01 * jax.random.normal(key)
+    return jnp.stack([jnp.cos(theta), jnp.sin(theta)])
+
+
+def test_a_fourth_demonstrator_type_joins_the_built_in_ones(demos):
+    dm = data.Demonstrator("weaver", weaver, {"amp": jnp.array([0.1, 0.2])}, step_info=True)
+    both = data.collect(
+        jax.random.PRNGKey(0),
+        sim.straight(400.0),
+        MIX,
+        per_demonstrator=20,
+        num_cars=6,
+        demonstrators=[dm],
+    )
+    assert both.mode_names == ("safe", "inexperienced", "aggressive", "weaver")
+    np.testing.assert_array_equal(np.asarray(both.demonstrator)[::20], np.arange(7))
+    np.testing.assert_array_equal(np.asarray(both.mode)[::20], [0, 0, 0, 1, 2, 3, 3])
+    # the built-in drivers' data do not change when a user's type is added
+    np.testing.assert_array_equal(np.asarray(both.x[:100]), np.asarray(demos.x))
+    np.testing.assert_array_equal(np.asarray(both.y[:100]), np.asarray(demos.y))
+    # the policy saw its step index and key: headings sway and differ between weavers
+    th = np.arctan2(np.asarray(both.y[100:, 1]), np.asarray(both.y[100:, 0]))
+    assert np.ptp(th[:20]) > 0.05 and np.abs(th[20:]).max() > np.abs(th[:20]).max()
+    # only user-defined ones, with a file round trip keeping the mode names
+    alone = data.collect(
+        jax.random.PRNGKey(0),
+        sim.straight(400.0),
+        {},
+        per_demonstrator=20,
+        num_cars=6,
+        demonstrators=[dm],
+    )
+    np.testing.assert_array_equal(np.asarray(alone.x), np.asarray(both.x[100:]))
+
+
+def test_demonstrator_validation():
+    with pytest.raises(ValueError, match="leading axis"):
+        data.collect(
+            jax.random.PRNGKey(0),
+            sim.straight(400.0),
+            MIX,
+            per_demonstrator=5,
+            demonstrators=[data.Demonstrator("w", weaver, {"amp": jnp.float32(0.1)})],
+        )
+    with pytest.raises(ValueError, match="Demonstrator objects"):
+        data.collect(jax.random.PRNGKey(0), sim.straight(400.0), MIX, demonstrators=[weaver])
+
+
+def test_mode_names_survive_save_and_load(tmp_path):
+    dm = data.Demonstrator("weaver", weaver, {"amp": jnp.array([0.1])}, step_info=True)
+    d = data.collect(
+        jax.random.PRNGKey(2),
+        sim.straight(400.0),
+        {"safe": 1},
+        per_demonstrator=10,
+        num_cars=4,
+        demonstrators=[dm],
+    )
+    back = data.load(data.save(tmp_path / "d.npz", d))
+    assert back.mode_names == d.mode_names
+    np.testing.assert_array_equal(back.mode, np.asarray(d.mode))
+
+
+def test_load_keeps_the_files_dtype(tmp_path):
+    # regression: load used to return float32 unless x64 was on
+    code = (
+        "import numpy as np, jax\n"
+        "from levjax import data\n"
+        "d = data.Demonstrations(np.zeros((3, 4)), np.ones((3, 2)), np.zeros(3, np.int32),"
+        " np.zeros(3, np.int32))\n"
+        f"back = data.load(data.save({str(tmp_path / 'd.npz')!r}, d))\n"
+        "assert not jax.config.jax_enable_x64\n"
+        "print(back.x.dtype, back.y.dtype)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.stdout.split() == ["float64", "float64"], out.stderr[-1000:]
+
+
+# a user's own tables ------------------------------------------------------------------
+
+
+def test_load_table_csv_and_npz(tmp_path):
+    csv = tmp_path / "d.csv"
+    csv.write_text(
+        "y1,x0,demonstrator,note,y0,x1\n1,2,ann,a,3,4\n5,6,bob,b,7,8\n9,10,ann,c,11,12\n"
+    )
+    t = data.load_table(csv)
+    np.testing.assert_array_equal(t.x, [[2, 4], [6, 8], [10, 12]])
+    np.testing.assert_array_equal(t.y, [[3, 1], [7, 5], [11, 9]])
+    assert t.groups.tolist() == [0, 1, 0] and t.labels.tolist() == ["ann", "bob"]
+    np.savez(tmp_path / "d.npz", x=t.x, y=t.y[:, 0], demonstrator=np.array([4, 9, 4]))
+    t2 = data.load_table(tmp_path / "d.npz")
+    assert t2.y.shape == (3, 1) and t2.groups.tolist() == [0, 1, 0]
+    assert t2.labels.tolist() == [4, 9]
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("x0,y0\n1,2\n", "no 'demonstrator' column"),
+        ("demonstrator,x0,y0\na,1,2\nb,nan,3\n", "NaN or inf"),
+        ("demonstrator,x0,y0\na,1,2\na,2,3\n", "at least two demonstrators"),
+        ("demonstrator,x0,x2,y0\na,1,2,3\nb,1,2,3\n", "without gaps"),
+        ("demonstrator,x0,y0\na,1,2\nb,1\n", "number of fields"),
+        ("demonstrator,x0,y0\na,1,oops\nb,1,2\n", "not a number"),
+        ("demonstrator,x0\na,1\nb,2\n", "no data"),
+    ],
+)
+def test_load_table_rejects_bad_csv(tmp_path, text, match):
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=match):
+        data.load_table(path)
+
+
+def test_load_table_rejects_bad_npz(tmp_path):
+    np.savez(tmp_path / "a.npz", x=np.zeros((3, 2)), y=np.zeros((3, 1)))
+    with pytest.raises(ValueError, match="missing arrays"):
+        data.load_table(tmp_path / "a.npz")
+    np.savez(tmp_path / "b.npz", x=np.zeros((3, 2)), y=np.zeros((4, 1)), demonstrator=np.arange(3))
+    with pytest.raises(ValueError, match="same number of rows"):
+        data.load_table(tmp_path / "b.npz")
+    (tmp_path / "c.txt").write_text("demonstrator,x0,y0\n")
+    with pytest.raises(ValueError, match="unknown file type"):
+        data.load_table(tmp_path / "c.txt")

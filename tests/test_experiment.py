@@ -1,5 +1,8 @@
 import dataclasses
 import json
+import shutil
+import subprocess
+import sys
 
 import jax
 import numpy as np
@@ -9,7 +12,7 @@ from levjax import cli, evaluate, experiment, sim
 
 TINY = experiment.Config(
     scale="tiny",
-    kinds=("front",),
+    feature_sets=("front",),
     mix=(("safe", 3), ("inexperienced", 1), ("aggressive", 1)),
     per_demonstrator=20,
     collect_cars=(6, 3),
@@ -61,6 +64,138 @@ def test_pipeline_writes_every_output(first_run):
     report = (out / "report.md").read_text()
     assert "Leveraged DNN" in report and "rule's choice" in report
     assert res["cache_hits"] == []
+
+
+_REPLAY = """
+import json, sys
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+from levjax import evaluate, experiment, policies
+
+root = Path(sys.argv[1])
+res = json.loads((root / "results.json").read_text())
+cfg = experiment.Config.from_dict(res["config"])
+tracks = experiment.make_tracks(cfg.track_length)
+out = {}
+for name, rel in res["policies"]["front"].items():
+    fn, params, card = policies.load(root / rel)
+    out[name] = {
+        t: evaluate.evaluate(fn, params, tracks[t], num_cars=cfg.car_counts, runs=cfg.runs,
+                             key=experiment.evaluation_key(cfg.seed, t),
+                             features=card.features).as_dict()
+        for t in experiment.TRACKS
+    }
+print(json.dumps(out))
+"""
+
+
+def test_saved_policies_reproduce_the_scores_without_the_cache(first_run, tmp_path, capsys):
+    out, _ = first_run
+    res = json.loads((out / "results.json").read_text())
+    assert experiment.Config.from_dict(res["config"]) == TINY
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("cache"))
+    assert set(res["policies"]["front"]) == set(experiment.POLICIES)
+    proc = subprocess.run(
+        [sys.executable, "-c", _REPLAY, str(copy)], capture_output=True, text=True, timeout=900
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    got = json.loads(proc.stdout)
+    for name, per_track in res["scores"]["front"].items():
+        for t in experiment.TRACKS:
+            for field in ("collision_ratio", "lane_deviation", "num_cars"):
+                assert got[name][t][field] == per_track[t][field], (name, t, field)
+    # the command gives the same numbers from the card's defaults
+    path = copy / res["policies"]["front"]["leveraged_gp"]
+    assert cli.main(["evaluate", str(path), "--track", "curved", "--json"]) == 0
+    line = json.loads(capsys.readouterr().out)
+    want = res["scores"]["front"]["leveraged_gp"]["curved"]
+    assert line["collision_ratio"] == want["collision_ratio"]
+    assert line["lane_deviation"] == want["lane_deviation"]
+    assert cli.main(["evaluate", str(path), "--json", "--cars", "1", "--runs", "3"]) == 0
+    assert json.loads(capsys.readouterr().out)["num_cars"] == [1]
+
+
+def test_cli_leverages_on_the_pipelines_demonstrations(first_run, tmp_path, capsys):
+    out, _ = first_run
+    res = json.loads((out / "results.json").read_text())
+    target = tmp_path / "lev.json"
+    args = ["leverages", str(out / "demonstrations" / "front.npz"), "--out", str(target)]
+    opts = ["--steps", str(TINY.fit_steps), "--max-points", str(TINY.fit_points)]
+    assert cli.main(args + opts + ["--grid", str(TINY.grid)]) == 0
+    got = json.loads(target.read_text())
+    assert got["demonstrator"][:2] == ["0:0", "0:1"] and len(got["leverage"]) == 10
+    assert (tmp_path / "lev.png").is_file()
+    # the command is the pipeline's recipe: the same leverages, number for number
+    want = np.ravel(res["leverage"]["front"]["gamma"])
+    np.testing.assert_array_equal(got["leverage"], want)
+    capsys.readouterr()
+
+
+def _separable_csv(path, flip=True):
+    rng = np.random.default_rng(0)
+    rows = ["demonstrator,x0,y0,y1"]
+    for d in ("ann", "bob", "cat", "dan"):
+        for x in rng.uniform(-3, 3, 30):
+            s = -1.0 if (flip and d == "dan") else 1.0
+            rows.append(f"{d},{x:.6f},{s * np.sin(x):.6f},{np.cos(x):.6f}")
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+def test_cli_leverages_on_a_hand_written_csv(tmp_path, capsys):
+    src = _separable_csv(tmp_path / "mine.csv")
+    target = tmp_path / "out" / "lev.json"
+    args = ["leverages", str(src), "--out", str(target), "--rule", "fit", "--steps", "30"]
+    assert cli.main(args + ["--grid", "11", "--no-plot"]) == 0
+    got = json.loads(target.read_text())
+    assert got["demonstrator"] == ["ann", "bob", "cat", "dan"]
+    g = dict(zip(got["demonstrator"], got["leverage"], strict=True))
+    assert min(g["ann"], g["bob"], g["cat"]) > 0.9 and g["dan"] < 0.1
+    assert got["points"] == [30, 30, 30, 30]
+    assert "ann" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("x0,y0\n1,2\n", "demonstrator"),
+        ("demonstrator,x0,y0\na,1,2\nb,nan,2\n", "NaN"),
+        ("demonstrator,x0,y0\na,1,2\na,3,4\n", "two demonstrators"),
+        ("demonstrator,x0,y0\na,1,2\nb,3\n", "fields"),
+    ],
+)
+def test_cli_bad_files_are_one_line_and_status_2(tmp_path, capsys, text, match):
+    bad = tmp_path / "bad.csv"
+    bad.write_text(text)
+    assert cli.main(["leverages", str(bad), "--out", str(tmp_path / "o.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and match in err and not (tmp_path / "o.json").exists()
+    np.savez(
+        tmp_path / "shape.npz", x=np.zeros((4, 2)), y=np.zeros((3, 1)), demonstrator=np.arange(4)
+    )
+    assert (
+        cli.main(["leverages", str(tmp_path / "shape.npz"), "--out", str(tmp_path / "o.json")]) == 2
+    )
+    assert capsys.readouterr().err.count("\n") == 1
+    assert cli.main(["evaluate", str(bad), "--json"]) == 2
+    assert "not a levjax policy file" in capsys.readouterr().err
+
+
+def test_run_needs_float64(tmp_path):
+    # regression: the CLI switched float64 on but experiment.run silently ran in float32
+    code = (
+        "from levjax import experiment\n"
+        "try:\n"
+        f"    experiment.run(experiment.config_for('demo'), {str(tmp_path)!r})\n"
+        "except ValueError as e:\n"
+        "    print('ValueError', e)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.stdout.startswith("ValueError") and "jax_enable_x64" in out.stdout, out.stderr
 
 
 def test_second_run_reuses_cache(first_run):
@@ -123,6 +258,21 @@ def test_leverage_summary():
     assert s["good_vs_bad"] == 1.0
     assert s["per_mode"]["safe"]["mean"] == pytest.approx(0.9)
     assert s["per_mode"]["aggressive"]["count"] == 3
+    # a fourth, user-defined mode gets its statistics and stays out of mode recovery
+    # (regression: it used to be ignored)
+    names = ("safe", "inexperienced", "aggressive", "drowsy")
+    s4 = experiment.leverage_summary(np.c_[gamma, [0.4, 0.45]], np.c_[modes, [3, 3]], names)
+    assert s4["per_mode"]["drowsy"] == {
+        "mean": pytest.approx(0.425),
+        "std": pytest.approx(0.025),
+        "min": 0.4,
+        "max": 0.45,
+        "count": 2,
+    }
+    assert s4["mode_recovered"] == pytest.approx(7 / 8)
+    assert s4["good_vs_bad"] == 1.0
+    with pytest.raises(ValueError, match="mode_names"):
+        experiment.leverage_summary(gamma, modes + 1)
 
 
 def test_tracks_share_a_layout_and_straight_is_straight():
@@ -175,8 +325,10 @@ def test_evaluate_bad_input(drivers):
         evaluate.evaluate(sim.driver_policy, drivers[0], track, num_cars=(500,), key=key)
     with pytest.raises(ValueError, match="runs"):
         evaluate.evaluate(sim.driver_policy, drivers[0], track, num_cars=(2,), runs=0, key=key)
-    with pytest.raises(ValueError, match="kind"):
-        evaluate.evaluate(sim.driver_policy, drivers[0], track, num_cars=(2,), key=key, kind="side")
+    with pytest.raises(ValueError, match="features"):
+        evaluate.evaluate(
+            sim.driver_policy, drivers[0], track, num_cars=(2,), key=key, features="side"
+        )
 
 
 def test_leverage_rule_fit_and_bad_rule(tmp_path):

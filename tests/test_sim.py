@@ -1,9 +1,12 @@
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from levjax import sim
+from levjax import evaluate, sim
 from levjax.sim import env, scenarios
 from levjax.sim import track as trk
 
@@ -89,10 +92,10 @@ def test_tracks_geometry():
         sim.curved(radius=50.0)
 
 
-def feats(s, d, cars, kind="front_back", psi=0.0):
+def feats(s, d, cars, features="front_back", psi=0.0):
     state = env.State(jnp.array(s), jnp.array(d), jnp.array(psi), False, False, False)
     sc = sim.make_scenario(cars, max_cars=max(len(cars), 1))
-    return np.asarray(sim.features(state, sc, P, kind))
+    return np.asarray(sim.features(state, sc, P, features))
 
 
 def test_features_hand_built():
@@ -107,14 +110,14 @@ def test_features_hand_built():
     np.testing.assert_allclose(f[:4], [10 - L, 40.0, 0.0, -0.4], atol=1e-5)
     assert f[6] == 0.0
     # left lane: wall on the left; the range cap
-    f = feats(100.0, 3.5, [(300.0, 2)], kind="front")
+    f = feats(100.0, 3.5, [(300.0, 2)], features="front")
     assert f.shape == (4,)
     np.testing.assert_allclose(f, [0.0, 40.0, 40.0, 0.0], atol=1e-5)
     # the nearest of two cars counts; invalid slots are ignored
     sc = sim.make_scenario([(150.0, 1), (120.0, 1)], max_cars=5)
     st = env.State(jnp.array(100.0), jnp.array(0.0), jnp.array(0.0), False, False, False)
     assert float(sim.features(st, sc, P)[1]) == pytest.approx(20 - L)
-    with pytest.raises(ValueError, match="kind"):
+    with pytest.raises(ValueError, match="features"):
         sim.features(st, sc, P, "rear")
     # a scenario with no car slots at all: every existing lane reads the sensor range
     empty = sim.make_scenario([])
@@ -160,7 +163,7 @@ def test_batched_rollout_equals_loop(drivers):
     sc = sim.sample_scenarios(jax.random.PRNGKey(2), 4, 8, t)
     keys = jax.random.split(jax.random.PRNGKey(3), 4)
     dp = jax.tree_util.tree_map(lambda a: a[::3], drivers)  # one of each mode + 1
-    run = sim.make_batched_rollout(sim.driver_policy, kind="front_back", policy_axis=0)
+    run = sim.make_batched_rollout(sim.driver_policy, features="front_back", policy_axis=0)
     batch = run(dp, sc, t, P, keys, 0.05)
     for i in range(4):
         one = sim.rollout(
@@ -169,7 +172,7 @@ def test_batched_rollout_equals_loop(drivers):
             jax.tree_util.tree_map(lambda a, i=i: a[i], sc),
             t,
             P,
-            kind="front_back",
+            features="front_back",
             key=keys[i],
             exec_noise=0.05,
         )
@@ -374,3 +377,31 @@ def test_tie_break_convention():
     assert 0 < int(np.sum(coin)) < 40  # bimodal: some go left, some right
     with pytest.raises(ValueError, match="tie_break must be one of"):
         sim.sample_demonstrators(key, mix, tie_break="middle")
+
+
+def test_track_dtype_is_decided_where_it_is_used():
+    # regression: a track built before x64 was switched on stayed float32
+    code = (
+        "import jax\n"
+        "from levjax import sim\n"
+        "from levjax.sim.track import curvature\n"
+        "tr = sim.curved(400.0)\n"
+        "jax.config.update('jax_enable_x64', True)\n"
+        "k = curvature(tr, 150.0)\n"
+        "print(k.dtype, repr(float(k)))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.stdout.split() == ["float64", repr(1 / 150)], out.stderr[-1000:]
+
+
+def test_car_count_cap_is_exported_and_explained():
+    track = sim.straight(1000.0)
+    assert sim.max_rows(track) == 17
+    with pytest.raises(ValueError, match=r"\[0, 34\].*max_rows"):
+        evaluate.evaluate(
+            sim.driver_policy,
+            sim.DriverParams.typical("safe"),
+            track,
+            num_cars=(35,),
+            key=jax.random.PRNGKey(0),
+        )

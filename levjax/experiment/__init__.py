@@ -12,6 +12,10 @@ loads neither the learners nor the simulator.
 
 * ``results.json`` — every number, the config, the seeds, the library versions, timings;
 * ``report.md`` — the tables;
+* ``demonstrations/<features>.npz`` — the demonstrations (:func:`levjax.data.load`;
+  ``levjax leverages`` reads it);
+* ``policies/<features>-<policy>.npz`` — every trained policy with its card
+  (:func:`levjax.policies.load`; ``levjax evaluate`` scores one);
 * ``fig4_flow.png``, ``fig5_leverages.png``, ``fig6_metrics.png``,
   ``fig7_trajectories.png`` — the paper's figures (when matplotlib is installed);
 * ``cache/`` — intermediate results (demonstrations, leverages, trained networks,
@@ -50,12 +54,15 @@ _EXPORTS = {
     "Config": "config",
     "SCALES": "config",
     "config_for": "config",
+    "Cache": "cache",
     "CacheError": "cache",
     "check_output_dir": "cache",
     "collect_options": "stages",
     "collect_stage": "stages",
     "collection_plan": "stages",
     "evaluate_stage": "stages",
+    "evaluation_key": "stages",
+    "policy_card": "stages",
     "leverage_hyperparameters": "stages",
     "leverage_stage": "stages",
     "leverage_summary": "stages",

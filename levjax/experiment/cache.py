@@ -12,7 +12,7 @@ import numpy as np
 
 from levjax._io import atomic_write
 
-__all__ = ["CacheError", "check_output_dir"]
+__all__ = ["Cache", "CacheError", "check_output_dir"]
 
 
 class CacheError(RuntimeError):
@@ -23,7 +23,14 @@ def _digest(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-class _Cache:
+class Cache:
+    """A folder of stage results, each file named ``<stage>-<key><suffix>``.
+
+    ``key`` is a hash of exactly what the stage depends on; ``enabled=False`` makes
+    every ``load`` miss (the files are still written). The stage functions of
+    :mod:`levjax.experiment.stages` take one, so a user can run or reuse one stage.
+    """
+
     def __init__(self, root: Path, enabled: bool = True):
         self.root, self.enabled = root, enabled
         root.mkdir(parents=True, exist_ok=True)

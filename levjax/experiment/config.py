@@ -18,7 +18,7 @@ class Config:
 
     scale: str = "paper"
     seed: int = 0
-    kinds: tuple = ("front", "front_back")
+    feature_sets: tuple = ("front", "front_back")
     policies: tuple = tuple(POLICIES)
     mix: tuple = (("safe", 14), ("inexperienced", 3), ("aggressive", 3))
     per_demonstrator: int = 100
@@ -70,15 +70,42 @@ class Config:
     runs: int = 30
     trajectory_cars: int = 20
 
-    def hidden(self, kind: str) -> tuple:
-        return tuple(self.hidden_front if kind == "front" else self.hidden_front_back)
+    def hidden(self, features: str) -> tuple:
+        return tuple(self.hidden_front if features == "front" else self.hidden_front_back)
 
     @property
     def num_partitions(self) -> int:
         return max(self.gp_partitions, self.dnn_partitions)
 
     def as_dict(self) -> dict:
+        """The config as JSON-able values (tuples become lists); :meth:`from_dict` inverts it."""
         return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Config:
+        """The config of :meth:`as_dict` (e.g. ``results.json``'s ``"config"``).
+
+        Lists become tuples again; ``"kinds"`` (the name of ``feature_sets`` before
+        0.2) is accepted; an unknown field is a ``ValueError``.
+
+        Examples:
+            >>> from levjax.experiment import Config, config_for
+            >>> cfg = config_for("demo", seed=3)
+            >>> Config.from_dict(cfg.as_dict()) == cfg
+            True
+        """
+        d = dict(d)
+        if "kinds" in d:
+            d["feature_sets"] = d.pop("kinds")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown Config fields {unknown}")
+        return cls(**{k: _tuples(v) for k, v in d.items()})
+
+
+def _tuples(v):
+    return tuple(_tuples(e) for e in v) if isinstance(v, list) else v
 
 
 #: The built-in scales. ``demo`` is a reduced run (fewer and smaller partitions, fewer

@@ -21,6 +21,7 @@ __all__ = [
     "all_figures",
     "flow_figure",
     "leverage_figure",
+    "leverage_histogram",
     "metrics_figure",
     "trajectory_figure",
 ]
@@ -69,6 +70,32 @@ def all_figures(results: dict, out) -> list[str]:
     return names
 
 
+def leverage_histogram(leverages, path, labels=None) -> Path | None:
+    """A histogram of per-demonstrator leverages (``levjax leverages``) saved as PNG at
+    ``path``; stacked by ``labels`` (e.g. true modes) when given. Returns the path, or
+    None without matplotlib."""
+    plt = _plt()
+    if plt is None:
+        return None
+    g = np.asarray(leverages, np.float64).ravel()
+    bins = np.linspace(-1.0, 1.0, 21)
+    fig, ax = plt.subplots(figsize=(6, 3.4))
+    if labels is None:
+        ax.hist(g, bins=bins, color="tab:blue", edgecolor="k")
+    else:
+        lab = np.asarray(labels).ravel()
+        kinds = list(dict.fromkeys(lab.tolist()))
+        ax.hist([g[lab == k] for k in kinds], bins=bins, stacked=True, label=kinds, edgecolor="k")
+        ax.legend(fontsize=8)
+    ax.set_xlabel("leverage γ (1 = agrees with the consensus, 0 = ignored, < 0 = opposed)")
+    ax.set_ylabel("demonstrators")
+    ax.set_title(f"leverages of {g.size} demonstrators")
+    path = Path(path)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
 def flow_figure(results, plt):
     flow = results["flow"]
     s, d = np.asarray(flow["s"]), np.asarray(flow["d"])
@@ -101,10 +128,12 @@ def leverage_figure(results, plt):
         lev = results["leverage"][kind]
         g, m = np.asarray(lev["gamma"]), np.asarray(lev["mode"])
         idx = np.arange(g.size)
-        names = list(MODE_COLOURS)
+        names = lev.get("mode_names", list(MODE_COLOURS))
         for k, name in enumerate(names):
             sel = m.ravel() == k
-            ax.scatter(idx[sel], g.ravel()[sel], s=14, c=MODE_COLOURS[name], label=name)
+            if sel.any():
+                c = MODE_COLOURS.get(name, f"C{k + 3}")
+                ax.scatter(idx[sel], g.ravel()[sel], s=14, c=c, label=name)
         ax.axhline(0.0, color="k", lw=0.5)
         ax.set_ylim(-1.05, 1.05)
         ax.set_xlabel("demonstrator (all partitions)")

@@ -11,7 +11,7 @@ from levjax import sim
 __all__ = ["flow_fields"]
 
 
-def flow_fields(kind: str = "front", grid=(41, 15)) -> dict:
+def flow_fields(features: str = "front", grid=(41, 15)) -> dict:
     """Fig. 4 data: each demonstrator mode's desired heading over a grid of positions
     ``(s, d)`` on a straight road with one car in the centre lane at s = 60 m."""
     track = sim.straight(200.0)
@@ -27,7 +27,7 @@ def flow_fields(kind: str = "front", grid=(41, 15)) -> dict:
         jnp.zeros(S.size, bool),
         jnp.zeros(S.size, bool),
     )
-    feats = jax.vmap(lambda st: sim.features(st, scen, sim.DEFAULT_PARAMS, kind))(states)
+    feats = jax.vmap(lambda st: sim.features(st, scen, sim.DEFAULT_PARAMS, features))(states)
     car = [60.0, float(sim.lane_centre(1))]
     out = {"s": s.tolist(), "d": d.tolist(), "car": car, "length": float(track.length)}
     for name, m in sim.MODES.items():

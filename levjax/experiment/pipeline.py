@@ -10,10 +10,10 @@ import time
 import jax
 import numpy as np
 
-from levjax import __version__, selection, sim
+from levjax import __version__, data, policies, selection, sim
 from levjax._io import atomic_write
 from levjax._io import progress as progress_bar
-from levjax.experiment.cache import _Cache, check_output_dir
+from levjax.experiment.cache import Cache, check_output_dir
 from levjax.experiment.config import Config
 from levjax.experiment.flow import flow_fields
 from levjax.experiment.names import POLICIES
@@ -30,6 +30,7 @@ from levjax.experiment.stages import (
     leverage_stage,
     leverage_summary,
     make_tracks,
+    policy_card,
     train_policy,
 )
 
@@ -61,15 +62,21 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
         progress: tqdm bars for the stages (if tqdm is installed).
         plots: write the figures (needs matplotlib; skipped with a note otherwise).
     """
-    for kind in cfg.kinds:
-        sim.feature_dim(kind)
+    if jax.numpy.result_type(float) != np.float64:
+        raise ValueError(
+            "the pipeline computes in float64: enable it with "
+            "jax.config.update('jax_enable_x64', True) before calling run (the levjax "
+            "command does)"
+        )
+    for features in cfg.feature_sets:
+        sim.feature_dim(features)
     if cfg.leverage_rule not in ("cv", "fit"):
         raise ValueError(f"leverage_rule must be 'cv' or 'fit', got {cfg.leverage_rule!r}")
     unknown = set(cfg.policies) - set(POLICIES)
     if unknown:
         raise ValueError(f"unknown policies {sorted(unknown)}; use {sorted(POLICIES)}")
     out = check_output_dir(out)
-    cache = _Cache(out / "cache", enabled=not fresh)
+    cache = Cache(out / "cache", enabled=not fresh)
     tracks = make_tracks(cfg.track_length)
     t_start = time.perf_counter()
     results = {
@@ -78,19 +85,22 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
         "versions": versions(),
         "leverage": {},
         "scores": {},
+        "policies": {},
         "timings": {},
     }
-    for kind in cfg.kinds:
-        timings = results["timings"].setdefault(kind, {})
+    for features in cfg.feature_sets:
+        timings = results["timings"].setdefault(features, {})
         t0 = time.perf_counter()
-        demos, demos_key = collect_stage(cfg, kind, tracks, cache, progress)
+        demos, demos_key = collect_stage(cfg, features, tracks, cache, progress)
+        data.save(out / "demonstrations" / f"{features}.npz", demos)
         timings["collect_s"] = time.perf_counter() - t0
-        lev, lev_key = leverage_stage(cfg, kind, demos, demos_key, cache)
+        lev, lev_key = leverage_stage(cfg, features, demos, demos_key, cache)
         timings["leverage_s"] = lev["seconds"]
         modes = np.asarray(demos.mode[:, :: cfg.per_demonstrator])
-        results["leverage"][kind] = leverage_summary(lev["gamma"], modes) | {
+        results["leverage"][features] = leverage_summary(lev["gamma"], modes, demos.mode_names) | {
             "gamma": np.asarray(lev["gamma"]).tolist(),
             "mode": modes.tolist(),
+            "mode_names": list(demos.mode_names),
             "num_iters": np.asarray(lev["num_iters"]).tolist(),
             "params": _params_dict(lev["params"]),
             "leverage_params": _params_dict(lev["leverage_params"]),
@@ -102,19 +112,26 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
                 "best": np.asarray(lev["cv_best"]).tolist(),
             },
         }
-        scores = results["scores"].setdefault(kind, {})
-        for name in progress_bar(cfg.policies, desc=f"policies {kind}", enabled=progress):
-            ekey = _eval_key(cfg, lev_key, kind, name)
+        scores = results["scores"].setdefault(features, {})
+        for name in progress_bar(cfg.policies, desc=f"policies {features}", enabled=progress):
+            ekey = _eval_key(cfg, lev_key, features, name)
             hit = cache.load_json("eval", ekey)
+            path = out / "policies" / f"{features}-{name}.npz"
+            trained = None
             if hit is None:
-                fn, policy, t_train = train_policy(
-                    cfg, kind, name, demos, lev, lev_key, cache, progress
-                )
+                trained = train_policy(cfg, features, name, demos, lev, lev_key, cache, progress)
                 t1 = time.perf_counter()
-                hit = evaluate_stage(cfg, kind, fn, policy, tracks)
-                hit["train_s"], hit["eval_s"] = t_train, time.perf_counter() - t1
+                hit = evaluate_stage(cfg, features, *trained[:2], tracks)
+                hit["train_s"], hit["eval_s"] = trained[2], time.perf_counter() - t1
                 cache.save_json("eval", ekey, hit)
+            if trained is not None or not _saved(path, ekey):
+                fn, policy, _ = trained or train_policy(
+                    cfg, features, name, demos, lev, lev_key, cache, progress
+                )
+                card = policy_card(cfg, features, name, policy, demos, lev, ekey)
+                policies.save(path, fn, policy, card)
             scores[name] = hit
+            results["policies"].setdefault(features, {})[name] = str(path.relative_to(out))
     results["flow"] = flow_fields()
     results["timings"]["total_s"] = time.perf_counter() - t_start
     results["cache_hits"] = list(cache.hits)
@@ -127,6 +144,14 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
 
         results["figures"] = plots_mod.all_figures(results, out)
     return results
+
+
+def _saved(path, eval_key) -> bool:
+    """Whether ``path`` holds the policy the pipeline evaluated under ``eval_key``."""
+    try:
+        return policies.load(path)[2].extra.get("eval_key") == eval_key
+    except (OSError, ValueError):
+        return False
 
 
 def run_seeds(cfg: Config, seeds, out, **options) -> dict:

@@ -8,22 +8,25 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from levjax import baselines, data, gp, leverage, nn, preprocessing, selection, sim
+from levjax import baselines, data, gp, nn, policies, preprocessing, recipes, sim
 from levjax import evaluate as ev
 from levjax._io import progress as progress_bar
-from levjax.experiment.cache import CacheError, _Cache, _damaged, _digest
+from levjax.experiment.cache import Cache, CacheError, _damaged, _digest
 from levjax.experiment.config import Config
 from levjax.experiment.names import POLICIES, TRACKS
+from levjax.recipes import leverage_hyperparameters
 
 __all__ = [
     "collect_options",
     "collect_stage",
     "collection_plan",
     "evaluate_stage",
+    "evaluation_key",
     "leverage_hyperparameters",
     "leverage_stage",
     "leverage_summary",
     "make_tracks",
+    "policy_card",
     "train_policy",
 ]
 
@@ -56,13 +59,13 @@ def collect_options(cfg: Config) -> dict:
     )
 
 
-def collect_stage(cfg: Config, kind: str, tracks, cache: _Cache, log):
+def collect_stage(cfg: Config, features: str, tracks, cache: Cache, log):
     """Demonstrations ``(P, n, ...)`` following :func:`collection_plan`."""
     key = _digest(
         [
             "collect",
             cfg.seed,
-            kind,
+            features,
             cfg.mix,
             cfg.per_demonstrator,
             cfg.num_partitions,
@@ -75,17 +78,17 @@ def collect_stage(cfg: Config, kind: str, tracks, cache: _Cache, log):
     if demos is not None:
         return demos, key
     plan = collection_plan(cfg)
-    k = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 1 if kind == "front" else 2)
+    k = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 1 if features == "front" else 2)
     parts = {}
     cells = list(dict.fromkeys(plan))  # first-appearance order
-    for i, name in enumerate(progress_bar(cells, desc=f"collect {kind}", enabled=log)):
+    for i, name in enumerate(progress_bar(cells, desc=f"collect {features}", enabled=log)):
         parts[name] = data.collect_partitions(
             jax.random.fold_in(k, i),
             plan.count(name),
             tracks[name],
             dict(cfg.mix),
             per_demonstrator=cfg.per_demonstrator,
-            kind=kind,
+            features=features,
             **collect_options(cfg),
         )
     used = dict.fromkeys(parts, 0)
@@ -103,7 +106,7 @@ def collect_stage(cfg: Config, kind: str, tracks, cache: _Cache, log):
     return demos, key
 
 
-def leverage_stage(cfg: Config, kind: str, demos, demos_key, cache: _Cache):
+def leverage_stage(cfg: Config, features: str, demos, demos_key, cache: Cache):
     """Standardise, fit hyperparameters once, optimise all partitions' leverages."""
     key = _digest(
         [
@@ -129,29 +132,32 @@ def leverage_stage(cfg: Config, kind: str, demos, demos_key, cache: _Cache):
         except KeyError as err:
             raise CacheError(_damaged(cache.path("leverage", key, ".npz"), err)) from None
     t0 = time.perf_counter()
-    x = np.asarray(demos.x, np.float64)
-    mean, std = preprocessing.input_stats(x.reshape(-1, x.shape[-1]))
-    z = (x - mean) / std
-    y = np.asarray(demos.y, np.float64)
-    # the policies' hyperparameters (GP family): fitted at γ = 1 on the raw outputs
-    fit = dict(max_points=cfg.fit_points, steps=cfg.fit_steps, ard=True)
-    params = baselines.fit_gp_params(z[0], y[0], **fit)
-    yc = y - y.reshape(-1, y.shape[-1]).mean(0)
-    lev_params, scores, best = leverage_hyperparameters(
-        z[0], yc[0], np.asarray(demos.demonstrator[0]), rule=cfg.leverage_rule, **fit
-    )
     G = sum(c for _, c in cfg.mix)
-    res = leverage.optimize_partitions(
-        lev_params, z, yc, np.asarray(demos.demonstrator), num_groups=G, grid=cfg.grid
+    est = recipes.estimate_leverages(
+        demos.x,
+        demos.y,
+        np.asarray(demos.demonstrator),
+        num_groups=G,
+        rule=cfg.leverage_rule,
+        max_points=cfg.fit_points,
+        steps=cfg.fit_steps,
+        grid=cfg.grid,
     )
+    # the policies' hyperparameters (GP family): fitted at γ = 1 on the raw outputs
+    z0 = est.scaler(np.asarray(demos.x[0], np.float64))
+    y0 = np.asarray(demos.y[0], np.float64)
+    params = baselines.fit_gp_params(
+        z0, y0, max_points=cfg.fit_points, steps=cfg.fit_steps, ard=True
+    )
+    lev_params = est.params
     out = {
-        "gamma": np.asarray(res.gamma),
-        "lml": np.asarray(res.lml),
-        "num_iters": np.asarray(res.num_iters),
-        "mean": mean,
-        "std": std,
-        "cv_scores": scores,
-        "cv_best": np.asarray(best),
+        "gamma": est.gamma,
+        "lml": est.lml,
+        "num_iters": est.num_iters,
+        "mean": np.asarray(est.scaler.mean),
+        "std": np.asarray(est.scaler.std),
+        "cv_scores": est.cv_scores,
+        "cv_best": np.asarray(est.cv_best),
     }
     seconds = time.perf_counter() - t0
     cache.save_npz(
@@ -168,33 +174,25 @@ def leverage_stage(cfg: Config, kind: str, demos, demos_key, cache: _Cache):
 _PARAM_FIELDS = ("amplitude", "lengthscale", "noise")
 
 
-def leverage_hyperparameters(z, yc, groups, *, rule: str, max_points: int, steps: int, ard=True):
-    """The leverage ascent's hyperparameters for centred outputs ``yc`` by ``rule``
-    (``"cv"`` or ``"fit"``); returns ``(params, cv score grid, chosen (a, b))`` (the grid
-    is empty for ``"fit"``)."""
-    base = baselines.fit_gp_params(z, yc, max_points=max_points, steps=steps, ard=ard)
-    if rule == "fit":
-        return base, np.zeros((0, 0)), (0, 0)
-    if rule != "cv":
-        raise ValueError(f"leverage_rule must be 'cv' or 'fit', got {rule!r}")
-    stride = max(1, z.shape[0] // int(max_points))
-    sel = selection.select_hyperparameters(
-        z[::stride], yc[::stride], np.asarray(groups)[::stride], base=base
-    )
-    return sel.params, sel.scores, sel.best
-
-
-def leverage_summary(gamma, modes) -> dict:
+def leverage_summary(gamma, modes, mode_names=None) -> dict:
     """Per-mode leverage statistics and how well thresholds recover the modes.
 
-    ``gamma``, ``modes``: ``(P, D)``. A demonstrator is classified *safe* if
-    ``γ > 0.75``, *inexperienced* if ``0.25 < γ <= 0.75`` and *aggressive* otherwise
-    (the midpoints between the paper's 1, 0.5 and 0); ``good_vs_bad`` is the fraction
-    classified correctly as safe / not safe at ``γ > 0.75``.
+    ``gamma``, ``modes``: ``(P, D)``; ``mode_names`` the name of every mode id (default
+    the built-in three; user-defined demonstrator types follow them, see
+    :class:`levjax.data.Demonstrator`). Every mode present gets its statistics. A
+    built-in demonstrator is classified *safe* if ``γ > 0.75``, *inexperienced* if
+    ``0.25 < γ <= 0.75`` and *aggressive* otherwise (the midpoints between the paper's
+    1, 0.5 and 0); ``mode_recovered`` is the fraction of built-in demonstrators so
+    classified correctly (a user-defined type has no expected leverage), and
+    ``good_vs_bad`` the fraction of all demonstrators classified correctly as safe / not
+    safe at ``γ > 0.75``.
     """
     gamma, modes = np.asarray(gamma, np.float64), np.asarray(modes)
+    names = tuple(data.BUILTIN_NAMES if mode_names is None else mode_names)
+    if modes.size and (modes.min() < 0 or modes.max() >= len(names)):
+        raise ValueError(f"modes must be ids into mode_names {names}, got {np.unique(modes)}")
     per_mode = {}
-    for name, m in sim.MODES.items():
+    for m, name in enumerate(names):
         g = gamma[modes == m]
         if g.size:
             per_mode[name] = {
@@ -205,11 +203,30 @@ def leverage_summary(gamma, modes) -> dict:
                 "count": int(g.size),
             }
     pred = np.where(gamma > 0.75, 0, np.where(gamma > 0.25, 1, 2))
+    builtin = modes < len(data.BUILTIN_NAMES)
     return {
         "per_mode": per_mode,
-        "mode_recovered": float(np.mean(pred == modes)),
+        "mode_recovered": float(np.mean(pred[builtin] == modes[builtin]))
+        if builtin.any()
+        else None,
         "good_vs_bad": float(np.mean((gamma > 0.75) == (modes == sim.SAFE))),
     }
+
+
+def policy_card(cfg: Config, features: str, name: str, policy, demos, lev, eval_key: str):
+    """The :class:`levjax.policies.PolicyCard` of pipeline policy ``name``."""
+    mk, which = POLICIES[name]
+    x, y, g = _training_set(demos, lev, which, cfg)
+    extra = {
+        "pipeline_policy": name,
+        "eval_key": eval_key,
+        "seed": cfg.seed,
+        "track_length": cfg.track_length,
+        "car_counts": list(cfg.car_counts),
+        "runs": cfg.runs,
+    }
+    gamma = g if baselines.LEARNERS[mk] else None
+    return policies.make_card(mk, features, policy, x=x, y=y, gamma=gamma, extra=extra)
 
 
 def _training_set(demos, lev, which: str, cfg: Config):
@@ -221,10 +238,10 @@ def _training_set(demos, lev, which: str, cfg: Config):
     return x.reshape(-1, d), y.reshape(-1, 2), g.reshape(-1)
 
 
-def _net_options(cfg: Config, kind: str) -> dict:
+def _net_options(cfg: Config, features: str) -> dict:
     """The :func:`levjax.nn.train` options of the network policies."""
     return dict(
-        hidden=cfg.hidden(kind),
+        hidden=cfg.hidden(features),
         epochs=cfg.epochs,
         learning_rate=cfg.learning_rate,
         batch_size=cfg.batch_size,
@@ -232,14 +249,14 @@ def _net_options(cfg: Config, kind: str) -> dict:
     )
 
 
-def train_policy(cfg: Config, kind: str, name: str, demos, lev, lev_key, cache: _Cache, log):
+def train_policy(cfg: Config, features: str, name: str, demos, lev, lev_key, cache: Cache, log):
     """Train (or load) policy ``name``; returns ``(policy_fn, params, seconds)``."""
     mk, which = POLICIES[name]
     x, y, g = _training_set(demos, lev, which, cfg)
-    gamma = g if baselines.KINDS[mk] else None
+    gamma = g if baselines.LEARNERS[mk] else None
     t0 = time.perf_counter()
-    if mk in baselines.NETWORK_KINDS:
-        opts = _net_options(cfg, kind)
+    if mk in baselines.NETWORK_LEARNERS:
+        opts = _net_options(cfg, features)
         key = _digest(["policy", lev_key, name, opts, cfg.seed])
         policy = cache.load("policy", key, ".msgpack", nn.load)
         if policy is not None:
@@ -268,13 +285,27 @@ def _rescale_params(lev, x):
     return p.replace(lengthscale=jnp.asarray(p.lengthscale) * jnp.asarray(lev["std"] / std))
 
 
-def evaluate_stage(cfg, kind, fn, policy, tracks):
+def evaluation_key(seed: int, track: str):
+    """The PRNG key of the pipeline's evaluation scenarios on ``track`` for ``seed``
+    (``levjax evaluate --seed`` uses it, so its scores equal the pipeline's)."""
+    if track not in TRACKS:
+        raise ValueError(f"track must be one of {TRACKS}, got {track!r}")
+    return jax.random.fold_in(jax.random.PRNGKey(int(seed)), 1000 + TRACKS.index(track))
+
+
+def evaluate_stage(cfg, features, fn, policy, tracks):
     """Scores on both tracks (+ one example trajectory per track) for one policy."""
     out = {}
     for t_name in TRACKS:
-        k = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 1000 + TRACKS.index(t_name))
+        k = evaluation_key(cfg.seed, t_name)
         s = ev.evaluate(
-            fn, policy, tracks[t_name], num_cars=cfg.car_counts, runs=cfg.runs, key=k, kind=kind
+            fn,
+            policy,
+            tracks[t_name],
+            num_cars=cfg.car_counts,
+            runs=cfg.runs,
+            key=k,
+            features=features,
         )
         ex_key = jax.random.fold_in(k, 7)
         ex_scores, traj = ev.evaluate(
@@ -284,7 +315,7 @@ def evaluate_stage(cfg, kind, fn, policy, tracks):
             num_cars=(cfg.trajectory_cars,),
             runs=1,
             key=ex_key,
-            kind=kind,
+            features=features,
             return_trajectories=True,
         )
         scen = ev.scenarios(ex_key, tracks[t_name], (cfg.trajectory_cars,), 1)
@@ -301,12 +332,12 @@ def evaluate_stage(cfg, kind, fn, policy, tracks):
     return out
 
 
-def _eval_key(cfg, lev_key, kind, name):
+def _eval_key(cfg, lev_key, features, name):
     mk, which = POLICIES[name]
     parts = cfg.gp_partitions if which == "gp" else cfg.dnn_partitions
     net = (
-        list(_net_options(cfg, kind).values())
-        if mk in baselines.NETWORK_KINDS
+        list(_net_options(cfg, features).values())
+        if mk in baselines.NETWORK_LEARNERS
         else [cfg.knn_k, cfg.robust_iters]
     )
     return _digest(

@@ -20,7 +20,10 @@ from levjax.sim.drivers import (
 )
 from levjax.sim.env import (
     DEFAULT_PARAMS,
+    FEATURE_CONVENTIONS,
     FEATURE_KINDS,
+    FEATURE_NAMES,
+    FEATURE_SETS,
     Scenario,
     SimParams,
     State,
@@ -52,7 +55,10 @@ __all__ = [
     "AGGRESSIVE",
     "DEFAULT_PARAMS",
     "DriverParams",
+    "FEATURE_CONVENTIONS",
     "FEATURE_KINDS",
+    "FEATURE_NAMES",
+    "FEATURE_SETS",
     "INEXPERIENCED",
     "INEXPERIENCED_OFFSET",
     "LANE_WIDTH",

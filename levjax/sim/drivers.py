@@ -102,8 +102,9 @@ class DriverParams:
 _SEEN_BELOW = DEFAULT_PARAMS.sensor_range - 0.1
 
 
-def driver_policy(params: DriverParams, feat):
-    """Desired heading ``(cos θ, sin θ)`` of a demonstrator from features ``(F >= 4,)``."""
+def driver_policy(params: DriverParams, feat, key=None, step=None):
+    """Desired heading ``(cos θ, sin θ)`` of a demonstrator from features ``(F >= 4,)``
+    (deterministic: ``key`` and ``step`` are accepted and ignored)."""
     f_left, f_centre, f_right, dev = feat[0], feat[1], feat[2], feat[3]
     # Safe / inexperienced decision: stay, or move to the freer adjacent lane.
     blocked = f_centre < params.threshold

@@ -43,7 +43,10 @@ from levjax.sim.track import (
 
 __all__ = [
     "DEFAULT_PARAMS",
+    "FEATURE_CONVENTIONS",
     "FEATURE_KINDS",
+    "FEATURE_NAMES",
+    "FEATURE_SETS",
     "Scenario",
     "SimParams",
     "State",
@@ -60,7 +63,34 @@ __all__ = [
     "step",
 ]
 
-FEATURE_KINDS = {"front": 4, "front_back": 7}
+FEATURE_SETS = {"front": 4, "front_back": 7}
+#: Deprecated name of :data:`FEATURE_SETS`.
+FEATURE_KINDS = FEATURE_SETS
+
+#: The features of each set, in the order :func:`features` returns them.
+FEATURE_NAMES = {
+    "front": ("d_L^F", "d_C^F", "d_R^F", "d_dev"),
+    "front_back": ("d_L^F", "d_C^F", "d_R^F", "d_dev", "d_L^B", "d_C^B", "d_R^B"),
+}
+
+#: Units and sign conventions of every feature, and of a policy's output (saved with
+#: every policy file, :mod:`levjax.policies`).
+FEATURE_CONVENTIONS = {
+    "d_L^F": "m; free distance (bumper to bumper) to the nearest car ahead in the lane to "
+    "the left of the ego's lane, capped at sensor_range; 0 where that lane does not exist",
+    "d_C^F": "m; the same in the ego's own lane",
+    "d_R^F": "m; the same in the lane to the right",
+    "d_dev": "m; signed lateral deviation of the ego's centre from its lane's centre, "
+    "positive to the left",
+    "d_L^B": "m; free distance to the nearest car behind in the left lane (capped; 0 where "
+    "the lane does not exist)",
+    "d_C^B": "m; the same behind in the ego's own lane",
+    "d_R^B": "m; the same behind in the lane to the right",
+    "output": "(cos θ, sin θ) of the desired heading θ relative to the lane direction, "
+    "θ > 0 to the left; only the angle is used",
+    "distances": "'ahead' = larger arc length s along the centreline; lanes 0 (right), "
+    "1 (centre), 2 (left), lateral offset d positive to the left",
+}
 
 
 @flax.struct.dataclass
@@ -146,13 +176,16 @@ def reset(scenario: Scenario, dtype=jnp.float32) -> State:
     return State(z, d, jnp.asarray(scenario.start_psi, dtype), f, f, f)
 
 
-def feature_dim(kind: str) -> int:
-    if kind not in FEATURE_KINDS:
-        raise ValueError(f"kind must be one of {sorted(FEATURE_KINDS)}, got {kind!r}")
-    return FEATURE_KINDS[kind]
+def feature_dim(features: str) -> int:
+    """Length of the feature vector of the feature set ``features`` (4 or 7)."""
+    if features not in FEATURE_SETS:
+        raise ValueError(f"features must be one of {sorted(FEATURE_SETS)}, got {features!r}")
+    return FEATURE_SETS[features]
 
 
-def features(state: State, scenario: Scenario, params: SimParams = DEFAULT_PARAMS, kind="front"):
+def features(
+    state: State, scenario: Scenario, params: SimParams = DEFAULT_PARAMS, features="front"
+):
     """Policy inputs, relative to the ego's current lane (conventions: docs/design.md).
 
     ``"front"`` (4-d): ``(d_L^F, d_C^F, d_R^F, d_dev)`` — the free distance to the nearest car
@@ -160,7 +193,7 @@ def features(state: State, scenario: Scenario, params: SimParams = DEFAULT_PARAM
     range; 0 where that lane does not exist), and the signed deviation from the lane
     centre. ``"front_back"`` (7-d) adds ``(d_L^B, d_C^B, d_R^B)`` behind.
     """
-    feature_dim(kind)
+    feature_dim(features)
     lane = lane_of(state.d)
     dev = state.d - lane_centre(lane)
     rel = scenario.car_lane[None, :] - (lane + jnp.array([1, 0, -1]))[:, None]  # (3, C)
@@ -171,7 +204,7 @@ def features(state: State, scenario: Scenario, params: SimParams = DEFAULT_PARAM
     front = jnp.clip(jnp.min(ahead, axis=1, initial=jnp.inf), 0.0, rng)  # no car: range
     exists = (lane + jnp.array([1, 0, -1]) >= 0) & (lane + jnp.array([1, 0, -1]) < NUM_LANES)
     front = jnp.where(exists, front, 0.0)
-    if kind == "front":
+    if features == "front":
         return jnp.concatenate([front, dev[None]]).astype(state.d.dtype)
     behind = jnp.where(in_lane & (gap <= 0), -gap - params.car_length, jnp.inf)
     back = jnp.where(exists, jnp.clip(jnp.min(behind, axis=1, initial=jnp.inf), 0.0, rng), 0.0)

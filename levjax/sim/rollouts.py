@@ -15,11 +15,11 @@ from levjax.sim.env import (
     SimParams,
     Trajectory,
     feature_dim,
-    features,
     num_steps,
     reset,
     step,
 )
+from levjax.sim.env import features as observe
 from levjax.sim.track import Track, lane_centre, lane_of
 
 __all__ = ["PolicyFn", "make_batched_rollout", "rollout", "rollout_batch"]
@@ -34,11 +34,12 @@ def rollout(
     track: Track,
     params: SimParams = DEFAULT_PARAMS,
     *,
-    kind: str = "front",
+    features: str = "front",
     key=None,
     exec_noise=0.0,
     noise_corr=0.0,
     horizon: int | None = None,
+    step_info: bool = False,
 ) -> Trajectory:
     """Drive one episode with ``policy_fn(policy_params, features) -> (cos, sin)``.
 
@@ -48,7 +49,7 @@ def rollout(
             norm: only its angle is used).
         policy_params: a pytree passed through to ``policy_fn``.
         scenario, track, params: the world.
-        kind: ``"front"`` or ``"front_back"`` features.
+        features: the feature set, ``"front"`` (4-d) or ``"front_back"`` (7-d).
         key: PRNG key for execution noise (required when ``exec_noise > 0``).
         exec_noise: standard deviation (rad) of a perturbation added to the *executed*
             heading; the trajectory records the policy's intended action (DART-style data
@@ -59,6 +60,11 @@ def rollout(
             out within the heading controller's time constant; correlated noise makes
             the ego sway across its lane, so demonstrators visit each other's states.
         horizon: episode length; default :func:`num_steps` of the track.
+        step_info: call ``policy_fn(policy_params, features, key=k_t, step=t)`` with a
+            fresh PRNG key ``k_t`` and the step index ``t`` every step (random or
+            time-dependent policies; the built-in policies accept and ignore both).
+            ``k_t`` is independent of the execution noise and derived from ``key``
+            (or from ``PRNGKey(0)`` when ``key`` is None).
 
     Returns:
         :class:`Trajectory` with ``T`` steps.
@@ -76,16 +82,20 @@ def rollout(
         (False, 0.0)
     """
     T = num_steps(track, params) if horizon is None else int(horizon)
-    feature_dim(kind)
+    feature_dim(features)
     dtype = jnp.result_type(float)
     keys = jax.random.split(jax.random.PRNGKey(0) if key is None else key, T)
 
     rho = jnp.asarray(noise_corr, dtype)
 
-    def body(carry, k):
-        state, prev = carry
-        feat = features(state, scenario, params, kind)
-        act = jnp.asarray(policy_fn(policy_params, feat), dtype)
+    def body(carry, inputs):
+        (state, prev), (k, t) = carry, inputs
+        feat = observe(state, scenario, params, features)
+        if step_info:
+            act = policy_fn(policy_params, feat, key=jax.random.fold_in(k, 1), step=t)
+        else:
+            act = policy_fn(policy_params, feat)
+        act = jnp.asarray(act, dtype)
         theta = jnp.arctan2(act[1], act[0])
         if key is None:
             noise = jnp.zeros((), dtype)
@@ -107,7 +117,8 @@ def rollout(
         )
         return (new, noise), out
 
-    _, outs = lax.scan(body, (reset(scenario, dtype), jnp.zeros((), dtype)), keys)
+    steps = jnp.arange(T, dtype=jnp.int32)
+    _, outs = lax.scan(body, (reset(scenario, dtype), jnp.zeros((), dtype)), (keys, steps))
     return Trajectory(*outs)
 
 
@@ -118,19 +129,20 @@ def rollout_batch(
     track: Track,
     params: SimParams = DEFAULT_PARAMS,
     *,
-    kind: str = "front",
+    features: str = "front",
     keys=None,
     exec_noise=0.0,
     noise_corr=0.0,
     policy_axis: int | None = None,
     horizon: int | None = None,
+    step_info: bool = False,
 ) -> Trajectory:
     """:func:`rollout` vmapped over a batch of scenarios (leading axis ``B``).
 
     ``keys`` ``(B, 2)`` gives each rollout its own noise; ``policy_axis=0`` also batches
     ``policy_params`` (e.g. one trained network per seed, one demonstrator per rollout).
     Returns a :class:`Trajectory` with leading axes ``(B, T)``. Jit it at the call site
-    (``jax.jit(rollout_batch, static_argnums=(0,), static_argnames=("kind",))``) or use
+    (``jax.jit(rollout_batch, static_argnums=(0,), static_argnames=("features",))``) or use
     :func:`make_batched_rollout`.
     """
 
@@ -141,11 +153,12 @@ def rollout_batch(
             sc,
             track,
             params,
-            kind=kind,
+            features=features,
             key=k,
             exec_noise=exec_noise,
             noise_corr=noise_corr,
             horizon=horizon,
+            step_info=step_info,
         )
 
     if keys is None:
@@ -155,13 +168,15 @@ def rollout_batch(
     return jax.vmap(one, in_axes=(policy_axis, 0, 0))(policy_params, scenarios, keys)
 
 
-def make_batched_rollout(policy_fn: PolicyFn, *, kind: str = "front", policy_axis=None):
+def make_batched_rollout(
+    policy_fn: PolicyFn, *, features: str = "front", policy_axis=None, step_info: bool = False
+):
     """A compiled batched rollout for one policy function.
 
     Returns ``run(policy_params, scenarios, track, params=SimParams(), keys=None,
     exec_noise=0.0) -> Trajectory`` (leading axes ``(B, T)``); compiled once per shape.
     """
-    feature_dim(kind)
+    feature_dim(features)
 
     @partial(jax.jit, static_argnames=("T",))
     def _run(policy_params, scenarios, track, params, keys, exec_noise, T):
@@ -171,11 +186,12 @@ def make_batched_rollout(policy_fn: PolicyFn, *, kind: str = "front", policy_axi
             scenarios,
             track,
             params,
-            kind=kind,
+            features=features,
             keys=keys,
             exec_noise=exec_noise,
             policy_axis=policy_axis,
             horizon=T,
+            step_info=step_info,
         )
 
     def run(policy_params, scenarios, track, params=DEFAULT_PARAMS, keys=None, exec_noise=0.0):

@@ -41,6 +41,10 @@ LANE_WIDTH = 3.5
 class Track:
     """A track: segments of constant curvature, with their start poses precomputed.
 
+    Built by :func:`from_segments` with float64 NumPy fields, so a track built before
+    ``jax_enable_x64`` is switched on computes in float64 afterwards (and in float32
+    without it): the dtype is decided where the track is used.
+
     Attributes:
         seg_start: ``(S,)`` arc length at which each segment starts (``seg_start[0] = 0``).
         seg_kappa: ``(S,)`` curvature of each segment (1/m, positive = turning left).
@@ -99,14 +103,15 @@ def from_segments(lengths, curvatures, name: str = "track") -> Track:
         xs.append(xs[-1] + np.cos(th[-1]) * ds - np.sin(th[-1]) * dc)
         ys.append(ys[-1] + np.sin(th[-1]) * ds + np.cos(th[-1]) * dc)
         th.append(th[-1] + k * length)
-    f = jnp.float32 if not jax.config.jax_enable_x64 else jnp.float64
+    # float64 NumPy leaves: the dtype is chosen where the track is used (JAX's default
+    # float at that time, inside jit or jnp), not frozen when it is built
     return Track(
-        jnp.asarray(starts, f),
-        jnp.asarray(kappa, f),
-        jnp.asarray(xs, f),
-        jnp.asarray(ys, f),
-        jnp.asarray(th, f),
-        jnp.asarray(lengths.sum(), f),
+        starts,
+        kappa,
+        np.asarray(xs, np.float64),
+        np.asarray(ys, np.float64),
+        np.asarray(th, np.float64),
+        np.asarray(lengths.sum(), np.float64),
         name,
     )
 
@@ -131,6 +136,11 @@ def curved(length: float = 1000.0, radius: float = 150.0, lead_in: float = 100.0
     return from_segments(lengths, kappa, name="curved")
 
 
+def _device(track: Track) -> Track:
+    """The track's fields as JAX arrays of the default float (no-op under ``jit``)."""
+    return jax.tree_util.tree_map(jnp.asarray, track)
+
+
 def _segment(track: Track, s):
     idx = jnp.sum(s[..., None] >= track.seg_start, axis=-1) - 1
     return jnp.clip(idx, 0, track.seg_start.shape[0] - 1)
@@ -138,11 +148,13 @@ def _segment(track: Track, s):
 
 def curvature(track: Track, s):
     """Curvature ``κ(s)`` of the centreline (any shape of ``s``)."""
+    track = _device(track)
     return track.seg_kappa[_segment(track, jnp.asarray(s))]
 
 
 def centreline(track: Track, s):
     """Cartesian pose ``(x, y, θ)`` of the centreline at arc length ``s``."""
+    track = _device(track)
     s = jnp.asarray(s)
     i = _segment(track, s)
     delta = s - track.seg_start[i]
@@ -192,6 +204,7 @@ def project(track: Track, x, y, heading):
     parameter falls inside it and that is nearest wins (the first and last segments
     extend beyond the track's ends). Scalar inputs.
     """
+    track = _device(track)
     x0, y0, th0, k = track.seg_x, track.seg_y, track.seg_theta, track.seg_kappa
     seg_len = jnp.diff(jnp.concatenate([track.seg_start, track.length[None]]))
     px, py = x - x0, y - y0

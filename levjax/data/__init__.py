@@ -1,0 +1,42 @@
+"""Demonstration data sets: collect them in the simulator, partition them, save and load.
+
+Collection (DART-style): every demonstrator drives its own random scenarios while its
+*executed* heading carries small random perturbations (its ``noise``); what is recorded
+is its *intended* heading in the states it actually visited, so the data include
+recovery states. An episode ends at a collision or when leaving the road (as in
+:mod:`levjax.sim.rollouts`), and the demonstrator then starts a fresh episode in a new random
+scenario: each demonstrator drives ``episodes`` episodes and contributes
+``per_demonstrator`` samples drawn uniformly from all the steps it drove before those
+ends. (So an aggressive driver's samples are its approaches to the cars it then hits.)
+
+Modules: collection (:func:`collect`, :func:`collect_partitions`, user-defined
+:class:`Demonstrator` types), files (:func:`save`/:func:`load` of collected data,
+:func:`load_table` of a user's own ``.npz``/``.csv``), and :func:`partition` (divide a
+data set by demonstrator for :func:`levjax.leverage.optimize_partitions`).
+"""
+
+from levjax.data._collect import (
+    BUILTIN_NAMES,
+    Demonstrations,
+    Demonstrator,
+    collect,
+    collect_partitions,
+    mode_names,
+)
+from levjax.data._files import SCHEMA_VERSION, Table, load, load_table, save
+from levjax.data._partition import partition
+
+__all__ = [
+    "BUILTIN_NAMES",
+    "SCHEMA_VERSION",
+    "Demonstrations",
+    "Demonstrator",
+    "Table",
+    "collect",
+    "collect_partitions",
+    "load",
+    "load_table",
+    "mode_names",
+    "partition",
+    "save",
+]

@@ -1,0 +1,220 @@
+"""Demonstration files: the simulator's own (``save``/``load``) and a user's tables
+(``load_table``: ``.npz`` or ``.csv``). No pickle anywhere."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from levjax._io import atomic_write
+from levjax.data._collect import BUILTIN_NAMES, Demonstrations
+
+__all__ = ["SCHEMA_VERSION", "Table", "load", "load_table", "save"]
+
+#: Version 2 added ``mode_names``; version 1 files (built-in modes only) still load.
+SCHEMA_VERSION = 2
+
+_FIELDS = {"x": np.floating, "y": np.floating, "demonstrator": np.integer, "mode": np.integer}
+
+
+def save(path, demos: Demonstrations) -> Path:
+    """Write ``demos`` to ``path`` (``.npz``) atomically: a temporary file in the same
+    folder, then a rename, so an existing file is never left half-written."""
+    path = Path(path)
+    if path.suffix != ".npz":
+        path = path.with_suffix(".npz")
+    arrays = {k: np.asarray(getattr(demos, k)) for k in _FIELDS}
+    names = np.asarray(demos.mode_names, dtype=np.str_)
+    return atomic_write(
+        path,
+        lambda f: np.savez(f, schema_version=np.int64(SCHEMA_VERSION), mode_names=names, **arrays),
+    )
+
+
+def load(path) -> Demonstrations:
+    """Read a file written by :func:`save` (no pickle); clear errors for bad files.
+
+    The arrays come back as NumPy arrays with the dtypes they were saved in (float64
+    stays float64 whether or not JAX's x64 mode is on; convert them yourself).
+    """
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise
+    except Exception as err:  # zipfile / format errors: truncated or not an npz
+        raise ValueError(f"{path}: not a readable levjax demonstrations file ({err})") from None
+    version = data.get("schema_version")
+    if version is None or int(version) not in (1, SCHEMA_VERSION):
+        raise ValueError(f"{path}: schema_version {version} is not 1 or {SCHEMA_VERSION}")
+    for name, kind in _FIELDS.items():
+        if name not in data:
+            raise ValueError(f"{path}: missing field {name!r}")
+        if not np.issubdtype(data[name].dtype, kind):
+            raise ValueError(f"{path}: field {name!r} has dtype {data[name].dtype}")
+    x, y = data["x"], data["y"]
+    lead = x.shape[:-1]
+    if x.ndim < 2 or y.shape != lead + (2,):
+        raise ValueError(f"{path}: y must have shape {lead + (2,)}, got {y.shape}")
+    for name in ("demonstrator", "mode"):
+        if data[name].shape != lead:
+            raise ValueError(f"{path}: {name} must have shape {lead}, got {data[name].shape}")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        raise ValueError(f"{path}: x or y holds NaN or inf")
+    names = tuple(str(n) for n in data["mode_names"]) if "mode_names" in data else BUILTIN_NAMES
+    if data["mode"].size and not 0 <= int(data["mode"].min()) <= int(data["mode"].max()) < len(
+        names
+    ):
+        raise ValueError(f"{path}: mode ids outside the {len(names)} mode_names")
+    return Demonstrations(x, y, data["demonstrator"], data["mode"], mode_names=names)
+
+
+class Table(NamedTuple):
+    """A user's demonstrations (:func:`load_table`).
+
+    Attributes:
+        x: ``(n, d)`` float64 inputs (``(P, n, d)`` for a pipeline's partitioned file).
+        y: ``(n, p)`` float64 outputs (``(P, n, p)``).
+        groups: ``(n,)`` int demonstrator index in ``[0, G)`` (``(P, n)``, local to each
+            partition).
+        labels: ``(G,)`` the demonstrator of each index, as written in the file (sorted;
+            ``(P * G,)`` labels ``"p:d"`` for a partitioned file).
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    groups: np.ndarray
+    labels: np.ndarray
+
+
+def _columns(names, prefix):
+    cols = sorted(
+        (n for n in names if n.startswith(prefix) and n[len(prefix) :].isdigit()),
+        key=lambda n: int(n[len(prefix) :]),
+    )
+    want = [f"{prefix}{i}" for i in range(len(cols))]
+    if cols != want:
+        raise ValueError(
+            f"columns {prefix}0, {prefix}1, ... must be numbered without gaps, got {cols}"
+        )
+    return cols
+
+
+def _read_csv(path: Path):
+    with path.open(newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        raise ValueError(f"{path}: empty file")
+    header = [h.strip() for h in rows[0]]
+    if "demonstrator" not in header:
+        raise ValueError(f"{path}: no 'demonstrator' column (header: {', '.join(header)})")
+    xc, yc = _columns(header, "x"), _columns(header, "y")
+    body = [r for r in rows[1:] if any(c.strip() for c in r)]
+    bad = [i + 2 for i, r in enumerate(body) if len(r) != len(header)]
+    if bad:
+        raise ValueError(f"{path}: line {bad[0]} has a different number of fields than the header")
+    idx = {h: i for i, h in enumerate(header)}
+
+    def floats(cols):
+        try:
+            return np.array([[float(r[idx[c]]) for c in cols] for r in body], np.float64).reshape(
+                len(body), len(cols)
+            )
+        except ValueError as err:
+            raise ValueError(
+                f"{path}: a value in {cols[0]}..{cols[-1]} is not a number ({err})"
+            ) from None
+
+    demo = np.array([r[idx["demonstrator"]].strip() for r in body])
+    if demo.size and all(_is_int(v) for v in demo):
+        demo = demo.astype(np.int64)
+    return floats(xc), floats(yc), demo
+
+
+def _is_int(v: str) -> bool:
+    try:
+        int(v)
+    except ValueError:
+        return False
+    return True
+
+
+def load_table(path) -> Table:
+    """Read a user's demonstrations for leverage estimation (``levjax leverages``).
+
+    * ``.npz``: arrays ``x`` ``(n, d)``, ``y`` ``(n, p)`` (or ``(n,)``) and
+      ``demonstrator`` ``(n,)`` (ints or strings);
+    * ``.csv``: a header row with a ``demonstrator`` column, input columns ``x0, x1, …``
+      and output columns ``y0, y1, …`` (any order; other columns are ignored);
+    * a demonstrations file of :func:`save` with a partition axis (the pipeline's
+      ``OUT/demonstrations/<features>.npz``): partitions are kept.
+
+    Every error (missing column or array, wrong shape, a value that is not a number,
+    NaN or inf, fewer than two demonstrators) is a one-line ``ValueError`` naming the
+    file and what is wrong.
+
+    Examples:
+        >>> import pathlib, tempfile
+        >>> from levjax import data
+        >>> path = pathlib.Path(tempfile.mkdtemp()) / "demos.csv"
+        >>> _ = path.write_text("demonstrator,x0,y0\\nann,0.0,1.0\\nann,1.0,1.5\\nbob,0.5,0.2\\n")
+        >>> table = data.load_table(path)
+        >>> table.x.shape, table.y.shape, table.groups.tolist(), table.labels.tolist()
+        ((3, 1), (3, 1), [0, 0, 1], ['ann', 'bob'])
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file")
+    if path.suffix == ".csv":
+        x, y, demo = _read_csv(path)
+    elif path.suffix == ".npz":
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except Exception as err:
+            raise ValueError(f"{path}: not a readable .npz file ({type(err).__name__})") from None
+        missing = [k for k in ("x", "y", "demonstrator") if k not in arrays]
+        if missing:
+            raise ValueError(f"{path}: missing arrays {missing} (have {sorted(arrays)})")
+        x, y, demo = arrays["x"], arrays["y"], arrays["demonstrator"]
+        if "schema_version" in arrays and x.ndim == 3:
+            return _partitioned(path, load(path))
+        if y.ndim == 1:
+            y = y[:, None]
+        for name, a in (("x", x), ("y", y)):
+            if a.ndim != 2 or not np.issubdtype(a.dtype, np.number):
+                raise ValueError(f"{path}: {name} must be a 2-d numeric array, got shape {a.shape}")
+        x, y = x.astype(np.float64), y.astype(np.float64)
+    else:
+        raise ValueError(f"{path}: unknown file type {path.suffix!r}; use .npz or .csv")
+    n = x.shape[0]
+    if demo.shape != (n,) or y.shape[0] != n:
+        raise ValueError(
+            f"{path}: x, y and demonstrator must have the same number of rows, "
+            f"got x {x.shape}, y {y.shape}, demonstrator {demo.shape}"
+        )
+    if n == 0 or x.shape[1] == 0 or y.shape[1] == 0:
+        raise ValueError(f"{path}: no data (x {x.shape}, y {y.shape})")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        raise ValueError(f"{path}: x or y holds NaN or inf")
+    labels, groups = np.unique(demo, return_inverse=True)
+    groups = groups.reshape(n)
+    if labels.size < 2:
+        raise ValueError(f"{path}: leverages need at least two demonstrators, got {labels.size}")
+    return Table(x, y, groups.astype(np.int32), labels)
+
+
+def _partitioned(path, demos: Demonstrations) -> Table:
+    """A pipeline's demonstrations file ``(P, n, ...)``: demonstrator ``d`` of partition
+    ``p`` is labelled ``"p:d"``; the partition axis stays (one ascent per partition)."""
+    g = np.asarray(demos.demonstrator)
+    P, G = g.shape[0], int(g.max()) + 1
+    if G < 2:
+        raise ValueError(f"{path}: leverages need at least two demonstrators, got {G}")
+    labels = np.array([f"{p}:{d}" for p in range(P) for d in range(G)])
+    x, y = np.asarray(demos.x, np.float64), np.asarray(demos.y, np.float64)
+    return Table(x, y, g.astype(np.int32), labels)

@@ -1,0 +1,280 @@
+"""Gymnasium interface to the track-driving simulator (the ``gym`` extra).
+
+Importing this module registers ``levjax/TrackDrive-v0``::
+
+    import gymnasium, levjax.gym
+    env = gymnasium.make("levjax/TrackDrive-v0", track="curved", num_cars=10)
+    envs = gymnasium.make_vec("levjax/TrackDrive-v0", num_envs=256,
+                              vectorization_mode="vector_entry_point")
+
+:class:`TrackDriveEnv` is one episode at a time; :class:`TrackDriveVectorEnv` steps a
+whole batch through the JAX simulator in one compiled call.
+
+* **Episode**: a random scenario of ``num_cars`` static cars on the chosen track
+  (:func:`levjax.sim.sample_scenarios`), the ego at the start of its lane's centre.
+* **Observation**: the feature vector of ``features`` (``"front"`` 4-d or
+  ``"front_back"`` 7-d, :data:`levjax.sim.FEATURE_NAMES`), float32.
+* **Action**: the desired heading ``θ`` (rad) relative to the lane, positive to the left,
+  a ``(1,)`` array in ``[-π/2, π/2]`` (clipped); the simulator's heading controller turns
+  it into an angular velocity (at most ``max_omega``).
+* **Reward**: progress along the track in units of one step's travel at full speed,
+  ``Δs / (v dt)`` (1 per step when driving straight along the lane), minus
+  ``collision_penalty`` on the step that collides or leaves the road.
+* **Termination** on a collision or leaving the road; **truncation** when the ego
+  reaches the end of the track.
+* **Seeding**: ``reset(seed=s)`` makes the episode sequence reproducible; the vector
+  env seeds sub-env ``i`` with ``s + i`` (Gymnasium's convention), so sub-env ``i``
+  sees exactly the episodes of a single env reset with ``s + i``.
+* **Autoreset** (vector env): ``AutoresetMode.NEXT_STEP`` — after a sub-env's episode
+  ends, its next ``step`` ignores the action, starts a new episode and returns its first
+  observation with reward 0 and both flags False.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import gymnasium
+import jax
+import jax.numpy as jnp
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+
+from levjax import sim
+
+__all__ = ["ENV_ID", "MAX_HEADING", "TrackDriveEnv", "TrackDriveVectorEnv"]
+
+ENV_ID = "levjax/TrackDrive-v0"
+
+#: The action bound (rad): headings beyond ±π/2 would drive backwards along the lane.
+MAX_HEADING = float(np.pi / 2)
+
+_TRACKS = {"straight": sim.straight, "curved": sim.curved}
+
+
+def _observation_space(features: str, params: sim.SimParams) -> spaces.Box:
+    F = sim.feature_dim(features)
+    high = np.full(F, float(params.sensor_range), np.float32)
+    low = np.zeros(F, np.float32)
+    # the lane deviation: the lane index is clipped to the road, so off the road it
+    # exceeds half a lane; the episode ends within one step of leaving the road
+    low[3], high[3] = -sim.NUM_LANES * sim.LANE_WIDTH, sim.NUM_LANES * sim.LANE_WIDTH
+    return spaces.Box(low, high, dtype=np.float32)
+
+
+def _reset(key, *, track, params, features, num_cars):
+    scen = jax.tree_util.tree_map(lambda a: a[0], sim.sample_scenarios(key, 1, num_cars, track))
+    state = sim.reset(scen)
+    return state, scen, sim.features(state, scen, params, features)
+
+
+def _step(state, theta, scen, *, track, params, features, penalty):
+    theta = jnp.clip(theta, -MAX_HEADING, MAX_HEADING)
+    new = sim.step(state, jnp.stack([jnp.cos(theta), jnp.sin(theta)]), scen, track, params)
+    failed = new.collided | new.off_road
+    reward = (new.s - state.s) / (params.speed * params.dt) - penalty * failed
+    truncated = (new.s >= track.length) & ~failed
+    return new, sim.features(new, scen, params, features), reward, failed, truncated
+
+
+def _where(mask, a, b):
+    return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
+
+
+class _Core:
+    """The compiled reset and step of one configuration, shared by both envs."""
+
+    def __init__(self, track, length, num_cars, features, sim_params, collision_penalty):
+        if track not in _TRACKS:
+            raise ValueError(f"track must be one of {sorted(_TRACKS)}, got {track!r}")
+        if not float(length) > 0:
+            raise ValueError(f"length must be positive, got {length}")
+        sim.feature_dim(features)
+        self.track = _TRACKS[track](float(length))
+        cap = 2 * sim.max_rows(self.track)
+        if not 0 <= int(num_cars) <= cap:
+            raise ValueError(f"num_cars must lie in [0, {cap}] on this track, got {num_cars}")
+        if not float(collision_penalty) >= 0:
+            raise ValueError(f"collision_penalty must be >= 0, got {collision_penalty}")
+        self.params = sim_params
+        world = dict(track=self.track, params=sim_params, features=features)
+        reset = partial(_reset, num_cars=int(num_cars), **world)
+        step = partial(_step, penalty=float(collision_penalty), **world)
+        self.reset = jax.jit(reset)
+        self.step = jax.jit(step)
+        reset_batch = jax.vmap(reset)
+        self.reset_batch = jax.jit(reset_batch)
+        self.step_batch = jax.jit(jax.vmap(step))
+
+        @jax.jit
+        def reset_where(mask, seeds, state, scen):
+            s0, sc0, o0 = reset_batch(jax.vmap(jax.random.PRNGKey)(seeds))
+            pick = partial(jax.tree_util.tree_map, lambda a, b: _where(mask, a, b))
+            return pick(s0, state), pick(sc0, scen), o0
+
+        self.reset_where = reset_where
+        self.observation_space = _observation_space(features, sim_params)
+        self.action_space = spaces.Box(-MAX_HEADING, MAX_HEADING, (1,), np.float32)
+
+
+def _seed(rng: np.random.Generator) -> int:
+    return int(rng.integers(0, 2**31 - 1))
+
+
+def _key(rng: np.random.Generator):
+    return jax.random.PRNGKey(_seed(rng))
+
+
+def _obs(x):
+    return np.array(x, np.float32)  # a writable copy, never a view of a device buffer
+
+
+class TrackDriveEnv(gymnasium.Env):
+    """One ego car on a 3-lane track with static cars (module docs for the contract).
+
+    Args:
+        track: ``"straight"`` or ``"curved"``.
+        length: track length (m).
+        num_cars: static cars per episode (at most 2 per 55 m row: 34 on 1,000 m).
+        features: ``"front"`` or ``"front_back"``.
+        sim_params: simulator constants.
+        collision_penalty: subtracted from the reward on a collision or leaving the road.
+
+    Examples:
+        >>> import numpy as np
+        >>> from levjax.gym import TrackDriveEnv
+        >>> env = TrackDriveEnv(length=300.0, num_cars=4)
+        >>> obs, info = env.reset(seed=0)
+        >>> obs.shape, obs.dtype
+        ((4,), dtype('float32'))
+        >>> obs, reward, terminated, truncated, info = env.step(np.zeros(1, np.float32))
+        >>> round(float(reward), 3), terminated, truncated
+        (1.0, False, False)
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(
+        self,
+        track: str = "straight",
+        *,
+        length: float = 1000.0,
+        num_cars: int = 15,
+        features: str = "front",
+        sim_params: sim.SimParams = sim.DEFAULT_PARAMS,
+        collision_penalty: float = 10.0,
+    ):
+        self._core = _Core(track, length, num_cars, features, sim_params, collision_penalty)
+        self.observation_space = self._core.observation_space
+        self.action_space = self._core.action_space
+        self._state = None
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        c = self._core
+        self._state, self._scen, obs = c.reset(_key(self.np_random))
+        return _obs(obs), {}
+
+    def step(self, action):
+        if self._state is None:
+            raise RuntimeError("call reset before step")
+        theta = jnp.asarray(np.asarray(action, np.float64).reshape(-1)[0])
+        c = self._core
+        self._state, obs, r, term, trunc = c.step(self._state, theta, self._scen)
+        return _obs(obs), float(r), bool(term), bool(trunc), {}
+
+
+class TrackDriveVectorEnv(VectorEnv):
+    """``num_envs`` :class:`TrackDriveEnv` s stepped together in one compiled JAX call.
+
+    Same arguments as :class:`TrackDriveEnv` plus ``num_envs``; autoreset mode
+    ``NEXT_STEP`` (module docs).
+
+    Examples:
+        >>> import numpy as np
+        >>> from levjax.gym import TrackDriveVectorEnv
+        >>> envs = TrackDriveVectorEnv(3, length=300.0, num_cars=4)
+        >>> obs, info = envs.reset(seed=0)
+        >>> obs.shape
+        (3, 4)
+        >>> obs, rewards, terminated, truncated, info = envs.step(np.zeros((3, 1), np.float32))
+        >>> rewards.round(3).tolist(), terminated.tolist()
+        ([1.0, 1.0, 1.0], [False, False, False])
+    """
+
+    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(
+        self,
+        num_envs: int,
+        track: str = "straight",
+        *,
+        length: float = 1000.0,
+        num_cars: int = 15,
+        features: str = "front",
+        sim_params: sim.SimParams = sim.DEFAULT_PARAMS,
+        collision_penalty: float = 10.0,
+    ):
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.num_envs = int(num_envs)
+        self._core = _Core(track, length, num_cars, features, sim_params, collision_penalty)
+        self.single_observation_space = self._core.observation_space
+        self.single_action_space = self._core.action_space
+        self.observation_space = gymnasium.vector.utils.batch_space(
+            self.single_observation_space, self.num_envs
+        )
+        self.action_space = gymnasium.vector.utils.batch_space(
+            self.single_action_space, self.num_envs
+        )
+        self._rngs = [seeding.np_random()[0] for _ in range(self.num_envs)]
+        self._state = None
+        self._ended = np.zeros(self.num_envs, bool)
+
+    def reset(self, *, seed=None, options=None):
+        if seed is None:
+            seeds = [None] * self.num_envs
+        elif isinstance(seed, int):
+            seeds = [seed + i for i in range(self.num_envs)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"seed must be an int or {self.num_envs} seeds, got {len(seeds)}")
+        self._rngs = [seeding.np_random(s)[0] for s in seeds]
+        keys = jnp.stack([_key(r) for r in self._rngs])
+        c = self._core
+        self._state, self._scen, obs = c.reset_batch(keys)
+        self._ended[:] = False
+        return _obs(obs), {}
+
+    def step(self, actions):
+        if self._state is None:
+            raise RuntimeError("call reset before step")
+        c = self._core
+        theta = jnp.asarray(np.asarray(actions, np.float64).reshape(self.num_envs, -1)[:, 0])
+        state, obs, r, term, trunc = c.step_batch(self._state, theta, self._scen)
+        obs, r = _obs(obs), np.array(r, np.float64)
+        term, trunc = np.array(term, bool), np.array(trunc, bool)
+        if self._ended.any():
+            # NEXT_STEP autoreset: the sub-envs whose episode ended last step start anew
+            # (one fixed-shape call; only their generators are drawn from)
+            idx = np.flatnonzero(self._ended)
+            seeds = np.zeros(self.num_envs, np.uint32)
+            seeds[idx] = [_seed(self._rngs[i]) for i in idx]
+            state, self._scen, o0 = c.reset_where(
+                jnp.asarray(self._ended), jnp.asarray(seeds), state, self._scen
+            )
+            obs[idx], r[idx], term[idx], trunc[idx] = _obs(o0)[idx], 0.0, False, False
+        self._state = state
+        self._ended = term | trunc
+        return obs, r, term, trunc, {}
+
+
+if ENV_ID not in gymnasium.registry:
+    gymnasium.register(
+        id=ENV_ID,
+        entry_point="levjax.gym:TrackDriveEnv",
+        vector_entry_point="levjax.gym:TrackDriveVectorEnv",
+    )

@@ -1,0 +1,137 @@
+"""Policy files: every learner round-trips exactly, the card, bad files, atomicity."""
+
+import json
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from levjax import baselines, policies, sim
+
+NN = dict(hidden=(8,), epochs=5)
+
+
+@pytest.fixture(scope="module")
+def demos():
+    rng = np.random.default_rng(0)
+    x = np.column_stack([rng.uniform(0, 40, (60, 3)), rng.normal(0, 0.5, 60)])
+    th = 0.1 * np.tanh(x[:, 3])
+    y = np.column_stack([np.cos(th), np.sin(th)])
+    gamma = np.where(np.arange(60) < 45, 1.0, 0.2)
+    return x, y, gamma
+
+
+@pytest.fixture(scope="module")
+def trained(demos):
+    x, y, gamma = demos
+    out = {}
+    for learner, uses in baselines.LEARNERS.items():
+        opts = NN if learner in baselines.NETWORK_LEARNERS else {}
+        if learner == "robust_gp":
+            opts = {"iters": 2}
+        if learner in ("gp", "leveraged_gp", "robust_gp"):
+            opts = opts | {"steps": 5}
+        out[learner] = baselines.make_policy(
+            learner, x, y, gamma if uses else None, key=jax.random.PRNGKey(0), **opts
+        )
+    return out
+
+
+@pytest.mark.parametrize("learner", list(baselines.LEARNERS))
+def test_every_learner_round_trips_exactly(learner, trained, demos, tmp_path):
+    x, y, gamma = demos
+    fn, params = trained[learner]
+    card = policies.make_card(learner, "front", params, x=x, y=y)
+    path = policies.save(tmp_path / f"{learner}.npz", fn, params, card)
+    fn2, params2, card2 = policies.load(path)
+    assert fn2 is fn and card2 == card
+    assert jax.tree_util.tree_structure(params2) == jax.tree_util.tree_structure(params)
+    leaves = zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(params2), strict=True)
+    for a, b in leaves:
+        assert np.asarray(a).dtype == b.dtype and np.array_equal(np.asarray(a), b)
+    np.testing.assert_array_equal(fn(params, x[:7]), fn2(params2, x[:7]))
+
+
+def test_card_records_the_contract(trained, demos):
+    x, y, gamma = demos
+    fn, params = trained["leveraged_gp"]
+    card = policies.make_card("leveraged_gp", "front", params, x=x, y=y, gamma=gamma)
+    assert card.feature_names == sim.FEATURE_NAMES["front"]
+    assert set(card.conventions) >= set(card.feature_names) | {"output"}
+    assert card.sim_params["speed"] == sim.DEFAULT_PARAMS.speed
+    assert card.scaler["mean"] == pytest.approx(x.mean(0).tolist())
+    assert card.dtype == "float64"
+    assert json.loads(json.dumps(card.as_dict())) == card.as_dict()
+    # the data hash depends on the values, not on the dtype they were held in
+    assert policies.data_hash(x, y, gamma) == card.data_hash
+    assert policies.data_hash(x.astype(np.float32), y) != card.data_hash  # rounded values
+    assert policies.data_hash(x, y) != card.data_hash
+    with pytest.raises(ValueError, match="4 features"):
+        policies.make_card("gp", "front_back", params, x=x, y=y)
+
+
+def test_bad_files_are_clear_errors(trained, demos, tmp_path):
+    x, y, _ = demos
+    fn, params = trained["knn"]
+    card = policies.make_card("knn", "front", params, x=x, y=y)
+    good = policies.save(tmp_path / "p.npz", fn, params, card)
+    with pytest.raises(FileNotFoundError):
+        policies.load(tmp_path / "missing.npz")
+    (tmp_path / "trunc.npz").write_bytes(good.read_bytes()[:100])
+    with pytest.raises(ValueError, match="not a levjax policy file"):
+        policies.load(tmp_path / "trunc.npz")
+    np.savez(tmp_path / "foreign.npz", a=np.zeros(3))
+    with pytest.raises(ValueError, match="not a levjax policy file"):
+        policies.load(tmp_path / "foreign.npz")
+    with np.load(good) as z:
+        members = {k: z[k] for k in z.files}
+    meta = json.loads(members["meta"].tobytes())
+    meta["version"] = policies.VERSION + 1
+    members["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    np.savez(tmp_path / "newer.npz", **members)
+    with pytest.raises(ValueError, match="newer levjax"):
+        policies.load(tmp_path / "newer.npz")
+    with pytest.raises(ValueError, match=r"\.npz"):
+        policies.save(tmp_path / "p.msgpack", fn, params, card)
+    with pytest.raises(ValueError, match="not a registered policy function"):
+        policies.save(tmp_path / "q.npz", lambda p, f: f, params, card)
+
+
+def test_failed_save_keeps_the_old_file(trained, demos, tmp_path):
+    x, y, _ = demos
+    fn, params = trained["knn"]
+    card = policies.make_card("knn", "front", params, x=x, y=y)
+    path = policies.save(tmp_path / "p.npz", fn, params, card)
+    before = path.read_bytes()
+    with pytest.raises(ValueError, match="cannot be saved"):
+        policies.save(path, fn, {"bad": object()}, card)
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.npz"]  # no temporary left
+
+
+@flax.struct.dataclass
+class Linear:
+    w: jax.Array
+    b: jax.Array
+
+
+def apply_linear(p, f, key=None, step=None):
+    return f @ p.w + p.b
+
+
+def test_a_users_learner_registers(tmp_path, demos):
+    x, y, _ = demos
+    params = Linear(jnp.zeros((4, 2)), jnp.array([1.0, 0.0]))
+    card = policies.make_card("linear", "front", params, x=x, y=y)
+    with pytest.raises(ValueError, match="not a registered type"):
+        policies.register_policy_fn("linear", apply_linear)
+        policies.save(tmp_path / "lin.npz", apply_linear, params, card)
+    policies.register_type(Linear)
+    path = policies.save(tmp_path / "lin.npz", apply_linear, params, card)
+    fn, p2, _ = policies.load(path)
+    assert fn is apply_linear and isinstance(p2, Linear)
+    np.testing.assert_array_equal(fn(p2, x[:2]), apply_linear(params, x[:2]))
+    with pytest.raises(ValueError, match="already registered"):
+        policies.register_policy_fn("linear", lambda p, f: f)
