@@ -1,5 +1,44 @@
-"""Test configuration: float64 on (the library itself never sets it; tests opt in)."""
+"""Test configuration: float64 on (the library itself never sets it; tests opt in), and
+the policies every learner trains once for all the tests that need one."""
 
 import jax
+import numpy as np
+import pytest
 
 jax.config.update("jax_enable_x64", True)
+
+from levjax import baselines  # noqa: E402
+
+NN = dict(hidden=(16, 16), epochs=60)
+
+
+def truth(x):
+    theta = 0.4 * np.tanh(x[:, 3] - 0.5 * x[:, 0] / 20)
+    return np.stack([np.cos(theta), np.sin(theta)], 1)
+
+
+@pytest.fixture(scope="session")
+def policy_data():
+    """Driving-like demonstrations: 130 good points, 30 with leverage 0."""
+    rng = np.random.default_rng(0)
+    x = np.column_stack([rng.uniform(0, 40, (160, 3)), rng.normal(0, 1, 160)])
+    y = truth(x) + 0.02 * rng.normal(size=(160, 2))
+    gamma = np.where(np.arange(160) < 130, 1.0, 0.0)
+    return x, y, gamma
+
+
+@pytest.fixture(scope="session")
+def trained(policy_data):
+    """Every learner of make_policy trained once on policy_data (shared by the tests)."""
+    x, y, gamma = policy_data
+    out = {}
+    for kind, uses in baselines.LEARNERS.items():
+        opts = NN if kind in ("leveraged_dnn", "bc") else {}
+        if kind in ("gp", "leveraged_gp", "robust_gp"):
+            opts = dict(steps=50)
+        if kind == "robust_gp":
+            opts["iters"] = 5
+        out[kind] = baselines.make_policy(
+            kind, x, y, gamma if uses else None, key=jax.random.PRNGKey(1), **opts
+        )
+    return out

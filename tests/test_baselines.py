@@ -5,43 +5,11 @@ import pytest
 
 from levjax import baselines, gp, sim
 
-NN = dict(hidden=(16, 16), epochs=60)
-
-
-def _truth(x):
-    theta = 0.4 * np.tanh(x[:, 3] - 0.5 * x[:, 0] / 20)
-    return np.stack([np.cos(theta), np.sin(theta)], 1)
-
-
-@pytest.fixture(scope="module")
-def demos():
-    rng = np.random.default_rng(0)
-    x = np.column_stack([rng.uniform(0, 40, (160, 3)), rng.normal(0, 1, 160)])
-    y = _truth(x) + 0.02 * rng.normal(size=(160, 2))
-    gamma = np.where(np.arange(160) < 130, 1.0, 0.0)
-    return x, y, gamma
-
-
-@pytest.fixture(scope="module")
-def policies(demos):
-    x, y, gamma = demos
-    out = {}
-    for kind, uses in baselines.LEARNERS.items():
-        opts = NN if kind in ("leveraged_dnn", "bc") else {}
-        if kind in ("gp", "leveraged_gp", "robust_gp"):
-            opts = dict(steps=50)
-        if kind == "robust_gp":
-            opts["iters"] = 5
-        out[kind] = baselines.make_policy(
-            kind, x, y, gamma if uses else None, key=jax.random.PRNGKey(1), **opts
-        )
-    return out
-
 
 @pytest.mark.parametrize("kind", list(baselines.LEARNERS))
-def test_policy_interface(kind, policies, demos):
-    x, _, _ = demos
-    fn, params = policies[kind]
+def test_policy_interface(kind, trained, policy_data):
+    x, _, _ = policy_data
+    fn, params = trained[kind]
     batch = jax.jit(fn)(params, x[:7])
     assert batch.shape == (7, 2)
     assert np.all(np.isfinite(batch)) and np.all(np.linalg.norm(batch, axis=1) > 1e-3)
@@ -53,8 +21,8 @@ def test_policy_interface(kind, policies, demos):
 
 
 @pytest.mark.parametrize("kind", ["gp", "knn", "leveraged_dnn"])
-def test_policy_drives_in_simulator(kind, policies):
-    fn, params = policies[kind]
+def test_policy_drives_in_simulator(kind, trained):
+    fn, params = trained[kind]
     track = sim.straight(300.0)
     scen = sim.make_scenario([(120.0, 1)], start_lane=1)
     traj = jax.jit(lambda p: sim.rollout(fn, p, scen, track, features="front", horizon=40))(params)
@@ -62,8 +30,8 @@ def test_policy_drives_in_simulator(kind, policies):
     assert np.all(np.isfinite(traj.actions))
 
 
-def test_knn_equals_bruteforce_numpy(demos):
-    x, y, _ = demos
+def test_knn_equals_bruteforce_numpy(policy_data):
+    x, y, _ = policy_data
     rng = np.random.default_rng(4)
     q = np.column_stack([rng.uniform(0, 40, (25, 3)), rng.normal(0, 1, 25)])
     mean, std = x.mean(0), x.std(0)
@@ -75,9 +43,9 @@ def test_knn_equals_bruteforce_numpy(demos):
         np.testing.assert_allclose(got, y[idx].mean(1), rtol=1e-10)
 
 
-def test_leveraged_gp_policy_sign_flip(demos):
+def test_leveraged_gp_policy_sign_flip(policy_data):
     """Identity 2 through the policy: γ = ±1 equals the GP on (x, γ y)."""
-    x, y, _ = demos
+    x, y, _ = policy_data
     gamma = np.where(np.arange(len(x)) % 4 == 0, -1.0, 1.0)
     params = gp.GPParams.create(0.5, np.ones(4), 0.05)
     lev = baselines.leveraged_gp_policy(x, y, gamma, params=params)
@@ -87,8 +55,8 @@ def test_leveraged_gp_policy_sign_flip(demos):
     )
 
 
-def test_leveraged_gp_ignores_zero_leverage_points(demos):
-    x, y, _ = demos
+def test_leveraged_gp_ignores_zero_leverage_points(policy_data):
+    x, y, _ = policy_data
     gamma = np.where(np.arange(len(x)) < 120, 1.0, 0.0)
     y_bad = y.copy()
     y_bad[120:] = -y_bad[120:]
@@ -119,8 +87,8 @@ def test_robust_gp_beats_gp_with_outliers():
     assert np.median(w[out]) < 0.2 * np.median(w[inliers])
 
 
-def test_make_policy_errors(demos):
-    x, y, gamma = demos
+def test_make_policy_errors(policy_data):
+    x, y, gamma = policy_data
     with pytest.raises(ValueError, match="unknown learner"):
         baselines.make_policy("svm", x, y)
     with pytest.raises(ValueError, match="gamma is required"):
@@ -141,8 +109,8 @@ def test_make_policy_errors(demos):
         baselines.make_policy("gp", xn, y)
 
 
-def test_float32_policies(demos):
-    x, y, gamma = demos
+def test_float32_policies(policy_data):
+    x, y, gamma = policy_data
     x32, y32 = jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32)
     pol = baselines.leveraged_gp_policy(x32, y32, gamma, steps=20)
     out = baselines.apply_gp(pol, x32[:5])

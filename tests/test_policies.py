@@ -10,38 +10,10 @@ import pytest
 
 from levjax import baselines, policies, sim
 
-NN = dict(hidden=(8,), epochs=5)
-
-
-@pytest.fixture(scope="module")
-def demos():
-    rng = np.random.default_rng(0)
-    x = np.column_stack([rng.uniform(0, 40, (60, 3)), rng.normal(0, 0.5, 60)])
-    th = 0.1 * np.tanh(x[:, 3])
-    y = np.column_stack([np.cos(th), np.sin(th)])
-    gamma = np.where(np.arange(60) < 45, 1.0, 0.2)
-    return x, y, gamma
-
-
-@pytest.fixture(scope="module")
-def trained(demos):
-    x, y, gamma = demos
-    out = {}
-    for learner, uses in baselines.LEARNERS.items():
-        opts = NN if learner in baselines.NETWORK_LEARNERS else {}
-        if learner == "robust_gp":
-            opts = {"iters": 2}
-        if learner in ("gp", "leveraged_gp", "robust_gp"):
-            opts = opts | {"steps": 5}
-        out[learner] = baselines.make_policy(
-            learner, x, y, gamma if uses else None, key=jax.random.PRNGKey(0), **opts
-        )
-    return out
-
 
 @pytest.mark.parametrize("learner", list(baselines.LEARNERS))
-def test_every_learner_round_trips_exactly(learner, trained, demos, tmp_path):
-    x, y, gamma = demos
+def test_every_learner_round_trips_exactly(learner, trained, policy_data, tmp_path):
+    x, y, gamma = policy_data
     fn, params = trained[learner]
     card = policies.make_card(learner, "front", params, x=x, y=y)
     path = policies.save(tmp_path / f"{learner}.npz", fn, params, card)
@@ -54,8 +26,8 @@ def test_every_learner_round_trips_exactly(learner, trained, demos, tmp_path):
     np.testing.assert_array_equal(fn(params, x[:7]), fn2(params2, x[:7]))
 
 
-def test_card_records_the_contract(trained, demos):
-    x, y, gamma = demos
+def test_card_records_the_contract(trained, policy_data):
+    x, y, gamma = policy_data
     fn, params = trained["leveraged_gp"]
     card = policies.make_card("leveraged_gp", "front", params, x=x, y=y, gamma=gamma)
     assert card.feature_names == sim.FEATURE_NAMES["front"]
@@ -72,8 +44,8 @@ def test_card_records_the_contract(trained, demos):
         policies.make_card("gp", "front_back", params, x=x, y=y)
 
 
-def test_bad_files_are_clear_errors(trained, demos, tmp_path):
-    x, y, _ = demos
+def test_bad_files_are_clear_errors(trained, policy_data, tmp_path):
+    x, y, _ = policy_data
     fn, params = trained["knn"]
     card = policies.make_card("knn", "front", params, x=x, y=y)
     good = policies.save(tmp_path / "p.npz", fn, params, card)
@@ -99,8 +71,8 @@ def test_bad_files_are_clear_errors(trained, demos, tmp_path):
         policies.save(tmp_path / "q.npz", lambda p, f: f, params, card)
 
 
-def test_failed_save_keeps_the_old_file(trained, demos, tmp_path):
-    x, y, _ = demos
+def test_failed_save_keeps_the_old_file(trained, policy_data, tmp_path):
+    x, y, _ = policy_data
     fn, params = trained["knn"]
     card = policies.make_card("knn", "front", params, x=x, y=y)
     path = policies.save(tmp_path / "p.npz", fn, params, card)
@@ -121,8 +93,8 @@ def apply_linear(p, f, key=None, step=None):
     return f @ p.w + p.b
 
 
-def test_a_users_learner_registers(tmp_path, demos):
-    x, y, _ = demos
+def test_a_users_learner_registers(tmp_path, policy_data):
+    x, y, _ = policy_data
     params = Linear(jnp.zeros((4, 2)), jnp.array([1.0, 0.0]))
     card = policies.make_card("linear", "front", params, x=x, y=y)
     with pytest.raises(ValueError, match="not a registered type"):
