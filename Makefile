@@ -42,6 +42,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/simulator.py --quick
 	$(PY) benchmarks/training.py --quick
 	$(PY) benchmarks/gym_env.py --quick
+	$(PY) benchmarks/expertise.py --quick
 
 format: $(STAMP)
 	$(VENV)/bin/ruff format .

@@ -17,6 +17,10 @@ learner            what
                    paper, the baseline a user would try first
 ``knn``            k-nearest-neighbour regression on standardised features
 ``robust_gp``      GP with a Student-t likelihood (EM on per-point noise precisions)
+``ileed``          ILEED (ICML 2022): per-demonstrator expertise embeddings, needs
+                   ``groups=`` (demonstrator ids, no labels; :mod:`levjax.expertise`)
+``dwbc_oracle``    DWBC (ICML 2022): discriminator-weighted BC, needs ``expert=`` — a
+                   labelled expert mask, so an oracle (:mod:`levjax.expertise`)
 =================  ==============================================================
 
 All GP-based policies and KNN standardise the inputs with the training statistics
@@ -33,12 +37,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from levjax import _checks, gp, linalg, nn
+from levjax import _checks, expertise, gp, linalg, nn
 from levjax.kernels import se_kernel, sq_dist
 from levjax.preprocessing import Standardizer, standardize
 
 __all__ = [
     "DEFAULT_K",
+    "EXPERTISE_LEARNERS",
     "KINDS",
     "LEARNERS",
     "NETWORK_KINDS",
@@ -61,12 +66,18 @@ LEARNERS = {
     "leveraged_gp": True,
     "leveraged_dnn": True,
     "bc": False,
+    "ileed": False,
+    "dwbc_oracle": False,
     "knn": False,
     "robust_gp": False,
 }
 
 #: The learners that train an :class:`levjax.nn.MLP` (the rest are GP-based or KNN).
 NETWORK_LEARNERS = ("leveraged_dnn", "bc")
+
+#: The learners of :mod:`levjax.expertise` (networks too): ``ileed`` needs ``groups=``
+#: (demonstrator ids), ``dwbc_oracle`` needs ``expert=`` (a labelled expert mask).
+EXPERTISE_LEARNERS = ("ileed", "dwbc_oracle")
 
 #: Deprecated names of :data:`LEARNERS` and :data:`NETWORK_LEARNERS`.
 KINDS, NETWORK_KINDS = LEARNERS, NETWORK_LEARNERS
@@ -308,6 +319,24 @@ _NN_OPTIONS = (
 )
 
 
+_EXPERTISE_OPTIONS = ("hidden", "learning_rate", "epochs", "batch_size", "schedule")
+
+
+def _expertise_policy(learner, x, y, key, options):
+    label = "groups" if learner == "ileed" else "expert"
+    opts = dict(options)
+    if label not in opts:
+        raise ValueError(f"learner {learner!r} needs {label}=")
+    labels = opts.pop(label)
+    extra = ("num_groups", "embed") if learner == "ileed" else ("alpha", "eta")
+    unknown = set(opts) - set(_EXPERTISE_OPTIONS) - set(extra)
+    if unknown:
+        raise ValueError(f"unknown options for {learner!r}: {sorted(unknown)}")
+    key = jax.random.PRNGKey(0) if key is None else key
+    train = expertise.train_ileed if learner == "ileed" else expertise.train_dwbc
+    return train(key, x, y, labels, **opts).policy
+
+
 def make_policy(learner: str, x, y, gamma=None, *, key=None, **options):
     """Train a policy of any :data:`LEARNERS` on demonstrations.
 
@@ -321,7 +350,8 @@ def make_policy(learner: str, x, y, gamma=None, *, key=None, **options):
             ``learning_rate``, ``epochs``, ``batch_size``, ``weight_decay``,
             ``progress``), :func:`gp_policy` / :func:`leveraged_gp_policy` (``params``,
             ``jitter``, fit options), :func:`robust_gp_policy` (``dof``, ``iters``, ...),
-            :func:`knn_policy` (``k``).
+            :func:`knn_policy` (``k``), :func:`levjax.expertise.train_ileed` (``groups``,
+            ...), :func:`levjax.expertise.train_dwbc` (``expert``, ...).
 
     Returns:
         ``(policy_fn, policy_params)`` with ``policy_fn(policy_params, features)``.
@@ -347,6 +377,8 @@ def make_policy(learner: str, x, y, gamma=None, *, key=None, **options):
         raise ValueError(f"gamma is required for learner {learner!r}")
     if not LEARNERS[learner] and gamma is not None:
         raise ValueError(f"learner {learner!r} does not use leverages; pass gamma=None")
+    if learner in EXPERTISE_LEARNERS:
+        return nn.apply_mlp, _expertise_policy(learner, x, y, key, options)
     if learner in NETWORK_LEARNERS:
         unknown = set(options) - set(_NN_OPTIONS)
         if unknown:

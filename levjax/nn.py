@@ -50,6 +50,7 @@ __all__ = [
     "leveraged_loss",
     "load",
     "save",
+    "scan_epochs",
     "train",
     "weight_norm",
 ]
@@ -173,13 +174,43 @@ def _optimizer(lr, schedule, total_steps):
     return optax.adam(lr)
 
 
+def scan_epochs(update, carry, data, *, epochs: int, batch_size: int | None):
+    """``epochs`` epochs of ``update`` as one ``lax.scan``; traceable.
+
+    ``carry = (params, opt_state, key)``; ``data`` a tuple of ``(n, ...)`` arrays;
+    ``update(params, opt_state, *batch) -> (params, opt_state, loss)``. With
+    ``batch_size=None`` every epoch is one full-batch step, else the data are shuffled
+    (``key``) into ``n // batch_size`` minibatches. Returns ``(carry, loss per epoch)``.
+    Shared by every network learner (:func:`train`, :mod:`levjax.expertise`).
+    """
+    n = data[0].shape[0]
+
+    def epoch(carry, _):
+        params, state, key = carry
+        if batch_size is None:
+            params, state, loss = update(params, state, *data)
+            return (params, state, key), loss
+        key, k = jax.random.split(key)
+        nb = n // batch_size
+        perm = jax.random.permutation(k, n)[: nb * batch_size].reshape(nb, batch_size)
+
+        def mb(c, idx):
+            p_, s_ = c
+            p_, s_, loss = update(p_, s_, *(a[idx] for a in data))
+            return (p_, s_), loss
+
+        (params, state), losses = jax.lax.scan(mb, (params, state), perm)
+        return (params, state, key), jnp.mean(losses)
+
+    return jax.lax.scan(epoch, carry, None, length=epochs)
+
+
 def _train_chunk(
     carry, z, y, gamma, *, hidden, lr, weight_decay, batch_size, epochs, schedule, total_steps
 ):
     """``epochs`` epochs of Adam from ``carry = (params, opt_state, key)``; traceable."""
     model = MLP(tuple(hidden), y.shape[1])
     opt = _optimizer(lr, schedule, total_steps)
-    n = z.shape[0]
 
     def apply_fn(params, xb):
         return model.apply({"params": params}, xb)
@@ -194,24 +225,7 @@ def _train_chunk(
         upd, state = opt.update(g, state, params)
         return optax.apply_updates(params, upd), state, loss
 
-    def epoch(carry, _):
-        params, state, key = carry
-        if batch_size is None:
-            params, state, loss = update(params, state, z, y, gamma)
-            return (params, state, key), loss
-        key, k = jax.random.split(key)
-        nb = n // batch_size
-        perm = jax.random.permutation(k, n)[: nb * batch_size].reshape(nb, batch_size)
-
-        def mb(c, idx):
-            p_, s_ = c
-            p_, s_, loss = update(p_, s_, z[idx], y[idx], gamma[idx])
-            return (p_, s_), loss
-
-        (params, state), losses = jax.lax.scan(mb, (params, state), perm)
-        return (params, state, key), jnp.mean(losses)
-
-    return jax.lax.scan(epoch, carry, None, length=epochs)
+    return scan_epochs(update, carry, (z, y, gamma), epochs=epochs, batch_size=batch_size)
 
 
 _STATIC = ("hidden", "weight_decay", "batch_size", "epochs", "schedule", "total_steps")

@@ -38,6 +38,10 @@ def trained(policy_data):
             opts = dict(steps=50)
         if kind == "robust_gp":
             opts["iters"] = 5
+        if kind == "ileed":
+            opts = NN | {"groups": np.arange(160) // 20}
+        if kind == "dwbc_oracle":
+            opts = NN | {"expert": np.arange(160) < 60}
         out[kind] = baselines.make_policy(
             kind, x, y, gamma if uses else None, key=jax.random.PRNGKey(1), **opts
         )

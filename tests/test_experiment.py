@@ -202,15 +202,15 @@ def test_second_run_reuses_cache(first_run):
     out, res = first_run
     again = experiment.run(TINY, out, progress=False, plots=False)
     stages = {h.split("-")[0] for h in again["cache_hits"]}
-    assert stages == {"demos", "leverage", "eval"}
-    assert len(again["cache_hits"]) == 2 + len(experiment.POLICIES)
+    assert stages == {"demos", "leverage", "eval", "expertise"}
+    assert len(again["cache_hits"]) == 3 + len(experiment.POLICIES)
     assert again["scores"] == json.loads(json.dumps(res["scores"]))
     # a changed evaluation setting re-evaluates but reuses data, leverages and networks
     changed = dataclasses.replace(TINY, runs=3)
     third = experiment.run(changed, out, progress=False, plots=False)
     stages = [h.split("-")[0] for h in third["cache_hits"]]
     assert stages.count("eval") == 0 and "demos" in stages and "leverage" in stages
-    assert stages.count("policy") == 3  # the three networks
+    assert stages.count("policy") == 5  # the five networks
     assert len(third["scores"]["front"]["knn"]["straight"]["run_deviation"][0]) == 3
 
 

@@ -60,6 +60,8 @@ _EXPORTS = {
     "collect_options": "stages",
     "collect_stage": "stages",
     "collection_plan": "stages",
+    "auc": "stages",
+    "ileed_expertise": "stages",
     "evaluate_stage": "stages",
     "evaluation_key": "stages",
     "policy_card": "stages",

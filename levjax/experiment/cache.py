@@ -34,7 +34,8 @@ class Cache:
     def __init__(self, root: Path, enabled: bool = True):
         self.root, self.enabled = root, enabled
         root.mkdir(parents=True, exist_ok=True)
-        self.hits: list[str] = []
+        self.hits: list[str] = []  # files read that an earlier run wrote
+        self._written: set[str] = set()
 
     def path(self, stage: str, key: str, suffix: str) -> Path:
         return self.root / f"{stage}-{key}{suffix}"
@@ -49,19 +50,22 @@ class Cache:
             out = loader(path)
         except Exception as err:
             raise CacheError(_damaged(path, err)) from None
-        self.hits.append(path.name)
+        if path.name not in self._written:
+            self.hits.append(path.name)
         return out
 
     def load_npz(self, stage, key):
         return self.load(stage, key, ".npz", _read_npz)
 
     def save_npz(self, stage, key, **arrays):
+        self._written.add(self.path(stage, key, ".npz").name)
         atomic_write(self.path(stage, key, ".npz"), lambda f: np.savez(f, **arrays))
 
     def load_json(self, stage, key):
         return self.load(stage, key, ".json", lambda p: json.loads(p.read_text()))
 
     def save_json(self, stage, key, obj):
+        self._written.add(self.path(stage, key, ".json").name)
         atomic_write(self.path(stage, key, ".json"), lambda f: f.write(json.dumps(obj).encode()))
 
 

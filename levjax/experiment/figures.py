@@ -35,6 +35,8 @@ POLICY_COLOURS = {
     "knn": "tab:purple",
     "robust_gp": "tab:brown",
     "bc": "tab:olive",
+    "ileed": "tab:cyan",
+    "dwbc_oracle": "tab:pink",
 }
 
 

@@ -14,6 +14,8 @@ POLICIES = {
     "knn": ("knn", "gp"),
     "robust_gp": ("robust_gp", "gp"),
     "bc": ("bc", "dnn"),
+    "ileed": ("ileed", "dnn"),
+    "dwbc_oracle": ("dwbc_oracle", "dnn"),
 }
 LABELS = {
     "original_gp": "Original GP",
@@ -23,5 +25,7 @@ LABELS = {
     "knn": "KNN",
     "robust_gp": "Robust GP",
     "bc": "Plain BC (DNN)",
+    "ileed": "ILEED",
+    "dwbc_oracle": "DWBC (oracle: uses labels)",
 }
 TRACKS = ("straight", "curved")

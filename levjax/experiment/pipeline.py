@@ -25,8 +25,10 @@ from levjax.experiment.report import (
 )
 from levjax.experiment.stages import (
     _eval_key,
+    auc,
     collect_stage,
     evaluate_stage,
+    ileed_expertise,
     leverage_stage,
     leverage_summary,
     make_tracks,
@@ -132,6 +134,25 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
                 policies.save(path, fn, policy, card)
             scores[name] = hit
             results["policies"].setdefault(features, {})[name] = str(path.relative_to(out))
+        if "ileed" in cfg.policies:
+            e = ileed_expertise(cfg, features, demos, lev, lev_key, cache, progress)
+            P = e.shape[0]
+            g, m = np.asarray(lev["gamma"])[:P], modes[:P]
+            safe = m == sim.SAFE
+            results["leverage"][features]["ileed"] = {
+                "expertise": e.tolist(),
+                "per_mode": {
+                    name: {
+                        "leverage": float(g[m == k].mean()),
+                        "expertise": float(e[m == k].mean()),
+                    }
+                    for k, name in enumerate(demos.mode_names)
+                    if np.any(m == k)
+                },
+                "auc_leverage": auc(g, safe),
+                "auc_expertise": auc(e, safe),
+                "partitions": P,
+            }
     results["flow"] = flow_fields()
     results["timings"]["total_s"] = time.perf_counter() - t_start
     results["cache_hits"] = list(cache.hits)

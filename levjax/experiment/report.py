@@ -28,6 +28,16 @@ def summarize_seeds(runs: dict) -> dict:
             "mode_recovered": _spread([lv["mode_recovered"] for lv in levs]),
             "good_vs_bad": _spread([lv["good_vs_bad"] for lv in levs]),
         }
+        if all("ileed" in lv for lv in levs):
+            il = [lv["ileed"] for lv in levs]
+            out["leverage"][kind]["ileed"] = {
+                "per_mode": {
+                    mode: _spread([x["per_mode"][mode]["expertise"] for x in il])
+                    for mode in il[0]["per_mode"]
+                },
+                "auc_leverage": _spread([x["auc_leverage"] for x in il]),
+                "auc_expertise": _spread([x["auc_expertise"] for x in il]),
+            }
     for kind, per_policy in first["scores"].items():
         for name in per_policy:
             for t_name in TRACKS:
@@ -64,6 +74,16 @@ def render_seed_summary(summary) -> str:
         rows.append([kind, "modes recovered", cell(lev["mode_recovered"])])
         rows.append([kind, "safe vs not", cell(lev["good_vs_bad"])])
     lines += [_md_table(["features", "mode", "mean γ"], rows), ""]
+    rows = []
+    for kind, lev in summary["leverage"].items():
+        if "ileed" in lev:
+            il = lev["ileed"]
+            for mode, sp in il["per_mode"].items():
+                rows.append([kind, f"ILEED expertise, {mode}", cell(sp)])
+            rows.append([kind, "AUC safe vs not: leverage", cell(il["auc_leverage"])])
+            rows.append([kind, "AUC safe vs not: ILEED", cell(il["auc_expertise"])])
+    if rows:
+        lines += [_md_table(["features", "statistic", "value"], rows), ""]
     counts = " ".join(str(c) for c in cfg["car_counts"])
     lines += ["## Collision ratio and lane deviation", "", f"Per number of cars ({counts}).", ""]
     rows = []
@@ -149,6 +169,24 @@ def render_report(results) -> str:
         _md_table(["features", "modes recovered (thresholds 0.25 / 0.75)", "safe vs not"], rows),
         "",
     ]
+    rows = []
+    for kind, lev in results["leverage"].items():
+        il = lev.get("ileed")
+        if il is None:
+            continue
+        for mode, v in il["per_mode"].items():
+            rows.append([kind, mode, f"{v['leverage']:.2f}", f"{v['expertise']:.2f}"])
+        rows.append(
+            [kind, "AUC safe vs not", f"{il['auc_leverage']:.2f}", f"{il['auc_expertise']:.2f}"]
+        )
+    if rows:
+        lines += [
+            "Leverages against ILEED's expertise (mean over each true mode, on the DNN "
+            "partitions; AUC: how well each score ranks safe demonstrators above the others):",
+            "",
+            _md_table(["features", "mode", "mean leverage", "mean ILEED expertise"], rows),
+            "",
+        ]
     rows = []
     for kind, lev in results["leverage"].items():
         rule = lev.get("rule", {})

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from levjax import baselines, data, gp, nn, policies, preprocessing, recipes, sim
+from levjax import baselines, data, expertise, gp, nn, policies, preprocessing, recipes, sim
 from levjax import evaluate as ev
 from levjax._io import progress as progress_bar
 from levjax.experiment.cache import Cache, CacheError, _damaged, _digest
@@ -17,6 +17,8 @@ from levjax.experiment.names import POLICIES, TRACKS
 from levjax.recipes import leverage_hyperparameters
 
 __all__ = [
+    "auc",
+    "ileed_expertise",
     "collect_options",
     "collect_stage",
     "collection_plan",
@@ -255,14 +257,22 @@ def train_policy(cfg: Config, features: str, name: str, demos, lev, lev_key, cac
     x, y, g = _training_set(demos, lev, which, cfg)
     gamma = g if baselines.LEARNERS[mk] else None
     t0 = time.perf_counter()
-    if mk in baselines.NETWORK_LEARNERS:
+    if mk in baselines.NETWORK_LEARNERS or mk in baselines.EXPERTISE_LEARNERS:
         opts = _net_options(cfg, features)
         key = _digest(["policy", lev_key, name, opts, cfg.seed])
         policy = cache.load("policy", key, ".msgpack", nn.load)
         if policy is not None:
             return nn.apply_mlp, policy, 0.0
         seed = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 100 + list(POLICIES).index(name))
-        fn, policy = baselines.make_policy(mk, x, y, gamma, key=seed, progress=log, **opts)
+        if mk == "ileed":
+            res = expertise.train_ileed(seed, x, y, _global_ids(demos, cfg), **opts)
+            cache.save_json("expertise", key, np.asarray(res.expertise).tolist())
+            fn, policy = nn.apply_mlp, res.policy
+        elif mk == "dwbc_oracle":
+            modes = np.asarray(demos.mode[: cfg.dnn_partitions]).reshape(-1)
+            fn, policy = baselines.make_policy(mk, x, y, key=seed, expert=modes == sim.SAFE, **opts)
+        else:
+            fn, policy = baselines.make_policy(mk, x, y, gamma, key=seed, progress=log, **opts)
         nn.save(cache.path("policy", key, ".msgpack"), policy)
         return fn, policy, time.perf_counter() - t0
     # the GP family shares the hyperparameters fitted in the leverage stage
@@ -275,6 +285,34 @@ def train_policy(cfg: Config, features: str, name: str, demos, lev, lev_key, cac
         fn, policy = baselines.make_policy(mk, x, y, gamma, params=z_params)
     jax.block_until_ready(policy)
     return fn, policy, time.perf_counter() - t0
+
+
+def _global_ids(demos, cfg: Config):
+    """Demonstrator ids unique across the DNN partitions (partition-local ids offset by
+    ``p * D``): ILEED gives every demonstrator its own embedding."""
+    g = np.asarray(demos.demonstrator[: cfg.dnn_partitions])
+    D = int(g.max()) + 1
+    return (g + D * np.arange(g.shape[0])[:, None]).reshape(-1)
+
+
+def ileed_expertise(cfg: Config, features: str, demos, lev, lev_key, cache: Cache, log):
+    """ILEED's per-demonstrator expertise ``(dnn_partitions, D)`` (trained, or cached)."""
+    key = _digest(["policy", lev_key, "ileed", _net_options(cfg, features), cfg.seed])
+    hit = cache.load_json("expertise", key)
+    if hit is None:
+        train_policy(cfg, features, "ileed", demos, lev, lev_key, cache, log)
+        hit = cache.load_json("expertise", key)
+    return np.asarray(hit).reshape(cfg.dnn_partitions, -1)
+
+
+def auc(scores, positive) -> float:
+    """Area under the ROC curve of ``scores`` for the ``positive`` labels (ties count
+    half): the probability that a random positive scores above a random negative."""
+    s, pos = np.ravel(scores), np.ravel(positive).astype(bool)
+    a, b = s[pos], s[~pos]
+    if a.size == 0 or b.size == 0:
+        return float("nan")
+    return float(np.mean((a[:, None] > b[None]) + 0.5 * (a[:, None] == b[None])))
 
 
 def _rescale_params(lev, x):

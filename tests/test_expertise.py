@@ -1,0 +1,90 @@
+"""ILEED and DWBC: planted expertise is recovered, the discriminator separates planted
+expert and noisy data, vmap over seeds == one seed at a time, bad input raises."""
+
+import jax
+import numpy as np
+import pytest
+
+from levjax import baselines, expertise, sim
+
+OPTS = dict(hidden=(16,), epochs=300)
+
+
+def planted(n_per=100, seed=0):
+    """Three demonstrators follow θ = 0.3 tanh(x0 - x1); a fourth replaces its actions by
+    noise uniform over the steering range."""
+    rng = np.random.default_rng(seed)
+    g = np.repeat(np.arange(4), n_per)
+    x = rng.uniform(-2, 2, (g.size, 2))
+    good = 0.3 * np.tanh(x[:, 0] - x[:, 1])
+    th = np.where(g == 3, rng.uniform(-1.5, 1.5, g.size), good)
+    return x, np.stack([np.cos(th), np.sin(th)], 1), g, good
+
+
+@pytest.fixture(scope="module")
+def ileed_fit():
+    x, y, g, good = planted()
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    return x, y, g, good, expertise.train_ileed(keys, x, y, g, **OPTS)
+
+
+def test_ileed_recovers_planted_expertise(ileed_fit):
+    x, y, g, good, res = ileed_fit
+    e = np.asarray(res.expertise)  # (2 seeds, 4 demonstrators)
+    assert e.shape == (2, 4)
+    for s in range(2):
+        assert e[s, :3].min() > e[s, 3] + 0.3, e[s]
+    # its policy learned the good demonstrators' heading, not the noise
+    pol = jax.tree_util.tree_map(lambda a: a[0], res.policy)
+    out = np.asarray(baselines.nn.apply_mlp(pol, x))
+    err = np.abs(np.arctan2(out[:, 1], out[:, 0]) - good)
+    assert np.median(err) < 0.05
+
+
+def test_ileed_vmapped_equals_one_seed_at_a_time(ileed_fit):
+    x, y, g, _, res = ileed_fit
+    one = expertise.train_ileed(jax.random.split(jax.random.PRNGKey(0), 2)[1], x, y, g, **OPTS)
+    np.testing.assert_allclose(one.expertise, res.expertise[1], rtol=1e-4, atol=1e-5)
+
+
+def test_dwbc_discriminator_separates_expert_from_noise():
+    x, y, g, good = planted()
+    expert = g == 0  # one labelled demonstrator; 1, 2 good but unlabelled; 3 noise
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+    res = expertise.train_dwbc(keys, x, y, expert, **OPTS)
+    d = np.asarray(res.expert_score)
+    for s in range(2):
+        assert d[s, g == 0].mean() > d[s, g == 3].mean() + 0.2
+        assert d[s, (g == 1) | (g == 2)].mean() > d[s, g == 3].mean() + 0.2
+    pol = jax.tree_util.tree_map(lambda a: a[0], res.policy)
+    out = np.asarray(baselines.nn.apply_mlp(pol, x))
+    assert np.median(np.abs(np.arctan2(out[:, 1], out[:, 0]) - good)) < 0.05
+
+
+@pytest.mark.parametrize("learner", baselines.EXPERTISE_LEARNERS)
+def test_learners_jit_and_drive(learner, trained):
+    fn, params = trained[learner]
+    scen = sim.make_scenario([(80.0, 1)], start_lane=1)
+    traj = jax.jit(lambda p: sim.rollout(fn, p, scen, sim.straight(200.0), horizon=30))(params)
+    assert np.all(np.isfinite(np.asarray(traj.states)))
+
+
+def test_bad_inputs():
+    x, y, g, _ = planted(10)
+    k = jax.random.PRNGKey(0)
+    with pytest.raises(ValueError, match="groups must lie"):
+        expertise.train_ileed(k, x, y, g, num_groups=2, **OPTS)
+    with pytest.raises(ValueError, match="groups must be"):
+        expertise.train_ileed(k, x, y, g[:5], **OPTS)
+    with pytest.raises(ValueError, match="2 columns"):
+        expertise.train_ileed(k, x, y[:, :1], g, **OPTS)
+    with pytest.raises(ValueError, match="NaN"):
+        expertise.train_dwbc(k, np.full_like(x, np.nan), y, g == 0, **OPTS)
+    with pytest.raises(ValueError, match="bool mask"):
+        expertise.train_dwbc(k, x, y, g, **OPTS)
+    with pytest.raises(ValueError, match="at least one"):
+        expertise.train_dwbc(k, x, y, g > 10, **OPTS)
+    with pytest.raises(ValueError, match="needs groups="):
+        baselines.make_policy("ileed", x, y)
+    with pytest.raises(ValueError, match="unknown options"):
+        baselines.make_policy("dwbc_oracle", x, y, expert=g == 0, k=3)
