@@ -7,6 +7,7 @@ nav:
   - Home: index.md
   - Design notes: design.md
   - Leverage fidelity study: leverage-fidelity.md
+  - Leverages vs ILEED and DWBC: comparison.md
   - API reference:
       - levjax.kernels: api/kernels.md
       - levjax.linalg: api/linalg.md
@@ -19,6 +20,7 @@ nav:
       - levjax.sim: api/sim.md
       - levjax.data: api/data.md
       - levjax.evaluate: api/evaluate.md
+      - levjax.expertise: api/expertise.md
       - levjax.policies: api/policies.md
       - levjax.recipes: api/recipes.md
       - levjax.gym: api/gym.md

@@ -119,6 +119,14 @@ class GPPolicy:
     scaler: Standardizer
     weights: jax.Array
 
+    def without_factor(self) -> GPPolicy:
+        """The same policy without the ``(n, n)`` Cholesky factor (an empty ``(0, 0)``
+        array instead): the posterior mean, all :func:`apply_gp` evaluates, is unchanged
+        to the bit; only the predictive variance needs the factor. What the pipeline
+        saves (a 4,000-point GP policy: 128 MB with the factor, 0.3 MB without)."""
+        post = self.posterior
+        return self.replace(posterior=post.replace(chol=jnp.zeros((0, 0), post.chol.dtype)))
+
 
 def apply_gp(policy: GPPolicy, features, key=None, step=None):
     """Posterior mean at ``γ* = 1`` for raw features ``(F,)`` or ``(B, F)`` (``key`` and

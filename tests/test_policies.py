@@ -107,3 +107,17 @@ def test_a_users_learner_registers(tmp_path, policy_data):
     np.testing.assert_array_equal(fn(p2, x[:2]), apply_linear(params, x[:2]))
     with pytest.raises(ValueError, match="already registered"):
         policies.register_policy_fn("linear", lambda p, f: f)
+
+
+def test_gp_policy_without_factor_predicts_the_same(trained, policy_data, tmp_path):
+    x, y, _ = policy_data
+    fn, params = trained["leveraged_gp"]
+    small = params.without_factor()
+    assert small.posterior.chol.shape == (0, 0)
+    np.testing.assert_array_equal(fn(params, x[:9]), fn(small, x[:9]))
+    card = policies.make_card("leveraged_gp", "front", small, x=x, y=y)
+    path = policies.save(tmp_path / "gp.npz", fn, small, card)
+    full = policies.save(tmp_path / "gp-full.npz", fn, params, card)
+    assert path.stat().st_size < full.stat().st_size
+    fn2, p2, _ = policies.load(path)
+    np.testing.assert_array_equal(fn2(p2, x[:9]), fn(params, x[:9]))

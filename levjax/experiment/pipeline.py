@@ -10,7 +10,7 @@ import time
 import jax
 import numpy as np
 
-from levjax import __version__, data, policies, selection, sim
+from levjax import __version__, baselines, data, policies, selection, sim
 from levjax._io import atomic_write
 from levjax._io import progress as progress_bar
 from levjax.experiment.cache import Cache, check_output_dir
@@ -130,6 +130,8 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
                 fn, policy, _ = trained or train_policy(
                     cfg, features, name, demos, lev, lev_key, cache, progress
                 )
+                if isinstance(policy, baselines.GPPolicy):
+                    policy = policy.without_factor()  # the mean needs no Cholesky factor
                 card = policy_card(cfg, features, name, policy, demos, lev, ekey)
                 policies.save(path, fn, policy, card)
             scores[name] = hit
