@@ -39,6 +39,7 @@ import optax
 
 from levjax import _checks, _io
 from levjax._io import atomic_write
+from levjax._train import scan_epochs as scan_epochs
 from levjax.preprocessing import Standardizer, standardize
 
 __all__ = [
@@ -172,37 +173,6 @@ def _optimizer(lr, schedule, total_steps):
     if schedule == "cosine":
         return optax.adam(optax.cosine_decay_schedule(lr, total_steps))
     return optax.adam(lr)
-
-
-def scan_epochs(update, carry, data, *, epochs: int, batch_size: int | None):
-    """``epochs`` epochs of ``update`` as one ``lax.scan``; traceable.
-
-    ``carry = (params, opt_state, key)``; ``data`` a tuple of ``(n, ...)`` arrays;
-    ``update(params, opt_state, *batch) -> (params, opt_state, loss)``. With
-    ``batch_size=None`` every epoch is one full-batch step, else the data are shuffled
-    (``key``) into ``n // batch_size`` minibatches. Returns ``(carry, loss per epoch)``.
-    Shared by every network learner (:func:`train`, :mod:`levjax.expertise`).
-    """
-    n = data[0].shape[0]
-
-    def epoch(carry, _):
-        params, state, key = carry
-        if batch_size is None:
-            params, state, loss = update(params, state, *data)
-            return (params, state, key), loss
-        key, k = jax.random.split(key)
-        nb = n // batch_size
-        perm = jax.random.permutation(k, n)[: nb * batch_size].reshape(nb, batch_size)
-
-        def mb(c, idx):
-            p_, s_ = c
-            p_, s_, loss = update(p_, s_, *(a[idx] for a in data))
-            return (p_, s_), loss
-
-        (params, state), losses = jax.lax.scan(mb, (params, state), perm)
-        return (params, state, key), jnp.mean(losses)
-
-    return jax.lax.scan(epoch, carry, None, length=epochs)
 
 
 def _train_chunk(

@@ -22,6 +22,8 @@ MODULES = [
     "levjax.policies",
     "levjax.recipes",
     "levjax.experiment.config",
+    "levjax.expertise._ileed",
+    "levjax.expertise._dwbc",
     "levjax.gym",
 ]
 

@@ -1,0 +1,78 @@
+"""What ILEED and DWBC share: the Gaussian heading policy, checks, results."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from levjax import _checks
+from levjax.nn import MLPPolicy
+
+__all__ = ["DWBC_ALPHA", "DWBC_ETA", "angle_log_density"]
+
+#: The authors' defaults of DWBC's loss weights (α, η).
+DWBC_ALPHA, DWBC_ETA = 7.5, 0.5
+
+_LOG_UNIFORM = float(-np.log(np.pi))  # u(θ) = 1/π on [-π/2, π/2]
+_LOG_STD_RANGE = (-5.0, 2.0)
+
+
+def angle_log_density(theta, mu, log_std):
+    """``log N(θ; μ, s²)`` with the difference wrapped to ``(-π, π]`` and ``log s`` clipped
+    to ``[-5, 2]`` (the Gaussian heading policy of both learners)."""
+    ls = jnp.clip(log_std, *_LOG_STD_RANGE)
+    d = jnp.arctan2(jnp.sin(theta - mu), jnp.cos(theta - mu))
+    return -0.5 * (d / jnp.exp(ls)) ** 2 - ls - 0.5 * jnp.log(2 * jnp.pi)
+
+
+def _heading(out):
+    return jnp.arctan2(out[..., 1], out[..., 0])
+
+
+def _masked_mean(v, w):
+    return jnp.sum(v * w) / jnp.maximum(jnp.sum(w), 1.0)
+
+
+def _check_common(x, y, epochs, learning_rate, batch_size, hidden, schedule):
+    if schedule not in ("constant", "cosine"):
+        raise ValueError(f"schedule must be 'constant' or 'cosine', got {schedule!r}")
+    x, y, _, _ = _checks.training_data(x, y)
+    if y.shape[1] != 2:
+        raise ValueError(f"y must have 2 columns (cos θ, sin θ), got shape {tuple(y.shape)}")
+    hidden = tuple(int(h) for h in hidden)
+    if not hidden or min(hidden) < 1:
+        raise ValueError(f"hidden must be a non-empty sequence of positive widths, got {hidden}")
+    if int(epochs) < 1:
+        raise ValueError(f"epochs must be >= 1, got {epochs}")
+    if not learning_rate > 0:
+        raise ValueError(f"learning_rate must be positive, got {learning_rate}")
+    n = x.shape[0]
+    if batch_size is not None and not 1 <= int(batch_size) <= n:
+        raise ValueError(f"batch_size must be in [1, {n}] (the number of points), got {batch_size}")
+    return x, y, hidden, None if batch_size is None else int(batch_size)
+
+
+# --------------------------------------------------------------------------------------
+# ILEED
+# --------------------------------------------------------------------------------------
+
+
+def _total_steps(n, epochs, batch_size):
+    return epochs * (1 if batch_size is None else n // batch_size)
+
+
+_STATIC = ("hidden", "epochs", "batch_size", "dtype", "schedule")
+
+
+def _finish(cls, batched, keys, scaler, hidden, policy_params, **fields):
+    S = keys.shape[0]
+    d = scaler.mean.shape[-1]
+    sc = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (S, d)), scaler)
+    out = cls(MLPPolicy(policy_params, sc, hidden), **fields)
+    return out if batched else jax.tree_util.tree_map(lambda a: a[0], out)
+
+
+# --------------------------------------------------------------------------------------
+# DWBC
+# --------------------------------------------------------------------------------------

@@ -1,0 +1,186 @@
+"""The DWBC oracle (see :mod:`levjax.expertise`)."""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import flax.linen as fnn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from levjax import _checks
+from levjax.expertise._common import (
+    _STATIC,
+    DWBC_ALPHA,
+    DWBC_ETA,
+    _check_common,
+    _finish,
+    _heading,
+    _masked_mean,
+    _total_steps,
+    angle_log_density,
+)
+from levjax.nn import MLP, MLPPolicy, _as_key_batch, _init, _optimizer, scan_epochs
+from levjax.preprocessing import standardize
+
+__all__ = ["DWBCResult", "train_dwbc"]
+
+
+class DWBCResult(NamedTuple):
+    """Result of :func:`train_dwbc`.
+
+    Attributes:
+        policy: the :class:`levjax.nn.MLPPolicy`.
+        expert_score: ``(n,)`` the discriminator's output on every training point.
+        loss: ``(epochs,)`` policy loss per epoch.
+    """
+
+    policy: MLPPolicy
+    expert_score: jax.Array
+    loss: jax.Array
+
+
+class _Discriminator(fnn.Module):
+    """``d(s, a, log π)``: ``tanh`` MLP, sigmoid output clipped to ``[0.1, 0.9]``."""
+
+    hidden: tuple
+
+    @fnn.compact
+    def __call__(self, z, theta, log_pi_norm):
+        h = jnp.concatenate([z, theta[..., None], log_pi_norm[..., None]], axis=-1)
+        for w in self.hidden:
+            h = jnp.tanh(fnn.Dense(w)(h))
+        return jnp.clip(jax.nn.sigmoid(fnn.Dense(1)(h)[..., 0]), 0.1, 0.9)
+
+
+def _dwbc_terms(params, disc, z, theta, expert, *, hidden, alpha, eta):
+    mu = _heading(MLP(hidden, 2).apply({"params": params["policy"]}, z))
+    log_pi = angle_log_density(theta, mu, params["log_std"])
+    norm = (jnp.clip(log_pi, -20.0, 10.0) + 20.0) / 30.0
+    d = _Discriminator(hidden).apply({"params": disc}, z, theta, jax.lax.stop_gradient(norm))
+    e, o = expert, jnp.ones_like(expert)
+    d_loss = (
+        eta * _masked_mean(-jnp.log(d), e)
+        + _masked_mean(-jnp.log(1 - d), o)
+        - eta * _masked_mean(-jnp.log(1 - d), e)
+    )
+    ds = jax.lax.stop_gradient(d)
+    w_e = eta / (ds * (1 - ds)) + 1.0
+    w_o = jnp.where(ds < 0.5, 0.0, 1.0 / (1 - ds) - 1.0)
+    nll = -log_pi
+    p_loss = alpha * _masked_mean(nll, e) - _masked_mean(nll * w_e, e) + _masked_mean(nll * w_o, o)
+    return p_loss, d_loss, d
+
+
+@partial(jax.jit, static_argnames=_STATIC + ("alpha", "eta"))
+def _dwbc_fit(
+    keys, z, theta, expert, lr, *, hidden, epochs, batch_size, dtype, schedule, alpha, eta
+):
+    opt = _optimizer(lr, schedule, _total_steps(z.shape[0], epochs, batch_size))
+    terms = partial(_dwbc_terms, hidden=hidden, alpha=alpha, eta=eta)
+    p_grad = jax.value_and_grad(lambda p, dc, *b: terms(p, dc, *b)[0])
+    d_grad = jax.grad(lambda dc, p, *b: terms(p, dc, *b)[1])
+
+    def update(params, state, zb, tb, eb):
+        (pp, dp), (ps, ds) = params, state
+        loss, gp = p_grad(pp, dp, zb, tb, eb)
+        gd = d_grad(dp, pp, zb, tb, eb)
+        up, ps = opt.update(gp, ps, pp)
+        ud, ds = opt.update(gd, ds, dp)
+        return (optax.apply_updates(pp, up), optax.apply_updates(dp, ud)), (ps, ds), loss
+
+    def one(key):
+        k1, k2, k3 = jax.random.split(key, 3)
+        pp = {
+            "policy": _init(k1, z.shape[1], 2, hidden, dtype),
+            "log_std": jnp.asarray(np.log(0.1), dtype),
+        }
+        dummy = jnp.zeros((1,), dtype)
+        dp = _Discriminator(hidden).init(k2, z[:1], dummy, dummy)["params"]
+        dp = jax.tree_util.tree_map(lambda a: a.astype(dtype), dp)
+        carry = ((pp, dp), (opt.init(pp), opt.init(dp)), k3)
+        ((pp, dp), _, _), losses = scan_epochs(
+            update, carry, (z, theta, expert), epochs=epochs, batch_size=batch_size
+        )
+        return pp, terms(pp, dp, z, theta, expert)[2], losses
+
+    return jax.vmap(one)(keys)
+
+
+def train_dwbc(
+    key,
+    x,
+    y,
+    expert,
+    *,
+    hidden=(256, 256),
+    alpha: float = DWBC_ALPHA,
+    eta: float = DWBC_ETA,
+    learning_rate: float = 1e-2,
+    epochs: int = 1000,
+    batch_size: int | None = None,
+    schedule: str = "constant",
+    dtype=jnp.float32,
+) -> DWBCResult:
+    """Fit DWBC (module docs) with a labelled expert subset of the data.
+
+    Args:
+        key: a PRNG key, or a batch of ``S`` keys.
+        x: ``(n, d)`` raw inputs; y: ``(n, 2)`` ``(cos θ, sin θ)``.
+        expert: ``(n,)`` bool, True for the labelled expert points :math:`D_e` (the
+            pooled data :math:`D_o` is all ``n`` points). **Labels**: an oracle.
+        hidden: widths of the policy and of the discriminator.
+        alpha, eta: DWBC's weights (the authors' defaults 7.5 and 0.5).
+        learning_rate, epochs, batch_size, schedule, dtype: as :func:`train_ileed`.
+
+    Returns:
+        :class:`DWBCResult`.
+
+    Examples:
+        >>> import jax, numpy as np
+        >>> from levjax import expertise
+        >>> rng = np.random.default_rng(0)
+        >>> x = rng.uniform(-2, 2, (300, 1)); expert = np.arange(300) < 100
+        >>> good = np.arange(300) < 200
+        >>> th = np.where(good, 0.3 * np.tanh(x[:, 0]), rng.uniform(-1.5, 1.5, 300))
+        >>> y = np.stack([np.cos(th), np.sin(th)], 1)
+        >>> res = expertise.train_dwbc(jax.random.PRNGKey(0), x, y, expert, hidden=(16,),
+        ...                            epochs=300)
+        >>> d = np.asarray(res.expert_score); bool(d[100:200].mean() > d[200:].mean())
+        True
+    """
+    keys, batched = _as_key_batch(key)
+    x, y, hidden, batch_size = _check_common(
+        x, y, epochs, learning_rate, batch_size, hidden, schedule
+    )
+    e = _checks.as_array("expert", expert, (1,))
+    if e.shape[0] != x.shape[0] or e.dtype != jnp.bool_:
+        raise ValueError(
+            f"expert must be a ({x.shape[0]},) bool mask, got {e.dtype}{tuple(e.shape)}"
+        )
+    if not bool(jnp.any(e)):
+        raise ValueError("expert must mark at least one point")
+    if not (alpha > 0 and 0 < eta < 1):
+        raise ValueError(f"need alpha > 0 and 0 < eta < 1, got alpha={alpha}, eta={eta}")
+    z, scaler = standardize(x, dtype)
+    theta = _heading(jnp.asarray(y, dtype))
+    pp, score, losses = _dwbc_fit(
+        keys,
+        z,
+        theta,
+        e.astype(dtype),
+        jnp.asarray(learning_rate, dtype),
+        hidden=hidden,
+        epochs=int(epochs),
+        batch_size=batch_size,
+        dtype=jnp.dtype(dtype),
+        schedule=schedule,
+        alpha=float(alpha),
+        eta=float(eta),
+    )
+    return _finish(
+        DWBCResult, batched, keys, scaler, hidden, pp["policy"], expert_score=score, loss=losses
+    )
