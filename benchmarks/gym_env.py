@@ -7,7 +7,8 @@ Both envs drive the 1,000 m straight track with 15 cars and random actions in
 ``[-0.3, 0.3]`` rad (episodes end and autoreset), float32. The baseline is the single
 ``TrackDriveEnv`` stepped in a Python loop (one compiled JAX call per step, as any
 Gymnasium env); the vector env steps all sub-envs in one compiled call. Compile time is
-excluded (one warm-up step each).
+excluded (a warm-up of 1 step for the single env, 200 for the vector env, whose
+autoreset compiles once per padded count of ending sub-envs, a power of two).
 """
 
 from __future__ import annotations
@@ -43,10 +44,12 @@ def vector_rate(n: int, steps: int) -> float:
     envs = TrackDriveVectorEnv(n, num_cars=15)
     envs.reset(seed=0)
     rng = np.random.default_rng(0)
-    actions = rng.uniform(-0.3, 0.3, (steps + 1, n, 1)).astype(np.float32)
-    envs.step(actions[0])
+    warm = 200  # compiles the autoreset for every padded size it meets (powers of two)
+    actions = rng.uniform(-0.3, 0.3, (warm + steps, n, 1)).astype(np.float32)
+    for a in actions[:warm]:
+        envs.step(a)
     t0 = time.perf_counter()
-    for a in actions[1:]:
+    for a in actions[warm:]:
         envs.step(a)
     return n * steps / (time.perf_counter() - t0)
 

@@ -79,10 +79,6 @@ def _step(state, theta, scen, *, track, params, features, penalty):
     return new, sim.features(new, scen, params, features), reward, failed, truncated
 
 
-def _where(mask, a, b):
-    return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
-
-
 class _Core:
     """The compiled reset and step of one configuration, shared by both envs."""
 
@@ -109,12 +105,14 @@ class _Core:
         self.step_batch = jax.jit(jax.vmap(step))
 
         @jax.jit
-        def reset_where(mask, seeds, state, scen):
+        def reset_at(idx, seeds, state, scen):
+            """New episodes for the sub-envs ``idx`` (padded with out-of-range ids, which
+            are dropped); one compile per padded size (powers of two)."""
             s0, sc0, o0 = reset_batch(jax.vmap(jax.random.PRNGKey)(seeds))
-            pick = partial(jax.tree_util.tree_map, lambda a, b: _where(mask, a, b))
-            return pick(s0, state), pick(sc0, scen), o0
+            put = partial(jax.tree_util.tree_map, lambda a, b: a.at[idx].set(b, mode="drop"))
+            return put(state, s0), put(scen, sc0), o0
 
-        self.reset_where = reset_where
+        self.reset_at = reset_at
         self.observation_space = _observation_space(features, sim_params)
         self.action_space = spaces.Box(-MAX_HEADING, MAX_HEADING, (1,), np.float32)
 
@@ -259,14 +257,17 @@ class TrackDriveVectorEnv(VectorEnv):
         term, trunc = np.array(term, bool), np.array(trunc, bool)
         if self._ended.any():
             # NEXT_STEP autoreset: the sub-envs whose episode ended last step start anew
-            # (one fixed-shape call; only their generators are drawn from)
+            # (only their generators are drawn from, and only they are re-sampled)
             idx = np.flatnonzero(self._ended)
-            seeds = np.zeros(self.num_envs, np.uint32)
-            seeds[idx] = [_seed(self._rngs[i]) for i in idx]
-            state, self._scen, o0 = c.reset_where(
-                jnp.asarray(self._ended), jnp.asarray(seeds), state, self._scen
+            m = min(self.num_envs, 1 << int(idx.size - 1).bit_length())  # padded size
+            pad = np.full(m, self.num_envs, np.int32)
+            pad[: idx.size] = idx
+            seeds = np.zeros(m, np.uint32)
+            seeds[: idx.size] = [_seed(self._rngs[i]) for i in idx]
+            state, self._scen, o0 = c.reset_at(
+                jnp.asarray(pad), jnp.asarray(seeds), state, self._scen
             )
-            obs[idx], r[idx], term[idx], trunc[idx] = _obs(o0)[idx], 0.0, False, False
+            obs[idx], r[idx], term[idx], trunc[idx] = _obs(o0)[: idx.size], 0.0, False, False
         self._state = state
         self._ended = term | trunc
         return obs, r, term, trunc, {}
