@@ -103,22 +103,22 @@ def _episodes(per_demonstrator: int, num_counts: int = 1) -> int:
 
 
 def _drive(fn, params, scen, keys, exec_noise, *, track, sim_params, rho, features, T, info):
-    def one(pp, sc, k, sd):
-        return sim.rollout(
-            fn,
-            pp,
-            sc,
-            track,
-            sim_params,
-            features=features,
-            key=k,
-            exec_noise=sd,
-            noise_corr=rho,
-            horizon=T,
-            step_info=info,
-        )
-
-    return jax.vmap(one)(params, scen, keys, exec_noise)
+    """One rollout per demonstrator-episode: params, scenarios, keys and noise levels
+    all batched on their leading axis."""
+    return sim.rollout_batch(
+        fn,
+        params,
+        scen,
+        track,
+        sim_params,
+        features=features,
+        keys=keys,
+        exec_noise=exec_noise,
+        noise_corr=rho,
+        policy_axis=0,
+        horizon=T,
+        step_info=info,
+    )
 
 
 def _pick(key, traj, D, per_demonstrator):

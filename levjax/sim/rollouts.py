@@ -139,14 +139,15 @@ def rollout_batch(
 ) -> Trajectory:
     """:func:`rollout` vmapped over a batch of scenarios (leading axis ``B``).
 
-    ``keys`` ``(B, 2)`` gives each rollout its own noise; ``policy_axis=0`` also batches
+    ``keys`` ``(B, 2)`` gives each rollout its own noise, and ``exec_noise`` may be a
+    ``(B,)`` array (each rollout its own noise level); ``policy_axis=0`` also batches
     ``policy_params`` (e.g. one trained network per seed, one demonstrator per rollout).
     Returns a :class:`Trajectory` with leading axes ``(B, T)``. Jit it at the call site
     (``jax.jit(rollout_batch, static_argnums=(0,), static_argnames=("features",))``) or use
     :func:`make_batched_rollout`.
     """
 
-    def one(pp, sc, k):
+    def one(pp, sc, k, sd):
         return rollout(
             policy_fn,
             pp,
@@ -155,17 +156,19 @@ def rollout_batch(
             params,
             features=features,
             key=k,
-            exec_noise=exec_noise,
+            exec_noise=sd,
             noise_corr=noise_corr,
             horizon=horizon,
             step_info=step_info,
         )
 
+    noise_axis = 0 if jnp.ndim(exec_noise) else None
     if keys is None:
-        return jax.vmap(lambda pp, sc: one(pp, sc, None), in_axes=(policy_axis, 0))(
-            policy_params, scenarios
-        )
-    return jax.vmap(one, in_axes=(policy_axis, 0, 0))(policy_params, scenarios, keys)
+        return jax.vmap(
+            lambda pp, sc, sd: one(pp, sc, None, sd), in_axes=(policy_axis, 0, noise_axis)
+        )(policy_params, scenarios, exec_noise)
+    in_axes = (policy_axis, 0, 0, noise_axis)
+    return jax.vmap(one, in_axes=in_axes)(policy_params, scenarios, keys, exec_noise)
 
 
 def make_batched_rollout(
