@@ -4,7 +4,9 @@
     python benchmarks/simulator.py --quick   # batch 1,024 only
 
 Every rollout drives a safe demonstrator (``sim.driver_policy``) over a 1,000 m track
-with 30 static cars for the whole episode (501 steps at 10 Hz), float32. The baseline is
+with 30 static cars for the whole episode (501 steps at 10 Hz), float32, once on one CPU
+device and once spread over one CPU device per core (``make_batched_rollout(devices=)``;
+the script asks XLA for ``os.cpu_count()`` host devices before JAX starts). The baseline is
 the same simulator on the straight track written as a plain NumPy loop over rollouts
 and time steps (vectorised over cars only), timed on a few rollouts and scaled; its
 trajectories are checked against the JAX ones. Compile time is printed apart.
@@ -17,8 +19,11 @@ import os
 import sys
 import time
 
-import jax
-import numpy as np
+# one CPU device per core, for the spread rows (must be set before JAX starts)
+os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(__file__))
 from _util import table  # noqa: E402
@@ -81,19 +86,41 @@ def numpy_rollout(dp, car_s, car_lane, car_valid, start_lane, T, length):
     return out
 
 
+def every_car_rollout(policy_fn, pp, scenario, track, T):
+    """The rollout before per-lane sorted stations (features and collisions from every
+    car each step, env.features / env.step): the in-run baseline of the JAX rows."""
+    from jax import lax
+
+    from levjax.sim import env
+
+    def body(state, _):
+        feat = env.features(state, scenario, P, "front")
+        act = policy_fn(pp, feat)
+        theta = jax.numpy.arctan2(act[1], act[0])
+        executed = jax.numpy.stack([jax.numpy.cos(theta), jax.numpy.sin(theta)])
+        new = env.step(state, executed, scenario, track, P)
+        return new, (jax.numpy.stack([state.s, state.d, state.psi]), feat, act)
+
+    return lax.scan(body, env.reset(scenario), None, length=T)[1]
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="batch 1,024 only")
     args = ap.parse_args(argv)
     batches = [1024] if args.quick else [1024, 8192]
     driver = sim.sample_demonstrators(jax.random.PRNGKey(0), {"safe": 1})
-    run = sim.make_batched_rollout(sim.driver_policy)
+    runs = {1: sim.make_batched_rollout(sim.driver_policy)}
+    if len(jax.devices()) > 1:
+        runs[len(jax.devices())] = sim.make_batched_rollout(
+            sim.driver_policy, devices=jax.devices()
+        )
     dp1 = jax.tree_util.tree_map(lambda a: a[0], driver)
     rows = []
     base_rate = None
     for name, track in (("straight", sim.straight(1000.0)), ("curved", sim.curved(1000.0))):
         T = sim.num_steps(track, P)
-        for B in batches:
+        for B, (ndev, run) in [(B, r) for B in batches for r in runs.items()]:
             sc = sim.sample_scenarios(jax.random.PRNGKey(B), B, 30, track)
             t0 = time.perf_counter()
             jax.block_until_ready(run(dp1, sc, track))
@@ -103,6 +130,19 @@ def main(argv=None):
             dt = time.perf_counter() - t0
             rate = B * T / dt
             note = ""
+            if ndev == 1:
+                old = jax.jit(
+                    jax.vmap(
+                        lambda sc, track=track, T=T: every_car_rollout(
+                            sim.driver_policy, dp1, sc, track, T
+                        )
+                    )
+                )
+                jax.block_until_ready(old(sc))
+                t0 = time.perf_counter()
+                jax.block_until_ready(old(sc))
+                old_dt = time.perf_counter() - t0
+                note = f"{old_dt / dt:.2f}x the every-car rollout; "
             if name == "straight" and base_rate is None:
                 k = 4
                 npd = {
@@ -127,7 +167,7 @@ def main(argv=None):
                 diffs = np.concatenate(
                     [np.abs(np.asarray(tr.states[i]) - ref[i]).ravel() for i in range(k)]
                 )
-                note = (
+                note += (
                     f"vs NumPy: median |diff| {np.median(diffs):.0e}, max {diffs.max():.2f} "
                     "(float32 vs float64 can start a lane change one step apart)"
                 )
@@ -135,6 +175,7 @@ def main(argv=None):
                 [
                     name,
                     f"{B:,}",
+                    str(ndev),
                     f"{first - dt:.1f}",
                     f"{dt:.2f}",
                     f"{rate / 1e6:.2f} M",
@@ -152,6 +193,7 @@ def main(argv=None):
             [
                 "track",
                 "batch",
+                "devices",
                 "compile s",
                 "run s",
                 "ego-steps/s",

@@ -1,3 +1,4 @@
+import os
 import subprocess
 import sys
 
@@ -405,3 +406,141 @@ def test_car_count_cap_is_exported_and_explained():
             num_cars=(35,),
             key=jax.random.PRNGKey(0),
         )
+
+
+def _reference_driver(params, feat):
+    """driver_policy as it was (argmin over the stacked front distances)."""
+    f_left, f_centre, f_right, dev = feat[0], feat[1], feat[2], feat[3]
+    blocked = f_centre < params.threshold
+    left_better = (f_left > f_right) | ((f_left == f_right) & params.prefer_left)
+    go_left = blocked & left_better & (f_left > f_centre)
+    go_right = blocked & ~left_better & (f_right > f_centre)
+    careful = jnp.where(go_left, trk.LANE_WIDTH, jnp.where(go_right, -trk.LANE_WIDTH, 0.0))
+    careful = careful - params.offset
+    front = jnp.stack([f_left, f_centre, f_right])
+    seen = (front > 0) & (front < P.sensor_range - 0.1)
+    nearest = jnp.argmin(jnp.where(seen, front, jnp.inf))
+    lanes = jnp.array([trk.LANE_WIDTH, 0.0, -trk.LANE_WIDTH])
+    attack = jnp.where(jnp.any(seen), lanes[nearest], 0.0)
+    target = jnp.where(params.mode == sim.AGGRESSIVE, attack, careful)
+    theta = jnp.clip(
+        jnp.arctan2(target - dev, params.lookahead), -params.max_angle, params.max_angle
+    )
+    return jnp.stack([jnp.cos(theta), jnp.sin(theta)])
+
+
+def _odd_scenarios(track):
+    """Hand-made layouts the random ones never produce: two cars of a lane within a
+    metre, cars behind the start, invalid slots among valid ones, a car off the lanes."""
+    cars = [(80.0, 1), (80.5, 1), (81.0, 2), (-10.0, 0), (150.0, 0), (152.0, 0), (300.0, 5)]
+    scs = [
+        sim.make_scenario(cars[:k], lane, max_cars=10, start_d=dd)
+        for k, lane, dd in [(7, 1, 0.0), (3, 0, 1.0), (0, 2, 0.0), (5, 0, -1.0)]
+    ]
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *scs)
+
+
+@pytest.mark.parametrize("name", ["straight", "curved"])
+def test_rollout_features_and_collisions_equal_every_car(name):
+    """A rollout finds the nearest cars through per-lane sorted stations; along its own
+    trajectory, every feature vector and collision flag equals env.features /
+    env.collides computed from every car, bit for bit (random layouts with noise and
+    all three kinds of drivers, odd hand-made layouts, and a wild policy that sways
+    and turns back)."""
+    track = sim.straight(500.0) if name == "straight" else sim.curved(500.0)
+    rand = sim.sample_scenarios(
+        jax.random.PRNGKey(3), 12, 14, track, max_cars=16, start_offset=1.0, start_heading=0.3
+    )
+    odd = _odd_scenarios(track)
+
+    def widen(a, b):
+        if a.ndim < 2:
+            return a
+        return jnp.concatenate([a, jnp.zeros((a.shape[0], b.shape[1] - a.shape[1]), a.dtype)], 1)
+
+    scs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([b, widen(a, b)]), odd, rand)
+    n = scs.start_lane.shape[0]
+    drv = sim.sample_demonstrators(
+        jax.random.PRNGKey(1), {"safe": 6, "inexperienced": 5, "aggressive": 5}
+    )
+    keys = jax.random.split(jax.random.PRNGKey(5), n)
+
+    def wild(p, f):
+        return jnp.array([jnp.cos(2.5 * jnp.sin(f[3] + f[1])), 1.0])
+
+    feats_of = jax.vmap(jax.vmap(env.features, (0, None, None, None)), (0, 0, None, None))
+    hits_of = jax.vmap(jax.vmap(env.collides, (0, None, None)), (0, 0, None))
+    seen = []
+    for features in ("front", "front_back"):
+        for pol in (sim.driver_policy, wild):
+            tr = sim.rollout_batch(
+                pol,
+                drv,
+                scs,
+                track,
+                features=features,
+                keys=keys,
+                exec_noise=0.1,
+                noise_corr=0.8,
+                policy_axis=0,
+            )
+            st = np.asarray(tr.states)
+            z = jnp.zeros(st.shape[:2], bool)
+            states = env.State(st[..., 0], st[..., 1], st[..., 2], z, z, z)
+            want = feats_of(states, scs, P, features)
+            np.testing.assert_array_equal(np.asarray(tr.features), np.asarray(want))
+            nxt = jax.tree_util.tree_map(lambda a: a[:, 1:], states)
+            act = np.asarray(tr.active)[:, :-1]
+            hits = np.asarray(hits_of(nxt, scs, P))
+            np.testing.assert_array_equal(np.asarray(tr.collision)[:, :-1], hits & act)
+            seen.append(np.asarray(tr.collision).any(1))
+    seen = np.concatenate(seen)
+    assert seen.any() and not seen.all()  # collisions and clean runs both occurred
+
+
+def test_driver_policy_equals_the_argmin_version():
+    """The elementwise nearest-car choice equals the argmin over the stacked distances,
+    ties and unseen lanes included."""
+    drv = sim.sample_demonstrators(jax.random.PRNGKey(2), {"safe": 4, "aggressive": 4})
+    grid = jnp.array([0.0, 5.0, 12.0, 12.0, 39.95, 40.0])
+    f = jnp.stack(jnp.meshgrid(grid, grid, grid, jnp.array([-0.4, 0.0, 0.7])), -1).reshape(-1, 4)
+    new = jax.vmap(jax.vmap(sim.driver_policy, (None, 0)), (0, None))(drv, f)
+    ref = jax.vmap(jax.vmap(_reference_driver, (None, 0)), (0, None))(drv, f)
+    np.testing.assert_array_equal(np.asarray(new), np.asarray(ref))
+
+
+def test_rollouts_spread_over_devices_equal_one_device():
+    """make_batched_rollout(devices=...) over 2 CPU devices (a fresh process with
+    --xla_force_host_platform_device_count=2) equals the one-device batch: an odd batch
+    (padded), per-rollout noise levels and one demonstrator per rollout."""
+    code = """
+import jax
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp, numpy as np
+from levjax import sim
+assert len(jax.devices()) == 2
+for track in (sim.straight(300.0), sim.curved(300.0)):
+    scs = sim.sample_scenarios(jax.random.PRNGKey(0), 7, 4, track)
+    drv = sim.sample_demonstrators(jax.random.PRNGKey(1), {"safe": 3, "inexperienced": 2,
+                                                           "aggressive": 2})
+    keys = jax.random.split(jax.random.PRNGKey(2), 7)
+    noise = jnp.linspace(0.0, 0.1, 7)
+    one = sim.make_batched_rollout(sim.driver_policy, policy_axis=0)
+    two = sim.make_batched_rollout(sim.driver_policy, policy_axis=0, devices=jax.devices())
+    a = one(drv, scs, track, keys=keys, exec_noise=noise)
+    b = two(drv, scs, track, keys=keys, exec_noise=noise)
+    assert b.states.shape == a.states.shape
+    np.testing.assert_allclose(np.asarray(b.states), np.asarray(a.states), rtol=0, atol=1e-9)
+    for f in ("collision", "off_road", "active"):
+        np.testing.assert_array_equal(np.asarray(getattr(b, f)), np.asarray(getattr(a, f)))
+    assert np.asarray(a.collision).any()
+print("ok")
+"""
+    env_vars = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env_vars, timeout=300
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "ok"
+    with pytest.raises(ValueError, match="policy_axis"):
+        sim.make_batched_rollout(sim.driver_policy, policy_axis=1, devices=jax.devices())

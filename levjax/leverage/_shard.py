@@ -10,6 +10,7 @@ import jax
 import numpy as np
 from jax import lax
 
+from levjax._sharding import shard_map as _shard_map
 from levjax.leverage._ascent import _STATIC, _optimize_core
 
 __all__: list[str] = []
@@ -46,14 +47,3 @@ def _sharded_fn(devices: tuple, static: tuple):
         return _shard_map(partial(run, shared), mesh, spec)(*arrays)
 
     return jax.jit(fn)
-
-
-def _shard_map(fn, mesh, spec):
-    """``shard_map`` without the replication check (the per-shard work is a plain vmap;
-    the ascent's while-loop carries start unvarying, which that check rejects)."""
-    sm = getattr(jax, "shard_map", None)
-    if sm is not None:
-        return sm(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
-    from jax.experimental.shard_map import shard_map as sm_old  # older JAX
-
-    return sm_old(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_rep=False)

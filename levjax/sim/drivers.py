@@ -113,11 +113,18 @@ def driver_policy(params: DriverParams, feat, key=None, step=None):
     go_right = blocked & ~left_better & (f_right > f_centre)
     careful = jnp.where(go_left, LANE_WIDTH, jnp.where(go_right, -LANE_WIDTH, 0.0))
     careful = careful - params.offset
-    # Aggressive: towards the lane of the nearest visible car ahead.
-    front = jnp.stack([f_left, f_centre, f_right])
-    seen = (front > 0) & (front < _SEEN_BELOW)
-    nearest = jnp.argmin(jnp.where(seen, front, jnp.inf))
-    attack = jnp.where(jnp.any(seen), jnp.array([LANE_WIDTH, 0.0, -LANE_WIDTH])[nearest], 0.0)
+
+    # Aggressive: towards the lane of the nearest visible car ahead (the first of equals
+    # on ties, left before centre before right; elementwise, no argmin over a stack:
+    # that reduction was a large part of a rollout step's time on CPU).
+    def seen(f):
+        return jnp.where((f > 0) & (f < _SEEN_BELOW), f, jnp.inf)
+
+    s_left, s_centre, s_right = seen(f_left), seen(f_centre), seen(f_right)
+    pick_left = (s_left <= s_centre) & (s_left <= s_right)
+    pick_centre = s_centre <= s_right
+    attack = jnp.where(pick_left, LANE_WIDTH, jnp.where(pick_centre, 0.0, -LANE_WIDTH))
+    attack = jnp.where(jnp.isinf(jnp.minimum(jnp.minimum(s_left, s_centre), s_right)), 0.0, attack)
     target = jnp.where(params.mode == AGGRESSIVE, attack, careful)
     theta = jnp.clip(
         jnp.arctan2(target - dev, params.lookahead), -params.max_angle, params.max_angle

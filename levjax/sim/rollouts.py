@@ -7,19 +7,26 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
+from levjax._sharding import shard_map
 from levjax.sim.env import (
     DEFAULT_PARAMS,
     Scenario,
     SimParams,
     Trajectory,
+    _collides_near,
+    _features_near,
+    _finish,
+    _lane_stations,
+    _move,
+    _near,
+    _seek,
     feature_dim,
     num_steps,
     reset,
-    step,
 )
-from levjax.sim.env import features as observe
 from levjax.sim.track import Track, lane_centre, lane_of
 
 __all__ = ["PolicyFn", "make_batched_rollout", "rollout", "rollout_batch"]
@@ -87,10 +94,11 @@ def rollout(
     keys = jax.random.split(jax.random.PRNGKey(0) if key is None else key, T)
 
     rho = jnp.asarray(noise_corr, dtype)
+    stations = _lane_stations(scenario)  # sorted once: the cars are static
 
     def body(carry, inputs):
-        (state, prev), (k, t) = carry, inputs
-        feat = observe(state, scenario, params, features)
+        (state, prev, near), (k, t) = carry, inputs
+        feat = _features_near(state, near, params, features)
         if step_info:
             act = policy_fn(policy_params, feat, key=jax.random.fold_in(k, 1), step=t)
         else:
@@ -103,7 +111,12 @@ def rollout(
             fresh = exec_noise * jax.random.normal(k, (), dtype)
             noise = rho * prev + jnp.sqrt(1.0 - rho**2) * fresh
         executed = jnp.stack([jnp.cos(theta + noise), jnp.sin(theta + noise)])
-        new = step(state, executed, scenario, track, params)
+        moved = _move(state, executed, track, params)
+        moved_near = _seek(stations, near, moved.s)
+        new = _finish(state, moved, _collides_near(moved, moved_near, params), track)
+        new_near = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(state.done, a, b), near, moved_near
+        )
         active = ~state.done
         lane_dev = state.d - lane_centre(lane_of(state.d))
         out = (
@@ -115,10 +128,12 @@ def rollout(
             lane_dev,
             active,
         )
-        return (new, noise), out
+        return (new, noise, new_near), out
 
     steps = jnp.arange(T, dtype=jnp.int32)
-    _, outs = lax.scan(body, (reset(scenario, dtype), jnp.zeros((), dtype)), (keys, steps))
+    start = reset(scenario, dtype)
+    init = (start, jnp.zeros((), dtype), _near(stations, start.s))
+    _, outs = lax.scan(body, init, (keys, steps))
     return Trajectory(*outs)
 
 
@@ -172,17 +187,46 @@ def rollout_batch(
 
 
 def make_batched_rollout(
-    policy_fn: PolicyFn, *, features: str = "front", policy_axis=None, step_info: bool = False
+    policy_fn: PolicyFn,
+    *,
+    features: str = "front",
+    policy_axis=None,
+    step_info: bool = False,
+    devices=None,
 ):
     """A compiled batched rollout for one policy function.
 
     Returns ``run(policy_params, scenarios, track, params=SimParams(), keys=None,
     exec_noise=0.0) -> Trajectory`` (leading axes ``(B, T)``); compiled once per shape.
+
+    ``devices`` (e.g. ``jax.devices()``) spreads the batch over several devices with
+    ``shard_map``, each running its share of the rollouts (the batch is padded to a
+    multiple of their number and the padding dropped again). The trajectories equal the
+    one-device ones up to floating-point rounding: the sharded program is compiled on its
+    own (measured: identical on the straight track, within 2e-12 m in float64 on the
+    curved one, every collision and off-road flag the same). XLA runs one rollout batch
+    on about one CPU core, so on a CPU machine this is how to use all cores: start Python
+    with
+    ``XLA_FLAGS=--xla_force_host_platform_device_count=<cores>`` to get one CPU device per
+    core (a process-level setting, the caller's choice; benchmarks/simulator.py shows the
+    gain).
+
+    Examples:
+        >>> import jax
+        >>> from levjax import sim
+        >>> track = sim.straight(200.0)
+        >>> scs = sim.sample_scenarios(jax.random.PRNGKey(0), 3, 2, track)
+        >>> driver = sim.DriverParams.typical("safe")
+        >>> one = sim.make_batched_rollout(sim.driver_policy)(driver, scs, track)
+        >>> spread = sim.make_batched_rollout(sim.driver_policy, devices=jax.devices())
+        >>> bool((spread(driver, scs, track).states == one.states).all())
+        True
     """
     feature_dim(features)
+    if devices is not None and policy_axis not in (None, 0):
+        raise ValueError(f"with devices, policy_axis must be None or 0, got {policy_axis}")
 
-    @partial(jax.jit, static_argnames=("T",))
-    def _run(policy_params, scenarios, track, params, keys, exec_noise, T):
+    def batch(policy_params, scenarios, track, params, keys, exec_noise, T):
         return rollout_batch(
             policy_fn,
             policy_params,
@@ -197,9 +241,56 @@ def make_batched_rollout(
             step_info=step_info,
         )
 
+    if devices is None:
+        _run = jax.jit(batch, static_argnames=("T",))
+    else:
+        _run = _spread(batch, tuple(devices), policy_axis)
+
     def run(policy_params, scenarios, track, params=DEFAULT_PARAMS, keys=None, exec_noise=0.0):
         return _run(
             policy_params, scenarios, track, params, keys, exec_noise, num_steps(track, params)
         )
+
+    return run
+
+
+def _spread(batch, devices, policy_axis):
+    """``batch`` sharded over ``devices`` along the rollout axis (padded to a multiple)."""
+    from jax.sharding import Mesh
+    from jax.sharding import PartitionSpec as Spec
+
+    mesh = Mesh(np.array(devices), ("rollouts",))
+    n = len(devices)
+
+    @partial(jax.jit, static_argnames=("T",))
+    def run(policy_params, scenarios, track, params, keys, exec_noise, T):
+        B = scenarios.start_lane.shape[0]
+        pad = -B % n
+
+        def grow(a):  # repeat the last rollout's inputs into the padding
+            return jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
+
+        noise_batched = jnp.ndim(exec_noise) > 0
+        batched = {
+            "scenarios": scenarios,
+            "keys": keys,
+            "exec_noise": exec_noise if noise_batched else None,
+            "policy_params": policy_params if policy_axis == 0 else None,
+        }
+        batched = jax.tree_util.tree_map(grow, batched)
+
+        def shard(b):
+            return batch(
+                b["policy_params"] if policy_axis == 0 else policy_params,
+                b["scenarios"],
+                track,
+                params,
+                b["keys"],
+                b["exec_noise"] if noise_batched else exec_noise,
+                T,
+            )
+
+        out = shard_map(shard, mesh, Spec("rollouts"))(batched)
+        return jax.tree_util.tree_map(lambda a: a[:B], out)
 
     return run
