@@ -10,7 +10,7 @@ OUT    ?= out
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[plot,progress,dev,docs,gym]'
+	$(PY) -m pip install --quiet -e '.[plot,progress,dev,docs,gym,bench]'
 	touch $(STAMP)
 
 demo: $(STAMP)

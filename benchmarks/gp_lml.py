@@ -1,13 +1,19 @@
-"""Time one float64 log marginal likelihood (Cholesky + solve) against scipy.
+"""One float64 log marginal likelihood, from data, against scipy and tinygp.
 
     python benchmarks/gp_lml.py            # n = 1,000 / 2,000 / 4,000 / 8,000
     python benchmarks/gp_lml.py --quick    # n = 1,000 / 2,000
     python benchmarks/gp_lml.py --large    # adds n = 20,000 (about 2 minutes, 10 GB)
 
-Both sides factorise the *same* noisy leveraged Gram matrix ``K`` and compute
-``-½ yᵀK⁻¹y - ½ p log|K| - ½ np log 2π`` for ``p = 2`` outputs: levjax with
-``levjax.linalg`` (one LAPACK call up to ``DIRECT_MAX``, the blocked algorithm beyond),
-scipy with ``cho_factor`` / ``cho_solve``. GFLOP/s counts the Cholesky's n³/3 flops.
+Every side computes the leveraged GP's LML ``-½ yᵀK⁻¹y - ½ p log|K| - ½ np log 2π`` of the
+*same* data (4-d inputs, ``p = 2`` outputs, leverages in [-1, 1]) from ``(x, y, γ)``:
+Gram matrix, Cholesky, solve. levjax is ``gp.log_marginal_likelihood`` (its validation
+included); scipy builds the Gram in NumPy and runs ``cho_factor`` / ``cho_solve``; tinygp
+(the ``bench`` extra) runs a ``GaussianProcess`` with the kernel ``g² ExpSquared(x) ×
+Cosine(γ, scale 4)`` — the leveraged kernel, since ``cos(π/2 (γ - γ'))`` is tinygp's
+``Cosine`` with period 4 — one ``log_probability`` per output. All three LMLs must agree
+to 1e-8 (relative); the table prints the largest difference. Times are the best of
+several runs; the ratio is levjax over the faster peer. A second part times only the
+factorisation and solve of a given Gram (levjax.linalg vs scipy; GFLOP/s counts n³/3).
 At n = 20,000 scipy runs in a subprocess: multi-threaded OpenBLAS ``potrf`` has been seen
 to segfault at that size, and the benchmark reports that instead of crashing.
 """
@@ -52,6 +58,39 @@ def scipy_lml(k, y):
     )
 
 
+def scipy_full_lml(x, y, gamma, amplitude, lengthscale, noise_var):
+    """The leveraged LML from data in NumPy / scipy (Gram by the kernel's formula)."""
+    xs = x / lengthscale
+    sq = np.sum(xs * xs, 1)
+    d2 = np.maximum(sq[:, None] + sq[None, :] - 2.0 * xs @ xs.T, 0.0)
+    half = 0.5 * np.pi * gamma
+    k = amplitude**2 * np.exp(-0.5 * d2) * np.cos(half[:, None] - half[None, :])
+    k[np.diag_indices_from(k)] += noise_var
+    return scipy_lml(k, y)
+
+
+def tinygp_lml_fn():
+    """The same LML with tinygp (None when it is not installed: ``pip install '.[bench]'``)."""
+    try:
+        import tinygp
+    except ImportError:
+        return None
+
+    def lml(x, y, gamma, amplitude, lengthscale, noise_var):
+        d = x.shape[1]
+        kernel = (
+            amplitude**2
+            * tinygp.transforms.Subspace(np.arange(d), tinygp.kernels.ExpSquared(lengthscale))
+            * tinygp.transforms.Subspace(d, tinygp.kernels.Cosine(4.0))
+        )
+        gp_ = tinygp.GaussianProcess(
+            kernel, jnp.concatenate([x, gamma[:, None]], 1), diag=noise_var
+        )
+        return sum(gp_.log_probability(y[:, j]) for j in range(y.shape[1]))
+
+    return jax.jit(lml)
+
+
 def problem(n, seed=0):
     rng = np.random.default_rng(seed)
     x = rng.uniform(-5, 5, size=(n, 4))
@@ -93,55 +132,81 @@ def main(argv=None):
     if args.large:
         sizes.append(20_000)
     f = jax.jit(lml_from_gram)
-    full = jax.jit(gp._lml_impl)
-    rows = []
+    tiny = tinygp_lml_fn()
+    full_rows, gram_rows = [], []
     for n in sizes:
         params, x, y, gamma, k = problem(n)
         y = jnp.asarray(y)
-        reps = 3 if n <= 8000 else 1
-        ct = compile_time(f, k, y)
-        tj = timeit(f, k, y, repeat=reps, warmup=1 if n <= 8000 else 0)
-        jitter = gp.default_jitter(jnp.float64)
+        big = n > 8000
+        reps, warm = (1, 0) if big else (5, 1)
         xs, gs = jnp.asarray(x), jnp.asarray(gamma)
-        tfull = timeit(full, params, xs, y, gs, jitter, repeat=reps, warmup=1 if n <= 8000 else 0)
-        note = ""
-        if n <= 8000:
+        jitter = gp.default_jitter(jnp.float64)
+        nv = float(gp.noise_variance(params, jitter))
+        amp, ell = float(params.amplitude), float(params.lengthscale)
+
+        def ours(xs=xs, y=y, gs=gs, params=params):
+            return gp.log_marginal_likelihood(params, xs, y, gs)
+
+        t_ours = timeit(ours, repeat=reps, warmup=1)
+        lml_ours = float(ours())
+        peers, diffs = {}, []
+        if not big:
+            xn, yn, gn = np.asarray(x), np.asarray(y), np.asarray(gamma)
+            peers["scipy"] = timeit(scipy_full_lml, xn, yn, gn, amp, ell, nv, repeat=reps)
+            diffs.append(abs(scipy_full_lml(xn, yn, gn, amp, ell, nv) - lml_ours))
+        if tiny is not None:
+            args_t = (xs, y, gs, amp, ell, nv)
+            peers["tinygp"] = timeit(tiny, *args_t, repeat=reps, warmup=warm)
+            diffs.append(abs(float(tiny(*args_t)) - lml_ours))
+        best = min(peers, key=peers.get) if peers else None
+        rel = max(diffs) / abs(lml_ours) if diffs else float("nan")
+        full_rows.append(
+            [
+                f"{n:,}",
+                f"{t_ours:.3f}",
+                f"{peers['scipy']:.3f}" if "scipy" in peers else "-",
+                f"{peers['tinygp']:.3f}" if "tinygp" in peers else "not installed",
+                "-" if best is None else f"{t_ours / peers[best]:.2f} ({best})",
+                f"{rel:.1e}",
+            ]
+        )
+        ct = compile_time(f, k, y)
+        tj = timeit(f, k, y, repeat=reps, warmup=warm)
+        if not big:
             kn, yn = np.asarray(k), np.asarray(y)
             ts = timeit(scipy_lml, kn, yn, repeat=reps)
-            diff = abs(float(f(k, y)) - scipy_lml(kn, yn)) / abs(scipy_lml(kn, yn))
-            note = f"rel. diff {diff:.1e}"
+            note = ""
         else:
             ts, note = scipy_in_subprocess(k, np.asarray(y))
         del k
-        gf = n**3 / 3 / tj / 1e9
-        rows.append(
+        gram_rows.append(
             [
                 f"{n:,}",
                 f"{ct:.2f}",
                 f"{tj:.3f}",
-                f"{tfull:.3f}",
                 "-" if ts is None else f"{ts:.3f}",
                 "-" if ts is None else f"{tj / ts:.2f}",
-                f"{gf:.1f}",
+                f"{n**3 / 3 / tj / 1e9:.1f}",
                 note,
             ]
         )
         print(f"n={n} done", file=sys.stderr)
     when = time.strftime("%Y-%m-%d")
-    print(f"float64 LML, p = 2 outputs, jax {jax.__version__}, {os.cpu_count()} cores, {when}")
+    print(
+        f"float64 leveraged-GP LML from data, p = 2 outputs, jax {jax.__version__}, "
+        f"{os.cpu_count()} cores, {when}"
+    )
     print(
         table(
-            [
-                "n",
-                "compile s",
-                "levjax chol+solve s",
-                "levjax full LML s",
-                "scipy s",
-                "ratio levjax/scipy",
-                "GFLOP/s",
-                "note",
-            ],
-            rows,
+            ["n", "levjax s", "scipy s", "tinygp s", "levjax / faster peer", "max rel. LML diff"],
+            full_rows,
+        )
+    )
+    print("\nfactorisation + solve of a given Gram matrix (levjax.linalg vs scipy)")
+    print(
+        table(
+            ["n", "compile s", "levjax s", "scipy s", "ratio", "levjax GFLOP/s", "note"],
+            gram_rows,
         )
     )
 

@@ -24,8 +24,21 @@ def _scaled(x, lengthscale):
     return x / jnp.asarray(lengthscale, x.dtype)
 
 
+#: Up to this many input dimensions :func:`sq_dist` sums squared differences directly
+#: (one fused pass, exact, no cancellation); beyond it uses the matrix-product form.
+DIRECT_DIMS = 16
+
+
 def sq_dist(x1, x2):
-    """Pairwise squared Euclidean distances ``(n1, n2)`` (matmul form, clipped at zero)."""
+    """Pairwise squared Euclidean distances ``(n1, n2)``.
+
+    For ``d <= DIRECT_DIMS`` inputs the sum of squared coordinate differences, which XLA
+    fuses with whatever follows (the kernel's ``exp``) into one pass over the ``n1 x n2``
+    output: on CPU, a matrix product with an inner dimension of 4 is slower than that
+    whole pass. Wider inputs use ``|x|² + |x'|² - 2 x·x'`` (one GEMM), clipped at zero.
+    """
+    if x1.shape[-1] <= DIRECT_DIMS:
+        return jnp.sum(jnp.square(x1[:, None, :] - x2[None, :, :]), axis=-1)
     n1 = jnp.sum(x1 * x1, axis=-1)
     n2 = jnp.sum(x2 * x2, axis=-1)
     return jnp.maximum(n1[:, None] + n2[None, :] - 2.0 * (x1 @ x2.T), 0.0)
