@@ -1,16 +1,27 @@
 """Leveraged-DNN training speed at the paper's largest setting, and GP policy throughput.
 
-    python benchmarks/training.py           # 20,000 x 7-d, 512x512 tanh, 1,000 epochs
-    python benchmarks/training.py --quick   # 100 epochs (times scaled to 1,000 as well)
+    python benchmarks/training.py           # recipes + the epoch loop, 1,000 epochs
+    python benchmarks/training.py --quick   # the paper recipe at 100 epochs only
 
-Training: Adam (lr 0.01) on the leveraged cost, float32, full batch and minibatches of
-256, through :func:`levjax.nn.train` (epochs inside jitted ``lax.scan`` chunks). The
-baseline is the bare loop a user writes first: one jitted flax/optax step per epoch
-(per minibatch) called from Python, timed on the same data in the same run. Achieved
-GFLOP/s (matmul flops of forward + backward) is set against this machine's float32
-matrix-multiply rate measured here (a 2,048 x 2,048 x 2,048 GEMM).
+**Time to the paper recipe's held-out loss.** 20,000 demonstrations of 20 simulated
+demonstrators per partition (10 partitions of 2,000, 7-d features, the pipeline's
+collection settings), leverages from the true modes (safe +1, inexperienced +0.5,
+aggressive -1), a 512 x 512 tanh network, float32. One demonstrator in five (4 per
+partition, every mode among them) is held out. The paper recipe (Adam 0.01, full batch,
+1,000 epochs) sets the target: its leveraged loss on the held-out demonstrators. The
+pipeline's default recipe (``levjax.experiment.Config``: minibatches of 512, Adam 3e-3
+with a cosine decay over at most 60 epochs, early stopping with patience 10 on the
+held-out loss) and two neighbours of it (sensitivity) then run with that validation
+set, and the table gives the time until their held-out loss first reaches the target.
+Compile time is excluded (each recipe is compiled on a 2-epoch run first).
 
-GP policy: posterior-mean queries per second of a GP policy on n = 4,000 training
+**The epoch loop.** Full batch and minibatches of 256 through :func:`levjax.nn.train`
+(epochs inside jitted ``lax.scan`` chunks) against the bare loop a user writes first: one
+jitted flax/optax step per epoch (per minibatch) called from Python, on the same data in
+the same run. Achieved GFLOP/s (matmul flops of forward + backward) is set against this
+machine's float32 and bfloat16 matrix-multiply rates measured here (2,048³ GEMMs).
+
+**GP policy:** posterior-mean queries per second of a GP policy on n = 4,000 training
 points (:func:`levjax.baselines.apply_gp`), against scikit-learn's
 ``GaussianProcessRegressor.predict`` with the same kernel and weights.
 """
@@ -33,9 +44,9 @@ from _util import table, timeit  # noqa: E402
 from levjax import baselines, gp, nn  # noqa: E402
 
 
-def matmul_rate(size=2048):
-    a = jnp.asarray(np.random.default_rng(0).normal(size=(size, size)), jnp.float32)
-    f = jax.jit(lambda a: a @ a)
+def matmul_rate(size=2048, dtype=jnp.float32):
+    a = jnp.asarray(np.random.default_rng(0).normal(size=(size, size)), dtype)
+    f = jax.jit(lambda a: jnp.matmul(a, a, preferred_element_type=jnp.float32))
     t = timeit(f, a, repeat=5)
     return 2 * size**3 / t / 1e9
 
@@ -79,6 +90,84 @@ def bare_loop(x, y, gamma, hidden, epochs, batch_size):
                 params, state, val = step(params, state, x[idx], y[idx], gamma[idx])
     jax.block_until_ready(val)
     return time.perf_counter() - t0
+
+
+#: The recipes raced against the paper's: the pipeline's default first.
+RECIPES = {
+    "default (pipeline)": dict(
+        epochs=60, batch_size=512, learning_rate=3e-3, schedule="cosine", patience=10
+    ),
+    "batch 256, lr 1e-3": dict(epochs=60, batch_size=256, learning_rate=1e-3, schedule="cosine"),
+    "batch 1024, lr 3e-3": dict(epochs=60, batch_size=1024, learning_rate=3e-3, schedule="cosine"),
+}
+
+
+def simulated_data():
+    """Paper-scale 7-d demonstrations: ``(x, y, gamma, held_out)`` (float32)."""
+    from levjax import data, sim
+    from levjax.experiment import config_for, stages
+
+    cfg = config_for("paper")
+    demos = data.collect_partitions(
+        jax.random.PRNGKey(0),
+        10,
+        sim.straight(cfg.track_length),
+        dict(cfg.mix),
+        per_demonstrator=cfg.per_demonstrator,
+        features="front_back",
+        **stages.collect_options(cfg),
+    )
+    mode = np.asarray(demos.mode).reshape(-1)
+    gamma = np.select([mode == sim.SAFE, mode == sim.INEXPERIENCED], [1.0, 0.5], -1.0)
+    held = (np.asarray(demos.demonstrator) % 5 == 4).reshape(-1)
+    x = np.asarray(demos.x, np.float32).reshape(-1, 7)
+    y = np.asarray(demos.y, np.float32).reshape(-1, 2)
+    return x, y, gamma.astype(np.float32), held
+
+
+def recipe_rows(paper_epochs):
+    x, y, g, held = simulated_data()
+    tr, va = (x[~held], y[~held], g[~held]), (x[held], y[held], g[held])
+    hidden, key = (512, 512), jax.random.PRNGKey(0)
+
+    def run(**kw):
+        nn.train(key, *tr, hidden=hidden, **{**kw, "epochs": 2, "chunk": 1})  # compile
+        t0 = time.perf_counter()
+        pol, hist = nn.train(key, *tr, hidden=hidden, **kw)
+        jax.block_until_ready(pol)
+        return pol, hist, time.perf_counter() - t0
+
+    paper, _, t_paper = run(epochs=paper_epochs, learning_rate=1e-2)
+    pred = np.asarray(nn.apply_mlp(paper, va[0]))
+    target = float(np.mean(np.abs(va[2]) * np.sum((pred - va[2][:, None] * va[1]) ** 2, 1)))
+    rows = [
+        [
+            "paper (full batch, Adam 0.01)",
+            paper_epochs,
+            f"{t_paper:.1f}",
+            f"{target:.5f}",
+            f"{t_paper:.1f}",
+            "1.0x",
+            "-",
+        ]
+    ]
+    for name, kw in RECIPES.items():
+        _, h, t = run(validation=va, chunk=2, **kw)
+        vl = np.asarray(h.val_loss)
+        hit = np.nonzero(vl <= target)[0]
+        t_hit = t * (hit[0] + 1) / vl.size if hit.size else None
+        rows.append(
+            [
+                name,
+                vl.size,
+                f"{t:.1f}",
+                f"{vl.min():.5f} (epoch {int(h.best_epoch)})",
+                "not reached" if t_hit is None else f"{t_hit:.1f} (epoch {hit[0]})",
+                "-" if t_hit is None else f"{t_paper / t_hit:.0f}x",
+                f"{t_paper / t:.0f}x",
+            ]
+        )
+    return rows, x.shape[0] - int(held.sum()), int(held.sum())
 
 
 def training_rows(epochs, baseline_epochs, peak):
@@ -156,33 +245,60 @@ def gp_rows():
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="100 epochs instead of 1,000")
+    ap.add_argument("--quick", action="store_true", help="the paper recipe at 100 epochs")
     ap.add_argument("--skip-gp", action="store_true", help="only the training rows")
+    ap.add_argument("--skip-loop", action="store_true", help="skip the epoch-loop rows")
     args = ap.parse_args(argv)
-    epochs = 100 if args.quick else 1000
-    peak = matmul_rate()
-    print(f"float32 matmul rate on this machine: {peak:.0f} GFLOP/s (2048^3 GEMM)\n")
-    rows = training_rows(epochs, 10 if args.quick else 30, peak)
+    paper_epochs = 100 if args.quick else 1000
+    rows, n_train, n_val = recipe_rows(paper_epochs)
     print(
-        "20,000 x 7-d, 512x512 tanh, Adam 0.01, float32 "
-        "(baseline: Python loop of a jitted step, same run)"
+        f"time to the paper recipe's held-out loss: {n_train:,} training / {n_val:,} held-out "
+        f"7-d demonstrations (one demonstrator in five held out), 512x512, float32, "
+        f"jax {jax.__version__}, {os.cpu_count()} cores, {time.strftime('%Y-%m-%d')}"
     )
     print(
         table(
             [
-                "batching",
-                "epochs",
-                "levjax s",
-                "levjax ms/epoch (= s per 1,000)",
-                "bare loop ms/epoch",
-                "ratio",
-                "GFLOP/s",
-                "of matmul rate",
-                "loss",
+                "recipe",
+                "epochs run",
+                "train s",
+                "held-out loss (best)",
+                "s to the paper's loss",
+                "speed-up",
+                "whole run vs paper",
             ],
             rows,
         )
     )
+    if not args.skip_loop:
+        epochs = 100 if args.quick else 1000
+        peak = matmul_rate()
+        peak16 = matmul_rate(dtype=jnp.bfloat16)
+        print(
+            f"\nmatmul rate on this machine: float32 {peak:.0f} GFLOP/s, bfloat16 "
+            f"{peak16:.0f} GFLOP/s (2048^3 GEMM)\n"
+        )
+        rows = training_rows(epochs, 10 if args.quick else 30, peak)
+        print(
+            "20,000 x 7-d, 512x512 tanh, Adam 0.01, float32 "
+            "(baseline: Python loop of a jitted step, same run)"
+        )
+        print(
+            table(
+                [
+                    "batching",
+                    "epochs",
+                    "levjax s",
+                    "levjax ms/epoch (= s per 1,000)",
+                    "bare loop ms/epoch",
+                    "ratio",
+                    "GFLOP/s",
+                    "of matmul rate",
+                    "loss",
+                ],
+                rows,
+            )
+        )
     if not args.skip_gp:
         print("\nGP policy prediction, n = 4,000 training points, 7-d, float64")
         jax.config.update("jax_enable_x64", True)

@@ -323,6 +323,9 @@ _NN_OPTIONS = (
     "batch_size",
     "weight_decay",
     "schedule",
+    "groups",
+    "holdout",
+    "patience",
     "progress",
 )
 

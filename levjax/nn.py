@@ -28,6 +28,7 @@ import math
 from collections.abc import Callable, Sequence
 from functools import partial
 from pathlib import Path
+from typing import NamedTuple
 
 import flax.linen as fnn
 import flax.serialization
@@ -46,6 +47,7 @@ __all__ = [
     "FORMAT",
     "MLP",
     "MLPPolicy",
+    "TrainHistory",
     "apply_mlp",
     "apply_policy",
     "leveraged_loss",
@@ -176,9 +178,27 @@ def _optimizer(lr, schedule, total_steps):
 
 
 def _train_chunk(
-    carry, z, y, gamma, *, hidden, lr, weight_decay, batch_size, epochs, schedule, total_steps
+    carry,
+    z,
+    y,
+    gamma,
+    val,
+    *,
+    hidden,
+    lr,
+    weight_decay,
+    batch_size,
+    epochs,
+    schedule,
+    total_steps,
 ):
-    """``epochs`` epochs of Adam from ``carry = (params, opt_state, key)``; traceable."""
+    """``epochs`` epochs of Adam from ``carry``; traceable.
+
+    Without validation data (``val=None``) ``carry = (params, opt_state, key)`` and the
+    output is the loss per epoch. With ``val = (z_val, y_val, gamma_val)`` the carry also
+    holds the best parameters so far, their validation loss, the epoch they came from and
+    an epoch counter, and the output is ``(loss, validation loss)`` per epoch.
+    """
     model = MLP(tuple(hidden), y.shape[1])
     opt = _optimizer(lr, schedule, total_steps)
 
@@ -195,7 +215,21 @@ def _train_chunk(
         upd, state = opt.update(g, state, params)
         return optax.apply_updates(params, upd), state, loss
 
-    return scan_epochs(update, carry, (z, y, gamma), epochs=epochs, batch_size=batch_size)
+    data = (z, y, gamma)
+    if val is None:
+        return scan_epochs(update, carry, data, epochs=epochs, batch_size=batch_size)
+
+    def epoch(c, _):
+        inner, best, best_loss, best_epoch, count = c
+        inner, loss = scan_epochs(update, inner, data, epochs=1, batch_size=batch_size)
+        v = leveraged_loss(apply_fn, inner[0], *val)  # the data term only
+        better = v < best_loss
+        best = jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), inner[0], best)
+        best_loss = jnp.where(better, v, best_loss)
+        best_epoch = jnp.where(better, count, best_epoch)
+        return (inner, best, best_loss, best_epoch, count + 1), (loss[0], v)
+
+    return jax.lax.scan(epoch, carry, None, length=epochs)
 
 
 _STATIC = ("hidden", "weight_decay", "batch_size", "epochs", "schedule", "total_steps")
@@ -214,10 +248,48 @@ def _start(keys, z, y, *, hidden, dtype, lr, schedule, total_steps):
 
 
 @partial(jax.jit, static_argnames=_STATIC, donate_argnums=(0,))
-def _run_chunk(carry, z, y, gamma, lr, **static):
+def _run_chunk(carry, z, y, gamma, val, lr, **static):
     return jax.vmap(
-        lambda c: _train_chunk(c, z, y, gamma, lr=lr, **static),
+        lambda c: _train_chunk(c, z, y, gamma, val, lr=lr, **static),
     )(carry)
+
+
+def _with_best(carry):
+    """Extend a ``(params, opt_state, key)`` carry for early stopping."""
+    params = carry[0]
+    S = jax.tree_util.tree_leaves(params)[0].shape[0]
+    inf = jnp.full((S,), jnp.inf, jax.tree_util.tree_leaves(params)[0].dtype)
+    zeros = jnp.zeros((S,), jnp.int32)
+    return (carry, jax.tree_util.tree_map(jnp.copy, params), inf, zeros - 1, zeros)
+
+
+class TrainHistory(NamedTuple):
+    """What :func:`train` returns beside the policy when it holds demonstrators out.
+
+    Attributes:
+        loss: ``(epochs_run,)`` training loss per epoch (leading axis ``S`` for a batch
+            of seeds).
+        val_loss: ``(epochs_run,)`` leveraged loss (data term) on the held-out
+            demonstrators after each epoch.
+        best_epoch: index of the epoch whose parameters the policy holds (lowest
+            validation loss).
+    """
+
+    loss: jax.Array
+    val_loss: jax.Array
+    best_epoch: jax.Array
+
+
+def _holdout_split(key, groups, holdout: float):
+    """Boolean ``(n,)`` mask of the points of ``round(holdout * G)`` demonstrators drawn
+    with ``key`` (at least one, and at least one left for training)."""
+    groups = np.asarray(groups)
+    ids = np.unique(groups)
+    if ids.size < 2:
+        raise ValueError(f"holdout needs at least 2 demonstrators in groups, got {ids.size}")
+    k = min(max(1, round(holdout * ids.size)), ids.size - 1)
+    order = np.asarray(jax.random.permutation(key, ids.size))
+    return np.isin(groups, ids[order[:k]])
 
 
 def _as_key_batch(key):
@@ -244,6 +316,10 @@ def train(
     schedule: str = "constant",
     dtype=jnp.float32,
     chunk: int | None = None,
+    groups=None,
+    holdout: float = 0.0,
+    validation=None,
+    patience: int | None = None,
     progress: bool = False,
     desc: str = "train",
 ):
@@ -270,13 +346,24 @@ def train(
             shifts the car by about 0.1 m in its lane).
         dtype: parameter and compute dtype (default float32, also under x64).
         chunk: epochs per compiled ``lax.scan`` chunk (default: about 20 chunks); the
-            progress bar advances between chunks.
+            progress bar advances between chunks, and early stopping is decided there.
+        groups: ``(n,)`` demonstrator id of every point (needed for ``holdout``).
+        holdout: fraction of the *demonstrators* (not points) held out of training to
+            measure a validation loss after every epoch (their points are correlated in
+            time, so a split by points would measure memorisation). The policy then holds
+            the parameters of the epoch with the lowest validation loss.
+        validation: ``(x_val, y_val, gamma_val)``: explicit held-out data instead of
+            ``holdout`` (raw inputs; ``gamma_val`` may be None for all ``+1``).
+        patience: with held-out data, stop once the validation loss has not improved for
+            this many epochs (checked between chunks; every seed must have stalled).
         progress: show a tqdm bar (if tqdm is installed).
 
     Returns:
         ``(policy, loss_history)``: an :class:`MLPPolicy` and the ``(epochs,)`` training
         loss (the mean minibatch loss of each epoch); with a batch of keys both have a
-        leading axis ``S``.
+        leading axis ``S``. With ``holdout > 0`` the second element is a
+        :class:`TrainHistory` (training and validation loss of the epochs run, and the
+        best epoch); the same with ``validation``.
 
     Examples:
         >>> import jax, jax.numpy as jnp
@@ -310,8 +397,42 @@ def train(
     chunk = max(1, math.ceil(epochs / 20)) if chunk is None else int(chunk)
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
+    if not 0.0 <= float(holdout) < 1.0:
+        raise ValueError(f"holdout must be in [0, 1), got {holdout}")
+    if holdout and validation is not None:
+        raise ValueError("pass either holdout (with groups) or validation, not both")
+    held_out = bool(holdout) or validation is not None
+    if patience is not None and (not held_out or int(patience) < 1):
+        raise ValueError(
+            f"patience needs held-out data (holdout or validation) and must be >= 1, got {patience}"
+        )
+    val = None
+    if validation is not None:
+        if len(validation) != 3:
+            raise ValueError("validation must be (x_val, y_val, gamma_val)")
+        xv, yv, gv, _ = _checks.training_data(*validation)
+        gv = jnp.ones((xv.shape[0],)) if gv is None else gv
+        if xv.shape[1] != x.shape[1] or yv.shape[1] != y.shape[1]:
+            raise ValueError(
+                f"validation has {xv.shape[1]} inputs / {yv.shape[1]} outputs, the training "
+                f"data {x.shape[1]} / {y.shape[1]}"
+            )
+    if holdout:
+        if groups is None:
+            raise ValueError("holdout needs groups (the demonstrator id of every point)")
+        groups = np.asarray(groups)
+        if groups.shape != (n,):
+            raise ValueError(f"groups must have shape ({n},), got {groups.shape}")
+        held = _holdout_split(jax.random.fold_in(keys[0], 7), groups, float(holdout))
+        xv, yv, gv = x[held], y[held], gamma[held]
+        x, y, gamma = x[~held], y[~held], gamma[~held]
+        n = x.shape[0]
+        if batch_size is not None and int(batch_size) > n:
+            raise ValueError(f"batch_size {batch_size} exceeds the {n} training points left")
 
     z, scaler = standardize(x, dtype)
+    if held_out:
+        val = (scaler(xv).astype(dtype), yv.astype(dtype), gv.astype(dtype))
     y = y.astype(dtype)
     gamma = gamma.astype(dtype)
     lr = jnp.asarray(learning_rate, dtype)
@@ -325,27 +446,39 @@ def train(
     )
 
     carry = _start(keys, z, y, hidden=hidden, dtype=jnp.dtype(dtype), lr=lr, **sched)
+    if val is not None:
+        carry = _with_best(carry)
     history = []
     bar = _io.progress(total=epochs, desc=desc, enabled=progress, unit="epoch")
     done = 0
     while done < epochs:
         e = min(chunk, epochs - done)
-        carry, losses = _run_chunk(carry, z, y, gamma, lr, epochs=e, **static)
-        history.append(losses)
+        carry, out = _run_chunk(carry, z, y, gamma, val, lr, epochs=e, **static)
+        history.append(out)
         done += e
+        last = out[0] if val is not None else out
         if bar is not None:
             bar.update(e)
-            bar.set_postfix(loss=f"{float(jnp.mean(losses[:, -1])):.4g}")
+            bar.set_postfix(loss=f"{float(jnp.mean(last[:, -1])):.4g}")
+        if patience is not None and bool(jnp.all(done - 1 - carry[3] >= int(patience))):
+            break
     if bar is not None:
         bar.close()
-    params = carry[0]
     S = keys.shape[0]
     batch = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (S, x.shape[1])), scaler)
-    policy = MLPPolicy(params, batch, hidden)
-    hist = jnp.concatenate(history, axis=1)
+    if val is None:
+        policy = MLPPolicy(carry[0], batch, hidden)
+        hist = jnp.concatenate(history, axis=1)
+    else:
+        policy = MLPPolicy(carry[1], batch, hidden)
+        hist = TrainHistory(
+            jnp.concatenate([h[0] for h in history], axis=1),
+            jnp.concatenate([h[1] for h in history], axis=1),
+            carry[3],
+        )
     if not batched:
         policy = jax.tree_util.tree_map(lambda a: a[0], policy)
-        hist = hist[0]
+        hist = jax.tree_util.tree_map(lambda a: a[0], hist)
     return policy, hist
 
 

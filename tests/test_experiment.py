@@ -23,6 +23,7 @@ TINY = experiment.Config(
     fit_steps=5,
     hidden_front=(8, 8),
     epochs=5,
+    batch_size=32,
     robust_iters=2,
     car_counts=(2, 4),
     runs=2,
@@ -210,7 +211,7 @@ def test_second_run_reuses_cache(first_run):
     third = experiment.run(changed, out, progress=False, plots=False)
     stages = [h.split("-")[0] for h in third["cache_hits"]]
     assert stages.count("eval") == 0 and "demos" in stages and "leverage" in stages
-    assert stages.count("policy") == 5  # the five networks
+    assert stages.count("policy") == 6  # the six networks
     assert len(third["scores"]["front"]["knn"]["straight"]["run_deviation"][0]) == 3
 
 

@@ -186,6 +186,16 @@ def test_save_load_round_trip(tmp_path, trained, problem):
         (dict(learning_rate=-1.0), "learning_rate"),
         (dict(weight_decay=-1.0), "weight_decay"),
         (dict(schedule="linear"), "schedule"),
+        (dict(holdout=0.2), "groups"),
+        (dict(holdout=1.0, groups=np.arange(192) % 4), "holdout"),
+        (dict(holdout=0.2, groups=np.arange(10)), "groups must have shape"),
+        (dict(holdout=0.5, groups=np.zeros(192)), "at least 2 demonstrators"),
+        (dict(patience=5), "patience"),
+        (dict(validation=(np.zeros((4, 2)), np.zeros((4, 2)), None)), "validation has 2"),
+        (
+            dict(holdout=0.2, groups=np.arange(192) % 4, validation=(np.zeros((4, 3)),) * 3),
+            "either holdout",
+        ),
     ],
 )
 def test_bad_options(problem, kwargs, match):
@@ -207,3 +217,51 @@ def test_bad_data(problem):
         nn.train(key, x, y[:-1])
     with pytest.raises(ValueError, match="key"):
         nn.train(np.zeros(3), x, y)
+
+
+def test_held_out_demonstrators_and_early_stopping(problem):
+    """holdout holds whole demonstrators out, keeps the best-validation parameters and
+    stops after `patience` epochs without improvement; validation= with the same points
+    gives the same run; the validation loss is the leveraged loss of the policy."""
+    x, y = problem
+    groups = np.arange(192) // 24  # 8 demonstrators of 24 points
+    gamma = np.where(groups == 7, -1.0, 1.0)
+    yo = gamma[:, None] * y
+    kw = dict(hidden=HIDDEN, epochs=400, batch_size=32, learning_rate=3e-2, chunk=5)
+    pol, h = nn.train(
+        jax.random.PRNGKey(2), x, yo, gamma, groups=groups, holdout=0.25, patience=15, **kw
+    )
+    ran = h.val_loss.shape[0]
+    assert h.loss.shape == (ran,) and ran % 5 == 0
+    best = int(h.best_epoch)
+    assert float(h.val_loss[best]) == float(np.min(h.val_loss))
+    assert ran < 400 and ran - 1 - best >= 15  # stopped early, after `patience` epochs
+    # the same split passed explicitly: the same run
+    held = nn._holdout_split(jax.random.fold_in(jax.random.PRNGKey(2), 7), groups, 0.25)
+    assert np.unique(groups[held]).size == 2
+    v = (x[held], yo[held], gamma[held])
+    pol2, h2 = nn.train(
+        jax.random.PRNGKey(2),
+        x[~held],
+        yo[~held],
+        gamma[~held],
+        validation=v,
+        patience=15,
+        **kw,
+    )
+    np.testing.assert_allclose(h2.val_loss, h.val_loss, rtol=1e-5, atol=1e-7)
+    # the policy holds the best epoch's parameters: its loss on the held-out points
+    pred = np.asarray(nn.apply_mlp(pol, v[0]))
+    own = np.mean(np.abs(v[2]) * np.sum((pred - v[2][:, None] * v[1]) ** 2, 1))
+    np.testing.assert_allclose(own, float(h.val_loss[best]), rtol=1e-4)
+    # a batch of seeds: one split, every seed its own best epoch
+    pols, hs = nn.train(
+        jax.random.split(jax.random.PRNGKey(2), 2),
+        x,
+        yo,
+        gamma,
+        groups=groups,
+        holdout=0.25,
+        **{**kw, "epochs": 20},
+    )
+    assert hs.val_loss.shape == (2, 20) and hs.best_epoch.shape == (2,)

@@ -7,7 +7,7 @@ import json
 
 from levjax import baselines, sim
 from levjax import evaluate as ev
-from levjax.experiment.names import POLICIES
+from levjax.experiment.names import PAPER_RECIPE_POLICIES, POLICIES
 
 __all__ = ["SCALES", "Config", "config_for"]
 
@@ -60,10 +60,17 @@ class Config:
     leverage_rule: str = "cv"
     hidden_front: tuple = (256, 256)
     hidden_front_back: tuple = (512, 512)
-    epochs: int = 1000
-    learning_rate: float = 1e-2
-    batch_size: int | None = None
-    schedule: str = "constant"
+    # The networks' training recipe: minibatches with a cosine decay and early stopping
+    # on held-out demonstrators (holdout: their fraction; patience: epochs without a
+    # better validation loss). It reaches the paper recipe's held-out loss (names.
+    # PAPER_RECIPE: full batch, Adam 0.01, 1,000 epochs; still trained as
+    # "leveraged_dnn_paper") in ~10 s instead of ~320 s at 20,000 x 7-d, 512².
+    epochs: int = 60
+    learning_rate: float = 3e-3
+    batch_size: int | None = 512
+    schedule: str = "cosine"
+    holdout: float = 0.2
+    patience: int | None = 10
     knn_k: int = baselines.DEFAULT_K
     robust_iters: int = 10
     car_counts: tuple = ev.DEFAULT_CAR_COUNTS
@@ -101,6 +108,8 @@ class Config:
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"unknown Config fields {unknown}")
+        # results written before early stopping existed trained on every demonstrator
+        d = {"holdout": 0.0, "patience": None, **d}
         return cls(**{k: _tuples(v) for k, v in d.items()})
 
 
@@ -119,11 +128,10 @@ SCALES = {
         dnn_partitions=4,
         fit_points=500,
         fit_steps=100,
+        policies=tuple(p for p in POLICIES if p not in PAPER_RECIPE_POLICIES),
         hidden_front=(64, 64),
         hidden_front_back=(64, 64),
-        epochs=200,
         batch_size=256,
-        schedule="cosine",
         robust_iters=5,
         car_counts=(5, 15, 30),
         runs=10,

@@ -32,6 +32,7 @@ POLICY_COLOURS = {
     "leveraged_gp": "tab:blue",
     "leveraged_dnn": "tab:red",
     "leveraged_dnn_small": "tab:orange",
+    "leveraged_dnn_paper": "darkred",
     "knn": "tab:purple",
     "robust_gp": "tab:brown",
     "bc": "tab:olive",

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["LABELS", "POLICIES", "TRACKS"]
+__all__ = ["LABELS", "PAPER_RECIPE", "PAPER_RECIPE_POLICIES", "POLICIES", "TRACKS"]
 
 
 #: name -> (make_policy kind, training set: "gp" (gp_partitions) or "dnn" (dnn_partitions))
@@ -11,6 +11,7 @@ POLICIES = {
     "leveraged_gp": ("leveraged_gp", "gp"),
     "leveraged_dnn": ("leveraged_dnn", "dnn"),
     "leveraged_dnn_small": ("leveraged_dnn", "gp"),
+    "leveraged_dnn_paper": ("leveraged_dnn", "dnn"),
     "knn": ("knn", "gp"),
     "robust_gp": ("robust_gp", "gp"),
     "bc": ("bc", "dnn"),
@@ -22,6 +23,7 @@ LABELS = {
     "leveraged_gp": "Leveraged GP",
     "leveraged_dnn": "Leveraged DNN",
     "leveraged_dnn_small": "Leveraged DNN-small",
+    "leveraged_dnn_paper": "Leveraged DNN (paper recipe)",
     "knn": "KNN",
     "robust_gp": "Robust GP",
     "bc": "Plain BC (DNN)",
@@ -29,3 +31,19 @@ LABELS = {
     "dwbc_oracle": "DWBC (oracle: uses labels)",
 }
 TRACKS = ("straight", "curved")
+
+#: The paper's training recipe (§IV: Adam at 0.01, full batch, 1,000 epochs). The
+#: pipeline's networks use a faster default (:class:`~levjax.experiment.Config`: 60
+#: epochs of minibatches of 512 at 3e-3 with a cosine decay, early stopping on 20 % of
+#: the demonstrators held out; measured to reach this recipe's held-out loss in 9-12 s
+#: instead of 321 s at 20,000 x 7-d, benchmarks/training.py); the policies named in
+#: :data:`PAPER_RECIPE_POLICIES` are trained with this one, for comparison.
+PAPER_RECIPE = {
+    "epochs": 1000,
+    "learning_rate": 1e-2,
+    "batch_size": None,
+    "schedule": "constant",
+    "holdout": 0.0,
+    "patience": None,
+}
+PAPER_RECIPE_POLICIES = ("leveraged_dnn_paper",)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import jax
@@ -13,7 +14,7 @@ from levjax import evaluate as ev
 from levjax._io import progress as progress_bar
 from levjax.experiment.cache import Cache, CacheError, _damaged, _digest
 from levjax.experiment.config import Config
-from levjax.experiment.names import POLICIES, TRACKS
+from levjax.experiment.names import PAPER_RECIPE, PAPER_RECIPE_POLICIES, POLICIES, TRACKS
 from levjax.recipes import leverage_hyperparameters
 
 __all__ = [
@@ -240,15 +241,33 @@ def _training_set(demos, lev, which: str, cfg: Config):
     return x.reshape(-1, d), y.reshape(-1, 2), g.reshape(-1)
 
 
-def _net_options(cfg: Config, features: str) -> dict:
-    """The :func:`levjax.nn.train` options of the network policies."""
-    return dict(
+def _net_options(cfg: Config, features: str, name: str = "leveraged_dnn") -> dict:
+    """The optimiser settings of network policy ``name`` (ILEED and DWBC take them too)."""
+    opts = dict(
         hidden=cfg.hidden(features),
         epochs=cfg.epochs,
         learning_rate=cfg.learning_rate,
         batch_size=cfg.batch_size,
         schedule=cfg.schedule,
     )
+    if name in PAPER_RECIPE_POLICIES:
+        opts.update({k: v for k, v in PAPER_RECIPE.items() if k in opts})
+    return opts
+
+
+def _stopping_options(cfg: Config, name: str) -> dict:
+    """:func:`levjax.nn.train`'s early-stopping options of network policy ``name``."""
+    if POLICIES[name][0] not in baselines.NETWORK_LEARNERS:  # ILEED, DWBC: no leverages
+        return {"holdout": 0.0, "patience": None}
+    recipe = PAPER_RECIPE if name in PAPER_RECIPE_POLICIES else dataclasses.asdict(cfg)
+    return {"holdout": recipe["holdout"], "patience": recipe["patience"]}
+
+
+def _policy_key(cfg: Config, features: str, name: str, lev_key: str) -> str:
+    """Cache key of a trained network policy (and of ILEED's expertise)."""
+    stop = _stopping_options(cfg, name)
+    opts = _net_options(cfg, features, name)
+    return _digest(["policy", lev_key, name, opts, stop if stop["holdout"] else {}, cfg.seed])
 
 
 def train_policy(cfg: Config, features: str, name: str, demos, lev, lev_key, cache: Cache, log):
@@ -258,8 +277,9 @@ def train_policy(cfg: Config, features: str, name: str, demos, lev, lev_key, cac
     gamma = g if baselines.LEARNERS[mk] else None
     t0 = time.perf_counter()
     if mk in baselines.NETWORK_LEARNERS or mk in baselines.EXPERTISE_LEARNERS:
-        opts = _net_options(cfg, features)
-        key = _digest(["policy", lev_key, name, opts, cfg.seed])
+        opts = _net_options(cfg, features, name)
+        stop = _stopping_options(cfg, name)
+        key = _policy_key(cfg, features, name, lev_key)
         policy = cache.load("policy", key, ".msgpack", nn.load)
         if policy is not None:
             return nn.apply_mlp, policy, 0.0
@@ -272,6 +292,8 @@ def train_policy(cfg: Config, features: str, name: str, demos, lev, lev_key, cac
             modes = np.asarray(demos.mode[: cfg.dnn_partitions]).reshape(-1)
             fn, policy = baselines.make_policy(mk, x, y, key=seed, expert=modes == sim.SAFE, **opts)
         else:
+            if stop["holdout"]:
+                opts = {**opts, **stop, "groups": _global_ids(demos, cfg, which)}
             fn, policy = baselines.make_policy(mk, x, y, gamma, key=seed, progress=log, **opts)
         nn.save(cache.path("policy", key, ".msgpack"), policy)
         return fn, policy, time.perf_counter() - t0
@@ -287,17 +309,19 @@ def train_policy(cfg: Config, features: str, name: str, demos, lev, lev_key, cac
     return fn, policy, time.perf_counter() - t0
 
 
-def _global_ids(demos, cfg: Config):
-    """Demonstrator ids unique across the DNN partitions (partition-local ids offset by
-    ``p * D``): ILEED gives every demonstrator its own embedding."""
-    g = np.asarray(demos.demonstrator[: cfg.dnn_partitions])
+def _global_ids(demos, cfg: Config, which: str = "dnn"):
+    """Demonstrator ids unique across the partitions of training set ``which`` (``"dnn"``
+    or ``"gp"``; partition-local ids offset by ``p * D``): ILEED gives every demonstrator
+    its own embedding, and early stopping holds whole demonstrators out."""
+    P = cfg.gp_partitions if which == "gp" else cfg.dnn_partitions
+    g = np.asarray(demos.demonstrator[:P])
     D = int(g.max()) + 1
     return (g + D * np.arange(g.shape[0])[:, None]).reshape(-1)
 
 
 def ileed_expertise(cfg: Config, features: str, demos, lev, lev_key, cache: Cache, log):
     """ILEED's per-demonstrator expertise ``(dnn_partitions, D)`` (trained, or cached)."""
-    key = _digest(["policy", lev_key, "ileed", _net_options(cfg, features), cfg.seed])
+    key = _policy_key(cfg, features, "ileed", lev_key)
     hit = cache.load_json("expertise", key)
     if hit is None:
         train_policy(cfg, features, "ileed", demos, lev, lev_key, cache, log)
@@ -374,7 +398,7 @@ def _eval_key(cfg, lev_key, features, name):
     mk, which = POLICIES[name]
     parts = cfg.gp_partitions if which == "gp" else cfg.dnn_partitions
     net = (
-        list(_net_options(cfg, features).values())
+        [*_net_options(cfg, features, name).values(), *_stopping_options(cfg, name).values()]
         if mk in baselines.NETWORK_LEARNERS
         else [cfg.knn_k, cfg.robust_iters]
     )
