@@ -544,3 +544,28 @@ print("ok")
     assert out.stdout.strip() == "ok"
     with pytest.raises(ValueError, match="policy_axis"):
         sim.make_batched_rollout(sim.driver_policy, policy_axis=1, devices=jax.devices())
+
+
+def test_scenario_layouts_are_unchanged():
+    """The sampler traces the car count (one compile for every count); its layouts equal,
+    bit for bit, those the count-specialised sampler drew (tests/data/scenarios_v1.npz,
+    written by it in float64: 400 m and 1,000 m tracks, every edge count, several slot
+    numbers, random starts)."""
+    gold = np.load(os.path.join(os.path.dirname(__file__), "data", "scenarios_v1.npz"))
+    cases = sorted({k.rsplit("-", 1)[0] for k in gold.files})
+    # two slot numbers per track (fewer and more slots than rows hold): 4 compiles
+    cases = [c for c in cases if c.split("-")[2] in ("30", "14", "36")]
+    assert len(cases) > 15
+    for case in cases:
+        length, nc, mc = (int(v) for v in case.split("-"))
+        sc = sim.sample_scenarios(
+            jax.random.PRNGKey(nc * 7 + length),
+            6,
+            nc,
+            sim.straight(float(length)),
+            max_cars=mc,
+            start_offset=0.5,
+            start_heading=0.1,
+        )
+        for f in ("car_s", "car_lane", "car_valid", "start_lane", "start_d", "start_psi"):
+            np.testing.assert_array_equal(np.asarray(getattr(sc, f)), gold[f"{case}-{f}"], case)

@@ -81,8 +81,8 @@ def sample_scenarios(
         raise ValueError(f"start_heading must be in [0, pi/2), got {start_heading}")
     return _sample_core(
         key,
+        jnp.asarray(num_cars, jnp.int32),
         int(num),
-        num_cars,
         max_cars,
         R_max,
         float(track.length),
@@ -91,22 +91,35 @@ def sample_scenarios(
     )
 
 
-@partial(jax.jit, static_argnums=(1, 2, 3, 4, 5, 6, 7))
-def _sample_core(key, num, num_cars, max_cars, R_max, length, start_offset, start_heading):
-    R = max(min(num_cars, R_max), 1)
-    n2 = num_cars - min(num_cars, R_max)  # rows holding two cars
-    slack = length - START_CLEAR - END_MARGIN - (R - 1) * ROW_GAP
+@partial(jax.jit, static_argnums=(2, 3, 4, 5, 6, 7))
+def _sample_core(key, num_cars, num, max_cars, R_max, length, start_offset, start_heading):
+    """The layouts, compiled once per (batch, car slots, track length, start ranges):
+    the car count is traced. Every random draw is made at its largest size (``R_max``
+    rows) and the rows beyond the ``R`` in use are masked; with JAX's partitionable
+    threefry a draw's first ``R`` values equal a draw of size ``R``, and a permutation of
+    ``R`` equals that of ``R_max`` with the values ``>= R`` removed (one sort round, up to
+    ~1,600 rows), so the layouts are exactly those of a car-count-specialised sampler
+    (tests/test_sim.py compares them with stored ones)."""
+    R = jnp.clip(jnp.minimum(num_cars, R_max), 1, None)
+    n2 = num_cars - jnp.minimum(num_cars, R_max)  # rows holding two cars
     dtype = jnp.result_type(float)
+    slack = length - START_CLEAR - END_MARGIN - (R - 1).astype(dtype) * ROW_GAP
+    rows = jnp.arange(R_max)
+    used = rows < R
 
     def one(k):
         k_pos, k_two, k_lane, k_start, k_jit = jax.random.split(k, 5)
         k_d, k_psi = jax.random.fold_in(k_start, 1), jax.random.fold_in(k_start, 2)
-        u = jnp.sort(jax.random.uniform(k_pos, (R,), dtype, 0.0, slack))
-        row_s = START_CLEAR + jnp.arange(R, dtype=dtype) * ROW_GAP + u
-        two = jnp.zeros((R,), bool).at[jax.random.permutation(k_two, R)[:n2]].set(True)
+        draw = jax.random.uniform(k_pos, (R_max,), dtype, 0.0, slack)
+        u = jnp.sort(jnp.where(used, draw, jnp.inf))
+        row_s = START_CLEAR + rows.astype(dtype) * ROW_GAP + u
+        perm = jax.random.permutation(k_two, R_max)
+        keep = perm < R  # the permutation of R: perm without the values >= R, in order
+        chosen = keep & (jnp.cumsum(keep) <= n2)
+        two = jnp.zeros((R_max,), bool).at[perm].set(chosen)
 
         def row(prev_open, inp):
-            is_two, kk = inp
+            is_two, kk, live = inp
             k1, k2 = jax.random.split(kk)
             lanes = jnp.arange(NUM_LANES)
             # two-car row: the open lane o must be within one lane of every open lane before
@@ -115,22 +128,26 @@ def _sample_core(key, num, num_cars, max_cars, R_max, length, start_offset, star
             b = jax.random.randint(k2, (), 0, NUM_LANES)
             open_ = jnp.where(is_two, lanes == o, lanes != b)
             blocked = jnp.sort(jnp.where(open_, NUM_LANES, lanes))[:2]  # blocked lanes first
-            return open_, (blocked, jnp.stack([jnp.ones((), bool), is_two]))
+            return jnp.where(live, open_, prev_open), (blocked, jnp.stack([live, is_two & live]))
 
         _, (lanes2, valid2) = lax.scan(
-            row, jnp.ones((NUM_LANES,), bool), (two, jax.random.split(k_lane, R))
+            row, jnp.ones((NUM_LANES,), bool), (two, jax.random.split(k_lane, R_max), used)
         )
-        jitter = jax.random.uniform(k_jit, (R, 2), dtype, -1.5, 1.5)
+        jitter = jax.random.uniform(k_jit, (R_max, 2), dtype, -1.5, 1.5)
         car_s = (row_s[:, None] + jitter).reshape(-1)
         car_lane = lanes2.reshape(-1).astype(jnp.int32)
+        real = jnp.repeat(used, 2)  # slots of the rows in use
         valid = valid2.reshape(-1) & (num_cars > 0)
-        order = jnp.argsort(~valid, stable=True)[:max_cars] if 2 * R >= max_cars else None
-        if order is None:  # more slots than candidates: pad with invalid cars
-            pad = max_cars - 2 * R
+        # rows beyond R stand in for the zero padding of a sampler with R rows
+        car_s = jnp.where(real, car_s, 0.0)
+        car_lane = jnp.where(real, car_lane, 0)
+        total = 2 * R_max
+        if total < max_cars:  # more slots than rows can fill: pad with invalid cars
+            pad = max_cars - total
             car_s = jnp.concatenate([car_s, jnp.zeros((pad,), dtype)])
             car_lane = jnp.concatenate([car_lane, jnp.zeros((pad,), jnp.int32)])
             valid = jnp.concatenate([valid, jnp.zeros((pad,), bool)])
-            order = jnp.argsort(~valid, stable=True)
+        order = jnp.argsort(~valid, stable=True)[:max_cars]
         start = jax.random.randint(k_start, (), 0, NUM_LANES)
         d0 = jax.random.uniform(k_d, (), dtype, -start_offset, start_offset)
         psi0 = jax.random.uniform(k_psi, (), dtype, -start_heading, start_heading)
