@@ -24,6 +24,7 @@ import numpy as np
 
 from levjax import sim
 from levjax.sim import Track
+from levjax.sim.track import padded
 
 __all__ = ["DEFAULT_CAR_COUNTS", "Scores", "evaluate", "scenarios"]
 
@@ -126,7 +127,8 @@ def evaluate(
         raise ValueError(f"runs must be >= 1, got {runs}")
     R, C = int(runs), len(counts)
     scen = scenarios(key, track, counts, R)
-    traj = _runner(policy_fn, features)(policy_params, scen, track, sim_params)
+    # padded: the straight and the curved track share one compiled rollout
+    traj = _runner(policy_fn, features)(policy_params, scen, padded(track), sim_params)
     traj = jax.tree_util.tree_map(lambda a: a.reshape((C, R) + a.shape[1:]), traj)
     scores = _scores(traj, jnp.asarray(counts))
     return (scores, traj) if return_trajectories else scores

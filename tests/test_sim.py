@@ -569,3 +569,30 @@ def test_scenario_layouts_are_unchanged():
         )
         for f in ("car_s", "car_lane", "car_valid", "start_lane", "start_d", "start_psi"):
             np.testing.assert_array_equal(np.asarray(getattr(sc, f)), gold[f"{case}-{f}"], case)
+
+
+@pytest.mark.parametrize("make", [sim.straight, sim.curved])
+def test_padded_track_is_the_same_road(make):
+    """padded() only changes shapes: every track function and a whole rollout give the
+    same values, bit for bit, and a straight and a curved track share one shape."""
+    track = make(700.0)
+    pad = trk.padded(track)
+    assert pad.seg_start.shape == (trk.PADDED_SEGMENTS,)
+    assert pad.seg_start.shape == trk.padded(sim.curved(700.0)).seg_start.shape
+    rng = np.random.default_rng(0)
+    s = jnp.asarray(rng.uniform(-20.0, 720.0, 64))  # beyond both ends too
+    d = jnp.asarray(rng.uniform(-5.0, 5.0, 64))
+    psi = jnp.asarray(rng.uniform(-0.5, 0.5, 64))
+    for f in (trk.curvature, trk.centreline):
+        np.testing.assert_array_equal(np.asarray(f(pad, s)), np.asarray(f(track, s)))
+    xyz = trk.to_cartesian(track, s, d, psi)
+    np.testing.assert_array_equal(np.asarray(trk.to_cartesian(pad, s, d, psi)), np.asarray(xyz))
+    proj = jax.vmap(trk.project, (None, 0, 0, 0))
+    np.testing.assert_array_equal(np.asarray(proj(pad, *xyz)), np.asarray(proj(track, *xyz)))
+    sc = sim.sample_scenarios(jax.random.PRNGKey(0), 4, 8, track, start_offset=1.0)
+    drv = sim.DriverParams.typical("safe")
+    a = sim.rollout_batch(sim.driver_policy, drv, sc, track)
+    b = sim.rollout_batch(sim.driver_policy, drv, sc, pad)
+    np.testing.assert_array_equal(np.asarray(a.states), np.asarray(b.states))
+    with pytest.raises(ValueError, match="segments"):
+        trk.padded(sim.curved(700.0), segments=2)

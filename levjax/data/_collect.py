@@ -327,7 +327,7 @@ def collect_partitions(
         jax.random.split(k, P),
         scen,
         scen_c,
-        track,
+        sim.track.padded(track),  # one compile for the straight and the curved track
         sim_params,
         jnp.asarray([float(noise_scale), rho]),
         tuple(custom),

@@ -28,6 +28,7 @@ __all__ = [
     "lane_centre",
     "lane_lines",
     "lane_of",
+    "padded",
     "project",
     "straight",
     "to_cartesian",
@@ -136,6 +137,40 @@ def curved(length: float = 1000.0, radius: float = 150.0, lead_in: float = 100.0
     return from_segments(lengths, kappa, name="curved")
 
 
+#: Segment slots of :func:`padded` tracks (the 1,000 m S-curves have 9 segments).
+PADDED_SEGMENTS = 16
+
+
+def padded(track: Track, segments: int | None = None) -> Track:
+    """The same road with its segment arrays padded to ``segments`` slots (default
+    :data:`PADDED_SEGMENTS`, or the next power of two for longer tracks; padding starts
+    at ``+inf``, so no arc length ever falls in it) and the name ``"padded"``.
+
+    Every track function gives the same values on it, bit for bit; what changes is the
+    shape: a straight and a curved track padded alike share one compiled rollout
+    (:func:`levjax.evaluate.evaluate` and :func:`levjax.data.collect_partitions` pad).
+    """
+    S = int(np.shape(track.seg_start)[0])
+    if segments is None:
+        segments = max(PADDED_SEGMENTS, 1 << (S - 1).bit_length())
+    if segments < S:
+        raise ValueError(f"segments ({segments}) must be >= the track's {S} segments")
+
+    def pad(a, value):
+        a = np.asarray(a)
+        return np.concatenate([a, np.full((segments - S,), value, a.dtype)])
+
+    return Track(
+        pad(track.seg_start, np.inf),
+        pad(track.seg_kappa, 0.0),
+        pad(track.seg_x, 0.0),
+        pad(track.seg_y, 0.0),
+        pad(track.seg_theta, 0.0),
+        np.asarray(track.length),
+        "padded",
+    )
+
+
 def _device(track: Track) -> Track:
     """The track's fields as JAX arrays of the default float (no-op under ``jit``)."""
     return jax.tree_util.tree_map(jnp.asarray, track)
@@ -224,8 +259,10 @@ def project(track: Track, x, y, heading):
     u = jnp.where(curved_, u_arc, u_line)
     d = jnp.where(curved_, d_arc, d_line)
     S = seg_len.shape[0]
-    lo = jnp.where(jnp.arange(S) == 0, -jnp.inf, -1e-6)
-    hi = jnp.where(jnp.arange(S) == S - 1, jnp.inf, seg_len + 1e-6)
+    real = jnp.isfinite(track.seg_start)  # False on the padding of padded()
+    last = jnp.arange(S) == jnp.sum(real) - 1
+    lo = jnp.where(jnp.arange(S) == 0, -jnp.inf, jnp.where(real, -1e-6, jnp.inf))
+    hi = jnp.where(last, jnp.inf, seg_len + 1e-6)
     inside = (u >= lo) & (u <= hi)
     best = jnp.argmin(jnp.where(inside, jnp.abs(d), jnp.inf))
     s = track.seg_start[best] + u[best]
