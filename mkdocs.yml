@@ -8,6 +8,7 @@ nav:
   - Design notes: design.md
   - Leverage fidelity study: leverage-fidelity.md
   - Leverages vs ILEED and DWBC: comparison.md
+  - Performance: performance.md
   - API reference:
       - levjax.kernels: api/kernels.md
       - levjax.linalg: api/linalg.md

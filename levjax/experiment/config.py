@@ -131,7 +131,15 @@ SCALES = {
         policies=tuple(p for p in POLICIES if p not in PAPER_RECIPE_POLICIES),
         hidden_front=(64, 64),
         hidden_front_back=(64, 64),
+        # the small demo networks keep their own recipe: measured, the paper scale's
+        # default (60 epochs at 3e-3, 20 % of the demonstrators held out) left them
+        # undertrained on the demo's 2,000-4,000 points (4-d DNN-small collided in 50-100 %
+        # of the runs instead of none)
+        epochs=200,
+        learning_rate=1e-2,
         batch_size=256,
+        holdout=0.0,
+        patience=None,
         robust_iters=5,
         car_counts=(5, 15, 30),
         runs=10,
