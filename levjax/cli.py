@@ -55,7 +55,8 @@ def _parser() -> argparse.ArgumentParser:
         "reproduce",
         help="the paper's experiments at a chosen scale",
         description="The whole §IV pipeline at --scale: 'paper' (20 x 2,000 "
-        "demonstrations, paper network sizes, 1,000 epochs, 30 runs per car count) or "
+        "demonstrations, paper network sizes, minibatch training with early stopping and "
+        "one network with the paper's 1,000 full-batch epochs, 30 runs per car count) or "
         "'demo' (reduced). Finished stages are cached in OUT/cache and reused.",
     )
     rep.add_argument("--scale", default="paper", help="'paper' (default) or 'demo'")

@@ -37,7 +37,9 @@ Stages, per feature kind (``front`` 4-d, ``front_back`` 7-d):
    :func:`levjax.leverage.optimize_partitions` call;
 3. **train** every policy of :data:`POLICIES` (the GP-family and KNN on the first
    ``gp_partitions`` partitions, the leveraged DNN and BC on the first
-   ``dnn_partitions``, the DNN-small on the GP's data);
+   ``dnn_partitions``, the DNN-small on the GP's data; the networks with the
+   :class:`Config` recipe — minibatches, early stopping on held-out demonstrators — and
+   ``leveraged_dnn_paper`` with :data:`PAPER_RECIPE`);
 4. **evaluate** each policy on both tracks over ``car_counts`` x ``runs`` random
    scenarios (the same scenarios for every policy).
 """
@@ -49,6 +51,8 @@ import importlib
 #: public name -> submodule that defines it
 _EXPORTS = {
     "POLICIES": "names",
+    "PAPER_RECIPE": "names",
+    "PAPER_RECIPE_POLICIES": "names",
     "LABELS": "names",
     "TRACKS": "names",
     "Config": "config",
