@@ -257,8 +257,9 @@ def _run_chunk(carry, z, y, gamma, val, lr, **static):
 def _with_best(carry):
     """Extend a ``(params, opt_state, key)`` carry for early stopping."""
     params = carry[0]
-    S = jax.tree_util.tree_leaves(params)[0].shape[0]
-    inf = jnp.full((S,), jnp.inf, jax.tree_util.tree_leaves(params)[0].dtype)
+    leaf = jax.tree_util.tree_leaves(params)[0]
+    S = leaf.shape[0]
+    inf = jnp.full((S,), jnp.inf, leaf.dtype)
     zeros = jnp.zeros((S,), jnp.int32)
     return (carry, jax.tree_util.tree_map(jnp.copy, params), inf, zeros - 1, zeros)
 

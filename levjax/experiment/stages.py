@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import time
 
 import jax
@@ -259,8 +258,9 @@ def _stopping_options(cfg: Config, name: str) -> dict:
     """:func:`levjax.nn.train`'s early-stopping options of network policy ``name``."""
     if POLICIES[name][0] not in baselines.NETWORK_LEARNERS:  # ILEED, DWBC: no leverages
         return {"holdout": 0.0, "patience": None}
-    recipe = PAPER_RECIPE if name in PAPER_RECIPE_POLICIES else dataclasses.asdict(cfg)
-    return {"holdout": recipe["holdout"], "patience": recipe["patience"]}
+    if name in PAPER_RECIPE_POLICIES:
+        return {"holdout": PAPER_RECIPE["holdout"], "patience": PAPER_RECIPE["patience"]}
+    return {"holdout": cfg.holdout, "patience": cfg.patience}
 
 
 def _policy_key(cfg: Config, features: str, name: str, lev_key: str) -> str:
