@@ -1,16 +1,17 @@
 """Leverage optimisation: the block line search (identity 3) against the naive one.
 
-    python benchmarks/leverage.py           # the paper's partition: n = 2,000 (about 6 min)
+    python benchmarks/leverage.py           # n = 2,000 (G = 20) and n = 1,000 (G = 10)
     python benchmarks/leverage.py --quick   # n = 500, 10 groups (under a minute)
 
-Rows (float64, p = 2 outputs, K = 21 grid values):
+Rows (float64, p = 2 outputs, K = 21 grid values), for each problem size:
 1. one line-search table from scratch, naive (one n x n Cholesky per entry, ``lax.map``)
    vs block;
 2. one coordinate-ascent iteration inside ``optimize`` (run time / iterations, refine
-   on) vs one naive iteration (= one naive table);
-3. the per-datum table (every point its own group, m = 1); the naive side is measured on
+   on, every fixed cost of the call included) vs one naive iteration (= one naive table);
+3. one full ``optimize`` of a partition: run seconds, iterations, compile seconds apart;
+then, at the first size:
+4. the per-datum table (every point its own group, m = 1); the naive side is measured on
    the first rows of the table and scaled linearly (it is a sequential ``lax.map``);
-4. one full ``optimize`` of a partition: compile and run seconds, iterations;
 5. ``optimize_partitions`` over 10 partitions in one call vs a Python loop of ``optimize``.
 Compile time is excluded from every run time and printed apart.
 """
@@ -47,6 +48,14 @@ def demonstrations(seed, G, m, d=4):
     return x, y, groups
 
 
+class Rows(list):
+    """The table's rows, each also printed to stderr as soon as it is measured."""
+
+    def append(self, row):
+        print(" | ".join(str(c) for c in row), file=sys.stderr, flush=True)
+        super().append(row)
+
+
 def first_and_rest(fn, *args):
     t0 = time.perf_counter()
     jax.block_until_ready(fn(*args))
@@ -57,7 +66,14 @@ def first_and_rest(fn, *args):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="n = 500 instead of 2,000")
+    ap.add_argument("--quick", action="store_true", help="n = 500 (G = 10) only")
+    ap.add_argument(
+        "--sizes",
+        nargs="+",
+        default=None,
+        metavar="GxM",
+        help="problem sizes as groups x points per group (default: 20x100 10x100)",
+    )
     ap.add_argument(
         "--vectorize",
         nargs="+",
@@ -66,113 +82,135 @@ def main(argv=None):
         help="which optimize_partitions strategies to time (default: both)",
     )
     ap.add_argument("--partitions-only", action="store_true", help="only the last row")
+    ap.add_argument("--skip-partitions", action="store_true", help="no optimize_partitions rows")
+    ap.add_argument("--skip-per-datum", action="store_true", help="no per-datum row")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
-    G, m = (10, 50) if args.quick else (20, 100)
+    if args.sizes:
+        sizes = [tuple(int(v) for v in sz.lower().split("x")) for sz in args.sizes]
+    else:
+        sizes = [(10, 50)] if args.quick else [(20, 100), (10, 100)]
     n_datum = 200 if args.quick else 1000
     K = 21
     params = gp.GPParams.create(1.0, 1.5, 0.1, dtype=jnp.float64)
+    rows = Rows()
+    for G, m in [] if args.partitions_only else sizes:
+        size_rows(rows, params, G, m, K)
+    G, m = sizes[0]
+    if not (args.partitions_only or args.skip_per_datum):
+        per_datum_row(rows, params, n_datum, K, args.quick)
+    if not args.skip_partitions:
+        partitions_rows(rows, params, G, m, K, args.vectorize)
+    when = time.strftime("%Y-%m-%d")
+    print(
+        f"leverage optimisation, float64, p=2, K={K}, jax {jax.__version__}, "
+        f"{os.cpu_count()} cores, {when}"
+    )
+    print(table(["what", "naive / baseline s", "levjax s", "ratio", "note"], rows))
+
+
+def size_rows(rows, params, G, m, K):
+    """Rows 1-3 for one problem size."""
     x, y, groups = demonstrations(0, G, m)
     gamma = np.ones(G)
-    rows = []
 
-    if not args.partitions_only:
+    def tab(method):
+        return lambda: lv.line_search_table(params, x, y, groups, gamma, K, method=method)
 
-        def tab(method):
-            return lambda: lv.line_search_table(params, x, y, groups, gamma, K, method=method)
+    ct_b, t_block = first_and_rest(tab("block"))
+    ct_n, t_naive = first_and_rest(tab("naive"))
+    np.testing.assert_allclose(tab("block")(), tab("naive")(), rtol=1e-8)
+    rows.append(
+        [
+            f"table from scratch, n={G * m}, G={G}, m={m}",
+            f"{t_naive:.2f}",
+            f"{t_block:.3f}",
+            f"{t_naive / t_block:.1f}x",
+            f"compile {ct_n:.1f} / {ct_b:.1f} s",
+        ]
+    )
 
-        ct_b, t_block = first_and_rest(tab("block"))
-        ct_n, t_naive = first_and_rest(tab("naive"))
-        np.testing.assert_allclose(tab("block")(), tab("naive")(), rtol=1e-8)
-        rows.append(
-            [
-                f"table from scratch, n={G * m}, G={G}, m={m}",
-                f"{t_naive:.2f}",
-                f"{t_block:.3f}",
-                f"{t_naive / t_block:.1f}x",
-                f"compile {ct_n:.1f} / {ct_b:.1f} s",
-            ]
-        )
+    def opt():
+        return lv.optimize(params, x, y, groups, grid=K)
 
-        def opt():
-            return lv.optimize(params, x, y, groups, grid=K)
+    ct_o, t_opt = first_and_rest(opt)
+    res = opt()
+    iters = int(res.num_iters)
+    per_iter = t_opt / max(iters, 1)
+    rows.append(
+        [
+            f"one ascent iteration, n={G * m}, G={G} (amortised over {iters})",
+            f"{t_naive:.2f}",
+            f"{per_iter:.3f}",
+            f"{t_naive / per_iter:.1f}x",
+            "naive iteration = one naive table",
+        ]
+    )
+    print(
+        f"one full optimize, n={G * m}: compile {ct_o:.1f} s, run {t_opt:.2f} s, "
+        f"{iters} moves, converged={bool(res.converged)}, "
+        f"leverages {np.round(np.asarray(res.gamma), 2).tolist()}",
+        file=sys.stderr,
+    )
+    rows.append(
+        [
+            f"one full optimize, n={G * m}, G={G}",
+            "-",
+            f"{t_opt:.2f}",
+            "-",
+            f"{iters} moves, compile {ct_o:.1f} s",
+        ]
+    )
 
-        ct_o, t_opt = first_and_rest(opt)
-        res = opt()
-        iters = int(res.num_iters)
-        per_iter = t_opt / max(iters, 1)
-        rows.append(
-            [
-                f"one ascent iteration (amortised over {iters})",
-                f"{t_naive:.2f}",
-                f"{per_iter:.3f}",
-                f"{t_naive / per_iter:.1f}x",
-                "naive iteration = one naive table",
-            ]
-        )
 
-        # Per-datum leverages (m = 1).
-        xd, yd, _ = demonstrations(1, n_datum, 1)
-        gd = np.arange(n_datum)
-        ones = np.ones(n_datum)
-        block_d = lambda: lv.line_search_table(params, xd, yd, gd, ones, K)  # noqa: E731
-        ct_d, t_block_d = first_and_rest(block_d)
-        # The naive table is a sequential lax.map over G*K entries: time the first rows.
-        sub = 20 if args.quick else 10
-        xs, ys = jnp.asarray(xd), jnp.asarray(yd)
-        index, mmask = _problem._slots(gd, n_datum)
-        prob = _problem._problem(params, xs, ys, jnp.asarray(mmask), gp.default_jitter(jnp.float64))
-        cand = jnp.broadcast_to(jnp.linspace(-1, 1, K), (n_datum, K))
-        naive_rows = jax.jit(lambda c: _naive._naive_table(prob, jnp.ones(n_datum), c))
-        _, t_naive_sub = first_and_rest(naive_rows, cand[:sub])
-        t_naive_d = t_naive_sub * n_datum / sub
-        np.testing.assert_allclose(block_d()[:sub], naive_rows(cand[:sub]), rtol=1e-8)
-        rows.append(
-            [
-                f"per-datum table, n={n_datum} (m=1)",
-                f"{t_naive_d:.1f} (scaled from {sub} rows)",
-                f"{t_block_d:.3f}",
-                f"{t_naive_d / t_block_d:.0f}x",
-                f"compile {ct_d:.1f} s",
-            ]
-        )
-        print(
-            f"one full optimize, n={G * m}: compile {ct_o:.1f} s, run {t_opt:.2f} s, "
-            f"{iters} moves, converged={bool(res.converged)}, "
-            f"leverages {np.round(np.asarray(res.gamma), 2).tolist()}",
-            file=sys.stderr,
-        )
-        rows.append(
-            [
-                f"one full optimize, n={G * m}",
-                "-",
-                f"{t_opt:.2f}",
-                "-",
-                f"{iters} moves, compile {ct_o:.1f} s",
-            ]
-        )
+def per_datum_row(rows, params, n_datum, K, quick):
+    """Row 4: per-datum leverages (m = 1)."""
+    xd, yd, _ = demonstrations(1, n_datum, 1)
+    gd = np.arange(n_datum)
+    ones = np.ones(n_datum)
+    block_d = lambda: lv.line_search_table(params, xd, yd, gd, ones, K)  # noqa: E731
+    ct_d, t_block_d = first_and_rest(block_d)
+    # The naive table is a sequential lax.map over G*K entries: time the first rows.
+    sub = 20 if quick else 10
+    xs, ys = jnp.asarray(xd), jnp.asarray(yd)
+    index, mmask = _problem._slots(gd, n_datum)
+    prob = _problem._problem(params, xs, ys, jnp.asarray(mmask), gp.default_jitter(jnp.float64))
+    cand = jnp.broadcast_to(jnp.linspace(-1, 1, K), (n_datum, K))
+    naive_rows = jax.jit(lambda c: _naive._naive_table(prob, jnp.ones(n_datum), c))
+    _, t_naive_sub = first_and_rest(naive_rows, cand[:sub])
+    t_naive_d = t_naive_sub * n_datum / sub
+    np.testing.assert_allclose(block_d()[:sub], naive_rows(cand[:sub]), rtol=1e-8)
+    rows.append(
+        [
+            f"per-datum table, n={n_datum} (m=1)",
+            f"{t_naive_d:.1f} (scaled from {sub} rows)",
+            f"{t_block_d:.3f}",
+            f"{t_naive_d / t_block_d:.0f}x",
+            f"compile {ct_d:.1f} s",
+        ]
+    )
 
-    # Ten partitions: one vmapped call vs a Python loop.
+
+def partitions_rows(rows, params, G, m, K, strategies):
+    """Row 5: ten partitions in one call vs a Python loop of ``optimize``."""
     P = 10
     data = [demonstrations(10 + i, G, m) for i in range(P)]
     xp = np.stack([d[0] for d in data])
     yp = np.stack([d[1] for d in data])
     gp_ = np.stack([d[2] for d in data])
 
-    def batched(vectorize="vmap"):
-        return lv.optimize_partitions(params, xp, yp, gp_, grid=K, vectorize=vectorize)
-
-    def mapped():
-        return batched("map")
+    def batched(vectorize):
+        return lambda: lv.optimize_partitions(params, xp, yp, gp_, grid=K, vectorize=vectorize)
 
     def looped():
         return [lv.optimize(params, xp[i], yp[i], gp_[i], grid=K) for i in range(P)]
 
     t_loop = timeit(looped, repeat=1, warmup=1)  # warm-up compiles ``optimize``
     loop = looped()
-    for name, fn in (("map", mapped), ("vmap", batched)):
-        if name not in args.vectorize:
+    for name in ("map", "vmap"):
+        if name not in strategies:
             continue
+        fn = batched(name)
         ct_p, t_batched = first_and_rest(fn)
         out = fn()
         same = all(np.allclose(out.gamma[i], loop[i].gamma) for i in range(P))
@@ -187,12 +225,6 @@ def main(argv=None):
                 f"compile {ct_p:.1f} s; {jax.device_count()} device(s)",
             ]
         )
-    when = time.strftime("%Y-%m-%d")
-    print(
-        f"leverage optimisation, float64, p=2, K={K}, jax {jax.__version__}, "
-        f"{os.cpu_count()} cores, {when}"
-    )
-    print(table(["what", "naive / baseline s", "levjax s", "ratio", "note"], rows))
 
 
 if __name__ == "__main__":

@@ -65,16 +65,15 @@ def test_incremental_updates_match_rebuild():
     for _ in range(25):  # many moves with no rebuild
         b = int(rng.integers(G))
         new = float(rng.uniform(-1, 1))
-        full = _blocks._block_init(prob, gamma.at[b].set(new))
-        state = move(prob, state, gamma, b, new, full.logdet)
+        state = move(prob, state, gamma, b, new)
         gamma = gamma.at[b].set(new)
     rebuilt = _blocks._block_init(prob, gamma)
-    for name in ("stack", "w", "alpha"):
+    for name in ("minv", "q", "t", "a", "alpha", "logdet"):
         a, r = getattr(state, name), getattr(rebuilt, name)
         np.testing.assert_allclose(a, r, rtol=1e-8, atol=1e-8 * float(jnp.abs(r).max()))
     # ... and the tables computed from the maintained state agree with a rebuild too.
     cand = jnp.broadcast_to(jnp.linspace(-1, 1, 7), (G, 7))
-    t_upd = _blocks._block_candidates(prob, _blocks._block_pre(prob, state, gamma), cand)[0]
+    t_upd = _blocks._block_candidates(_blocks._block_pre(prob, state), cand, prob.member_mask)
     t_new = _naive._naive_table(prob, gamma, cand)
     np.testing.assert_allclose(t_upd, t_new, rtol=1e-8)
 
@@ -306,3 +305,4 @@ def test_bad_table_inputs():
     with pytest.raises(ValueError, match=r"groups\[1\] has a single group"):
         g2 = np.stack([groups, np.array([0, 0, 0, -1, -1, -1])])
         lv.optimize_partitions(PARAMS, np.zeros((2, 6, 2)), np.zeros((2, 6)), g2)
+

@@ -13,7 +13,7 @@ from jax import lax
 from levjax import _checks, gp
 from levjax.leverage._blocks import _block_candidates, _block_init, _block_move, _block_pre
 from levjax.leverage._naive import _naive_table
-from levjax.leverage._problem import _full_lml, _problem
+from levjax.leverage._problem import _full_lml, _lml_const, _problem
 
 __all__ = ["AscentOptions", "make_grid"]
 
@@ -35,29 +35,26 @@ def _table_fn(prob, gamma_groups, method, state=None):
     """Line-search functions for the current leverages.
 
     Returns ``(table, single)``: ``table(cand (G, K))`` and ``single(b, values (K,))`` (one
-    group only), each giving ``(lml, log|K| after the move or None)``. The block
-    precomputation is done once and shared by both.
+    group only), each giving the LML after the move. The block precomputation is done
+    once and shared by both.
     """
     if method == "naive":
 
         def single_naive(b, values):
-            lml = lax.map(lambda v: _full_lml(prob, gamma_groups.at[b].set(v)), values)
-            return lml, None
+            return lax.map(lambda v: _full_lml(prob, gamma_groups.at[b].set(v)), values)
 
-        return (lambda cand: (_naive_table(prob, gamma_groups, cand), None)), single_naive
+        return (lambda cand: _naive_table(prob, gamma_groups, cand)), single_naive
     if state is None:
         state = _block_init(prob, gamma_groups)
-    pre = _block_pre(prob, state, gamma_groups)
+    pre = _block_pre(prob, state)
 
     def table(cand):
-        lml, logdet_s = _block_candidates(prob, pre, cand)
-        return lml, pre.logdet_rr[:, None] + logdet_s
+        return _block_candidates(pre, cand, prob.member_mask)
 
     def single(b, values):
         pre_b = jax.tree_util.tree_map(lambda a: lax.dynamic_slice_in_dim(a, b, 1), pre)
         mm_b = lax.dynamic_slice_in_dim(prob.member_mask, b, 1)
-        lml, logdet_s = _block_candidates(prob, pre_b, values[None], mm_b)
-        return lml[0], pre_b.logdet_rr[0] + logdet_s[0]
+        return _block_candidates(pre_b, values[None], mm_b)[0]
 
     return table, single
 
@@ -66,7 +63,13 @@ def _table_fn(prob, gamma_groups, method, state=None):
 def _table_impl(params, x, y2, member_mask, gamma_groups, grid, jitter, method):
     prob = _problem(params, x, y2, member_mask, jitter)
     cand = jnp.broadcast_to(grid, (member_mask.shape[0], grid.shape[0]))
-    return _table_fn(prob, gamma_groups, method)[0](cand)[0]
+    return _table_fn(prob, gamma_groups, method)[0](cand)
+
+
+def _state_lml(prob, state):
+    """The LML from a fresh block state's ``α`` and ``log|K|`` (no second factorisation)."""
+    p = prob.y.shape[1]
+    return -0.5 * jnp.sum(prob.y * state.alpha) - 0.5 * p * state.logdet + _lml_const(prob)
 
 
 def _refine_grid(best, grid, num):
@@ -93,25 +96,25 @@ def _ascent(prob, grid, *, max_iters, refine, method, refresh_every, tol, init_g
 
     def propose(gamma, state):
         table_fn, single_fn = _table_fn(prob, gamma, method, state)
-        lml, logdet = table_fn(coarse)
+        lml = table_fn(coarse)
         flat = jnp.argmax(lml)
         b, k = flat // lml.shape[1], flat % lml.shape[1]
         best, new = lml[b, k], coarse[b, k]
-        logdet_new = None if logdet is None else logdet[b, k]
         coarse_best = best
         if refine:
             values = _refine_grid(new, grid, num_fine)
-            lml_f, logdet_f = single_fn(b, values)
+            lml_f = single_fn(b, values)
             j = jnp.argmax(lml_f)
             better = lml_f[j] > best
             best = jnp.where(better, lml_f[j], best)
             new = jnp.where(better, values[j], new)
-            if logdet_new is not None:
-                logdet_new = jnp.where(better, logdet_f[j], logdet_new)
-        return b, new, best, coarse_best, logdet_new
+        return b, new, best, coarse_best
 
-    lml0 = _full_lml(prob, gamma0)
-    state0 = _block_init(prob, gamma0) if method == "block" else None
+    if method == "block":
+        state0 = _block_init(prob, gamma0)
+        lml0 = _state_lml(prob, state0)
+    else:
+        state0, lml0 = None, _full_lml(prob, gamma0)
     hist0 = jnp.full((max_iters + 1,), lml0, dtype)
 
     def cond(carry):
@@ -120,7 +123,7 @@ def _ascent(prob, grid, *, max_iters, refine, method, refresh_every, tol, init_g
 
     def body(carry):
         it, gamma, lml, hist, state, _, step = carry
-        b, new, best_lml, coarse_best, logdet_new = propose(gamma, state)
+        b, new, best_lml, coarse_best = propose(gamma, state)
         threshold = tol * jnp.maximum(1.0, jnp.abs(lml))
         # Converged when no *coarse* candidate improves; refining only polishes a real move.
         improve = (coarse_best > lml + threshold) & (new != gamma[b])
@@ -128,13 +131,18 @@ def _ascent(prob, grid, *, max_iters, refine, method, refresh_every, tol, init_g
             # ``step`` counts loop trips and never depends on the data, so under vmap (many
             # partitions) it stays unbatched and this remains a real branch, not a select
             # that would rebuild every partition at every trip.
+            # The outer branch skips the update on the last (non-improving) trip and the
+            # select over the state; under vmap it becomes that select.
             rebuild = ((step + 1) % refresh_every) == 0
-            moved = lax.cond(
-                rebuild,
-                lambda: _block_init(prob, gamma.at[b].set(new)),
-                lambda: _block_move(prob, state, gamma, b, new, logdet_new),
+            state = lax.cond(
+                improve,
+                lambda: lax.cond(
+                    rebuild,
+                    lambda: _block_init(prob, gamma.at[b].set(new)),
+                    lambda: _block_move(prob, state, gamma, b, new),
+                ),
+                lambda: state,
             )
-            state = jax.tree_util.tree_map(lambda a, o: jnp.where(improve, a, o), moved, state)
         gamma = jnp.where(improve, gamma.at[b].set(new), gamma)
         lml = jnp.where(improve, best_lml, lml)
         it = it + improve.astype(it.dtype)

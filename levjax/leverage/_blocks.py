@@ -1,9 +1,21 @@
 r"""The block line search (identity 3) and the ``O(n² m)`` state update after a move.
 
-With :math:`M = K^{-1}`, :math:`T_u = W_u M`, :math:`T_v = W_v M` (``W_u``, ``W_v`` the
-cross-group SE kernel scaled by the other points' ``cos``/``sin`` factors), the Schur
-complement of a group's block gives every candidate leverage of that group from one
-``m x m`` Cholesky (derivation: ``docs/design.md``).
+Notation (slot layout, group ``g`` owns the slots ``B_g``): ``K_c`` is the SE Gram with its
+within-group blocks zeroed, ``c``/``s`` the per-slot leverage factors, and
+:math:`A_{u,g} = \operatorname{diag}(c) K_c[:, B_g]`, :math:`A_{v,g} = \operatorname{diag}(s)
+K_c[:, B_g]` (``n x m``): a candidate leverage ``(c_g, s_g)`` of group ``g`` makes the
+off-block columns ``K[:, B_g] = c_g A_{u,g} + s_g A_{v,g}``. With :math:`M = K^{-1}`, the
+Schur complement of a group's block gives every candidate of that group from one
+``m x m`` Cholesky once these per-group blocks are known (derivation: ``docs/design.md``):
+
+* :math:`Q_g = [A_u^\top M A_u,\ A_u^\top M A_v,\ A_v^\top M A_v]` (``m x m`` each),
+* :math:`T_g = [A_u^\top M_{:, B_g},\ A_v^\top M_{:, B_g}]` and
+  :math:`a_g = [A_u^\top \alpha,\ A_v^\top \alpha]` with :math:`\alpha = M y`.
+
+The state is ``M`` (one ``n x n`` matrix) plus these ``O(n m)`` blocks. A move of one group
+is a rank-``2m`` update of ``M`` and changes every :math:`A_{\cdot,g}` only in the moved
+group's rows, so all blocks are updated from one ``n x n`` by ``n x 4m`` product: seven
+``n² m`` multiply-adds per move, three passes over ``n x n`` memory.
 """
 
 from __future__ import annotations
@@ -22,46 +34,42 @@ __all__: list[str] = []
 
 
 class _BlockState(NamedTuple):
-    """What the block line search maintains across moves (all exact up to round-off).
+    """What the block line search maintains across moves (all exact up to round-off)."""
 
-    ``stack`` holds ``[M, T_u, T_v]`` with ``M = K⁻¹``, ``T_u = W_u M``, ``T_v = W_v M`` as one
-    ``(3, n, n)`` array, so that a move updates all three with two large matrix products.
-    """
-
-    stack: jax.Array  # (3, n, n)
-    w: jax.Array  # (2, n, n) [W_u, W_v] (only the moved group's columns change)
+    minv: jax.Array  # (n, n) M = K⁻¹
+    q: jax.Array  # (3, G, m, m) [A_uᵀ M A_u, A_uᵀ M A_v, A_vᵀ M A_v]
+    t: jax.Array  # (2, G, m, m) [A_uᵀ M[:, B_g], A_vᵀ M[:, B_g]]
+    a: jax.Array  # (2, G, m, p) [A_uᵀ α, A_vᵀ α]
     alpha: jax.Array  # (n, p) M y
     logdet: jax.Array  # log|K|
 
-    @property
-    def minv(self):
-        return self.stack[0]
 
-    @property
-    def tu(self):
-        return self.stack[1]
-
-    @property
-    def tv(self):
-        return self.stack[2]
+def _diag_blocks(a, G, m):
+    """The ``G`` diagonal ``m x m`` blocks of a ``(G*m, G*m)`` matrix, as ``(G, m, m)``."""
+    return jnp.moveaxis(jnp.diagonal(a.reshape(G, m, G, m), axis1=0, axis2=2), -1, 0)
 
 
-def _cross(prob: _Problem, c, s):
-    """W_u, W_v: the SE kernel between points of *different* groups, times c_j / s_j."""
-    sg = prob.slot_group
-    k = jnp.where(sg[:, None] != sg[None, :], prob.kse, 0.0)
-    return k * c[None, :], k * s[None, :]
+def _t(a):
+    return jnp.swapaxes(a, -1, -2)
 
 
 def _block_init(prob: _Problem, gamma_groups) -> _BlockState:
+    G, m = prob.member_mask.shape
+    n = G * m
     _, c, s = _point_factors(prob, gamma_groups)
-    n = prob.x.shape[0]
     chol = linalg.cholesky(_gram(prob, c, s))
     minv = linalg.cho_solve(chol, jnp.eye(n, dtype=prob.x.dtype))
     minv = 0.5 * (minv + minv.T)
-    wu, wv = _cross(prob, c, s)
-    stack = jnp.stack([minv, wu @ minv, wv @ minv])
-    return _BlockState(stack, jnp.stack([wu, wv]), minv @ prob.y, linalg.chol_logdet(chol))
+    sg = prob.slot_group
+    kc = jnp.where(sg[:, None] != sg[None, :], prob.kse, 0.0)
+    w = jnp.concatenate([kc * c[None, :], kc * s[None, :]])  # [W_u; W_v], rows B_g = A_gᵀ
+    tw = (w @ minv).reshape(2, G, m, n)  # rows B_g of [A_uᵀ M; A_v ᵀ M]
+    wb = w.reshape(2, G, m, n)
+    q = jnp.stack([tw[0] @ _t(wb[0]), tw[0] @ _t(wb[1]), tw[1] @ _t(wb[1])])
+    t = jnp.stack([_diag_blocks(tw[k].reshape(n, n), G, m) for k in range(2)])
+    alpha = minv @ prob.y
+    a = (w @ alpha).reshape(2, G, m, -1)
+    return _BlockState(minv, q, t, a, alpha, linalg.chol_logdet(chol))
 
 
 class _Pre(NamedTuple):
@@ -74,66 +82,56 @@ class _Pre(NamedTuple):
     qu: jax.Array  # (G, m, p)
     qv: jax.Array
     yb: jax.Array  # (G, m, p)
-    yay: jax.Array  # (G,) y_Rᵀ A y_R (summed over outputs)
-    logdet_rr: jax.Array  # (G,) log|K_RR + noise|
+    base: jax.Array  # (G,) LML of the other groups' points alone (constant included)
 
 
-def _diag_blocks(a, G, m):
-    """The ``G`` diagonal ``m x m`` blocks of a ``(G*m, G*m)`` matrix, as ``(G, m, m)``."""
-    return jnp.moveaxis(jnp.diagonal(a.reshape(G, m, G, m), axis1=0, axis2=2), -1, 0)
-
-
-def _block_pre(prob: _Problem, st: _BlockState, gamma_groups) -> _Pre:
+def _block_pre(prob: _Problem, st: _BlockState) -> _Pre:
+    """The Schur-complement pieces of every group from the maintained blocks, ``O(n m²)``."""
     mm = prob.member_mask
     G, m = mm.shape
-    n = G * m
     dtype = prob.x.dtype
     mm2 = mm[:, :, None] & mm[:, None, :]
     eye = jnp.eye(m, dtype=dtype)
-    # (T_u W_uᵀ)_BB etc. from rows B of the maintained T and W (reshapes, no copies).
-    tu_b, tv_b = st.tu.reshape(G, m, n), st.tv.reshape(G, m, n)
-    wu_b, wv_b = st.w[0].reshape(G, m, n), st.w[1].reshape(G, m, n)
-
-    def outer(a, b):
-        return jnp.where(mm2, a @ jnp.swapaxes(b, 1, 2), 0.0)
-
-    tu_bb = jnp.where(mm2, _diag_blocks(st.tu, G, m), 0.0)
-    tv_bb = jnp.where(mm2, _diag_blocks(st.tv, G, m), 0.0)
+    tu_bb, tv_bb = (jnp.where(mm2, t, 0.0) for t in st.t)
     m_bb = jnp.where(mm2, _diag_blocks(st.minv, G, m), eye)
     chol_m = jnp.linalg.cholesky(m_bb)
 
     def minv_bb(rhs):  # M_BB⁻¹ rhs, batched over groups
-        return jax.vmap(lambda lc, r: linalg.cho_solve(lc, r))(chol_m, rhs)
+        return jax.vmap(linalg.cho_solve)(chol_m, rhs)
 
     mmf = mm[:, :, None].astype(dtype)
     p = st.alpha.shape[1]
     alpha_b = st.alpha.reshape(G, m, p)
-    mi_tut = minv_bb(jnp.swapaxes(tu_bb, 1, 2))
-    mi_tvt = minv_bb(jnp.swapaxes(tv_bb, 1, 2))
+    mi_tut = minv_bb(_t(tu_bb))
+    mi_tvt = minv_bb(_t(tv_bb))
     mi_alpha = minv_bb(alpha_b)
-    puu = outer(tu_b, wu_b) - tu_bb @ mi_tut
-    puv = outer(tu_b, wv_b) - tu_bb @ mi_tvt
-    pvv = outer(tv_b, wv_b) - tv_bb @ mi_tvt
-    wa = (st.w.reshape(2 * n, n) @ st.alpha).reshape(2, G, m, p)  # [W_u α, W_v α]
-    qu = wa[0] * mmf - tu_bb @ mi_alpha
-    qv = wa[1] * mmf - tv_bb @ mi_alpha
+    quu, quv, qvv = (jnp.where(mm2, q, 0.0) for q in st.q)
+    puu = quu - tu_bb @ mi_tut
+    puv = quv - tu_bb @ mi_tvt
+    pvv = qvv - tv_bb @ mi_tvt
+    qu = st.a[0] * mmf - tu_bb @ mi_alpha
+    qv = st.a[1] * mmf - tv_bb @ mi_alpha
     yay = jnp.sum(prob.y * st.alpha) - jnp.sum(alpha_b * mi_alpha, axis=(1, 2))
     logdet_rr = st.logdet + linalg.chol_logdet(chol_m)
+    base = -0.5 * yay - 0.5 * p * logdet_rr + _lml_const(prob)
     kbb = jnp.where(mm2, _diag_blocks(prob.kse, G, m), 0.0)
     kbb = kbb + jax.vmap(jnp.diag)(prob.diag.reshape(G, m))
     yb = prob.y.reshape(G, m, p)
-    return _Pre(kbb, puu, puv, pvv, qu, qv, yb, yay, logdet_rr)
+    return _Pre(kbb, puu, puv, pvv, qu, qv, yb, base)
 
 
-def _block_candidates(prob: _Problem, pre: _Pre, cand, member_mask=None):
-    """``(G, K)`` LML and ``(G, K)`` log|S| for per-group candidates ``cand (G, K)``.
+def _block_candidates(pre: _Pre, cand, member_mask):
+    """``(G, K)`` LML for per-group candidates ``cand (G, K)``: ``pre.base`` plus the log
+    density of the group's outputs given the others' (an ``m x m`` Cholesky each).
 
-    ``pre`` and ``member_mask`` may be sliced to a subset of the groups.
+    ``pre`` and ``member_mask`` may be sliced to a subset of the groups. This is shared
+    by the exact GP and the random-feature model (:mod:`levjax.leverage._features`),
+    which differ only in how ``pre`` is computed.
     """
-    mm = prob.member_mask if member_mask is None else member_mask
-    u = leverage_factor(cand).astype(prob.x.dtype)
+    mm = member_mask
+    u = leverage_factor(cand).astype(pre.kbb.dtype)
     c, s = u[..., 0][..., None, None], u[..., 1][..., None, None]  # (G, K, 1, 1)
-    sym = (pre.puv + jnp.swapaxes(pre.puv, 1, 2))[:, None]
+    sym = (pre.puv + _t(pre.puv))[:, None]
     smat = pre.kbb[:, None] - (c * c * pre.puu[:, None] + c * s * sym + s * s * pre.pvv[:, None])
     mm2 = (mm[:, :, None] & mm[:, None, :])[:, None]
     eye = jnp.eye(smat.shape[-1], dtype=smat.dtype)
@@ -143,63 +141,100 @@ def _block_candidates(prob: _Problem, pre: _Pre, cand, member_mask=None):
     z = jax.scipy.linalg.solve_triangular(chol, r, lower=True)
     quad = jnp.sum(z * z, axis=(-2, -1))
     logdet_s = linalg.chol_logdet(chol)
-    p = prob.y.shape[1]
-    lml = -0.5 * (pre.yay[:, None] + quad) - 0.5 * p * (pre.logdet_rr[:, None] + logdet_s)
-    lml = lml + _lml_const(prob)
+    p = pre.yb.shape[-1]
+    lml = pre.base[:, None] - 0.5 * quad - 0.5 * p * logdet_s
     ok = linalg.chol_ok(chol)
     valid = jnp.any(mm, axis=1)[:, None]
-    return jnp.where(valid & ok, lml, -jnp.inf), logdet_s
+    return jnp.where(valid & ok, lml, -jnp.inf)
 
 
-def _block_move(prob: _Problem, st: _BlockState, gamma_groups, b, new, logdet_new):
-    """Update the state after setting group ``b`` to leverage ``new``, in ``O(n² m)``.
+def _block_move(prob: _Problem, st: _BlockState, gamma_groups, b, new) -> _BlockState:
+    r"""The state after setting group ``b`` to leverage ``new``, in ``7 n² m`` multiply-adds.
 
     Block replacement rather than a Woodbury update (which amplifies round-off through an
-    indefinite capacitance matrix): first *remove* group ``B``'s couplings exactly,
-    ``A = M - M[:, B] M_BB⁻¹ M[B, :]`` (``= (K_RR)⁻¹`` padded with zeros; ``M_BB`` is PD),
-    then *add* them back with the new leverage. With ``k = K_new[:, B]`` off-block,
-    ``S = K_BB + σ²I - kᵀ A k`` (the Schur complement, PD) and ``V = A k - E_B``,
+    indefinite capacitance matrix): *remove* group ``B``'s couplings exactly,
+    ``A = M - P M_BB⁻¹ Pᵀ`` with ``P = M[:, B]`` (``= (K_RR)⁻¹`` padded with zeros), then *add*
+    them back with the new leverage: with ``k = K_new[:, B]`` off-block, the Schur
+    complement ``S = K_BB + σ²I - kᵀ A k`` (PD) and ``V = A k - E_B``,
 
-    .. math::  M_{new} = A + V S^{-1} V^\top .
+    .. math::  M' = A + V S^{-1} V^\top = M + U C U^\top,\quad
+               U = [P, V],\ C = \operatorname{diag}(-M_{BB}^{-1}, S^{-1}).
 
-    For ``T = W M`` (``W`` = ``I``, ``W_u`` or ``W_v``), with ``T_A = T - T[:, B] M_BB⁻¹ M[B, :]``
-    (``W A = T_A`` because ``A``'s rows ``B`` vanish):
-    ``T_new = T_A + (T_A k - W_new[:, B]) S⁻¹ Vᵀ``.
-    All three share their right factors, so the update is three large matrix products.
+    Every group's :math:`A_g` changes only in rows ``B`` (by :math:`E_B \Delta_g`,
+    :math:`\Delta_g = \delta K_c[B, B_g]`, ``δ`` the change of the moved group's ``c`` or
+    ``s``), so with :math:`Y = [A_u^\top U, A_v^\top U]` (rows of ``K_c [c ⊙ U, s ⊙ U]``) and
+    :math:`N_g = A_g^\top M' E_B = Y_{g, :m} + Y_g C U_B^\top`:
+
+    .. math::
+        A_g'^\top M' A_h' = A_g^\top M A_h + Y_g C Y_h^\top + N_g \Delta_h
+            + \Delta_g^\top N_h^\top + \Delta_g^\top M'_{BB} \Delta_h,
+
+    and likewise for :math:`T_g` and :math:`a_g` (see the code).
     """
     dtype = prob.x.dtype
     G, m = prob.member_mask.shape
-    n = G * m
     _, c, s = _point_factors(prob, gamma_groups)
     u_new = leverage_factor(new).astype(dtype)
+    u_old = leverage_factor(gamma_groups[b]).astype(dtype)
+    d_c, d_s = u_new[0] - u_old[0], u_new[1] - u_old[1]
     start = b * m
+    eye = jnp.eye(m, dtype=dtype)
 
     def cols(a):  # a[..., :, B]
         return lax.dynamic_slice_in_dim(a, start, m, axis=a.ndim - 1)
 
-    def rows(a):  # a[B, :]
+    def rows(a):  # a[B, ...]
         return lax.dynamic_slice_in_dim(a, start, m, axis=0)
 
     outside = (prob.slot_group != b).astype(dtype)[:, None]
-    kcols = cols(prob.kse) * outside  # K_SE[R, B] with zero rows at B (and at padding)
+    kcols = cols(prob.kse) * outside  # K_c[:, B] (zero rows at B and at padding)
     k = (u_new[0] * c + u_new[1] * s)[:, None] * kcols  # K_new[:, B] off-block
-    e = lax.dynamic_update_slice_in_dim(jnp.zeros((n, m), dtype), jnp.eye(m, dtype=dtype), start, 0)
-    minv = st.stack[0]
-    chol_mbb = jnp.linalg.cholesky(rows(cols(minv)))
-    right_a = linalg.cho_solve(chol_mbb, rows(minv))  # M_BB⁻¹ M[B, :]  (m, n)
-    flat = st.stack.reshape(3 * n, n)
-    xa = flat - cols(flat) @ right_a  # [A, T_u,A, T_v,A]  (3n, n)
-    xak = (xa @ k).reshape(3, n, m)  # [A k, T_u,A k, T_v,A k]
-    h = xak[0]
+    minv = st.minv
+    pm = cols(minv)  # P = M[:, B]
+    chol_mbb = jnp.linalg.cholesky(rows(pm))
+    h = minv @ k  # M k, then A k
+    h = h - pm @ linalg.cho_solve(chol_mbb, pm.T @ k)
     kbb = rows(cols(prob.kse)) + jnp.diag(rows(prob.diag))
     smat = kbb - k.T @ h
-    smat = 0.5 * (smat + smat.T)
-    chol_s = jnp.linalg.cholesky(smat)
-    v = h - e
-    w_new_b = jnp.stack([e, u_new[0] * kcols, u_new[1] * kcols])  # W_new[:, B] for I, W_u, W_v
-    left = linalg.cho_solve(chol_s, (xak - w_new_b).reshape(3 * n, m).T).T  # (3n, m) · S⁻¹
-    stack = (xa + left @ v.T).reshape(3, n, n)
-    alpha_a = st.alpha - cols(minv) @ linalg.cho_solve(chol_mbb, rows(st.alpha))
-    alpha = alpha_a + v @ linalg.cho_solve(chol_s, v.T @ prob.y)
-    w = lax.dynamic_update_slice_in_dim(st.w, w_new_b[1:], start, axis=2)
-    return _BlockState(stack, w, alpha, logdet_new)
+    chol_s = jnp.linalg.cholesky(0.5 * (smat + smat.T))
+    v = lax.dynamic_update_slice_in_dim(h, rows(h) - eye, start, 0)  # V = A k - E_B
+    um = jnp.concatenate([pm, v], axis=1)  # U (n, 2m)
+    cmat = jnp.zeros((2 * m, 2 * m), dtype)
+    cmat = cmat.at[:m, :m].set(-linalg.cho_solve(chol_mbb, eye))
+    cmat = cmat.at[m:, m:].set(linalg.cho_solve(chol_s, eye))
+    cut = cmat @ um.T  # C Uᵀ (2m, n)
+    minv_new = minv + um @ cut
+    cuy = cut @ prob.y  # C Uᵀ y (2m, p)
+    alpha = st.alpha + um @ cuy
+    logdet = st.logdet + linalg.chol_logdet(chol_mbb) + linalg.chol_logdet(chol_s)
+
+    # Y = [A_uᵀ U, A_vᵀ U] for every group: rows of K_c [c ⊙ U, s ⊙ U] (old factors).
+    cu = jnp.concatenate([c[:, None] * um, s[:, None] * um], axis=1)  # (n, 4m)
+    kbb_g = _diag_blocks(prob.kse, G, m)  # K_c = K_SE minus these blocks
+    y_all = (prob.kse @ cu).reshape(G, m, 4 * m) - kbb_g @ cu.reshape(G, m, 4 * m)
+    yu, yv = y_all[..., : 2 * m], y_all[..., 2 * m :]  # (G, m, 2m)
+    ub = rows(um)  # U_B (m, 2m)
+    ug = um.reshape(G, m, 2 * m)
+    mbb_new = rows(pm) + ub @ cmat @ ub.T  # M'_BB
+    d = kcols.reshape(G, m, m)  # K_c[B_g, B]; Δ_g = δ dᵀ
+    yuc, yvc = yu @ cmat, yv @ cmat
+    nu = yu[..., :m] + yuc @ ub.T  # A_uᵀ M' E_B
+    nv = yv[..., :m] + yvc @ ub.T
+    dmd = d @ mbb_new @ _t(d)
+    quu = st.q[0] + yuc @ _t(yu) + d_c * (d @ _t(nu) + nu @ _t(d)) + d_c * d_c * dmd
+    quv = st.q[1] + yuc @ _t(yv) + d_c * d @ _t(nv) + d_s * nu @ _t(d) + d_c * d_s * dmd
+    qvv = st.q[2] + yvc @ _t(yv) + d_s * (d @ _t(nv) + nv @ _t(d)) + d_s * d_s * dmd
+    m_bg = _t(pm.reshape(G, m, m)) + ub @ cmat @ _t(ug)  # M'[B, B_g]
+    tu = st.t[0] + yuc @ _t(ug) + d_c * d @ m_bg
+    tv = st.t[1] + yvc @ _t(ug) + d_s * d @ m_bg
+    alpha_b = rows(alpha)
+    au = st.a[0] + yu @ cuy + d_c * d @ alpha_b
+    av = st.a[1] + yv @ cuy + d_s * d @ alpha_b
+    return _BlockState(
+        minv_new,
+        jnp.stack([quu, quv, qvv]),
+        jnp.stack([tu, tv]),
+        jnp.stack([au, av]),
+        alpha,
+        logdet,
+    )
