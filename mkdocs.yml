@@ -9,10 +9,12 @@ nav:
   - Leverage fidelity study: leverage-fidelity.md
   - Leverages vs ILEED and DWBC: comparison.md
   - Performance: performance.md
+  - Scaling past partitions: scaling.md
   - API reference:
       - levjax.kernels: api/kernels.md
       - levjax.linalg: api/linalg.md
       - levjax.gp: api/gp.md
+      - levjax.approx: api/approx.md
       - levjax.leverage: api/leverage.md
       - levjax.selection: api/selection.md
       - levjax.preprocessing: api/preprocessing.md

@@ -6,6 +6,7 @@ The library is a set of subpackages, each one concept, imported on first use
 * :mod:`levjax.kernels` — SE kernel, leverage factors, the leveraged Gram matrix
 * :mod:`levjax.linalg` — Cholesky and triangular solves (blocked beyond LAPACK's reach)
 * :mod:`levjax.gp` — leveraged GP: hyperparameters, LML, posterior, fitting
+* :mod:`levjax.approx` — the random-feature leveraged GP (``O(n D²)``, any ``n``)
 * :mod:`levjax.leverage` — leverage optimisation: coordinate ascent, partitions, sharding
 * :mod:`levjax.selection` — hyperparameters for the ascent: leave-demonstrators-out rule
 * :mod:`levjax.preprocessing` — the input standardisation every policy shares
@@ -19,7 +20,7 @@ The library is a set of subpackages, each one concept, imported on first use
 * :mod:`levjax.gym` — Gymnasium environments (the ``gym`` extra; not imported here)
 * :mod:`levjax.experiment` — the paper's §IV pipeline, report and figures (not imported here)
 
-Arrows point one way: ``kernels, linalg -> gp -> leverage -> selection``;
+Arrows point one way: ``kernels, linalg -> gp -> approx -> leverage -> selection``;
 ``gp, nn -> baselines``; ``sim -> data, evaluate``; ``baselines, selection -> recipes``;
 ``sim -> gym``; all of them ``-> experiment -> cli``.
 """
@@ -32,6 +33,7 @@ __version__ = "0.1.0"
 
 #: the library's subpackages, loaded by attribute access
 SUBPACKAGES = (
+    "approx",
     "baselines",
     "data",
     "evaluate",

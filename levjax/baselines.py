@@ -7,21 +7,22 @@ takes raw features ``(F,)`` or a batch ``(B, F)`` and returns ``(cos θ, sin θ)
 ``policy_fn`` is a module-level pure function, so ``jax.jit``, ``vmap`` and
 :func:`levjax.sim.rollout` compile it once per learner.
 
-=================  ==============================================================
-learner            what
-=================  ==============================================================
-``gp``             original GP: posterior mean of a GP on all data (``γ = 1``)
-``leveraged_gp``   leveraged GP (paper §III-A): posterior mean at ``γ* = 1``
-``leveraged_dnn``  leveraged DNN (eq. 10, :mod:`levjax.nn`)
-``bc``             behaviour cloning: the same MLP with ``γ = 1`` (MSE) — not in the
-                   paper, the baseline a user would try first
-``knn``            k-nearest-neighbour regression on standardised features
-``robust_gp``      GP with a Student-t likelihood (EM on per-point noise precisions)
-``ileed``          ILEED (ICML 2022): per-demonstrator expertise embeddings, needs
-                   ``groups=`` (demonstrator ids, no labels; :mod:`levjax.expertise`)
-``dwbc_oracle``    DWBC (ICML 2022): discriminator-weighted BC, needs ``expert=`` — a
-                   labelled expert mask, so an oracle (:mod:`levjax.expertise`)
-=================  ==============================================================
+==================  =============================================================
+learner             what
+==================  =============================================================
+``gp``              original GP: posterior mean of a GP on all data (``γ = 1``)
+``leveraged_gp``    leveraged GP (paper §III-A): posterior mean at ``γ* = 1``
+``leveraged_gp_rf`` the same with ``D`` random features (:mod:`levjax.approx`): any ``n``
+``leveraged_dnn``   leveraged DNN (eq. 10, :mod:`levjax.nn`)
+``bc``              behaviour cloning: the same MLP with ``γ = 1`` (MSE) — not in the
+                    paper, the baseline a user would try first
+``knn``             k-nearest-neighbour regression on standardised features
+``robust_gp``       GP with a Student-t likelihood (EM on per-point noise precisions)
+``ileed``           ILEED (ICML 2022): per-demonstrator expertise embeddings, needs
+                    ``groups=`` (demonstrator ids, no labels; :mod:`levjax.expertise`)
+``dwbc_oracle``     DWBC (ICML 2022): discriminator-weighted BC, needs ``expert=`` — a
+                    labelled expert mask, so an oracle (:mod:`levjax.expertise`)
+==================  =============================================================
 
 All GP-based policies and KNN standardise the inputs with the training statistics
 (stored in the policy): raw driving features mix metres of free space (0-40) with a
@@ -37,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from levjax import _checks, expertise, gp, linalg, nn
+from levjax import _checks, approx, expertise, gp, linalg, nn
 from levjax.kernels import se_kernel, sq_dist
 from levjax.preprocessing import Standardizer, standardize
 
@@ -48,14 +49,17 @@ __all__ = [
     "LEARNERS",
     "NETWORK_KINDS",
     "NETWORK_LEARNERS",
+    "FeatureGPPolicy",
     "GPPolicy",
     "KNNPolicy",
+    "apply_feature_gp",
     "apply_gp",
     "apply_knn",
     "fit_gp_params",
     "gp_policy",
     "knn_policy",
     "leveraged_gp_policy",
+    "leveraged_gp_rf_policy",
     "make_policy",
     "robust_gp_policy",
 ]
@@ -64,6 +68,7 @@ __all__ = [
 LEARNERS = {
     "gp": False,
     "leveraged_gp": True,
+    "leveraged_gp_rf": True,
     "leveraged_dnn": True,
     "bc": False,
     "ileed": False,
@@ -134,6 +139,65 @@ def apply_gp(policy: GPPolicy, features, key=None, step=None):
     x, single = _rows(features)
     out = gp.mean_core(policy.posterior, policy.scaler(x))
     return out[0] if single else out
+
+
+@flax.struct.dataclass
+class FeatureGPPolicy:
+    """The random-feature leveraged GP's posterior over standardised inputs
+    (:mod:`levjax.approx`), without the precision's Cholesky factor: the mean, all
+    :func:`apply_feature_gp` evaluates, needs only the ``2D`` weights (``O(D)`` memory
+    and time per action, whatever the number of demonstrations).
+
+    Attributes:
+        posterior: :class:`levjax.approx.FeaturePosterior` (``chol`` empty).
+        scaler: the :class:`levjax.preprocessing.Standardizer` of the training inputs.
+    """
+
+    posterior: approx.FeaturePosterior
+    scaler: Standardizer
+
+
+def apply_feature_gp(policy: FeatureGPPolicy, features, key=None, step=None):
+    """Posterior mean at ``γ* = 1`` for raw features ``(F,)`` or ``(B, F)``."""
+    x, single = _rows(features)
+    out = approx.mean_core(policy.posterior, policy.scaler(x))
+    return out[0] if single else out
+
+
+def leveraged_gp_rf_policy(
+    x,
+    y,
+    gamma,
+    *,
+    key=None,
+    num_features: int = 1000,
+    params: gp.GPParams | None = None,
+    jitter=None,
+    **fit_options,
+) -> FeatureGPPolicy:
+    """The random-feature leveraged GP policy (``num_features`` = ``D``; frequencies
+    drawn from ``key``, default ``PRNGKey(0)``): the leveraged GP's policy for any
+    number of demonstrations, trained in ``O(n D²)``.
+
+    Examples:
+        >>> import jax.numpy as jnp
+        >>> from levjax import baselines
+        >>> x = jnp.linspace(-1.0, 1.0, 60)[:, None]
+        >>> y = jnp.concatenate([jnp.cos(x), jnp.sin(x)], axis=1)
+        >>> gamma = jnp.where(jnp.arange(60) < 45, 1.0, -1.0)  # the last 15 reversed
+        >>> pol = baselines.leveraged_gp_rf_policy(x, gamma[:, None] * y, gamma, num_features=200)
+        >>> bool(jnp.allclose(baselines.apply_feature_gp(pol, x[:5]), y[:5], atol=0.05))
+        True
+    """
+    if gamma is None:
+        raise ValueError("gamma is required for a leveraged GP policy")
+    z, y, gamma, scaler = _prepare(x, y, gamma)
+    if params is None:
+        params = fit_gp_params(z, y, gamma, **fit_options)
+    key = jax.random.PRNGKey(0) if key is None else key
+    rf = approx.RandomFeatures(key, num_features=int(num_features))
+    post = approx.posterior(params, z, y, gamma, approx=rf, jitter=jitter)
+    return FeatureGPPolicy(post.replace(chol=jnp.zeros((0, 0), z.dtype)), scaler)
 
 
 def fit_gp_params(
@@ -360,7 +424,9 @@ def make_policy(learner: str, x, y, gamma=None, *, key=None, **options):
         options: passed to the learner: :func:`levjax.nn.train` (``hidden``,
             ``learning_rate``, ``epochs``, ``batch_size``, ``weight_decay``,
             ``progress``), :func:`gp_policy` / :func:`leveraged_gp_policy` (``params``,
-            ``jitter``, fit options), :func:`robust_gp_policy` (``dof``, ``iters``, ...),
+            ``jitter``, fit options), :func:`leveraged_gp_rf_policy` (``num_features``,
+            ``params``, ``jitter``, fit options; ``key`` draws the frequencies),
+            :func:`robust_gp_policy` (``dof``, ``iters``, ...),
             :func:`knn_policy` (``k``), :func:`levjax.expertise.train_ileed` (``groups``,
             ...), :func:`levjax.expertise.train_dwbc` (``expert``, ...).
 
@@ -403,4 +469,6 @@ def make_policy(learner: str, x, y, gamma=None, *, key=None, **options):
         return apply_gp, robust_gp_policy(x, y, **options)
     if learner == "gp":
         return apply_gp, gp_policy(x, y, **options)
+    if learner == "leveraged_gp_rf":
+        return apply_feature_gp, leveraged_gp_rf_policy(x, y, gamma, key=key, **options)
     return apply_gp, leveraged_gp_policy(x, y, gamma, **options)

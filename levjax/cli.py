@@ -108,6 +108,14 @@ def _parser() -> argparse.ArgumentParser:
     lv.add_argument("--max-points", type=int, default=1000, help="points for the rule")
     lv.add_argument("--steps", type=int, default=200, help="likelihood-fit steps")
     lv.add_argument("--grid", type=int, default=21, help="leverage grid size")
+    lv.add_argument(
+        "--random-features",
+        type=int,
+        default=0,
+        metavar="D",
+        help="estimate every demonstrator (all partitions) in one random-feature model with "
+        "D features (levjax.approx) instead of the exact GP per partition",
+    )
     lv.add_argument("--no-plot", action="store_true", help="skip the histogram")
     return ap
 
@@ -213,7 +221,7 @@ def _leverages(args) -> int:
 
     import numpy as np
 
-    from levjax import data, recipes
+    from levjax import approx, data, recipes
     from levjax._io import atomic_write
 
     out = Path(args.out)
@@ -222,6 +230,13 @@ def _leverages(args) -> int:
             raise ValueError(f"--out must be a .json file, got {out.name!r}")
         if min(args.max_points, args.steps, args.grid) < 1:
             raise ValueError("--max-points, --steps and --grid must be >= 1")
+        rf = None
+        if args.random_features:
+            if args.random_features < 2 or args.random_features % 2:
+                raise ValueError(
+                    f"--random-features must be an even D >= 2, got {args.random_features}"
+                )
+            rf = approx.RandomFeatures(jax.random.key(0), num_features=args.random_features)
         table = data.load_table(args.data)
         est = recipes.estimate_leverages(
             table.x,
@@ -232,6 +247,7 @@ def _leverages(args) -> int:
             max_points=args.max_points,
             steps=args.steps,
             grid=args.grid,
+            approx=rf,
         )
         labels = [v.item() for v in table.labels]
         G = est.gamma.shape[-1]
@@ -242,6 +258,7 @@ def _leverages(args) -> int:
             "leverage": np.asarray(est.gamma, np.float64).ravel().tolist(),
             "points": points.tolist(),
             "rule": args.rule,
+            "model": f"random features, D = {args.random_features}" if rf else "exact GP",
             "hyperparameters": {
                 "amplitude": float(est.params.amplitude),
                 "lengthscale": np.atleast_1d(np.asarray(est.params.lengthscale)).tolist(),

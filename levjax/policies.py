@@ -52,11 +52,14 @@ VERSION = 1
 # name -> "module:attribute", imported on first use (so this module imports no learner)
 _FNS = {
     "apply_gp": "levjax.baselines:apply_gp",
+    "apply_feature_gp": "levjax.baselines:apply_feature_gp",
     "apply_knn": "levjax.baselines:apply_knn",
     "apply_mlp": "levjax.nn:apply_mlp",
 }
 _TYPES = {
     "GPPolicy": "levjax.baselines:GPPolicy",
+    "FeatureGPPolicy": "levjax.baselines:FeatureGPPolicy",
+    "FeaturePosterior": "levjax.approx:FeaturePosterior",
     "KNNPolicy": "levjax.baselines:KNNPolicy",
     "MLPPolicy": "levjax.nn:MLPPolicy",
     "GPPosterior": "levjax.gp:GPPosterior",

@@ -11,7 +11,10 @@ stage, and what ``levjax leverages DATA`` runs on a user's file:
    :func:`levjax.selection.select_hyperparameters`, no hand-set factor — or ``"fit"``,
    the log-marginal-likelihood fit at γ = 1;
 4. optimise every partition's demonstrator leverages by coordinate ascent
-   (:func:`levjax.leverage.optimize_partitions`).
+   (:func:`levjax.leverage.optimize_partitions`) — or, with ``approx=RandomFeatures(...)``,
+   all demonstrators of all partitions in *one* random-feature model
+   (:func:`levjax.leverage.optimize` with ``approx``), so that every demonstrator is
+   judged against all the others, not only the ones in its partition.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from typing import NamedTuple
 import numpy as np
 
 from levjax import _checks, baselines, gp, leverage, preprocessing, selection
+from levjax.approx import RandomFeatures
 
 __all__ = ["RULES", "LeverageEstimate", "estimate_leverages", "leverage_hyperparameters"]
 
@@ -81,6 +85,7 @@ def estimate_leverages(
     max_points: int = 1000,
     steps: int = 200,
     grid: int = 21,
+    approx: RandomFeatures | None = None,
 ) -> LeverageEstimate:
     """Per-demonstrator leverages of demonstrations ``x``, ``y`` with no labels of quality.
 
@@ -94,6 +99,11 @@ def estimate_leverages(
         max_points: points of the first partition the hyperparameters are chosen on.
         steps: Adam steps of the likelihood fit.
         grid: leverage grid size of the line searches.
+        approx: ``None`` (exact GP per partition) or a
+            :class:`levjax.approx.RandomFeatures`: one model of every point; a
+            demonstrator id is then ``(partition, id)`` (ids local to partitions stay
+            distinct demonstrators), and ``lml`` / ``num_iters`` are the one model's,
+            repeated for every partition.
 
     Returns:
         :class:`LeverageEstimate`; ``gamma`` near 1 marks a demonstrator that agrees with
@@ -137,12 +147,16 @@ def estimate_leverages(
     params, scores, best = leverage_hyperparameters(
         z[0], yc[0], g[0], rule=rule, max_points=max_points, steps=steps
     )
-    res = leverage.optimize_partitions(params, z, yc, g, num_groups=G, grid=grid)
+    if approx is None:
+        res = leverage.optimize_partitions(params, z, yc, g, num_groups=G, grid=grid)
+        gamma, lml, iters = res.gamma, res.lml, res.num_iters
+    else:
+        gamma, lml, iters = _one_model(params, z, yc, g, G, grid, approx)
     pick = (lambda a: np.asarray(a)) if partitioned else (lambda a: np.asarray(a)[0])
     return LeverageEstimate(
-        gamma=pick(res.gamma),
-        lml=pick(res.lml),
-        num_iters=pick(res.num_iters),
+        gamma=pick(gamma),
+        lml=pick(lml),
+        num_iters=pick(iters),
         params=params,
         scaler=preprocessing.Standardizer(mean, std),
         y_mean=y_mean,
@@ -150,3 +164,25 @@ def estimate_leverages(
         cv_best=tuple(int(b) for b in np.asarray(best).tolist()),
         seconds=time.perf_counter() - t0,
     )
+
+
+def _one_model(params, z, yc, g, G, grid, approx):
+    """All partitions' demonstrators in one random-feature model: ``(P, G)`` leverages
+    (``1`` for an id with no points in a partition) and the model's LML and iterations
+    repeated per partition."""
+    P, n, d = z.shape
+    ids = (np.arange(P)[:, None] * G + g).reshape(-1)
+    present, dense = np.unique(ids, return_inverse=True)
+    res = leverage.optimize(
+        params,
+        z.reshape(P * n, d),
+        yc.reshape(P * n, -1),
+        dense,
+        num_groups=present.size,
+        approx=approx,
+        grid=grid,
+    )
+    gamma = np.ones(P * G)
+    gamma[present] = np.asarray(res.gamma)
+    rep = np.ones(P)
+    return gamma.reshape(P, G), rep * float(res.lml), (rep * int(res.num_iters)).astype(int)

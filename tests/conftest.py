@@ -38,6 +38,8 @@ def trained(policy_data):
             opts = dict(steps=50)
         if kind == "robust_gp":
             opts["iters"] = 5
+        if kind == "leveraged_gp_rf":
+            opts = dict(steps=50, num_features=400)
         if kind == "ileed":
             opts = NN | {"groups": np.arange(160) // 20}
         if kind == "dwbc_oracle":

@@ -30,6 +30,21 @@ def test_policy_drives_in_simulator(kind, trained):
     assert np.all(np.isfinite(traj.actions))
 
 
+def test_random_feature_policy_approaches_the_exact_leveraged_gp(trained, policy_data):
+    x, y, gamma = policy_data
+    fn, exact = trained["leveraged_gp"]
+    params = exact.posterior.params
+    ref = fn(exact, x)
+    errs = []
+    for D in (50, 3000):
+        f, pol = baselines.make_policy(
+            "leveraged_gp_rf", x, y, gamma, key=jax.random.PRNGKey(2), params=params, num_features=D
+        )
+        assert pol.posterior.chol.shape == (0, 0)  # the mean needs no factor
+        errs.append(float(np.abs(f(pol, x) - ref).max()))
+    assert errs[1] < 0.5 * errs[0] and errs[1] < 0.05, errs
+
+
 def test_knn_equals_bruteforce_numpy(policy_data):
     x, y, _ = policy_data
     rng = np.random.default_rng(4)

@@ -158,6 +158,15 @@ def test_cli_leverages_on_a_hand_written_csv(tmp_path, capsys):
     assert min(g["ann"], g["bob"], g["cat"]) > 0.9 and g["dan"] < 0.1
     assert got["points"] == [30, 30, 30, 30]
     assert "ann" in capsys.readouterr().out
+    # the same with one random-feature model
+    rf = tmp_path / "out" / "rf.json"
+    more = ["--grid", "11", "--no-plot", "--random-features", "300"]
+    assert cli.main(args[:3] + [str(rf)] + args[4:] + more) == 0
+    got = json.loads(rf.read_text())
+    assert got["model"] == "random features, D = 300"
+    g = dict(zip(got["demonstrator"], got["leverage"], strict=True))
+    assert min(g["ann"], g["bob"], g["cat"]) > 0.5 and g["dan"] < min(g["ann"], g["bob"], g["cat"])
+    assert cli.main(args + ["--random-features", "7", "--no-plot"]) == 2
 
 
 @pytest.mark.parametrize(
@@ -374,3 +383,25 @@ def test_run_seeds_writes_each_seed_and_the_summary(tmp_path, capsys):
         cli.main(["reproduce", "--scale", "nope", "--seeds", "0", "1", "--out", str(tmp_path)]) == 2
     )
     assert "unknown scale" in capsys.readouterr().err
+
+
+def test_leverage_stage_one_random_feature_model(first_run, tmp_path):
+    """``leverage_features = D``: all partitions' demonstrators in one random-feature
+    model; its own cache entry, the exact estimate's key unchanged."""
+    from levjax.experiment import stages
+    from levjax.experiment.cache import Cache
+
+    out, res = first_run
+    cache = Cache(out / "cache")
+    tracks = stages.make_tracks(TINY.track_length)
+    demos, dkey = stages.collect_stage(TINY, "front", tracks, cache, False)
+    exact, ekey = stages.leverage_stage(TINY, "front", demos, dkey, cache)
+    cfg = dataclasses.replace(TINY, leverage_features=200)
+    rf, rkey = stages.leverage_stage(cfg, "front", demos, dkey, Cache(tmp_path))
+    assert rkey != ekey and exact["gamma"].shape == rf["gamma"].shape == (2, 5)
+    assert np.all(np.abs(rf["gamma"]) <= 1) and np.ptp(rf["gamma"]) > 0
+    np.testing.assert_allclose(rf["lml"], rf["lml"][0])  # one model: one LML
+    again, _ = stages.leverage_stage(cfg, "front", demos, dkey, Cache(tmp_path))
+    np.testing.assert_array_equal(again["gamma"], rf["gamma"])  # read back from its cache
+    with pytest.raises(ValueError, match="leverage_features"):
+        experiment.run(dataclasses.replace(TINY, leverage_features=3), tmp_path, progress=False)

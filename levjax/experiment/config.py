@@ -58,6 +58,10 @@ class Config:
     # removed) for the ascent: a leverage scales and flips the GP's function, so with
     # the zero-mean prior and cos θ ≈ 1 any γ < 1 paid for the cos channel's mean.
     leverage_rule: str = "cv"
+    # 0: the paper's divide and conquer (exact GP per partition). D > 0 (even): all
+    # demonstrators of all partitions in one random-feature leveraged GP with D features
+    # (levjax.approx), every demonstrator judged against all the others.
+    leverage_features: int = 0
     hidden_front: tuple = (256, 256)
     hidden_front_back: tuple = (512, 512)
     # The networks' training recipe: minibatches with a cosine decay and early stopping

@@ -74,6 +74,9 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
         sim.feature_dim(features)
     if cfg.leverage_rule not in ("cv", "fit"):
         raise ValueError(f"leverage_rule must be 'cv' or 'fit', got {cfg.leverage_rule!r}")
+    lf = cfg.leverage_features
+    if not (isinstance(lf, int) and lf >= 0 and lf % 2 == 0):
+        raise ValueError(f"leverage_features must be 0 or an even int >= 2, got {lf!r}")
     unknown = set(cfg.policies) - set(POLICIES)
     if unknown:
         raise ValueError(f"unknown policies {sorted(unknown)}; use {sorted(POLICIES)}")

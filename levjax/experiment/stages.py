@@ -11,6 +11,7 @@ import numpy as np
 from levjax import baselines, data, expertise, gp, nn, policies, preprocessing, recipes, sim
 from levjax import evaluate as ev
 from levjax._io import progress as progress_bar
+from levjax.approx import RandomFeatures
 from levjax.experiment.cache import Cache, CacheError, _damaged, _digest
 from levjax.experiment.config import Config
 from levjax.experiment.names import PAPER_RECIPE, PAPER_RECIPE_POLICIES, POLICIES, TRACKS
@@ -108,6 +109,14 @@ def collect_stage(cfg: Config, features: str, tracks, cache: Cache, log):
     return demos, key
 
 
+def _leverage_approx(cfg: Config):
+    """The random-feature model of the leverage stage (``None``: exact per partition)."""
+    if not cfg.leverage_features:
+        return None
+    key = jax.random.fold_in(jax.random.key(cfg.seed), 15)
+    return RandomFeatures(key, num_features=int(cfg.leverage_features))
+
+
 def leverage_stage(cfg: Config, features: str, demos, demos_key, cache: Cache):
     """Standardise, fit hyperparameters once, optimise all partitions' leverages."""
     key = _digest(
@@ -118,6 +127,8 @@ def leverage_stage(cfg: Config, features: str, demos, demos_key, cache: Cache):
             cfg.fit_points,
             cfg.fit_steps,
             cfg.leverage_rule,
+            # (absent for the default, so caches of the exact estimate stay valid)
+            *([f"features={cfg.leverage_features}"] if cfg.leverage_features else []),
         ]
     )
     fields = ("gamma", "lml", "num_iters", "mean", "std", "cv_scores", "cv_best")
@@ -144,6 +155,7 @@ def leverage_stage(cfg: Config, features: str, demos, demos_key, cache: Cache):
         max_points=cfg.fit_points,
         steps=cfg.fit_steps,
         grid=cfg.grid,
+        approx=_leverage_approx(cfg),
     )
     # the policies' hyperparameters (GP family): fitted at γ = 1 on the raw outputs
     z0 = est.scaler(np.asarray(demos.x[0], np.float64))

@@ -43,15 +43,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from levjax import _checks, gp
+from levjax.approx import RandomFeatures
 from levjax.leverage._ascent import (
     AscentOptions,
+    _default_tol,
     _optimize_impl,
     _table_impl,
     make_grid,
     resolve_options,
 )
+from levjax.leverage._features import _optimize_features_impl
 from levjax.leverage._problem import _prepare_xy, _slots, _to_slots, _validate_groups
-from levjax.leverage._shard import _batched_impl, _sharded_fn
+from levjax.leverage._shard import _batched_impl, _global_call, _sharded_fn
 
 __all__ = [
     "AscentOptions",
@@ -77,6 +80,8 @@ class LeverageResult:
         converged: True when the ascent stopped because no candidate improved the LML
             (False when ``max_iters`` stopped it).
         params: the GP hyperparameters used (fitted or given).
+        num_moves: group moves made (the random-feature ascent moves many groups per
+            iteration; the exact ascent one, so there it equals ``num_iters``).
     """
 
     gamma: jax.Array
@@ -86,6 +91,7 @@ class LeverageResult:
     num_iters: jax.Array
     converged: jax.Array
     params: gp.GPParams
+    num_moves: jax.Array | None = None
 
 
 def _resolve_params(params, x, y, d):
@@ -162,6 +168,8 @@ def optimize(
     fit_steps: int = 200,
     jitter=None,
     init_gamma=None,
+    approx: RandomFeatures | None = None,
+    fit_points: int = 2000,
     **ascent,
 ) -> LeverageResult:
     """Optimise one leverage per group by coordinate ascent on the LML (one jitted loop).
@@ -183,6 +191,14 @@ def optimize(
         jitter: relative diagonal jitter (:func:`levjax.gp.default_jitter`).
         init_gamma: ``(G,)`` leverages to start the ascent from; default all ``+1`` (the
             paper's start).
+        approx: ``None`` (default): the exact leveraged GP. A
+            :class:`levjax.approx.RandomFeatures`: the random-feature leveraged GP (one
+            model for any number of points, ``O(n D²)`` per iteration, data streamed in
+            chunks), whose ascent moves many groups per iteration (module
+            :mod:`levjax.leverage._features`); ``max_iters`` then counts iterations
+            (default 100), ``method``/``refresh_every`` do not apply.
+        fit_points: with ``approx``, hyperparameters are fitted (exact GP, ``γ = 1``) on
+            at most this many points, evenly strided.
         **ascent: fields of :class:`AscentOptions` given as keywords (they replace those
             of ``options``), e.g. ``grid=11, max_iters=40``.
 
@@ -210,7 +226,6 @@ def optimize(
     n, d = x.shape
     g, G = _validate_groups(groups, n, num_groups, allow_padding=False)
     params, fit_default = _resolve_params(params, x, y, d)
-    index, mmask = _slots(g, G)
     if init_gamma is None:
         init = jnp.ones((G,), x.dtype)
     else:
@@ -219,6 +234,12 @@ def optimize(
             raise ValueError(f"init_gamma must have shape ({G},), got {init.shape}")
         _checks.check_leverage("init_gamma", init)
         init = jnp.asarray(init, x.dtype)
+    fit = int(fit_steps) if (fit_params or fit_default) else 0
+    if approx is not None:
+        return _optimize_features(
+            params, x, y, g, G, init, options, approx, fit, fit_points, jitter
+        )
+    index, mmask = _slots(g, G)
     out = _optimize_impl(
         params,
         _to_slots(x, index),
@@ -229,9 +250,46 @@ def optimize(
         gp.resolve_jitter(jitter, x.dtype),
         init,
         options=options,
-        fit_steps=int(fit_steps) if (fit_params or fit_default) else 0,
+        fit_steps=fit,
     )
-    return LeverageResult(*out)
+    return LeverageResult(*out, num_moves=out[4])
+
+
+def _optimize_features(params, x, y, g, G, init, options, approx, fit_steps, fit_points, jitter):
+    """:func:`optimize` with ``approx``: slot layout padded to whole chunks of groups."""
+    if not isinstance(approx, RandomFeatures):
+        raise ValueError(f"approx must be a levjax.approx.RandomFeatures, got {type(approx)}")
+    approx.checked()
+    if int(fit_points) < 2:
+        raise ValueError(f"fit_points must be >= 2, got {fit_points}")
+    jitter = gp.resolve_jitter(jitter, x.dtype)
+    if fit_steps:
+        stride = max(1, x.shape[0] // int(fit_points))
+        xf, yf = x[::stride], y[::stride]
+        ones = jnp.ones((xf.shape[0],), x.dtype)
+        params, _ = gp.fit_core(params.to_unconstrained(), xf, yf, ones, jitter, fit_steps, 0.05)
+    counts = np.bincount(g, minlength=G)
+    m = int(counts.max())
+    chunk = max(1, min(G, int(approx.chunk_points) // m))
+    G_pad = -(-G // chunk) * chunk
+    index, mmask = _slots(g, G_pad, m)
+    init = jnp.concatenate([init, jnp.ones((G_pad - G,), x.dtype)])
+    tol = _default_tol(x.dtype) if options.tol is None else float(options.tol)
+    gamma, gpt, lml, hist, it, done, params, moves = _optimize_features_impl(
+        params,
+        _to_slots(x, index),
+        _to_slots(y, index),
+        jnp.asarray(mmask),
+        jnp.asarray(g),
+        make_grid(options.grid, x.dtype),
+        jitter,
+        init,
+        approx,
+        options=options,
+        chunk=chunk,
+        tol=tol,
+    )
+    return LeverageResult(gamma[:G], gpt, lml, hist, it, done, params, moves)
 
 
 def optimize_partitions(
@@ -260,8 +318,11 @@ def optimize_partitions(
             each partition, in ``[0, G)``; an id with no points in a partition is an empty
             group there (never moved, ``gamma = 1``).
         devices: the devices to shard the partition axis over (``shard_map``); default
-            all of ``jax.devices()``. ``P`` need not be a multiple of the device count
-            (padded with copies, then dropped).
+            all of ``jax.devices()`` — after ``jax.distributed.initialize`` that is every
+            process's devices: every process then calls this function with the same
+            arguments, computes its own share of the partitions and receives the whole
+            result (``docs/scaling.md``). ``P`` need not be a multiple of the device
+            count (padded with copies, then dropped).
         vectorize: how each device runs its partitions inside the one compiled call:
             ``"vmap"`` (one batched ascent: fills an accelerator, but every partition
             runs as many iterations as the slowest) or ``"map"`` (``lax.map``, one after
@@ -328,8 +389,12 @@ def optimize_partitions(
         pad = (-P) % len(devices)
         if pad:
             arrays = [jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]) for a in arrays]
-        out = _sharded_fn(devices, tuple(sorted(static.items())))(shared, *arrays)
+        run = _sharded_fn(devices, tuple(sorted(static.items())))
+        if all(dv.process_index == jax.process_index() for dv in devices):
+            out = run(shared, *arrays)
+        else:  # devices of several processes (jax.distributed): global arrays in and out
+            out = _global_call(run, devices, shared, arrays)
         out = jax.tree_util.tree_map(lambda a: a[:P], out)
     else:
         out = _batched_impl(shared, *arrays, **static)
-    return LeverageResult(*out)
+    return LeverageResult(*out, num_moves=out[4])

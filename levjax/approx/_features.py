@@ -1,0 +1,111 @@
+r"""Random Fourier features of the SE kernel and the leveraged feature map.
+
+With frequencies :math:`\omega_j \sim N(0, I_d)` (``j = 1 .. D/2``),
+
+.. math::  \phi(x) = g \sqrt{2/D}\,[\cos(\Omega^\top x / l),\ \sin(\Omega^\top x / l)]
+           \in \mathbb{R}^D,\qquad \mathbb{E}[\phi(x)^\top \phi(x')] = k_{SE}(x, x'),
+
+and the leveraged kernel :math:`k_{SE}(x, x')\,u(\gamma)^\top u(\gamma')` has the feature map
+:math:`\psi(x, \gamma) = u(\gamma) \otimes \phi(x) \in \mathbb{R}^{2D}`: the leveraged GP
+becomes Bayesian linear regression with weights :math:`w \sim N(0, I_{2D})`.
+
+``orthogonal=True`` (default) draws the frequencies in blocks of ``d`` orthogonal
+directions with chi-distributed norms (orthogonal random features, Yu et al., NeurIPS
+2016): the same kernel in expectation, lower variance at the same ``D``.
+"""
+
+from __future__ import annotations
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+__all__ = ["RandomFeatures", "feature_map", "frequencies"]
+
+
+@flax.struct.dataclass
+class RandomFeatures:
+    """The random-feature approximation of the leveraged GP: how to draw and use it.
+
+    Attributes:
+        key: PRNG key of the frequencies (``jax.random.key(seed)``).
+        num_features: ``D``, the number of features of the SE kernel (even); the
+            leveraged model has ``2D`` weights.
+        orthogonal: draw orthogonal random features (lower variance) instead of i.i.d.
+            Gaussian frequencies.
+        chunk_points: points per chunk of the streamed passes over the data (memory
+            ``O(chunk_points * D)`` instead of ``O(n D)``).
+
+    Examples:
+        >>> import jax
+        >>> from levjax.approx import RandomFeatures
+        >>> rf = RandomFeatures(jax.random.key(0), num_features=64)
+        >>> rf.num_features, rf.orthogonal
+        (64, True)
+    """
+
+    key: jax.Array
+    num_features: int = flax.struct.field(pytree_node=False, default=1000)
+    orthogonal: bool = flax.struct.field(pytree_node=False, default=True)
+    chunk_points: int = flax.struct.field(pytree_node=False, default=8192)
+
+    def checked(self) -> RandomFeatures:
+        """Raise ``ValueError`` naming the field when an option is out of range."""
+        D = int(self.num_features)
+        if D < 2 or D % 2:
+            raise ValueError(f"num_features must be an even int >= 2, got {self.num_features}")
+        if int(self.chunk_points) < 1:
+            raise ValueError(f"chunk_points must be >= 1, got {self.chunk_points}")
+        if not isinstance(self.key, jax.Array):
+            raise ValueError(
+                f"key must be a jax PRNG key (jax.random.key(seed)), got {type(self.key)}"
+            )
+        return self
+
+
+def frequencies(approx: RandomFeatures, d: int, dtype=None) -> jax.Array:
+    """The ``(d, D/2)`` unit-lengthscale frequencies of ``approx`` for ``d``-dim inputs.
+
+    Examples:
+        >>> import jax
+        >>> from levjax.approx import RandomFeatures, frequencies
+        >>> frequencies(RandomFeatures(jax.random.key(0), num_features=10), 3).shape
+        (3, 5)
+    """
+    approx.checked()
+    dtype = dtype or jnp.result_type(float)
+    half = int(approx.num_features) // 2
+    if not approx.orthogonal:
+        return jax.random.normal(approx.key, (d, half), dtype)
+    blocks = -(-half // d)
+    k_dir, k_norm = jax.random.split(approx.key)
+    gauss = jax.random.normal(k_dir, (blocks, d, d), dtype)
+    q, r = jnp.linalg.qr(gauss)
+    q = q * jnp.sign(jnp.diagonal(r, axis1=1, axis2=2))[:, None, :]  # Haar-distributed
+    norms = jnp.linalg.norm(jax.random.normal(k_norm, (blocks, d, d), dtype), axis=1)
+    omega = q * norms[:, None, :]  # columns: orthogonal directions, chi_d lengths
+    return jnp.moveaxis(omega, 0, 1).reshape(d, blocks * d)[:, :half]
+
+
+def feature_map(params, omega, x) -> jax.Array:
+    r"""``(n, D)`` features :math:`\phi(x)` of the SE kernel with ``params``' amplitude and
+    lengthscale (scalar or per dimension); ``omega`` from :func:`frequencies`.
+
+    Examples:
+        The feature inner product approximates the SE kernel:
+
+        >>> import jax, jax.numpy as jnp
+        >>> from levjax import gp, kernels
+        >>> from levjax.approx import RandomFeatures, feature_map, frequencies
+        >>> params = gp.GPParams.create(1.0, 1.0, 0.1)
+        >>> x = jnp.array([[0.0, 0.0], [0.5, -0.3]])
+        >>> om = frequencies(RandomFeatures(jax.random.key(1), num_features=4000), 2)
+        >>> phi = feature_map(params, om, x)
+        >>> k = kernels.se_kernel(x, x, 1.0, 1.0)
+        >>> bool(jnp.abs(phi @ phi.T - k).max() < 0.05)
+        True
+    """
+    dtype = x.dtype
+    z = (x / jnp.asarray(params.lengthscale, dtype)) @ omega.astype(dtype)
+    scale = jnp.asarray(params.amplitude, dtype) * jnp.sqrt(2.0 / (2 * omega.shape[1]))
+    return scale.astype(dtype) * jnp.concatenate([jnp.cos(z), jnp.sin(z)], axis=-1)

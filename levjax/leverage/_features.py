@@ -1,0 +1,248 @@
+r"""Leverage ascent of the random-feature leveraged GP (:mod:`levjax.approx`).
+
+One group's line search. With :math:`\Sigma = \Lambda^{-1}` the posterior covariance of the
+``2D`` weights given *all* points and :math:`\bar w` its mean, the LML with group ``B`` set
+to a candidate :math:`u' = (c', s')` is the LML of the other points plus the log density
+of :math:`y_B` under their posterior predictive,
+:math:`N(\Psi'_B w_R,\ \sigma^2 I + \Psi'_B \Sigma_R \Psi_B'^\top)`, with
+:math:`\Psi'_B = [c'\Phi_B,\ s'\Phi_B]`. Removing ``B``'s own rows from the posterior
+(Woodbury, :math:`E = (\sigma^2 I - \Psi_B\Sigma\Psi_B^\top)^{-1}`, ``m x m``):
+
+.. math::
+    \Psi'_B\Sigma_R\Psi_B'^\top = \sum_{a, b \in \{c, s\}} a' b' P_{ab},\quad
+    P_{ab} = G_{ab} + J_a E J_b^\top,\qquad
+    \Psi'_B w_R = c' q_c + s' q_s,\quad q_a = \mu_a + J_a E (\Psi_B\bar w - y_B),
+
+with :math:`G_{ab} = \Phi_B \Sigma_{ab} \Phi_B^\top`, :math:`J_a = c_B G_{ac} + s_B G_{as}`
+(the group's current factors) and :math:`\mu_a = \Phi_B \bar w_a`: exactly the structure of
+the exact block line search (:func:`levjax.leverage._blocks._block_candidates` evaluates
+both). Every group and every candidate comes from one pass over the data costing
+``O(n D²)`` (the projections :math:`\Phi_B [\Sigma_{cc}, \Sigma_{cs}, \Sigma_{ss}, \bar w]`),
+streamed in chunks of groups, then one ``m x m`` Cholesky per candidate.
+
+Many groups per iteration. A table gives each group's best candidate and its exact
+gain if it alone moved. The iteration moves every group with a positive gain to its best
+value at once and recomputes the joint LML from scratch (one more pass); if it did not
+rise, it retries with the top half of those groups by gain, then the top quarter, ... down
+to the single best group (whose gain is exact). A move is kept only when the joint LML
+rises, so the LML never falls; the ascent stops when no group can gain.
+
+Gauge. The LML depends on leverage differences only (``u(γ_i)ᵀu(γ_j) = cos(π/2 (γ_i −
+γ_j))``); every accepted configuration is shifted so that its best group sits at ``+1``
+(the paper's convention: start at 1, predict at ``γ* = 1``), which leaves the LML unchanged
+and keeps the many-group moves from drifting along that flat direction.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from levjax import gp, linalg
+from levjax.approx._blr import _chunks, _lml_from_stats, _stats
+from levjax.approx._features import feature_map, frequencies
+from levjax.kernels import leverage_factor
+from levjax.leverage._blocks import _block_candidates, _Pre
+
+__all__: list[str] = []
+
+_NUM_FINE = 11
+
+
+def _t(a):
+    return jnp.swapaxes(a, -1, -2)
+
+
+def _chunk_pre(phi, proj, nv, lml, yc, mmc, gc) -> _Pre:
+    """The line-search pieces of every group of one chunk (``C`` groups of ``m`` slots,
+    features ``phi (C m, D)``, zero at padding slots);
+    ``proj = [Σ_cc, Σ_cs, Σ_ss, w̄_c, w̄_s]`` (``(D, 3D + 2p)``), ``lml`` the current LML."""
+    C, m = mmc.shape
+    dtype = phi.dtype
+    p = yc.shape[1]
+    D = phi.shape[1]
+    f = (phi @ proj).reshape(C, m, -1)
+    phib = phi.reshape(C, m, D)
+    gcc, gcs, gss = (f[..., k * D : (k + 1) * D] @ _t(phib) for k in range(3))
+    mu_c, mu_s = f[..., 3 * D : 3 * D + p], f[..., 3 * D + p :]
+    u = leverage_factor(gc).astype(dtype)
+    c, s = u[:, 0, None, None], u[:, 1, None, None]
+    h = c * c * gcc + c * s * (gcs + _t(gcs)) + s * s * gss  # Ψ_B Σ Ψ_Bᵀ
+    jc, js = c * gcc + s * gcs, c * _t(gcs) + s * gss
+    mm2 = mmc[:, :, None] & mmc[:, None, :]
+    eye = jnp.eye(m, dtype=dtype)
+    chol_e = jnp.linalg.cholesky(jnp.where(mm2, nv * eye - h, eye))
+
+    def e_solve(r):  # E r, batched over groups
+        return jax.vmap(linalg.cho_solve)(chol_e, r)
+
+    ejc, ejs = e_solve(_t(jc)), e_solve(_t(js))
+    yb = yc.reshape(C, m, p)
+    res = e_solve(c * mu_c + s * mu_s - yb)
+    kbb = jnp.broadcast_to(nv * eye, (C, m, m))
+    pcc, pcs, pss = gcc + jc @ ejc, gcs + jc @ ejs, gss + js @ ejs
+    zero = jnp.zeros((C,), dtype)
+    pre = _Pre(kbb, -pcc, -pcs, -pss, mu_c + jc @ res, mu_s + js @ res, yb, zero)
+    here = _block_candidates(pre, gc[:, None], mmc)[:, 0]  # log p(y_B | rest) now
+    return pre._replace(base=lml - here)
+
+
+def _projections(chol, psy, nv):
+    """``[Σ_cc, Σ_cs, Σ_ss, w̄_c, w̄_s]`` from the Cholesky factor of the precision."""
+    n2 = chol.shape[0]
+    D = n2 // 2
+    sig = linalg.cho_solve(chol, jnp.eye(n2, dtype=chol.dtype))
+    wbar = linalg.cho_solve(chol, psy) / nv
+    return jnp.concatenate([sig[:D, :D], sig[:D, D:], sig[D:, D:], wbar[:D], wbar[D:]], axis=1)
+
+
+def _chunk_best(pre: _Pre, grid, refine, mmc):
+    """Best candidate of every group of a chunk: ``(value (C,), LML if moved alone (C,))``:
+    the coarse grid, then (``refine``) 11 values spanning ± one coarse step around it."""
+    C = mmc.shape[0]
+    dtype = pre.kbb.dtype
+    coarse = jnp.broadcast_to(grid, (C, grid.shape[0]))
+    table = _block_candidates(pre, coarse, mmc)
+    k = jnp.argmax(table, axis=1)
+    best = jnp.take_along_axis(table, k[:, None], 1)[:, 0]
+    value = grid[k]
+    if refine:
+        h_step = 2.0 / max(grid.shape[0] - 1, 1) if grid.shape[0] > 1 else 0.1
+        offs = jnp.linspace(-1.0, 1.0, _NUM_FINE, dtype=dtype) * h_step
+        fine = jnp.clip(value[:, None] + offs[None, :], -1.0, 1.0)
+        tf = _block_candidates(pre, fine, mmc)
+        j = jnp.argmax(tf, axis=1)
+        bf = jnp.take_along_axis(tf, j[:, None], 1)[:, 0]
+        better = bf > best
+        value = jnp.where(better, fine[jnp.arange(C), j], value)
+        best = jnp.where(better, bf, best)
+    return value, best
+
+
+def _feature_ascent(
+    params, omega, x, y2, member_mask, grid, nv, init_gamma, *, chunk, max_iters, refine, tol
+):
+    """The many-groups-per-iteration ascent on one problem in slot layout (``G`` a multiple
+    of the chunk's group count ``chunk``); traceable."""
+    G, m = member_mask.shape
+    dtype = x.dtype
+    mask = member_mask.reshape(-1)
+    pts = chunk * m
+
+    def point_factors(gamma):
+        u = leverage_factor(jnp.repeat(gamma, m)).astype(dtype)
+        return u[:, 0], u[:, 1]
+
+    # The features of every slot, computed once (O(n D) memory; zero at padding slots).
+    phi = feature_map(params, omega, x) * mask[:, None].astype(dtype)
+
+    def evaluate(gamma, total):
+        c, s = point_factors(gamma)
+        st = _stats(lambda f: f, phi, y2, c, s, mask, pts, total)
+        lml, chol, _ = _lml_from_stats(st, nv)
+        return lml, chol, st
+
+    phis, ys = _chunks(phi, pts), _chunks(y2, pts)
+    real = jnp.any(member_mask, axis=1)
+
+    def gauge(gamma):
+        # The LML depends on leverage *differences* only (u(γ_i)ᵀu(γ_j) = cos(π/2 (γ_i −
+        # γ_j))), so shifting every leverage by one constant changes nothing but the
+        # posterior at γ* = 1. Moving many groups at once drifts along that flat
+        # direction; the shift that puts the best group at +1 (the paper's convention:
+        # start at 1, predict at γ* = 1) removes it, leaving the LML unchanged.
+        top = jnp.max(jnp.where(real, gamma, -jnp.inf))
+        return jnp.where(real, jnp.clip(gamma + (1.0 - top), -1.0, 1.0), 1.0)
+
+    ms = member_mask.reshape(-1, chunk, m)
+
+    def table(gamma, lml, chol, psy):
+        proj = _projections(chol, psy, nv)
+
+        def one(args):
+            fc, yc, mmc, gc = args
+            pre = _chunk_pre(fc, proj, nv, lml, yc, mmc, gc)
+            return _chunk_best(pre, grid, refine, mmc)
+
+        value, best = lax.map(one, (phis, ys, ms, gamma.reshape(-1, chunk)))
+        return value.reshape(G), best.reshape(G)
+
+    lml0, chol0, st0 = evaluate(init_gamma, None)
+    total = st0.scc + st0.sss  # ΦᵀΦ, the same for every leverage
+    hist0 = jnp.full((max_iters + 1,), lml0, dtype)
+
+    def cond(carry):
+        it, _, _, _, _, _, _, done = carry
+        return (it < max_iters) & ~done
+
+    def body(carry):
+        it, moves, gamma, lml, chol, psy, hist, _ = carry
+        value, best = table(gamma, lml, chol, psy)
+        threshold = tol * jnp.maximum(1.0, jnp.abs(lml))
+        gain = best - lml
+        wants = (gain > threshold) & (value != gamma)
+        order = jnp.argsort(jnp.where(wants, -gain, jnp.inf))
+        rank = jnp.zeros((G,), jnp.int32).at[order].set(jnp.arange(G, dtype=jnp.int32))
+        k0 = jnp.sum(wants).astype(jnp.int32)
+
+        def try_cond(state):
+            k, accepted = state[0], state[1]
+            return (k >= 1) & ~accepted
+
+        def try_body(state):
+            k, _, _, _, _, _ = state
+            moved = wants & (rank < k)
+            trial = gauge(jnp.where(moved, value, gamma))
+            lml_t, chol_t, st_t = evaluate(trial, total)
+            ok = lml_t > lml
+            return jnp.where(ok, k, k // 2), ok, trial, lml_t, chol_t, st_t.psy
+
+        start = (k0, jnp.zeros((), bool), gamma, lml, chol, psy)
+        k, accepted, trial, lml_t, chol_t, psy_t = lax.while_loop(try_cond, try_body, start)
+        gamma = jnp.where(accepted, trial, gamma)
+        lml = jnp.where(accepted, lml_t, lml)
+        chol = jnp.where(accepted, chol_t, chol)
+        psy = jnp.where(accepted, psy_t, psy)
+        moves = moves + jnp.where(accepted, k, 0)
+        it = it + accepted.astype(it.dtype)
+        hist = jnp.where(accepted, hist.at[it].set(lml), hist)
+        return it, moves, gamma, lml, chol, psy, hist, ~accepted
+
+    zero = jnp.zeros((), jnp.int32)
+    gamma0 = init_gamma.astype(dtype)
+    carry0 = (zero, zero, gamma0, lml0, chol0, st0.psy, hist0, jnp.zeros((), bool))
+    it, moves, gamma, lml, _, _, hist, done = lax.while_loop(cond, body, carry0)
+    hist = jnp.where(jnp.arange(max_iters + 1) > it, hist[it], hist)
+    return gamma, lml, hist, it, done, moves
+
+
+def _optimize_features_core(
+    params, x, y2, member_mask, groups, grid, jitter, init_gamma, approx, *, options, chunk, tol
+):
+    """Random-feature ascent of one problem in slot layout; returns the fields of
+    :class:`levjax.leverage.LeverageResult` (plus the number of group moves)."""
+    omega = frequencies(approx, x.shape[1], x.dtype)
+    nv = gp.noise_variance(params, jitter)
+    max_iters = options.max_iters if options.max_iters is not None else 100
+    gamma, lml, hist, it, done, moves = _feature_ascent(
+        params,
+        omega,
+        x,
+        y2,
+        member_mask,
+        grid,
+        nv,
+        init_gamma,
+        chunk=chunk,
+        max_iters=max_iters,
+        refine=options.refine,
+        tol=tol,
+    )
+    gpt = jnp.where(groups >= 0, gamma[jnp.maximum(groups, 0)], 1.0)
+    return gamma, gpt, lml, hist, it, done, params, moves
+
+
+_optimize_features_impl = jax.jit(
+    _optimize_features_core, static_argnames=("options", "chunk", "tol")
+)
