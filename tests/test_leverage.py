@@ -306,3 +306,50 @@ def test_bad_table_inputs():
         g2 = np.stack([groups, np.array([0, 0, 0, -1, -1, -1])])
         lv.optimize_partitions(PARAMS, np.zeros((2, 6, 2)), np.zeros((2, 6)), g2)
 
+
+WORKER = """
+import sys, jax, numpy as np
+pid, port, path = int(sys.argv[1]), sys.argv[2], sys.argv[3]
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_cpu_collectives_implementation", "gloo")
+jax.distributed.initialize(f"127.0.0.1:{port}", num_processes=2, process_id=pid)
+assert jax.process_count() == 2 and jax.device_count() == 2 and jax.local_device_count() == 1
+from levjax import gp, leverage as lv
+d = np.load(path + "/p.npz")
+params = gp.GPParams.create(1.0, 0.8, 0.2, dtype=np.float64)
+out = lv.optimize_partitions(params, d["x"], d["y"], d["groups"], grid=7)
+np.savez(path + f"/out{pid}.npz", gamma=out.gamma, lml=out.lml, iters=out.num_iters)
+"""
+
+
+def test_optimize_partitions_across_two_processes_equals_one(parts, tmp_path):
+    """jax.distributed with two local CPU processes (gloo collectives), one device each:
+    every process gets the whole result, equal to the single-process one."""
+    import socket
+
+    x, y, groups = parts
+    ref = lv.optimize_partitions(PARAMS, x, y, groups, grid=7)
+    np.savez(tmp_path / "p.npz", x=x, y=y, groups=groups)
+    (tmp_path / "worker.py").write_text(WORKER)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    procs = [
+        subprocess.Popen(
+            [sys.executable, str(tmp_path / "worker.py"), str(i), str(port), str(tmp_path)],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    for p in procs:
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err[-3000:]
+    for i in range(2):
+        out = np.load(tmp_path / f"out{i}.npz")
+        np.testing.assert_allclose(out["gamma"], ref.gamma, atol=1e-12)
+        np.testing.assert_allclose(out["lml"], ref.lml, rtol=1e-12)
+        np.testing.assert_array_equal(out["iters"], ref.num_iters)

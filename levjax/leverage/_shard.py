@@ -47,3 +47,27 @@ def _sharded_fn(devices: tuple, static: tuple):
         return _shard_map(partial(run, shared), mesh, spec)(*arrays)
 
     return jax.jit(fn)
+
+
+def _global_call(run, devices, shared, arrays):
+    """``run(shared, *arrays)`` over devices of several processes (``jax.distributed``).
+
+    Every process holds the same full host arrays (it called ``optimize_partitions`` with
+    the same arguments); each global array is assembled from the shards of the local
+    devices only, ``shared`` is replicated, and the sharded result is gathered back to
+    every process as host arrays.
+    """
+    from jax.experimental import multihost_utils
+    from jax.sharding import Mesh, NamedSharding
+    from jax.sharding import PartitionSpec as Spec
+
+    mesh = Mesh(np.array(devices), ("partitions",))
+
+    def put(a, spec):
+        a = np.asarray(a)
+        return jax.make_array_from_callback(a.shape, NamedSharding(mesh, spec), lambda i: a[i])
+
+    shared = jax.tree_util.tree_map(lambda a: put(a, Spec()), shared)
+    arrays = [put(a, Spec("partitions")) for a in arrays]
+    out = run(shared, *arrays)
+    return multihost_utils.process_allgather(out, tiled=True)
