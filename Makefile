@@ -43,6 +43,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/training.py --quick
 	$(PY) benchmarks/gym_env.py --quick
 	$(PY) benchmarks/expertise.py --quick
+	$(PY) benchmarks/scale.py --quick
 
 format: $(STAMP)
 	$(VENV)/bin/ruff format .
