@@ -43,15 +43,12 @@ from levjax import gp, linalg
 from levjax.approx._blr import _chunks, _lml_from_stats, _stats
 from levjax.approx._features import feature_map, frequencies
 from levjax.kernels import leverage_factor
-from levjax.leverage._blocks import _block_candidates, _Pre
+from levjax.leverage._ascent import _refine_grid
+from levjax.leverage._blocks import _block_candidates, _Pre, _t
 
 __all__: list[str] = []
 
 _NUM_FINE = 11
-
-
-def _t(a):
-    return jnp.swapaxes(a, -1, -2)
 
 
 def _chunk_pre(phi, proj, nv, lml, yc, mmc, gc) -> _Pre:
@@ -101,16 +98,13 @@ def _chunk_best(pre: _Pre, grid, refine, mmc):
     """Best candidate of every group of a chunk: ``(value (C,), LML if moved alone (C,))``:
     the coarse grid, then (``refine``) 11 values spanning ± one coarse step around it."""
     C = mmc.shape[0]
-    dtype = pre.kbb.dtype
     coarse = jnp.broadcast_to(grid, (C, grid.shape[0]))
     table = _block_candidates(pre, coarse, mmc)
     k = jnp.argmax(table, axis=1)
     best = jnp.take_along_axis(table, k[:, None], 1)[:, 0]
     value = grid[k]
     if refine:
-        h_step = 2.0 / max(grid.shape[0] - 1, 1) if grid.shape[0] > 1 else 0.1
-        offs = jnp.linspace(-1.0, 1.0, _NUM_FINE, dtype=dtype) * h_step
-        fine = jnp.clip(value[:, None] + offs[None, :], -1.0, 1.0)
+        fine = _refine_grid(value[:, None], grid, _NUM_FINE)  # (C, 11)
         tf = _block_candidates(pre, fine, mmc)
         j = jnp.argmax(tf, axis=1)
         bf = jnp.take_along_axis(tf, j[:, None], 1)[:, 0]
