@@ -62,7 +62,7 @@ def test_incremental_updates_match_rebuild():
     gamma = jnp.ones(G)
     state = _blocks._block_init(prob, gamma)
     move = jax.jit(_blocks._block_move)
-    for _ in range(25):  # many moves with no rebuild
+    for _ in range(50):  # as many moves as the float64 default makes without a rebuild
         b = int(rng.integers(G))
         new = float(rng.uniform(-1, 1))
         state = move(prob, state, gamma, b, new)
@@ -75,7 +75,8 @@ def test_incremental_updates_match_rebuild():
     cand = jnp.broadcast_to(jnp.linspace(-1, 1, 7), (G, 7))
     t_upd = _blocks._block_candidates(_blocks._block_pre(prob, state), cand, prob.member_mask)
     t_new = _naive._naive_table(prob, gamma, cand)
-    np.testing.assert_allclose(t_upd, t_new, rtol=1e-8)
+    # within the default float64 move tolerance (1e-9 |LML|): a decision cannot flip
+    np.testing.assert_allclose(t_upd, t_new, rtol=1e-9)
 
 
 @pytest.fixture(scope="module")

@@ -80,7 +80,8 @@ def _refine_grid(best, grid, num):
 
 
 def _ascent(prob, grid, *, max_iters, refine, method, refresh_every, tol, init_gamma):
-    """Coordinate ascent as one ``lax.while_loop``; traceable and vmappable.
+    """Coordinate ascent as nested ``lax.while_loop``s (runs of moves between rebuilds of
+    the block state); traceable and vmappable.
 
     Each iteration: the ``(G, K)`` table on the coarse grid picks the group ``b`` whose best
     candidate raises the LML most. If that raises the LML by more than the tolerance the
@@ -110,56 +111,75 @@ def _ascent(prob, grid, *, max_iters, refine, method, refresh_every, tol, init_g
             new = jnp.where(better, values[j], new)
         return b, new, best, coarse_best
 
-    if method == "block":
-        state0 = _block_init(prob, gamma0)
-        lml0 = _state_lml(prob, state0)
-    else:
-        state0, lml0 = None, _full_lml(prob, gamma0)
-    hist0 = jnp.full((max_iters + 1,), lml0, dtype)
+    block = method == "block"
+    init = (lambda gamma: _block_init(prob, gamma)) if block else (lambda gamma: None)
+    hist0 = jnp.zeros((max_iters + 1,), dtype)
 
-    def cond(carry):
-        it, _, _, _, _, done, _ = carry
-        return (it < max_iters) & ~done
-
-    def body(carry):
-        it, gamma, lml, hist, state, _, step = carry
-        b, new, best_lml, coarse_best = propose(gamma, state)
-        threshold = tol * jnp.maximum(1.0, jnp.abs(lml))
+    def improves(gamma, lml, prop):
         # Converged when no *coarse* candidate improves; refining only polishes a real move.
-        improve = (coarse_best > lml + threshold) & (new != gamma[b])
-        if method == "block":
-            # ``step`` counts loop trips and never depends on the data, so under vmap (many
-            # partitions) it stays unbatched and this remains a real branch, not a select
-            # that would rebuild every partition at every trip.
-            # The outer branch skips the update on the last (non-improving) trip and the
-            # select over the state; under vmap it becomes that select.
-            rebuild = ((step + 1) % refresh_every) == 0
-            state = lax.cond(
-                improve,
-                lambda: lax.cond(
-                    rebuild,
-                    lambda: _block_init(prob, gamma.at[b].set(new)),
-                    lambda: _block_move(prob, state, gamma, b, new),
-                ),
-                lambda: state,
-            )
-        gamma = jnp.where(improve, gamma.at[b].set(new), gamma)
-        lml = jnp.where(improve, best_lml, lml)
-        it = it + improve.astype(it.dtype)
-        hist = jnp.where(improve, hist.at[it].set(lml), hist)
-        return it, gamma, lml, hist, state, ~improve, step + 1
+        b, new, _, coarse_best = prop
+        threshold = tol * jnp.maximum(1.0, jnp.abs(lml))
+        return (coarse_best > lml + threshold) & (new != gamma[b])
 
-    zero = jnp.zeros((), jnp.int32)
-    carry0 = (zero, gamma0, lml0, hist0, state0, jnp.zeros((), bool), zero)
-    it, gamma, _, hist, _, done, _ = lax.while_loop(cond, body, carry0)
+    def accept(it, gamma, hist, prop):
+        b, new, best, _ = prop
+        it = it + 1
+        return it, gamma.at[b].set(new), best, hist.at[it].set(best)
+
+    # Moves in runs of ``refresh_every``: each run starts from a state built from scratch,
+    # makes up to ``refresh_every - 1`` incremental moves, and its last move is applied to
+    # the leverages only (the next run's fresh state includes it). No branch carries the
+    # n x n state, so XLA keeps it in one layout (a ``lax.cond`` between the rebuild and
+    # the move copied it between layouts at every move).
+    def run_cond(carry):
+        it, _, _, _, more, _ = carry
+        return more & (it < max_iters)
+
+    def run_body(carry):
+        it, gamma, lml, hist, _, _ = carry
+        state = init(gamma)
+        # The first run takes the starting LML from its fresh state (no second factor).
+        lml0 = _state_lml(prob, state) if block else _full_lml(prob, gamma)
+        lml = jnp.where(it == 0, lml0, lml)
+        hist = jnp.where(it == 0, jnp.full_like(hist, lml0), hist)
+        prop = propose(gamma, state)
+
+        def move_cond(c):
+            j, it, gamma, lml, _, _, prop = c
+            return (j < refresh_every - 1) & (it < max_iters) & improves(gamma, lml, prop)
+
+        def move_body(c):
+            j, it, gamma, lml, hist, state, prop = c
+            if block:
+                state = _block_move(prob, state, gamma, prop[0], prop[1])
+            it, gamma, lml, hist = accept(it, gamma, hist, prop)
+            return j + 1, it, gamma, lml, hist, state, propose(gamma, state)
+
+        moves0 = (jnp.zeros((), jnp.int32), it, gamma, lml, hist, state, prop)
+        _, it, gamma, lml, hist, _, prop = lax.while_loop(move_cond, move_body, moves0)
+        gains = improves(gamma, lml, prop)
+        more = gains & (it < max_iters)
+        it2, gamma2, lml2, hist2 = accept(it, gamma, hist, prop)
+        pick = lambda a, b: jnp.where(more, a, b)  # noqa: E731
+        return pick(it2, it), pick(gamma2, gamma), pick(lml2, lml), pick(hist2, hist), more, ~gains
+
+    false = jnp.zeros((), bool)
+    carry0 = (jnp.zeros((), jnp.int32), gamma0, jnp.zeros((), dtype), hist0, ~false, false)
+    it, gamma, _, hist, _, done = lax.while_loop(run_cond, run_body, carry0)
     final = _full_lml(prob, gamma)
-    # Pad the history after the last move with the final value (monotone, plot-friendly).
+    # Pad the history after the last move with the final value (monotone, plot-friendly);
+    # with no move at all (``max_iters = 0`` never starts a run) it is the final LML.
     hist = jnp.where(jnp.arange(max_iters + 1) > it, hist[it], hist)
+    hist = jnp.where(it == 0, final, hist)
     return gamma, final, hist, it, done
 
 
 def _default_tol(dtype):
     return 1e-9 if jnp.dtype(dtype) == jnp.float64 else 1e-5
+
+
+def _default_refresh(dtype):
+    return 50 if jnp.dtype(dtype) == jnp.float64 else 10
 
 
 class AscentOptions(NamedTuple):
@@ -173,7 +193,11 @@ class AscentOptions(NamedTuple):
             line-search that group on a finer grid (11 points spanning ± one coarse step).
         max_iters: cap on the number of moves; ``None`` means ``5 * G``.
         method: ``"block"`` (identity 3, default) or ``"naive"`` (reference; slow).
-        refresh_every: rebuild the block state from scratch after this many moves.
+        refresh_every: rebuild the block state from scratch after this many moves;
+            ``None`` means 50 in float64 and 10 in float32. In float64 the incremental
+            state drifts by about 1e-10 of the LML over 60 moves (n = 2,000, measured),
+            an order of magnitude below the default move tolerance (``1e-9 |LML|``); in
+            float32 the updates lose accuracy within ten moves.
         tol: a move must raise the LML by more than ``tol * max(1, |LML|)``; ``None``
             means ``1e-9`` (float64) / ``1e-5`` (float32).
 
@@ -189,7 +213,7 @@ class AscentOptions(NamedTuple):
     refine: bool = True
     max_iters: int | None = None
     method: str = "block"
-    refresh_every: int = 10
+    refresh_every: int | None = None
     tol: float | None = None
 
     def replace(self, **changes) -> AscentOptions:
@@ -205,7 +229,7 @@ class AscentOptions(NamedTuple):
             raise ValueError(f"method must be 'block' or 'naive', got {self.method!r}")
         if self.max_iters is not None and int(self.max_iters) < 0:
             raise ValueError(f"max_iters must be >= 0, got {self.max_iters}")
-        if int(self.refresh_every) < 1:
+        if self.refresh_every is not None and int(self.refresh_every) < 1:
             raise ValueError(f"refresh_every must be >= 1, got {self.refresh_every}")
         # canonical and hashable; the values are validated by make_grid when the
         # ascent builds the grid (one check, not two)
@@ -219,7 +243,7 @@ class AscentOptions(NamedTuple):
             refine=bool(self.refine),
             max_iters=None if self.max_iters is None else int(self.max_iters),
             method=self.method,
-            refresh_every=int(self.refresh_every),
+            refresh_every=None if self.refresh_every is None else int(self.refresh_every),
             tol=None if self.tol is None else float(self.tol),
         )
 
@@ -261,7 +285,9 @@ def _optimize_core(
         max_iters=max_iters,
         refine=options.refine,
         method=options.method,
-        refresh_every=options.refresh_every,
+        refresh_every=(
+            _default_refresh(dtype) if options.refresh_every is None else options.refresh_every
+        ),
         tol=tol,
         init_gamma=init_gamma,
     )

@@ -57,8 +57,11 @@ def _block_init(prob: _Problem, gamma_groups) -> _BlockState:
     G, m = prob.member_mask.shape
     n = G * m
     _, c, s = _point_factors(prob, gamma_groups)
-    chol = linalg.cholesky(_gram(prob, c, s))
-    minv = linalg.cho_solve(chol, jnp.eye(n, dtype=prob.x.dtype))
+    # Both n x n matrices are symmetric: handing LAPACK (column-major) their transposes
+    # lets XLA keep the Gram, K_SE and M row-major, as every product of the moves reads
+    # them, instead of copying them between layouts at every move.
+    chol = linalg.cholesky(_gram(prob, c, s).T)
+    minv = linalg.cho_solve(chol, jnp.eye(n, dtype=prob.x.dtype)).T
     minv = 0.5 * (minv + minv.T)
     sg = prob.slot_group
     kc = jnp.where(sg[:, None] != sg[None, :], prob.kse, 0.0)
@@ -96,15 +99,13 @@ def _block_pre(prob: _Problem, st: _BlockState) -> _Pre:
     m_bb = jnp.where(mm2, _diag_blocks(st.minv, G, m), eye)
     chol_m = jnp.linalg.cholesky(m_bb)
 
-    def minv_bb(rhs):  # M_BB⁻¹ rhs, batched over groups
-        return jax.vmap(linalg.cho_solve)(chol_m, rhs)
-
     mmf = mm[:, :, None].astype(dtype)
     p = st.alpha.shape[1]
     alpha_b = st.alpha.reshape(G, m, p)
-    mi_tut = minv_bb(_t(tu_bb))
-    mi_tvt = minv_bb(_t(tv_bb))
-    mi_alpha = minv_bb(alpha_b)
+    # M_BB⁻¹ [T_uᵀ, T_vᵀ, α_B], batched over groups: one pair of triangular solves.
+    rhs = jnp.concatenate([_t(tu_bb), _t(tv_bb), alpha_b], axis=-1)
+    sol = jax.vmap(linalg.cho_solve)(chol_m, rhs)
+    mi_tut, mi_tvt, mi_alpha = sol[..., :m], sol[..., m : 2 * m], sol[..., 2 * m :]
     quu, quv, qvv = (jnp.where(mm2, q, 0.0) for q in st.q)
     puu = quu - tu_bb @ mi_tut
     puv = quv - tu_bb @ mi_tvt
@@ -131,13 +132,29 @@ def _block_candidates(pre: _Pre, cand, member_mask):
     mm = member_mask
     u = leverage_factor(cand).astype(pre.kbb.dtype)
     c, s = u[..., 0][..., None, None], u[..., 1][..., None, None]  # (G, K, 1, 1)
-    sym = (pre.puv + _t(pre.puv))[:, None]
-    smat = pre.kbb[:, None] - (c * c * pre.puu[:, None] + c * s * sym + s * s * pre.pvv[:, None])
-    mm2 = (mm[:, :, None] & mm[:, None, :])[:, None]
-    eye = jnp.eye(smat.shape[-1], dtype=smat.dtype)
-    smat = jnp.where(mm2, smat, eye)
+    G, m = mm.shape
+    mm2 = mm[:, :, None] & mm[:, None, :]
+    eye = jnp.eye(m, dtype=pre.kbb.dtype)
+    # S = K_BB - c² P_uu - c s (P_uv + P_uvᵀ) - s² P_vv for every candidate, as one batched
+    # product of per-candidate coefficients with the group's four (masked) matrices: an
+    # elementwise expression here was fused with the P's producers and re-evaluated for
+    # every candidate (the slowest step of the random-feature table).
+    mats = jnp.stack(
+        [
+            jnp.where(mm2, pre.kbb, eye),
+            jnp.where(mm2, pre.puu, 0.0),
+            jnp.where(mm2, pre.puv + _t(pre.puv), 0.0),
+            jnp.where(mm2, pre.pvv, 0.0),
+        ],
+        axis=1,
+    ).reshape(G, 4, m * m)
+    cu, su = u[..., 0], u[..., 1]  # (G, K)
+    coef = jnp.stack([jnp.ones_like(cu), -cu * cu, -cu * su, -su * su], axis=-1)  # (G, K, 4)
+    smat = jnp.einsum("gkj,gjx->gkx", coef, mats).reshape(G, -1, m, m)
     r = pre.yb[:, None] - c * pre.qu[:, None] - s * pre.qv[:, None]  # (G, K, m, p)
-    chol = jnp.linalg.cholesky(smat)
+    # ``smat`` is symmetric: LAPACK (column-major) gets its transpose, a free relabelling
+    # of the row-major product, instead of a strided copy of every candidate.
+    chol = jnp.linalg.cholesky(_t(smat))
     z = jax.scipy.linalg.solve_triangular(chol, r, lower=True)
     quad = jnp.sum(z * z, axis=(-2, -1))
     logdet_s = linalg.chol_logdet(chol)
@@ -180,21 +197,22 @@ def _block_move(prob: _Problem, st: _BlockState, gamma_groups, b, new) -> _Block
     start = b * m
     eye = jnp.eye(m, dtype=dtype)
 
-    def cols(a):  # a[..., :, B]
-        return lax.dynamic_slice_in_dim(a, start, m, axis=a.ndim - 1)
-
     def rows(a):  # a[B, ...]
         return lax.dynamic_slice_in_dim(a, start, m, axis=0)
 
     outside = (prob.slot_group != b).astype(dtype)[:, None]
-    kcols = cols(prob.kse) * outside  # K_c[:, B] (zero rows at B and at padding)
+    # Columns ``B`` of the symmetric ``K_SE`` and ``M`` are read as transposed rows: a row
+    # slice is contiguous, and slicing columns made XLA keep both n x n matrices
+    # column-major and copy them to row-major at every move (three n x n copies).
+    kse_b = _t(rows(prob.kse))  # K_SE[:, B]
+    kcols = kse_b * outside  # K_c[:, B] (zero rows at B and at padding)
     k = (u_new[0] * c + u_new[1] * s)[:, None] * kcols  # K_new[:, B] off-block
     minv = st.minv
-    pm = cols(minv)  # P = M[:, B]
+    pm = _t(rows(minv))  # P = M[:, B]
     chol_mbb = jnp.linalg.cholesky(rows(pm))
     h = minv @ k  # M k, then A k
     h = h - pm @ linalg.cho_solve(chol_mbb, pm.T @ k)
-    kbb = rows(cols(prob.kse)) + jnp.diag(rows(prob.diag))
+    kbb = rows(kse_b) + jnp.diag(rows(prob.diag))
     smat = kbb - k.T @ h
     chol_s = jnp.linalg.cholesky(0.5 * (smat + smat.T))
     v = lax.dynamic_update_slice_in_dim(h, rows(h) - eye, start, 0)  # V = A k - E_B

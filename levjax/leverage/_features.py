@@ -71,12 +71,11 @@ def _chunk_pre(phi, proj, nv, lml, yc, mmc, gc) -> _Pre:
     eye = jnp.eye(m, dtype=dtype)
     chol_e = jnp.linalg.cholesky(jnp.where(mm2, nv * eye - h, eye))
 
-    def e_solve(r):  # E r, batched over groups
-        return jax.vmap(linalg.cho_solve)(chol_e, r)
-
-    ejc, ejs = e_solve(_t(jc)), e_solve(_t(js))
     yb = yc.reshape(C, m, p)
-    res = e_solve(c * mu_c + s * mu_s - yb)
+    # E [J_cᵀ, J_sᵀ, Ψ_B w̄ - y_B], batched over groups: one pair of triangular solves.
+    rhs = jnp.concatenate([_t(jc), _t(js), c * mu_c + s * mu_s - yb], axis=-1)
+    sol = jax.vmap(linalg.cho_solve)(chol_e, rhs)
+    ejc, ejs, res = sol[..., :m], sol[..., m : 2 * m], sol[..., 2 * m :]
     kbb = jnp.broadcast_to(nv * eye, (C, m, m))
     pcc, pcs, pss = gcc + jc @ ejc, gcs + jc @ ejs, gss + js @ ejs
     zero = jnp.zeros((C,), dtype)
