@@ -8,7 +8,8 @@ Rows (float64, p = 2 outputs, K = 21 grid values), for each problem size:
    vs block;
 2. one coordinate-ascent iteration inside ``optimize`` (run time / iterations, refine
    on, every fixed cost of the call included) vs one naive iteration (= one naive table);
-3. one full ``optimize`` of a partition: run seconds, iterations, compile seconds apart;
+3. one full ``optimize`` of a partition: run seconds (best of 3), iterations, compile
+   seconds apart;
 then, at the first size:
 4. the per-datum table (every point its own group, m = 1); the naive side is measured on
    the first rows of the table and scaled linearly (it is a sequential ``lax.map``);
@@ -56,11 +57,12 @@ class Rows(list):
         super().append(row)
 
 
-def first_and_rest(fn, *args):
+def first_and_rest(fn, *args, repeat=1):
+    """``(compile s, run s)``: the first call minus the best of ``repeat`` later ones."""
     t0 = time.perf_counter()
     jax.block_until_ready(fn(*args))
     first = time.perf_counter() - t0
-    run = timeit(fn, *args, repeat=1, warmup=0)
+    run = timeit(fn, *args, repeat=repeat, warmup=0)
     return max(first - run, 0.0), run
 
 
@@ -133,7 +135,7 @@ def size_rows(rows, params, G, m, K):
     def opt():
         return lv.optimize(params, x, y, groups, grid=K)
 
-    ct_o, t_opt = first_and_rest(opt)
+    ct_o, t_opt = first_and_rest(opt, repeat=3)  # this 2-core machine varies by ~10 %
     res = opt()
     iters = int(res.num_iters)
     per_iter = t_opt / max(iters, 1)
@@ -158,7 +160,7 @@ def size_rows(rows, params, G, m, K):
             "-",
             f"{t_opt:.2f}",
             "-",
-            f"{iters} moves, compile {ct_o:.1f} s",
+            f"{iters} moves, best of 3, compile {ct_o:.1f} s",
         ]
     )
 

@@ -3,6 +3,7 @@
     python benchmarks/scale.py            # accuracy table; n = 20,000, 100,000, 1,000,000
     python benchmarks/scale.py --quick    # the 20,000 row only (a few minutes)
     python benchmarks/scale.py --sizes 1000000 --max-iters 2   # time per iteration at 10^6
+    python benchmarks/scale.py --sizes --keys 3   # the accuracy table only, 3 draws per D
 
 First, on one 2,000-point partition, the random-feature leverages, LML and posterior
 against the exact GP's for D = 128 ... 2,048.
@@ -140,9 +141,10 @@ def run_one(n, features, exact_partitions, seed, max_iters=None):
     )
 
 
-def accuracy(features_list, seed):
+def accuracy(features_list, seed, keys=1):
     """Exact vs random-feature leverages, LML and posterior mean on one 2,000-point
-    partition (the first of the n = 20,000 data), for each ``D``."""
+    partition (the first of the n = 20,000 data), for each ``D`` and each of ``keys``
+    independent draws of the frequencies (one row per pair)."""
     import jax.numpy as jnp
 
     jax.config.update("jax_enable_x64", True)
@@ -160,8 +162,9 @@ def accuracy(features_list, seed):
     test = z[::7]
     m_exact = np.asarray(gp.predict(post, test)[0])
     rows = []
-    for D in features_list:
-        rf = approx.RandomFeatures(jax.random.PRNGKey(seed + 15), num_features=D)
+    for D, k in ((D, k) for D in features_list for k in range(keys)):
+        base = jax.random.PRNGKey(seed + 15)  # draw 0 is the one earlier tables used
+        rf = approx.RandomFeatures(base if k == 0 else jax.random.fold_in(base, k), num_features=D)
         res = lv.optimize(params, z, yc, g, approx=rf, grid=21)
         lml_exact_at_rf = float(gp.log_marginal_likelihood(params, z, yc, res.gamma_per_point))
         # the exact ascent started from the random-feature leverages: the exact optimum
@@ -175,6 +178,7 @@ def accuracy(features_list, seed):
         rows.append(
             dict(
                 features=D,
+                key=k,
                 max_abs_gamma_diff=float(np.abs(np.asarray(res.gamma - exact.gamma)).max()),
                 max_abs_gamma_diff_polished=float(
                     np.abs(np.asarray(res.gamma - polish.gamma)).max()
@@ -194,7 +198,9 @@ def accuracy(features_list, seed):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="the 20,000 row only")
-    ap.add_argument("--sizes", nargs="+", type=int, default=None)
+    ap.add_argument(
+        "--sizes", nargs="*", type=int, default=None, help="n of each row; none: no rows"
+    )
     ap.add_argument("--features", type=int, default=512, help="D (default 512)")
     ap.add_argument("--exact-partitions", type=int, default=10)
     ap.add_argument(
@@ -210,6 +216,12 @@ def main(argv=None):
         help="D values of the accuracy table on 2,000 points (default 128 ... 2048; "
         "none with --quick)",
     )
+    ap.add_argument(
+        "--keys",
+        type=int,
+        default=1,
+        help="independent draws of the frequencies per D in the accuracy table (default 1)",
+    )
     ap.add_argument("--one", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--accuracy-only", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -218,32 +230,43 @@ def main(argv=None):
         print(json.dumps(one))
         return
     if args.accuracy_only:
-        print(json.dumps(accuracy(args.accuracy_features or [512], args.seed)))
+        print(json.dumps(accuracy(args.accuracy_features or [512], args.seed, args.keys)))
         return
     if args.accuracy_features is None:
         args.accuracy_features = [] if args.quick else [128, 256, 512, 1024, 2048]
     acc = []
     if args.accuracy_features:
         cmd = [sys.executable, __file__, "--accuracy-only", "--seed", str(args.seed)]
+        cmd += ["--keys", str(args.keys)]
         cmd += ["--accuracy-features", *map(str, args.accuracy_features)]
         out = subprocess.run(cmd, capture_output=True, text=True)
         if out.returncode:
             sys.stderr.write(out.stderr)
             raise SystemExit("accuracy table failed")
         acc = json.loads(out.stdout.strip().splitlines()[-1])
-        arows = [
-            [
-                a["features"],
-                f"{a['max_abs_gamma_diff']:.3f}",
-                f"{a['max_abs_gamma_diff_polished']:.3f}",
-                f"{a['lml_exact_polished'] - a['lml_exact']:.1f}",
-                f"{a['lml_exact'] - a['lml_rf_at_exact_gamma']:.1f}",
-                f"{a['lml_exact'] - a['lml_exact_at_rf_gamma']:.2f}",
-                f"{a['posterior_mean_max_abs_diff']:.4f}",
-            ]
-            for a in acc
-        ]
-        print("exact vs random features, one 2,000-point partition (7-d), float64")
+        metrics = {
+            "max_abs_gamma_diff": lambda a: a["max_abs_gamma_diff"],
+            "polished": lambda a: a["max_abs_gamma_diff_polished"],
+            "gained": lambda a: a["lml_exact_polished"] - a["lml_exact"],
+            "gap": lambda a: a["lml_exact"] - a["lml_rf_at_exact_gamma"],
+            "lost": lambda a: a["lml_exact"] - a["lml_exact_at_rf_gamma"],
+            "mean_diff": lambda a: a["posterior_mean_max_abs_diff"],
+        }
+        digits = dict(max_abs_gamma_diff=3, polished=3, gained=1, gap=1, lost=2, mean_diff=4)
+
+        def cell(rows_d, name):
+            v = np.array([metrics[name](a) for a in rows_d])
+            f = f".{digits[name]}f"
+            if len(v) == 1:
+                return format(v[0], f)
+            return f"{v.mean():{f}} ({v.min():{f}} to {v.max():{f}})"
+
+        arows = []
+        for D in args.accuracy_features:
+            rows_d = [a for a in acc if a["features"] == D]
+            arows.append([D] + [cell(rows_d, name) for name in metrics])
+        spread = f"; mean (min to max) over {args.keys} draws of frequencies" * (args.keys > 1)
+        print(f"exact vs random features, one 2,000-point partition (7-d), float64{spread}")
         head = [
             "D",
             "max |γ_RF - γ_exact|",
@@ -254,7 +277,10 @@ def main(argv=None):
             "max |posterior mean diff|",
         ]
         print(table(head, arows), flush=True)
-    sizes = args.sizes or ([20_000] if args.quick else [20_000, 100_000, 1_000_000])
+    if args.sizes is not None:
+        sizes = args.sizes
+    else:
+        sizes = [20_000] if args.quick else [20_000, 100_000, 1_000_000]
     rows, records = [], []
     for n in sizes:
         cmd = [sys.executable, __file__, "--one", str(n), "--features", str(args.features)]
@@ -284,21 +310,22 @@ def main(argv=None):
                 f"{r['seconds_exact']:.0f}",
             ]
         )
-    print(
-        f"random-feature leverages, D = {args.features}, float64, jax {jax.__version__}, "
-        f"{os.cpu_count()} cores, {time.strftime('%Y-%m-%d')}"
-    )
-    head = [
-        "n",
-        "demonstrators",
-        "RF ascent s",
-        "iterations / moves",
-        "peak GB",
-        "RF mean γ safe / inexp. / aggr.",
-        "exact partitioned vs RF (same demonstrators)",
-        "exact s",
-    ]
-    print(table(head, rows))
+    if rows:
+        print(
+            f"random-feature leverages, D = {args.features}, float64, jax {jax.__version__}, "
+            f"{os.cpu_count()} cores, {time.strftime('%Y-%m-%d')}"
+        )
+        head = [
+            "n",
+            "demonstrators",
+            "RF ascent s",
+            "iterations / moves",
+            "peak GB",
+            "RF mean γ safe / inexp. / aggr.",
+            "exact partitioned vs RF (same demonstrators)",
+            "exact s",
+        ]
+        print(table(head, rows))
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"accuracy": acc, "scale": records}, f, indent=1)

@@ -19,7 +19,8 @@ Two exact ways to compute the table (identity 3, derived in ``docs/design.md``):
     ``K`` (rank ``2m``), so ``M``, ``T_u``, ``T_v`` and ``α = M y`` are updated exactly
     (remove the group's couplings, add them back with the new leverage) in ``O(n² m)``
     instead of being rebuilt in ``O(n³)``; they are rebuilt from scratch every
-    ``refresh_every`` moves so that round-off cannot accumulate.
+    ``refresh_every`` moves (50 in float64, 10 in float32) so that round-off cannot
+    accumulate.
 
 Partitions (divide and conquer) are independent problems: :func:`optimize_partitions`
 vmaps the whole ascent over a leading partition axis and, when several JAX devices
