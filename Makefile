@@ -27,14 +27,14 @@ test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mkdocs build --strict --quiet --site-dir $(OUT)/site
-	$(PY) -m pytest -q
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q
 
 # the API reference and design notes, as a static site in $(OUT)/site
 docs: $(STAMP)
 	$(VENV)/bin/mkdocs build --strict --site-dir $(OUT)/site
 
 test-large: $(STAMP)
-	$(PY) -m pytest -q -m large
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q -m large
 
 bench: $(STAMP)
 	$(PY) benchmarks/gp_lml.py --quick

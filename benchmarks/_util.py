@@ -34,3 +34,14 @@ def table(headers, rows) -> str:
     lines = [fmt.format(*headers), "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
     lines += [fmt.format(*r) for r in cells]
     return "\n".join(lines)
+
+
+def limited(fn, limit):
+    """``fn`` run (and blocked on) under :func:`levjax.linalg.blas_threads` ``(limit)``."""
+    from levjax import linalg
+
+    def run(*args):
+        with linalg.blas_threads(limit):
+            return jax.block_until_ready(fn(*args))
+
+    return run

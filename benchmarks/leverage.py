@@ -15,6 +15,11 @@ then, at the first size:
    the first rows of the table and scaled linearly (it is a sequential ``lax.map``);
 5. ``optimize_partitions`` over 10 partitions in one call vs a Python loop of ``optimize``.
 Compile time is excluded from every run time and printed apart.
+
+BLAS threads: levjax's rows run under ``levjax.linalg.blas_threads(N)`` (``--blas-threads``,
+default 1, as the ``levjax`` command runs); the naive rows keep the BLAS library's own
+setting, which is faster for them (one n x n Cholesky per entry uses both cores).
+``--blas-threads 0`` runs everything at the library's setting.
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _util import table, timeit  # noqa: E402
+from _util import limited, table, timeit  # noqa: E402
 
 from levjax import gp  # noqa: E402
 from levjax import leverage as lv  # noqa: E402
@@ -55,6 +60,9 @@ class Rows(list):
     def append(self, row):
         print(" | ".join(str(c) for c in row), file=sys.stderr, flush=True)
         super().append(row)
+
+
+BLAS = 1  # --blas-threads of the levjax rows (None: the BLAS library's own setting)
 
 
 def first_and_rest(fn, *args, repeat=1):
@@ -86,7 +94,15 @@ def main(argv=None):
     ap.add_argument("--partitions-only", action="store_true", help="only the last row")
     ap.add_argument("--skip-partitions", action="store_true", help="no optimize_partitions rows")
     ap.add_argument("--skip-per-datum", action="store_true", help="no per-datum row")
+    ap.add_argument(
+        "--blas-threads",
+        type=int,
+        default=1,
+        help="BLAS threads of the levjax rows (default 1; 0 = the library's own setting)",
+    )
     args = ap.parse_args(argv)
+    global BLAS
+    BLAS = args.blas_threads or None
     jax.config.update("jax_enable_x64", True)
     if args.sizes:
         sizes = [tuple(int(v) for v in sz.lower().split("x")) for sz in args.sizes]
@@ -106,7 +122,7 @@ def main(argv=None):
     when = time.strftime("%Y-%m-%d")
     print(
         f"leverage optimisation, float64, p=2, K={K}, jax {jax.__version__}, "
-        f"{os.cpu_count()} cores, {when}"
+        f"{os.cpu_count()} cores, levjax BLAS threads {BLAS or 'default'}, {when}"
     )
     print(table(["what", "naive / baseline s", "levjax s", "ratio", "note"], rows))
 
@@ -117,7 +133,8 @@ def size_rows(rows, params, G, m, K):
     gamma = np.ones(G)
 
     def tab(method):
-        return lambda: lv.line_search_table(params, x, y, groups, gamma, K, method=method)
+        fn = lambda: lv.line_search_table(params, x, y, groups, gamma, K, method=method)  # noqa: E731
+        return limited(fn, BLAS) if method == "block" else fn
 
     ct_b, t_block = first_and_rest(tab("block"))
     ct_n, t_naive = first_and_rest(tab("naive"))
@@ -132,8 +149,7 @@ def size_rows(rows, params, G, m, K):
         ]
     )
 
-    def opt():
-        return lv.optimize(params, x, y, groups, grid=K)
+    opt = limited(lambda: lv.optimize(params, x, y, groups, grid=K), BLAS)
 
     ct_o, t_opt = first_and_rest(opt, repeat=3)  # this 2-core machine varies by ~10 %
     res = opt()
@@ -170,7 +186,7 @@ def per_datum_row(rows, params, n_datum, K, quick):
     xd, yd, _ = demonstrations(1, n_datum, 1)
     gd = np.arange(n_datum)
     ones = np.ones(n_datum)
-    block_d = lambda: lv.line_search_table(params, xd, yd, gd, ones, K)  # noqa: E731
+    block_d = limited(lambda: lv.line_search_table(params, xd, yd, gd, ones, K), BLAS)
     ct_d, t_block_d = first_and_rest(block_d)
     # The naive table is a sequential lax.map over G*K entries: time the first rows.
     sub = 20 if quick else 10
@@ -202,10 +218,13 @@ def partitions_rows(rows, params, G, m, K, strategies):
     gp_ = np.stack([d[2] for d in data])
 
     def batched(vectorize):
-        return lambda: lv.optimize_partitions(params, xp, yp, gp_, grid=K, vectorize=vectorize)
+        fn = lambda: lv.optimize_partitions(params, xp, yp, gp_, grid=K, vectorize=vectorize)  # noqa: E731
+        return limited(fn, BLAS)
 
-    def looped():
-        return [lv.optimize(params, xp[i], yp[i], gp_[i], grid=K) for i in range(P)]
+    # the baseline is the same library called in a loop: same BLAS setting
+    looped = limited(
+        lambda: [lv.optimize(params, xp[i], yp[i], gp_[i], grid=K) for i in range(P)], BLAS
+    )
 
     t_loop = timeit(looped, repeat=1, warmup=1)  # warm-up compiles ``optimize``
     loop = looped()

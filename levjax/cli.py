@@ -30,6 +30,15 @@ def _parser() -> argparse.ArgumentParser:
         description="Robust learning from demonstrations of mixed quality (leveraged GPs and "
         "DNNs, IROS 2017): run the paper's driving experiments.",
     )
+    ap.add_argument(
+        "--blas-threads",
+        type=int,
+        default=1,
+        metavar="N",
+        help="threads of the BLAS/LAPACK library behind jaxlib's CPU linear algebra "
+        "(default: 1; XLA already uses every core, see levjax.linalg.blas_threads); "
+        "0 leaves the library's own setting",
+    )
     sub = ap.add_subparsers(dest="command", required=True, metavar="command")
 
     def common(p, default_out):
@@ -289,7 +298,17 @@ def _leverages(args) -> int:
 
 
 def main(argv=None) -> int:
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.blas_threads < 0:
+        parser.error(f"--blas-threads must be >= 0, got {args.blas_threads}")
+    from levjax import linalg
+
+    with linalg.blas_threads(args.blas_threads or None):
+        return _command(args)
+
+
+def _command(args) -> int:
     if args.command == "demo":
         return _run_pipeline("demo", args)
     if args.command == "evaluate":

@@ -15,6 +15,7 @@ All functions are pure and jit-able; the block loop is unrolled at trace time ov
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import jax.numpy as jnp
@@ -24,6 +25,7 @@ from jax.scipy.linalg import solve_triangular
 __all__ = [
     "BLOCK_SIZE",
     "DIRECT_MAX",
+    "blas_threads",
     "cho_solve",
     "chol_logdet",
     "chol_ok",
@@ -35,6 +37,46 @@ __all__ = [
 DIRECT_MAX = 8192
 #: Default block size of the blocked algorithms.
 BLOCK_SIZE = 2048
+
+
+@contextlib.contextmanager
+def blas_threads(limit: int | None = 1):
+    """Limit the threads of the BLAS/LAPACK libraries loaded in this process, for a block.
+
+    On CPU, jaxlib runs its LAPACK calls (``potrf``, ``trsm``: the Choleskys and triangular
+    solves of every GP function here) through the OpenBLAS that ships with scipy, while
+    XLA already spreads its own work over every core. OpenBLAS starts a pool of its own
+    on top, and its threads keep spinning between calls: on a 2-core machine they took the
+    cores from XLA's matrix products and made a 100 x 100 triangular solve take 2.5 ms
+    instead of tens of microseconds. With one BLAS thread a leverage ascent ran 25-30 %
+    faster (``docs/performance.md``). The ``levjax`` command line, the test command and
+    the benchmarks run under this limit; library functions never change it.
+
+    Uses :mod:`threadpoolctl` (the limit applies to every BLAS library it finds and is
+    restored on exit). Work dispatched inside the block must also *finish* inside it
+    (JAX dispatches asynchronously): block on the results (``jax.block_until_ready``)
+    before leaving.
+
+    Args:
+        limit: threads per BLAS library inside the block; ``None`` leaves them as they are.
+
+    Example:
+        >>> import jax, jax.numpy as jnp
+        >>> from levjax import linalg
+        >>> with linalg.blas_threads(1):
+        ...     l = jax.block_until_ready(linalg.cholesky(2.0 * jnp.eye(3)))
+        >>> round(float(l[0, 0]) ** 2, 6)
+        2.0
+    """
+    if limit is not None and (not isinstance(limit, int) or limit < 1):
+        raise ValueError(f"limit must be a positive int or None, got {limit!r}")
+    if limit is None:
+        yield
+        return
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=limit, user_api="blas"):
+        yield
 
 
 def _use_blocked(n: int, block_size: int | None) -> bool:

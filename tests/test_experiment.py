@@ -405,3 +405,10 @@ def test_leverage_stage_one_random_feature_model(first_run, tmp_path):
     np.testing.assert_array_equal(again["gamma"], rf["gamma"])  # read back from its cache
     with pytest.raises(ValueError, match="leverage_features"):
         experiment.run(dataclasses.replace(TINY, leverage_features=3), tmp_path, progress=False)
+
+
+def test_cli_rejects_negative_blas_threads(capsys):
+    with pytest.raises(SystemExit) as err:
+        cli.main(["--blas-threads", "-1", "demo"])
+    assert err.value.code == 2
+    assert "--blas-threads must be >= 0" in capsys.readouterr().err

@@ -91,3 +91,31 @@ def test_chol_ok_flags_failed_factorisations_per_batch_entry():
     chol = jnp.linalg.cholesky(jnp.stack([good, bad]))
     assert linalg.chol_ok(chol).tolist() == [True, False]
     assert bool(linalg.chol_ok(linalg.cholesky(good)))
+
+
+def _blas_threads_now():
+    from threadpoolctl import threadpool_info
+
+    return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+
+
+def test_blas_threads_limits_inside_the_block_and_restores_after():
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=2, user_api="blas"):  # a known starting point
+        before = _blas_threads_now()
+        assert before and set(before) == {2}, "numpy/scipy load at least one BLAS library"
+        with linalg.blas_threads(1):
+            assert _blas_threads_now() == [1] * len(before)
+            l = jax.block_until_ready(linalg.cholesky(4.0 * jnp.eye(5)))
+        np.testing.assert_allclose(l, 2.0 * np.eye(5))
+        assert _blas_threads_now() == before
+        with linalg.blas_threads(None):  # leaves them alone
+            assert _blas_threads_now() == before
+
+
+@pytest.mark.parametrize("bad", [0, -2, 1.5, "1"])
+def test_blas_threads_rejects_bad_limits(bad):
+    with pytest.raises(ValueError, match="limit must be a positive int"):
+        with linalg.blas_threads(bad):
+            pass

@@ -61,7 +61,10 @@ def _block_init(prob: _Problem, gamma_groups) -> _BlockState:
     # lets XLA keep the Gram, K_SE and M row-major, as every product of the moves reads
     # them, instead of copying them between layouts at every move.
     chol = linalg.cholesky(_gram(prob, c, s).T)
-    minv = linalg.cho_solve(chol, jnp.eye(n, dtype=prob.x.dtype)).T
+    # M = L⁻ᵀ L⁻¹: one triangular solve (LAPACK) and one product (XLA, every core) cost
+    # less than the second triangular solve of ``cho_solve(L, I)``.
+    linv = linalg.solve_lower(chol, jnp.eye(n, dtype=prob.x.dtype))
+    minv = linv.T @ linv
     minv = 0.5 * (minv + minv.T)
     sg = prob.slot_group
     kc = jnp.where(sg[:, None] != sg[None, :], prob.kse, 0.0)
@@ -153,8 +156,9 @@ def _block_candidates(pre: _Pre, cand, member_mask):
     smat = jnp.einsum("gkj,gjx->gkx", coef, mats).reshape(G, -1, m, m)
     r = pre.yb[:, None] - c * pre.qu[:, None] - s * pre.qv[:, None]  # (G, K, m, p)
     # ``smat`` is symmetric: LAPACK (column-major) gets its transpose, a free relabelling
-    # of the row-major product, instead of a strided copy of every candidate.
-    chol = jnp.linalg.cholesky(_t(smat))
+    # of the row-major product, instead of a strided copy of every candidate; only its
+    # lower triangle is read (no symmetrising pass over every candidate).
+    chol = linalg.cholesky(_t(smat))
     z = jax.scipy.linalg.solve_triangular(chol, r, lower=True)
     quad = jnp.sum(z * z, axis=(-2, -1))
     logdet_s = linalg.chol_logdet(chol)
