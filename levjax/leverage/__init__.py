@@ -243,17 +243,20 @@ def optimize(
     index, mmask = _slots(g, G)
     out = _optimize_impl(
         params,
-        _to_slots(x, index),
-        _to_slots(y, index),
-        jnp.asarray(mmask),
-        jnp.asarray(g),
-        make_grid(options.grid, x.dtype),
+        *_slot_args(x, y, g, index, mmask, options.grid),
         gp.resolve_jitter(jitter, x.dtype),
         init,
         options=options,
         fit_steps=fit,
     )
     return LeverageResult(*out, num_moves=out[4])
+
+
+def _slot_args(x, y, g, index, mmask, grid):
+    """The slot-layout arguments of both compiled ascents: ``x`` and ``y`` in slots, the
+    member mask, the group ids in the caller's order and the candidate grid."""
+    xs, ys = _to_slots(x, index), _to_slots(y, index)
+    return xs, ys, jnp.asarray(mmask), jnp.asarray(g), make_grid(grid, x.dtype)
 
 
 def _optimize_features(params, x, y, g, G, init, options, approx, fit_steps, fit_points, jitter):
@@ -278,11 +281,7 @@ def _optimize_features(params, x, y, g, G, init, options, approx, fit_steps, fit
     tol = _default_tol(x.dtype) if options.tol is None else float(options.tol)
     gamma, gpt, lml, hist, it, done, params, moves = _optimize_features_impl(
         params,
-        _to_slots(x, index),
-        _to_slots(y, index),
-        jnp.asarray(mmask),
-        jnp.asarray(g),
-        make_grid(options.grid, x.dtype),
+        *_slot_args(x, y, g, index, mmask, options.grid),
         jitter,
         init,
         approx,

@@ -138,8 +138,12 @@ def _ascent(prob, grid, *, max_iters, refine, method, refresh_every, tol, init_g
     def run_body(carry):
         it, gamma, lml, hist, _, _ = carry
         state = init(gamma)
-        # The first run takes the starting LML from its fresh state (no second factor).
-        lml0 = _state_lml(prob, state) if block else _full_lml(prob, gamma)
+        # The first run takes the starting LML from its fresh state (no second factor);
+        # the naive reference factorises only in the first run (a scalar ``cond``).
+        if block:
+            lml0 = _state_lml(prob, state)
+        else:
+            lml0 = lax.cond(it == 0, lambda: _full_lml(prob, gamma), lambda: lml)
         lml = jnp.where(it == 0, lml0, lml)
         hist = jnp.where(it == 0, jnp.full_like(hist, lml0), hist)
         prop = propose(gamma, state)

@@ -134,7 +134,7 @@ def _block_candidates(pre: _Pre, cand, member_mask):
     """
     mm = member_mask
     u = leverage_factor(cand).astype(pre.kbb.dtype)
-    c, s = u[..., 0][..., None, None], u[..., 1][..., None, None]  # (G, K, 1, 1)
+    cu, su = u[..., 0], u[..., 1]  # (G, K)
     G, m = mm.shape
     mm2 = mm[:, :, None] & mm[:, None, :]
     eye = jnp.eye(m, dtype=pre.kbb.dtype)
@@ -151,9 +151,9 @@ def _block_candidates(pre: _Pre, cand, member_mask):
         ],
         axis=1,
     ).reshape(G, 4, m * m)
-    cu, su = u[..., 0], u[..., 1]  # (G, K)
     coef = jnp.stack([jnp.ones_like(cu), -cu * cu, -cu * su, -su * su], axis=-1)  # (G, K, 4)
     smat = jnp.einsum("gkj,gjx->gkx", coef, mats).reshape(G, -1, m, m)
+    c, s = cu[..., None, None], su[..., None, None]  # (G, K, 1, 1)
     r = pre.yb[:, None] - c * pre.qu[:, None] - s * pre.qv[:, None]  # (G, K, m, p)
     # ``smat`` is symmetric: LAPACK (column-major) gets its transpose, a free relabelling
     # of the row-major product, instead of a strided copy of every candidate; only its
