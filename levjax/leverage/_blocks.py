@@ -158,7 +158,7 @@ def _block_candidates(pre: _Pre, cand, member_mask):
     # ``smat`` is symmetric: LAPACK (column-major) gets its transpose, a free relabelling
     # of the row-major product, instead of a strided copy of every candidate; only its
     # lower triangle is read (no symmetrising pass over every candidate).
-    chol = linalg.cholesky(_t(smat))
+    chol = lax.linalg.cholesky(_t(smat), symmetrize_input=False)
     z = jax.scipy.linalg.solve_triangular(chol, r, lower=True)
     quad = jnp.sum(z * z, axis=(-2, -1))
     logdet_s = linalg.chol_logdet(chol)
