@@ -62,9 +62,6 @@ class Rows(list):
         super().append(row)
 
 
-BLAS = 1  # --blas-threads of the levjax rows (None: the BLAS library's own setting)
-
-
 def first_and_rest(fn, *args, repeat=1):
     """``(compile s, run s)``: the first call minus the best of ``repeat`` later ones."""
     t0 = time.perf_counter()
@@ -101,8 +98,7 @@ def main(argv=None):
         help="BLAS threads of the levjax rows (default 1; 0 = the library's own setting)",
     )
     args = ap.parse_args(argv)
-    global BLAS
-    BLAS = args.blas_threads or None
+    blas = args.blas_threads or None  # None: the BLAS library's own setting
     jax.config.update("jax_enable_x64", True)
     if args.sizes:
         sizes = [tuple(int(v) for v in sz.lower().split("x")) for sz in args.sizes]
@@ -113,28 +109,28 @@ def main(argv=None):
     params = gp.GPParams.create(1.0, 1.5, 0.1, dtype=jnp.float64)
     rows = Rows()
     for G, m in [] if args.partitions_only else sizes:
-        size_rows(rows, params, G, m, K)
+        size_rows(rows, params, G, m, K, blas)
     G, m = sizes[0]
     if not (args.partitions_only or args.skip_per_datum):
-        per_datum_row(rows, params, n_datum, K, args.quick)
+        per_datum_row(rows, params, n_datum, K, args.quick, blas)
     if not args.skip_partitions:
-        partitions_rows(rows, params, G, m, K, args.vectorize)
+        partitions_rows(rows, params, G, m, K, args.vectorize, blas)
     when = time.strftime("%Y-%m-%d")
     print(
         f"leverage optimisation, float64, p=2, K={K}, jax {jax.__version__}, "
-        f"{os.cpu_count()} cores, levjax BLAS threads {BLAS or 'default'}, {when}"
+        f"{os.cpu_count()} cores, levjax BLAS threads {blas or 'default'}, {when}"
     )
     print(table(["what", "naive / baseline s", "levjax s", "ratio", "note"], rows))
 
 
-def size_rows(rows, params, G, m, K):
+def size_rows(rows, params, G, m, K, blas):
     """Rows 1-3 for one problem size."""
     x, y, groups = demonstrations(0, G, m)
     gamma = np.ones(G)
 
     def tab(method):
         fn = lambda: lv.line_search_table(params, x, y, groups, gamma, K, method=method)  # noqa: E731
-        return limited(fn, BLAS) if method == "block" else fn
+        return limited(fn, blas) if method == "block" else fn
 
     ct_b, t_block = first_and_rest(tab("block"))
     ct_n, t_naive = first_and_rest(tab("naive"))
@@ -149,7 +145,7 @@ def size_rows(rows, params, G, m, K):
         ]
     )
 
-    opt = limited(lambda: lv.optimize(params, x, y, groups, grid=K), BLAS)
+    opt = limited(lambda: lv.optimize(params, x, y, groups, grid=K), blas)
 
     ct_o, t_opt = first_and_rest(opt, repeat=3)  # this 2-core machine varies by ~10 %
     res = opt()
@@ -181,12 +177,12 @@ def size_rows(rows, params, G, m, K):
     )
 
 
-def per_datum_row(rows, params, n_datum, K, quick):
+def per_datum_row(rows, params, n_datum, K, quick, blas):
     """Row 4: per-datum leverages (m = 1)."""
     xd, yd, _ = demonstrations(1, n_datum, 1)
     gd = np.arange(n_datum)
     ones = np.ones(n_datum)
-    block_d = limited(lambda: lv.line_search_table(params, xd, yd, gd, ones, K), BLAS)
+    block_d = limited(lambda: lv.line_search_table(params, xd, yd, gd, ones, K), blas)
     ct_d, t_block_d = first_and_rest(block_d)
     # The naive table is a sequential lax.map over G*K entries: time the first rows.
     sub = 20 if quick else 10
@@ -209,7 +205,7 @@ def per_datum_row(rows, params, n_datum, K, quick):
     )
 
 
-def partitions_rows(rows, params, G, m, K, strategies):
+def partitions_rows(rows, params, G, m, K, strategies, blas):
     """Row 5: ten partitions in one call vs a Python loop of ``optimize``."""
     P = 10
     data = [demonstrations(10 + i, G, m) for i in range(P)]
@@ -219,11 +215,11 @@ def partitions_rows(rows, params, G, m, K, strategies):
 
     def batched(vectorize):
         fn = lambda: lv.optimize_partitions(params, xp, yp, gp_, grid=K, vectorize=vectorize)  # noqa: E731
-        return limited(fn, BLAS)
+        return limited(fn, blas)
 
     # the baseline is the same library called in a loop: same BLAS setting
     looped = limited(
-        lambda: [lv.optimize(params, xp[i], yp[i], gp_[i], grid=K) for i in range(P)], BLAS
+        lambda: [lv.optimize(params, xp[i], yp[i], gp_[i], grid=K) for i in range(P)], blas
     )
 
     t_loop = timeit(looped, repeat=1, warmup=1)  # warm-up compiles ``optimize``

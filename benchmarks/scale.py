@@ -244,19 +244,19 @@ def main(argv=None):
             sys.stderr.write(out.stderr)
             raise SystemExit("accuracy table failed")
         acc = json.loads(out.stdout.strip().splitlines()[-1])
-        metrics = {
-            "max_abs_gamma_diff": lambda a: a["max_abs_gamma_diff"],
-            "polished": lambda a: a["max_abs_gamma_diff_polished"],
-            "gained": lambda a: a["lml_exact_polished"] - a["lml_exact"],
-            "gap": lambda a: a["lml_exact"] - a["lml_rf_at_exact_gamma"],
-            "lost": lambda a: a["lml_exact"] - a["lml_exact_at_rf_gamma"],
-            "mean_diff": lambda a: a["posterior_mean_max_abs_diff"],
-        }
-        digits = dict(max_abs_gamma_diff=3, polished=3, gained=1, gap=1, lost=2, mean_diff=4)
+        # each column: its value from one row of ``accuracy`` and its printed digits
+        metrics = [
+            (lambda a: a["max_abs_gamma_diff"], 3),
+            (lambda a: a["max_abs_gamma_diff_polished"], 3),
+            (lambda a: a["lml_exact_polished"] - a["lml_exact"], 1),
+            (lambda a: a["lml_exact"] - a["lml_rf_at_exact_gamma"], 1),
+            (lambda a: a["lml_exact"] - a["lml_exact_at_rf_gamma"], 2),
+            (lambda a: a["posterior_mean_max_abs_diff"], 4),
+        ]
 
-        def cell(rows_d, name):
-            v = np.array([metrics[name](a) for a in rows_d])
-            f = f".{digits[name]}f"
+        def cell(rows_d, value, digits):
+            v = np.array([value(a) for a in rows_d])
+            f = f".{digits}f"
             if len(v) == 1:
                 return format(v[0], f)
             return f"{v.mean():{f}} ({v.min():{f}} to {v.max():{f}})"
@@ -264,7 +264,7 @@ def main(argv=None):
         arows = []
         for D in args.accuracy_features:
             rows_d = [a for a in acc if a["features"] == D]
-            arows.append([D] + [cell(rows_d, name) for name in metrics])
+            arows.append([D] + [cell(rows_d, value, dg) for value, dg in metrics])
         spread = f"; mean (min to max) over {args.keys} draws of frequencies" * (args.keys > 1)
         print(f"exact vs random features, one 2,000-point partition (7-d), float64{spread}")
         head = [
