@@ -8,7 +8,8 @@ left to discount. The rule here asks a question the bad minority cannot dominate
 **Robust leave-one-demonstrator-out predictive likelihood.** For hyperparameters ``θ``,
 hold out each group ``g`` (demonstrator) in turn and predict its points from every other
 group's data. The block form of the closed-form leave-one-out identities (Sundararajan &
-Keerthi 2001) gives all groups from one ``n x n`` inverse :math:`M = K_\theta^{-1}` and
+Keerthi 2001) gives all groups from the diagonal blocks of one ``n x n`` inverse
+:math:`M = K_\theta^{-1}` and
 :math:`\alpha = M y`: the held-out residuals of group ``g`` are
 :math:`r_g = (M_{gg})^{-1} \alpha_g` and their covariance is :math:`(M_{gg})^{-1}`, so
 
@@ -87,11 +88,13 @@ def _cv_core(params, xs, ys, mmask, gamma_groups, jitter, G, m):
     y2 = jnp.where(mask[:, None], ys, 0.0)
     chol = linalg.cholesky(k)
     ok = linalg.chol_ok(chol)
-    minv = linalg.cho_solve(chol, jnp.eye(k.shape[0], dtype=k.dtype))
-    alpha = minv @ y2
+    # Only M's diagonal blocks are needed: with M = L⁻ᵀ L⁻¹, M_gg = (L⁻¹[:, B_g])ᵀ L⁻¹[:, B_g],
+    # so one triangular solve and an n² m product replace the second solve of M itself.
+    linv = linalg.solve_lower(chol, jnp.eye(k.shape[0], dtype=k.dtype)).reshape(-1, G, m)
+    blocks = jnp.einsum("igk,igl->gkl", linv, linv)
+    alpha = linalg.cho_solve(chol, y2)
     p = y2.shape[1]
     mm2 = mmask[:, :, None] & mmask[:, None, :]
-    blocks = jnp.moveaxis(jnp.diagonal(minv.reshape(G, m, G, m), axis1=0, axis2=2), -1, 0)
     blocks = jnp.where(mm2, blocks, jnp.eye(m, dtype=k.dtype))
     lc = jnp.linalg.cholesky(blocks)
     ab = alpha.reshape(G, m, p)
