@@ -39,6 +39,14 @@ def _parser() -> argparse.ArgumentParser:
         "(default: 1; XLA already uses every core, see levjax.linalg.blas_threads); "
         "0 leaves the library's own setting",
     )
+    ap.add_argument(
+        "--compile-cache",
+        default=None,
+        metavar="DIR",
+        help="folder of XLA programs compiled by earlier runs (JAX's persistent compilation "
+        "cache), so a second run skips most compilation; default: $LEVJAX_COMPILE_CACHE, "
+        "else $XDG_CACHE_HOME/levjax/xla (~/.cache/levjax/xla); 'none' turns it off",
+    )
     sub = ap.add_subparsers(dest="command", required=True, metavar="command")
 
     def common(p, default_out):
@@ -304,8 +312,54 @@ def main(argv=None) -> int:
         parser.error(f"--blas-threads must be >= 0, got {args.blas_threads}")
     from levjax import linalg
 
+    _use_compile_cache(_compile_cache_dir(args.compile_cache))
     with linalg.blas_threads(args.blas_threads or None):
         return _command(args)
+
+
+def _compile_cache_dir(option: str | None) -> Path | None:
+    """The compilation cache folder ``--compile-cache`` names (``None``: off)."""
+    import os
+
+    value = option if option is not None else os.environ.get("LEVJAX_COMPILE_CACHE")
+    if value is not None:
+        return None if value.strip().lower() in ("", "none", "off") else Path(value)
+    base = os.environ.get("XDG_CACHE_HOME")
+    if not base:
+        try:
+            base = Path.home() / ".cache"
+        except RuntimeError:  # no home folder to find: no cache
+            return None
+    return Path(base) / "levjax" / "xla"
+
+
+def _use_compile_cache(path: Path | None) -> None:
+    """Point JAX's persistent compilation cache at ``path`` for this process (a process
+    setting, like x64, so only the command sets it). A folder that cannot be created or
+    written only costs the speed-up: one line on stderr, and the run goes on."""
+    if path is None:
+        return
+    import tempfile
+
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".probe"):
+            pass
+    except OSError as err:
+        print(
+            f"levjax: compile cache {path} is not writable ({err.strerror or err}); "
+            "running without it",
+            file=sys.stderr,
+        )
+        return
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    # every program: most of a run's ~220 compilations take 0.1-4 s, and reading one back
+    # costs milliseconds (the demo's cache is ~5 MB). The folder is never pruned (a new
+    # jax version writes new entries beside the old ones): delete it at any time.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 def _command(args) -> int:

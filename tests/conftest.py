@@ -1,11 +1,18 @@
-"""Test configuration: float64 on (the library itself never sets it; tests opt in), and
-the policies every learner trains once for all the tests that need one."""
+"""Test configuration: float64 on (the library itself never sets it; tests opt in), no
+persistent compilation cache, and the policies every learner trains once for all the
+tests that need one."""
+
+import os
 
 import jax
 import numpy as np
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+# Tests call the levjax command in this process: no persistent compilation cache for the
+# suite (it would write every later test's programs to ~/.cache); the one test of the
+# cache runs the command in subprocesses with its own folder.
+os.environ["LEVJAX_COMPILE_CACHE"] = "none"
 
 from levjax import baselines  # noqa: E402
 

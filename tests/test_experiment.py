@@ -1,5 +1,6 @@
 import dataclasses
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -412,3 +413,56 @@ def test_cli_rejects_negative_blas_threads(capsys):
         cli.main(["--blas-threads", "-1", "demo"])
     assert err.value.code == 2
     assert "--blas-threads must be >= 0" in capsys.readouterr().err
+
+
+def test_compile_cache_folder_rules(monkeypatch, tmp_path):
+    for off in ("none", "off", "NONE"):
+        assert cli._compile_cache_dir(off) is None
+    assert cli._compile_cache_dir(str(tmp_path)) == tmp_path
+    monkeypatch.setenv("LEVJAX_COMPILE_CACHE", str(tmp_path / "env"))
+    assert cli._compile_cache_dir(None) == tmp_path / "env"
+    assert cli._compile_cache_dir(str(tmp_path)) == tmp_path  # the option wins
+    monkeypatch.delenv("LEVJAX_COMPILE_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cli._compile_cache_dir(None) == tmp_path / "xdg" / "levjax" / "xla"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert cli._compile_cache_dir(None) == tmp_path / "home" / ".cache" / "levjax" / "xla"
+
+
+def test_unwritable_compile_cache_is_one_line_and_no_setting(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    before = jax.config.jax_compilation_cache_dir
+    cli._use_compile_cache(blocker / "xla")
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "not writable" in err and "running without it" in err
+    assert jax.config.jax_compilation_cache_dir == before
+
+
+def test_compile_cache_is_filled_then_read_with_the_same_result(tmp_path):
+    """Two processes with one cache folder: the first writes the programs, the second
+    reads them back (JAX logs each cache hit) and writes the same leverages."""
+    src = _separable_csv(tmp_path / "mine.csv")
+    cache = tmp_path / "xla"
+    outs, logs = [], []
+    for i in range(2):
+        target = tmp_path / f"lev{i}.json"
+        args = ["--compile-cache", str(cache), "leverages", str(src), "--out", str(target)]
+        args += ["--rule", "fit", "--steps", "20", "--grid", "7", "--no-plot"]
+        env = dict(os.environ, JAX_LOG_COMPILES="1")  # logs every cache hit
+        run = subprocess.run(
+            [sys.executable, "-m", "levjax.cli", *args],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env=env,
+        )
+        assert run.returncode == 0, run.stderr
+        outs.append(json.loads(target.read_text()))
+        logs.append(run.stderr)
+        if i == 0:
+            assert any(cache.iterdir())
+    assert outs[0]["leverage"] == outs[1]["leverage"]
+    hit = "Persistent compilation cache hit"
+    assert hit not in logs[0] and hit in logs[1]
