@@ -138,10 +138,13 @@ def _block_candidates(pre: _Pre, cand, member_mask):
     G, m = mm.shape
     mm2 = mm[:, :, None] & mm[:, None, :]
     eye = jnp.eye(m, dtype=pre.kbb.dtype)
-    # S = K_BB - c² P_uu - c s (P_uv + P_uvᵀ) - s² P_vv for every candidate, as one batched
-    # product of per-candidate coefficients with the group's four (masked) matrices: an
-    # elementwise expression here was fused with the P's producers and re-evaluated for
-    # every candidate (the slowest step of the random-feature table).
+    # S = K_BB - c² P_uu - c s (P_uv + P_uvᵀ) - s² P_vv for every candidate, one elementwise
+    # pass over the group's four (masked) matrices. The barrier keeps the P's producers out
+    # of that pass (fused into it, they were re-evaluated for every candidate: the slowest
+    # step of the random-feature table); without it a batched product with K = 4 did the
+    # job at ~1 GFLOP/s and XLA copied its result into LAPACK's layout, where this pass
+    # writes that layout directly (candidates 14 % faster at n = 1,000, the random-feature
+    # ascent 18 %, same LML).
     mats = jnp.stack(
         [
             jnp.where(mm2, pre.kbb, eye),
@@ -150,10 +153,15 @@ def _block_candidates(pre: _Pre, cand, member_mask):
             jnp.where(mm2, pre.pvv, 0.0),
         ],
         axis=1,
-    ).reshape(G, 4, m * m)
-    coef = jnp.stack([jnp.ones_like(cu), -cu * cu, -cu * su, -su * su], axis=-1)  # (G, K, 4)
-    smat = jnp.einsum("gkj,gjx->gkx", coef, mats).reshape(G, -1, m, m)
+    )
+    mats = lax.optimization_barrier(mats)
     c, s = cu[..., None, None], su[..., None, None]  # (G, K, 1, 1)
+    smat = (
+        mats[:, None, 0]
+        - (c * c) * mats[:, None, 1]
+        - (c * s) * mats[:, None, 2]
+        - (s * s) * mats[:, None, 3]
+    )
     r = pre.yb[:, None] - c * pre.qu[:, None] - s * pre.qv[:, None]  # (G, K, m, p)
     # ``smat`` is symmetric: LAPACK (column-major) gets its transpose, a free relabelling
     # of the row-major product, instead of a strided copy of every candidate; only its
