@@ -17,9 +17,10 @@ then, at the first size:
 Compile time is excluded from every run time and printed apart.
 
 BLAS threads: levjax's rows run under ``levjax.linalg.blas_threads(N)`` (``--blas-threads``,
-default 1, as the ``levjax`` command runs); the naive rows keep the BLAS library's own
-setting, which is faster for them (one n x n Cholesky per entry uses both cores).
-``--blas-threads 0`` runs everything at the library's setting.
+default 1, as the ``levjax`` command runs); the naive table is timed both at the BLAS
+library's own setting and with one thread, and the faster counts (which one wins changes
+with the machine's load: 25 vs 33 s for the n = 2,000 table on one day, 9-11 vs 6 s at
+n = 1,000 on another). ``--blas-threads 0`` runs levjax at the library's setting.
 """
 
 from __future__ import annotations
@@ -133,7 +134,9 @@ def size_rows(rows, params, G, m, K, blas):
         return limited(fn, blas) if method == "block" else fn
 
     ct_b, t_block = first_and_rest(tab("block"))
-    ct_n, t_naive = first_and_rest(tab("naive"))
+    ct_n, t_default = first_and_rest(tab("naive"))
+    t_one = timeit(limited(tab("naive"), 1), repeat=1, warmup=0)
+    t_naive, naive_blas = min((t_default, "default"), (t_one, "1"))
     np.testing.assert_allclose(tab("block")(), tab("naive")(), rtol=1e-8)
     rows.append(
         [
@@ -157,7 +160,8 @@ def size_rows(rows, params, G, m, K, blas):
             f"{t_naive:.2f}",
             f"{per_iter:.3f}",
             f"{t_naive / per_iter:.1f}x",
-            "naive iteration = one naive table",
+            f"naive iteration = one naive table (BLAS threads {naive_blas}: "
+            f"{t_default:.2f} s default, {t_one:.2f} s one)",
         ]
     )
     print(

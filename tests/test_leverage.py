@@ -79,6 +79,31 @@ def test_incremental_updates_match_rebuild():
     np.testing.assert_allclose(t_upd, t_new, rtol=1e-9)
 
 
+@pytest.mark.parametrize("value", [1.0, 0.3, 0.0, -1.0])
+def test_uniform_start_blocks_equal_the_product(value):
+    """At a common leverage the state's blocks come from M's diagonal blocks alone; they
+    equal the general product's (unequal groups, so padding slots are included)."""
+    x, y, groups, _ = random_problem(7, 5, 6, 2, equal=False)
+    index, mmask = _problem._slots(groups, 5)
+    prob = _problem._problem(
+        PARAMS,
+        _problem._to_slots(jnp.asarray(x), index),
+        _problem._to_slots(jnp.asarray(y), index),
+        jnp.asarray(mmask),
+        1e-10,
+    )
+    gamma = jnp.full(5, value)
+    fast = jax.jit(_blocks._block_init)(prob, gamma)
+    slow = _blocks._block_init(prob, gamma, shortcut=False)
+    for name in ("q", "t"):
+        a, r = getattr(fast, name), getattr(slow, name)
+        np.testing.assert_allclose(a, r, rtol=1e-9, atol=1e-10 * float(jnp.abs(r).max()))
+    # one group off the common value: the product is used
+    off = _blocks._block_init(prob, gamma.at[2].set(0.5))
+    ref = _blocks._block_init(prob, gamma.at[2].set(0.5), shortcut=False)
+    np.testing.assert_array_equal(off.q, ref.q)
+
+
 @pytest.fixture(scope="module")
 def small():
     x, y, groups, _ = random_problem(6, 5, 7, 2)

@@ -53,7 +53,14 @@ def _t(a):
     return jnp.swapaxes(a, -1, -2)
 
 
-def _block_init(prob: _Problem, gamma_groups) -> _BlockState:
+def _block_init(prob: _Problem, gamma_groups, *, shortcut: bool = True) -> _BlockState:
+    """The state from scratch: one ``n x n`` factorisation and inverse, then the blocks.
+
+    With every group at the same leverage (the ascent's usual start, all ``+1``) the
+    blocks follow from ``M``'s diagonal blocks alone (:func:`_uniform_blocks`) instead of
+    the ``2n x n`` by ``n x n`` product ``W M``; ``shortcut=False`` always takes the
+    product (tests compare the two).
+    """
     G, m = prob.member_mask.shape
     n = G * m
     _, c, s = _point_factors(prob, gamma_groups)
@@ -69,13 +76,46 @@ def _block_init(prob: _Problem, gamma_groups) -> _BlockState:
     sg = prob.slot_group
     kc = jnp.where(sg[:, None] != sg[None, :], prob.kse, 0.0)
     w = jnp.concatenate([kc * c[None, :], kc * s[None, :]])  # [W_u; W_v], rows B_g = A_gᵀ
-    tw = (w @ minv).reshape(2, G, m, n)  # rows B_g of [A_uᵀ M; A_v ᵀ M]
-    wb = w.reshape(2, G, m, n)
-    q = jnp.stack([tw[0] @ _t(wb[0]), tw[0] @ _t(wb[1]), tw[1] @ _t(wb[1])])
-    t = jnp.stack([_diag_blocks(tw[k].reshape(n, n), G, m) for k in range(2)])
+
+    def by_product():
+        tw = (w @ minv).reshape(2, G, m, n)  # rows B_g of [A_uᵀ M; A_v ᵀ M]
+        wb = w.reshape(2, G, m, n)
+        q = jnp.stack([tw[0] @ _t(wb[0]), tw[0] @ _t(wb[1]), tw[1] @ _t(wb[1])])
+        t = jnp.stack([_diag_blocks(tw[k].reshape(n, n), G, m) for k in range(2)])
+        return q, t
+
+    if shortcut:
+        uniform = jnp.all(gamma_groups == gamma_groups[0])
+        q, t = lax.cond(uniform, lambda: _uniform_blocks(prob, minv, c[0], s[0]), by_product)
+    else:
+        q, t = by_product()
     alpha = minv @ prob.y
     a = (w @ alpha).reshape(2, G, m, -1)
     return _BlockState(minv, q, t, a, alpha, linalg.chol_logdet(chol))
+
+
+def _uniform_blocks(prob: _Problem, minv, c, s):
+    r"""``q`` and ``t`` of the state when every slot has the same factors ``(c, s)``.
+
+    Then ``K = κ K_c + B`` with ``κ = c² + s²`` and ``B`` block diagonal (each group's own
+    block ``K_SE[B_g, B_g] + σ²I``), so ``κ K_c M = I - B M`` and
+    ``κ² K_c M K_c = K_c κ - B + B M B`` restricted to the diagonal blocks, where
+    ``K_c`` is zero:
+
+    .. math::  T_{u,g} = \tfrac{c}{κ} (I - B_g M_{gg}),\quad
+               Q_{xy,g} = \tfrac{x y}{κ²} (B_g M_{gg} B_g - B_g),\quad x, y \in \{c, s\},
+
+    ``O(G m³)`` in all instead of ``O(n³)`` (padding slots give zeros, as in the product).
+    """
+    G, m = prob.member_mask.shape
+    mm2 = prob.member_mask[:, :, None] & prob.member_mask[:, None, :]
+    bmat = jnp.where(mm2, _diag_blocks(prob.kse, G, m), 0.0)
+    bmat = bmat + jax.vmap(jnp.diag)(prob.diag.reshape(G, m))
+    bm = bmat @ _diag_blocks(minv, G, m)  # B_g M_gg
+    kappa = c * c + s * s
+    r = (jnp.eye(m, dtype=bm.dtype) - bm) / kappa
+    h = (bm @ bmat - bmat) / (kappa * kappa)
+    return jnp.stack([c * c * h, c * s * h, s * s * h]), jnp.stack([c * r, s * r])
 
 
 class _Pre(NamedTuple):
