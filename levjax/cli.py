@@ -339,18 +339,12 @@ def _use_compile_cache(path: Path | None) -> None:
     written only costs the speed-up: one line on stderr, and the run goes on."""
     if path is None:
         return
-    import tempfile
+    from levjax.experiment.cache import check_output_dir
 
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=path, prefix=".probe"):
-            pass
+        check_output_dir(path, what="compile cache")
     except OSError as err:
-        print(
-            f"levjax: compile cache {path} is not writable ({err.strerror or err}); "
-            "running without it",
-            file=sys.stderr,
-        )
+        print(f"levjax: {err}; running without it", file=sys.stderr)
         return
     import jax
 

@@ -30,6 +30,18 @@ def random_problem(seed, G, m, p, d=2, equal=True):
     return x, y, groups, gamma
 
 
+def slot_problem(x, y, groups, G):
+    """The ascent's internal problem (slot layout) of ``x, y, groups``."""
+    index, mmask = _problem._slots(groups, G)
+    return _problem._problem(
+        PARAMS,
+        _problem._to_slots(jnp.asarray(x), index),
+        _problem._to_slots(jnp.asarray(y), index),
+        jnp.asarray(mmask),
+        1e-10,
+    )
+
+
 @pytest.mark.parametrize(
     "seed, G, m, p, equal",
     [(0, 4, 6, 2, True), (1, 5, 3, 1, False), (2, 3, 9, 3, False), (3, 12, 1, 2, True)],
@@ -50,14 +62,7 @@ def test_block_table_matches_naive(seed, G, m, p, equal):
 def test_incremental_updates_match_rebuild():
     x, y, groups, _ = random_problem(4, 6, 5, 2, equal=False)
     G = 6
-    index, mmask = _problem._slots(groups, G)
-    prob = _problem._problem(
-        PARAMS,
-        _problem._to_slots(jnp.asarray(x), index),
-        _problem._to_slots(jnp.asarray(y), index),
-        jnp.asarray(mmask),
-        1e-10,
-    )
+    prob = slot_problem(x, y, groups, G)
     rng = np.random.default_rng(5)
     gamma = jnp.ones(G)
     state = _blocks._block_init(prob, gamma)
@@ -84,14 +89,7 @@ def test_uniform_start_blocks_equal_the_product(value):
     """At a common leverage the state's blocks come from M's diagonal blocks alone; they
     equal the general product's (unequal groups, so padding slots are included)."""
     x, y, groups, _ = random_problem(7, 5, 6, 2, equal=False)
-    index, mmask = _problem._slots(groups, 5)
-    prob = _problem._problem(
-        PARAMS,
-        _problem._to_slots(jnp.asarray(x), index),
-        _problem._to_slots(jnp.asarray(y), index),
-        jnp.asarray(mmask),
-        1e-10,
-    )
+    prob = slot_problem(x, y, groups, 5)
     gamma = jnp.full(5, value)
     fast = jax.jit(_blocks._block_init)(prob, gamma)
     slow = _blocks._block_init(prob, gamma, shortcut=False)

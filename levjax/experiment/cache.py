@@ -81,13 +81,14 @@ def _damaged(path, err) -> str:
     )
 
 
-def check_output_dir(out) -> Path:
-    """Create ``out`` if needed and make sure it is writable (``OSError`` otherwise)."""
+def check_output_dir(out, what: str = "output directory") -> Path:
+    """Create ``out`` if needed and make sure it is writable (``OSError`` otherwise,
+    naming it as ``what``)."""
     out = Path(out)
     try:
         out.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=out, prefix=".probe"):
             pass
     except OSError as err:
-        raise OSError(f"output directory {out} is not writable: {err.strerror or err}") from None
+        raise OSError(f"{what} {out} is not writable: {err.strerror or err}") from None
     return out
