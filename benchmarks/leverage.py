@@ -135,9 +135,11 @@ def size_rows(rows, params, G, m, K, blas):
 
     ct_b, t_block = first_and_rest(tab("block"))
     ct_n, t_default = first_and_rest(tab("naive"))
-    t_one = timeit(limited(tab("naive"), 1), repeat=1, warmup=0)
+    t0 = time.perf_counter()
+    naive_table = limited(tab("naive"), 1)()  # timed, and kept for the check below
+    t_one = time.perf_counter() - t0
     t_naive, naive_blas = min((t_default, "default"), (t_one, "1"))
-    np.testing.assert_allclose(tab("block")(), tab("naive")(), rtol=1e-8)
+    np.testing.assert_allclose(tab("block")(), naive_table, rtol=1e-8)
     rows.append(
         [
             f"table from scratch, n={G * m}, G={G}, m={m}",

@@ -18,6 +18,7 @@ line on stderr and exit with status 2.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -319,8 +320,6 @@ def main(argv=None) -> int:
 
 def _compile_cache_dir(option: str | None) -> Path | None:
     """The compilation cache folder ``--compile-cache`` names (``None``: off)."""
-    import os
-
     value = option if option is not None else os.environ.get("LEVJAX_COMPILE_CACHE")
     if value is not None:
         return None if value.strip().lower() in ("", "none", "off") else Path(value)

@@ -53,6 +53,15 @@ def _t(a):
     return jnp.swapaxes(a, -1, -2)
 
 
+def _own_blocks(prob: _Problem):
+    """Each group's own block ``K_SE[B_g, B_g] + σ²I`` (identity on padding slots),
+    ``(G, m, m)``: the block-diagonal part of every Gram matrix, whatever the leverages."""
+    G, m = prob.member_mask.shape
+    mm2 = prob.member_mask[:, :, None] & prob.member_mask[:, None, :]
+    kbb = jnp.where(mm2, _diag_blocks(prob.kse, G, m), 0.0)
+    return kbb + jax.vmap(jnp.diag)(prob.diag.reshape(G, m))
+
+
 def _block_init(prob: _Problem, gamma_groups, *, shortcut: bool = True) -> _BlockState:
     """The state from scratch: one ``n x n`` factorisation and inverse, then the blocks.
 
@@ -108,9 +117,7 @@ def _uniform_blocks(prob: _Problem, minv, c, s):
     ``O(G m³)`` in all instead of ``O(n³)`` (padding slots give zeros, as in the product).
     """
     G, m = prob.member_mask.shape
-    mm2 = prob.member_mask[:, :, None] & prob.member_mask[:, None, :]
-    bmat = jnp.where(mm2, _diag_blocks(prob.kse, G, m), 0.0)
-    bmat = bmat + jax.vmap(jnp.diag)(prob.diag.reshape(G, m))
+    bmat = _own_blocks(prob)
     bm = bmat @ _diag_blocks(minv, G, m)  # B_g M_gg
     kappa = c * c + s * s
     r = (jnp.eye(m, dtype=bm.dtype) - bm) / kappa
@@ -158,10 +165,8 @@ def _block_pre(prob: _Problem, st: _BlockState) -> _Pre:
     yay = jnp.sum(prob.y * st.alpha) - jnp.sum(alpha_b * mi_alpha, axis=(1, 2))
     logdet_rr = st.logdet + linalg.chol_logdet(chol_m)
     base = -0.5 * yay - 0.5 * p * logdet_rr + _lml_const(prob)
-    kbb = jnp.where(mm2, _diag_blocks(prob.kse, G, m), 0.0)
-    kbb = kbb + jax.vmap(jnp.diag)(prob.diag.reshape(G, m))
     yb = prob.y.reshape(G, m, p)
-    return _Pre(kbb, puu, puv, pvv, qu, qv, yb, base)
+    return _Pre(_own_blocks(prob), puu, puv, pvv, qu, qv, yb, base)
 
 
 def _block_candidates(pre: _Pre, cand, member_mask):
@@ -203,9 +208,9 @@ def _block_candidates(pre: _Pre, cand, member_mask):
         - (s * s) * mats[:, None, 3]
     )
     r = pre.yb[:, None] - c * pre.qu[:, None] - s * pre.qv[:, None]  # (G, K, m, p)
-    # ``smat`` is symmetric: LAPACK (column-major) gets its transpose, a free relabelling
-    # of the row-major product, instead of a strided copy of every candidate; only its
-    # lower triangle is read (no symmetrising pass over every candidate).
+    # ``smat`` is symmetric: LAPACK (column-major) gets its transpose, which the pass above
+    # writes directly, instead of a strided copy of every candidate; only its lower
+    # triangle is read (no symmetrising pass over every candidate).
     chol = lax.linalg.cholesky(_t(smat), symmetrize_input=False)
     z = jax.scipy.linalg.solve_triangular(chol, r, lower=True)
     quad = jnp.sum(z * z, axis=(-2, -1))
