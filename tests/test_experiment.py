@@ -28,7 +28,7 @@ TINY = experiment.Config(
     robust_iters=2,
     car_counts=(2, 4),
     runs=2,
-    trajectory_cars=3,
+    trajectory_cars=4,
 )
 
 FILES = ("results.json", "report.md", "fig4_flow.png", "fig5_leverages.png")
@@ -342,6 +342,34 @@ def test_evaluate_bad_input(drivers):
         )
 
 
+def test_example_trajectory_is_the_first_grid_run(first_run, tmp_path):
+    out, _ = first_run
+    res = json.loads((out / "results.json").read_text())
+    c, R = TINY.car_counts.index(TINY.trajectory_cars), TINY.runs
+    for per_track in res["scores"]["front"].values():
+        for t in experiment.TRACKS:
+            assert per_track[t]["example"]["collided"] == per_track[t]["collided"][c][0]
+    # the layout and the path against one rollout of that grid scenario on its own
+    from levjax import policies
+
+    tracks = experiment.make_tracks(TINY.track_length)
+    fn, params, card = policies.load(out / res["policies"]["front"]["leveraged_gp"])
+    for t in experiment.TRACKS:
+        ex = res["scores"]["front"]["leveraged_gp"][t]["example"]
+        key = experiment.evaluation_key(TINY.seed, t)
+        scen = evaluate.scenarios(key, tracks[t], TINY.car_counts, R)
+        one = jax.tree_util.tree_map(lambda a: a[c * R], scen)
+        valid = np.asarray(one.car_valid)
+        assert ex["car_s"] == np.asarray(one.car_s)[valid].tolist()
+        assert ex["car_lane"] == np.asarray(one.car_lane)[valid].tolist()
+        traj = sim.rollout(fn, params, one, tracks[t], features=card.features)
+        act = np.asarray(traj.active)
+        np.testing.assert_allclose(ex["s"], np.asarray(traj.states)[act, 0], atol=1e-6)
+        np.testing.assert_allclose(ex["d"], np.asarray(traj.states)[act, 1], atol=1e-6)
+    with pytest.raises(ValueError, match="trajectory_cars"):
+        experiment.run(dataclasses.replace(TINY, trajectory_cars=3), tmp_path, progress=False)
+
+
 def test_leverage_rule_fit_and_bad_rule(tmp_path):
     cfg = dataclasses.replace(TINY, leverage_rule="fit", policies=("leveraged_gp",))
     res = experiment.run(cfg, tmp_path, progress=False, plots=False)
@@ -371,7 +399,7 @@ def test_seed_summary_spreads(first_run):
 
 
 def test_run_seeds_writes_each_seed_and_the_summary(tmp_path, capsys):
-    cfg = dataclasses.replace(TINY, policies=("knn",), car_counts=(2,), runs=1)
+    cfg = dataclasses.replace(TINY, policies=("knn",), car_counts=(2,), runs=1, trajectory_cars=2)
     summary = experiment.run_seeds(cfg, [3, 4], tmp_path, progress=False, plots=False)
     for s in (3, 4):
         res = json.loads((tmp_path / f"seed-{s}" / "results.json").read_text())

@@ -79,6 +79,8 @@ class Config:
     robust_iters: int = 10
     car_counts: tuple = ev.DEFAULT_CAR_COUNTS
     runs: int = 30
+    # the example trajectory of each policy and track (report, fig. 7): the first
+    # evaluation run with this many cars (one of car_counts)
     trajectory_cars: int = 20
 
     def hidden(self, features: str) -> tuple:
@@ -147,6 +149,7 @@ SCALES = {
         robust_iters=5,
         car_counts=(5, 15, 30),
         runs=10,
+        trajectory_cars=15,
     ),
 }
 

@@ -77,6 +77,12 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
     lf = cfg.leverage_features
     if not (isinstance(lf, int) and lf >= 0 and lf % 2 == 0):
         raise ValueError(f"leverage_features must be 0 or an even int >= 2, got {lf!r}")
+    if cfg.trajectory_cars not in cfg.car_counts:
+        raise ValueError(
+            f"trajectory_cars ({cfg.trajectory_cars}) must be one of car_counts "
+            f"{tuple(cfg.car_counts)}: the example trajectory is the first evaluation run "
+            "with that many cars"
+        )
     unknown = set(cfg.policies) - set(POLICIES)
     if unknown:
         raise ValueError(f"unknown policies {sorted(unknown)}; use {sorted(POLICIES)}")

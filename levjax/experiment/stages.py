@@ -370,37 +370,33 @@ def evaluation_key(seed: int, track: str):
 def evaluate_stage(cfg, features, fn, policy, tracks):
     """Scores on both tracks (+ one example trajectory per track) for one policy."""
     out = {}
+    # The example trajectory is the first evaluation run with ``trajectory_cars`` cars:
+    # no rollout (and no compiled program) of its own.
+    c, R = list(cfg.car_counts).index(cfg.trajectory_cars), int(cfg.runs)
     for t_name in TRACKS:
         k = evaluation_key(cfg.seed, t_name)
-        s = ev.evaluate(
+        s, traj = ev.evaluate(
             fn,
             policy,
             tracks[t_name],
             num_cars=cfg.car_counts,
-            runs=cfg.runs,
+            runs=R,
             key=k,
-            features=features,
-        )
-        ex_key = jax.random.fold_in(k, 7)
-        ex_scores, traj = ev.evaluate(
-            fn,
-            policy,
-            tracks[t_name],
-            num_cars=(cfg.trajectory_cars,),
-            runs=1,
-            key=ex_key,
             features=features,
             return_trajectories=True,
         )
-        scen = ev.scenarios(ex_key, tracks[t_name], (cfg.trajectory_cars,), 1)
-        act = np.asarray(traj.active[0, 0])
+        # the grid's layouts again (same key; the sampler is compiled already)
+        scen = ev.scenarios(k, tracks[t_name], cfg.car_counts, R)
+        valid = np.asarray(scen.car_valid[c * R])
+        act = np.asarray(traj.active[c, 0])
+        states = np.asarray(traj.states[c, 0])
         out[t_name] = s.as_dict() | {
             "example": {
-                "s": np.asarray(traj.states[0, 0, :, 0])[act].tolist(),
-                "d": np.asarray(traj.states[0, 0, :, 1])[act].tolist(),
-                "collided": bool(np.asarray(ex_scores.collided)[0, 0]),
-                "car_s": np.asarray(scen.car_s[0])[np.asarray(scen.car_valid[0])].tolist(),
-                "car_lane": np.asarray(scen.car_lane[0])[np.asarray(scen.car_valid[0])].tolist(),
+                "s": states[act, 0].tolist(),
+                "d": states[act, 1].tolist(),
+                "collided": bool(np.asarray(s.collided)[c, 0]),
+                "car_s": np.asarray(scen.car_s[c * R])[valid].tolist(),
+                "car_lane": np.asarray(scen.car_lane[c * R])[valid].tolist(),
             }
         }
     return out
@@ -425,5 +421,6 @@ def _eval_key(cfg, lev_key, features, name):
             list(cfg.car_counts),
             cfg.runs,
             cfg.trajectory_cars,
+            "example: the first grid run",
         ]
     )
