@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from levjax import cli, evaluate, experiment, sim
+from levjax import cli, evaluate, experiment, policies, sim
 
 TINY = experiment.Config(
     scale="tiny",
@@ -350,8 +350,6 @@ def test_example_trajectory_is_the_first_grid_run(first_run, tmp_path):
         for t in experiment.TRACKS:
             assert per_track[t]["example"]["collided"] == per_track[t]["collided"][c][0]
     # the layout and the path against one rollout of that grid scenario on its own
-    from levjax import policies
-
     tracks = experiment.make_tracks(TINY.track_length)
     fn, params, card = policies.load(out / res["policies"]["front"]["leveraged_gp"])
     for t in experiment.TRACKS:
