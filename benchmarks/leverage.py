@@ -8,6 +8,8 @@ Rows (float64, p = 2 outputs, K = 21 grid values), for each problem size:
    vs block;
 2. one coordinate-ascent iteration inside ``optimize`` (run time / iterations, refine
    on, every fixed cost of the call included) vs one naive iteration (= one naive table);
+   and the marginal iteration: the difference between ``optimize`` and the same call
+   capped at half the moves, per move (the start state and the final LML cancel);
 3. one full ``optimize`` of a partition: run seconds (best of 3), iterations, compile
    seconds apart;
 then, at the first size:
@@ -166,6 +168,23 @@ def size_rows(rows, params, G, m, K, blas):
             f"{t_default:.2f} s default, {t_one:.2f} s one)",
         ]
     )
+    # The marginal iteration: the same ascent capped at half the moves, and the time
+    # difference per move (the one-off start state and final LML cancel, as the naive
+    # iteration, one table, has none of its own).
+    half = iters // 2
+    if half >= 1:
+        opt_half = limited(lambda: lv.optimize(params, x, y, groups, grid=K, max_iters=half), blas)
+        _, t_half = first_and_rest(opt_half, repeat=3)
+        marginal = (t_opt - t_half) / (iters - half)
+        rows.append(
+            [
+                f"one ascent iteration, n={G * m}, G={G} (marginal: {iters} vs {half} moves)",
+                f"{t_naive:.2f}",
+                f"{marginal:.3f}",
+                f"{t_naive / marginal:.1f}x" if marginal > 0 else "-",
+                f"optimize {t_opt:.3f} s - capped at {half} moves {t_half:.3f} s, per move",
+            ]
+        )
     print(
         f"one full optimize, n={G * m}: compile {ct_o:.1f} s, run {t_opt:.2f} s, "
         f"{iters} moves, converged={bool(res.converged)}, "
