@@ -9,6 +9,11 @@ each block column and its panel solve are XLA matrix products, and only the lowe
 block-triangle is computed (n^3/3 flops, as ``potrf``). Triangular solves of large
 systems are blocked the same way.
 
+Explicit inverses (:func:`inv_lower`, :func:`cho_inverse`) are recursive 2 x 2 block
+inverses: the base blocks (``INV_BASE`` rows) are small LAPACK solves, everything else is
+XLA matrix products on every core — on 2 cores at n = 1,000 about 3x faster than one
+LAPACK ``trsm`` against the identity followed by the product ``L⁻ᵀ L⁻¹``.
+
 All functions are pure and jit-able; the block loop is unrolled at trace time over
 ``ceil(n / block_size)`` blocks (a handful), never over rows.
 """
@@ -25,11 +30,14 @@ from jax.scipy.linalg import solve_triangular
 __all__ = [
     "BLOCK_SIZE",
     "DIRECT_MAX",
+    "INV_BASE",
     "blas_threads",
+    "cho_inverse",
     "cho_solve",
     "chol_logdet",
     "chol_ok",
     "cholesky",
+    "inv_lower",
     "solve_lower",
 ]
 
@@ -37,6 +45,9 @@ __all__ = [
 DIRECT_MAX = 8192
 #: Default block size of the blocked algorithms.
 BLOCK_SIZE = 2048
+#: Rows of the base blocks of :func:`inv_lower` and :func:`cho_inverse` (one LAPACK
+#: triangular solve each; 64-256 measured alike at n = 1,000-2,000 on 2 cores).
+INV_BASE = 128
 
 
 @contextlib.contextmanager
@@ -162,6 +173,78 @@ def cho_solve(l, rhs, *, block_size: int | None = None):
     """Solve ``(L Lᵀ) X = rhs`` given the lower Cholesky factor ``L``."""
     z = solve_lower(l, rhs, block_size=block_size)
     return solve_lower(l, z, block_size=block_size, trans=True)
+
+
+def _check_square(name, a):
+    if a.ndim != 2 or a.shape[0] != a.shape[1]:
+        raise ValueError(f"{name} must be a square (n, n) matrix, got shape {tuple(a.shape)}")
+
+
+def _inverse_parts(l, base: int, need_inv: bool):
+    """``(L⁻¹ or None, L⁻ᵀ L⁻¹)`` by halves: with ``L = [[A, 0], [C, D]]``,
+    ``L⁻¹ = [[A⁻¹, 0], [X, D⁻¹]]`` with ``X = -D⁻¹ C A⁻¹``, and
+    ``L⁻ᵀL⁻¹ = [[A⁻ᵀA⁻¹ + XᵀX, XᵀD⁻¹], [D⁻ᵀX, D⁻ᵀD⁻¹]]``."""
+    n = l.shape[0]
+    if n <= base:
+        li = solve_triangular(l, jnp.eye(n, dtype=l.dtype), lower=True)
+        return li, li.T @ li
+    h = n // 2
+    ai, ma = _inverse_parts(l[:h, :h], base, True)
+    di, md = _inverse_parts(l[h:, h:], base, True)
+    x = -(di @ (l[h:, :h] @ ai))
+    m12 = x.T @ di
+    m = jnp.block([[ma + x.T @ x, m12], [m12.T, md]])
+    li = jnp.block([[ai, jnp.zeros((h, n - h), l.dtype)], [x, di]]) if need_inv else None
+    return li, m
+
+
+def _lower_inverse(l, base: int):
+    n = l.shape[0]
+    if n <= base:
+        return solve_triangular(l, jnp.eye(n, dtype=l.dtype), lower=True)
+    h = n // 2
+    ai, di = _lower_inverse(l[:h, :h], base), _lower_inverse(l[h:, h:], base)
+    x = -(di @ (l[h:, :h] @ ai))
+    return jnp.block([[ai, jnp.zeros((h, n - h), l.dtype)], [x, di]])
+
+
+def inv_lower(l, *, base_size: int | None = None):
+    """``L⁻¹`` of a lower-triangular ``(n, n)`` matrix (lower triangular, zeros above).
+
+    A recursive 2 x 2 block inverse: base blocks of ``base_size`` rows (default
+    :data:`INV_BASE`) are LAPACK triangular solves, the rest XLA matrix products, so
+    large inverses use every core (``solve_lower(l, eye)`` runs on one LAPACK thread).
+    Only ``L``'s lower triangle is read. A factor with NaNs (a failed Cholesky) gives NaNs.
+
+    Examples:
+        >>> import jax.numpy as jnp
+        >>> from levjax import linalg
+        >>> l = linalg.cholesky(jnp.array([[4.0, 2.0], [2.0, 5.0]]))
+        >>> (linalg.inv_lower(l) @ l).round(6).tolist()
+        [[1.0, 0.0], [0.0, 1.0]]
+    """
+    _check_square("l", l)
+    return _lower_inverse(l, int(base_size or INV_BASE))
+
+
+def cho_inverse(l, *, base_size: int | None = None):
+    """``(L Lᵀ)⁻¹`` from the lower Cholesky factor ``L``: the inverse of the factorised
+    matrix, exactly symmetric.
+
+    Computed with :func:`inv_lower`'s recursion (``L⁻ᵀ L⁻¹`` block by block, about
+    ``2 n³ / 3`` multiply-adds in matrix products instead of a triangular solve against
+    the identity and a dense ``n x n`` product); same accuracy as ``cho_solve(l, eye)``.
+
+    Examples:
+        >>> import jax.numpy as jnp
+        >>> from levjax import linalg
+        >>> a = jnp.array([[4.0, 2.0], [2.0, 5.0]])
+        >>> (linalg.cho_inverse(linalg.cholesky(a)) @ a).round(6).tolist()
+        [[1.0, 0.0], [0.0, 1.0]]
+    """
+    _check_square("l", l)
+    m = _inverse_parts(l, int(base_size or INV_BASE), False)[1]
+    return 0.5 * (m + m.T)
 
 
 def chol_ok(l):

@@ -89,8 +89,8 @@ def _cv_core(params, xs, ys, mmask, gamma_groups, jitter, G, m):
     chol = linalg.cholesky(k)
     ok = linalg.chol_ok(chol)
     # Only M's diagonal blocks are needed: with M = L⁻ᵀ L⁻¹, M_gg = (L⁻¹[:, B_g])ᵀ L⁻¹[:, B_g],
-    # so one triangular solve and an n² m product replace the second solve of M itself.
-    linv = linalg.solve_lower(chol, jnp.eye(k.shape[0], dtype=k.dtype)).reshape(-1, G, m)
+    # so L⁻¹ (a block inverse in XLA products) and an n² m product replace M itself.
+    linv = linalg.inv_lower(chol).reshape(-1, G, m)
     blocks = jnp.einsum("igk,igl->gkl", linv, linv)
     alpha = linalg.cho_solve(chol, y2)
     p = y2.shape[1]

@@ -29,6 +29,33 @@ def test_blocked_cholesky_and_solves_match_direct(n, block):
     np.testing.assert_allclose(linalg.chol_logdet(l_blk), np.linalg.slogdet(a)[1], rtol=1e-12)
 
 
+@pytest.mark.parametrize("n, base", [(1, 4), (7, 4), (37, 8), (100, 16), (130, 128)])
+def test_block_inverses_match_lapack(n, base):
+    a = spd(n, seed=n)
+    l = linalg.cholesky(jnp.asarray(a))
+    li = jax.jit(lambda l: linalg.inv_lower(l, base_size=base))(l)
+    np.testing.assert_allclose(li, np.linalg.inv(np.asarray(l)), rtol=0, atol=1e-9)
+    assert np.all(np.triu(np.asarray(li), 1) == 0)
+    m = jax.jit(lambda l: linalg.cho_inverse(l, base_size=base))(l)
+    assert np.all(np.asarray(m) == np.asarray(m).T)  # exactly symmetric
+    ref = np.asarray(linalg.cho_solve(l, jnp.eye(n)))
+    np.testing.assert_allclose(m, ref, rtol=0, atol=1e-9 * np.abs(ref).max())
+    np.testing.assert_allclose(np.asarray(m) @ a, np.eye(n), atol=1e-8)
+    # float32 stays float32; a failed factor (NaN) gives NaN, not a crash
+    l32 = linalg.cholesky(jnp.asarray(a, jnp.float32))
+    assert linalg.cho_inverse(l32, base_size=base).dtype == jnp.float32
+    bad = l.at[0, 0].set(jnp.nan)
+    assert np.isnan(np.asarray(linalg.cho_inverse(bad, base_size=base))).any()
+
+
+def test_block_inverses_reject_non_square():
+    for f in (linalg.inv_lower, linalg.cho_inverse):
+        with pytest.raises(ValueError, match="l must be a square"):
+            f(jnp.ones((3, 2)))
+        with pytest.raises(ValueError, match="l must be a square"):
+            f(jnp.ones((2, 3, 3)))
+
+
 def test_blocked_cholesky_flags_indefinite():
     a = spd(40)
     a[30, 30] = -5.0

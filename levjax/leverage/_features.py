@@ -88,7 +88,7 @@ def _projections(chol, psy, nv):
     """``[Σ_cc, Σ_cs, Σ_ss, w̄_c, w̄_s]`` from the Cholesky factor of the precision."""
     n2 = chol.shape[0]
     D = n2 // 2
-    sig = linalg.cho_solve(chol, jnp.eye(n2, dtype=chol.dtype))
+    sig = linalg.cho_inverse(chol)
     wbar = linalg.cho_solve(chol, psy) / nv
     return jnp.concatenate([sig[:D, :D], sig[:D, D:], sig[D:, D:], wbar[:D], wbar[D:]], axis=1)
 
