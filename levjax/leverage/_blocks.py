@@ -290,7 +290,11 @@ def _block_move(prob: _Problem, st: _BlockState, gamma_groups, b, new) -> _Block
     ug = um.reshape(G, m, 2 * m)
     mbb_new = rows(pm) + ub @ cmat @ ub.T  # M'_BB
     d = kcols.reshape(G, m, m)  # K_c[B_g, B]; Δ_g = δ dᵀ
-    yuc, yvc = yu @ cmat, yv @ cmat
+    # C is block diagonal: each half of Y's columns meets one of its blocks (half the
+    # multiply-adds of Y @ C; 1-3 % of a whole ascent)
+    mi_bb, s_inv = cmat[:m, :m], cmat[m:, m:]
+    yuc = jnp.concatenate([yu[..., :m] @ mi_bb, yu[..., m:] @ s_inv], axis=-1)
+    yvc = jnp.concatenate([yv[..., :m] @ mi_bb, yv[..., m:] @ s_inv], axis=-1)
     nu = yu[..., :m] + yuc @ ub.T  # A_uᵀ M' E_B
     nv = yv[..., :m] + yvc @ ub.T
     dmd = d @ mbb_new @ _t(d)
