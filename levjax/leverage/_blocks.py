@@ -298,9 +298,10 @@ def _block_move(prob: _Problem, st: _BlockState, gamma_groups, b, new) -> _Block
     nu = yu[..., :m] + yuc @ ub.T  # A_uᵀ M' E_B
     nv = yv[..., :m] + yvc @ ub.T
     dmd = d @ mbb_new @ _t(d)
-    quu = st.q[0] + yuc @ _t(yu) + d_c * (d @ _t(nu) + nu @ _t(d)) + d_c * d_c * dmd
-    quv = st.q[1] + yuc @ _t(yv) + d_c * d @ _t(nv) + d_s * nu @ _t(d) + d_c * d_s * dmd
-    qvv = st.q[2] + yvc @ _t(yv) + d_s * (d @ _t(nv) + nv @ _t(d)) + d_s * d_s * dmd
+    xu, xv = d @ _t(nu), d @ _t(nv)  # nu dᵀ and nv dᵀ are their transposes
+    quu = st.q[0] + yuc @ _t(yu) + d_c * (xu + _t(xu)) + d_c * d_c * dmd
+    quv = st.q[1] + yuc @ _t(yv) + d_c * xv + d_s * _t(xu) + d_c * d_s * dmd
+    qvv = st.q[2] + yvc @ _t(yv) + d_s * (xv + _t(xv)) + d_s * d_s * dmd
     m_bg = _t(pm.reshape(G, m, m)) + ub @ cmat @ _t(ug)  # M'[B, B_g]
     tu = st.t[0] + yuc @ _t(ug) + d_c * d @ m_bg
     tv = st.t[1] + yvc @ _t(ug) + d_s * d @ m_bg
