@@ -183,32 +183,23 @@ def _check_square(name, a):
         raise ValueError(f"{name} must be a square (n, n) matrix, got shape {tuple(a.shape)}")
 
 
-def _inverse_parts(l, base: int, need_inv: bool):
-    """``(L⁻¹ or None, L⁻ᵀ L⁻¹)`` by halves: with ``L = [[A, 0], [C, D]]``,
-    ``L⁻¹ = [[A⁻¹, 0], [X, D⁻¹]]`` with ``X = -D⁻¹ C A⁻¹``, and
+def _inverse_parts(l, base: int, *, inv: bool, gram: bool):
+    """``(L⁻¹, L⁻ᵀ L⁻¹)`` by halves (each ``None`` unless asked for): with
+    ``L = [[A, 0], [C, D]]``, ``L⁻¹ = [[A⁻¹, 0], [X, D⁻¹]]`` with ``X = -D⁻¹ C A⁻¹``, and
     ``L⁻ᵀL⁻¹ = [[A⁻ᵀA⁻¹ + XᵀX, XᵀD⁻¹], [D⁻ᵀX, D⁻ᵀD⁻¹]]``."""
     n = l.shape[0]
     if n <= base:
         li = solve_triangular(l, jnp.eye(n, dtype=l.dtype), lower=True)
-        return li, li.T @ li
+        return li, (li.T @ li if gram else None)
     h = n // 2
-    ai, ma = _inverse_parts(l[:h, :h], base, True)
-    di, md = _inverse_parts(l[h:, h:], base, True)
+    ai, ma = _inverse_parts(l[:h, :h], base, inv=True, gram=gram)
+    di, md = _inverse_parts(l[h:, h:], base, inv=True, gram=gram)
     x = -(di @ (l[h:, :h] @ ai))
+    li = jnp.block([[ai, jnp.zeros((h, n - h), l.dtype)], [x, di]]) if inv else None
+    if not gram:
+        return li, None
     m12 = x.T @ di
-    m = jnp.block([[ma + x.T @ x, m12], [m12.T, md]])
-    li = jnp.block([[ai, jnp.zeros((h, n - h), l.dtype)], [x, di]]) if need_inv else None
-    return li, m
-
-
-def _lower_inverse(l, base: int):
-    n = l.shape[0]
-    if n <= base:
-        return solve_triangular(l, jnp.eye(n, dtype=l.dtype), lower=True)
-    h = n // 2
-    ai, di = _lower_inverse(l[:h, :h], base), _lower_inverse(l[h:, h:], base)
-    x = -(di @ (l[h:, :h] @ ai))
-    return jnp.block([[ai, jnp.zeros((h, n - h), l.dtype)], [x, di]])
+    return li, jnp.block([[ma + x.T @ x, m12], [m12.T, md]])
 
 
 def inv_lower(l, *, base_size: int | None = None):
@@ -227,7 +218,7 @@ def inv_lower(l, *, base_size: int | None = None):
         [[1.0, 0.0], [0.0, 1.0]]
     """
     _check_square("l", l)
-    return _lower_inverse(l, int(base_size or INV_BASE))
+    return _inverse_parts(l, int(base_size or INV_BASE), inv=True, gram=False)[0]
 
 
 def cho_inverse(l, *, base_size: int | None = None):
@@ -246,7 +237,7 @@ def cho_inverse(l, *, base_size: int | None = None):
         [[1.0, 0.0], [0.0, 1.0]]
     """
     _check_square("l", l)
-    m = _inverse_parts(l, int(base_size or INV_BASE), False)[1]
+    m = _inverse_parts(l, int(base_size or INV_BASE), inv=False, gram=True)[1]
     return 0.5 * (m + m.T)
 
 
