@@ -272,9 +272,8 @@ def _block_move(prob: _Problem, st: _BlockState, gamma_groups, b, new) -> _Block
     chol_s = jnp.linalg.cholesky(0.5 * (smat + smat.T))
     v = lax.dynamic_update_slice_in_dim(h, rows(h) - eye, start, 0)  # V = A k - E_B
     um = jnp.concatenate([pm, v], axis=1)  # U (n, 2m)
-    cmat = jnp.zeros((2 * m, 2 * m), dtype)
-    cmat = cmat.at[:m, :m].set(-linalg.cho_solve(chol_mbb, eye))
-    cmat = cmat.at[m:, m:].set(linalg.cho_solve(chol_s, eye))
+    neg_mi_bb, s_inv = -linalg.cho_solve(chol_mbb, eye), linalg.cho_solve(chol_s, eye)
+    cmat = jax.scipy.linalg.block_diag(neg_mi_bb, s_inv)  # C
     cut = cmat @ um.T  # C Uᵀ (2m, n)
     minv_new = minv + um @ cut
     cuy = cut @ prob.y  # C Uᵀ y (2m, p)
@@ -292,9 +291,8 @@ def _block_move(prob: _Problem, st: _BlockState, gamma_groups, b, new) -> _Block
     d = kcols.reshape(G, m, m)  # K_c[B_g, B]; Δ_g = δ dᵀ
     # C is block diagonal: each half of Y's columns meets one of its blocks (half the
     # multiply-adds of Y @ C; 1-3 % of a whole ascent)
-    mi_bb, s_inv = cmat[:m, :m], cmat[m:, m:]
-    yuc = jnp.concatenate([yu[..., :m] @ mi_bb, yu[..., m:] @ s_inv], axis=-1)
-    yvc = jnp.concatenate([yv[..., :m] @ mi_bb, yv[..., m:] @ s_inv], axis=-1)
+    yuc = jnp.concatenate([yu[..., :m] @ neg_mi_bb, yu[..., m:] @ s_inv], axis=-1)
+    yvc = jnp.concatenate([yv[..., :m] @ neg_mi_bb, yv[..., m:] @ s_inv], axis=-1)
     nu = yu[..., :m] + yuc @ ub.T  # A_uᵀ M' E_B
     nv = yv[..., :m] + yvc @ ub.T
     dmd = d @ mbb_new @ _t(d)
