@@ -3,13 +3,15 @@ folder, then a rename, so an existing file is never left half-written or lost.""
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
 
-__all__ = ["atomic_write", "progress"]
+__all__ = ["atomic_write", "dumps_json", "progress", "write_json"]
 
 
 def progress(iterable=None, *, total=None, desc="", enabled=True, **kwargs):
@@ -42,3 +44,39 @@ def atomic_write(path, write: Callable[[BinaryIO], object]) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def dumps_json(obj, **kwargs) -> str:
+    """Strict JSON text of ``obj`` (RFC 8259: no ``NaN`` or ``Infinity``, which Python's
+    ``json`` writes by default and most other readers refuse); a ``ValueError`` naming
+    the first non-finite value's place when there is one."""
+    try:
+        return json.dumps(obj, allow_nan=False, **kwargs)
+    except ValueError:
+        raise ValueError(
+            f"cannot write strict JSON: {_non_finite_path(obj)} is not finite"
+        ) from None
+
+
+def write_json(path, obj, *, indent: int | None = 1) -> Path:
+    """``obj`` as strict JSON (:func:`dumps_json`) written atomically to ``path``; nothing
+    is written when it cannot be encoded."""
+    text = dumps_json(obj, indent=indent).encode()
+    return atomic_write(path, lambda f: f.write(text))
+
+
+def _non_finite_path(obj, where: str = "the value") -> str:
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return f"{where} ({obj})"
+    items = (
+        obj.items()
+        if isinstance(obj, dict)
+        else enumerate(obj)
+        if isinstance(obj, (list, tuple))
+        else ()
+    )
+    for k, v in items:
+        found = _non_finite_path(v, f"{where}[{k!r}]")
+        if found:
+            return found
+    return ""

@@ -40,7 +40,7 @@ import numpy as np
 
 from levjax import _checks, approx, expertise, gp, linalg, nn
 from levjax.kernels import se_kernel, sq_dist
-from levjax.preprocessing import Standardizer, standardize
+from levjax.preprocessing import Standardizer, standardize, subsample
 
 __all__ = [
     "DEFAULT_K",
@@ -203,15 +203,16 @@ def leveraged_gp_rf_policy(
 def fit_gp_params(
     z, y, gamma=None, *, max_points: int = 1000, steps: int = 200, ard: bool = True
 ) -> gp.GPParams:
-    """Fit GP hyperparameters by LML on at most ``max_points`` evenly strided points.
+    """Fit GP hyperparameters by LML on at most ``max_points`` evenly spread points
+    (:func:`levjax.preprocessing.subsample`).
 
     ``ard`` fits one lengthscale per input dimension. The fit is an ``O(m³)`` Adam loop
     (:func:`levjax.gp.fit_hyperparameters`); the subset keeps it cheap for large ``n``.
     """
     z = np.asarray(z)
-    stride = max(1, z.shape[0] // int(max_points))
-    zs, ys = z[::stride][:max_points], np.asarray(y)[::stride][:max_points]
-    gs = None if gamma is None else np.asarray(gamma)[::stride][:max_points]
+    idx = subsample(z.shape[0], max_points)
+    zs, ys = z[idx], np.asarray(y)[idx]
+    gs = None if gamma is None else np.asarray(gamma)[idx]
     init = gp.median_heuristic(zs, ys)
     if ard:
         init = gp.GPParams.create(

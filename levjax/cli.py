@@ -178,9 +178,9 @@ def _evaluate(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import json
 
     from levjax import evaluate, experiment, policies, sim
+    from levjax._io import dumps_json
 
     try:
         fn, params, card = policies.load(args.policy)
@@ -193,9 +193,10 @@ def _evaluate(args) -> int:
         cars = args.cars or ex.get("car_counts") or list(evaluate.DEFAULT_CAR_COUNTS)
         runs = args.runs if args.runs is not None else int(ex.get("runs", 30))
         length = args.length if args.length is not None else float(ex.get("track_length", 1000.0))
-        if not length > 0:
-            raise ValueError(f"--length must be positive, got {length}")
-        track = experiment.make_tracks(length)[args.track]
+        try:
+            track = experiment.make_tracks(length)[args.track]
+        except ValueError as err:
+            raise ValueError(f"--length {length}: {err}") from None
         scores = evaluate.evaluate(
             fn,
             params,
@@ -217,17 +218,31 @@ def _evaluate(args) -> int:
         "runs": runs,
     }
     if args.json:
-        print(json.dumps(out))
+        print(dumps_json(out))
         return 0
     print(
         f"{args.policy}: {card.learner} on {card.features} features, {args.track} track, "
         f"seed {seed}, {runs} runs per car count"
     )
-    print("| cars | collision ratio | lane deviation (m) |\n|---:|---:|---:|")
-    for c, cr, ld in zip(
-        out["num_cars"], out["collision_ratio"], out["lane_deviation"], strict=True
+    print(
+        "| cars | collision ratio | lane deviation (m) | non-finite outputs (runs) |\n"
+        "|---:|---:|---:|---:|"
+    )
+    for c, cr, ld, nf in zip(
+        out["num_cars"],
+        out["collision_ratio"],
+        out["lane_deviation"],
+        out["non_finite_runs"],
+        strict=True,
     ):
-        print(f"| {c} | {cr:.2f} | {ld:.3f} |")
+        print(f"| {c} | {cr:.2f} | {ld:.3f} | {nf} |")
+    bad = sum(out["non_finite_runs"])
+    if bad:
+        print(
+            f"warning: the policy output NaN or inf in {bad} of {runs * len(out['num_cars'])} "
+            "runs; each counts as a collision",
+            file=sys.stderr,
+        )
     return 0
 
 
@@ -235,12 +250,11 @@ def _leverages(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import json
 
     import numpy as np
 
     from levjax import approx, data, recipes
-    from levjax._io import atomic_write
+    from levjax._io import write_json
 
     out = Path(args.out)
     try:
@@ -288,7 +302,7 @@ def _leverages(args) -> int:
             "source": str(args.data),
             "seconds": est.seconds,
         }
-        atomic_write(out, lambda f: f.write(json.dumps(result, indent=1).encode()))
+        write_json(out, result)
     except (ValueError, OSError, RuntimeError) as err:
         return _fail(str(err))
     files = [str(out)]

@@ -8,6 +8,11 @@ per-car-count metrics:
 * **lane deviation**: the mean absolute distance from the centre of the current lane
   over the steps a run was active (averaged over runs).
 
+A run in which the policy ever outputs NaN or inf is a failure: it counts as collided
+(``non_finite`` marks it, ``non_finite_runs`` counts them), and its lane deviation and
+progress stop at the last step before the bad output, so a policy that outputs nothing
+but NaN scores a collision ratio of 1, never a perfect 0.
+
 Car placements and the ego's start lane come from :func:`levjax.sim.sample_scenarios`
 (seeded by ``key``); the same key gives every policy the same scenarios.
 """
@@ -42,6 +47,9 @@ class Scores:
         collided: ``(C, R)`` bool, per run (collision or off-road).
         run_deviation: ``(C, R)`` per-run mean absolute lane deviation.
         progress: ``(C, R)`` distance driven along the track (m).
+        non_finite: ``(C, R)`` bool, per run: the policy output NaN or inf at some active
+            step (such a run also counts as collided).
+        non_finite_runs: ``(C,)`` how many runs had a non-finite policy output.
     """
 
     num_cars: jax.Array
@@ -50,6 +58,8 @@ class Scores:
     collided: jax.Array
     run_deviation: jax.Array
     progress: jax.Array
+    non_finite: jax.Array
+    non_finite_runs: jax.Array
 
     def as_dict(self) -> dict:
         """Plain-Python version (for JSON)."""
@@ -136,12 +146,17 @@ def evaluate(
 
 @jax.jit
 def _scores(traj: sim.Trajectory, counts):
-    collided = jnp.any(traj.collision | traj.off_road, axis=-1)
-    active = traj.active.astype(traj.lane_dev.dtype)
-    steps = jnp.maximum(jnp.sum(active, axis=-1), 1.0)
-    run_dev = jnp.sum(jnp.abs(traj.lane_dev) * active, axis=-1) / steps
+    # a step counts while the episode runs and every output so far was finite (a NaN
+    # heading makes the state NaN, and NaN never collides: without this it would score
+    # as a perfect run)
+    finite = jnp.all(jnp.isfinite(traj.actions), axis=-1) | ~traj.active
+    ok = traj.active & (jnp.cumsum(~finite, axis=-1) == 0)
+    non_finite = ~jnp.all(finite, axis=-1)
+    collided = jnp.any((traj.collision | traj.off_road) & ok, axis=-1) | non_finite
+    steps = jnp.maximum(jnp.sum(ok, axis=-1), 1)
+    run_dev = jnp.sum(jnp.where(ok, jnp.abs(traj.lane_dev), 0.0), axis=-1) / steps
     s = traj.states[..., 0]
-    progress = jnp.max(jnp.where(traj.active, s, 0.0), axis=-1)
+    progress = jnp.max(jnp.where(ok, s, 0.0), axis=-1)
     return Scores(
         num_cars=counts,
         collision_ratio=jnp.mean(collided.astype(run_dev.dtype), axis=-1),
@@ -149,4 +164,6 @@ def _scores(traj: sim.Trajectory, counts):
         collided=collided,
         run_deviation=run_dev,
         progress=progress,
+        non_finite=non_finite,
+        non_finite_runs=jnp.sum(non_finite, axis=-1),
     )

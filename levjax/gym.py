@@ -15,16 +15,19 @@ whole batch through the JAX simulator in one compiled call.
 * **Observation**: the feature vector of ``features`` (``"front"`` 4-d or
   ``"front_back"`` 7-d, :data:`levjax.sim.FEATURE_NAMES`), float32.
 * **Action**: the desired heading ``θ`` (rad) relative to the lane, positive to the left,
-  a ``(1,)`` array in ``[-π/2, π/2]`` (clipped); the simulator's heading controller turns
-  it into an angular velocity (at most ``max_omega``).
+  a ``(1,)`` array (or a scalar; ``(N, 1)`` or ``(N,)`` for the vector env) in
+  ``[-π/2, π/2]`` (clipped); the simulator's heading controller turns it into an angular
+  velocity (at most ``max_omega``). Any other shape, a non-numeric dtype, NaN or inf
+  raises ``ValueError`` naming the action and its shape, so a bad number never enters
+  the simulator (and an episode never runs on with NaN rewards).
 * **Reward**: progress along the track in units of one step's travel at full speed,
   ``Δs / (v dt)`` (1 per step when driving straight along the lane), minus
   ``collision_penalty`` on the step that collides or leaves the road.
 * **Termination** on a collision or leaving the road; **truncation** when the ego
   reaches the end of the track.
-* **Seeding**: ``reset(seed=s)`` makes the episode sequence reproducible; the vector
-  env seeds sub-env ``i`` with ``s + i`` (Gymnasium's convention), so sub-env ``i``
-  sees exactly the episodes of a single env reset with ``s + i``.
+* **Seeding**: ``reset(seed=s)`` (a Python or numpy integer) makes the episode sequence
+  reproducible; the vector env seeds sub-env ``i`` with ``s + i`` (Gymnasium's
+  convention), so sub-env ``i`` sees exactly the episodes of a single env reset with ``s + i``.
 * **Autoreset** (vector env): ``AutoresetMode.NEXT_STEP`` — after a sub-env's episode
   ends, its next ``step`` ignores the action, starts a new episode and returns its first
   observation with reward 0 and both flags False.
@@ -129,6 +132,35 @@ def _obs(x):
     return np.array(x, np.float32)  # a writable copy, never a view of a device buffer
 
 
+def _headings(action, shapes: tuple[tuple[int, ...], ...], name: str) -> np.ndarray:
+    """The heading(s) of a valid action, flattened; a ValueError naming ``name`` and its
+    shape for any other (wrong shape, not a real number, NaN or inf)."""
+    try:
+        a = np.asarray(action)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name} must be a numeric array, got {type(action).__name__}") from err
+    if a.shape not in shapes:
+        want = " or ".join(str(s) for s in shapes)
+        raise ValueError(f"{name} must have shape {want}, got shape {a.shape}")
+    if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+        raise ValueError(f"{name} must hold real numbers, got dtype {a.dtype} (shape {a.shape})")
+    shape = a.shape
+    a = a.astype(np.float64).reshape(-1)
+    if not np.all(np.isfinite(a)):
+        bad = np.flatnonzero(~np.isfinite(a)).tolist()
+        raise ValueError(f"{name} of shape {shape} holds NaN or inf at flat index {bad}")
+    return a
+
+
+def _seed_value(seed):
+    """A Python int from any integer seed (numpy integers included), None kept."""
+    if seed is None:
+        return None
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)):
+        raise ValueError(f"seed must be an integer or None, got {seed!r}")
+    return int(seed)
+
+
 class TrackDriveEnv(gymnasium.Env):
     """One ego car on a 3-lane track with static cars (module docs for the contract).
 
@@ -170,7 +202,7 @@ class TrackDriveEnv(gymnasium.Env):
         self._state = None
 
     def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
+        super().reset(seed=_seed_value(seed))
         c = self._core
         self._state, self._scen, obs = c.reset(_key(self.np_random))
         return _obs(obs), {}
@@ -178,7 +210,7 @@ class TrackDriveEnv(gymnasium.Env):
     def step(self, action):
         if self._state is None:
             raise RuntimeError("call reset before step")
-        theta = jnp.asarray(np.asarray(action, np.float64).reshape(-1)[0])
+        theta = jnp.asarray(_headings(action, ((1,), ()), "action")[0])
         c = self._core
         self._state, obs, r, term, trunc = c.step(self._state, theta, self._scen)
         return _obs(obs), float(r), bool(term), bool(trunc), {}
@@ -234,10 +266,14 @@ class TrackDriveVectorEnv(VectorEnv):
     def reset(self, *, seed=None, options=None):
         if seed is None:
             seeds = [None] * self.num_envs
-        elif isinstance(seed, int):
-            seeds = [seed + i for i in range(self.num_envs)]
+        elif isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)):
+            seeds = [int(seed) + i for i in range(self.num_envs)]
         else:
-            seeds = list(seed)
+            try:
+                seeds = [_seed_value(s) for s in seed]
+            except TypeError:
+                msg = f"seed must be an int or {self.num_envs} seeds, got {seed!r}"
+                raise ValueError(msg) from None
             if len(seeds) != self.num_envs:
                 raise ValueError(f"seed must be an int or {self.num_envs} seeds, got {len(seeds)}")
         self._rngs = [seeding.np_random(s)[0] for s in seeds]
@@ -251,7 +287,8 @@ class TrackDriveVectorEnv(VectorEnv):
         if self._state is None:
             raise RuntimeError("call reset before step")
         c = self._core
-        theta = jnp.asarray(np.asarray(actions, np.float64).reshape(self.num_envs, -1)[:, 0])
+        n = self.num_envs
+        theta = jnp.asarray(_headings(actions, ((n, 1), (n,)), "actions"))
         state, obs, r, term, trunc = c.step_batch(self._state, theta, self._scen)
         obs, r = _obs(obs), np.array(r, np.float64)
         term, trunc = np.array(term, bool), np.array(trunc, bool)

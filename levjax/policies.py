@@ -26,15 +26,17 @@ import hashlib
 import importlib
 import io
 import json
+import math
 from pathlib import Path
 
 import jax
 import numpy as np
 
 from levjax import __version__
-from levjax._io import atomic_write
+from levjax._io import atomic_write, dumps_json
 
 __all__ = [
+    "EXTRA_KEYS",
     "FORMAT",
     "VERSION",
     "PolicyCard",
@@ -144,13 +146,136 @@ class PolicyCard:
 
     @classmethod
     def from_dict(cls, d: dict) -> PolicyCard:
+        """The card of a JSON dict, every field validated: a missing, unknown (e.g. a
+        field of a future version) or mistyped field is a ``ValueError`` naming it.
+
+        Unknown fields are an error, not ignored: a card is the policy's input contract,
+        and a field this version does not understand may change what the inputs mean.
+        ``extra`` is free-form except for the keys levjax itself reads
+        (:data:`EXTRA_KEYS`), which are checked too.
+        """
+        if not isinstance(d, dict):
+            raise ValueError(f"bad policy card: a JSON object expected, got {type(d).__name__}")
         names = {f.name for f in dataclasses.fields(cls)}
         missing = sorted(n for n in names - set(d) if n != "extra")
         if missing or set(d) - names:
             raise ValueError(
                 f"bad policy card: missing {missing}, unknown {sorted(set(d) - names)}"
             )
-        return cls(**{**d, "feature_names": tuple(d["feature_names"])})
+        for name in ("learner", "features", "levjax_version", "data_hash", "dtype"):
+            _expect(isinstance(d[name], str) and d[name] != "", name, "a non-empty string", d)
+        _expect(
+            d["dtype"] in ("float16", "bfloat16", "float32", "float64"),
+            "dtype",
+            "a float dtype name",
+            d,
+        )
+        fn = d["feature_names"]
+        _expect(
+            isinstance(fn, list) and fn and all(isinstance(v, str) for v in fn),
+            "feature_names",
+            "a non-empty list of strings",
+            d,
+        )
+        conv = d["conventions"]
+        _expect(
+            isinstance(conv, dict) and all(isinstance(v, str) for v in conv.values()),
+            "conventions",
+            "an object of strings",
+            d,
+        )
+        _check_sim_params(d["sim_params"])
+        _check_scaler(d["scaler"], len(fn))
+        extra = d.get("extra", {})
+        _expect(isinstance(extra, dict), "extra", "a JSON object", {"extra": extra})
+        for key, (ok, what) in EXTRA_KEYS.items():
+            if key in extra:
+                _expect(ok(extra[key]), f"extra.{key}", what, {f"extra.{key}": extra[key]})
+        if d["features"] != "custom":
+            from levjax import sim
+
+            _expect(
+                d["features"] in sim.FEATURE_SETS,
+                "features",
+                f"'custom' or one of {list(sim.FEATURE_SETS)}",
+                d,
+            )
+            if tuple(fn) != sim.FEATURE_NAMES[d["features"]]:
+                raise ValueError(
+                    f"bad policy card: feature_names has {len(fn)} features {fn}, but the "
+                    f"feature set {d['features']!r} has {sim.feature_dim(d['features'])} "
+                    f"{list(sim.FEATURE_NAMES[d['features']])}"
+                )
+        return cls(**{**d, "feature_names": tuple(fn), "extra": dict(extra)})
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+#: The keys of :attr:`PolicyCard.extra` that levjax reads (``levjax evaluate`` takes its
+#: defaults from them), with the check each value must pass when present.
+EXTRA_KEYS = {
+    "seed": (_is_int, "an integer"),
+    "runs": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
+    "car_counts": (
+        lambda v: isinstance(v, list) and bool(v) and all(_is_int(c) and c >= 0 for c in v),
+        "a non-empty list of integers >= 0",
+    ),
+    "track_length": (lambda v: _is_number(v) and v > 0, "a positive finite number"),
+}
+
+
+def _expect(ok: bool, name: str, what: str, d: dict) -> None:
+    if not ok:
+        value = d.get(name, d)
+        raise ValueError(f"bad policy card: {name} must be {what}, got {value!r:.80}")
+
+
+def _check_sim_params(sp) -> None:
+    from levjax import sim
+
+    want = set(_fields(sim.DEFAULT_PARAMS))
+    _expect(isinstance(sp, dict), "sim_params", "a JSON object", {"sim_params": sp})
+    if set(sp) != want:
+        raise ValueError(
+            f"bad policy card: sim_params must have the fields {sorted(want)}, got missing "
+            f"{sorted(want - set(sp))}, unknown {sorted(set(sp) - want)}"
+        )
+    for k, v in sp.items():
+        _expect(
+            _is_number(v) and v > 0,
+            f"sim_params.{k}",
+            "a positive finite number",
+            {f"sim_params.{k}": v},
+        )
+
+
+def _check_scaler(sc, num_features: int) -> None:
+    _expect(isinstance(sc, dict), "scaler", "a JSON object", {"scaler": sc})
+    if not sc:
+        return
+    if set(sc) != {"mean", "std"}:
+        raise ValueError(
+            f"bad policy card: scaler must be {{}} or have mean and std, got {sorted(sc)}"
+        )
+    for k in ("mean", "std"):
+        v = sc[k]
+        _expect(
+            isinstance(v, list) and all(_is_number(a) for a in v),
+            f"scaler.{k}",
+            "a list of finite numbers",
+            {f"scaler.{k}": v},
+        )
+        if len(v) != num_features:
+            raise ValueError(
+                f"bad policy card: scaler.{k} has {len(v)} features but feature_names has "
+                f"{num_features}"
+            )
 
 
 def data_hash(x, y, gamma=None) -> str:
@@ -239,22 +364,42 @@ def _encode(obj, arrays: list):
 
 
 def _decode(node, arrays):
-    (tag, val), *rest = node.items()
+    """The pytree a JSON node describes; a ValueError for any node :func:`_encode` does
+    not write (the file's JSON is untrusted input)."""
+    if not isinstance(node, dict) or not node:
+        raise ValueError(f"params: a node must be a non-empty object, got {node!r:.60}")
+    tag, val = next(iter(node.items()))
+    if set(node) != ({"type", "fields"} if tag == "type" else {tag}):
+        raise ValueError(f"params: unexpected keys {sorted(node)} in a node")
     if tag == "array":
+        if not _is_int(val) or not 0 <= val < len(arrays):
+            raise ValueError(f"params: array index {val!r} is not one of the file's arrays")
         return arrays[val]
     if tag == "value":
+        if not (val is None or isinstance(val, (bool, int, float, str))):
+            raise ValueError(f"params: a value must be a number, string or null, got {val!r:.60}")
         return val
     if tag == "dict":
+        if not isinstance(val, dict):
+            raise ValueError(f"params: a dict node must hold an object, got {val!r:.60}")
         return {k: _decode(v, arrays) for k, v in val.items()}
     if tag in ("list", "tuple"):
+        if not isinstance(val, list):
+            raise ValueError(f"params: a {tag} node must hold a list, got {val!r:.60}")
         items = [_decode(v, arrays) for v in val]
         return tuple(items) if tag == "tuple" else items
     if tag == "type":
-        ref = _CUSTOM_TYPES.get(val, _TYPES.get(val))
+        ref = _CUSTOM_TYPES.get(val, _TYPES.get(val)) if isinstance(val, str) else None
         if ref is None:
             raise ValueError(f"unknown type {val!r} (register it with register_type)")
-        fields = node["fields"]
-        return _resolve(ref)(**{k: _decode(v, arrays) for k, v in fields.items()})
+        fields, cls = node["fields"], _resolve(ref)
+        want = set(_fields(cls))
+        if not isinstance(fields, dict) or set(fields) != want:
+            got = sorted(fields) if isinstance(fields, dict) else fields
+            raise ValueError(
+                f"params: a {val} must have the fields {sorted(want)}, got {got!r:.80}"
+            )
+        return cls(**{k: _decode(v, arrays) for k, v in fields.items()})
     raise ValueError(f"unknown node {tag!r}")
 
 
@@ -299,7 +444,7 @@ def save(path, policy_fn, params, card: PolicyCard) -> Path:
     members = {f"a{i}": a for i, a in enumerate(arrays)}
     if any(a.dtype == object for a in arrays):
         raise ValueError("params holds an object array, which cannot be saved without pickle")
-    members["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    members["meta"] = np.frombuffer(dumps_json(meta).encode(), np.uint8)
 
     def write(f):
         buf = io.BytesIO()
@@ -328,18 +473,36 @@ def load(path):
         raise ValueError(f"{path} is not a levjax policy file ({type(err).__name__})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise ValueError(f"{path} is not a levjax policy file")
-    if int(meta.get("version", -1)) > VERSION:
+    version = meta.get("version")
+    if not _is_int(version) or version < 1:
+        raise ValueError(f"{path}: version must be an integer >= 1, got {version!r:.40}")
+    if version > VERSION:
         raise ValueError(
-            f"{path} was written by a newer levjax (policy file version {meta['version']}, "
+            f"{path} was written by a newer levjax (policy file version {version}, "
             f"this one reads up to {VERSION})"
         )
     try:
+        want = {"format", "version", "policy_fn", "params", "card"}
+        if set(meta) != want:
+            raise ValueError(
+                f"its header must have the fields {sorted(want)}, got missing "
+                f"{sorted(want - set(meta))}, unknown {sorted(set(meta) - want)}"
+            )
         arrays = [members[f"a{i}"] for i in range(len(members))]
+        if any(a.dtype.kind not in "biuf" for a in arrays):
+            raise ValueError("params may hold only bool, integer and float arrays")
         params = _decode(meta["params"], arrays)
-        ref = _CUSTOM_FNS.get(meta["policy_fn"], _FNS.get(meta["policy_fn"]))
+        name = meta["policy_fn"]
+        ref = _CUSTOM_FNS.get(name, _FNS.get(name)) if isinstance(name, str) else None
         if ref is None:
-            raise ValueError(f"unknown policy function {meta['policy_fn']!r}")
+            raise ValueError(f"unknown policy function {name!r:.60}")
         card = PolicyCard.from_dict(meta["card"])
-    except (KeyError, TypeError, ValueError, IndexError) as err:
+        mean = np.shape(getattr(getattr(params, "scaler", None), "mean", None))
+        if mean and mean[-1] != len(card.feature_names):
+            raise ValueError(
+                f"its parameters take {mean[-1]} features but its card lists "
+                f"{len(card.feature_names)} ({card.features!r})"
+            )
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as err:
         raise ValueError(f"{path} is a damaged levjax policy file: {err}") from None
     return _resolve(ref), params, card

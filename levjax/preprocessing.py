@@ -12,16 +12,81 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["Standardizer", "input_stats", "standardize"]
+__all__ = ["Standardizer", "input_stats", "standardize", "subsample"]
 
 
 def input_stats(x):
     """Per-feature mean and standard deviation of ``x`` ``(n, d)`` as float64 NumPy
-    arrays (a constant feature gets std 1, so standardising never divides by zero)."""
+    arrays (a constant feature gets std 1, so standardising never divides by zero).
+
+    Computed on each feature divided by its largest magnitude, so values up to float64's
+    limit (``1e300``: their squares overflow) still get their true, finite statistics.
+    A ``ValueError`` names the feature when ``x`` holds NaN or inf.
+    """
     xn = np.asarray(x, np.float64)
-    mean = xn.mean(0)
-    std = xn.std(0)
+    if xn.ndim != 2:
+        raise ValueError(f"x must be (n, d), got shape {xn.shape}")
+    bad = ~np.all(np.isfinite(xn), axis=0)
+    if bad.any():
+        raise ValueError(f"x holds NaN or inf in feature(s) {np.flatnonzero(bad).tolist()}")
+    scale = np.max(np.abs(xn), axis=0) if xn.shape[0] else np.ones(xn.shape[1])
+    scale = np.where(scale > 0, scale, 1.0)
+    u = xn / scale
+    mean, std = u.mean(0) * scale, u.std(0) * scale
     return mean, np.where(std > 1e-12 * np.maximum(1.0, np.abs(mean)), std, 1.0)
+
+
+def subsample(n: int, max_points: int, groups=None) -> np.ndarray:
+    """Indices (sorted) of at most ``max_points`` of ``n`` points, evenly spread.
+
+    Without ``groups``: every ``n / max_points``-th point. With ``groups`` ``(n,)`` (any
+    ids, in any row order): every group keeps at least one point, and the budget is
+    shared in proportion to the groups' sizes (largest remainders), each group's points
+    evenly spread over its own rows — so interleaved rows never lose a group, and the
+    choice does not depend on how the ids are numbered. A ``ValueError`` when there are
+    more groups than ``max_points``.
+
+    Examples:
+        >>> import numpy as np
+        >>> from levjax.preprocessing import subsample
+        >>> subsample(10, 4).tolist()
+        [0, 2, 5, 7]
+        >>> g = np.arange(12) % 3  # three interleaved groups
+        >>> idx = subsample(12, 6, g); idx.tolist(), np.bincount(g[idx]).tolist()
+        ([0, 1, 2, 6, 7, 8], [2, 2, 2])
+    """
+    n, m = int(n), int(max_points)
+    if m < 1:
+        raise ValueError(f"max_points must be >= 1, got {max_points}")
+    if groups is None:
+        if m >= n:
+            return np.arange(n)
+        return (np.arange(m) * n) // m
+    g = np.asarray(groups).reshape(-1)
+    if g.shape[0] != n:
+        raise ValueError(f"groups must have shape ({n},), got {np.shape(groups)}")
+    if m >= n:
+        return np.arange(n)
+    _, first, inv, counts = np.unique(g, return_index=True, return_inverse=True, return_counts=True)
+    G = counts.size
+    if G > m:
+        raise ValueError(
+            f"max_points ({m}) must be at least the number of groups ({G}): every group "
+            "keeps at least one point"
+        )
+    # at least one each; the rest in proportion to the points beyond the first
+    rest = counts - 1
+    share = (m - G) * rest / max(int(rest.sum()), 1)
+    quota = np.floor(share).astype(np.int64)
+    left = (m - G) - int(quota.sum())
+    if left > 0:  # largest remainders; ties by size, then by first row (not by id)
+        quota[np.lexsort((first, -counts, -(share - quota)))[:left]] += 1
+    quota = np.minimum(quota + 1, counts)
+    rows = np.argsort(inv.reshape(-1), kind="stable")  # each group's rows, in row order
+    starts = np.cumsum(counts) - counts
+    owner = np.repeat(np.arange(G), quota)
+    rank = np.arange(owner.size) - np.repeat(np.cumsum(quota) - quota, quota)
+    return np.sort(rows[starts[owner] + (rank * counts[owner]) // quota[owner]])
 
 
 @flax.struct.dataclass

@@ -65,13 +65,15 @@ def leverage_hyperparameters(z, yc, groups, *, rule: str, max_points: int, steps
     is empty for ``"fit"``)."""
     if rule not in RULES:
         raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
-    base = baselines.fit_gp_params(z, yc, max_points=max_points, steps=steps, ard=ard)
+    # one subsample for both steps: every demonstrator keeps points (rows need not be
+    # grouped by demonstrator), at most max_points in all
+    idx = preprocessing.subsample(z.shape[0], max_points, groups)
+    zs, ys, gs = np.asarray(z)[idx], np.asarray(yc)[idx], np.asarray(groups)[idx]
+    base = baselines.fit_gp_params(zs, ys, max_points=max_points, steps=steps, ard=ard)
     if rule == "fit":
         return base, np.zeros((0, 0)), (0, 0)
-    stride = max(1, z.shape[0] // int(max_points))
-    sel = selection.select_hyperparameters(
-        z[::stride], yc[::stride], np.asarray(groups)[::stride], base=base
-    )
+    _, dense = np.unique(gs, return_inverse=True)
+    sel = selection.select_hyperparameters(zs, ys, dense.reshape(-1), base=base)
     return sel.params, sel.scores, sel.best
 
 

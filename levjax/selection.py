@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from levjax import _checks, gp, leverage, linalg
+from levjax import _checks, gp, leverage, linalg, preprocessing
 from levjax.leverage._problem import _prepare_xy, _slots, _to_slots, _validate_groups
 
 __all__ = [
@@ -196,7 +196,7 @@ def select_hyperparameters(
         x, y, groups: regression data with group ids (see :func:`group_cv_scores`).
         base: the hyperparameters the multipliers scale; default the ARD LML fit at
             ``γ = 1`` on at most ``fit_points`` points (:func:`levjax.baselines.fit_gp_params`
-            semantics: evenly strided subset, ``fit_steps`` Adam steps).
+            semantics: an evenly spread subset, ``fit_steps`` Adam steps).
         lengthscale_scales: ``(A,)`` multipliers of every lengthscale.
         noise_scales: ``(B,)`` multipliers of the noise standard deviation.
         num_groups, jitter: as :func:`group_cv_scores`.
@@ -307,7 +307,7 @@ def alternate(
     x, y, g, G, index, mmask = _prepared(x, y, groups, num_groups)
     params = params.astype(x.dtype)
     gamma = jnp.ones((G,), x.dtype)
-    stride = max(1, x.shape[0] // int(fit_points))
+    fit_idx = preprocessing.subsample(x.shape[0], fit_points, g)
 
     def joint(p, gam):
         return float(gp.log_marginal_likelihood(p, x, y, gam[g]))
@@ -321,7 +321,7 @@ def alternate(
         gamma = res.gamma
         hist.append(joint(params, gamma))
         fit = gp.fit_hyperparameters(
-            x[::stride], y[::stride], gamma[g][::stride], init=params, steps=fit_steps
+            x[fit_idx], y[fit_idx], gamma[g][fit_idx], init=params, steps=fit_steps
         )
         cand = joint(fit.params, gamma)
         if cand > hist[-1]:

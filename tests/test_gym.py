@@ -112,3 +112,37 @@ def test_observation_is_the_simulator_features(env):
     c = env.unwrapped._core
     want = sim.features(env.unwrapped._state, env.unwrapped._scen, c.params, "front")
     np.testing.assert_allclose(obs, np.asarray(want, np.float32))
+
+
+@pytest.mark.parametrize(
+    "action",
+    [np.array([np.nan]), np.array([np.inf], np.float32), np.zeros(2), np.zeros((1, 1)), ["a"]],
+)
+def test_bad_actions_raise_naming_the_action_and_shape(env, action):
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action") as err:
+        env.step(action)
+    assert "shape" in str(err.value) or "numeric" in str(err.value)
+    # the episode is unharmed: a good action still steps normally
+    _, r, term, trunc, _ = env.step(np.zeros(1, np.float32))
+    assert np.isfinite(r) and not term and not trunc
+
+
+def test_vector_env_bad_actions_and_numpy_seeds():
+    venv = lgym.TrackDriveVectorEnv(2, **OPTS)
+    obs_np, _ = venv.reset(seed=np.int64(4))
+    obs_int, _ = lgym.TrackDriveVectorEnv(2, **OPTS).reset(seed=4)
+    np.testing.assert_array_equal(obs_np, obs_int)
+    venv.reset(seed=[np.int32(1), 2])
+    for bad in (np.zeros((4, 1)), np.zeros(4), np.array([[0.0], [np.nan]]), np.zeros((2, 2))):
+        with pytest.raises(ValueError, match="actions.*shape|shape.*actions"):
+            venv.step(bad)
+    o, r, *_ = venv.step(np.zeros(2))  # (N,) is accepted
+    assert o.shape == (2, 4) and np.all(np.isfinite(r))
+    with pytest.raises(ValueError, match="seed"):
+        venv.reset(seed=1.5)
+    single = lgym.TrackDriveEnv(**OPTS)
+    a, _ = single.reset(seed=np.uint8(3))
+    b, _ = single.reset(seed=3)
+    np.testing.assert_array_equal(a, b)
+    single.step(np.float32(0.1))  # a scalar heading is accepted

@@ -377,3 +377,61 @@ def test_optimize_partitions_across_two_processes_equals_one(parts, tmp_path):
         np.testing.assert_allclose(out["gamma"], ref.gamma, atol=1e-12)
         np.testing.assert_allclose(out["lml"], ref.lml, rtol=1e-12)
         np.testing.assert_array_equal(out["iters"], ref.num_iters)
+
+
+def test_canonical_leverages_keep_the_lml_and_put_the_consensus_at_one():
+    rng = np.random.default_rng(3)
+    x, y, groups, _ = random_problem(3, 4, 5, 2, equal=False)
+    counts = np.bincount(groups, minlength=4)
+    for _ in range(5):
+        gam = rng.uniform(-1, 1, 4)
+        can = np.asarray(lv.canonical_leverages(gam, counts))
+        assert can.min() >= -1 and can.max() <= 1 and np.isclose(can.max(), 1.0)
+        np.testing.assert_allclose(
+            gp.log_marginal_likelihood(PARAMS, x, y, can[groups]),
+            gp.log_marginal_likelihood(PARAMS, x, y, gam[groups]),
+            rtol=1e-10,
+        )
+        # idempotent, and the same whichever member of the family it starts from
+        np.testing.assert_allclose(lv.canonical_leverages(can, counts), can, atol=1e-12)
+        np.testing.assert_allclose(lv.canonical_leverages(-gam, counts), can, atol=1e-12)
+    # the consensus (most points) at +1 when it lies at an end; empty groups stay +1
+    np.testing.assert_allclose(
+        lv.canonical_leverages(np.array([1.0, -1.0, 0.3, 1.0]), np.array([20, 40, 5, 0])),
+        [-1.0, 1.0, -0.3, 1.0],
+    )
+    # rows: the convention per row
+    two = lv.canonical_leverages(np.array([[1.0, -1.0], [0.2, 0.6]]), np.array([10, 30]))
+    np.testing.assert_allclose(two, [[-1.0, 1.0], [0.6, 1.0]], atol=1e-12)
+
+
+def _two_demonstrators(good_id):
+    """20 reversed and 40 good points of sin(x), the good one labelled ``good_id``."""
+    rng = np.random.default_rng(11)
+    x = rng.uniform(-3, 3, (60, 1))
+    good = np.arange(60) >= 20
+    y = np.sin(x[:, 0]) * np.where(good, 1.0, -1.0) + 0.05 * rng.normal(size=60)
+    return x, y, np.where(good, good_id, 1 - good_id)
+
+
+@pytest.mark.parametrize("good_id", [0, 1])
+def test_the_consensus_is_at_one_whatever_its_id(good_id):
+    x, y, groups = _two_demonstrators(good_id)
+    r = lv.optimize(gp.GPParams.create(1.0, 1.0, 0.1, dtype=jnp.float64), x, y, groups, grid=11)
+    gamma = np.asarray(r.gamma)
+    assert gamma[good_id] == pytest.approx(1.0) and gamma[1 - good_id] == pytest.approx(-1.0)
+    np.testing.assert_allclose(r.gamma_per_point, gamma[groups])
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_leverages_do_not_depend_on_the_id_numbering(seed):
+    """Property: permute the ids (and the rows), the same leverage per demonstrator."""
+    x, y, groups = planted(seed, m=8)
+    G = int(groups.max()) + 1
+    params = gp.GPParams.create(1.0, 1.0, 0.1, dtype=jnp.float64)
+    base = np.asarray(lv.optimize(params, x, y, groups, grid=11).gamma)
+    rng = np.random.default_rng(100 + seed)
+    perm = rng.permutation(G)
+    rows = rng.permutation(groups.size)
+    again = lv.optimize(params, x[rows], y[rows], perm[groups][rows], grid=11)
+    np.testing.assert_allclose(np.asarray(again.gamma)[perm], base, atol=1e-6)

@@ -121,3 +121,87 @@ def test_gp_policy_without_factor_predicts_the_same(trained, policy_data, tmp_pa
     assert path.stat().st_size < full.stat().st_size
     fn2, p2, _ = policies.load(path)
     np.testing.assert_array_equal(fn2(p2, x[:9]), fn(params, x[:9]))
+
+
+def _rewrite(good, tmp_path, name, change):
+    """``good`` with its header JSON changed by ``change(meta)``."""
+    with np.load(good) as z:
+        members = {k: z[k] for k in z.files}
+    meta = json.loads(members["meta"].tobytes())
+    change(meta)
+    members["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    np.savez(tmp_path / name, **members)
+    return tmp_path / name
+
+
+def _set(path, value):
+    def change(meta):
+        *head, last = path
+        node = meta
+        for k in head:
+            node = node[k]
+        if value is KeyError:
+            del node[last]
+        else:
+            node[last] = value
+
+    return change
+
+
+CARD_CASES = {
+    "sim_params extra field": (("card", "sim_params", "wheelbase"), 2.0, "sim_params"),
+    "sim_params mistyped": (("card", "sim_params", "speed"), "fast", "sim_params.speed"),
+    "sim_params missing": (("card", "sim_params", "dt"), KeyError, "sim_params"),
+    "sim_params negative": (("card", "sim_params", "dt"), -0.1, "sim_params.dt"),
+    "params a list": (("params",), [1, 2], "params"),
+    "params a string": (("params",), "x", "params"),
+    "params bad index": (("params",), {"array": 99}, "array index"),
+    "extra a list": (("card", "extra"), [], "extra"),
+    "seed a list": (("card", "extra", "seed"), [1], "extra.seed"),
+    "runs zero": (("card", "extra", "runs"), 0, "extra.runs"),
+    "car_counts strings": (("card", "extra", "car_counts"), ["5"], "extra.car_counts"),
+    "track_length null": (("card", "extra", "track_length"), None, "extra.track_length"),
+    "version null": (("version",), None, "version"),
+    "version a string": (("version",), "1", "version"),
+    "unknown card field": (("card", "future"), 1, "unknown"),
+    "unknown header field": (("compression",), "zstd", "unknown"),
+    "card missing field": (("card", "dtype"), KeyError, "missing"),
+    "dtype unknown": (("card", "dtype"), "int8", "dtype"),
+    "feature_names a string": (("card", "feature_names"), "d_front", "feature_names"),
+    "features unknown": (("card", "features"), "lidar", "features"),
+    "feature count": (
+        ("card", "feature_names"),
+        list(sim.FEATURE_NAMES["front_back"]),
+        "4 features but feature_names has 7",
+    ),
+    "scaler length": (("card", "scaler", "mean"), [0.0] * 7, "scaler.mean has 7"),
+    "policy_fn a list": (("policy_fn",), ["apply_mlp"], "policy function"),
+    "learner empty": (("card", "learner"), "", "learner"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CARD_CASES))
+def test_every_card_field_is_validated_on_load(case, trained, policy_data, tmp_path):
+    x, y, _ = policy_data
+    fn, params = trained["bc"]
+    card = policies.make_card("bc", "front", params, x=x, y=y, extra={"seed": 0, "runs": 3})
+    good = policies.save(tmp_path / "p.npz", fn, params, card)
+    path, value, words = CARD_CASES[case]
+    bad = _rewrite(good, tmp_path, "bad.npz", _set(path, value))
+    with pytest.raises(ValueError, match=words):
+        policies.load(bad)
+
+
+def test_params_and_card_feature_counts_must_agree(trained, policy_data, tmp_path):
+    x, y, _ = policy_data
+    fn, params = trained["bc"]  # trained on 4 features
+    card = policies.make_card("bc", "front", params, x=x, y=y)
+    good = policies.save(tmp_path / "p.npz", fn, params, card)
+
+    def seven(meta):
+        meta["card"]["features"] = "front_back"
+        meta["card"]["feature_names"] = list(sim.FEATURE_NAMES["front_back"])
+        meta["card"]["scaler"] = {"mean": [0.0] * 7, "std": [1.0] * 7}
+
+    with pytest.raises(ValueError, match="take 4 features but its card lists 7"):
+        policies.load(_rewrite(good, tmp_path, "bad.npz", seven))

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from levjax._io import atomic_write
+from levjax._io import atomic_write, write_json
 
 __all__ = ["Cache", "CacheError", "check_output_dir"]
 
@@ -66,7 +66,7 @@ class Cache:
 
     def save_json(self, stage, key, obj):
         self._written.add(self.path(stage, key, ".json").name)
-        atomic_write(self.path(stage, key, ".json"), lambda f: f.write(json.dumps(obj).encode()))
+        write_json(self.path(stage, key, ".json"), obj, indent=None)
 
 
 def _read_npz(path):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import platform
 import time
 
@@ -11,7 +10,7 @@ import jax
 import numpy as np
 
 from levjax import __version__, baselines, data, policies, selection, sim
-from levjax._io import atomic_write
+from levjax._io import atomic_write, write_json
 from levjax._io import progress as progress_bar
 from levjax.experiment.cache import Cache, check_output_dir
 from levjax.experiment.config import Config
@@ -167,7 +166,7 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
     results["flow"] = flow_fields()
     results["timings"]["total_s"] = time.perf_counter() - t_start
     results["cache_hits"] = list(cache.hits)
-    atomic_write(out / "results.json", lambda f: f.write(json.dumps(results, indent=1).encode()))
+    write_json(out / "results.json", results)
     report = render_report(results)
     atomic_write(out / "report.md", lambda f: f.write(report.encode()))
     results["figures"] = []
@@ -199,7 +198,7 @@ def run_seeds(cfg: Config, seeds, out, **options) -> dict:
     out = check_output_dir(out)
     runs = {s: run(dataclasses.replace(cfg, seed=s), out / f"seed-{s}", **options) for s in seeds}
     summary = summarize_seeds(runs)
-    atomic_write(out / "summary.json", lambda f: f.write(json.dumps(summary, indent=1).encode()))
+    write_json(out / "summary.json", summary)
     text = render_seed_summary(summary)
     atomic_write(out / "summary.md", lambda f: f.write(text.encode()))
     return summary

@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from levjax import _checks, gp
+from levjax import _checks, gp, preprocessing
 from levjax.approx import RandomFeatures
 from levjax.leverage._ascent import (
     AscentOptions,
@@ -54,12 +54,19 @@ from levjax.leverage._ascent import (
     resolve_options,
 )
 from levjax.leverage._features import _optimize_features_impl
-from levjax.leverage._problem import _prepare_xy, _slots, _to_slots, _validate_groups
+from levjax.leverage._problem import (
+    _prepare_xy,
+    _slots,
+    _to_slots,
+    _validate_groups,
+    canonical,
+)
 from levjax.leverage._shard import _batched_impl, _global_call, _sharded_fn
 
 __all__ = [
     "AscentOptions",
     "LeverageResult",
+    "canonical_leverages",
     "line_search_table",
     "make_grid",
     "optimize",
@@ -93,6 +100,66 @@ class LeverageResult:
     converged: jax.Array
     params: gp.GPParams
     num_moves: jax.Array | None = None
+
+
+def canonical_leverages(gamma, counts):
+    r"""The convention that fixes what the likelihood cannot: the consensus at ``+1``.
+
+    The leveraged kernel depends on leverages only through their differences
+    (:math:`\cos(\pi/2\,(\gamma_i - \gamma_j))`, an even function), so ``γ`` and
+    ``s γ + c`` (``s = ±1``, any shift ``c`` that keeps every leverage in ``[-1, 1]``)
+    have the same log marginal likelihood: the ascent's answer is one of a family, and
+    which one it returns would depend on the order of the group ids (which group moved
+    first). This picks one member by the data alone:
+
+    1. for each sign ``s``, shift ``s γ`` so that its largest leverage is ``+1``;
+    2. keep the sign under which the **consensus** — the group with the most points (the
+       mean of the largest groups when several tie) — has the larger leverage; on a tie,
+       the larger point-weighted mean leverage; on a tie again, ``s = +1``.
+
+    So the consensus sits at ``+1`` whenever it lies at either end of the leverages (always
+    with two groups, and in every result of the ascent from all ``+1`` where it was not
+    moved), and the answer never depends on how the ids are numbered. Empty groups
+    (count 0) stay at ``+1`` and do not take part. :func:`optimize` and
+    :func:`optimize_partitions` return canonical leverages; the LML is unchanged.
+
+    Args:
+        gamma: ``(G,)`` leverages (or ``(..., G)``: the convention applies per row).
+        counts: ``(G,)`` (``(..., G)``) points per group.
+
+    Returns:
+        the canonical ``(..., G)`` leverages.
+
+    Examples:
+        A reversed demonstrator of 20 points at ``+1`` and the consensus of 40 at ``-1``
+        describe the same fit as the other way round:
+
+        >>> import numpy as np
+        >>> from levjax import leverage
+        >>> leverage.canonical_leverages(np.array([1.0, -1.0]), np.array([20, 40])).tolist()
+        [-1.0, 1.0]
+        >>> g = leverage.canonical_leverages(np.array([0.5, 0.9, -0.2]), np.array([5, 9, 5]))
+        >>> [round(float(v), 3) for v in g]
+        [0.6, 1.0, -0.1]
+    """
+    gamma = jnp.asarray(gamma)
+    counts = jnp.broadcast_to(jnp.asarray(counts), gamma.shape)
+    flat = jax.vmap(canonical)(
+        gamma.reshape(-1, gamma.shape[-1]), counts.reshape(-1, gamma.shape[-1])
+    )
+    return flat.reshape(gamma.shape)
+
+
+def _canonical_result(res: LeverageResult, g) -> LeverageResult:
+    """``res`` with its leverages in the convention of :func:`canonical_leverages`
+    (``g`` ``(..., n)`` the group ids, -1 padding)."""
+    G = res.gamma.shape[-1]
+    g = np.asarray(g)
+    counts = np.apply_along_axis(lambda r: np.bincount(r[r >= 0], minlength=G), -1, g)
+    gamma = canonical_leverages(res.gamma, counts).astype(res.gamma.dtype)
+    per_point = jnp.take_along_axis(gamma, jnp.asarray(np.maximum(g, 0)), axis=-1)
+    gpt = jnp.where(jnp.asarray(g) >= 0, per_point, jnp.ones((), gamma.dtype))
+    return res.replace(gamma=gamma, gamma_per_point=gpt.astype(res.gamma_per_point.dtype))
 
 
 def _resolve_params(params, x, y, d):
@@ -199,7 +266,7 @@ def optimize(
             :mod:`levjax.leverage._features`); ``max_iters`` then counts iterations
             (default 100), ``method``/``refresh_every`` do not apply.
         fit_points: with ``approx``, hyperparameters are fitted (exact GP, ``γ = 1``) on
-            at most this many points, evenly strided.
+            at most this many points, evenly spread (:func:`levjax.preprocessing.subsample`).
         **ascent: fields of :class:`AscentOptions` given as keywords (they replace those
             of ``options``), e.g. ``grid=11, max_iters=40``.
 
@@ -249,7 +316,7 @@ def optimize(
         options=options,
         fit_steps=fit,
     )
-    return LeverageResult(*out, num_moves=out[4])
+    return _canonical_result(LeverageResult(*out, num_moves=out[4]), g)
 
 
 def _slot_args(x, y, g, index, mmask, grid):
@@ -268,8 +335,8 @@ def _optimize_features(params, x, y, g, G, init, options, approx, fit_steps, fit
         raise ValueError(f"fit_points must be >= 2, got {fit_points}")
     jitter = gp.resolve_jitter(jitter, x.dtype)
     if fit_steps:
-        stride = max(1, x.shape[0] // int(fit_points))
-        xf, yf = x[::stride], y[::stride]
+        idx = preprocessing.subsample(x.shape[0], fit_points)
+        xf, yf = x[idx], y[idx]
         ones = jnp.ones((xf.shape[0],), x.dtype)
         params, _ = gp.fit_core(params.to_unconstrained(), xf, yf, ones, jitter, fit_steps, 0.05)
     counts = np.bincount(g, minlength=G)
@@ -289,7 +356,7 @@ def _optimize_features(params, x, y, g, G, init, options, approx, fit_steps, fit
         chunk=chunk,
         tol=tol,
     )
-    return LeverageResult(gamma[:G], gpt, lml, hist, it, done, params, moves)
+    return _canonical_result(LeverageResult(gamma[:G], gpt, lml, hist, it, done, params, moves), g)
 
 
 def optimize_partitions(
@@ -397,4 +464,4 @@ def optimize_partitions(
         out = jax.tree_util.tree_map(lambda a: a[:P], out)
     else:
         out = _batched_impl(shared, *arrays, **static)
-    return LeverageResult(*out, num_moves=out[4])
+    return _canonical_result(LeverageResult(*out, num_moves=out[4]), garr)

@@ -142,3 +142,26 @@ def _prepare_xy(x, y, lead: tuple[int, ...] = ()):
     """``x``, ``y`` validated and converted (:func:`levjax._checks.training_data`)."""
     x, y, _, _ = _checks.training_data(x, y, lead=len(lead), vectors=True)
     return x, y
+
+
+def canonical(gamma, counts, tol=1e-6):
+    """The representative of ``gamma`` ``(G,)`` that the convention picks (traceable;
+    :func:`levjax.leverage.canonical_leverages` documents it)."""
+    gamma = jnp.asarray(gamma)
+    counts = jnp.asarray(counts).astype(gamma.dtype)
+    real = counts > 0
+    big = real & (counts == jnp.max(counts))
+
+    def shifted(sign):
+        g = sign * gamma
+        top = jnp.max(jnp.where(real, g, -jnp.inf))
+        return jnp.where(real, jnp.clip(g + (1.0 - top), -1.0, 1.0), 1.0)
+
+    def score(g):
+        consensus = jnp.sum(jnp.where(big, g, 0.0)) / jnp.sum(big)
+        return consensus, jnp.sum(counts * g) / jnp.sum(counts)
+
+    plus, minus = shifted(1.0), shifted(-1.0)
+    (cp, wp), (cm, wm) = score(plus), score(minus)
+    flip = (cm > cp + tol) | ((jnp.abs(cm - cp) <= tol) & (wm > wp + tol))
+    return jnp.where(flip, minus, plus)

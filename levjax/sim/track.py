@@ -92,8 +92,13 @@ def from_segments(lengths, curvatures, name: str = "track") -> Track:
     kappa = np.asarray(curvatures, np.float64)
     if lengths.ndim != 1 or lengths.shape != kappa.shape or lengths.size == 0:
         raise ValueError("lengths and curvatures must be non-empty 1-d arrays of equal size")
+    if not np.all(np.isfinite(lengths)) or not np.all(np.isfinite(kappa)):
+        raise ValueError(
+            f"segment lengths and curvatures must be finite, got lengths {lengths.tolist()} "
+            f"and curvatures {kappa.tolist()}"
+        )
     if np.any(lengths <= 0):
-        raise ValueError("segment lengths must be positive")
+        raise ValueError(f"segment lengths must be positive, got {lengths.tolist()}")
     r_min = 1.0 / max(np.abs(kappa).max(), 1e-12)
     if r_min < 2 * NUM_LANES * LANE_WIDTH:
         raise ValueError(f"curvature radius {r_min:.1f} m is too tight for a 3-lane road")
@@ -118,7 +123,9 @@ def from_segments(lengths, curvatures, name: str = "track") -> Track:
 
 
 def straight(length: float = 1000.0) -> Track:
-    """A straight 3-lane track of the given length (m)."""
+    """A straight 3-lane track of the given length (m, positive and finite)."""
+    if not (np.isfinite(length) and length > 0):
+        raise ValueError(f"length must be positive and finite, got {length}")
     return from_segments([length], [0.0], name="straight")
 
 
@@ -128,8 +135,13 @@ def curved(length: float = 1000.0, radius: float = 150.0, lead_in: float = 100.0
 
     ``radius >= 100`` keeps 20 m/s drivable (lateral acceleration ≤ 4 m/s²).
     """
-    if radius < 100.0:
+    if not radius >= 100.0:
         raise ValueError(f"radius must be >= 100 m so that 20 m/s is drivable, got {radius}")
+    if not (np.isfinite(length) and np.isfinite(lead_in) and 0 < lead_in < length):
+        raise ValueError(
+            f"length must be finite and longer than the straight lead-in ({lead_in} m), "
+            f"got length {length}"
+        )
     arcs = max(1, int(np.ceil((length - lead_in) / radius)))
     lengths = [lead_in] + [radius] * arcs
     lengths[-1] -= sum(lengths) - length
