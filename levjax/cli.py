@@ -257,11 +257,21 @@ def _leverages(args) -> int:
     from levjax._io import write_json
 
     out = Path(args.out)
+    png = out.with_suffix(".png")
     try:
+        # every argument and output path first: nothing is computed or written for a
+        # command that would fail at its end
         if out.suffix != ".json":
             raise ValueError(f"--out must be a .json file, got {out.name!r}")
-        if min(args.max_points, args.steps, args.grid) < 1:
-            raise ValueError("--max-points, --steps and --grid must be >= 1")
+        _check_writable_file(out, "--out")
+        if not args.no_plot:
+            _check_writable_file(png, "the histogram (--out with .png)")
+        if min(args.max_points, args.steps) < 1:
+            raise ValueError("--max-points and --steps must be >= 1")
+        if args.grid < 3 or args.grid % 2 == 0:
+            raise ValueError(
+                f"--grid must be an odd number >= 3 (to hold -1, 0, +1), got {args.grid}"
+            )
         rf = None
         if args.random_features:
             if args.random_features < 2 or args.random_features % 2:
@@ -309,7 +319,7 @@ def _leverages(args) -> int:
     if not args.no_plot:
         from levjax.experiment.figures import leverage_histogram
 
-        png = leverage_histogram(result["leverage"], out.with_suffix(".png"))
+        png = leverage_histogram(result["leverage"], png)
         if png is None:
             print("matplotlib is not installed (pip install 'levjax[plot]'): no histogram")
         else:
@@ -320,7 +330,23 @@ def _leverages(args) -> int:
     return 0
 
 
+def _check_writable_file(path: Path, what: str) -> None:
+    """``path`` can be written as a file: not a folder, and its nearest existing parent is
+    a writable folder (checked without creating anything)."""
+    if path.is_dir():
+        raise ValueError(f"{what} {path} is a directory")
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"{what} {path} cannot be written ({parent} is not a writable folder)")
+
+
 def main(argv=None) -> int:
+    # XLA's C++ warnings (a warm compilation cache logs "Assume version compatibility"
+    # for every program it reads back) are not the user's business; set before jaxlib
+    # loads, and a user's own TF_CPP_MIN_LOG_LEVEL wins
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     parser = _parser()
     args = parser.parse_args(argv)
     if args.blas_threads < 0:

@@ -492,3 +492,79 @@ def test_compile_cache_is_filled_then_read_with_the_same_result(tmp_path):
     assert outs[0]["leverage"] == outs[1]["leverage"]
     hit = "Persistent compilation cache hit"
     assert hit not in logs[0] and hit in logs[1]
+
+
+def _keys_touched(names, features=None):
+    """Predicate: the policy and eval stages of ``names`` (on ``features``, default all)."""
+    return lambda k: (
+        k[0] in ("policy", "eval") and k[2] in names and (features is None or k[1] in features)
+    )
+
+
+def _key_changes():
+    """Config field -> (another valid value, which stage keys must change)."""
+    from levjax import baselines
+    from levjax.experiment import names
+
+    learner = {n: names.POLICIES[n][0] for n in names.POLICIES}
+    nets = {n for n, m in learner.items() if m in baselines.NETWORK_LEARNERS}
+    trained = nets | {n for n, m in learner.items() if m in baselines.EXPERTISE_LEARNERS}
+    paper = set(names.PAPER_RECIPE_POLICIES)
+    gp_set = {n for n in names.POLICIES if names.POLICIES[n][1] == "gp"}
+    every, none = (lambda k: True), (lambda k: False)
+    after_collect = lambda k: k[0] != "collect"  # noqa: E731
+    evals = lambda k: k[0] == "eval"  # noqa: E731
+    return {
+        "scale": ("other", none),
+        "seed": (7, every),
+        "feature_sets": (("front",), none),
+        "policies": (("knn", "bc"), none),
+        "mix": ((("safe", 13), ("inexperienced", 4), ("aggressive", 3)), every),
+        "per_demonstrator": (90, every),
+        "collect_cars": ((20,), every),
+        "noise_scale": (1.0, every),
+        "noise_time": (0.5, every),
+        "start_offset": (0.3, every),
+        "start_heading": (0.05, every),
+        "inexperienced_offset": ((0.5, 1.0), every),
+        "tie_break": ("random", every),
+        "gp_partitions": (3, _keys_touched(gp_set)),
+        "dnn_partitions": (11, every),  # the number of partitions collected
+        "track_length": (900.0, every),
+        "grid": (11, after_collect),
+        "fit_points": (900, after_collect),
+        "fit_steps": (150, after_collect),
+        "leverage_rule": ("fit", after_collect),
+        "leverage_features": (100, after_collect),
+        "hidden_front": ((128, 128), _keys_touched(trained, {"front"})),
+        "hidden_front_back": ((128, 128), _keys_touched(trained, {"front_back"})),
+        "epochs": (50, _keys_touched(trained - paper)),
+        "learning_rate": (1e-3, _keys_touched(trained - paper)),
+        "batch_size": (256, _keys_touched(trained - paper)),
+        "schedule": ("constant", _keys_touched(trained - paper)),
+        "holdout": (0.3, _keys_touched(nets - paper)),
+        "patience": (5, _keys_touched(nets - paper)),
+        "knn_k": (7, _keys_touched({"knn"})),
+        "robust_iters": (3, _keys_touched({"robust_gp"})),
+        "car_counts": ((10, 20, 30), evals),
+        "runs": (20, evals),
+        "trajectory_cars": (30, evals),
+    }
+
+
+def test_every_config_field_changes_exactly_the_stages_that_read_it():
+    from levjax.experiment import stages
+
+    base = experiment.config_for("paper")
+    changes = _key_changes()
+    assert set(changes) == {f.name for f in dataclasses.fields(base)}, "a field has no case"
+    before = stages.stage_keys(base)
+    assert len(set(before.values())) == len(before)  # no two stages share a key
+    for field, (value, touched) in changes.items():
+        assert getattr(base, field) != value, field
+        after = stages.stage_keys(dataclasses.replace(base, **{field: value}))
+        common = set(before) & set(after)
+        assert common, field
+        changed = {k for k in common if before[k] != after[k]}
+        want = {k for k in common if touched(k)}
+        assert changed == want, (field, sorted(changed ^ want))

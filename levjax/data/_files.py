@@ -41,16 +41,18 @@ def load(path) -> Demonstrations:
     stays float64 whether or not JAX's x64 mode is on; convert them yourself).
     """
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except FileNotFoundError:
-        raise
-    except Exception as err:  # zipfile / format errors: truncated or not an npz
-        raise ValueError(f"{path}: not a readable levjax demonstrations file ({err})") from None
+    data = _read_npz(path, "a readable levjax demonstrations file")
     version = data.get("schema_version")
-    if version is None or int(version) not in (1, SCHEMA_VERSION):
-        raise ValueError(f"{path}: schema_version {version} is not 1 or {SCHEMA_VERSION}")
+    if (
+        version is None
+        or version.shape != ()
+        or version.dtype.kind not in "iu"
+        or int(version) not in (1, SCHEMA_VERSION)
+    ):
+        shown = "missing" if version is None else f"{version.dtype}{version.shape} {version!r:.40}"
+        raise ValueError(
+            f"{path}: schema_version must be the integer 1 or {SCHEMA_VERSION}, got {shown}"
+        )
     for name, kind in _FIELDS.items():
         if name not in data:
             raise ValueError(f"{path}: missing field {name!r}")
@@ -65,6 +67,10 @@ def load(path) -> Demonstrations:
             raise ValueError(f"{path}: {name} must have shape {lead}, got {data[name].shape}")
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
         raise ValueError(f"{path}: x or y holds NaN or inf")
+    if "mode_names" in data and (
+        data["mode_names"].dtype.kind != "U" or data["mode_names"].ndim != 1
+    ):
+        raise ValueError(f"{path}: mode_names must be a 1-d array of strings")
     names = tuple(str(n) for n in data["mode_names"]) if "mode_names" in data else BUILTIN_NAMES
     if data["mode"].size and not 0 <= int(data["mode"].min()) <= int(data["mode"].max()) < len(
         names
@@ -91,6 +97,21 @@ class Table(NamedTuple):
     labels: np.ndarray
 
 
+def _read_npz(path: Path, what: str) -> dict:
+    """Every array of an ``.npz`` file, without pickle; ``FileNotFoundError`` for a missing
+    file, a one-line ``ValueError`` for anything else that is not such a file."""
+    if not path.is_file():
+        if path.exists():
+            raise ValueError(f"{path}: not a file")
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except Exception as err:  # zipfile, format and pickle refusals: not an .npz we read
+        kind = "a pickle or not a NumPy file" if "pickle" in str(err) else type(err).__name__
+        raise ValueError(f"{path}: not {what} (.npz archive; this is {kind})") from None
+
+
 def _columns(names, prefix):
     cols = sorted(
         (n for n in names if n.startswith(prefix) and n[len(prefix) :].isdigit()),
@@ -105,8 +126,13 @@ def _columns(names, prefix):
 
 
 def _read_csv(path: Path):
-    with path.open(newline="") as f:
-        rows = list(csv.reader(f))
+    # utf-8-sig: a byte-order mark (as spreadsheets write it) is not part of the first
+    # column's name; newline="": the csv module reads CRLF and LF line endings alike
+    try:
+        with path.open(newline="", encoding="utf-8-sig") as f:
+            rows = list(csv.reader(f))
+    except (UnicodeDecodeError, csv.Error) as err:
+        raise ValueError(f"{path}: not a readable UTF-8 CSV file ({err})") from None
     if not rows:
         raise ValueError(f"{path}: empty file")
     header = [h.strip() for h in rows[0]]
@@ -129,18 +155,58 @@ def _read_csv(path: Path):
                 f"{path}: a value in {cols[0]}..{cols[-1]} is not a number ({err})"
             ) from None
 
-    demo = np.array([r[idx["demonstrator"]].strip() for r in body])
-    if demo.size and all(_is_int(v) for v in demo):
-        demo = demo.astype(np.int64)
-    return floats(xc), floats(yc), demo
+    raw = [r[idx["demonstrator"]].strip() for r in body]
+    blank = [i + 2 for i, v in enumerate(raw) if not v]
+    if blank:
+        raise ValueError(f"{path}: line {blank[0]} has no demonstrator id")
+    return floats(xc), floats(yc), _parse_ids(path, raw)
 
 
-def _is_int(v: str) -> bool:
+def _parse_ids(path, raw: list[str]) -> np.ndarray:
+    """CSV demonstrator ids: integers when every id is one (then ``"1"`` and ``"01"``
+    would be one demonstrator: an error naming both), strings otherwise."""
     try:
-        int(v)
+        values = [int(v) for v in raw]
     except ValueError:
-        return False
-    return True
+        return np.array(raw)
+    spelled: dict[int, str] = {}
+    for v, s in zip(values, raw, strict=True):
+        if spelled.setdefault(v, s) != s:
+            raise ValueError(
+                f"{path}: demonstrator ids {spelled[v]!r} and {s!r} are the same number; "
+                "write each demonstrator's id one way"
+            )
+    big = [s for v, s in zip(values, raw, strict=True) if not -(2**63) <= v < 2**63]
+    if big:
+        raise ValueError(f"{path}: demonstrator id {big[0]} is out of the 64-bit integer range")
+    return np.array(values, np.int64)
+
+
+def _check_ids(path, demo: np.ndarray) -> np.ndarray:
+    """An ``.npz`` file's demonstrator ids: integers, strings, or integral floats; NaN,
+    inf, blank strings and other dtypes are errors."""
+    if demo.dtype.kind in "iu":
+        return demo
+    if demo.dtype.kind == "b":
+        return demo.astype(np.int64)
+    if demo.dtype.kind == "f":
+        if not np.all(np.isfinite(demo)):
+            raise ValueError(f"{path}: demonstrator holds NaN or inf ids")
+        if not np.all(demo == np.round(demo)) or np.any(np.abs(demo) >= 2**63):
+            raise ValueError(
+                f"{path}: demonstrator ids must be integers or strings, got {demo.dtype}"
+            )
+        return demo.astype(np.int64)
+    if demo.dtype.kind in "US":
+        text = np.char.strip(demo.astype(np.str_))
+        if np.any(text == ""):
+            raise ValueError(
+                f"{path}: demonstrator holds blank ids (row {int(np.argmax(text == ''))})"
+            )
+        return text
+    raise ValueError(
+        f"{path}: demonstrator ids must be integers or strings, got dtype {demo.dtype}"
+    )
 
 
 def load_table(path) -> Table:
@@ -172,21 +238,18 @@ def load_table(path) -> Table:
     if path.suffix == ".csv":
         x, y, demo = _read_csv(path)
     elif path.suffix == ".npz":
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                arrays = {k: z[k] for k in z.files}
-        except Exception as err:
-            raise ValueError(f"{path}: not a readable .npz file ({type(err).__name__})") from None
+        arrays = _read_npz(path, "a readable .npz file")
         missing = [k for k in ("x", "y", "demonstrator") if k not in arrays]
         if missing:
             raise ValueError(f"{path}: missing arrays {missing} (have {sorted(arrays)})")
         x, y, demo = arrays["x"], arrays["y"], arrays["demonstrator"]
         if "schema_version" in arrays and x.ndim == 3:
             return _partitioned(path, load(path))
+        demo = _check_ids(path, demo)
         if y.ndim == 1:
             y = y[:, None]
         for name, a in (("x", x), ("y", y)):
-            if a.ndim != 2 or not np.issubdtype(a.dtype, np.number):
+            if a.ndim != 2 or a.dtype.kind not in "biuf":
                 raise ValueError(f"{path}: {name} must be a 2-d numeric array, got shape {a.shape}")
         x, y = x.astype(np.float64), y.astype(np.float64)
     else:

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from levjax import sim
+from levjax._io import atomic_write
 from levjax.experiment.names import LABELS, TRACKS
 
 __all__ = [
@@ -67,8 +68,7 @@ def all_figures(results: dict, out) -> list[str]:
     names = []
     for fn in (flow_figure, leverage_figure, metrics_figure, trajectory_figure):
         fig, name = fn(results, plt)
-        fig.savefig(out / name, dpi=110, bbox_inches="tight")
-        plt.close(fig)
+        _save(fig, plt, out / name)
         names.append(name)
     return names
 
@@ -93,10 +93,18 @@ def leverage_histogram(leverages, path, labels=None) -> Path | None:
     ax.set_xlabel("leverage γ (1 = agrees with the consensus, 0 = ignored, < 0 = opposed)")
     ax.set_ylabel("demonstrators")
     ax.set_title(f"leverages of {g.size} demonstrators")
-    path = Path(path)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return _save(fig, plt, Path(path))
+
+
+def _save(fig, plt, path: Path) -> Path:
+    """``fig`` as a PNG at ``path``, written atomically (an old figure stays whole until
+    the new one is complete), then closed."""
+    try:
+        return atomic_write(
+            path, lambda f: fig.savefig(f, format="png", dpi=110, bbox_inches="tight")
+        )
+    finally:
+        plt.close(fig)
 
 
 def flow_figure(results, plt):

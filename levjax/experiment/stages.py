@@ -30,6 +30,8 @@ __all__ = [
     "leverage_summary",
     "make_tracks",
     "policy_card",
+    "policy_options",
+    "stage_keys",
     "train_policy",
 ]
 
@@ -62,9 +64,8 @@ def collect_options(cfg: Config) -> dict:
     )
 
 
-def collect_stage(cfg: Config, features: str, tracks, cache: Cache, log):
-    """Demonstrations ``(P, n, ...)`` following :func:`collection_plan`."""
-    key = _digest(
+def _collect_key(cfg: Config, features: str) -> str:
+    return _digest(
         [
             "collect",
             cfg.seed,
@@ -77,6 +78,48 @@ def collect_stage(cfg: Config, features: str, tracks, cache: Cache, log):
             sorted(collect_options(cfg).items()),
         ]
     )
+
+
+def _leverage_key(cfg: Config, demos_key: str) -> str:
+    return _digest(
+        [
+            "leverage",
+            demos_key,
+            cfg.grid,
+            cfg.fit_points,
+            cfg.fit_steps,
+            cfg.leverage_rule,
+            # (absent for the default, so caches of the exact estimate stay valid)
+            *([f"features={cfg.leverage_features}"] if cfg.leverage_features else []),
+            # leverages in the convention of leverage.canonical_leverages
+            "canonical",
+        ]
+    )
+
+
+def stage_keys(cfg: Config) -> dict:
+    """The cache key of every stage the pipeline runs for ``cfg``: ``("collect", f)``,
+    ``("leverage", f)``, ``("policy", f, name)`` (trained networks and ILEED's expertise)
+    and ``("eval", f, name)`` for every feature set ``f`` and policy ``name``.
+
+    Each key hashes exactly the options its stage reads (and the key of the stage it
+    reads from), so changing a :class:`Config` field recomputes the stages that depend
+    on it and no others (tests/test_experiment.py changes every field in turn).
+    """
+    keys = {}
+    for f in cfg.feature_sets:
+        keys["collect", f] = _collect_key(cfg, f)
+        keys["leverage", f] = lev = _leverage_key(cfg, keys["collect", f])
+        for name in cfg.policies:
+            if _is_network(name):
+                keys["policy", f, name] = _policy_key(cfg, f, name, lev)
+            keys["eval", f, name] = _eval_key(cfg, lev, f, name)
+    return keys
+
+
+def collect_stage(cfg: Config, features: str, tracks, cache: Cache, log):
+    """Demonstrations ``(P, n, ...)`` following :func:`collection_plan`."""
+    key = _collect_key(cfg, features)
     demos = cache.load("demos", key, ".npz", data.load)
     if demos is not None:
         return demos, key
@@ -119,18 +162,7 @@ def _leverage_approx(cfg: Config):
 
 def leverage_stage(cfg: Config, features: str, demos, demos_key, cache: Cache):
     """Standardise, fit hyperparameters once, optimise all partitions' leverages."""
-    key = _digest(
-        [
-            "leverage",
-            demos_key,
-            cfg.grid,
-            cfg.fit_points,
-            cfg.fit_steps,
-            cfg.leverage_rule,
-            # (absent for the default, so caches of the exact estimate stay valid)
-            *([f"features={cfg.leverage_features}"] if cfg.leverage_features else []),
-        ]
-    )
+    key = _leverage_key(cfg, demos_key)
     fields = ("gamma", "lml", "num_iters", "mean", "std", "cv_scores", "cv_best")
     hit = cache.load_npz("leverage", key)
     if hit is not None:
@@ -275,11 +307,30 @@ def _stopping_options(cfg: Config, name: str) -> dict:
     return {"holdout": cfg.holdout, "patience": cfg.patience}
 
 
+def _is_network(name: str) -> bool:
+    mk = POLICIES[name][0]
+    return mk in baselines.NETWORK_LEARNERS or mk in baselines.EXPERTISE_LEARNERS
+
+
+def policy_options(cfg: Config, features: str, name: str) -> dict:
+    """Exactly the :class:`Config` options the training of pipeline policy ``name``
+    reads (beyond its data): what its cache keys hash."""
+    mk = POLICIES[name][0]
+    if _is_network(name):
+        stop = _stopping_options(cfg, name)
+        return _net_options(cfg, features, name) | (stop if stop["holdout"] else {})
+    return {"knn": {"k": cfg.knn_k}, "robust_gp": {"iters": cfg.robust_iters}}.get(mk, {})
+
+
 def _policy_key(cfg: Config, features: str, name: str, lev_key: str) -> str:
     """Cache key of a trained network policy (and of ILEED's expertise)."""
-    stop = _stopping_options(cfg, name)
-    opts = _net_options(cfg, features, name)
-    return _digest(["policy", lev_key, name, opts, stop if stop["holdout"] else {}, cfg.seed])
+    opts = policy_options(cfg, features, name)
+    return _digest(["policy", lev_key, name, _partitions(cfg, name), opts, cfg.seed])
+
+
+def _partitions(cfg: Config, name: str) -> int:
+    """How many partitions policy ``name`` trains on (its training set)."""
+    return cfg.gp_partitions if POLICIES[name][1] == "gp" else cfg.dnn_partitions
 
 
 def train_policy(cfg: Config, features: str, name: str, demos, lev, lev_key, cache: Cache, log):
@@ -403,24 +454,18 @@ def evaluate_stage(cfg, features, fn, policy, tracks):
 
 
 def _eval_key(cfg, lev_key, features, name):
-    mk, which = POLICIES[name]
-    parts = cfg.gp_partitions if which == "gp" else cfg.dnn_partitions
-    net = (
-        [*_net_options(cfg, features, name).values(), *_stopping_options(cfg, name).values()]
-        if mk in baselines.NETWORK_LEARNERS
-        else [cfg.knn_k, cfg.robust_iters]
-    )
     return _digest(
         [
             "eval",
             lev_key,
             name,
-            parts,
-            net,
+            _partitions(cfg, name),
+            policy_options(cfg, features, name),
             cfg.seed,
             list(cfg.car_counts),
             cfg.runs,
             cfg.trajectory_cars,
             "example: the first grid run",
+            "scores with non_finite",
         ]
     )
