@@ -251,3 +251,51 @@ def test_load_table_rejects_bad_npz(tmp_path):
     (tmp_path / "c.txt").write_text("demonstrator,x0,y0\n")
     with pytest.raises(ValueError, match="unknown file type"):
         data.load_table(tmp_path / "c.txt")
+
+
+def marker(params, features, key=None, step=None, episode_key=None, episode=None):
+    """Steers by its episode: 0.01 rad per episode index plus a per-episode draw."""
+    theta = 0.01 * episode + 0.001 * jax.random.uniform(episode_key)
+    return jnp.stack([jnp.cos(theta), jnp.sin(theta)])
+
+
+def test_step_info_passes_the_episode_key_and_index():
+    scen = sim.sample_scenarios(jax.random.PRNGKey(0), 3, 0, sim.straight(200.0))
+    keys = jax.random.split(jax.random.PRNGKey(1), 3)
+    traj = sim.rollout_batch(
+        marker, None, scen, sim.straight(200.0), keys=keys, horizon=20, step_info=True
+    )
+    th = np.arctan2(np.asarray(traj.actions[..., 1]), np.asarray(traj.actions[..., 0]))
+    assert np.ptp(th, axis=1).max() < 1e-12  # one value for the whole episode
+    np.testing.assert_array_equal(np.floor(th[:, 0] / 0.01 + 1e-9), [0, 1, 2])
+    frac = th[:, 0] - 0.01 * np.arange(3)
+    assert np.unique(np.round(frac, 9)).size == 3  # each episode its own key
+    # the old two-keyword signature still works beside it
+    sim.rollout_batch(
+        weaver, {"amp": 0.1}, scen, sim.straight(200.0), keys=keys, horizon=5, step_info=True
+    )
+    # collect: the index runs over each demonstrator's own episodes; episodes= sets them
+    dm = data.Demonstrator("marker", marker, {"unused": jnp.zeros(2)}, step_info=True)
+    d = data.collect(
+        jax.random.PRNGKey(2),
+        sim.straight(300.0),
+        {},
+        per_demonstrator=60,
+        num_cars=0,
+        demonstrators=[dm],
+        episodes=3,
+    )
+    th = np.arctan2(np.asarray(d.y[:, 1]), np.asarray(d.y[:, 0])).reshape(2, 60)
+    assert [sorted(set(np.floor(t / 0.01 + 1e-9).astype(int).tolist())) for t in th] == [
+        [0, 1, 2],
+        [0, 1, 2],
+    ]
+    with pytest.raises(ValueError, match="episodes"):
+        data.collect(
+            jax.random.PRNGKey(2),
+            sim.straight(300.0),
+            MIX,
+            per_demonstrator=5,
+            num_cars=(2, 4),
+            episodes=1,
+        )

@@ -58,13 +58,17 @@ class Demonstrator:
         policy_fn: ``policy_fn(params, features) -> (cos θ, sin θ)`` as for
             :func:`levjax.sim.rollout`, or with ``step_info=True``
             ``policy_fn(params, features, key=..., step=...)``: a fresh PRNG key and the
-            step index every step (for random or time-dependent drivers).
+            step index every step (for random or time-dependent drivers); a
+            ``policy_fn`` that also takes ``episode_key`` and ``episode`` gets the
+            episode's own key and its index among this demonstrator's episodes (for a
+            choice that holds for a stretch of an episode; :func:`levjax.sim.rollout`).
         params: a pytree whose leaves have a leading axis ``D``: one entry per
             demonstrator of this type (the same ``D`` demonstrators drive in every
             partition, each in its own scenarios).
         noise: execution-noise standard deviation (rad), a scalar or ``(D,)``; it is
             multiplied by ``noise_scale`` like the built-in drivers' own levels.
-        step_info: pass ``key`` and ``step`` to ``policy_fn``.
+        step_info: pass ``key`` and ``step`` (and ``episode_key``, ``episode``) to
+            ``policy_fn``.
     """
 
     mode: str
@@ -102,9 +106,10 @@ def _episodes(per_demonstrator: int, num_counts: int = 1) -> int:
     return max(4, math.ceil(per_demonstrator / 20), int(num_counts))
 
 
-def _drive(fn, params, scen, keys, exec_noise, *, track, sim_params, rho, features, T, info):
+def _drive(fn, params, scen, keys, exec_noise, *, track, sim_params, rho, features, T, E, info):
     """One rollout per demonstrator-episode: params, scenarios, keys and noise levels
-    all batched on their leading axis."""
+    all batched on their leading axis (demonstrator-major: row ``d * E + e`` is episode
+    ``e`` of demonstrator ``d``)."""
     return sim.rollout_batch(
         fn,
         params,
@@ -118,6 +123,7 @@ def _drive(fn, params, scen, keys, exec_noise, *, track, sim_params, rho, featur
         policy_axis=0,
         horizon=T,
         step_info=info,
+        episodes=jnp.arange(keys.shape[0], dtype=jnp.int32) % E,
     )
 
 
@@ -140,7 +146,7 @@ def _collect_core(key, scen, scen_c, track, sim_params, noise, custom, *, groups
     """One partition. ``scen`` holds the built-in drivers' ``D * E`` scenarios, ``scen_c``
     the user-defined ones' (sampled outside: their count is static)."""
     mix, per, E, offset, tie = (static.pop(k) for k in ("mix", "per", "E", "offset", "tie"))
-    drive = partial(_drive, track=track, sim_params=sim_params, rho=noise[1], **static)
+    drive = partial(_drive, track=track, sim_params=sim_params, rho=noise[1], E=E, **static)
     k_drv, k_noise, k_pick = jax.random.split(key, 3)
     xs, ys, modes, oks = [], [], [], []
     if mix:
@@ -252,6 +258,7 @@ def collect_partitions(
     noise_scale: float = 1.0,
     noise_time: float = 0.0,
     sim_params: sim.SimParams = sim.DEFAULT_PARAMS,
+    episodes: int | None = None,
 ) -> Demonstrations:
     """``num_partitions`` independent data sets (the paper's 20 x 2,000), in one call.
 
@@ -278,6 +285,11 @@ def collect_partitions(
             an AR(1) process with ``ρ = exp(-dt / noise_time)`` (see
             :func:`levjax.sim.rollout`).
         sim_params: simulator constants.
+        episodes: episodes each demonstrator drives (its samples are drawn uniformly
+            from all their active steps); default ``max(4, per_demonstrator / 20,
+            len(num_cars))``. Raise it when episodes end early (a collision or leaving
+            the road) and a demonstrator would drive fewer than ``per_demonstrator``
+            steps; at least one per car count.
 
     Each partition has its own built-in demonstrators (ids ``0..D-1`` local to it; the
     user-defined ones follow them). Returns :class:`Demonstrations` with a leading
@@ -316,7 +328,14 @@ def collect_partitions(
         groups.append((dm.policy_fn, bool(dm.step_info), n, names.index(dm.mode)))
         custom.append((dm.params, sd))
     P = int(num_partitions)
-    E = _episodes(int(per_demonstrator), len(counts))
+    if episodes is None:
+        E = _episodes(int(per_demonstrator), len(counts))
+    elif int(episodes) != episodes or int(episodes) < len(counts):
+        raise ValueError(
+            f"episodes must be an integer >= {len(counts)} (one per car count), got {episodes}"
+        )
+    else:
+        E = int(episodes)
     k_sc, k = jax.random.split(key)
     start = (start_offset, start_heading)
     scen = _scenarios(k_sc, P, D, E, counts, track, *start) if D else None
@@ -341,5 +360,8 @@ def collect_partitions(
         groups=tuple(groups),
     )
     if not bool(jnp.all(enough)):
-        raise RuntimeError("a demonstrator ended its episodes before driving enough steps")
+        raise RuntimeError(
+            f"a demonstrator ended its {E} episodes before driving {per_demonstrator} steps "
+            "(its episodes end early: pass a larger episodes=)"
+        )
     return demos.replace(mode_names=names)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from functools import partial
 
@@ -47,6 +48,7 @@ def rollout(
     noise_corr=0.0,
     horizon: int | None = None,
     step_info: bool = False,
+    episode=0,
 ) -> Trajectory:
     """Drive one episode with ``policy_fn(policy_params, features) -> (cos, sin)``.
 
@@ -71,7 +73,14 @@ def rollout(
             fresh PRNG key ``k_t`` and the step index ``t`` every step (random or
             time-dependent policies; the built-in policies accept and ignore both).
             ``k_t`` is independent of the execution noise and derived from ``key``
-            (or from ``PRNGKey(0)`` when ``key`` is None).
+            (or from ``PRNGKey(0)`` when ``key`` is None). A ``policy_fn`` that also
+            takes ``episode_key`` and ``episode`` keywords (or ``**kwargs``) gets the
+            episode's own PRNG key (the same at every step of the episode, independent
+            of ``k_t`` and of the noise) and ``episode``: a choice that must hold for a
+            stretch of the episode (a drift lasting a second) is drawn from it.
+        episode: the episode's index (an int or a traced scalar), passed on as
+            ``episode`` with ``step_info`` (:func:`rollout_batch` numbers its batch;
+            :func:`levjax.data.collect_partitions` numbers each demonstrator's episodes).
 
     Returns:
         :class:`Trajectory` with ``T`` steps.
@@ -95,12 +104,20 @@ def rollout(
 
     rho = jnp.asarray(noise_corr, dtype)
     stations = _lane_stations(scenario)  # sorted once: the cars are static
+    per_episode = {}
+    if step_info and _takes_episode(policy_fn):
+        base = jax.random.PRNGKey(0) if key is None else key
+        per_episode = dict(
+            episode_key=jax.random.fold_in(base, 2), episode=jnp.asarray(episode, jnp.int32)
+        )
 
     def body(carry, inputs):
         (state, prev, near), (k, t) = carry, inputs
         feat = _features_near(state, near, params, features)
         if step_info:
-            act = policy_fn(policy_params, feat, key=jax.random.fold_in(k, 1), step=t)
+            act = policy_fn(
+                policy_params, feat, key=jax.random.fold_in(k, 1), step=t, **per_episode
+            )
         else:
             act = policy_fn(policy_params, feat)
         act = jnp.asarray(act, dtype)
@@ -137,6 +154,18 @@ def rollout(
     return Trajectory(*outs)
 
 
+def _takes_episode(fn) -> bool:
+    """Whether ``fn`` accepts the ``episode_key`` and ``episode`` keywords."""
+    try:
+        sig = inspect.signature(fn)
+    except (TypeError, ValueError):  # a builtin or C callable: the documented minimum only
+        return False
+    ps = sig.parameters.values()
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in ps):
+        return True
+    return {"episode_key", "episode"} <= set(sig.parameters)
+
+
 def rollout_batch(
     policy_fn: PolicyFn,
     policy_params,
@@ -151,18 +180,21 @@ def rollout_batch(
     policy_axis: int | None = None,
     horizon: int | None = None,
     step_info: bool = False,
+    episodes=None,
 ) -> Trajectory:
     """:func:`rollout` vmapped over a batch of scenarios (leading axis ``B``).
 
     ``keys`` ``(B, 2)`` gives each rollout its own noise, and ``exec_noise`` may be a
     ``(B,)`` array (each rollout its own noise level); ``policy_axis=0`` also batches
     ``policy_params`` (e.g. one trained network per seed, one demonstrator per rollout).
+    ``episodes`` ``(B,)`` are the episode indices passed with ``step_info`` (default
+    ``arange(B)``).
     Returns a :class:`Trajectory` with leading axes ``(B, T)``. Jit it at the call site
     (``jax.jit(rollout_batch, static_argnums=(0,), static_argnames=("features",))``) or use
     :func:`make_batched_rollout`.
     """
 
-    def one(pp, sc, k, sd):
+    def one(pp, sc, k, sd, ep):
         return rollout(
             policy_fn,
             pp,
@@ -175,15 +207,19 @@ def rollout_batch(
             noise_corr=noise_corr,
             horizon=horizon,
             step_info=step_info,
+            episode=ep,
         )
 
     noise_axis = 0 if jnp.ndim(exec_noise) else None
+    B = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
+    episodes = jnp.arange(B, dtype=jnp.int32) if episodes is None else jnp.asarray(episodes)
     if keys is None:
         return jax.vmap(
-            lambda pp, sc, sd: one(pp, sc, None, sd), in_axes=(policy_axis, 0, noise_axis)
-        )(policy_params, scenarios, exec_noise)
-    in_axes = (policy_axis, 0, 0, noise_axis)
-    return jax.vmap(one, in_axes=in_axes)(policy_params, scenarios, keys, exec_noise)
+            lambda pp, sc, sd, ep: one(pp, sc, None, sd, ep),
+            in_axes=(policy_axis, 0, noise_axis, 0),
+        )(policy_params, scenarios, exec_noise, episodes)
+    in_axes = (policy_axis, 0, 0, noise_axis, 0)
+    return jax.vmap(one, in_axes=in_axes)(policy_params, scenarios, keys, exec_noise, episodes)
 
 
 def make_batched_rollout(
