@@ -4,9 +4,17 @@ tests that need one."""
 
 import os
 
-import jax
-import numpy as np
-import pytest
+# XLA's backend optimisations (LLVM) cost far more compile time than the tests' small
+# programs gain from them: measured, tests/test_sim.py 199 s -> 128 s on 2 cores. The
+# tests' tolerances hold for any code generation (they are derived for other CPUs' vector
+# widths and reduction orders too). Set before jax loads; subprocesses inherit it.
+_FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 # Tests call the levjax command in this process: no persistent compilation cache for the

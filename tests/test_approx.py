@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from levjax import approx, gp, kernels
+from levjax import approx, baselines, gp, kernels
 from levjax import leverage as lv
 from levjax.approx._blr import _lml_from_stats, _stats
 from levjax.leverage import _blocks, _features, _problem
@@ -223,3 +223,40 @@ def test_recipe_estimates_all_partitions_in_one_model():
         est.params, z.reshape(-1, 2), (y - est.y_mean).reshape(-1, 2), dense, approx=rf, grid=11
     )
     np.testing.assert_allclose(est.gamma.reshape(-1)[present], direct.gamma, atol=1e-12)
+
+
+def test_the_streamed_qr_factor_is_the_precision_cholesky():
+    """The float32 route's factor (a QR of [I; Ψ/σ] over chunks) equals the Cholesky of
+    the normal-equation precision, checked in float64 where both are accurate."""
+    from functools import partial
+
+    from levjax.approx import _blr, feature_map, frequencies
+    from levjax.kernels import leverage_factor
+
+    rng = np.random.default_rng(4)
+    x = jnp.asarray(rng.normal(size=(50, 2)))
+    y2 = jnp.asarray(rng.normal(size=(50, 2)))
+    u = leverage_factor(jnp.asarray(rng.uniform(-1, 1, 50)))
+    params = gp.GPParams.create(1.0, 0.9, 0.3, dtype=jnp.float64)
+    rf = approx.RandomFeatures(jax.random.key(1), num_features=16)
+    feat = partial(feature_map, params, frequencies(rf, 2, jnp.float64))
+    mask = jnp.ones(50, bool)
+    nv = gp.noise_variance(params, 1e-10)
+    st = _blr._stats(feat, x, y2, u[:, 0], u[:, 1], mask, 16)
+    lam = _blr._precision(st, nv)
+    chol = _blr._qr_factor(feat, x, u[:, 0], u[:, 1], mask, nv, 16)  # 4 chunks, padded
+    np.testing.assert_allclose(chol @ chol.T, lam, rtol=1e-10, atol=1e-10 * float(lam.max()))
+    np.testing.assert_allclose(chol, jnp.linalg.cholesky(lam), rtol=1e-8, atol=1e-10)
+
+
+def test_float32_posterior_with_a_tiny_noise_level():
+    """Noise-free outputs: the fitted noise is ~5e-5, Λ's entries ~4e7; the normal
+    equations' float32 Cholesky fails there, the QR route does not."""
+    with jax.enable_x64(False):
+        x = jnp.linspace(-1.0, 1.0, 60)[:, None]
+        y = jnp.concatenate([jnp.cos(x), jnp.sin(x)], axis=1)
+        gamma = jnp.where(jnp.arange(60) < 45, 1.0, -1.0)
+        pol = baselines.leveraged_gp_rf_policy(x, gamma[:, None] * y, gamma, num_features=200)
+        out = baselines.apply_feature_gp(pol, x)
+        assert out.dtype == jnp.float32
+        np.testing.assert_allclose(out, y, atol=0.05)

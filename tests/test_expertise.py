@@ -2,6 +2,7 @@
 expert and noisy data, vmap over seeds == one seed at a time, bad input raises."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -41,10 +42,19 @@ def test_ileed_recovers_planted_expertise(ileed_fit):
     assert np.median(err) < 0.05
 
 
-def test_ileed_vmapped_equals_one_seed_at_a_time(ileed_fit):
-    x, y, g, _, res = ileed_fit
-    one = expertise.train_ileed(jax.random.split(jax.random.PRNGKey(0), 2)[1], x, y, g, **OPTS)
-    np.testing.assert_allclose(one.expertise, res.expertise[1], rtol=1e-4, atol=1e-5)
+def test_ileed_vmapped_equals_one_seed_at_a_time():
+    """In float64 and 30 epochs: the batched and the single program differ by reduction
+    order only (~1e-16 relative per operation, amplified by training to at most 6e-14
+    here, measured with the CPU's own and with SSE4.2-only code); in float32 over 300
+    epochs the same comparison differed by 18 % on another CPU (vector width), so
+    equality is checked where it can hold, with a bound far above the measurement."""
+    x, y, g, _ = planted(40)
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    kw = dict(hidden=(16,), epochs=30, dtype=jnp.float64)
+    both = expertise.train_ileed(keys, x, y, g, **kw)
+    one = expertise.train_ileed(keys[1], x, y, g, **kw)
+    np.testing.assert_allclose(one.expertise, both.expertise[1], rtol=1e-8)
+    np.testing.assert_allclose(one.loss, both.loss[1], rtol=1e-8)
 
 
 def test_dwbc_discriminator_separates_expert_from_noise():

@@ -113,14 +113,24 @@ def test_training_fits_smooth_function(problem, trained):
     assert err < 0.02
 
 
-def test_vmapped_seeds_equal_separate_training(problem, trained):
+def test_vmapped_seeds_equal_separate_training(problem):
+    """vmap over seeds == one seed at a time (and chunked epochs == one scan).
+
+    In float64: the batched and the single program reduce in different orders (vector
+    width, batching), a relative difference of ~1e-16 per operation, which training
+    amplifies (measured: at most 6e-16 after these 40 epochs, with the CPU's own and with
+    SSE4.2-only code); float32 would start at 1e-7 and reach percent-level differences
+    over hundreds of epochs on another CPU, so the equality is checked where it can hold,
+    with a bound far above the measurement."""
     x, y = problem
-    keys, policies, hist = trained
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    kw = dict(hidden=HIDDEN, epochs=40, batch_size=64, dtype=jnp.float64)
+    policies, hist = nn.train(keys, x, y, **kw)
     for i in range(2):
-        pol, h = nn.train(keys[i], x, y, hidden=HIDDEN, epochs=300, batch_size=64, chunk=100)
-        np.testing.assert_allclose(h, hist[i], rtol=1e-4, atol=1e-6)
+        pol, h = nn.train(keys[i], x, y, chunk=15, **kw)
+        np.testing.assert_allclose(h, hist[i], rtol=1e-8)
         out_v = nn.apply_mlp(jax.tree_util.tree_map(lambda a, i=i: a[i], policies), x)
-        np.testing.assert_allclose(nn.apply_mlp(pol, x), out_v, rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(nn.apply_mlp(pol, x), out_v, rtol=1e-8, atol=1e-10)
 
 
 def test_full_batch_and_raw_inputs(problem):

@@ -567,8 +567,14 @@ def test_scenario_layouts_are_unchanged():
             start_offset=0.5,
             start_heading=0.1,
         )
-        for f in ("car_s", "car_lane", "car_valid", "start_lane", "start_d", "start_psi"):
+        for f in ("car_lane", "car_valid", "start_lane"):
             np.testing.assert_array_equal(np.asarray(getattr(sc, f)), gold[f"{case}-{f}"], case)
+        # positions and poses are uniform draws scaled to their ranges: multiply-adds,
+        # whose last bit depends on whether the CPU (and XLA) fuse them (FMA): 2 ulp
+        for f in ("car_s", "start_d", "start_psi"):
+            want = gold[f"{case}-{f}"]
+            tol = 2 * np.spacing(np.abs(want).max(initial=1.0))
+            np.testing.assert_allclose(np.asarray(getattr(sc, f)), want, rtol=0, atol=tol)
 
 
 @pytest.mark.parametrize("make", [sim.straight, sim.curved])

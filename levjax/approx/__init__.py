@@ -24,8 +24,8 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from levjax import _checks, gp
-from levjax.approx._blr import _lml_from_stats, _stats, _weights
+from levjax import _checks, gp, linalg
+from levjax.approx._blr import _lml_from_factor, _precision, _qr_factor, _stats, _weights
 from levjax.approx._features import RandomFeatures, feature_map, frequencies
 from levjax.kernels import leverage_factor
 
@@ -74,12 +74,20 @@ def _prepare(params, x, y, gamma, approx):
 
 
 def _core_stats(params, x, y2, gamma, approx, jitter):
+    """Frequencies, statistics, noise variance and the factor of the weight precision:
+    a Cholesky of the normal equations in float64, a streamed QR otherwise (float32:
+    :func:`levjax.approx._blr._qr_factor` says why)."""
     omega = frequencies(approx, x.shape[1], x.dtype)
     u = leverage_factor(gamma).astype(x.dtype)
     mask = jnp.ones(x.shape[:1], bool)
     featurize = partial(feature_map, params, omega)
     st = _stats(featurize, x, y2, u[:, 0], u[:, 1], mask, approx.chunk_points)
-    return omega, st, gp.noise_variance(params, jitter)
+    nv = gp.noise_variance(params, jitter)
+    if jnp.dtype(x.dtype) == jnp.float64:
+        chol = linalg.cholesky(_precision(st, nv))
+    else:
+        chol = _qr_factor(featurize, x, u[:, 0], u[:, 1], mask, nv, approx.chunk_points)
+    return omega, st, nv, chol
 
 
 def log_marginal_likelihood(params, x, y, gamma=None, *, approx: RandomFeatures, jitter=None):
@@ -113,8 +121,8 @@ def log_marginal_likelihood(params, x, y, gamma=None, *, approx: RandomFeatures,
 
 @jax.jit
 def _lml_jit(params, x, y2, g, approx, jitter):
-    _, st, nv = _core_stats(params, x, y2, g, approx, jitter)
-    return _lml_from_stats(st, nv)[0]
+    _, st, nv, chol = _core_stats(params, x, y2, g, approx, jitter)
+    return _lml_from_factor(st, chol, nv)[0]
 
 
 def posterior(params, x, y, gamma=None, *, approx: RandomFeatures, jitter=None):
@@ -142,8 +150,8 @@ def posterior(params, x, y, gamma=None, *, approx: RandomFeatures, jitter=None):
 
 @jax.jit
 def _posterior_jit(params, x, y2, g, approx, jitter):
-    omega, st, nv = _core_stats(params, x, y2, g, approx, jitter)
-    _, chol, ok = _lml_from_stats(st, nv)
+    omega, st, nv, chol = _core_stats(params, x, y2, g, approx, jitter)
+    _, chol, ok = _lml_from_factor(st, chol, nv)
     return FeaturePosterior(params, omega, _weights(chol, st.psy, nv), chol, nv, ok)
 
 

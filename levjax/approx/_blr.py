@@ -97,7 +97,39 @@ def _precision(st: _Stats, noise_var):
 
 def _lml_from_stats(st: _Stats, noise_var):
     """``(lml, chol of Λ, ok)`` of the leveraged BLR from its statistics."""
-    chol = linalg.cholesky(_precision(st, noise_var))
+    return _lml_from_factor(st, linalg.cholesky(_precision(st, noise_var)), noise_var)
+
+
+def _qr_factor(featurize, x, c, s, mask, noise_var, chunk):
+    """Lower ``L`` with ``L Lᵀ = Λ = I + ΨᵀΨ/σ²`` from a QR factorisation of the stacked
+    ``[I; Ψ/σ]``, streamed over chunks (``R ← qr([R; Ψ_chunk/σ])``), never forming
+    ``ΨᵀΨ``.
+
+    Forming ``ΨᵀΨ/σ²`` squares the condition number: with a small noise level its
+    entries reach ``n g²/σ² ~ 1e7`` and their float32 round-off alone exceeds the prior's
+    unit diagonal, so the normal-equation Cholesky fails (or is wrong) in float32. The QR
+    is backward stable in the stacked matrix, whose condition number is the square root
+    of ``Λ``'s: float32 then suffices. About twice the work of the statistics pass.
+    """
+    D = featurize(x[:1]).shape[1]
+    size = min(int(chunk), x.shape[0])
+    w = jnp.where(mask, 1.0, 0.0).astype(noise_var.dtype)
+    scale = 1.0 / jnp.sqrt(noise_var)
+
+    def one(r, args):
+        xc, cc, sc, wc = args
+        phi = featurize(xc) * (wc * scale)[:, None]
+        psi = jnp.concatenate([cc[:, None] * phi, sc[:, None] * phi], axis=1)
+        return jnp.linalg.qr(jnp.concatenate([r, psi]), mode="r"), None
+
+    parts = tuple(_chunks(a, size) for a in (x, c, s, w))
+    r, _ = lax.scan(one, jnp.eye(2 * D, dtype=noise_var.dtype), parts)
+    sign = jnp.where(jnp.diagonal(r) < 0, -1.0, 1.0).astype(r.dtype)
+    return (r * sign[:, None]).T
+
+
+def _lml_from_factor(st: _Stats, chol, noise_var):
+    """``(lml, chol, ok)`` of the leveraged BLR from its statistics and ``chol`` of Λ."""
     ok = linalg.chol_ok(chol)
     beta = jax.scipy.linalg.solve_triangular(chol, st.psy, lower=True)
     p = st.psy.shape[1]
