@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.levjax-installed
 OUT    ?= out
 
-.PHONY: demo examples reproduce test test-large bench docs lint format clean
+.PHONY: demo examples reproduce test test-all test-large bench docs lint format clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -27,11 +27,15 @@ test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mkdocs build --strict --quiet --site-dir $(OUT)/site
-	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q --durations=15
 
 # the API reference and design notes, as a static site in $(OUT)/site
 docs: $(STAMP)
 	$(VENV)/bin/mkdocs build --strict --site-dir $(OUT)/site
+
+# every test, the slow ones under the `large` marker included (pyproject.toml says why each is there)
+test-all: $(STAMP)
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q --durations=15 -m ''
 
 test-large: $(STAMP)
 	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q -m large

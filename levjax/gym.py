@@ -35,7 +35,8 @@ whole batch through the JAX simulator in one compiled call.
 
 from __future__ import annotations
 
-from functools import partial
+import copy
+from functools import lru_cache, partial
 
 import gymnasium
 import jax
@@ -80,6 +81,22 @@ def _step(state, theta, scen, *, track, params, features, penalty):
     reward = (new.s - state.s) / (params.speed * params.dt) - penalty * failed
     truncated = (new.s >= track.length) & ~failed
     return new, sim.features(new, scen, params, features), reward, failed, truncated
+
+
+def _core(*config) -> _Core:
+    """The :class:`_Core` of one configuration, built once: every env of the same
+    configuration (e.g. the ``N`` sub-envs of a Gymnasium ``SyncVectorEnv``) shares its
+    compiled programs instead of compiling its own (an unhashable configuration gets its
+    own)."""
+    try:
+        return _shared_core(*config)
+    except TypeError:  # unhashable (e.g. array-valued sim_params)
+        return _Core(*config)
+
+
+@lru_cache(maxsize=32)
+def _shared_core(*config) -> _Core:
+    return _Core(*config)
 
 
 class _Core:
@@ -196,9 +213,10 @@ class TrackDriveEnv(gymnasium.Env):
         sim_params: sim.SimParams = sim.DEFAULT_PARAMS,
         collision_penalty: float = 10.0,
     ):
-        self._core = _Core(track, length, num_cars, features, sim_params, collision_penalty)
-        self.observation_space = self._core.observation_space
-        self.action_space = self._core.action_space
+        self._core = _core(track, length, num_cars, features, sim_params, collision_penalty)
+        # each env its own space objects (a space carries its own sampling generator)
+        self.observation_space = copy.deepcopy(self._core.observation_space)
+        self.action_space = copy.deepcopy(self._core.action_space)
         self._state = None
 
     def reset(self, *, seed=None, options=None):
@@ -250,9 +268,9 @@ class TrackDriveVectorEnv(VectorEnv):
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.num_envs = int(num_envs)
-        self._core = _Core(track, length, num_cars, features, sim_params, collision_penalty)
-        self.single_observation_space = self._core.observation_space
-        self.single_action_space = self._core.action_space
+        self._core = _core(track, length, num_cars, features, sim_params, collision_penalty)
+        self.single_observation_space = copy.deepcopy(self._core.observation_space)
+        self.single_action_space = copy.deepcopy(self._core.action_space)
         self.observation_space = gymnasium.vector.utils.batch_space(
             self.single_observation_space, self.num_envs
         )

@@ -16,7 +16,11 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-jax.config.update("jax_enable_x64", True)
+# float64 for the suite; tests/test_float32.py reruns the float32 tests and every doctest
+# in a fresh interpreter with LEVJAX_TEST_X64=0 (x64 off for that whole process: toggling
+# it inside one process mixes programs traced under both settings)
+X64 = os.environ.get("LEVJAX_TEST_X64", "1") != "0"
+jax.config.update("jax_enable_x64", X64)
 # Tests call the levjax command in this process: no persistent compilation cache for the
 # suite (it would write every later test's programs to ~/.cache); the one test of the
 # cache runs the command in subprocesses with its own folder.

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from levjax import approx, baselines, gp, kernels
+from levjax import approx, gp, kernels
 from levjax import leverage as lv
 from levjax.approx._blr import _lml_from_stats, _stats
 from levjax.leverage import _blocks, _features, _problem
@@ -247,16 +247,3 @@ def test_the_streamed_qr_factor_is_the_precision_cholesky():
     chol = _blr._qr_factor(feat, x, u[:, 0], u[:, 1], mask, nv, 16)  # 4 chunks, padded
     np.testing.assert_allclose(chol @ chol.T, lam, rtol=1e-10, atol=1e-10 * float(lam.max()))
     np.testing.assert_allclose(chol, jnp.linalg.cholesky(lam), rtol=1e-8, atol=1e-10)
-
-
-def test_float32_posterior_with_a_tiny_noise_level():
-    """Noise-free outputs: the fitted noise is ~5e-5, Λ's entries ~4e7; the normal
-    equations' float32 Cholesky fails there, the QR route does not."""
-    with jax.enable_x64(False):
-        x = jnp.linspace(-1.0, 1.0, 60)[:, None]
-        y = jnp.concatenate([jnp.cos(x), jnp.sin(x)], axis=1)
-        gamma = jnp.where(jnp.arange(60) < 45, 1.0, -1.0)
-        pol = baselines.leveraged_gp_rf_policy(x, gamma[:, None] * y, gamma, num_features=200)
-        out = baselines.apply_feature_gp(pol, x)
-        assert out.dtype == jnp.float32
-        np.testing.assert_allclose(out, y, atol=0.05)

@@ -1,6 +1,3 @@
-import subprocess
-import sys
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -187,21 +184,6 @@ def test_mode_names_survive_save_and_load(tmp_path):
     back = data.load(data.save(tmp_path / "d.npz", d))
     assert back.mode_names == d.mode_names
     np.testing.assert_array_equal(back.mode, np.asarray(d.mode))
-
-
-def test_load_keeps_the_files_dtype(tmp_path):
-    # regression: load used to return float32 unless x64 was on
-    code = (
-        "import numpy as np, jax\n"
-        "from levjax import data\n"
-        "d = data.Demonstrations(np.zeros((3, 4)), np.ones((3, 2)), np.zeros(3, np.int32),"
-        " np.zeros(3, np.int32))\n"
-        f"back = data.load(data.save({str(tmp_path / 'd.npz')!r}, d))\n"
-        "assert not jax.config.jax_enable_x64\n"
-        "print(back.x.dtype, back.y.dtype)\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert out.stdout.split() == ["float64", "float64"], out.stderr[-1000:]
 
 
 # a user's own tables ------------------------------------------------------------------

@@ -1,5 +1,6 @@
 """The examples in the public docstrings run and print what they say, in float64 (the
-suite's setting) and in float32 (JAX's default, which the README promises works too).
+suite's setting) and, through tests/test_float32.py's float32 interpreter, in float32
+(JAX's default, which the README promises works too).
 
 Every module of the package is searched (no hand list to forget one); the main modules
 must hold examples."""
@@ -8,7 +9,6 @@ import doctest
 import importlib
 import pkgutil
 
-import jax
 import pytest
 
 import levjax
@@ -49,11 +49,9 @@ def _with_examples():
 MODULES = _with_examples()
 
 
-@pytest.mark.parametrize("x64", [True, False], ids=["float64", "float32"])
 @pytest.mark.parametrize("name", sorted(MODULES))
-def test_docstring_examples(name, x64):
-    with jax.enable_x64(x64):
-        result = doctest.testmod(MODULES[name], optionflags=doctest.NORMALIZE_WHITESPACE)
+def test_docstring_examples(name):
+    result = doctest.testmod(MODULES[name], optionflags=doctest.NORMALIZE_WHITESPACE)
     assert result.attempted > 0 and result.failed == 0
 
 

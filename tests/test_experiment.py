@@ -68,30 +68,27 @@ def test_pipeline_writes_every_output(first_run):
     assert res["cache_hits"] == []
 
 
-_REPLAY = """
-import json, sys
-from pathlib import Path
-
-import jax
-
-jax.config.update("jax_enable_x64", True)
-from levjax import evaluate, experiment, policies
-
-root = Path(sys.argv[1])
-res = json.loads((root / "results.json").read_text())
-cfg = experiment.Config.from_dict(res["config"])
-tracks = experiment.make_tracks(cfg.track_length)
-out = {}
-for name, rel in res["policies"]["front"].items():
-    fn, params, card = policies.load(root / rel)
-    out[name] = {
-        t: evaluate.evaluate(fn, params, tracks[t], num_cars=cfg.car_counts, runs=cfg.runs,
-                             key=experiment.evaluation_key(cfg.seed, t),
-                             features=card.features).as_dict()
-        for t in experiment.TRACKS
-    }
-print(json.dumps(out))
-"""
+def _replay(root):
+    """Every saved policy of the run in ``root`` scored from its file alone."""
+    res = json.loads((root / "results.json").read_text())
+    cfg = experiment.Config.from_dict(res["config"])
+    tracks = experiment.make_tracks(cfg.track_length)
+    out = {}
+    for name, rel in res["policies"]["front"].items():
+        fn, params, card = policies.load(root / rel)
+        out[name] = {
+            t: evaluate.evaluate(
+                fn,
+                params,
+                tracks[t],
+                num_cars=cfg.car_counts,
+                runs=cfg.runs,
+                key=experiment.evaluation_key(cfg.seed, t),
+                features=card.features,
+            ).as_dict()
+            for t in experiment.TRACKS
+        }
+    return out
 
 
 def test_saved_policies_reproduce_the_scores_without_the_cache(first_run, tmp_path, capsys):
@@ -101,11 +98,7 @@ def test_saved_policies_reproduce_the_scores_without_the_cache(first_run, tmp_pa
     copy = tmp_path / "run"
     shutil.copytree(out, copy, ignore=shutil.ignore_patterns("cache"))
     assert set(res["policies"]["front"]) == set(experiment.POLICIES)
-    proc = subprocess.run(
-        [sys.executable, "-c", _REPLAY, str(copy)], capture_output=True, text=True, timeout=900
-    )
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    got = json.loads(proc.stdout)
+    got = _replay(copy)  # the files alone: the copy has no cache
     for name, per_track in res["scores"]["front"].items():
         for t in experiment.TRACKS:
             for field in ("collision_ratio", "lane_deviation", "num_cars"):
@@ -194,19 +187,6 @@ def test_cli_bad_files_are_one_line_and_status_2(tmp_path, capsys, text, match):
     assert capsys.readouterr().err.count("\n") == 1
     assert cli.main(["evaluate", str(bad), "--json"]) == 2
     assert "not a levjax policy file" in capsys.readouterr().err
-
-
-def test_run_needs_float64(tmp_path):
-    # regression: the CLI switched float64 on but experiment.run silently ran in float32
-    code = (
-        "from levjax import experiment\n"
-        "try:\n"
-        f"    experiment.run(experiment.config_for('demo'), {str(tmp_path)!r})\n"
-        "except ValueError as e:\n"
-        "    print('ValueError', e)\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert out.stdout.startswith("ValueError") and "jax_enable_x64" in out.stdout, out.stderr
 
 
 def test_second_run_reuses_cache(first_run):

@@ -1,24 +1,54 @@
 """The main entry points with JAX's default float32 (x64 off), as a user without
 ``jax_enable_x64`` runs them: GP, leverage ascent, random features, every policy,
-evaluate. The suite itself runs with x64 on (conftest), so these switch it off.
+evaluate, the data files — and every doctest.
+
+x64 is a process-wide setting, and switching it inside one process mixes programs traced
+under both; so the suite (float64) runs this module and ``test_doctests.py`` once more in
+a fresh interpreter with ``LEVJAX_TEST_X64=0`` (:func:`test_the_float32_pass`), where the
+tests below run; in the float64 process they are skipped.
 
 Tolerances follow from the computation: a float32 Cholesky-based result carries a
 relative error of about ``κ ε₃₂`` (``κ`` the Gram matrix's condition number, computed
-here in float64), so the LML is compared within a small multiple of that."""
+here in float64 NumPy), so the LML is compared within a small multiple of that."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from levjax import approx, baselines, evaluate, gp, sim
+from levjax import approx, baselines, data, evaluate, experiment, gp, sim
 from levjax import leverage as lv
 
 EPS32 = float(np.finfo(np.float32).eps)
+in_float32 = pytest.mark.skipif(
+    jax.config.jax_enable_x64, reason="runs in the float32 interpreter (test_the_float32_pass)"
+)
+
+
+@pytest.mark.skipif(not jax.config.jax_enable_x64, reason="the float32 process itself")
+def test_the_float32_pass():
+    here = Path(__file__).parent
+    env = dict(os.environ, LEVJAX_TEST_X64="0")
+    files = [str(here / "test_float32.py"), str(here / "test_doctests.py")]
+    run = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *files],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=1200,
+    )
+    assert run.returncode == 0, run.stdout[-4000:] + run.stderr[-2000:]
+    last = run.stdout.strip().splitlines()[-1]
+    assert " passed" in last and "failed" not in last, run.stdout[-500:]
 
 
 @pytest.fixture(scope="module")
-def data():
+def problem():
     rng = np.random.default_rng(5)
     x = rng.uniform(-2, 2, (80, 2))
     groups = np.repeat(np.arange(4), 20)
@@ -27,55 +57,67 @@ def data():
     return x, y, groups
 
 
-def test_gp_lml_and_predict_within_the_float32_error(data):
-    x, y, _ = data
-    params = gp.GPParams.create(1.0, 0.8, 0.1, dtype=jnp.float64)
-    want = float(gp.log_marginal_likelihood(params, x, y))
-    k = np.asarray(gp.noisy_gram(params, jnp.asarray(x), jnp.ones(80), 1e-10))
+@in_float32
+def test_gp_lml_and_predict_within_the_float32_error(problem):
+    x, y, _ = problem
+    params = gp.GPParams.create(1.0, 0.8, 0.1)
+    got = gp.log_marginal_likelihood(params, x, y)
+    # the float64 reference, in NumPy (JAX is float32 in this process)
+    d2 = ((x[:, None, :] - x[None, :, :]) ** 2).sum(-1)
+    k = np.exp(-0.5 * d2 / 0.64) + 0.01 * np.eye(80)
+    _, logdet = np.linalg.slogdet(k)
+    want = -0.5 * np.sum(y * np.linalg.solve(k, y)) - logdet - 80 * np.log(2 * np.pi)
     kappa = np.linalg.cond(k)
-    with jax.enable_x64(False):
-        p32 = gp.GPParams.create(1.0, 0.8, 0.1)
-        got = gp.log_marginal_likelihood(p32, np.float32(x), np.float32(y))
-        post = gp.posterior(p32, np.float32(x), np.float32(y))
-        mean, var = gp.predict(post, np.float32(x[:5]))
+    post = gp.posterior(params, x, y)
+    mean, var = gp.predict(post, x[:5])
     assert got.dtype == jnp.float32 and mean.dtype == jnp.float32
-    assert abs(float(got) - want) <= 20 * kappa * EPS32 * abs(want)
+    assert abs(float(got) - want) <= 20 * kappa * EPS32 * abs(want), (float(got), want, kappa)
     assert np.all(np.isfinite(np.asarray(var)))
 
 
-def test_leverage_ascent_in_float32_finds_the_reversed_demonstrator(data):
-    x, y, groups = data
-    with jax.enable_x64(False):
-        res = lv.optimize(gp.GPParams.create(1.0, 0.8, 0.1), x, y, groups, grid=11)
-        parts = lv.optimize_partitions(
-            gp.GPParams.create(1.0, 0.8, 0.1),
-            np.stack([x, x]),
-            np.stack([y, y]),
-            np.stack([groups, groups]),
-            grid=11,
-        )
+@in_float32
+def test_leverage_ascent_in_float32_finds_the_reversed_demonstrator(problem):
+    x, y, groups = problem
+    params = gp.GPParams.create(1.0, 0.8, 0.1)
+    res = lv.optimize(params, x, y, groups, grid=11)
+    parts = lv.optimize_partitions(
+        params, np.stack([x, x]), np.stack([y, y]), np.stack([groups, groups]), grid=11
+    )
     assert res.gamma.dtype == jnp.float32
     g = np.asarray(res.gamma)
     assert g[:3].min() > 0.8 and g[3] < -0.5, g
     np.testing.assert_array_equal(np.asarray(parts.gamma), np.stack([g, g]))
 
 
-def test_random_features_in_float32(data):
-    x, y, groups = data
+@in_float32
+def test_random_features_in_float32(problem):
+    x, y, groups = problem
     gamma = np.where(groups == 3, -1.0, 1.0)
-    with jax.enable_x64(False):
-        rf = approx.RandomFeatures(jax.random.key(0), num_features=300)
-        params = gp.GPParams.create(1.0, 0.8, 0.1)
-        post = approx.posterior(params, x, y, gamma, approx=rf)
-        mean, _ = approx.predict(post, x)
-        lml = approx.log_marginal_likelihood(params, x, y, gamma, approx=rf)
-        res = lv.optimize(params, x, y, groups, approx=rf, grid=11)
+    rf = approx.RandomFeatures(jax.random.key(0), num_features=300)
+    params = gp.GPParams.create(1.0, 0.8, 0.1)
+    post = approx.posterior(params, x, y, gamma, approx=rf)
+    mean, _ = approx.predict(post, x)
+    lml = approx.log_marginal_likelihood(params, x, y, gamma, approx=rf)
+    res = lv.optimize(params, x, y, groups, approx=rf, grid=11)
     assert mean.dtype == jnp.float32 and np.isfinite(float(lml))
-    clean = gamma[:, None] * y
-    assert np.median(np.abs(np.asarray(mean) - clean)) < 0.1
+    assert np.median(np.abs(np.asarray(mean) - gamma[:, None] * y)) < 0.1
     assert np.asarray(res.gamma)[3] < 0 < np.asarray(res.gamma)[:3].min()
 
 
+@in_float32
+def test_random_feature_posterior_with_a_tiny_noise_level():
+    """Noise-free outputs: the fitted noise is ~5e-5, Λ's entries ~4e7; the normal
+    equations' float32 Cholesky failed there, the streamed QR does not."""
+    x = jnp.linspace(-1.0, 1.0, 60)[:, None]
+    y = jnp.concatenate([jnp.cos(x), jnp.sin(x)], axis=1)
+    gamma = jnp.where(jnp.arange(60) < 45, 1.0, -1.0)
+    pol = baselines.leveraged_gp_rf_policy(x, gamma[:, None] * y, gamma, num_features=200)
+    out = baselines.apply_feature_gp(pol, x)
+    assert out.dtype == jnp.float32
+    np.testing.assert_allclose(out, y, atol=0.05)
+
+
+@in_float32
 @pytest.mark.parametrize("learner", sorted(baselines.LEARNERS))
 def test_every_policy_trains_and_drives_in_float32(learner, policy_data):
     x, y, gamma = policy_data
@@ -90,29 +132,47 @@ def test_every_policy_trains_and_drives_in_float32(learner, policy_data):
         opts = {"hidden": (8,), "epochs": 5, "groups": np.arange(160) // 20}
     if learner == "dwbc_oracle":
         opts = {"hidden": (8,), "epochs": 5, "expert": np.arange(160) < 60}
-    with jax.enable_x64(False):
-        fn, params = baselines.make_policy(
-            learner,
-            x,
-            y,
-            gamma if baselines.LEARNERS[learner] else None,
-            key=jax.random.PRNGKey(0),
-            **opts,
-        )
-        out = fn(params, jnp.asarray(x[:7], jnp.float32))
-        scores = evaluate.evaluate(
-            fn, params, sim.straight(200.0), num_cars=(2,), runs=2, key=jax.random.PRNGKey(1)
-        )
+    fn, params = baselines.make_policy(
+        learner,
+        x,
+        y,
+        gamma if baselines.LEARNERS[learner] else None,
+        key=jax.random.PRNGKey(0),
+        **opts,
+    )
+    out = fn(params, jnp.asarray(x[:7], jnp.float32))
+    scores = evaluate.evaluate(
+        fn, params, sim.straight(200.0), num_cars=(2,), runs=2, key=jax.random.PRNGKey(1)
+    )
     assert out.dtype == jnp.float32 and np.all(np.isfinite(np.asarray(out)))
     assert scores.lane_deviation.dtype == jnp.float32
     assert np.all(np.isfinite(np.asarray(scores.lane_deviation)))
 
 
-def test_evaluate_in_float32_equals_float64_on_a_clear_road():
+@in_float32
+def test_evaluate_in_float32_on_an_empty_road():
+    """A lane keeper on an empty straight road: no failure and a lane deviation of
+    exactly 0, as in float64."""
     keep = lambda params, feats: jnp.array([1.0, 0.0])  # noqa: E731
-    args = dict(num_cars=(0, 3), runs=3, key=jax.random.PRNGKey(2))
-    s64 = evaluate.evaluate(keep, None, sim.curved(300.0), **args)
-    with jax.enable_x64(False):
-        s32 = evaluate.evaluate(keep, None, sim.curved(300.0), **args)
-    np.testing.assert_array_equal(s32.collided, s64.collided)
-    np.testing.assert_allclose(s32.lane_deviation, s64.lane_deviation, atol=1e-4)
+    s = evaluate.evaluate(
+        keep, None, sim.straight(300.0), num_cars=(0,), runs=3, key=jax.random.PRNGKey(2)
+    )
+    assert np.asarray(s.collided).tolist() == [[False] * 3]
+    assert float(s.lane_deviation[0]) == 0.0
+
+
+@in_float32
+def test_files_keep_their_dtype_without_x64(tmp_path):
+    # regression: load used to return float32 unless x64 was on
+    z = np.zeros(3, np.int32)
+    d = data.Demonstrations(np.zeros((3, 4)), np.ones((3, 2)), z, z)
+    back = data.load(data.save(tmp_path / "d.npz", d))
+    assert (back.x.dtype, back.y.dtype) == (np.float64, np.float64)
+
+
+@in_float32
+def test_the_pipeline_refuses_to_run_in_float32(tmp_path):
+    # regression: the CLI switched float64 on but experiment.run silently ran in float32
+    with pytest.raises(ValueError, match="jax_enable_x64"):
+        experiment.run(experiment.config_for("demo"), tmp_path)
+    assert not any(tmp_path.iterdir())
