@@ -4,6 +4,8 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.levjax-installed
 OUT    ?= out
+# the suite in two processes, whole files per process (module fixtures compile once)
+PYTEST_PROCS ?= -n 2 --dist loadfile
 
 .PHONY: demo examples reproduce test test-all test-large bench docs lint format clean
 
@@ -27,7 +29,7 @@ test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mkdocs build --strict --quiet --site-dir $(OUT)/site
-	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q --durations=15
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q $(PYTEST_PROCS) --durations=15
 
 # the API reference and design notes, as a static site in $(OUT)/site
 docs: $(STAMP)
@@ -35,7 +37,7 @@ docs: $(STAMP)
 
 # every test, the slow ones under the `large` marker included (pyproject.toml says why each is there)
 test-all: $(STAMP)
-	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q --durations=15 -m ''
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q $(PYTEST_PROCS) --durations=15 -m ''
 
 test-large: $(STAMP)
 	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q -m large

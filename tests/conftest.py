@@ -4,17 +4,9 @@ tests that need one."""
 
 import os
 
-# XLA's backend optimisations (LLVM) cost far more compile time than the tests' small
-# programs gain from them: measured, tests/test_sim.py 199 s -> 128 s on 2 cores. The
-# tests' tolerances hold for any code generation (they are derived for other CPUs' vector
-# widths and reduction orders too). Set before jax loads; subprocesses inherit it.
-_FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
-
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import jax
+import numpy as np
+import pytest
 
 # float64 for the suite; tests/test_float32.py reruns the float32 tests and every doctest
 # in a fresh interpreter with LEVJAX_TEST_X64=0 (x64 off for that whole process: toggling
