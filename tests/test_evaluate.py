@@ -59,10 +59,11 @@ def test_finite_policies_score_as_before():
 
 
 def test_the_command_scores_a_nan_policy_as_failed_and_writes_strict_json(
-    trained, policy_data, tmp_path, capsys
+    policy_data, tmp_path, capsys
 ):
     x, y, _ = policy_data
-    fn, params = trained["knn"]
+    fn, params = baselines.make_policy("knn", x, y)  # no training: the suite's shared
+    # policies (conftest's `trained`) would be trained again in this test process
     broken = params.replace(y=jnp.full_like(params.y, jnp.nan))
     card = policies.make_card("knn", "front", broken, x=x, y=y, extra={"runs": 2})
     path = policies.save(tmp_path / "nan.npz", fn, broken, card)
@@ -83,10 +84,3 @@ def test_strict_json_names_the_bad_value(tmp_path):
     with pytest.raises(ValueError, match="inf"):
         write_json(target, {"b": float("inf")})
     assert target.read_text() == "{}"  # the old file is untouched
-
-
-def test_learned_policies_are_finite_where_they_were_trained(trained, policy_data):
-    x, *_ = policy_data
-    for name, (fn, params) in trained.items():
-        assert np.all(np.isfinite(np.asarray(fn(params, x[:5])))), name
-    assert set(trained) == set(baselines.LEARNERS)

@@ -12,7 +12,7 @@ import jax
 import numpy as np
 import pytest
 
-from levjax import cli, data, nn, policies
+from levjax import baselines, cli, data, nn, policies
 
 SEED = 20261217
 
@@ -26,7 +26,7 @@ def _demos():
 
 
 @pytest.fixture(scope="module")
-def files(tmp_path_factory, trained, policy_data):
+def files(tmp_path_factory, policy_data):
     root = tmp_path_factory.mktemp("good")
     out = {"demos": data.save(root / "demos.npz", _demos())}
     rng = np.random.default_rng(1)
@@ -38,11 +38,12 @@ def files(tmp_path_factory, trained, policy_data):
     ]
     out["csv"] = root / "table.csv"
     out["csv"].write_text("\n".join(lines) + "\n")
-    fn, params = trained["knn"]
     xs, ys, _ = policy_data
+    fn, params = baselines.make_policy("knn", xs, ys)  # no training needed for a file
     card = policies.make_card("knn", "front", params, x=xs, y=ys, extra={"seed": 0})
     out["policy"] = policies.save(root / "policy.npz", fn, params, card)
-    out["network"] = nn.save(root / "net.msgpack", trained["bc"][1])
+    _, net = baselines.make_policy("bc", xs, ys, hidden=(4,), epochs=1)
+    out["network"] = nn.save(root / "net.msgpack", net)
     return out
 
 
