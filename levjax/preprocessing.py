@@ -19,20 +19,24 @@ def input_stats(x):
     """Per-feature mean and standard deviation of ``x`` ``(n, d)`` as float64 NumPy
     arrays (a constant feature gets std 1, so standardising never divides by zero).
 
-    Computed on each feature divided by its largest magnitude, so values up to float64's
-    limit (``1e300``: their squares overflow) still get their true, finite statistics.
-    A ``ValueError`` names the feature when ``x`` holds NaN or inf.
+    Features whose squares overflow (values near float64's limit, ``1e300``) are computed
+    on the feature divided by its largest magnitude, so they still get their true,
+    finite statistics (other features keep the plain formula, bit for bit). A
+    ``ValueError`` names the feature when ``x`` holds NaN or inf.
     """
     xn = np.asarray(x, np.float64)
-    if xn.ndim != 2:
-        raise ValueError(f"x must be (n, d), got shape {xn.shape}")
+    if xn.ndim != 2 or xn.shape[0] == 0:
+        raise ValueError(f"x must be (n, d) with n >= 1, got shape {xn.shape}")
     bad = ~np.all(np.isfinite(xn), axis=0)
     if bad.any():
         raise ValueError(f"x holds NaN or inf in feature(s) {np.flatnonzero(bad).tolist()}")
-    scale = np.max(np.abs(xn), axis=0) if xn.shape[0] else np.ones(xn.shape[1])
-    scale = np.where(scale > 0, scale, 1.0)
-    u = xn / scale
-    mean, std = u.mean(0) * scale, u.std(0) * scale
+    with np.errstate(over="ignore", invalid="ignore"):
+        mean, std = xn.mean(0), xn.std(0)
+    huge = ~(np.isfinite(mean) & np.isfinite(std))
+    if huge.any():  # the sum or the squares overflowed: rescale those features first
+        scale = np.max(np.abs(xn[:, huge]), axis=0)
+        u = xn[:, huge] / scale
+        mean[huge], std[huge] = u.mean(0) * scale, u.std(0) * scale
     return mean, np.where(std > 1e-12 * np.maximum(1.0, np.abs(mean)), std, 1.0)
 
 
