@@ -155,7 +155,7 @@ def _canonical_result(res: LeverageResult, g) -> LeverageResult:
     (``g`` ``(..., n)`` the group ids, -1 padding)."""
     G = res.gamma.shape[-1]
     g = np.asarray(g)
-    counts = np.apply_along_axis(lambda r: np.bincount(r[r >= 0], minlength=G), -1, g)
+    counts = (g[..., None] == np.arange(G)).sum(-2)  # points per group (-1 padding: none)
     gamma = canonical_leverages(res.gamma, counts).astype(res.gamma.dtype)
     per_point = jnp.take_along_axis(gamma, jnp.asarray(np.maximum(g, 0)), axis=-1)
     gpt = jnp.where(jnp.asarray(g) >= 0, per_point, jnp.ones((), gamma.dtype))
