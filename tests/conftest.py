@@ -1,24 +1,67 @@
-"""Test configuration: float64 on (the library itself never sets it; tests opt in), no
-persistent compilation cache, and the policies every learner trains once for all the
-tests that need one."""
+"""Test configuration: float64 on (the library itself never sets it; tests opt in), one
+compilation cache shared by the run's processes, and the policies every learner trains
+once for all the tests that need one."""
 
+import importlib.util
 import os
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
 
-# float64 for the suite; tests/test_float32.py reruns the float32 tests and every doctest
-# in a fresh interpreter with LEVJAX_TEST_X64=0 (x64 off for that whole process: toggling
-# it inside one process mixes programs traced under both settings)
+# float64 for the suite; tests/test_float32.py and tests/test_doctests.py rerun their own
+# module in a fresh interpreter with LEVJAX_TEST_X64=0, where the float32 tests and every
+# doctest run (x64 off for that whole process: toggling it inside one process mixes
+# programs traced under both settings)
 X64 = os.environ.get("LEVJAX_TEST_X64", "1") != "0"
 jax.config.update("jax_enable_x64", X64)
-# Tests call the levjax command in this process: no persistent compilation cache for the
-# suite (it would write every later test's programs to ~/.cache); the one test of the
-# cache runs the command in subprocesses with its own folder.
+# One persistent compilation cache for every process of a run (both pytest-xdist workers
+# and the interpreters tests start: the float32 pass, the two-device and two-process
+# checks): a program another process compiled is read back in milliseconds. It lives in
+# .pytest_cache/ (content-addressed: a changed program or jax version is a new entry;
+# `make clean` deletes it) and is locked (filelock), so two writers never tear an entry.
+# LEVJAX_TEST_XLA_CACHE=none runs without it. The levjax command that tests call in this
+# process leaves the setting alone (LEVJAX_COMPILE_CACHE=none); the one test of its own
+# cache runs the command in subprocesses with their own folder.
+XLA_CACHE = os.environ.setdefault(
+    "LEVJAX_TEST_XLA_CACHE", str(Path(__file__).resolve().parent.parent / ".pytest_cache" / "xla")
+)
+if XLA_CACHE.strip().lower() != "none" and importlib.util.find_spec("filelock"):
+    for name, value in (
+        ("jax_compilation_cache_dir", XLA_CACHE),
+        ("jax_persistent_cache_min_compile_time_secs", 0.1),
+        ("jax_compilation_cache_max_size", 16 << 30),  # > 0: entries written under a lock
+    ):
+        os.environ[name.upper()] = str(value)  # the interpreters tests start
+        jax.config.update(name, value)
 os.environ["LEVJAX_COMPILE_CACHE"] = "none"
 
 from levjax import baselines  # noqa: E402
+
+
+def rerun_in_float32(path) -> None:
+    """Run the test module ``path`` in a fresh interpreter with x64 off (JAX's default);
+    fail with its output unless every test there passed."""
+    run = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(path)],
+        capture_output=True,
+        text=True,
+        env=dict(os.environ, LEVJAX_TEST_X64="0"),
+        timeout=1200,
+    )
+    assert run.returncode == 0, run.stdout[-4000:] + run.stderr[-2000:]
+    last = run.stdout.strip().splitlines()[-1]
+    assert " passed" in last and "failed" not in last, run.stdout[-500:]
+
+
+@pytest.fixture(scope="session")
+def float32_pass():
+    """:func:`rerun_in_float32`, for the modules whose tests run in float32."""
+    return rerun_in_float32
+
 
 NN = dict(hidden=(16, 16), epochs=60)
 

@@ -1,6 +1,8 @@
-"""The examples in the public docstrings run and print what they say, in float64 (the
-suite's setting) and, through tests/test_float32.py's float32 interpreter, in float32
-(JAX's default, which the README promises works too).
+"""The examples in the public docstrings run and print what they say, in float32: JAX's
+default, as a reader who pastes them runs them. The suite's process is float64, so
+:func:`test_the_doctests_in_float32` reruns this module in a fresh interpreter with x64
+off, where the examples run (once: their float64 run would only repeat the
+compilations).
 
 Every module of the package is searched (no hand list to forget one); the main modules
 must hold examples."""
@@ -9,6 +11,7 @@ import doctest
 import importlib
 import pkgutil
 
+import jax
 import pytest
 
 import levjax
@@ -49,6 +52,12 @@ def _with_examples():
 MODULES = _with_examples()
 
 
+@pytest.mark.skipif(not jax.config.jax_enable_x64, reason="the float32 process itself")
+def test_the_doctests_in_float32(float32_pass):
+    float32_pass(__file__)
+
+
+@pytest.mark.skipif(jax.config.jax_enable_x64, reason="runs in the float32 interpreter")
 @pytest.mark.parametrize("name", sorted(MODULES))
 def test_docstring_examples(name):
     result = doctest.testmod(MODULES[name], optionflags=doctest.NORMALIZE_WHITESPACE)

@@ -1,20 +1,15 @@
 """The main entry points with JAX's default float32 (x64 off), as a user without
 ``jax_enable_x64`` runs them: GP, leverage ascent, random features, every policy,
-evaluate, the data files — and every doctest.
+evaluate, the data files (every doctest runs in float32 too: tests/test_doctests.py).
 
 x64 is a process-wide setting, and switching it inside one process mixes programs traced
-under both; so the suite (float64) runs this module and ``test_doctests.py`` once more in
-a fresh interpreter with ``LEVJAX_TEST_X64=0`` (:func:`test_the_float32_pass`), where the
-tests below run; in the float64 process they are skipped.
+under both; so the suite (float64) runs this module once more in a fresh interpreter with
+``LEVJAX_TEST_X64=0`` (:func:`test_the_float32_pass`), where the tests below run; in the
+float64 process they are skipped.
 
 Tolerances follow from the computation: a float32 Cholesky-based result carries a
 relative error of about ``κ ε₃₂`` (``κ`` the Gram matrix's condition number, computed
 here in float64 NumPy), so the LML is compared within a small multiple of that."""
-
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -31,20 +26,8 @@ in_float32 = pytest.mark.skipif(
 
 
 @pytest.mark.skipif(not jax.config.jax_enable_x64, reason="the float32 process itself")
-def test_the_float32_pass():
-    here = Path(__file__).parent
-    env = dict(os.environ, LEVJAX_TEST_X64="0")
-    files = [str(here / "test_float32.py"), str(here / "test_doctests.py")]
-    run = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *files],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=1200,
-    )
-    assert run.returncode == 0, run.stdout[-4000:] + run.stderr[-2000:]
-    last = run.stdout.strip().splitlines()[-1]
-    assert " passed" in last and "failed" not in last, run.stdout[-500:]
+def test_the_float32_pass(float32_pass):
+    float32_pass(__file__)
 
 
 @pytest.fixture(scope="module")

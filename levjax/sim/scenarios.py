@@ -79,27 +79,29 @@ def sample_scenarios(
         raise ValueError(f"start_offset must be in [0, {LANE_WIDTH / 2}), got {start_offset}")
     if not 0.0 <= float(start_heading) < jnp.pi / 2:
         raise ValueError(f"start_heading must be in [0, pi/2), got {start_heading}")
+    dtype = jnp.result_type(float)
     return _sample_core(
         key,
         jnp.asarray(num_cars, jnp.int32),
+        jnp.asarray(float(track.length), dtype),
+        jnp.asarray(float(start_offset), dtype),
+        jnp.asarray(float(start_heading), dtype),
         int(num),
         max_cars,
         R_max,
-        float(track.length),
-        float(start_offset),
-        float(start_heading),
     )
 
 
-@partial(jax.jit, static_argnums=(2, 3, 4, 5, 6, 7))
-def _sample_core(key, num_cars, num, max_cars, R_max, length, start_offset, start_heading):
-    """The layouts, compiled once per (batch, car slots, track length, start ranges):
-    the car count is traced. Every random draw is made at its largest size (``R_max``
-    rows) and the rows beyond the ``R`` in use are masked; with JAX's partitionable
-    threefry a draw's first ``R`` values equal a draw of size ``R``, and a permutation of
-    ``R`` equals that of ``R_max`` with the values ``>= R`` removed (one sort round, up to
-    ~1,600 rows), so the layouts are exactly those of a car-count-specialised sampler
-    (tests/test_sim.py compares them with stored ones)."""
+@partial(jax.jit, static_argnums=(5, 6, 7))
+def _sample_core(key, num_cars, length, start_offset, start_heading, num, max_cars, R_max):
+    """The layouts, compiled once per (batch, car slots, rows that fit): the car count,
+    the track length and the start ranges are traced (one compile serves every value).
+    Every random draw is made at its largest size (``R_max`` rows) and the rows beyond
+    the ``R`` in use are masked; with JAX's partitionable threefry a draw's first ``R``
+    values equal a draw of size ``R``, and a permutation of ``R`` equals that of
+    ``R_max`` with the values ``>= R`` removed (one sort round, up to ~1,600 rows), so
+    the layouts are exactly those of a car-count-specialised sampler (tests/test_sim.py
+    compares them with stored ones)."""
     R = jnp.clip(jnp.minimum(num_cars, R_max), 1, None)
     n2 = num_cars - jnp.minimum(num_cars, R_max)  # rows holding two cars
     dtype = jnp.result_type(float)
