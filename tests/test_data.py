@@ -26,6 +26,44 @@ def test_collect_shapes_and_labels(demos):
     assert safe_dev.max() > 0.02
 
 
+def test_episodes_say_how_every_collection_episode_ended(demos):
+    """``return_episodes``: the same data, and per demonstrator-episode its outcome,
+    steps and share of the track, checked against the drivers' known behaviour (without
+    noise a safe driver never crashes, an aggressive one always hits a car) and against
+    the error raised when episodes end too early."""
+    quiet = dict(per_demonstrator=20, num_cars=6, noise_scale=0.0)
+    same, ep = data.collect(
+        jax.random.PRNGKey(0), sim.straight(400.0), MIX, return_episodes=True, **quiet
+    )
+    E = ep.outcome.shape[1]
+    assert ep.outcome.shape == ep.steps.shape == ep.progress.shape == (5, E)
+    np.testing.assert_array_equal(np.asarray(ep.mode), [0, 0, 0, 1, 2])
+    T = sim.num_steps(sim.straight(400.0))
+    outcome, steps = np.asarray(ep.outcome), np.asarray(ep.steps)
+    # a driver that reaches the end of the track stops there (at T or a step before it)
+    assert np.all(outcome[:3] == 0) and np.all(steps[:3] >= T - 1)
+    assert np.all(outcome[4] == 1) and np.all(steps[4] < T)
+    np.testing.assert_allclose(np.asarray(ep.progress), steps / T, rtol=1e-6)
+    s = ep.summary()
+    assert s["safe"] == {
+        "episodes": 3 * E, "collision": 0.0, "off_road": 0.0, "crashed": 0.0,
+        "median_steps": float(np.median(steps[:3])), "median_progress": 1.0,
+    }  # fmt: skip
+    assert s["aggressive"]["collision"] == s["aggressive"]["crashed"] == 1.0
+    # with the default noise the data are those collect() returns without episodes
+    noisy, _ = data.collect(
+        jax.random.PRNGKey(0), sim.straight(400.0), MIX, per_demonstrator=20, num_cars=6,
+        return_episodes=True,
+    )  # fmt: skip
+    np.testing.assert_array_equal(np.asarray(noisy.x), np.asarray(demos.x))
+    # too few steps: the error says how the episodes ended, per mode
+    with pytest.raises(RuntimeError, match=r"aggressive: 100% crashed, median \d+ steps"):
+        data.collect(
+            jax.random.PRNGKey(0), sim.straight(400.0), MIX, per_demonstrator=150,
+            num_cars=6, episodes=1,
+        )  # fmt: skip
+
+
 def test_collect_partitions_and_front_back():
     parts = data.collect_partitions(
         jax.random.PRNGKey(1),

@@ -66,6 +66,17 @@ def test_pipeline_writes_every_output(first_run):
     report = (out / "report.md").read_text()
     assert "Leveraged DNN" in report and "rule's choice" in report
     assert res["cache_hits"] == []
+    # how the collection episodes ended, per track and mode: every episode counted once
+    ended = on_disk["collection"]["front"]
+    assert set(ended) == set(experiment.collection_plan(TINY))
+    for per_mode in ended.values():
+        assert set(per_mode) == {"safe", "inexperienced", "aggressive"}
+        for v in per_mode.values():
+            assert 0.0 <= v["collision"] <= v["crashed"] <= 1.0
+            assert v["crashed"] == pytest.approx(v["collision"] + v["off_road"])
+            assert 0.0 < v["median_progress"] <= 1.0
+        assert per_mode["aggressive"]["collision"] > 0.5  # it drives at cars
+    assert "How the collection episodes ended" in report
 
 
 def _replay(root):
@@ -193,8 +204,9 @@ def test_second_run_reuses_cache(first_run):
     out, res = first_run
     again = experiment.run(TINY, out, progress=False, plots=False)
     stages = {h.split("-")[0] for h in again["cache_hits"]}
-    assert stages == {"demos", "leverage", "eval", "expertise"}
-    assert len(again["cache_hits"]) == 3 + len(experiment.POLICIES)
+    assert stages == {"demos", "collection", "leverage", "eval", "expertise"}
+    assert len(again["cache_hits"]) == 4 + len(experiment.POLICIES)
+    assert again["collection"] == json.loads(json.dumps(res["collection"]))
     assert again["scores"] == json.loads(json.dumps(res["scores"]))
     # a changed evaluation setting re-evaluates but reuses data, leverages and networks
     changed = dataclasses.replace(TINY, runs=3)
@@ -385,6 +397,9 @@ def test_run_seeds_writes_each_seed_and_the_summary(tmp_path, capsys):
     assert summary["seeds"] == [3, 4]
     assert json.loads((tmp_path / "summary.json").read_text())["seeds"] == [3, 4]
     assert "KNN" in (tmp_path / "summary.md").read_text()
+    crashed = summary["collection"]["front"]["straight"]["aggressive"]["crashed"]
+    assert crashed["min"] <= crashed["mean"] <= crashed["max"]
+    assert "How the collection episodes ended" in (tmp_path / "summary.md").read_text()
     # the CLI's --seeds path reports a bad scale as one line (exit status 2)
     assert (
         cli.main(["reproduce", "--scale", "nope", "--seeds", "0", "1", "--out", str(tmp_path)]) == 2
@@ -401,7 +416,8 @@ def test_leverage_stage_one_random_feature_model(first_run, tmp_path):
     out, res = first_run
     cache = Cache(out / "cache")
     tracks = stages.make_tracks(TINY.track_length)
-    demos, dkey = stages.collect_stage(TINY, "front", tracks, cache, False)
+    demos, ended, dkey = stages.collect_stage(TINY, "front", tracks, cache, False)
+    assert ended == res["collection"]["front"]  # read back with the demonstrations
     exact, ekey = stages.leverage_stage(TINY, "front", demos, dkey, cache)
     cfg = dataclasses.replace(TINY, leverage_features=200)
     rf, rkey = stages.leverage_stage(cfg, "front", demos, dkey, Cache(tmp_path))

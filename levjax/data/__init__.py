@@ -10,15 +10,16 @@ scenario: each demonstrator drives ``episodes`` episodes and contributes
 ends. (So an aggressive driver's samples are its approaches to the cars it then hits.)
 
 Modules: collection (:func:`collect`, :func:`collect_partitions`, user-defined
-:class:`Demonstrator` types), files (:func:`save`/:func:`load` of collected data,
-:func:`load_table` of a user's own ``.npz``/``.csv``), and :func:`partition` (divide a
-data set by demonstrator for :func:`levjax.leverage.optimize_partitions`).
-"""
+:class:`Demonstrator` types, :class:`Episodes`: how every collection episode ended),
+files (:func:`save`/:func:`load` of collected data, :func:`load_table` of a user's own
+``.npz``/``.csv``), and :func:`partition` (divide a data set by demonstrator for
+:func:`levjax.leverage.optimize_partitions`)."""
 
 from levjax.data._collect import (
     BUILTIN_NAMES,
     Demonstrations,
     Demonstrator,
+    Episodes,
     collect,
     collect_partitions,
     mode_names,
@@ -31,6 +32,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "Demonstrations",
     "Demonstrator",
+    "Episodes",
     "Table",
     "collect",
     "collect_partitions",

@@ -16,7 +16,14 @@ import numpy as np
 from levjax import sim
 from levjax.sim import Track
 
-__all__ = ["Demonstrations", "Demonstrator", "collect", "collect_partitions", "mode_names"]
+__all__ = [
+    "Demonstrations",
+    "Demonstrator",
+    "Episodes",
+    "collect",
+    "collect_partitions",
+    "mode_names",
+]
 
 #: The names of the built-in modes, by id.
 BUILTIN_NAMES = tuple(sim.MODE_NAMES[i] for i in sorted(sim.MODE_NAMES))
@@ -46,6 +53,80 @@ class Demonstrations:
     @property
     def num_demonstrations(self) -> int:
         return int(self.x.shape[-2])
+
+
+#: How a collection episode ended (:attr:`Episodes.outcome`).
+OUTCOMES = ("drove", "collision", "off_road")
+
+
+@flax.struct.dataclass
+class Episodes:
+    """How every collection episode ended (optionally with a leading partition axis).
+
+    Attributes:
+        outcome: ``(D, E)`` int: 0 the demonstrator drove until the horizon (the end of
+            the track), 1 a collision, 2 off the road (an index into :data:`OUTCOMES`).
+        steps: ``(D, E)`` int: active steps of the episode (the horizon when it drove).
+        progress: ``(D, E)`` ``steps`` over the horizon: 1 drove the whole track (the
+            ego's speed is constant, so this is the share of the track driven).
+        mode: ``(D,)`` int mode of every demonstrator (as :attr:`Demonstrations.mode`).
+        mode_names: static, as :attr:`Demonstrations.mode_names`.
+
+    ``D`` counts every demonstrator in the order of the :class:`Demonstrations` ids,
+    ``E`` the episodes each drove.
+    """
+
+    outcome: jax.Array
+    steps: jax.Array
+    progress: jax.Array
+    mode: jax.Array
+    mode_names: tuple = flax.struct.field(pytree_node=False, default=BUILTIN_NAMES)
+
+    def summary(self) -> dict:
+        """Per mode (over every partition and episode): ``episodes``, the shares ending
+        in a ``collision``, ``off_road`` and either (``crashed``), and the
+        ``median_steps`` and ``median_progress`` of an episode.
+
+        Example:
+            >>> import jax
+            >>> from levjax import data, sim
+            >>> _, ep = data.collect(jax.random.PRNGKey(0), sim.straight(300.0),
+            ...                      {"safe": 2, "aggressive": 1}, per_demonstrator=10,
+            ...                      num_cars=4, return_episodes=True)
+            >>> s = ep.summary()
+            >>> s["safe"]["crashed"], s["aggressive"]["crashed"], s["safe"]["median_progress"]
+            (0.0, 1.0, 1.0)
+        """
+        outcome = np.asarray(self.outcome)
+        D, E = outcome.shape[-2:]
+        mode = np.broadcast_to(np.asarray(self.mode)[..., None], outcome.shape).reshape(-1)
+        outcome = outcome.reshape(-1)
+        steps = np.asarray(self.steps).reshape(-1)
+        progress = np.asarray(self.progress).reshape(-1)
+        out = {}
+        for k, name in enumerate(self.mode_names):
+            m = mode == k
+            if not m.any():
+                continue
+            out[name] = {
+                "episodes": int(m.sum()),
+                "collision": float(np.mean(outcome[m] == 1)),
+                "off_road": float(np.mean(outcome[m] == 2)),
+                "crashed": float(np.mean(outcome[m] != 0)),
+                "median_steps": float(np.median(steps[m])),
+                "median_progress": float(np.median(progress[m])),
+            }
+        return out
+
+
+def _episode_outcomes(traj, D):
+    """``(D, E)`` outcome, steps and progress of demonstrator-major rollouts."""
+    hit = jnp.any(traj.collision, axis=-1)
+    off = jnp.any(traj.off_road, axis=-1)
+    outcome = jnp.where(hit, 1, jnp.where(off, 2, 0)).astype(jnp.int32)
+    steps = jnp.sum(traj.active, axis=-1, dtype=jnp.int32)
+    progress = steps / traj.active.shape[-1]
+    return tuple(a.reshape(D, -1) for a in (outcome, steps, progress))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -148,7 +229,7 @@ def _collect_core(key, scen, scen_c, track, sim_params, noise, custom, *, groups
     mix, per, E, offset, tie = (static.pop(k) for k in ("mix", "per", "E", "offset", "tie"))
     drive = partial(_drive, track=track, sim_params=sim_params, rho=noise[1], E=E, **static)
     k_drv, k_noise, k_pick = jax.random.split(key, 3)
-    xs, ys, modes, oks = [], [], [], []
+    xs, ys, modes, oks, ends, dmodes = [], [], [], [], [], []
     if mix:
         demos = sim.sample_demonstrators(
             k_drv, dict(mix), inexperienced_offset=offset, tie_break=tie
@@ -159,6 +240,7 @@ def _collect_core(key, scen, scen_c, track, sim_params, noise, custom, *, groups
         traj = drive(sim.driver_policy, params, scen, keys, params.noise * noise[0], info=False)
         x, y, ok = _pick(k_pick, traj, D, per)
         xs, ys, modes, oks = [x], [y], [jnp.repeat(demos.mode, per)], [ok]
+        ends, dmodes = [_episode_outcomes(traj, D)], [demos.mode]
     start = 0
     for i, ((fn, info, D, mode_id), (pp, sd)) in enumerate(zip(groups, custom, strict=True)):
         params = jax.tree_util.tree_map(lambda a: jnp.repeat(a, E, axis=0), pp)
@@ -171,9 +253,14 @@ def _collect_core(key, scen, scen_c, track, sim_params, noise, custom, *, groups
         ys.append(y)
         modes.append(jnp.full((D * per,), mode_id, jnp.int32))
         oks.append(ok)
+        ends.append(_episode_outcomes(traj, D))
+        dmodes.append(jnp.full((D,), mode_id, jnp.int32))
     x, y, mode = jnp.concatenate(xs), jnp.concatenate(ys), jnp.concatenate(modes)
     who = jnp.repeat(jnp.arange(x.shape[0] // per, dtype=jnp.int32), per)
-    return Demonstrations(x, y, who, mode), jnp.all(jnp.stack(oks))
+    episodes = Episodes(
+        *(jnp.concatenate(a) for a in zip(*ends, strict=True)), jnp.concatenate(dmodes)
+    )
+    return Demonstrations(x, y, who, mode), episodes, jnp.stack(oks)
 
 
 _STATIC = ("per", "features", "T", "mix", "offset", "tie", "E", "groups")
@@ -204,7 +291,9 @@ def collect(key, track: Track, mix: dict[str, int], **options) -> Demonstrations
     Returns:
         :class:`Demonstrations` with ``n = per_demonstrator * D`` rows, ordered by
         demonstrator (safe ones first, then inexperienced, aggressive, then every
-        user-defined :class:`Demonstrator` in the order given).
+        user-defined :class:`Demonstrator` in the order given); with
+        ``return_episodes=True`` the pair ``(demonstrations, episodes)``
+        (:class:`Episodes`: how every episode ended).
 
     Example:
         >>> import jax
@@ -216,7 +305,7 @@ def collect(key, track: Track, mix: dict[str, int], **options) -> Demonstrations
         ((30, 4), [0, 1, 2], [0, 0, 2])
     """
     parts = collect_partitions(key, 1, track, mix, **options)
-    return jax.tree_util.tree_map(lambda a: a[0], parts)
+    return jax.tree_util.tree_map(lambda a: a[0], parts)  # a pair's leaves too
 
 
 def _scenarios(key, P, D, E, counts, track, start_offset, start_heading):
@@ -259,7 +348,8 @@ def collect_partitions(
     noise_time: float = 0.0,
     sim_params: sim.SimParams = sim.DEFAULT_PARAMS,
     episodes: int | None = None,
-) -> Demonstrations:
+    return_episodes: bool = False,
+):
     """``num_partitions`` independent data sets (the paper's 20 x 2,000), in one call.
 
     Args:
@@ -290,11 +380,13 @@ def collect_partitions(
             len(num_cars))``. Raise it when episodes end early (a collision or leaving
             the road) and a demonstrator would drive fewer than ``per_demonstrator``
             steps; at least one per car count.
+        return_episodes: also return how every episode ended (:class:`Episodes`).
 
     Each partition has its own built-in demonstrators (ids ``0..D-1`` local to it; the
     user-defined ones follow them). Returns :class:`Demonstrations` with a leading
-    partition axis ``P``. Adding user-defined demonstrators leaves the built-in ones'
-    data unchanged (they draw from their own random streams).
+    partition axis ``P`` (and, with ``return_episodes``, :class:`Episodes` with it too).
+    Adding user-defined demonstrators leaves the built-in ones' data unchanged (they
+    draw from their own random streams).
     """
     if int(num_partitions) < 1:
         raise ValueError(f"num_partitions must be >= 1, got {num_partitions}")
@@ -342,7 +434,7 @@ def collect_partitions(
     Dc = sum(g[2] for g in groups)
     k_c = jax.random.fold_in(k_sc, 7919)  # the user-defined demonstrators' own stream
     scen_c = _scenarios(k_c, P, Dc, E, counts, track, *start) if Dc else None
-    demos, enough = _partitions_impl(
+    demos, episodes, enough = _partitions_impl(
         jax.random.split(k, P),
         scen,
         scen_c,
@@ -359,9 +451,18 @@ def collect_partitions(
         E=E,
         groups=tuple(groups),
     )
-    if not bool(jnp.all(enough)):
-        raise RuntimeError(
-            f"a demonstrator ended its {E} episodes before driving {per_demonstrator} steps "
-            "(its episodes end early: pass a larger episodes=)"
+    episodes = episodes.replace(mode_names=names)
+    short = ~np.asarray(enough).all(axis=0)  # per group: the built-in ones, each type
+    if short.any():
+        labels = (["built-in"] if D else []) + [dm.mode for dm in demonstrators]
+        ended = "; ".join(
+            f"{name}: {v['crashed']:.0%} crashed, median {v['median_steps']:.0f} steps"
+            for name, v in episodes.summary().items()
         )
-    return demos.replace(mode_names=names)
+        raise RuntimeError(
+            f"a {'/'.join(w for w, s_ in zip(labels, short, strict=True) if s_)} "
+            f"demonstrator ended its {E} episodes before driving {per_demonstrator} steps "
+            f"({ended}): pass a larger episodes= or less execution noise"
+        )
+    demos = demos.replace(mode_names=names)
+    return (demos, episodes) if return_episodes else demos

@@ -93,6 +93,7 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
         "config": cfg.as_dict(),
         "seed": cfg.seed,
         "versions": versions(),
+        "collection": {},
         "leverage": {},
         "scores": {},
         "policies": {},
@@ -101,7 +102,8 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
     for features in cfg.feature_sets:
         timings = results["timings"].setdefault(features, {})
         t0 = time.perf_counter()
-        demos, demos_key = collect_stage(cfg, features, tracks, cache, progress)
+        demos, ended, demos_key = collect_stage(cfg, features, tracks, cache, progress)
+        results["collection"][features] = ended
         data.save(out / "demonstrations" / f"{features}.npz", demos)
         timings["collect_s"] = time.perf_counter() - t0
         lev, lev_key = leverage_stage(cfg, features, demos, demos_key, cache)

@@ -45,8 +45,20 @@ def summarize_seeds(runs: dict) -> dict:
                 out["scores"].setdefault(kind, {}).setdefault(name, {})[t_name] = {
                     m: _spread([c[m] for c in cells]) for m in ("collision_ratio", "lane_deviation")
                 }
+    if all("collection" in r for r in runs.values()):
+        for kind, per_track in first["collection"].items():
+            for t_name, per_mode in per_track.items():
+                cells = [r["collection"][kind][t_name] for r in runs.values()]
+                out.setdefault("collection", {}).setdefault(kind, {})[t_name] = {
+                    mode: {m: _spread([c[mode][m] for c in cells]) for m in _COLLECTION_STATS}
+                    for mode in per_mode
+                }
     out["total_s"] = {s: r["timings"]["total_s"] for s, r in runs.items()}
     return out
+
+
+#: The collection statistics the seed summary spreads.
+_COLLECTION_STATS = ("crashed", "median_progress")
 
 
 def render_seed_summary(summary) -> str:
@@ -84,6 +96,16 @@ def render_seed_summary(summary) -> str:
             rows.append([kind, "AUC safe vs not: ILEED", cell(il["auc_expertise"])])
     if rows:
         lines += [_md_table(["features", "statistic", "value"], rows), ""]
+    rows = [
+        [kind, t_name, mode, cell(v["crashed"]), cell(v["median_progress"])]
+        for kind, per_track in summary.get("collection", {}).items()
+        for t_name, per_mode in per_track.items()
+        for mode, v in per_mode.items()
+    ]
+    if rows:
+        lines += ["## How the collection episodes ended", ""]
+        headers = ["features", "track", "mode", "share crashed", "median share of the track"]
+        lines += [_md_table(headers, rows), ""]
     counts = " ".join(str(c) for c in cfg["car_counts"])
     lines += ["## Collision ratio and lane deviation", "", f"Per number of cars ({counts}).", ""]
     rows = []
@@ -135,6 +157,32 @@ def _md_table(headers, rows) -> str:
     return "\n".join(lines)
 
 
+def collection_section(results) -> list[str]:
+    """The report's table of how the collection episodes ended, per mode and track."""
+    rows = []
+    for kind, per_track in results.get("collection", {}).items():
+        for track, per_mode in per_track.items():
+            for mode, v in per_mode.items():
+                rows.append(
+                    [kind, track, mode, v["episodes"], f"{v['crashed']:.0%}",
+                     f"{v['collision']:.0%}", f"{v['off_road']:.0%}",
+                     f"{v['median_steps']:.0f}", f"{v['median_progress']:.2f}"]
+                )  # fmt: skip
+    if not rows:
+        return []
+    headers = ["features", "track", "mode", "episodes", "crashed", "collision", "off road"]
+    headers += ["median steps", "median share of the track"]
+    return [
+        "## How the collection episodes ended",
+        "",
+        "Every demonstrator drives its episodes until a collision, leaving the road or "
+        "the end of the track; its samples are drawn from the steps it drove.",
+        "",
+        _md_table(headers, rows),
+        "",
+    ]
+
+
 def render_report(results) -> str:
     cfg = results["config"]
     lines = [
@@ -152,6 +200,7 @@ def render_report(results) -> str:
             f"**This is the reduced `{cfg['scale']}` scale, not the paper's setting.**",
             "",
         ]
+    lines += collection_section(results)
     lines += ["## Leverages per true mode", ""]
     rows = []
     for kind, lev in results["leverage"].items():

@@ -118,25 +118,30 @@ def stage_keys(cfg: Config) -> dict:
 
 
 def collect_stage(cfg: Config, features: str, tracks, cache: Cache, log):
-    """Demonstrations ``(P, n, ...)`` following :func:`collection_plan`."""
+    """Demonstrations ``(P, n, ...)`` following :func:`collection_plan`, how their
+    episodes ended (per track, :meth:`levjax.data.Episodes.summary`) and the stage's
+    cache key."""
     key = _collect_key(cfg, features)
     demos = cache.load("demos", key, ".npz", data.load)
-    if demos is not None:
-        return demos, key
+    ended = cache.load_json("collection", key)
+    if demos is not None and ended is not None:
+        return demos, ended, key
     plan = collection_plan(cfg)
     k = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 1 if features == "front" else 2)
-    parts = {}
+    parts, ended = {}, {}
     cells = list(dict.fromkeys(plan))  # first-appearance order
     for i, name in enumerate(progress_bar(cells, desc=f"collect {features}", enabled=log)):
-        parts[name] = data.collect_partitions(
+        parts[name], episodes = data.collect_partitions(
             jax.random.fold_in(k, i),
             plan.count(name),
             tracks[name],
             dict(cfg.mix),
             per_demonstrator=cfg.per_demonstrator,
             features=features,
+            return_episodes=True,
             **collect_options(cfg),
         )
+        ended[name] = episodes.summary()
     used = dict.fromkeys(parts, 0)
     order = []
     for cell in plan:
@@ -149,7 +154,8 @@ def collect_stage(cfg: Config, features: str, tracks, cache: Cache, log):
         )
     )
     data.save(cache.path("demos", key, ".npz"), demos)
-    return demos, key
+    cache.save_json("collection", key, ended)
+    return demos, ended, key
 
 
 def _leverage_approx(cfg: Config):
