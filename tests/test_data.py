@@ -42,7 +42,8 @@ def test_episodes_say_how_every_collection_episode_ended(demos):
     outcome, steps = np.asarray(ep.outcome), np.asarray(ep.steps)
     # a driver that reaches the end of the track stops there (at T or a step before it)
     assert np.all(outcome[:3] == 0) and np.all(steps[:3] >= T - 1)
-    assert np.all(outcome[4] == 1) and np.all(steps[4] < T)
+    assert [data.OUTCOMES[o] for o in outcome[4]] == ["collision"] * E
+    assert np.all(steps[4] < T)
     np.testing.assert_allclose(np.asarray(ep.progress), steps / T, rtol=1e-6)
     s = ep.summary()
     assert s["safe"] == {

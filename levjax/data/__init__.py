@@ -17,6 +17,7 @@ files (:func:`save`/:func:`load` of collected data, :func:`load_table` of a user
 
 from levjax.data._collect import (
     BUILTIN_NAMES,
+    OUTCOMES,
     Demonstrations,
     Demonstrator,
     Episodes,
@@ -29,6 +30,7 @@ from levjax.data._partition import partition
 
 __all__ = [
     "BUILTIN_NAMES",
+    "OUTCOMES",
     "SCHEMA_VERSION",
     "Demonstrations",
     "Demonstrator",

@@ -17,6 +17,7 @@ from levjax import sim
 from levjax.sim import Track
 
 __all__ = [
+    "OUTCOMES",
     "Demonstrations",
     "Demonstrator",
     "Episodes",
@@ -66,7 +67,8 @@ class Episodes:
     Attributes:
         outcome: ``(D, E)`` int: 0 the demonstrator drove until the horizon (the end of
             the track), 1 a collision, 2 off the road (an index into :data:`OUTCOMES`).
-        steps: ``(D, E)`` int: active steps of the episode (the horizon when it drove).
+        steps: ``(D, E)`` int: active steps of the episode (when it drove: the horizon,
+            or a step less when the end of the track came on its last step).
         progress: ``(D, E)`` ``steps`` over the horizon: 1 drove the whole track (the
             ego's speed is constant, so this is the share of the track driven).
         mode: ``(D,)`` int mode of every demonstrator (as :attr:`Demonstrations.mode`).
@@ -98,7 +100,6 @@ class Episodes:
             (0.0, 1.0, 1.0)
         """
         outcome = np.asarray(self.outcome)
-        D, E = outcome.shape[-2:]
         mode = np.broadcast_to(np.asarray(self.mode)[..., None], outcome.shape).reshape(-1)
         outcome = outcome.reshape(-1)
         steps = np.asarray(self.steps).reshape(-1)
