@@ -284,7 +284,9 @@ def _car_counts(num_cars) -> tuple[int, ...]:
     return tuple(int(c) for c in counts)
 
 
-def collect(key, track: Track, mix: dict[str, int], **options) -> Demonstrations:
+def collect(
+    key, track: Track, mix: dict[str, int], **options
+) -> Demonstrations | tuple[Demonstrations, Episodes]:
     """Collect ``per_demonstrator`` samples from each demonstrator of ``mix``, batched.
 
     :func:`collect_partitions` with one partition (``options`` are its keywords).
@@ -350,7 +352,7 @@ def collect_partitions(
     sim_params: sim.SimParams = sim.DEFAULT_PARAMS,
     episodes: int | None = None,
     return_episodes: bool = False,
-):
+) -> Demonstrations | tuple[Demonstrations, Episodes]:
     """``num_partitions`` independent data sets (the paper's 20 x 2,000), in one call.
 
     Args:
