@@ -80,30 +80,43 @@ def sample_scenarios(
     if not 0.0 <= float(start_heading) < jnp.pi / 2:
         raise ValueError(f"start_heading must be in [0, pi/2), got {start_heading}")
     dtype = jnp.result_type(float)
-    return _sample_core(
+    num = int(num)
+    # One compiled sampler serves a range of sizes: the batch, the car slots and the rows
+    # are rounded up (powers of two) and the result is cut back. Every scenario depends
+    # on its own key only, and every draw is prefix-consistent (partitionable threefry),
+    # so the cut equals the sampler of the exact sizes bit for bit.
+    out = _sample_core(
         key,
         jnp.asarray(num_cars, jnp.int32),
         jnp.asarray(float(track.length), dtype),
         jnp.asarray(float(start_offset), dtype),
         jnp.asarray(float(start_heading), dtype),
-        int(num),
-        max_cars,
-        R_max,
+        jnp.asarray(R_max, jnp.int32),
+        _bucket(num, 8),
+        _bucket(max_cars, 8),
+        _bucket(R_max, 8),
     )
+    return jax.tree_util.tree_map(lambda a: a[:num, :max_cars] if a.ndim == 2 else a[:num], out)
 
 
-@partial(jax.jit, static_argnums=(5, 6, 7))
-def _sample_core(key, num_cars, length, start_offset, start_heading, num, max_cars, R_max):
-    """The layouts, compiled once per (batch, car slots, rows that fit): the car count,
-    the track length and the start ranges are traced (one compile serves every value).
-    Every random draw is made at its largest size (``R_max`` rows) and the rows beyond
-    the ``R`` in use are masked; with JAX's partitionable threefry a draw's first ``R``
-    values equal a draw of size ``R``, and a permutation of ``R`` equals that of
-    ``R_max`` with the values ``>= R`` removed (one sort round, up to ~1,600 rows), so
-    the layouts are exactly those of a car-count-specialised sampler (tests/test_sim.py
+def _bucket(n: int, least: int) -> int:
+    """The power of two ``>= max(n, least)``."""
+    return max(int(least), 1 << max(int(n) - 1, 0).bit_length())
+
+
+@partial(jax.jit, static_argnums=(6, 7, 8))
+def _sample_core(key, num_cars, length, start_offset, start_heading, fit, num, max_cars, R_max):
+    """The layouts, compiled once per (batch, car slots, row slots ``R_max``): the car
+    count, the track length, the rows that fit on it (``fit <= R_max``) and the start
+    ranges are traced (one compile serves every value). Every random draw is made at its
+    largest size (``R_max`` rows) and the rows beyond the ``R`` in use are masked; with
+    JAX's partitionable threefry a draw's first ``R`` values equal a draw of size ``R``,
+    and a permutation of ``R`` equals that of ``R_max`` with the values ``>= R`` removed
+    (one sort round, up to ~1,600 rows), so the layouts are exactly those of a
+    car-count-specialised sampler (tests/test_sim.py
     compares them with stored ones)."""
-    R = jnp.clip(jnp.minimum(num_cars, R_max), 1, None)
-    n2 = num_cars - jnp.minimum(num_cars, R_max)  # rows holding two cars
+    R = jnp.clip(jnp.minimum(num_cars, fit), 1, None)
+    n2 = num_cars - jnp.minimum(num_cars, fit)  # rows holding two cars
     dtype = jnp.result_type(float)
     slack = length - START_CLEAR - END_MARGIN - (R - 1).astype(dtype) * ROW_GAP
     rows = jnp.arange(R_max)
