@@ -131,6 +131,8 @@ def _ascent(prob, grid, *, max_iters, refine, method, refresh_every, tol, init_g
     # the leverages only (the next run's fresh state includes it). No branch carries the
     # n x n state, so XLA keeps it in one layout (a ``lax.cond`` between the rebuild and
     # the move copied it between layouts at every move).
+    false = jnp.zeros((), bool)
+
     def run_cond(carry):
         it, _, _, _, more, _ = carry
         return more & (it < max_iters)
@@ -146,28 +148,35 @@ def _ascent(prob, grid, *, max_iters, refine, method, refresh_every, tol, init_g
             lml0 = lax.cond(it == 0, lambda: _full_lml(prob, gamma), lambda: lml)
         lml = jnp.where(it == 0, lml0, lml)
         hist = jnp.where(it == 0, jnp.full_like(hist, lml0), hist)
-        prop = propose(gamma, state)
 
+        # Each pass proposes from the current state and makes the move while it improves
+        # (one traced copy of the line search, not one before the loop and one inside):
+        # the pass that does not move leaves its proposal for the end of the run. Its
+        # state update is computed but never used (the run's state ends with it).
         def move_cond(c):
-            j, it, gamma, lml, _, _, prop = c
-            return (j < refresh_every - 1) & (it < max_iters) & improves(gamma, lml, prop)
+            return c[-1]
 
         def move_body(c):
-            j, it, gamma, lml, hist, state, prop = c
+            j, it, gamma, lml, hist, state, _, _ = c
+            prop = propose(gamma, state)
+            go = (j < refresh_every - 1) & (it < max_iters) & improves(gamma, lml, prop)
             if block:
                 state = _block_move(prob, state, gamma, prop[0], prop[1])
-            it, gamma, lml, hist = accept(it, gamma, hist, prop)
-            return j + 1, it, gamma, lml, hist, state, propose(gamma, state)
+            moved = accept(it, gamma, hist, prop)
+            it, gamma, lml, hist = (
+                jnp.where(go, a, b) for a, b in zip(moved, (it, gamma, lml, hist), strict=True)
+            )
+            return j + go, it, gamma, lml, hist, state, prop, go
 
-        moves0 = (jnp.zeros((), jnp.int32), it, gamma, lml, hist, state, prop)
-        _, it, gamma, lml, hist, _, prop = lax.while_loop(move_cond, move_body, moves0)
+        prop0 = jax.tree_util.tree_map(jnp.zeros_like, jax.eval_shape(propose, gamma, state))
+        moves0 = (jnp.zeros((), jnp.int32), it, gamma, lml, hist, state, prop0, ~false)
+        _, it, gamma, lml, hist, _, prop, _ = lax.while_loop(move_cond, move_body, moves0)
         gains = improves(gamma, lml, prop)
         more = gains & (it < max_iters)
         it2, gamma2, lml2, hist2 = accept(it, gamma, hist, prop)
         pick = lambda a, b: jnp.where(more, a, b)  # noqa: E731
         return pick(it2, it), pick(gamma2, gamma), pick(lml2, lml), pick(hist2, hist), more, ~gains
 
-    false = jnp.zeros((), bool)
     carry0 = (jnp.zeros((), jnp.int32), gamma0, jnp.zeros((), dtype), hist0, ~false, false)
     it, gamma, _, hist, _, done = lax.while_loop(run_cond, run_body, carry0)
     final = _full_lml(prob, gamma)
