@@ -151,6 +151,17 @@ def test_fit_hyperparameters_raises_lml():
     assert 0.05 < float(res.params.noise) < 0.5
 
 
+def test_fit_skips_steps_whose_lml_is_not_finite():
+    """A Gram matrix that never factorises (identical points, no noise, no jitter): every
+    step's LML is -inf and its gradient NaN, so every step is skipped and the fit returns
+    its finite starting point, never NaN hyperparameters."""
+    init = gp.GPParams.create(1.0, 1.0, 1e-20, dtype=jnp.float64)
+    res = gp.fit_hyperparameters(np.zeros((20, 1)), np.ones(20), init=init, steps=5, jitter=0.0)
+    assert not np.isfinite(np.asarray(res.lml_history)).any()
+    for name in ("amplitude", "lengthscale", "noise"):
+        np.testing.assert_allclose(getattr(res.params, name), getattr(init, name), rtol=1e-12)
+
+
 def test_not_positive_definite_raises_and_flags():
     x = np.zeros((5, 1))  # identical points: rank-one kernel
     y = np.arange(5.0)

@@ -49,8 +49,17 @@ def fit_core(raw0, x, y2, gamma, jitter, steps: int, learning_rate, mask=None):
         raw, state = carry
         lml, g = jax.value_and_grad(lml_of)(raw)
         g = jax.tree_util.tree_map(lambda v: -v / n, g)
-        updates, state = opt.update(g, state, raw)
-        return (optax.apply_updates(raw, updates), state), lml
+        updates, new_state = opt.update(g, state, raw)
+        # A step from a point whose LML or gradient is not finite (in float32 a Gram
+        # matrix with a vanishing noise level can stop factorising) is skipped: the fit
+        # keeps the last finite point instead of returning NaN hyperparameters.
+        ok = jnp.isfinite(lml) & jnp.all(
+            jnp.stack([jnp.all(jnp.isfinite(v)) for v in jax.tree_util.tree_leaves(g)])
+        )
+        keep = lambda new, old: jax.tree_util.tree_map(  # noqa: E731
+            lambda a, b: jnp.where(ok, a, b), new, old
+        )
+        return (keep(optax.apply_updates(raw, updates), raw), keep(new_state, state)), lml
 
     (raw, _), hist = jax.lax.scan(step, (raw0, opt.init(raw0)), None, length=steps)
     final = lml_of(raw)
