@@ -35,9 +35,10 @@ test: $(STAMP)
 docs: $(STAMP)
 	$(VENV)/bin/mkdocs build --strict --site-dir $(OUT)/site
 
-# every test, the slow ones under the `large` marker included (pyproject.toml says why each is there)
+# every test, the slow ones under the `large` marker included (pyproject.toml says why each
+# is there), under XLA's default code generation (make test compiles for speed: conftest.py)
 test-all: $(STAMP)
-	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q $(PYTEST_PROCS) --durations=15 -m ''
+	LEVJAX_TEST_XLA_FLAGS= OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q $(PYTEST_PROCS) --durations=15 -m ''
 
 test-large: $(STAMP)
 	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q -m large

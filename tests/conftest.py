@@ -38,6 +38,18 @@ if XLA_CACHE.strip().lower() != "none" and importlib.util.find_spec("filelock"):
         os.environ[name.upper()] = str(value)  # the interpreters tests start
         jax.config.update(name, value)
 os.environ["LEVJAX_COMPILE_CACHE"] = "none"
+# Most of the suite's time is XLA compiling small programs once each. XLA's classic CPU
+# emitters and LLVM optimisation level 1 compile them in about half the time (measured,
+# 2 cores: the float32 doctests 95 -> 64 s, the whole suite 690 -> 390 s); the code runs
+# somewhat slower (a rollout 0-15 %), which a compile-bound suite does not feel. The
+# suite checks properties with tolerances that hold under any code generation (`make test-all` runs it under XLA's defaults). Set here, for the
+# suite's processes and those they start, before JAX starts its CPU backend;
+# LEVJAX_TEST_XLA_FLAGS replaces it (empty: XLA's defaults).
+TEST_XLA_FLAGS = os.environ.setdefault(
+    "LEVJAX_TEST_XLA_FLAGS",
+    "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=1",
+)
+os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
 
 from levjax import baselines  # noqa: E402
 

@@ -270,7 +270,9 @@ def test_optimize_partitions_sharded_on_two_cpu_devices(parts, tmp_path):
         np.save({str(tmp_path / "g.npy")!r}, np.asarray(out.gamma))
         """
     )
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = dict(
+        os.environ, XLA_FLAGS=os.environ["XLA_FLAGS"] + " --xla_force_host_platform_device_count=2"
+    )
     r = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-3000:]
     np.testing.assert_allclose(np.load(tmp_path / "g.npy"), ref.gamma, atol=1e-12)
@@ -358,7 +360,9 @@ def test_optimize_partitions_across_two_processes_equals_one(parts, tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    env = dict(
+        os.environ, XLA_FLAGS=os.environ["XLA_FLAGS"] + " --xla_force_host_platform_device_count=1"
+    )
     procs = [
         subprocess.Popen(
             [sys.executable, str(tmp_path / "worker.py"), str(i), str(port), str(tmp_path)],

@@ -536,7 +536,10 @@ for track in (sim.straight(300.0), sim.curved(300.0)):
     assert np.asarray(a.collision).any()
 print("ok")
 """
-    env_vars = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    env_vars = {
+        **os.environ,
+        "XLA_FLAGS": os.environ["XLA_FLAGS"] + " --xla_force_host_platform_device_count=2",
+    }
     out = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, env=env_vars, timeout=300
     )
