@@ -42,9 +42,10 @@ os.environ["LEVJAX_COMPILE_CACHE"] = "none"
 # emitters and LLVM optimisation level 1 compile them in about half the time (measured,
 # 2 cores: the float32 doctests 95 -> 64 s, the whole suite 690 -> 390 s); the code runs
 # somewhat slower (a rollout 0-15 %), which a compile-bound suite does not feel. The
-# suite checks properties with tolerances that hold under any code generation (`make test-all` runs it under XLA's defaults). Set here, for the
-# suite's processes and those they start, before JAX starts its CPU backend;
-# LEVJAX_TEST_XLA_FLAGS replaces it (empty: XLA's defaults).
+# suite checks properties with tolerances that hold under any code generation (`make
+# test-all` runs it under XLA's defaults). Set here, for the suite's processes and those
+# they start, before JAX starts its CPU backend; LEVJAX_TEST_XLA_FLAGS replaces it
+# (empty: XLA's defaults).
 TEST_XLA_FLAGS = os.environ.setdefault(
     "LEVJAX_TEST_XLA_FLAGS",
     "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=1",
