@@ -65,6 +65,37 @@ def test_episodes_say_how_every_collection_episode_ended(demos):
         )  # fmt: skip
 
 
+def test_the_noise_gate_lets_safe_drivers_drive_the_whole_track():
+    """The paper's correlated noise (x 2, 1 s) on a 1,000 m track with 30 cars: perturbed
+    at every step most safe episodes crash early; gated by each driver's own threshold
+    (the default) they drive the track, while the aggressive drivers still hit cars. A
+    user-defined demonstrator's own ``noise_gate`` is honoured the same way."""
+    t = sim.straight(1000.0)
+    kw = dict(per_demonstrator=20, num_cars=30, noise_scale=2.0, noise_time=1.0)
+    mix = {"safe": 4, "aggressive": 1}
+    _, always = data.collect(
+        jax.random.PRNGKey(0), t, mix, noise_gate=0.0, return_episodes=True, **kw
+    )
+    _, gated = data.collect(jax.random.PRNGKey(0), t, mix, return_episodes=True, **kw)
+    a, g = always.summary(), gated.summary()
+    assert a["safe"]["crashed"] >= 0.5 and a["safe"]["median_progress"] < 0.5
+    assert g["safe"]["crashed"] <= 0.1 and g["safe"]["median_progress"] == 1.0
+    assert g["aggressive"]["collision"] == 1.0
+    # a user-defined demonstrator: safe drivers under strong noise, gated at 1e9 m (a car
+    # is always ahead until the last row, so they pass every car as without noise) or
+    # not at all
+    safe2 = sim.sample_demonstrators(jax.random.PRNGKey(1), {"safe": 2})
+    for gate, ok in ((1e9, lambda s: s["collision"] == 0.0), (0.0, lambda s: s["crashed"] >= 0.5)):
+        dm = data.Demonstrator("careful", sim.driver_policy, safe2, noise=0.2, noise_gate=gate)
+        _, ep = data.collect(
+            jax.random.PRNGKey(2), t, {}, demonstrators=[dm], return_episodes=True, **kw
+        )
+        assert ok(ep.summary()["careful"]), (gate, ep.summary())
+    for bad in ("threshold", -1.0, float("nan")):
+        with pytest.raises(ValueError, match="noise_gate"):
+            data.collect(jax.random.PRNGKey(0), t, mix, noise_gate=bad, **kw)
+
+
 def test_collect_partitions_and_front_back():
     parts = data.collect_partitions(
         jax.random.PRNGKey(1),

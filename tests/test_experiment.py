@@ -520,6 +520,7 @@ def _key_changes():
         "collect_cars": ((20,), every),
         "noise_scale": (1.0, every),
         "noise_time": (0.5, every),
+        "noise_gate": (0.0, every),
         "start_offset": (0.3, every),
         "start_heading": (0.05, every),
         "inexperienced_offset": ((0.5, 1.0), every),

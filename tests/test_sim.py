@@ -1,6 +1,7 @@
 import os
 import subprocess
 import sys
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -343,6 +344,56 @@ def test_correlated_execution_noise_sways_more_with_the_same_marginal():
     dev_r = np.asarray(red.lane_dev)[np.asarray(red.active)]
     assert np.all(np.asarray(red.active[:, -2]))  # nobody left the road
     assert dev_r.std() > 2.5 * dev_w.std()
+
+
+def test_noise_gate_holds_the_perturbation_near_cars_and_the_road_edge():
+    """``noise_gate``: while a car stands within the gate ahead (any lane) or beside the
+    ego, the ego executes its policy's action exactly (bit for bit the noiseless
+    rollout); past the last car the perturbation applies; 0 is the ungated rollout; and
+    the gate keeps a swaying ego's body inside the road far more often."""
+    t = sim.straight(1000.0)
+
+    def keep_lane(params, feat):  # pure pursuit of the lane centre at 10 m
+        a = -jnp.arctan(feat[3] / 10.0)
+        return jnp.stack([jnp.cos(a), jnp.sin(a)])
+
+    cars = sim.make_scenario([(s, 2) for s in (100.0, 200.0, 300.0, 400.0, 500.0)])
+    key = jax.random.PRNGKey(3)
+    run = partial(sim.rollout, keep_lane, None, cars, t, P, key=key, noise_corr=0.9)
+    quiet, plain, gated = (
+        run(exec_noise=0.0),
+        run(exec_noise=0.05),
+        run(exec_noise=0.05, noise_gate=1e9),
+    )
+    np.testing.assert_array_equal(
+        np.asarray(run(exec_noise=0.05, noise_gate=0.0).states), np.asarray(plain.states)
+    )
+    s = np.asarray(quiet.states[:, 0])
+    near = s < 500.0 + P.car_length  # a car ahead (1e9 m gate) or beside
+    np.testing.assert_array_equal(np.asarray(gated.states)[near], np.asarray(quiet.states)[near])
+    assert not np.array_equal(np.asarray(gated.states), np.asarray(quiet.states))
+    assert not np.array_equal(np.asarray(plain.states)[near], np.asarray(quiet.states)[near])
+    # the road edge: an empty road, strong correlated sway
+    scen = sim.sample_scenarios(jax.random.PRNGKey(0), 64, 0, t, max_cars=1)
+    keys = jax.random.split(jax.random.PRNGKey(1), 64)
+    sway = jax.jit(
+        lambda gate: (
+            sim.rollout_batch(
+                keep_lane,
+                None,
+                scen,
+                t,
+                P,
+                keys=keys,
+                exec_noise=0.1,
+                noise_corr=0.9,
+                noise_gate=gate,
+            )
+            .off_road.any(1)
+            .sum()
+        )
+    )
+    assert int(sway(0.0)) >= 30 and int(sway(1.0)) <= 8  # measured: 46 and 3 of 64
 
 
 def test_geometry_helpers_and_typical_drivers():

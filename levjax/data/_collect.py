@@ -149,6 +149,10 @@ class Demonstrator:
             partition, each in its own scenarios).
         noise: execution-noise standard deviation (rad), a scalar or ``(D,)``; it is
             multiplied by ``noise_scale`` like the built-in drivers' own levels.
+        noise_gate: its distance (m), a scalar or ``(D,)``, for
+            ``collect_partitions(noise_gate="own")``: the perturbation stops while a car
+            is that close ahead or beside (0: always perturbed; see
+            :func:`levjax.sim.rollout`).
         step_info: pass ``key`` and ``step`` (and ``episode_key``, ``episode``) to
             ``policy_fn``.
     """
@@ -157,6 +161,7 @@ class Demonstrator:
     policy_fn: Callable
     params: Any
     noise: Any = 0.0
+    noise_gate: Any = 0.0
     step_info: bool = False
 
     @property
@@ -188,7 +193,9 @@ def _episodes(per_demonstrator: int, num_counts: int = 1) -> int:
     return max(4, math.ceil(per_demonstrator / 20), int(num_counts))
 
 
-def _drive(fn, params, scen, keys, exec_noise, *, track, sim_params, rho, features, T, E, info):
+def _drive(
+    fn, params, scen, keys, exec_noise, gate, *, track, sim_params, rho, features, T, E, info
+):
     """One rollout per demonstrator-episode: params, scenarios, keys and noise levels
     all batched on their leading axis (demonstrator-major: row ``d * E + e`` is episode
     ``e`` of demonstrator ``d``)."""
@@ -202,6 +209,7 @@ def _drive(fn, params, scen, keys, exec_noise, *, track, sim_params, rho, featur
         keys=keys,
         exec_noise=exec_noise,
         noise_corr=rho,
+        noise_gate=gate,
         policy_axis=0,
         horizon=T,
         step_info=info,
@@ -227,7 +235,9 @@ def _pick(key, traj, D, per_demonstrator):
 def _collect_core(key, scen, scen_c, track, sim_params, noise, custom, *, groups, **static):
     """One partition. ``scen`` holds the built-in drivers' ``D * E`` scenarios, ``scen_c``
     the user-defined ones' (sampled outside: their count is static)."""
-    mix, per, E, offset, tie = (static.pop(k) for k in ("mix", "per", "E", "offset", "tie"))
+    mix, per, E, offset, tie, own = (
+        static.pop(k) for k in ("mix", "per", "E", "offset", "tie", "own_gate")
+    )
     drive = partial(_drive, track=track, sim_params=sim_params, rho=noise[1], E=E, **static)
     k_drv, k_noise, k_pick = jax.random.split(key, 3)
     xs, ys, modes, oks, ends, dmodes = [], [], [], [], [], []
@@ -238,17 +248,21 @@ def _collect_core(key, scen, scen_c, track, sim_params, noise, custom, *, groups
         D = demos.mode.shape[0]
         params = jax.tree_util.tree_map(lambda a: jnp.repeat(a, E, axis=0), demos)
         keys = jax.random.split(k_noise, D * E)
-        traj = drive(sim.driver_policy, params, scen, keys, params.noise * noise[0], info=False)
+        gate = params.threshold if own else jnp.broadcast_to(noise[2], (D * E,))
+        traj = drive(
+            sim.driver_policy, params, scen, keys, params.noise * noise[0], gate, info=False
+        )
         x, y, ok = _pick(k_pick, traj, D, per)
         xs, ys, modes, oks = [x], [y], [jnp.repeat(demos.mode, per)], [ok]
         ends, dmodes = [_episode_outcomes(traj, D)], [demos.mode]
     start = 0
-    for i, ((fn, info, D, mode_id), (pp, sd)) in enumerate(zip(groups, custom, strict=True)):
+    for i, ((fn, info, D, mode_id), (pp, sd, gt)) in enumerate(zip(groups, custom, strict=True)):
         params = jax.tree_util.tree_map(lambda a: jnp.repeat(a, E, axis=0), pp)
         sc = jax.tree_util.tree_map(lambda a, s=start, n=D * E: a[s : s + n], scen_c)
         start += D * E
         keys = jax.random.split(jax.random.fold_in(k_noise, i + 1), D * E)
-        traj = drive(fn, params, sc, keys, jnp.repeat(sd, E) * noise[0], info=info)
+        gate = jnp.repeat(gt, E) if own else jnp.broadcast_to(noise[2], (D * E,))
+        traj = drive(fn, params, sc, keys, jnp.repeat(sd, E) * noise[0], gate, info=info)
         x, y, ok = _pick(jax.random.fold_in(k_pick, i + 1), traj, D, per)
         xs.append(x)
         ys.append(y)
@@ -264,7 +278,7 @@ def _collect_core(key, scen, scen_c, track, sim_params, noise, custom, *, groups
     return Demonstrations(x, y, who, mode), episodes, jnp.stack(oks)
 
 
-_STATIC = ("per", "features", "T", "mix", "offset", "tie", "E", "groups")
+_STATIC = ("per", "features", "T", "mix", "offset", "tie", "E", "groups", "own_gate")
 
 
 @partial(jax.jit, static_argnames=_STATIC)
@@ -349,6 +363,7 @@ def collect_partitions(
     tie_break: str = "left",
     noise_scale: float = 1.0,
     noise_time: float = 0.0,
+    noise_gate: float | str = "own",
     sim_params: sim.SimParams = sim.DEFAULT_PARAMS,
     episodes: int | None = None,
     return_episodes: bool = False,
@@ -377,6 +392,15 @@ def collect_partitions(
         noise_time: correlation time (s) of the execution noise; 0 = white noise, else
             an AR(1) process with ``ρ = exp(-dt / noise_time)`` (see
             :func:`levjax.sim.rollout`).
+        noise_gate: when the execution noise is switched off (see
+            :func:`levjax.sim.rollout`): ``"own"`` (default) while a car stands closer
+            ahead than the demonstrator's own lane-change ``threshold`` (30-36 m), or
+            beside it — the built-in drivers are perturbed only on a clear road and
+            concentrate in traffic, so the safe ones drive the whole track and still
+            recover from every perturbation (a user-defined :class:`Demonstrator` uses
+            its ``noise_gate``); a distance (m) for every demonstrator; 0 perturbs every
+            step (the only behaviour before this option: the safe drivers then crashed
+            in 84-93 % of their episodes under the paper's correlated noise).
         sim_params: simulator constants.
         episodes: episodes each demonstrator drives (its samples are drawn uniformly
             from all their active steps); default ``max(4, per_demonstrator / 20,
@@ -406,6 +430,12 @@ def collect_partitions(
         if not isinstance(dm, Demonstrator):
             raise ValueError(f"demonstrators must be Demonstrator objects, got {type(dm).__name__}")
     rho = math.exp(-float(sim_params.dt) / float(noise_time)) if noise_time > 0 else 0.0
+    own_gate = isinstance(noise_gate, str)
+    if own_gate and noise_gate != "own":
+        raise ValueError(f"noise_gate must be 'own' or a distance >= 0 (m), got {noise_gate!r}")
+    if not own_gate and not float(noise_gate) >= 0:
+        raise ValueError(f"noise_gate must be 'own' or a distance >= 0 (m), got {noise_gate}")
+    gate = 0.0 if own_gate else float(noise_gate)
     offset = tuple(float(v) for v in inexperienced_offset)
     mix = {m: int(v) for m, v in mix.items() if int(v) != 0 or m not in sim.MODES}
     if mix or not demonstrators:
@@ -420,8 +450,9 @@ def collect_partitions(
     for dm in demonstrators:
         n = dm.count
         sd = jnp.broadcast_to(jnp.asarray(dm.noise, jnp.result_type(float)), (n,))
+        gt = jnp.broadcast_to(jnp.asarray(dm.noise_gate, jnp.result_type(float)), (n,))
         groups.append((dm.policy_fn, bool(dm.step_info), n, names.index(dm.mode)))
-        custom.append((dm.params, sd))
+        custom.append((dm.params, sd, gt))
     P = int(num_partitions)
     if episodes is None:
         E = _episodes(int(per_demonstrator), len(counts))
@@ -443,7 +474,7 @@ def collect_partitions(
         scen_c,
         sim.track.padded(track),  # one compile for the straight and the curved track
         sim_params,
-        jnp.asarray([float(noise_scale), rho]),
+        jnp.asarray([float(noise_scale), rho, gate]),
         tuple(custom),
         T=sim.num_steps(track, sim_params),
         mix=tuple(sorted(mix.items())),
@@ -453,6 +484,7 @@ def collect_partitions(
         tie=tie_break,
         E=E,
         groups=tuple(groups),
+        own_gate=own_gate,
     )
     episodes = episodes.replace(mode_names=names)
     short = ~np.asarray(enough).all(axis=0)  # per group: the built-in ones, each type

@@ -38,6 +38,12 @@ class Config:
     # safe leverages worse: 0.66-0.85; see examples/fidelity.py and the README).
     noise_scale: float = 2.0
     noise_time: float = 1.0
+    # ... switched off while a car is closer ahead than the driver's own lane-change
+    # threshold or beside it, or the car's body crosses the road edge ("own";
+    # data.collect_partitions): the safe drivers then crash in 1-2 % of their episodes and
+    # drive the whole track (0 = always on, as before the gate: 84-93 % crashed, measured on
+    # seeds 0-2, both tracks, demo and paper scale)
+    noise_gate: float | str = "own"
     start_offset: float = 0.0
     start_heading: float = 0.0
     inexperienced_offset: tuple = sim.INEXPERIENCED_OFFSET
@@ -114,8 +120,9 @@ class Config:
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"unknown Config fields {unknown}")
-        # results written before early stopping existed trained on every demonstrator
-        d = {"holdout": 0.0, "patience": None, **d}
+        # results written before early stopping existed trained on every demonstrator,
+        # and those before the noise gate perturbed every step
+        d = {"holdout": 0.0, "patience": None, "noise_gate": 0.0, **d}
         return cls(**{k: _tuples(v) for k, v in d.items()})
 
 

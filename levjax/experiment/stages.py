@@ -57,6 +57,7 @@ def collect_options(cfg: Config) -> dict:
         num_cars=tuple(int(c) for c in cfg.collect_cars),
         noise_scale=cfg.noise_scale,
         noise_time=cfg.noise_time,
+        noise_gate=cfg.noise_gate,
         start_offset=cfg.start_offset,
         start_heading=cfg.start_heading,
         inexperienced_offset=tuple(cfg.inexperienced_offset),

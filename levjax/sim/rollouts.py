@@ -28,7 +28,7 @@ from levjax.sim.env import (
     num_steps,
     reset,
 )
-from levjax.sim.track import Track, lane_centre, lane_of
+from levjax.sim.track import LANE_WIDTH, NUM_LANES, Track, lane_centre, lane_of
 
 __all__ = ["PolicyFn", "make_batched_rollout", "rollout", "rollout_batch"]
 
@@ -46,6 +46,7 @@ def rollout(
     key=None,
     exec_noise=0.0,
     noise_corr=0.0,
+    noise_gate=0.0,
     horizon: int | None = None,
     step_info: bool = False,
     episode=0,
@@ -68,6 +69,12 @@ def rollout(
             standard deviation ``exec_noise``; 0 = white noise). White noise averages
             out within the heading controller's time constant; correlated noise makes
             the ego sway across its lane, so demonstrators visit each other's states.
+        noise_gate: with a distance ``> 0`` (m), the perturbation is applied only while
+            the road is clear: no car within ``noise_gate`` metres ahead of the ego's
+            front, in any lane, and none beside it (overlapping its length); elsewhere
+            the ego executes its policy's own action, like a driver who lets its
+            attention drift on an empty road and concentrates in traffic (the AR(1)
+            process runs on underneath). 0 (default) perturbs every step.
         horizon: episode length; default :func:`num_steps` of the track.
         step_info: call ``policy_fn(policy_params, features, key=k_t, step=t)`` with a
             fresh PRNG key ``k_t`` and the step index ``t`` every step (random or
@@ -111,6 +118,16 @@ def rollout(
             episode_key=jax.random.fold_in(base, 2), episode=jnp.asarray(episode, jnp.int32)
         )
 
+    gate = jnp.asarray(noise_gate, dtype)
+
+    def clear_road(state, near):
+        """No car within ``gate`` m ahead of the front in any lane, none beside, and the
+        ego's body inside the road's edges."""
+        ahead = jnp.min(near.ahead - state.s) - params.car_length
+        beside = jnp.any(state.s - near.behind < params.car_length)
+        inside = jnp.abs(state.d) + 0.5 * params.car_width <= 0.5 * NUM_LANES * LANE_WIDTH
+        return (gate <= 0) | ((ahead >= gate) & ~beside & inside)
+
     def body(carry, inputs):
         (state, prev, near), (k, t) = carry, inputs
         feat = _features_near(state, near, params, features)
@@ -127,7 +144,8 @@ def rollout(
         else:
             fresh = exec_noise * jax.random.normal(k, (), dtype)
             noise = rho * prev + jnp.sqrt(1.0 - rho**2) * fresh
-        executed = jnp.stack([jnp.cos(theta + noise), jnp.sin(theta + noise)])
+        applied = jnp.where(clear_road(state, near), noise, 0.0)
+        executed = jnp.stack([jnp.cos(theta + applied), jnp.sin(theta + applied)])
         moved = _move(state, executed, track, params)
         moved_near = _seek(stations, near, moved.s)
         new = _finish(state, moved, _collides_near(moved, moved_near, params), track)
@@ -177,6 +195,7 @@ def rollout_batch(
     keys=None,
     exec_noise=0.0,
     noise_corr=0.0,
+    noise_gate=0.0,
     policy_axis: int | None = None,
     horizon: int | None = None,
     step_info: bool = False,
@@ -184,9 +203,10 @@ def rollout_batch(
 ) -> Trajectory:
     """:func:`rollout` vmapped over a batch of scenarios (leading axis ``B``).
 
-    ``keys`` ``(B, 2)`` gives each rollout its own noise, and ``exec_noise`` may be a
-    ``(B,)`` array (each rollout its own noise level); ``policy_axis=0`` also batches
-    ``policy_params`` (e.g. one trained network per seed, one demonstrator per rollout).
+    ``keys`` ``(B, 2)`` gives each rollout its own noise, and ``exec_noise`` and
+    ``noise_gate`` may be ``(B,)`` arrays (each rollout its own noise level and gate);
+    ``policy_axis=0`` also batches ``policy_params`` (e.g. one trained network per seed, one
+    demonstrator per rollout).
     ``episodes`` ``(B,)`` are the episode indices passed with ``step_info`` (default
     ``arange(B)``).
     Returns a :class:`Trajectory` with leading axes ``(B, T)``. Jit it at the call site
@@ -194,7 +214,7 @@ def rollout_batch(
     :func:`make_batched_rollout`.
     """
 
-    def one(pp, sc, k, sd, ep):
+    def one(pp, sc, k, sd, gt, ep):
         return rollout(
             policy_fn,
             pp,
@@ -205,21 +225,25 @@ def rollout_batch(
             key=k,
             exec_noise=sd,
             noise_corr=noise_corr,
+            noise_gate=gt,
             horizon=horizon,
             step_info=step_info,
             episode=ep,
         )
 
     noise_axis = 0 if jnp.ndim(exec_noise) else None
+    gate_axis = 0 if jnp.ndim(noise_gate) else None
     B = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
     episodes = jnp.arange(B, dtype=jnp.int32) if episodes is None else jnp.asarray(episodes)
     if keys is None:
         return jax.vmap(
-            lambda pp, sc, sd, ep: one(pp, sc, None, sd, ep),
-            in_axes=(policy_axis, 0, noise_axis, 0),
-        )(policy_params, scenarios, exec_noise, episodes)
-    in_axes = (policy_axis, 0, 0, noise_axis, 0)
-    return jax.vmap(one, in_axes=in_axes)(policy_params, scenarios, keys, exec_noise, episodes)
+            lambda pp, sc, sd, gt, ep: one(pp, sc, None, sd, gt, ep),
+            in_axes=(policy_axis, 0, noise_axis, gate_axis, 0),
+        )(policy_params, scenarios, exec_noise, noise_gate, episodes)
+    in_axes = (policy_axis, 0, 0, noise_axis, gate_axis, 0)
+    return jax.vmap(one, in_axes=in_axes)(
+        policy_params, scenarios, keys, exec_noise, noise_gate, episodes
+    )
 
 
 def make_batched_rollout(
