@@ -31,7 +31,7 @@ lane deviation of about one metre, and one isotropic lengthscale cannot serve bo
 
 from __future__ import annotations
 
-from functools import partial
+from functools import lru_cache, partial
 
 import flax.struct
 import jax
@@ -55,6 +55,7 @@ __all__ = [
     "apply_feature_gp",
     "apply_gp",
     "apply_knn",
+    "ensemble",
     "fit_gp_params",
     "gp_policy",
     "knn_policy",
@@ -367,6 +368,34 @@ def apply_knn(policy: KNNPolicy, features, key=None, step=None):
     _, idx = jax.lax.top_k(-sq_dist(z, policy.z).astype(jnp.float32), policy.k)
     out = jnp.mean(policy.y[idx], axis=-2)
     return out[0] if single else out
+
+
+@lru_cache(maxsize=64)
+def ensemble(policy_fn):
+    """The ensemble of ``K`` policies stacked on a leading axis: ``ensemble(policy_fn)
+    (stacked_params, features)`` is the mean of the members' outputs (for headings
+    ``(cos θ, sin θ)``, whose angle is all a rollout uses, the circular mean direction).
+
+    The same ``policy_fn`` always gives the same function (cached), so rollouts of an
+    ensemble compile once.
+
+    Examples:
+        >>> import jax, jax.numpy as jnp
+        >>> from levjax import baselines, nn
+        >>> x = jnp.linspace(-1, 1, 32)[:, None]
+        >>> y = jnp.concatenate([jnp.cos(x), jnp.sin(x)], 1)
+        >>> keys = jax.random.split(jax.random.PRNGKey(0), 5)  # 5 initialisations
+        >>> nets = nn.train(keys, x, y, hidden=(8,), epochs=20)
+        >>> mean = baselines.ensemble(nn.apply_mlp)(nets, x)
+        >>> each = jax.vmap(nn.apply_mlp, (0, None))(nets, x)
+        >>> mean.shape, bool(jnp.allclose(mean, each.mean(0)))
+        ((32, 2), True)
+    """
+
+    def mean_policy(stacked, features, **kwargs):
+        return jnp.mean(jax.vmap(lambda p: policy_fn(p, features, **kwargs))(stacked), axis=0)
+
+    return mean_policy
 
 
 def knn_policy(x, y, *, k: int = DEFAULT_K) -> KNNPolicy:

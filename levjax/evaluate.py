@@ -95,6 +95,7 @@ def evaluate(
     features: str = "front",
     sim_params: sim.SimParams = sim.DEFAULT_PARAMS,
     return_trajectories: bool = False,
+    members: bool = False,
 ):
     """Score ``policy_fn(policy_params, features) -> (cos, sin)`` on ``track``.
 
@@ -110,6 +111,11 @@ def evaluate(
         sim_params: simulator constants.
         return_trajectories: also return the :class:`levjax.sim.Trajectory` batch
             (leading axes ``(C, R, T)``).
+        members: ``policy_params`` holds ``K`` policies stacked on a leading axis (e.g.
+            ``K`` initialisations of one network: :func:`levjax.nn.train` with ``K``
+            keys); every member drives the same scenarios, all in one vmapped call, and
+            every array of the :class:`Scores` (and of the trajectories) gets a leading
+            axis ``K``.
 
     Returns:
         :class:`Scores` (and the trajectories when asked).
@@ -138,14 +144,36 @@ def evaluate(
     R, C = int(runs), len(counts)
     scen = scenarios(key, track, counts, R)
     # padded: the straight and the curved track share one compiled rollout
-    traj = _runner(policy_fn, features)(policy_params, scen, padded(track), sim_params)
-    traj = jax.tree_util.tree_map(lambda a: a.reshape((C, R) + a.shape[1:]), traj)
-    scores = _scores(traj, jnp.asarray(counts))
+    run = _runner(policy_fn, features)
+    counts = jnp.asarray(counts)
+    if not members:
+        traj = run(policy_params, scen, padded(track), sim_params)
+        traj = jax.tree_util.tree_map(lambda a: a.reshape((C, R) + a.shape[1:]), traj)
+        scores = _scores(traj, counts)
+        return (scores, traj) if return_trajectories else scores
+    K = _num_members(policy_params)
+    world = padded(track)
+    # the batched rollout's own compiled program, traced once more with a member axis
+    traj = jax.vmap(lambda p: run(p, scen, world, sim_params))(policy_params)
+    traj = jax.tree_util.tree_map(lambda a: a.reshape((K, C, R) + a.shape[2:]), traj)
+    scores = _member_scores(traj, counts)
     return (scores, traj) if return_trajectories else scores
 
 
-@jax.jit
-def _scores(traj: sim.Trajectory, counts):
+def _num_members(policy_params) -> int:
+    """``K``, the leading axis every leaf of stacked ``policy_params`` shares."""
+    sizes = {
+        int(np.shape(a)[0]) if np.ndim(a) else -1 for a in jax.tree_util.tree_leaves(policy_params)
+    }
+    if len(sizes) != 1 or -1 in sizes or 0 in sizes:
+        raise ValueError(
+            "with members=True every leaf of policy_params needs the same leading axis "
+            f"K >= 1 (one entry per member), got leading sizes {sorted(sizes)}"
+        )
+    return sizes.pop()
+
+
+def _scores_core(traj: sim.Trajectory, counts):
     # a step counts while the episode runs and every output so far was finite (a NaN
     # heading makes the state NaN, and NaN never collides: without this it would score
     # as a perfect run)
@@ -167,3 +195,7 @@ def _scores(traj: sim.Trajectory, counts):
         non_finite=non_finite,
         non_finite_runs=jnp.sum(non_finite, axis=-1),
     )
+
+
+_scores = jax.jit(_scores_core)
+_member_scores = jax.jit(jax.vmap(_scores_core, (0, None)))

@@ -84,3 +84,34 @@ def test_strict_json_names_the_bad_value(tmp_path):
     with pytest.raises(ValueError, match="inf"):
         write_json(target, {"b": float("inf")})
     assert target.read_text() == "{}"  # the old file is untouched
+
+
+def test_members_score_each_stacked_policy_on_the_same_scenarios(policy_data):
+    """``members=True``: K initialisations of one network (one vmapped training call)
+    scored in one call equal each member scored on its own, exactly; the ensemble of K
+    equal members is that member; a ragged stack is refused."""
+    x, y, gamma = policy_data
+    keys = jax.random.split(jax.random.PRNGKey(1), 3)
+    fn, nets = baselines.make_policy(
+        "leveraged_dnn", x, y, gamma, key=keys, hidden=(8, 8), epochs=5
+    )
+    track, key = sim.straight(300.0), jax.random.PRNGKey(0)
+    grid = dict(num_cars=(2, 4), runs=3, key=key)
+    both = evaluate.evaluate(fn, nets, track, members=True, **grid)
+    assert both.collided.shape == (3, 2, 3) and both.collision_ratio.shape == (3, 2)
+    for i in range(3):
+        member = jax.tree_util.tree_map(lambda a, i=i: a[i], nets)
+        one = evaluate.evaluate(fn, member, track, **grid)
+        for name in ("collided", "run_deviation", "progress"):
+            np.testing.assert_array_equal(getattr(both, name)[i], getattr(one, name))
+    first = jax.tree_util.tree_map(lambda a: a[:1], nets)
+    same = jax.tree_util.tree_map(lambda a: jnp.concatenate([a] * 4), first)
+    np.testing.assert_allclose(
+        baselines.ensemble(fn)(same, x[:7]),
+        fn(jax.tree_util.tree_map(lambda a: a[0], first), x[:7]),
+        rtol=1e-12,
+    )
+    assert baselines.ensemble(fn) is baselines.ensemble(fn)  # one function: one compile
+    ragged = {"a": jnp.zeros((3, 2)), "b": jnp.zeros((2,))}
+    with pytest.raises(ValueError, match="members=True"):
+        evaluate.evaluate(lambda p, f: jnp.array([1.0, 0.0]), ragged, track, members=True, **grid)
