@@ -385,7 +385,7 @@ def ensemble(policy_fn):
         >>> x = jnp.linspace(-1, 1, 32)[:, None]
         >>> y = jnp.concatenate([jnp.cos(x), jnp.sin(x)], 1)
         >>> keys = jax.random.split(jax.random.PRNGKey(0), 5)  # 5 initialisations
-        >>> nets = nn.train(keys, x, y, hidden=(8,), epochs=20)
+        >>> nets, _ = nn.train(keys, x, y, hidden=(8,), epochs=20)
         >>> mean = baselines.ensemble(nn.apply_mlp)(nets, x)
         >>> each = jax.vmap(nn.apply_mlp, (0, None))(nets, x)
         >>> mean.shape, bool(jnp.allclose(mean, each.mean(0)))
