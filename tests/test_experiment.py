@@ -26,6 +26,7 @@ TINY = experiment.Config(
     epochs=5,
     batch_size=32,
     robust_iters=2,
+    inits=2,
     car_counts=(2, 4),
     runs=2,
     trajectory_cars=4,
@@ -77,6 +78,22 @@ def test_pipeline_writes_every_output(first_run):
             assert 0.0 < v["median_progress"] <= 1.0
         assert per_mode["aggressive"]["collision"] > 0.5  # it drives at cars
     assert "How the collection episodes ended" in report
+    # every network policy: K = 2 initialisations, the scores the first one's, and the
+    # ensemble of both
+    nets = {n for n in experiment.POLICIES if experiment.stages.num_inits(TINY, n) == 2}
+    assert {"leveraged_dnn", "bc", "ileed", "dwbc_oracle"} <= nets
+    assert "knn" not in nets and "leveraged_gp" not in nets
+    for name, sc in on_disk["scores"]["front"].items():
+        for t in experiment.TRACKS:
+            if name not in nets:
+                assert "members" not in sc[t]
+                continue
+            m = sc[t]["members"]
+            assert np.asarray(m["collision_ratio"]).shape == (2, 2)
+            assert m["collision_ratio"][0] == sc[t]["collision_ratio"]
+            assert m["lane_deviation"][0] == sc[t]["lane_deviation"]
+            assert len(sc[t]["ensemble"]["collision_ratio"]) == 2
+    assert "Spread over initialisations" in report
 
 
 def _replay(root):
@@ -541,6 +558,7 @@ def _key_changes():
         "schedule": ("constant", _keys_touched(trained - paper)),
         "holdout": (0.3, _keys_touched(nets - paper)),
         "patience": (5, _keys_touched(nets - paper)),
+        "inits": (3, _keys_touched(trained)),
         "knn_k": (7, _keys_touched({"knn"})),
         "robust_iters": (3, _keys_touched({"robust_gp"})),
         "car_counts": ((10, 20, 30), evals),

@@ -81,6 +81,12 @@ class Config:
     schedule: str = "cosine"
     holdout: float = 0.2
     patience: int | None = 10
+    # Initialisations of every network learner, trained in one vmapped call: the scores
+    # are those of the first (the network a single initialisation trains), and the report
+    # gives the spread over all of them and their ensemble (the mean output). One
+    # initialisation moved a 7-d network's max collision ratio from 0.03 to 0.27 on the
+    # same data (README): one draw is not a result.
+    inits: int = 1
     knn_k: int = baselines.DEFAULT_K
     robust_iters: int = 10
     car_counts: tuple = ev.DEFAULT_CAR_COUNTS
@@ -154,6 +160,7 @@ SCALES = {
         holdout=0.0,
         patience=None,
         robust_iters=5,
+        inits=5,
         car_counts=(5, 15, 30),
         runs=10,
         trajectory_cars=15,

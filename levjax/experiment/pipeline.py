@@ -27,10 +27,12 @@ from levjax.experiment.stages import (
     auc,
     collect_stage,
     evaluate_stage,
+    first_member,
     ileed_expertise,
     leverage_stage,
     leverage_summary,
     make_tracks,
+    num_inits,
     policy_card,
     train_policy,
 )
@@ -133,13 +135,14 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
             if hit is None:
                 trained = train_policy(cfg, features, name, demos, lev, lev_key, cache, progress)
                 t1 = time.perf_counter()
-                hit = evaluate_stage(cfg, features, *trained[:2], tracks)
+                hit = evaluate_stage(cfg, features, *trained[:2], tracks, num_inits(cfg, name))
                 hit["train_s"], hit["eval_s"] = trained[2], time.perf_counter() - t1
                 cache.save_json("eval", ekey, hit)
             if trained is not None or not _saved(path, ekey):
                 fn, policy, _ = trained or train_policy(
                     cfg, features, name, demos, lev, lev_key, cache, progress
                 )
+                policy = first_member(policy, num_inits(cfg, name))  # the file: one network
                 if isinstance(policy, baselines.GPPolicy):
                     policy = policy.without_factor()  # the mean needs no Cholesky factor
                 card = policy_card(cfg, features, name, policy, demos, lev, ekey)

@@ -183,6 +183,44 @@ def collection_section(results) -> list[str]:
     ]
 
 
+def inits_section(results) -> list[str]:
+    """The report's table of the spread over initialisations of each network policy:
+    its max collision ratio over the car counts and its mean lane deviation, as mean ±
+    sd over the members, the worst member, the first (the one scored elsewhere in the
+    report) and the members' ensemble (mean output)."""
+    rows = []
+    for kind, per_policy in results["scores"].items():
+        for name, per_track in per_policy.items():
+            for track, v in per_track.items():
+                m = v.get("members") if isinstance(v, dict) else None  # (not the timings)
+                if not m:
+                    continue
+                cr = np.max(np.asarray(m["collision_ratio"]), axis=1)
+                ld = np.mean(np.asarray(m["lane_deviation"]), axis=1)
+                ens = v["ensemble"]
+                rows.append(
+                    [kind, name, track, len(cr), f"{cr.mean():.2f} ± {cr.std():.2f}",
+                     f"{cr.max():.2f}", f"{cr[0]:.2f}", f"{max(ens['collision_ratio']):.2f}",
+                     f"{ld.mean():.2f} ± {ld.std():.2f}",
+                     f"{np.mean(ens['lane_deviation']):.2f}"]
+                )  # fmt: skip
+    if not rows:
+        return []
+    headers = ["features", "policy", "track", "K", "max collision ratio", "worst", "first"]
+    headers += ["ensemble", "lane deviation (m)", "ensemble lane dev."]
+    return [
+        "## Spread over initialisations",
+        "",
+        "Every network policy trained K times on the same data (one vmapped call); max "
+        "collision ratio over the car counts and mean lane deviation, mean ± sd over the "
+        "K members, the worst member, the first member (the scores in the other tables) "
+        "and the ensemble of all K (their mean output):",
+        "",
+        _md_table(headers, rows),
+        "",
+    ]
+
+
 def render_report(results) -> str:
     cfg = results["config"]
     lines = [
@@ -201,6 +239,7 @@ def render_report(results) -> str:
             "",
         ]
     lines += collection_section(results)
+    lines += inits_section(results)
     lines += ["## Leverages per true mode", ""]
     rows = []
     for kind, lev in results["leverage"].items():

@@ -319,13 +319,24 @@ def _is_network(name: str) -> bool:
     return mk in baselines.NETWORK_LEARNERS or mk in baselines.EXPERTISE_LEARNERS
 
 
+def num_inits(cfg: Config, name: str) -> int:
+    """How many initialisations pipeline policy ``name`` trains (``cfg.inits`` for the
+    network learners, 1 for the others)."""
+    return max(1, int(cfg.inits)) if _is_network(name) else 1
+
+
 def policy_options(cfg: Config, features: str, name: str) -> dict:
     """Exactly the :class:`Config` options the training of pipeline policy ``name``
     reads (beyond its data): what its cache keys hash."""
     mk = POLICIES[name][0]
     if _is_network(name):
         stop = _stopping_options(cfg, name)
-        return _net_options(cfg, features, name) | (stop if stop["holdout"] else {})
+        K = num_inits(cfg, name)  # (absent for one, so those caches stay valid)
+        return (
+            _net_options(cfg, features, name)
+            | (stop if stop["holdout"] else {})
+            | ({"inits": K} if K > 1 else {})
+        )
     return {"knn": {"k": cfg.knn_k}, "robust_gp": {"iters": cfg.robust_iters}}.get(mk, {})
 
 
@@ -340,8 +351,22 @@ def _partitions(cfg: Config, name: str) -> int:
     return cfg.gp_partitions if POLICIES[name][1] == "gp" else cfg.dnn_partitions
 
 
+def member_keys(key, K: int):
+    """The PRNG keys of ``K`` initialisations: ``key`` itself for one; else a batch whose
+    first entry is ``key`` (so the first member is the network one initialisation trains)."""
+    if K == 1:
+        return key
+    return jnp.stack([key] + [jax.random.fold_in(key, k) for k in range(1, K)])
+
+
+def first_member(policy, K: int):
+    """The first of ``K`` stacked policies (``policy`` itself for one)."""
+    return policy if K == 1 else jax.tree_util.tree_map(lambda a: a[0], policy)
+
+
 def train_policy(cfg: Config, features: str, name: str, demos, lev, lev_key, cache: Cache, log):
-    """Train (or load) policy ``name``; returns ``(policy_fn, params, seconds)``."""
+    """Train (or load) policy ``name``; returns ``(policy_fn, params, seconds)`` (the
+    network learners' params stacked over :func:`num_inits` initialisations when > 1)."""
     mk, which = POLICIES[name]
     x, y, g = _training_set(demos, lev, which, cfg)
     gamma = g if baselines.LEARNERS[mk] else None
@@ -354,9 +379,13 @@ def train_policy(cfg: Config, features: str, name: str, demos, lev, lev_key, cac
         if policy is not None:
             return nn.apply_mlp, policy, 0.0
         seed = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 100 + list(POLICIES).index(name))
+        K = num_inits(cfg, name)
+        seed = member_keys(seed, K)
         if mk == "ileed":
             res = expertise.train_ileed(seed, x, y, _global_ids(demos, cfg), **opts)
-            cache.save_json("expertise", key, np.asarray(res.expertise).tolist())
+            # the members' mean expertise (one vector per demonstrator)
+            e = np.asarray(res.expertise).reshape(K, -1).mean(axis=0)
+            cache.save_json("expertise", key, e.tolist())
             fn, policy = nn.apply_mlp, res.policy
         elif mk == "dwbc_oracle":
             modes = np.asarray(demos.mode[: cfg.dnn_partitions]).reshape(-1)
@@ -425,38 +454,55 @@ def evaluation_key(seed: int, track: str):
     return jax.random.fold_in(jax.random.PRNGKey(int(seed)), 1000 + TRACKS.index(track))
 
 
-def evaluate_stage(cfg, features, fn, policy, tracks):
-    """Scores on both tracks (+ one example trajectory per track) for one policy."""
+def evaluate_stage(cfg, features, fn, policy, tracks, inits: int = 1):
+    """Scores on both tracks (+ one example trajectory per track) for one policy.
+
+    With ``inits > 1`` ``policy`` holds that many stacked initialisations: all drive the
+    same scenarios in one call; the scores are the first member's, ``"members"`` holds
+    every member's collision ratio and lane deviation per car count and ``"ensemble"``
+    the scores of their mean output (:func:`levjax.baselines.ensemble`).
+    """
     out = {}
     # The example trajectory is the first evaluation run with ``trajectory_cars`` cars:
     # no rollout (and no compiled program) of its own.
     c, R = list(cfg.car_counts).index(cfg.trajectory_cars), int(cfg.runs)
+    grid = dict(num_cars=cfg.car_counts, runs=R, features=features)
     for t_name in TRACKS:
         k = evaluation_key(cfg.seed, t_name)
         s, traj = ev.evaluate(
-            fn,
-            policy,
-            tracks[t_name],
-            num_cars=cfg.car_counts,
-            runs=R,
-            key=k,
-            features=features,
-            return_trajectories=True,
+            fn, policy, tracks[t_name], key=k, return_trajectories=True, members=inits > 1, **grid
         )
+        extra = {}
+        if inits > 1:
+            extra["members"] = {
+                "collision_ratio": np.asarray(s.collision_ratio).tolist(),
+                "lane_deviation": np.asarray(s.lane_deviation).tolist(),
+            }
+            both = ev.evaluate(baselines.ensemble(fn), policy, tracks[t_name], key=k, **grid)
+            extra["ensemble"] = {
+                "collision_ratio": np.asarray(both.collision_ratio).tolist(),
+                "lane_deviation": np.asarray(both.lane_deviation).tolist(),
+            }
+            s = jax.tree_util.tree_map(lambda a: a[0], s)
+            traj = jax.tree_util.tree_map(lambda a: a[0], traj)
         # the grid's layouts again (same key; the sampler is compiled already)
         scen = ev.scenarios(k, tracks[t_name], cfg.car_counts, R)
         valid = np.asarray(scen.car_valid[c * R])
         act = np.asarray(traj.active[c, 0])
         states = np.asarray(traj.states[c, 0])
-        out[t_name] = s.as_dict() | {
-            "example": {
-                "s": states[act, 0].tolist(),
-                "d": states[act, 1].tolist(),
-                "collided": bool(np.asarray(s.collided)[c, 0]),
-                "car_s": np.asarray(scen.car_s[c * R])[valid].tolist(),
-                "car_lane": np.asarray(scen.car_lane[c * R])[valid].tolist(),
+        out[t_name] = (
+            s.as_dict()
+            | {
+                "example": {
+                    "s": states[act, 0].tolist(),
+                    "d": states[act, 1].tolist(),
+                    "collided": bool(np.asarray(s.collided)[c, 0]),
+                    "car_s": np.asarray(scen.car_s[c * R])[valid].tolist(),
+                    "car_lane": np.asarray(scen.car_lane[c * R])[valid].tolist(),
+                }
             }
-        }
+            | extra
+        )
     return out
 
 
