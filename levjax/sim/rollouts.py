@@ -71,10 +71,11 @@ def rollout(
             the ego sway across its lane, so demonstrators visit each other's states.
         noise_gate: with a distance ``> 0`` (m), the perturbation is applied only while
             the road is clear: no car within ``noise_gate`` metres ahead of the ego's
-            front, in any lane, and none beside it (overlapping its length); elsewhere
-            the ego executes its policy's own action, like a driver who lets its
-            attention drift on an empty road and concentrates in traffic (the AR(1)
-            process runs on underneath). 0 (default) perturbs every step.
+            front, in any lane, none beside it (overlapping its length), and the ego's
+            body inside the road (its side not past the road edge); elsewhere the ego
+            executes its policy's own action, like a driver who lets its attention
+            drift on an empty road and concentrates in traffic or at the edge (the
+            AR(1) process runs on underneath). 0 (default) perturbs every step.
         horizon: episode length; default :func:`num_steps` of the track.
         step_info: call ``policy_fn(policy_params, features, key=k_t, step=t)`` with a
             fresh PRNG key ``k_t`` and the step index ``t`` every step (random or
