@@ -94,6 +94,9 @@ def test_the_noise_gate_lets_safe_drivers_drive_the_whole_track():
     for bad in ("threshold", -1.0, float("nan")):
         with pytest.raises(ValueError, match="noise_gate"):
             data.collect(jax.random.PRNGKey(0), t, mix, noise_gate=bad, **kw)
+    bad_dm = data.Demonstrator("careful", sim.driver_policy, safe2, noise_gate=[0.0, -1.0])
+    with pytest.raises(ValueError, match="careful.*noise_gate"):
+        data.collect(jax.random.PRNGKey(0), t, {}, demonstrators=[bad_dm], **kw)
 
 
 def test_collect_partitions_and_front_back():

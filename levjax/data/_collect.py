@@ -395,10 +395,11 @@ def collect_partitions(
         noise_gate: when the execution noise is switched off (see
             :func:`levjax.sim.rollout`): ``"own"`` (default) while a car stands closer
             ahead than the demonstrator's own lane-change ``threshold`` (30-36 m), or
-            beside it — the built-in drivers are perturbed only on a clear road and
-            concentrate in traffic, so the safe ones drive the whole track and still
-            recover from every perturbation (a user-defined :class:`Demonstrator` uses
-            its ``noise_gate``); a distance (m) for every demonstrator; 0 perturbs every
+            beside it, or its body crosses the road edge — the built-in drivers are
+            perturbed only on a clear road and concentrate in traffic, so the safe ones
+            drive the whole track (measured under the paper's noise: 1-2 % of their
+            episodes crash; a user-defined :class:`Demonstrator` uses its
+            ``noise_gate``); a distance (m) for every demonstrator; 0 perturbs every
             step (the only behaviour before this option: the safe drivers then crashed
             in 84-93 % of their episodes under the paper's correlated noise).
         sim_params: simulator constants.
@@ -450,6 +451,10 @@ def collect_partitions(
     for dm in demonstrators:
         n = dm.count
         sd = jnp.broadcast_to(jnp.asarray(dm.noise, jnp.result_type(float)), (n,))
+        if not np.all(np.asarray(dm.noise_gate, np.float64) >= 0):
+            raise ValueError(
+                f"Demonstrator {dm.mode!r}: noise_gate must be >= 0 (m), got {dm.noise_gate}"
+            )
         gt = jnp.broadcast_to(jnp.asarray(dm.noise_gate, jnp.result_type(float)), (n,))
         groups.append((dm.policy_fn, bool(dm.step_info), n, names.index(dm.mode)))
         custom.append((dm.params, sd, gt))
