@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from levjax import _checks
 from levjax.sim.env import (
     Scenario,
 )
@@ -84,7 +85,9 @@ def sample_scenarios(
     # One compiled sampler serves a range of sizes: the batch, the car slots and the rows
     # are rounded up (powers of two) and the result is cut back. Every scenario depends
     # on its own key only, and every draw is prefix-consistent (partitionable threefry),
-    # so the cut equals the sampler of the exact sizes bit for bit.
+    # so the cut equals the sampler of the exact sizes bit for bit. Inside a caller's
+    # trace (e.g. an env's jitted reset) the sampler is inlined anyway: exact sizes.
+    size = (lambda n, least: int(n)) if not _checks.is_concrete(key) else _bucket
     out = _sample_core(
         key,
         jnp.asarray(num_cars, jnp.int32),
@@ -92,9 +95,9 @@ def sample_scenarios(
         jnp.asarray(float(start_offset), dtype),
         jnp.asarray(float(start_heading), dtype),
         jnp.asarray(R_max, jnp.int32),
-        _bucket(num, 8),
-        _bucket(max_cars, 8),
-        _bucket(R_max, 8),
+        size(num, 8),
+        size(max_cars, 8),
+        size(R_max, 8),
     )
     return jax.tree_util.tree_map(lambda a: a[:num, :max_cars] if a.ndim == 2 else a[:num], out)
 
