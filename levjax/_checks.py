@@ -23,6 +23,7 @@ __all__ = [
     "check_same_length",
     "float_dtype",
     "is_concrete",
+    "stack_size",
     "training_data",
     "TrainingData",
 ]
@@ -32,6 +33,18 @@ def is_concrete(*xs) -> bool:
     """True when none of ``xs`` (arrays or pytrees of arrays) is a JAX tracer."""
     leaves = jax.tree_util.tree_leaves(xs)
     return not any(isinstance(leaf, jax.core.Tracer) for leaf in leaves)
+
+
+def stack_size(what: str, tree) -> int:
+    """``K``, the leading axis every leaf of the stacked pytree ``tree`` shares (one entry
+    per member); ``ValueError`` starting with ``what`` if there is none."""
+    sizes = {int(np.shape(a)[0]) if np.ndim(a) else -1 for a in jax.tree_util.tree_leaves(tree)}
+    if len(sizes) != 1 or -1 in sizes or 0 in sizes:
+        raise ValueError(
+            f"{what}: every leaf needs the same leading axis K >= 1 (one entry per member), "
+            f"got leading sizes {sorted(sizes)}"
+        )
+    return sizes.pop()
 
 
 def float_dtype(*xs):

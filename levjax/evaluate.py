@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from levjax import sim
+from levjax import _checks, sim
 from levjax.sim import Track
 from levjax.sim.track import padded
 
@@ -145,32 +145,18 @@ def evaluate(
     scen = scenarios(key, track, counts, R)
     # padded: the straight and the curved track share one compiled rollout
     run = _runner(policy_fn, features)
-    counts = jnp.asarray(counts)
+    counts, world = jnp.asarray(counts), padded(track)
     if not members:
-        traj = run(policy_params, scen, padded(track), sim_params)
+        traj = run(policy_params, scen, world, sim_params)
         traj = jax.tree_util.tree_map(lambda a: a.reshape((C, R) + a.shape[1:]), traj)
         scores = _scores(traj, counts)
         return (scores, traj) if return_trajectories else scores
-    K = _num_members(policy_params)
-    world = padded(track)
+    K = _checks.stack_size("policy_params with members=True", policy_params)
     # the batched rollout's own compiled program, traced once more with a member axis
     traj = jax.vmap(lambda p: run(p, scen, world, sim_params))(policy_params)
     traj = jax.tree_util.tree_map(lambda a: a.reshape((K, C, R) + a.shape[2:]), traj)
     scores = _member_scores(traj, counts)
     return (scores, traj) if return_trajectories else scores
-
-
-def _num_members(policy_params) -> int:
-    """``K``, the leading axis every leaf of stacked ``policy_params`` shares."""
-    sizes = {
-        int(np.shape(a)[0]) if np.ndim(a) else -1 for a in jax.tree_util.tree_leaves(policy_params)
-    }
-    if len(sizes) != 1 or -1 in sizes or 0 in sizes:
-        raise ValueError(
-            "with members=True every leaf of policy_params needs the same leading axis "
-            f"K >= 1 (one entry per member), got leading sizes {sorted(sizes)}"
-        )
-    return sizes.pop()
 
 
 def _scores_core(traj: sim.Trajectory, counts):

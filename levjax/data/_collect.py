@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from levjax import sim
+from levjax import _checks, sim
 from levjax.sim import Track
 
 __all__ = [
@@ -166,16 +166,7 @@ class Demonstrator:
 
     @property
     def count(self) -> int:
-        leaves = jax.tree_util.tree_leaves(self.params)
-        if not leaves:
-            raise ValueError(f"Demonstrator {self.mode!r}: params must hold at least one array")
-        sizes = {int(np.shape(a)[0]) if np.ndim(a) else -1 for a in leaves}
-        if len(sizes) != 1 or -1 in sizes or 0 in sizes:
-            raise ValueError(
-                f"Demonstrator {self.mode!r}: every leaf of params needs the same leading "
-                f"axis D >= 1 (one entry per demonstrator), got leading sizes {sorted(sizes)}"
-            )
-        return sizes.pop()
+        return _checks.stack_size(f"Demonstrator {self.mode!r}: params", self.params)
 
 
 def mode_names(demonstrators=()) -> tuple:
