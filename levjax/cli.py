@@ -87,6 +87,61 @@ def _parser() -> argparse.ArgumentParser:
     )
     common(rep, "out/paper")
 
+    sw = sub.add_parser(
+        "sweep",
+        help="contamination sweeps: every learner as bad demonstrators become more common",
+        description="The pipeline for every mix of the chosen studies and every seed "
+        "(study 'aggressive': 0, 2, ..., 10 aggressive of 20 demonstrators, 3 "
+        "inexperienced; 'inexperienced': 0, 3, ..., 12 inexperienced, 3 aggressive); "
+        "writes OUT/sweep.json, OUT/sweep.md (each learner's scores against the share "
+        "and its breakdown point) and OUT/sweep_<study>.png. Finished cells are cached "
+        "in OUT/cache and reused.",
+    )
+    sw.add_argument("--scale", default="demo", help="'demo' (default) or 'paper'")
+    sw.add_argument(
+        "--studies",
+        nargs="+",
+        default=["aggressive", "inexperienced"],
+        help="which studies (default: both)",
+    )
+    sw.add_argument(
+        "--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds of every mix (0 1 2)"
+    )
+    sw.add_argument("--out", default="out/sweep", help="output directory (default: out/sweep)")
+    sw.add_argument(
+        "--fresh", action="store_true", help="ignore cached stages and recompute everything"
+    )
+    sw.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sw.add_argument("--no-plots", action="store_true", help="skip the figures")
+
+    cu = sub.add_parser(
+        "curve",
+        help="learning curve: the leveraged GP (exact, random features), DNN and BC "
+        "against the number of demonstrations",
+        description="Collect partitions of 1,000 demonstrations (the --scale's mix), "
+        "optimise their leverages partition by partition and train the exact and the "
+        "random-feature leveraged GP, the leveraged DNN and BC on the first n / 1,000 "
+        "partitions for every size n (the exact GP up to 20,000); writes OUT/curve.json, "
+        "OUT/curve.md and OUT/curve.png. Finished stages are cached in OUT/cache.",
+    )
+    cu.add_argument("--scale", default="paper", help="'paper' (default) or 'demo'")
+    cu.add_argument(
+        "--sizes",
+        type=int,
+        nargs="+",
+        default=None,
+        help="training-set sizes, multiples of 1,000 (default: 1000 2000 4000 8000 20000 50000)",
+    )
+    cu.add_argument(
+        "--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds (default: 0 1 2)"
+    )
+    cu.add_argument("--out", default="out/curve", help="output directory (default: out/curve)")
+    cu.add_argument(
+        "--fresh", action="store_true", help="ignore cached stages and recompute everything"
+    )
+    cu.add_argument("--no-progress", action="store_true", help="no progress bar")
+    cu.add_argument("--no-plots", action="store_true", help="skip the figure")
+
     ev = sub.add_parser(
         "evaluate",
         help="score a saved policy file on a track",
@@ -171,6 +226,35 @@ def _run_pipeline(scale: str, args) -> int:
     print(experiment.render_report(results))
     files = ["results.json", "report.md", *results["figures"]]
     print("wrote " + ", ".join(str(out / f) for f in files))
+    return 0
+
+
+def _study(args) -> int:
+    """``levjax sweep`` and ``levjax curve``."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from levjax import experiment
+
+    opts = dict(seeds=args.seeds, fresh=args.fresh, progress=not args.no_progress)
+    try:
+        if args.command == "sweep":
+            cfg = experiment.sweep_config(args.scale)
+            result = experiment.run_sweep(
+                cfg, args.out, studies=args.studies, plots=not args.no_plots, **opts
+            )
+            text, files = experiment.render_sweep(result), ["sweep.json", "sweep.md"]
+        else:
+            cfg = experiment.curve_config(args.scale)
+            sizes = args.sizes or experiment.CURVE_SIZES
+            result = experiment.run_curve(
+                cfg, args.out, sizes=sizes, plots=not args.no_plots, **opts
+            )
+            text, files = experiment.render_curve(result), ["curve.json", "curve.md"]
+    except (ValueError, OSError, RuntimeError, experiment.CacheError) as err:
+        return _fail(str(err))
+    print(text)
+    print("wrote " + ", ".join(str(Path(args.out) / f) for f in files + result["figures"]))
     return 0
 
 
@@ -402,6 +486,8 @@ def _command(args) -> int:
         return _evaluate(args)
     if args.command == "leverages":
         return _leverages(args)
+    if args.command in ("sweep", "curve"):
+        return _study(args)
     return _run_pipeline(args.scale, args)
 
 

@@ -13,6 +13,7 @@ from levjax import cli, evaluate, experiment, policies, sim
 
 TINY = experiment.Config(
     scale="tiny",
+    policies=tuple(experiment.POLICIES),  # the default ones and leveraged_gp_rf
     feature_sets=("front",),
     mix=(("safe", 3), ("inexperienced", 1), ("aggressive", 1)),
     per_demonstrator=20,
@@ -583,3 +584,127 @@ def test_every_config_field_changes_exactly_the_stages_that_read_it():
         changed = {k for k in common if before[k] != after[k]}
         want = {k for k in common if touched(k)}
         assert changed == want, (field, sorted(changed ^ want))
+
+
+SWEEP_STUDY = experiment.Study("aggressive", (1, 2), (("inexperienced", 1),), total=5)
+
+
+def test_sweep_cells_are_pipeline_runs_and_come_back_from_the_cache(first_run, tmp_path, capsys):
+    """Every cell of a sweep is the pipeline's run of its mix and seed (the first cell's
+    mix and seed are TINY's, so its scores are first_run's); a second sweep loads every
+    cell from the shared cache and writes the same tables; the CLI rejects bad studies."""
+    _, res = first_run
+    pols = ("original_gp", "leveraged_gp")
+    cfg = dataclasses.replace(TINY, policies=pols)
+    assert SWEEP_STUDY.mixes()[0] == TINY.mix
+    kw = dict(studies={"agg": SWEEP_STUDY}, seeds=(0, 1), progress=False)
+    sw = experiment.run_sweep(cfg, tmp_path, **kw)
+    for name in ("sweep.json", "sweep.md", "sweep_agg.png"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    cells = sw["studies"]["agg"]["cells"]
+    assert [(c["index"], c["seed"]) for c in cells] == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    assert cells[2]["mix"] == {"safe": 2, "inexperienced": 1, "aggressive": 2}
+    assert not (tmp_path / "results.json").exists()  # a sweep writes only its own files
+    first = cells[0]["features"]["front"]
+    for p in pols:
+        for t in experiment.TRACKS:
+            cr = res["scores"]["front"][p][t]["collision_ratio"]
+            assert first["scores"][p][t]["max_collision"] == max(cr)
+            assert first["scores"][p][t]["mean_collision"] == pytest.approx(np.mean(cr))
+    g, m = np.ravel(res["leverage"]["front"]["gamma"]), np.ravel(res["leverage"]["front"]["mode"])
+    assert first["auc"] == experiment.auc(g, m == sim.SAFE)
+    again = experiment.run_sweep(cfg, tmp_path, **kw, plots=False)
+    assert all(c["cache_hits"] > 0 for c in again["studies"]["agg"]["cells"])
+    assert again["breakdown_points"] == sw["breakdown_points"]
+    assert [c["features"] for c in again["studies"]["agg"]["cells"]] == [
+        c["features"] for c in cells
+    ]
+    text = (tmp_path / "sweep.md").read_text()
+    assert "Breakdown points" in text and "| Leveraged GP |" in text
+    for bad in (["--studies", "nope"], ["--seeds", "1", "1"], ["--scale", "huge"]):
+        assert cli.main(["sweep", "--out", str(tmp_path / "x"), *bad]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("levjax: error:"), err
+    assert not (tmp_path / "x").exists()
+
+
+def _fake_sweep(values):
+    """A sweep dict of one study whose learner ``"a"`` has max collision ratios
+    ``values[mix][seed]`` on both tracks (everything else zero)."""
+    cells = [
+        {
+            "index": i,
+            "seed": s,
+            "cache_hits": 0,
+            "seconds": 1.0,
+            "features": {
+                "front": {
+                    "auc": 1.0,
+                    "safe_crashed": 0.0,
+                    "scores": {
+                        "a": {
+                            t: {"max_collision": v, "mean_collision": v, "lane_deviation": 0.1}
+                            for t in experiment.TRACKS
+                        }
+                    },
+                }
+            },
+        }
+        for i, row in enumerate(values)
+        for s, v in enumerate(row)
+    ]
+    st = {"mode": "aggressive", "counts": [0, 2, 4], "fixed": {}, "total": 20}
+    return {
+        "breakdown": 0.1,
+        "seeds": [0, 1],
+        "config": {"scale": "x", "car_counts": [5]},
+        "studies": {"s": st | {"shares": [0.0, 0.1, 0.2], "cells": cells}},
+    }
+
+
+def test_breakdown_point_is_the_first_share_above_the_threshold():
+    bp = experiment.breakdown_points(_fake_sweep([[0.0, 0.1], [0.0, 0.3], [0.5, 0.5]]))
+    # seed means 0.05, 0.15, 0.5: above 0.1 first at 0.1; seed 0 first at 0.2, seed 1 at 0.1
+    assert bp["s"]["front"]["a"] == {"mean": 0.1, "seeds": [0.2, 0.1]}
+    never = experiment.breakdown_points(_fake_sweep([[0.0, 0.0]] * 3))
+    assert never["s"]["front"]["a"] == {"mean": None, "seeds": [None, None]}
+    sw = _fake_sweep([[0.0, 0.1], [0.0, 0.3], [0.5, 0.5]])
+    sw["breakdown_points"] = bp
+    assert "| a | 0.10 [0.20, 0.10] |" in experiment.render_sweep(sw)
+
+
+def test_study_mixes_fill_with_safe_drivers_and_refuse_none_left():
+    mixes = experiment.STUDIES["inexperienced"].mixes()
+    assert mixes[-1] == (("safe", 5), ("inexperienced", 12), ("aggressive", 3))
+    assert all(sum(c for _, c in m) == 20 for m in mixes)
+    with pytest.raises(ValueError, match="no safe demonstrator"):
+        experiment.Study("aggressive", (20,)).mixes()
+    with pytest.raises(ValueError, match="unknown studies"):
+        experiment.run_sweep(TINY, "unused", studies=["nope"])
+
+
+def test_learning_curve_cells_are_the_pipelines_at_equal_size(first_run, tmp_path, capsys):
+    """At the size of all TINY's partitions a learning-curve cell is the pipeline's own
+    training set, leverages and scenarios, so its scores are first_run's; smaller sizes
+    train on a prefix; the exact GP stops at ``exact_gp_max``; bad sizes are refused."""
+    _, res = first_run
+    cfg = dataclasses.replace(TINY, policies=experiment.CURVE_POLICIES)
+    cu = experiment.run_curve(cfg, tmp_path, sizes=(200, 100), seeds=(0,), exact_gp_max=100)
+    for name in ("curve.json", "curve.md", "curve.png"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    assert cu["sizes"] == [100, 200] and cu["partition_points"] == 100
+    rows = {r["size"]: r for r in cu["runs"]}
+    assert set(rows[100]["scores"]) == set(experiment.CURVE_POLICIES)
+    assert "leveraged_gp" not in rows[200]["scores"]  # above exact_gp_max
+    for p in ("leveraged_gp_rf", "leveraged_dnn", "bc"):  # the networks' 2 partitions
+        for t in experiment.TRACKS:
+            cr = res["scores"]["front"][p][t]["collision_ratio"]
+            assert rows[200]["scores"][p][t]["max_collision"] == max(cr), (p, t)
+    sizes, per = experiment.report.curve_values(cu, "front", "leveraged_gp", "lane_deviation")
+    assert sizes == [100, 200] and len(per[0]) == 1 and per[1] == []
+    assert "| front | Leveraged GP | " in (tmp_path / "curve.md").read_text()
+    with pytest.raises(ValueError, match="multiples of the partition's 100"):
+        experiment.run_curve(cfg, tmp_path, sizes=(150,), seeds=(0,))
+    assert cli.main(["curve", "--sizes", "1500", "--out", str(tmp_path / "x")]) == 2
+    assert "multiples" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()

@@ -3,8 +3,10 @@
 Modules: :mod:`~levjax.experiment.config` (:class:`Config`, :data:`SCALES`),
 :mod:`~levjax.experiment.stages` (one function per stage), :mod:`~levjax.experiment.cache`,
 :mod:`~levjax.experiment.pipeline` (:func:`run`, :func:`run_seeds`),
-:mod:`~levjax.experiment.report` (markdown), :mod:`~levjax.experiment.figures` (PNG; reads
-only a results dict, so it imports no learner), :mod:`~levjax.experiment.flow` (Fig. 4 data).
+:mod:`~levjax.experiment.report` (markdown), :mod:`~levjax.experiment.studies`
+(contamination sweeps and learning curves built from the stages),
+:mod:`~levjax.experiment.figures` (PNG; reads only a results dict, so it imports no
+learner), :mod:`~levjax.experiment.flow` (Fig. 4 data).
 Names are imported from their submodule on first use, so ``import levjax.experiment.figures``
 loads neither the learners nor the simulator.
 
@@ -51,6 +53,7 @@ import importlib
 #: public name -> submodule that defines it
 _EXPORTS = {
     "POLICIES": "names",
+    "DEFAULT_POLICIES": "names",
     "PAPER_RECIPE": "names",
     "PAPER_RECIPE_POLICIES": "names",
     "LABELS": "names",
@@ -83,6 +86,21 @@ _EXPORTS = {
     "summarize_seeds": "report",
     "summary_rows": "report",
     "all_figures": "figures",
+    "sweep_figures": "figures",
+    "BREAKDOWN": "studies",
+    "STUDIES": "studies",
+    "Study": "studies",
+    "breakdown_points": "report",
+    "render_sweep": "report",
+    "run_sweep": "studies",
+    "sweep_config": "studies",
+    "CURVE_POLICIES": "studies",
+    "CURVE_SIZES": "studies",
+    "EXACT_GP_MAX_POINTS": "studies",
+    "curve_config": "studies",
+    "curve_figure": "figures",
+    "render_curve": "report",
+    "run_curve": "studies",
 }
 
 __all__ = sorted(_EXPORTS)

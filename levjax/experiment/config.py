@@ -7,7 +7,7 @@ import json
 
 from levjax import baselines, sim
 from levjax import evaluate as ev
-from levjax.experiment.names import PAPER_RECIPE_POLICIES, POLICIES
+from levjax.experiment.names import DEFAULT_POLICIES, PAPER_RECIPE_POLICIES
 
 __all__ = ["SCALES", "Config", "config_for"]
 
@@ -19,7 +19,7 @@ class Config:
     scale: str = "paper"
     seed: int = 0
     feature_sets: tuple = ("front", "front_back")
-    policies: tuple = tuple(POLICIES)
+    policies: tuple = DEFAULT_POLICIES
     mix: tuple = (("safe", 14), ("inexperienced", 3), ("aggressive", 3))
     per_demonstrator: int = 100
     # Traffic densities: every demonstrator's episodes cycle through these car counts
@@ -147,7 +147,7 @@ SCALES = {
         dnn_partitions=4,
         fit_points=500,
         fit_steps=100,
-        policies=tuple(p for p in POLICIES if p not in PAPER_RECIPE_POLICIES),
+        policies=tuple(p for p in DEFAULT_POLICIES if p not in PAPER_RECIPE_POLICIES),
         hidden_front=(64, 64),
         hidden_front_back=(64, 64),
         # the small demo networks keep their own recipe: measured, the paper scale's

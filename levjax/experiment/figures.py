@@ -3,7 +3,9 @@
 :func:`all_figures` writes ``fig4_flow.png`` (demonstrator flow fields),
 ``fig5_leverages.png`` (leverage per demonstrator, coloured by true mode),
 ``fig6_metrics.png`` (collision ratio and lane deviation against the number of cars) and
-``fig7_trajectories.png`` (an example run of each policy on both tracks).
+``fig7_trajectories.png`` (an example run of each policy on both tracks);
+:func:`sweep_figures` the contamination sweeps' ``sweep_<study>.png`` and
+:func:`curve_figure` the learning curve's ``curve.png``.
 """
 
 from __future__ import annotations
@@ -20,10 +22,12 @@ __all__ = [
     "MODE_COLOURS",
     "POLICY_COLOURS",
     "all_figures",
+    "curve_figure",
     "flow_figure",
     "leverage_figure",
     "leverage_histogram",
     "metrics_figure",
+    "sweep_figures",
     "trajectory_figure",
 ]
 
@@ -39,6 +43,7 @@ POLICY_COLOURS = {
     "bc": "tab:olive",
     "ileed": "tab:cyan",
     "dwbc_oracle": "tab:pink",
+    "leveraged_gp_rf": "tab:green",
 }
 
 
@@ -205,3 +210,88 @@ def trajectory_figure(results, plt):
     axes[0].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.suptitle("Fig. 7: one run of every policy (same scenario), in track coordinates")
     return fig, "fig7_trajectories.png"
+
+
+def sweep_figures(result: dict, out) -> list[str]:
+    """``sweep_<study>.png`` for every study of a :func:`~levjax.experiment.studies.run_sweep`
+    dict: per feature set the max collision ratio, the lane deviation and the leverage AUC
+    against the contaminated share, one line per learner (the seed mean), the seeds'
+    range shaded. Returns the file names (empty without matplotlib)."""
+    from levjax.experiment.report import curves
+
+    plt = _plt()
+    if plt is None:
+        print("matplotlib is not installed (pip install 'levjax[plot]'): figures skipped")
+        return []
+    names = []
+    for name, st in result["studies"].items():
+        feats = sorted({f for c in st["cells"] for f in c["features"]})
+        fig, axes = plt.subplots(
+            len(feats), 3, figsize=(15, 3.6 * len(feats)), squeeze=False, sharex=True
+        )
+        for i, f in enumerate(feats):
+            for p in st["cells"][0]["features"][f]["scores"]:
+                for ax, metric in zip(
+                    axes[i, :2], ("max_collision", "lane_deviation"), strict=True
+                ):
+                    _band(ax, *curves(st, f, p, metric), POLICY_COLOURS.get(p), LABELS.get(p, p))
+            _band(axes[i, 2], *curves(st, f, None, "auc"), "k", "leverage AUC")
+            axes[i, 0].axhline(result["breakdown"], color="k", lw=0.6, ls=":")
+            axes[i, 0].set_ylim(-0.03, 1.03)
+            axes[i, 2].set_ylim(-0.03, 1.03)
+            axes[i, 0].set_ylabel(f"{f}\nmax collision ratio")
+            axes[i, 1].set_ylabel("lane deviation (m)")
+            axes[i, 2].set_ylabel("AUC safe vs the rest")
+        for ax in axes[-1]:
+            ax.set_xlabel(f"{st['mode']} share of {st['total']} demonstrators")
+        axes[0, 0].legend(fontsize=7, loc="upper left")
+        fixed = ", ".join(f"{k} {v}" for k, v in st["fixed"].items())
+        fig.suptitle(
+            f"Contamination sweep `{name}` ({fixed} fixed): mean of seeds "
+            f"{result['seeds']}, their range shaded"
+        )
+        fname = f"sweep_{name}.png"
+        _save(fig, plt, Path(out) / fname)
+        names.append(fname)
+    return names
+
+
+def _band(ax, shares, per, colour, label):
+    """The seed mean of ``per`` (one list of seeds' values per share) with its range."""
+    ok = [i for i, v in enumerate(per) if np.isfinite(v).any()]
+    x = np.asarray(shares)[ok]
+    vals = [np.asarray(per[i], float) for i in ok]
+    ax.plot(x, [np.nanmean(v) for v in vals], color=colour, marker="o", ms=3, label=label)
+    lo, hi = [np.nanmin(v) for v in vals], [np.nanmax(v) for v in vals]
+    ax.fill_between(x, lo, hi, color=colour, alpha=0.15, lw=0)
+
+
+def curve_figure(result: dict, out) -> list[str]:
+    """``curve.png`` of a :func:`~levjax.experiment.studies.run_curve` dict: per feature
+    set the max collision ratio and the lane deviation against the training-set size (log
+    axis), one line per learner (the seed mean), the seeds' range shaded. Returns the
+    file names (empty without matplotlib)."""
+    from levjax.experiment.report import curve_values
+
+    plt = _plt()
+    if plt is None:
+        print("matplotlib is not installed (pip install 'levjax[plot]'): figures skipped")
+        return []
+    feats = list(dict.fromkeys(r["features"] for r in result["runs"]))
+    fig, axes = plt.subplots(
+        len(feats), 2, figsize=(11, 3.6 * len(feats)), squeeze=False, sharex=True
+    )
+    for i, f in enumerate(feats):
+        for p in result["config"]["policies"]:
+            for ax, metric in zip(axes[i], ("max_collision", "lane_deviation"), strict=True):
+                _band(ax, *curve_values(result, f, p, metric), POLICY_COLOURS.get(p), LABELS[p])
+        axes[i, 0].set_ylim(-0.03, 1.03)
+        axes[i, 0].set_ylabel(f"{f}\nmax collision ratio")
+        axes[i, 1].set_ylabel("lane deviation (m)")
+    for ax in axes[-1]:
+        ax.set_xscale("log")
+        ax.set_xlabel("training demonstrations")
+    axes[0, 0].legend(fontsize=7, loc="upper right")
+    fig.suptitle(f"Learning curve: mean of seeds {result['seeds']}, their range shaded")
+    _save(fig, plt, Path(out) / "curve.png")
+    return ["curve.png"]

@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
-__all__ = ["LABELS", "PAPER_RECIPE", "PAPER_RECIPE_POLICIES", "POLICIES", "TRACKS"]
+__all__ = [
+    "DEFAULT_POLICIES",
+    "LABELS",
+    "PAPER_RECIPE",
+    "PAPER_RECIPE_POLICIES",
+    "POLICIES",
+    "TRACKS",
+]
 
 
 #: name -> (make_policy kind, training set: "gp" (gp_partitions) or "dnn" (dnn_partitions))
@@ -17,7 +24,12 @@ POLICIES = {
     "bc": ("bc", "dnn"),
     "ileed": ("ileed", "dnn"),
     "dwbc_oracle": ("dwbc_oracle", "dnn"),
+    # the random-feature leveraged GP (levjax.approx, 1,000 features) on the networks'
+    # training set: the learning curve's GP beyond the exact one's sizes
+    "leveraged_gp_rf": ("leveraged_gp_rf", "dnn"),
 }
+#: the policies the pipeline trains unless told otherwise (``Config.policies``)
+DEFAULT_POLICIES = tuple(p for p in POLICIES if p != "leveraged_gp_rf")
 LABELS = {
     "original_gp": "Original GP",
     "leveraged_gp": "Leveraged GP",
@@ -29,6 +41,7 @@ LABELS = {
     "bc": "Plain BC (DNN)",
     "ileed": "ILEED",
     "dwbc_oracle": "DWBC (oracle: uses labels)",
+    "leveraged_gp_rf": "Leveraged GP (random features)",
 }
 TRACKS = ("straight", "curved")
 

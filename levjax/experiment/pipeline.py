@@ -55,7 +55,15 @@ def versions() -> dict:
     }
 
 
-def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: bool = True):
+def run(
+    cfg: Config,
+    out,
+    *,
+    fresh: bool = False,
+    progress: bool = True,
+    plots: bool = True,
+    save: bool = True,
+):
     """Run the pipeline for ``cfg`` into ``out``; returns the results dict.
 
     Args:
@@ -64,6 +72,9 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
         fresh: ignore the cache (recompute and overwrite cache entries).
         progress: tqdm bars for the stages (if tqdm is installed).
         plots: write the figures (needs matplotlib; skipped with a note otherwise).
+        save: write the run's files (results, report, demonstrations, policies, figures);
+            ``False`` writes only ``out/cache`` and returns the results (what a sweep of
+            many configurations sharing one cache needs, :func:`~levjax.experiment.run_sweep`).
     """
     if jax.numpy.result_type(float) != np.float64:
         raise ValueError(
@@ -106,7 +117,8 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
         t0 = time.perf_counter()
         demos, ended, demos_key = collect_stage(cfg, features, tracks, cache, progress)
         results["collection"][features] = ended
-        data.save(out / "demonstrations" / f"{features}.npz", demos)
+        if save:
+            data.save(out / "demonstrations" / f"{features}.npz", demos)
         timings["collect_s"] = time.perf_counter() - t0
         lev, lev_key = leverage_stage(cfg, features, demos, demos_key, cache)
         timings["leverage_s"] = lev["seconds"]
@@ -138,7 +150,7 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
                 hit = evaluate_stage(cfg, features, *trained[:2], tracks, num_inits(cfg, name))
                 hit["train_s"], hit["eval_s"] = trained[2], time.perf_counter() - t1
                 cache.save_json("eval", ekey, hit)
-            if trained is not None or not _saved(path, ekey):
+            if save and (trained is not None or not _saved(path, ekey)):
                 fn, policy, _ = trained or train_policy(
                     cfg, features, name, demos, lev, lev_key, cache, progress
                 )
@@ -148,7 +160,8 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
                 card = policy_card(cfg, features, name, policy, demos, lev, ekey)
                 policies.save(path, fn, policy, card)
             scores[name] = hit
-            results["policies"].setdefault(features, {})[name] = str(path.relative_to(out))
+            if save:
+                results["policies"].setdefault(features, {})[name] = str(path.relative_to(out))
         if "ileed" in cfg.policies:
             e = ileed_expertise(cfg, features, demos, lev, lev_key, cache, progress)
             P = e.shape[0]
@@ -171,6 +184,8 @@ def run(cfg: Config, out, *, fresh: bool = False, progress: bool = True, plots: 
     results["flow"] = flow_fields()
     results["timings"]["total_s"] = time.perf_counter() - t_start
     results["cache_hits"] = list(cache.hits)
+    if not save:
+        return results | {"figures": []}
     write_json(out / "results.json", results)
     report = render_report(results)
     atomic_write(out / "report.md", lambda f: f.write(report.encode()))

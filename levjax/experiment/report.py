@@ -1,4 +1,6 @@
-"""The markdown report and the summary over seeds."""
+"""The markdown report, the summary over seeds, and the tables of the studies
+(:mod:`~levjax.experiment.studies`: contamination sweeps, learning curves) — all read
+only result dicts."""
 
 from __future__ import annotations
 
@@ -6,7 +8,17 @@ import numpy as np
 
 from levjax.experiment.names import LABELS, TRACKS
 
-__all__ = ["render_report", "render_seed_summary", "summarize_seeds", "summary_rows"]
+__all__ = [
+    "breakdown_points",
+    "curve_values",
+    "curves",
+    "render_curve",
+    "render_report",
+    "render_seed_summary",
+    "render_sweep",
+    "summarize_seeds",
+    "summary_rows",
+]
 
 
 def _spread(values) -> dict:
@@ -320,4 +332,199 @@ def render_report(results) -> str:
             )
     lines += [_md_table(["features", "stage", "seconds"], rows), ""]
     lines += [f"Total: {results['timings']['total_s']:.1f} s (cached stages count 0).", ""]
+    return "\n".join(lines)
+
+
+# -- the studies (levjax.experiment.studies): sweeps and learning curves --
+
+
+def curves(study: dict, features: str, policy: str | None, metric: str):
+    """``(shares, values)`` of ``metric`` along one study of a :func:`run_sweep` dict: for every
+    share the list of the seeds' values. ``"max_collision"`` and ``"mean_collision"`` are
+    learner ``policy``'s on its worst track, ``"lane_deviation"`` its mean over tracks;
+    ``"auc"`` and ``"safe_crashed"`` the cell's own (``policy`` unused)."""
+    n = len(study["counts"])
+    per = [[] for _ in range(n)]
+    for cell in study["cells"]:
+        f = cell["features"].get(features)
+        if f is None:
+            continue
+        if metric in ("auc", "safe_crashed"):
+            v = f[metric]
+        else:
+            t = f["scores"][policy]
+            vals = [t[k][metric] for k in TRACKS]
+            v = float(np.mean(vals) if metric == "lane_deviation" else np.max(vals))
+        per[cell["index"]].append(np.nan if v is None else v)
+    return study["shares"], per
+
+
+def breakdown_points(result: dict) -> dict:
+    """Per study, feature set and learner: the smallest share at which the seed mean of
+    the worst track's max collision ratio exceeds ``result["breakdown"]`` (``None``: not
+    within the study's shares), with the same point of every seed alone (``None`` for
+    the seeds when some cell lacks a seed)."""
+    thr = result["breakdown"]
+    out = {}
+    for name, st in result["studies"].items():
+        feats = sorted({f for c in st["cells"] for f in c["features"]})
+        for f in feats:
+            for p in st["cells"][0]["features"][f]["scores"]:
+                shares, per = curves(st, f, p, "max_collision")
+                mean = [np.mean(v) if v else np.nan for v in per]
+                n = len(per[0]) if per else 0
+                seeds = None
+                if all(len(v) == n for v in per):
+                    seeds = [_first_above(shares, [v[k] for v in per], thr) for k in range(n)]
+                out.setdefault(name, {}).setdefault(f, {})[p] = {
+                    "mean": _first_above(shares, mean, thr),
+                    "seeds": seeds,
+                }
+    return out
+
+
+def _first_above(shares, values, threshold):
+    return next((s for s, v in zip(shares, values, strict=True) if v > threshold), None)
+
+
+def _share(v) -> str:
+    return "none" if v is None else f"{v:.2f}"
+
+
+def _cell(values) -> str:
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return "—"
+    if v.size == 1:
+        return f"{v[0]:.2f}"
+    return f"{v.mean():.2f} [{v.min():.2f}–{v.max():.2f}]"
+
+
+def render_sweep(result: dict) -> str:
+    """The markdown tables of a :func:`run_sweep` dict."""
+    cfg = result["config"]
+    lines = [
+        f"# Contamination sweep — scale `{cfg['scale']}`, seeds {result['seeds']}",
+        "",
+        f"{len(result['seeds'])} seeds per mix; each cell: mean over seeds [min–max]. "
+        "Max collision ratio: the worst of the car counts "
+        f"{tuple(cfg['car_counts'])} and of both tracks; lane deviation: the mean over car "
+        "counts and tracks (m). Breakdown point: the smallest share at which the seed mean "
+        f"of the max collision ratio exceeds {result['breakdown']}.",
+        "",
+    ]
+    for name, st in result["studies"].items():
+        fixed = ", ".join(f"{k} {v}" for k, v in st["fixed"].items())
+        lines += [
+            f"## Study `{name}`: {st['mode']} count {st['counts']} of {st['total']}"
+            + (f" ({fixed} fixed)" if fixed else ""),
+            "",
+        ]
+        secs = [c["seconds"] for c in st["cells"] if c["cache_hits"] == 0]
+        if secs:
+            lines += [
+                f"Seconds per cell computed in this run (one mix and seed, every feature set "
+                f"and learner; in run order, the first compiles): first {secs[0]:.0f}"
+                + (f", the others median {np.median(secs[1:]):.0f}" if len(secs) > 1 else "")
+                + ".",
+                "",
+            ]
+        header = "| features | learner | " + " | ".join(f"{s:.2f}" for s in st["shares"])
+        rule = "|---|---|" + "---|" * len(st["shares"])
+        feats = sorted({f for c in st["cells"] for f in c["features"]})
+        for metric, title in (
+            ("max_collision", "Max collision ratio"),
+            ("mean_collision", "Mean collision ratio (over car counts; worst track)"),
+            ("lane_deviation", "Lane deviation (m)"),
+        ):
+            lines += [f"### {title} against the {st['mode']} share", "", header + " |", rule]
+            for f in feats:
+                for p in st["cells"][0]["features"][f]["scores"]:
+                    _, per = curves(st, f, p, metric)
+                    row = " | ".join(_cell(v) for v in per)
+                    lines.append(f"| {f} | {LABELS.get(p, p)} | {row} |")
+            lines.append("")
+        lines += ["### Leverages", "", header.replace("learner", "statistic") + " |", rule]
+        for f in feats:
+            for metric, label in (
+                ("auc", "leverage AUC, safe vs the rest"),
+                ("safe_crashed", "safe collection episodes crashed"),
+            ):
+                _, per = curves(st, f, None, metric)
+                lines.append(f"| {f} | {label} | " + " | ".join(_cell(v) for v in per) + " |")
+        lines += ["", "### Breakdown points (share; per seed in brackets)", ""]
+        lines += ["| learner | " + " | ".join(feats) + " |", "|---|" + "---|" * len(feats)]
+        bp = result["breakdown_points"][name]
+        for p in st["cells"][0]["features"][feats[0]]["scores"]:
+            cells = []
+            for f in feats:
+                b = bp[f][p]
+                text = f"none ≤ {max(st['shares']):.2f}" if b["mean"] is None else _share(b["mean"])
+                if b["seeds"] is not None:
+                    text += f" [{', '.join(map(_share, b['seeds']))}]"
+                cells.append(text)
+            lines.append(f"| {LABELS.get(p, p)} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def curve_values(result: dict, features: str, policy: str, metric: str):
+    """``(sizes, values)`` of a :func:`run_curve` dict: for every size the list of the
+    seeds' ``metric`` of ``policy`` (``"max_collision"`` / ``"mean_collision"``: the worst
+    track's; ``"lane_deviation"``: the mean over tracks); empty where it was not trained."""
+    sizes = result["sizes"]
+    per = [[] for _ in sizes]
+    for row in result["runs"]:
+        sc = row["scores"].get(policy)
+        if row["features"] != features or sc is None:
+            continue
+        vals = [sc[t][metric] for t in TRACKS]
+        v = float(np.mean(vals) if metric == "lane_deviation" else np.max(vals))
+        per[sizes.index(row["size"])].append(v)
+    return sizes, per
+
+
+def render_curve(result: dict) -> str:
+    """The markdown tables of a :func:`run_curve` dict."""
+    cfg = result["config"]
+    sizes = result["sizes"]
+    feats = list(dict.fromkeys(r["features"] for r in result["runs"]))
+    lines = [
+        f"# Learning curve — scale `{cfg['scale']}`, seeds {result['seeds']}",
+        "",
+        f"Mix {dict(cfg['mix'])} per partition of {result['partition_points']} "
+        "demonstrations; the training set of size n is the first n / "
+        f"{result['partition_points']} partitions (nested), with the leverages every "
+        "partition got on its own. Each cell: mean over seeds [min–max]. Max collision "
+        f"ratio: the worst of the car counts {tuple(cfg['car_counts'])} and of both "
+        "tracks; lane deviation: the mean over car counts and tracks (m). The exact "
+        f"leveraged GP stops at {result['exact_gp_max_points']:,} points (—).",
+        "",
+    ]
+    header = "| features | learner | " + " | ".join(f"{n:,}" for n in sizes) + " |"
+    rule = "|---|---|" + "---|" * len(sizes)
+    for metric, title in (
+        ("max_collision", "Max collision ratio"),
+        ("mean_collision", "Mean collision ratio (over car counts; worst track)"),
+        ("lane_deviation", "Lane deviation (m)"),
+    ):
+        lines += [f"## {title} against the training-set size", "", header, rule]
+        for f in feats:
+            for p in cfg["policies"]:
+                _, per = curve_values(result, f, p, metric)
+                lines.append(f"| {f} | {LABELS.get(p, p)} | " + " | ".join(map(_cell, per)) + " |")
+        lines.append("")
+    lines += ["## Seconds to train (median over seeds and feature sets)", "", header, rule]
+    for p in cfg["policies"]:
+        row = []
+        for n in sizes:
+            t = [
+                r["seconds"][p]["train"]
+                for r in result["runs"]
+                if r["size"] == n and p in r["seconds"]
+            ]
+            row.append(f"{np.median(t):.1f}" if t else "—")
+        lines.append(f"| all | {LABELS.get(p, p)} | " + " | ".join(row) + " |")
+    lines.append("")
     return "\n".join(lines)

@@ -402,6 +402,9 @@ def train_policy(cfg: Config, features: str, name: str, demos, lev, lev_key, cac
         fn, policy = baselines.make_policy(mk, x, y, k=cfg.knn_k)
     elif mk == "robust_gp":
         fn, policy = baselines.make_policy(mk, x, y, params=z_params, iters=cfg.robust_iters)
+    elif mk == "leveraged_gp_rf":  # frequencies drawn from the run's seed
+        k = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 100 + list(POLICIES).index(name))
+        fn, policy = baselines.make_policy(mk, x, y, gamma, params=z_params, key=k)
     else:
         fn, policy = baselines.make_policy(mk, x, y, gamma, params=z_params)
     jax.block_until_ready(policy)
