@@ -7,7 +7,7 @@ OUT    ?= out
 # the suite in two processes, whole files per process (module fixtures compile once)
 PYTEST_PROCS ?= -n 2 --dist loadfile
 
-.PHONY: demo examples reproduce test test-all test-large bench docs lint format clean
+.PHONY: demo examples reproduce tables test test-all test-large bench docs lint format clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -24,6 +24,10 @@ examples: $(STAMP)
 
 reproduce: $(STAMP)
 	$(VENV)/bin/levjax reproduce --scale paper --out $(OUT)/paper
+
+# README.md's result tables, regenerated from the results committed in examples/results/
+tables: $(STAMP)
+	$(PY) examples/results/tables.py
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -8,6 +8,7 @@ nav:
   - Design notes: design.md
   - Leverage fidelity study: leverage-fidelity.md
   - Leverages vs ILEED and DWBC: comparison.md
+  - Where leverages matter: studies.md
   - Performance: performance.md
   - Scaling past partitions: scaling.md
   - API reference:

@@ -83,7 +83,7 @@ def run_one(n, features, exact_partitions, seed, max_iters=None):
     jax.config.update("jax_enable_x64", True)
     from levjax import approx, preprocessing, recipes
     from levjax import leverage as lv
-    from levjax.experiment.stages import auc
+    from levjax.experiment.report import auc
 
     t0 = time.perf_counter()
     x, y, g, mode = collect(n, seed)

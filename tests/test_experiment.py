@@ -708,3 +708,22 @@ def test_learning_curve_cells_are_the_pipelines_at_equal_size(first_run, tmp_pat
     assert cli.main(["curve", "--sizes", "1500", "--out", str(tmp_path / "x")]) == 2
     assert "multiples" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_readme_tables_are_generated_from_the_committed_results():
+    """Every result table in README.md is examples/results/tables.py's output for the
+    committed results: a typed number or a stale table fails here."""
+    import importlib.util
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    spec = importlib.util.spec_from_file_location("tables", root / "examples/results/tables.py")
+    tables = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tables)
+    text = (root / "README.md").read_text()
+    new, changed = tables.update(text)
+    assert "<!-- table: demo -->" in text
+    assert changed == [], f"stale README tables {changed}: run make tables"
+    # the blocks are really regenerated: a changed number is found
+    spoilt = text.replace("<!-- table: demo -->\n", "<!-- table: demo -->\nstale\n", 1)
+    assert tables.update(spoilt)[1] == ["demo"]

@@ -67,7 +67,7 @@ _EXPORTS = {
     "collect_options": "stages",
     "collect_stage": "stages",
     "collection_plan": "stages",
-    "auc": "stages",
+    "auc": "report",
     "ileed_expertise": "stages",
     "evaluate_stage": "stages",
     "evaluation_key": "stages",
@@ -100,6 +100,7 @@ _EXPORTS = {
     "curve_config": "studies",
     "curve_figure": "figures",
     "render_curve": "report",
+    "headline_tables": "report",
     "run_curve": "studies",
 }
 

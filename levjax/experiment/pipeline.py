@@ -18,13 +18,13 @@ from levjax.experiment.flow import flow_fields
 from levjax.experiment.names import POLICIES
 from levjax.experiment.report import (
     _params_dict,
+    auc,
     render_report,
     render_seed_summary,
     summarize_seeds,
 )
 from levjax.experiment.stages import (
     _eval_key,
-    auc,
     collect_stage,
     evaluate_stage,
     first_member,

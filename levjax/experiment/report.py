@@ -9,9 +9,13 @@ import numpy as np
 from levjax.experiment.names import LABELS, TRACKS
 
 __all__ = [
+    "auc",
     "breakdown_points",
+    "breakdown_table",
+    "curve_table",
     "curve_values",
     "curves",
+    "headline_tables",
     "render_curve",
     "render_report",
     "render_seed_summary",
@@ -19,6 +23,20 @@ __all__ = [
     "summarize_seeds",
     "summary_rows",
 ]
+
+
+#: how the tables name the simulator's feature sets
+_FEATURE_NAMES = {"front": "4-d", "front_back": "7-d"}
+
+
+def auc(scores, positive) -> float:
+    """Area under the ROC curve of ``scores`` for the ``positive`` labels (ties count
+    half): the probability that a random positive scores above a random negative."""
+    s, pos = np.ravel(scores), np.ravel(positive).astype(bool)
+    a, b = s[pos], s[~pos]
+    if a.size == 0 or b.size == 0:
+        return float("nan")
+    return float(np.mean((a[:, None] > b[None]) + 0.5 * (a[:, None] == b[None])))
 
 
 def _spread(values) -> dict:
@@ -454,18 +472,36 @@ def render_sweep(result: dict) -> str:
                 _, per = curves(st, f, None, metric)
                 lines.append(f"| {f} | {label} | " + " | ".join(_cell(v) for v in per) + " |")
         lines += ["", "### Breakdown points (share; per seed in brackets)", ""]
-        lines += ["| learner | " + " | ".join(feats) + " |", "|---|" + "---|" * len(feats)]
-        bp = result["breakdown_points"][name]
-        for p in st["cells"][0]["features"][feats[0]]["scores"]:
-            cells = []
-            for f in feats:
-                b = bp[f][p]
-                text = f"none ≤ {max(st['shares']):.2f}" if b["mean"] is None else _share(b["mean"])
-                if b["seeds"] is not None:
-                    text += f" [{', '.join(map(_share, b['seeds']))}]"
-                cells.append(text)
-            lines.append(f"| {LABELS.get(p, p)} | " + " | ".join(cells) + " |")
-        lines.append("")
+        lines += [breakdown_table(result, studies=(name,)), ""]
+    return "\n".join(lines)
+
+
+def breakdown_table(result: dict, studies=None) -> str:
+    """One markdown table of a :func:`run_sweep` dict's breakdown points: a row per
+    learner, a column per study (``studies``: default all) and feature set; each cell the
+    share at the seed mean and, in brackets, every seed's own."""
+    names = list(result["studies"]) if studies is None else list(studies)
+    cols = []
+    for name in names:
+        st = result["studies"][name]
+        feats = sorted({f for c in st["cells"] for f in c["features"]})
+        cols += [(name, f) for f in feats]
+    one = len(names) == 1
+    heads = [
+        _FEATURE_NAMES.get(f, f) if one else f"{n} {_FEATURE_NAMES.get(f, f)}" for n, f in cols
+    ]
+    lines = ["| learner | " + " | ".join(heads) + " |", "|---|" + "---|" * len(cols)]
+    first = result["studies"][names[0]]["cells"][0]["features"]
+    for p in first[next(iter(first))]["scores"]:
+        cells = []
+        for name, f in cols:
+            b = result["breakdown_points"][name][f][p]
+            top = max(result["studies"][name]["shares"])
+            text = f"none ≤ {top:.2f}" if b["mean"] is None else _share(b["mean"])
+            if b["seeds"] is not None and len(b["seeds"]) > 1:
+                text += f" [{', '.join(map(_share, b['seeds']))}]"
+            cells.append(text)
+        lines.append(f"| {LABELS.get(p, p)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -485,11 +521,28 @@ def curve_values(result: dict, features: str, policy: str, metric: str):
     return sizes, per
 
 
+def curve_table(result: dict, metric: str = "max_collision") -> str:
+    """One markdown table of a :func:`run_curve` dict: ``metric`` (see
+    :func:`curve_values`) of every feature set and learner against the size, each cell
+    the mean over seeds [min–max]."""
+    sizes = result["sizes"]
+    feats = list(dict.fromkeys(r["features"] for r in result["runs"]))
+    lines = [
+        "| features | learner | " + " | ".join(f"{n:,}" for n in sizes) + " |",
+        "|---|---|" + "---|" * len(sizes),
+    ]
+    for f in feats:
+        for p in result["config"]["policies"]:
+            _, per = curve_values(result, f, p, metric)
+            cells = " | ".join(map(_cell, per))
+            lines.append(f"| {_FEATURE_NAMES.get(f, f)} | {LABELS.get(p, p)} | {cells} |")
+    return "\n".join(lines)
+
+
 def render_curve(result: dict) -> str:
     """The markdown tables of a :func:`run_curve` dict."""
     cfg = result["config"]
     sizes = result["sizes"]
-    feats = list(dict.fromkeys(r["features"] for r in result["runs"]))
     lines = [
         f"# Learning curve — scale `{cfg['scale']}`, seeds {result['seeds']}",
         "",
@@ -502,19 +555,14 @@ def render_curve(result: dict) -> str:
         f"leveraged GP stops at {result['exact_gp_max_points']:,} points (—).",
         "",
     ]
-    header = "| features | learner | " + " | ".join(f"{n:,}" for n in sizes) + " |"
-    rule = "|---|---|" + "---|" * len(sizes)
     for metric, title in (
         ("max_collision", "Max collision ratio"),
         ("mean_collision", "Mean collision ratio (over car counts; worst track)"),
         ("lane_deviation", "Lane deviation (m)"),
     ):
-        lines += [f"## {title} against the training-set size", "", header, rule]
-        for f in feats:
-            for p in cfg["policies"]:
-                _, per = curve_values(result, f, p, metric)
-                lines.append(f"| {f} | {LABELS.get(p, p)} | " + " | ".join(map(_cell, per)) + " |")
-        lines.append("")
+        lines += [f"## {title} against the training-set size", "", curve_table(result, metric), ""]
+    header = "| features | learner | " + " | ".join(f"{n:,}" for n in sizes) + " |"
+    rule = "|---|---|" + "---|" * len(sizes)
     lines += ["## Seconds to train (median over seeds and feature sets)", "", header, rule]
     for p in cfg["policies"]:
         row = []
@@ -527,4 +575,90 @@ def render_curve(result: dict) -> str:
             row.append(f"{np.median(t):.1f}" if t else "—")
         lines.append(f"| all | {LABELS.get(p, p)} | " + " | ".join(row) + " |")
     lines.append("")
+    return "\n".join(lines)
+
+
+def headline_tables(runs: dict) -> str:
+    """The headline tables of several seeds' pipeline results (``{seed: results}``), each
+    cell the mean over seeds [min–max]: the leverage per true mode and its AUC (safe vs
+    the rest); every policy's max collision ratio over the car counts per feature set
+    and track and its lane deviation (mean over car counts and tracks); and, for the
+    network policies trained K times, the mean and the worst of the K members' max
+    collision ratio (worst track) and their ensemble's. The README's result tables are
+    this function's output for the committed runs."""
+    res = list(runs.values())
+    feats = list(res[0]["scores"])
+    modes = list(res[0]["leverage"][feats[0]]["per_mode"])
+    rows = []
+    for f in feats:
+        levs = [r["leverage"][f] for r in res]
+        cells = [_cell([lv["per_mode"][m]["mean"] for lv in levs]) for m in modes]
+        aucs = [
+            auc(np.ravel(lv["gamma"]), np.ravel(lv["mode"]) == 0)  # mode 0: safe
+            for lv in levs
+        ]
+        rows.append([_FEATURE_NAMES.get(f, f), *cells, _cell(aucs)])
+    lines = [
+        f"Seeds {list(runs)}; each cell: mean over seeds [min–max].",
+        "",
+        "Leverage (mean over the demonstrators of each true mode; no labels used) and its "
+        "AUC, safe against the rest:",
+        "",
+        _md_table(["features", *modes, "AUC safe vs rest"], rows),
+        "",
+    ]
+    counts = "/".join(str(c) for c in res[0]["config"]["car_counts"])
+    headers = ["policy"]
+    for f in feats:
+        headers += [f"{_FEATURE_NAMES.get(f, f)} {t}" for t in TRACKS]
+    headers += [f"{_FEATURE_NAMES.get(f, f)} lane dev. (m)" for f in feats]
+    rows = []
+    for name in res[0]["scores"][feats[0]]:
+        row = [LABELS.get(name, name)]
+        for f in feats:
+            row += [
+                _cell([max(r["scores"][f][name][t]["collision_ratio"]) for r in res])
+                for t in TRACKS
+            ]
+        for f in feats:
+            row.append(
+                _cell(
+                    [
+                        np.mean([r["scores"][f][name][t]["lane_deviation"] for t in TRACKS])
+                        for r in res
+                    ]
+                )
+            )
+        rows.append(row)
+    lines += [
+        f"Max collision ratio over {counts} cars, and the lane deviation:",
+        "",
+        _md_table(headers, rows),
+        "",
+    ]
+    rows = []
+    for f in feats:
+        for name, sc in res[0]["scores"][f].items():
+            if "members" not in sc[TRACKS[0]]:
+                continue
+            per = []
+            for r in res:
+                v = r["scores"][f][name]
+                m = np.max([np.max(v[t]["members"]["collision_ratio"], axis=1) for t in TRACKS], 0)
+                ens = max(max(v[t]["ensemble"]["collision_ratio"]) for t in TRACKS)
+                per.append((m.mean(), m.max(), ens, len(m)))
+            per = np.asarray(per)
+            rows.append(
+                [LABELS.get(name, name), _FEATURE_NAMES.get(f, f), int(per[0, 3]),
+                 _cell(per[:, 0]), _cell(per[:, 1]), _cell(per[:, 2])]
+            )  # fmt: skip
+    if rows:
+        lines += [
+            "Network policies over their K initialisations (same data; max collision "
+            "ratio, worst track): the members' mean, the worst member, and their ensemble "
+            "(mean output) as one policy:",
+            "",
+            _md_table(["policy", "features", "K", "mean of K", "worst of K", "ensemble"], rows),
+            "",
+        ]
     return "\n".join(lines)

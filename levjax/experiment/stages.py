@@ -18,7 +18,6 @@ from levjax.experiment.names import PAPER_RECIPE, PAPER_RECIPE_POLICIES, POLICIE
 from levjax.recipes import leverage_hyperparameters
 
 __all__ = [
-    "auc",
     "ileed_expertise",
     "collect_options",
     "collect_stage",
@@ -429,16 +428,6 @@ def ileed_expertise(cfg: Config, features: str, demos, lev, lev_key, cache: Cach
         train_policy(cfg, features, "ileed", demos, lev, lev_key, cache, log)
         hit = cache.load_json("expertise", key)
     return np.asarray(hit).reshape(cfg.dnn_partitions, -1)
-
-
-def auc(scores, positive) -> float:
-    """Area under the ROC curve of ``scores`` for the ``positive`` labels (ties count
-    half): the probability that a random positive scores above a random negative."""
-    s, pos = np.ravel(scores), np.ravel(positive).astype(bool)
-    a, b = s[pos], s[~pos]
-    if a.size == 0 or b.size == 0:
-        return float("nan")
-    return float(np.mean((a[:, None] > b[None]) + 0.5 * (a[:, None] == b[None])))
 
 
 def _rescale_params(lev, x):

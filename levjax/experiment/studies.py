@@ -35,7 +35,7 @@ from levjax import sim
 from levjax._io import atomic_write, write_json
 from levjax._io import progress as progress_bar
 from levjax.experiment.names import TRACKS
-from levjax.experiment.report import breakdown_points, render_curve, render_sweep
+from levjax.experiment.report import auc, breakdown_points, render_curve, render_sweep
 
 if TYPE_CHECKING:
     from levjax.experiment.config import Config
@@ -145,8 +145,6 @@ def cell_summary(results: dict) -> dict:
     """What a sweep keeps of one pipeline ``results`` dict: per feature set the leverage
     AUC (safe vs the rest), the safe drivers' crashed share of collection episodes and
     every learner's :func:`score_summary`."""
-    from levjax.experiment.stages import auc
-
     out = {}
     for f, lev in results["leverage"].items():
         g, m = np.asarray(lev["gamma"]).ravel(), np.asarray(lev["mode"]).ravel()

@@ -1,0 +1,104 @@
+"""README.md's result tables, generated from the results committed under examples/results/.
+
+Each table in README.md sits between ``<!-- table: NAME -->`` and ``<!-- end table -->``;
+this script rewrites every such block from the files named in :data:`TABLES` (``make
+tables``), and ``--check`` only reports blocks that differ (the test suite runs it, so a
+typed number or a stale table fails CI).
+
+    python examples/results/tables.py [--readme README.md] [--check]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+from levjax.experiment import report
+
+HERE = Path(__file__).resolve().parent
+
+
+def _load(path: str) -> dict:
+    return json.loads((HERE / path).read_text())
+
+
+def _runs(paths: dict) -> dict:
+    return {seed: _load(p) for seed, p in paths.items()}
+
+
+def _demo() -> str:
+    return report.headline_tables(
+        _runs(
+            {
+                0: "demo/results.json",
+                1: "demo-seeds/seed-1/results.json",
+                2: "demo-seeds/seed-2/results.json",
+            }
+        )
+    )
+
+
+def _paper() -> str:
+    return report.headline_tables(_runs({s: f"paper/seed-{s}/results.json" for s in (0, 1, 2)}))
+
+
+def _sweep() -> str:
+    return report.breakdown_table(_load("sweep-demo/sweep.json"))
+
+
+def _curve() -> str:
+    result = _load("curve/curve.json")
+    return "\n\n".join(
+        [
+            "Max collision ratio (worst car count and track):",
+            report.curve_table(result, "max_collision"),
+            "Lane deviation (m, mean over car counts and tracks):",
+            report.curve_table(result, "lane_deviation"),
+        ]
+    )
+
+
+#: table name -> the function that renders it from the committed files
+TABLES = {"demo": _demo, "paper": _paper, "sweep-demo": _sweep, "curve": _curve}
+
+_BLOCK = re.compile(r"(<!-- table: ([\w-]+) -->\n)(.*?)(<!-- end table -->)", re.S)
+
+
+def update(text: str) -> tuple[str, list[str]]:
+    """``text`` with every table block regenerated, and the names of those that changed."""
+    changed = []
+
+    def fill(m):
+        name = m.group(2)
+        if name not in TABLES:
+            raise ValueError(f"README names an unknown table {name!r}; known: {sorted(TABLES)}")
+        body = TABLES[name]().rstrip() + "\n"
+        if body != m.group(3):
+            changed.append(name)
+        return m.group(1) + body + m.group(4)
+
+    return _BLOCK.sub(fill, text), changed
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--readme", default=str(HERE.parent.parent / "README.md"))
+    ap.add_argument("--check", action="store_true", help="only report stale tables")
+    args = ap.parse_args(argv)
+    path = Path(args.readme)
+    new, changed = update(path.read_text())
+    if args.check:
+        if changed:
+            print(f"{path}: stale tables {changed}; run python {__file__}", file=sys.stderr)
+            return 1
+        return 0
+    path.write_text(new)
+    print(f"{path}: regenerated {changed or 'nothing (all current)'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
