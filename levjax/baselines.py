@@ -14,6 +14,9 @@ learner             what
 ``leveraged_gp``    leveraged GP (paper §III-A): posterior mean at ``γ* = 1``
 ``leveraged_gp_rf`` the same with ``D`` random features (:mod:`levjax.approx`): any ``n``
 ``leveraged_dnn``   leveraged DNN (eq. 10, :mod:`levjax.nn`)
+``leveraged_dnn_    the leveraged kernel's structure in a network: heads ``h₁, h₂``, a
+heads``             demonstrator at ``γ`` fits ``cos(πγ/2) h₁ + sin(πγ/2) h₂``, the
+                    policy is ``h₂`` (:func:`levjax.nn.leveraged_heads_loss`)
 ``bc``              behaviour cloning: the same MLP with ``γ = 1`` (MSE) — not in the
                     paper, the baseline a user would try first
 ``knn``             k-nearest-neighbour regression on standardised features
@@ -49,6 +52,7 @@ __all__ = [
     "LEARNERS",
     "NETWORK_KINDS",
     "NETWORK_LEARNERS",
+    "NETWORK_OBJECTIVES",
     "FeatureGPPolicy",
     "GPPolicy",
     "KNNPolicy",
@@ -71,6 +75,7 @@ LEARNERS = {
     "leveraged_gp": True,
     "leveraged_gp_rf": True,
     "leveraged_dnn": True,
+    "leveraged_dnn_heads": True,
     "bc": False,
     "ileed": False,
     "dwbc_oracle": False,
@@ -79,7 +84,12 @@ LEARNERS = {
 }
 
 #: The learners that train an :class:`levjax.nn.MLP` (the rest are GP-based or KNN).
-NETWORK_LEARNERS = ("leveraged_dnn", "bc")
+NETWORK_LEARNERS = ("leveraged_dnn", "leveraged_dnn_heads", "bc")
+
+#: The objective (:func:`levjax.nn.train`) of every network learner: eq. 10 for the
+#: paper's leveraged DNN (and BC: every leverage +1), the leveraged kernel's two heads
+#: for ``leveraged_dnn_heads``.
+NETWORK_OBJECTIVES = {"leveraged_dnn": "eq10", "leveraged_dnn_heads": "heads", "bc": "eq10"}
 
 #: The learners of :mod:`levjax.expertise` (networks too): ``ileed`` needs ``groups=``
 #: (demonstrator ids), ``dwbc_oracle`` needs ``expert=`` (a labelled expert mask).
@@ -491,7 +501,8 @@ def make_policy(learner: str, x, y, gamma=None, *, key=None, **options):
         if unknown:
             raise ValueError(f"unknown options for {learner!r}: {sorted(unknown)}")
         key = jax.random.PRNGKey(0) if key is None else key
-        policy, _ = nn.train(key, x, y, gamma, desc=learner, **options)
+        objective = NETWORK_OBJECTIVES[learner]
+        policy, _ = nn.train(key, x, y, gamma, desc=learner, objective=objective, **options)
         return nn.apply_mlp, policy
     if learner == "knn":
         return apply_knn, knn_policy(x, y, **options)

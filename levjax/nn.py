@@ -41,6 +41,7 @@ import optax
 from levjax import _checks, _io
 from levjax._io import atomic_write
 from levjax._train import scan_epochs as scan_epochs
+from levjax.kernels import leverage_factor
 from levjax.preprocessing import Standardizer, standardize
 
 __all__ = [
@@ -50,6 +51,8 @@ __all__ = [
     "TrainHistory",
     "apply_mlp",
     "apply_policy",
+    "OBJECTIVES",
+    "leveraged_heads_loss",
     "leveraged_loss",
     "load",
     "save",
@@ -83,11 +86,15 @@ class MLPPolicy:
         scaler: the :class:`levjax.preprocessing.Standardizer` of the training inputs;
             the network sees ``scaler(x)``.
         hidden: static tuple of hidden widths.
+        heads: static; ``1`` for a network whose output is the policy, ``2`` for one
+            trained with ``objective="heads"`` (outputs ``[h₁, h₂]``; the policy is
+            ``h₂``, the leverage ``+1`` head).
     """
 
     params: dict
     scaler: Standardizer
     hidden: tuple = flax.struct.field(pytree_node=False, default=(256, 256))
+    heads: int = flax.struct.field(pytree_node=False, default=1)
 
     @property
     def x_mean(self):
@@ -99,12 +106,15 @@ class MLPPolicy:
 
 
 def apply_mlp(policy: MLPPolicy, x, key=None, step=None):
-    """Network output for raw inputs ``x`` ``(..., d)`` -> ``(..., p)``; jit/vmap-safe
+    """The policy's action for raw inputs ``x`` ``(..., d)`` -> ``(..., p)`` (the
+    network's output, or its ``γ = 1`` head when ``policy.heads == 2``); jit/vmap-safe
     (``key`` and ``step`` are accepted and ignored)."""
     z = policy.scaler(x)
-    return MLP(tuple(policy.hidden), _out_dim(policy.params)).apply(
+    out = MLP(tuple(policy.hidden), _out_dim(policy.params)).apply(
         {"params": policy.params}, z.astype(policy.x_mean.dtype)
     )
+    # the policy is the last head (the only one, or the γ = +1 head of objective="heads")
+    return out[..., -(out.shape[-1] // policy.heads) :]
 
 
 #: The earlier name of :func:`apply_mlp`.
@@ -160,6 +170,65 @@ def leveraged_loss(
     return data + weight_decay * weight_norm(params)
 
 
+def leveraged_heads_loss(
+    apply_fn: Callable, params, x, y, gamma, *, weight_decay: float = 0.0, weights=None
+):
+    r"""The leveraged kernel's structure as a network cost (``objective="heads"``).
+
+    A leveraged GP models a demonstrator of leverage :math:`\gamma` as
+    :math:`u(\gamma)^\top [h_1(x), h_2(x)]` with two independent latent functions and
+    :math:`u(\gamma) = (\cos\frac{\pi\gamma}{2}, \sin\frac{\pi\gamma}{2})`
+    (:func:`levjax.kernels.leverage_factor`; identity 1): the policy is :math:`h_2`
+    (:math:`\gamma = 1`), a demonstrator at 0 is explained by :math:`h_1` alone and one at
+    -1 by :math:`-h_2`. The network outputs both heads from one trunk (the deep
+    counterpart of the random-feature model :math:`u(\gamma) \otimes \phi(x)`):
+
+    .. math::
+
+        L(\theta) = \frac{1}{n}\sum_i \lVert \cos\tfrac{\pi\gamma_i}{2}\, h_1(x_i)
+            + \sin\tfrac{\pi\gamma_i}{2}\, h_2(x_i) - y_i \rVert^2
+            + \lambda \sum_{\text{layers}} \lVert W_\ell \rVert_F^2
+
+    Unlike eq. 10 (:func:`leveraged_loss`), which fits :math:`f(x) \approx \gamma y`, a
+    demonstrator at :math:`0 < \gamma < 1` does not pull the policy towards a shrunken
+    action :math:`\gamma y`: what the good head does not explain goes to :math:`h_1`.
+
+    Args:
+        apply_fn: ``apply_fn(params, x) -> (n, 2 p)``: ``[h₁, h₂]``.
+        params, x, y, gamma, weight_decay, weights: as for :func:`leveraged_loss`.
+
+    Returns:
+        Scalar loss.
+
+    Examples:
+        A sluggish demonstrator (half the good action, γ = 0.5) leaves the good head
+        alone where both heads can explain it:
+
+        >>> import jax.numpy as jnp
+        >>> from levjax import nn
+        >>> y = jnp.array([[1.0, 0.0], [0.5, 0.0]])
+        >>> gamma = jnp.array([1.0, 0.5])
+        >>> c = jnp.cos(jnp.pi / 4)
+        >>> heads = jnp.array([[9.0, 9.0, 1.0, 0.0], [(0.5 - c) / c, 0.0, 1.0, 0.0]])
+        >>> float(nn.leveraged_heads_loss(lambda p, x: heads, None, None, y, gamma)) < 1e-12
+        True
+    """
+    out = apply_fn(params, x)
+    p = y.shape[-1]
+    u = leverage_factor(jnp.asarray(gamma, out.dtype))
+    pred = u[:, :1] * out[:, :p] + u[:, 1:] * out[:, p:]
+    err = jnp.sum((pred - y) ** 2, axis=-1)
+    if weights is None:
+        data = jnp.mean(err)
+    else:
+        data = jnp.sum(weights * err) / jnp.maximum(jnp.sum(weights), 1.0)
+    return data + weight_decay * weight_norm(params)
+
+
+#: ``objective`` of :func:`train` -> (its cost, network outputs per action dimension)
+OBJECTIVES = {"eq10": (leveraged_loss, 1), "heads": (leveraged_heads_loss, 2)}
+
+
 # --------------------------------------------------------------------------------------
 # Training
 # --------------------------------------------------------------------------------------
@@ -191,6 +260,7 @@ def _train_chunk(
     epochs,
     schedule,
     total_steps,
+    objective,
 ):
     """``epochs`` epochs of Adam from ``carry``; traceable.
 
@@ -199,14 +269,15 @@ def _train_chunk(
     holds the best parameters so far, their validation loss, the epoch they came from and
     an epoch counter, and the output is ``(loss, validation loss)`` per epoch.
     """
-    model = MLP(tuple(hidden), y.shape[1])
+    cost, heads = OBJECTIVES[objective]
+    model = MLP(tuple(hidden), y.shape[1] * heads)
     opt = _optimizer(lr, schedule, total_steps)
 
     def apply_fn(params, xb):
         return model.apply({"params": params}, xb)
 
     def loss_fn(params, xb, yb, gb):
-        return leveraged_loss(apply_fn, params, xb, yb, gb, weight_decay=weight_decay)
+        return cost(apply_fn, params, xb, yb, gb, weight_decay=weight_decay)
 
     grad_fn = jax.value_and_grad(loss_fn)
 
@@ -222,7 +293,7 @@ def _train_chunk(
     def epoch(c, _):
         inner, best, best_loss, best_epoch, count = c
         inner, loss = scan_epochs(update, inner, data, epochs=1, batch_size=batch_size)
-        v = leveraged_loss(apply_fn, inner[0], *val)  # the data term only
+        v = cost(apply_fn, inner[0], *val)  # the data term only
         better = v < best_loss
         best = jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), inner[0], best)
         best_loss = jnp.where(better, v, best_loss)
@@ -232,16 +303,24 @@ def _train_chunk(
     return jax.lax.scan(epoch, carry, None, length=epochs)
 
 
-_STATIC = ("hidden", "weight_decay", "batch_size", "epochs", "schedule", "total_steps")
+_STATIC = (
+    "hidden",
+    "weight_decay",
+    "batch_size",
+    "epochs",
+    "schedule",
+    "total_steps",
+    "objective",
+)
 
 
-@partial(jax.jit, static_argnames=("hidden", "dtype", "schedule", "total_steps"))
-def _start(keys, z, y, *, hidden, dtype, lr, schedule, total_steps):
+@partial(jax.jit, static_argnames=("hidden", "dtype", "schedule", "total_steps", "heads"))
+def _start(keys, z, y, *, hidden, dtype, lr, schedule, total_steps, heads=1):
     opt = _optimizer(lr, schedule, total_steps)
 
     def one(key):
         k_init, k_data = jax.random.split(key)
-        params = _init(k_init, z.shape[1], y.shape[1], hidden, dtype)
+        params = _init(k_init, z.shape[1], y.shape[1] * heads, hidden, dtype)
         return params, opt.init(params), k_data
 
     return jax.vmap(one)(keys)
@@ -323,6 +402,7 @@ def train(
     patience: int | None = None,
     progress: bool = False,
     desc: str = "train",
+    objective: str = "eq10",
 ):
     """Train an :class:`MLP` on the leveraged cost with Adam.
 
@@ -358,6 +438,11 @@ def train(
         patience: with held-out data, stop once the validation loss has not improved for
             this many epochs (checked between chunks; every seed must have stalled).
         progress: show a tqdm bar (if tqdm is installed).
+        objective: ``"eq10"``, the paper's leveraged cost (:func:`leveraged_loss`: the
+            network is the policy), or ``"heads"``, the leveraged kernel's two-head
+            structure (:func:`leveraged_heads_loss`: the policy is the ``γ = 1`` head and
+            a demonstrator at ``0 < γ < 1`` no longer teaches a shrunken action). Both
+            are behaviour cloning when every leverage is ``+1``.
 
     Returns:
         ``(policy, loss_history)``: an :class:`MLPPolicy` and the ``(epochs,)`` training
@@ -392,6 +477,8 @@ def train(
         raise ValueError(f"learning_rate must be positive, got {learning_rate}")
     if weight_decay < 0:
         raise ValueError(f"weight_decay must be >= 0, got {weight_decay}")
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective must be one of {sorted(OBJECTIVES)}, got {objective!r}")
     if schedule not in ("constant", "cosine"):
         raise ValueError(f"schedule must be 'constant' or 'cosine', got {schedule!r}")
     epochs = int(epochs)
@@ -443,10 +530,11 @@ def train(
         hidden=hidden,
         weight_decay=float(weight_decay),
         batch_size=None if batch_size is None else int(batch_size),
+        objective=objective,
         **sched,
     )
-
-    carry = _start(keys, z, y, hidden=hidden, dtype=jnp.dtype(dtype), lr=lr, **sched)
+    heads = OBJECTIVES[objective][1]
+    carry = _start(keys, z, y, hidden=hidden, dtype=jnp.dtype(dtype), lr=lr, heads=heads, **sched)
     if val is not None:
         carry = _with_best(carry)
     history = []
@@ -468,10 +556,10 @@ def train(
     S = keys.shape[0]
     batch = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (S, x.shape[1])), scaler)
     if val is None:
-        policy = MLPPolicy(carry[0], batch, hidden)
+        policy = MLPPolicy(carry[0], batch, hidden, heads)
         hist = jnp.concatenate(history, axis=1)
     else:
-        policy = MLPPolicy(carry[1], batch, hidden)
+        policy = MLPPolicy(carry[1], batch, hidden, heads)
         hist = TrainHistory(
             jnp.concatenate([h[0] for h in history], axis=1),
             jnp.concatenate([h[1] for h in history], axis=1),
@@ -497,6 +585,7 @@ def save(path, policy: MLPPolicy) -> Path:
     state = {
         "format": FORMAT,
         "hidden": list(policy.hidden),
+        "heads": int(policy.heads),
         "x_mean": np.asarray(policy.x_mean),
         "x_std": np.asarray(policy.x_std),
         "params": jax.tree_util.tree_map(
@@ -520,6 +609,9 @@ def load(path) -> MLPPolicy:
         raise ValueError(f"{path} is not a levjax policy file (format {FORMAT} expected)")
     try:
         hidden = tuple(int(h) for h in state["hidden"])
+        heads = int(state.get("heads", 1))  # files written before 0.2 hold one head
+        if heads not in (1, 2):
+            raise ValueError(f"heads must be 1 or 2, got {heads}")
         params = jax.tree_util.tree_map(jnp.asarray, dict(state["params"]))
         mean, std = jnp.asarray(state["x_mean"]), jnp.asarray(state["x_std"])
         expected = len(hidden) + 1
@@ -527,4 +619,4 @@ def load(path) -> MLPPolicy:
             raise ValueError("inconsistent layers")
     except (KeyError, TypeError, ValueError) as err:
         raise ValueError(f"{path} is a damaged levjax policy file: {err}") from None
-    return MLPPolicy(params, Standardizer(mean, std), hidden)
+    return MLPPolicy(params, Standardizer(mean, std), hidden, heads)

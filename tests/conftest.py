@@ -100,7 +100,7 @@ def trained(policy_data):
     x, y, gamma = policy_data
     out = {}
     for kind, uses in baselines.LEARNERS.items():
-        opts = NN if kind in ("leveraged_dnn", "bc") else {}
+        opts = NN if kind in baselines.NETWORK_LEARNERS else {}
         if kind in ("gp", "leveraged_gp", "robust_gp"):
             opts = dict(steps=50)
         if kind == "robust_gp":

@@ -196,6 +196,7 @@ def test_save_load_round_trip(tmp_path, trained, problem):
         (dict(learning_rate=-1.0), "learning_rate"),
         (dict(weight_decay=-1.0), "weight_decay"),
         (dict(schedule="linear"), "schedule"),
+        (dict(objective="eq11"), "objective"),
         (dict(holdout=0.2), "groups"),
         (dict(holdout=1.0, groups=np.arange(192) % 4), "holdout"),
         (dict(holdout=0.2, groups=np.arange(10)), "groups must have shape"),
@@ -275,3 +276,53 @@ def test_held_out_demonstrators_and_early_stopping(problem):
         **{**kw, "epochs": 20},
     )
     assert hs.val_loss.shape == (2, 20) and hs.best_epoch.shape == (2,)
+
+
+def test_heads_loss_is_the_leverage_factor_mixture_of_two_heads(problem):
+    """u(1) = (0, 1): the loss is the MSE of the second head; u(-1) = (0, -1): of minus
+    it; u(0) = (1, 0): of the first head alone; any γ: cos(πγ/2) h₁ + sin(πγ/2) h₂."""
+    x, y = problem
+    heads = np.random.default_rng(3).normal(size=(len(x), 4))
+    fn = lambda p, xb: jnp.asarray(heads)  # noqa: E731
+    mse = lambda pred: np.mean(np.sum((pred - y) ** 2, 1))  # noqa: E731
+    n = len(x)
+    np.testing.assert_allclose(
+        nn.leveraged_heads_loss(fn, None, x, y, np.ones(n)), mse(heads[:, 2:]), rtol=1e-6
+    )
+    np.testing.assert_allclose(
+        nn.leveraged_heads_loss(fn, None, x, y, -np.ones(n)), mse(-heads[:, 2:]), rtol=1e-6
+    )
+    np.testing.assert_allclose(
+        nn.leveraged_heads_loss(fn, None, x, y, np.zeros(n)), mse(heads[:, :2]), rtol=1e-6
+    )
+    g = np.random.default_rng(4).uniform(-1, 1, n)
+    c, s = np.cos(np.pi * g / 2)[:, None], np.sin(np.pi * g / 2)[:, None]
+    ref = mse(c * heads[:, :2] + s * heads[:, 2:])
+    np.testing.assert_allclose(nn.leveraged_heads_loss(fn, None, x, y, g), ref, rtol=1e-6)
+
+
+def test_heads_objective_does_not_shrink_a_sluggish_demonstrators_actions(problem, tmp_path):
+    """A good demonstrator (γ = 1) and a sluggish one (γ = 0.5, half the good action) on
+    the same states. Eq. 10's optimum is f = (y + 0.5 * 0.25 y) / 1.5 = 0.75 y, a
+    shrunken action (error 0.25 |y|); the two-head cost can explain the sluggish one by
+    h₁ and keep h₂ = y. The policy (the γ = 1 head) survives saving and loading."""
+    x, y = problem
+    x2, y2 = np.concatenate([x, x]), np.concatenate([y, 0.5 * y])
+    g = np.concatenate([np.ones(len(x)), np.full(len(x), 0.5)])
+    kw = dict(hidden=HIDDEN, epochs=300, batch_size=64, schedule="cosine")
+    keys = jnp.stack([jax.random.PRNGKey(0), jax.random.PRNGKey(1)])
+    eq10, _ = nn.train(keys, x2, y2, g, **kw)
+    heads, _ = nn.train(keys, x2, y2, g, objective="heads", **kw)
+    assert heads.heads == 2 and eq10.heads == 1
+    scale = np.abs(y).max()
+    for k in range(2):
+        one = jax.tree_util.tree_map(lambda a, k=k: a[k], heads)
+        e_heads = np.abs(np.asarray(nn.apply_mlp(one, x)) - y).max()
+        e_eq10 = np.abs(
+            np.asarray(nn.apply_mlp(jax.tree_util.tree_map(lambda a, k=k: a[k], eq10), x)) - y
+        ).max()
+        assert abs(e_eq10 - 0.25 * scale) < 0.1 * scale, e_eq10  # eq. 10's shrunken optimum
+        assert e_heads < 0.1 * scale, e_heads
+    back = nn.load(nn.save(tmp_path / "heads.msgpack", one))
+    assert back.heads == 2
+    np.testing.assert_array_equal(nn.apply_mlp(back, x), nn.apply_mlp(one, x))

@@ -44,6 +44,7 @@ POLICY_COLOURS = {
     "ileed": "tab:cyan",
     "dwbc_oracle": "tab:pink",
     "leveraged_gp_rf": "tab:green",
+    "leveraged_dnn_heads": "gold",
 }
 
 

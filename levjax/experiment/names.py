@@ -27,9 +27,11 @@ POLICIES = {
     # the random-feature leveraged GP (levjax.approx, 1,000 features) on the networks'
     # training set: the learning curve's GP beyond the exact one's sizes
     "leveraged_gp_rf": ("leveraged_gp_rf", "dnn"),
+    # the leveraged kernel's two-head structure as a network (levjax.nn.leveraged_heads_loss)
+    "leveraged_dnn_heads": ("leveraged_dnn_heads", "dnn"),
 }
 #: the policies the pipeline trains unless told otherwise (``Config.policies``)
-DEFAULT_POLICIES = tuple(p for p in POLICIES if p != "leveraged_gp_rf")
+DEFAULT_POLICIES = tuple(p for p in POLICIES if p not in ("leveraged_gp_rf", "leveraged_dnn_heads"))
 LABELS = {
     "original_gp": "Original GP",
     "leveraged_gp": "Leveraged GP",
@@ -42,6 +44,7 @@ LABELS = {
     "ileed": "ILEED",
     "dwbc_oracle": "DWBC (oracle: uses labels)",
     "leveraged_gp_rf": "Leveraged GP (random features)",
+    "leveraged_dnn_heads": "Leveraged DNN (two heads)",
 }
 TRACKS = ("straight", "curved")
 
