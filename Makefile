@@ -12,7 +12,7 @@ PYTEST_PROCS ?= -n 2 --dist loadfile
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[plot,progress,dev,docs,gym,bench]'
+	$(PY) -m pip install --quiet -e '.[plot,progress,dev,docs,gym,bench,minari,box2d]'
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -175,7 +175,11 @@ def _parser() -> argparse.ArgumentParser:
         "... . Writes --out as JSON (demonstrator, leverage, hyperparameters, rule) and a "
         "histogram PNG beside it (if matplotlib is installed).",
     )
-    lv.add_argument("data", help="the demonstrations (.npz or .csv)")
+    lv.add_argument(
+        "data",
+        help="the demonstrations (.npz or .csv), or minari:ID-OR-FOLDER for a local Minari "
+        "dataset (the minari extra)",
+    )
     lv.add_argument("--out", required=True, help="the JSON file to write")
     lv.add_argument("--rule", choices=("cv", "fit"), default="cv", help="hyperparameter rule")
     lv.add_argument("--max-points", type=int, default=1000, help="points for the rule")
@@ -190,7 +194,43 @@ def _parser() -> argparse.ArgumentParser:
         "D features (levjax.approx) instead of the exact GP per partition",
     )
     lv.add_argument("--no-plot", action="store_true", help="skip the histogram")
+    _demonstrator_option(lv)
+
+    tr = sub.add_parser(
+        "train",
+        help="train and save a policy of any learner on your own demonstrations",
+        description="Estimate every demonstrator's leverage of DATA (as levjax leverages "
+        "does, or read them from --leverages), train --learner on all of it and save the "
+        "policy as a .npz with its card (the data source, e.g. the Minari dataset and its "
+        "spaces, and every demonstrator's leverage); levjax.policies.load reads it.",
+    )
+    tr.add_argument("data", help="as for levjax leverages (.npz, .csv or minari:ID-OR-FOLDER)")
+    tr.add_argument("--out", required=True, help="the policy file to write (.npz)")
+    tr.add_argument(
+        "--learner",
+        default="leveraged_dnn_heads",
+        help="a levjax.baselines.LEARNERS name (default: leveraged_dnn_heads)",
+    )
+    tr.add_argument(
+        "--leverages", default=None, metavar="LEV.json", help="leverages from levjax leverages"
+    )
+    tr.add_argument(
+        "--hidden", type=int, nargs="+", default=[128, 128], help="network widths (128 128)"
+    )
+    tr.add_argument("--epochs", type=int, default=200, help="network epochs (200)")
+    tr.add_argument("--seed", type=int, default=0, help="initialisation seed (0)")
+    _demonstrator_option(tr)
     return ap
+
+
+def _demonstrator_option(p) -> None:
+    p.add_argument(
+        "--demonstrator",
+        default=None,
+        metavar="KEY",
+        help="for minari: data, who demonstrated each step: 'episode' (default: every "
+        "episode its own demonstrator) or an infos key the dataset recorded",
+    )
 
 
 def _fail(msg: str) -> int:
@@ -337,7 +377,7 @@ def _leverages(args) -> int:
 
     import numpy as np
 
-    from levjax import approx, data, recipes
+    from levjax import approx, recipes
     from levjax._io import write_json
 
     out = Path(args.out)
@@ -363,7 +403,7 @@ def _leverages(args) -> int:
                     f"--random-features must be an even D >= 2, got {args.random_features}"
                 )
             rf = approx.RandomFeatures(jax.random.key(0), num_features=args.random_features)
-        table = data.load_table(args.data)
+        table = _read_demonstrations(args.data, args.demonstrator)
         est = recipes.estimate_leverages(
             table.x,
             table.y,
@@ -411,6 +451,81 @@ def _leverages(args) -> int:
     for label, g in zip(labels, result["leverage"], strict=True):
         print(f"{label}\t{g:+.3f}")
     print("wrote " + ", ".join(files))
+    return 0
+
+
+def _read_demonstrations(source: str, demonstrator: str | None):
+    """The :class:`levjax.data.Table` of a ``levjax leverages`` / ``train`` DATA argument."""
+    from levjax import data
+
+    if source.startswith("minari:"):
+        return data.from_minari(source[len("minari:") :], demonstrator=demonstrator or "episode")
+    if demonstrator is not None:
+        raise ValueError("--demonstrator applies to minari: data only")
+    return data.load_table(source)
+
+
+def _train(args) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import json
+
+    import numpy as np
+
+    from levjax import baselines, data, policies, recipes
+
+    out = Path(args.out)
+    try:
+        if out.suffix != ".npz":
+            raise ValueError(f"--out must be a .npz file, got {out.name!r}")
+        _check_writable_file(out, "--out")
+        if args.learner not in baselines.LEARNERS:
+            raise ValueError(
+                f"--learner {args.learner!r} is not one of {sorted(baselines.LEARNERS)}"
+            )
+        if args.epochs < 1 or min(args.hidden) < 1:
+            raise ValueError("--epochs and --hidden must be >= 1")
+        table = _read_demonstrations(args.data, args.demonstrator)
+        if table.x.ndim != 2:
+            raise ValueError(f"{args.data}: a partitioned file; train on a flat table")
+        labels = [v.item() for v in table.labels]
+        if args.leverages is not None:
+            lev = json.loads(Path(args.leverages).read_text())
+            by_label = dict(zip(lev["demonstrator"], lev["leverage"], strict=True))
+            missing = [v for v in labels if v not in by_label]
+            if missing:
+                raise ValueError(f"--leverages {args.leverages} has no leverage for {missing[:5]}")
+            per_demo = np.array([by_label[v] for v in labels], np.float64)
+        else:
+            est = recipes.estimate_leverages(table.x, table.y, table.groups)
+            per_demo = np.asarray(est.gamma, np.float64).ravel()
+        gamma = per_demo[table.groups]
+        key = jax.random.PRNGKey(args.seed)
+        opts = {}
+        if args.learner in baselines.NETWORK_LEARNERS:
+            opts = dict(hidden=tuple(args.hidden), epochs=args.epochs, batch_size=256,
+                        learning_rate=3e-3, schedule="cosine")  # fmt: skip
+            opts["batch_size"] = min(256, table.x.shape[0])
+        elif args.learner in baselines.EXPERTISE_LEARNERS:
+            raise ValueError(f"--learner {args.learner} needs labels or ids; use the Python API")
+        uses = baselines.LEARNERS[args.learner]
+        fn, params = baselines.make_policy(
+            args.learner, table.x, table.y, gamma if uses else None, key=key, **opts
+        )
+        per_label = dict(zip(map(str, labels), per_demo.tolist(), strict=True))
+        extra = {"source": args.data, "leverages": per_label}
+        if args.data.startswith("minari:"):
+            extra["minari"] = data.minari_summary(args.data[len("minari:") :])
+        card = policies.make_card(
+            args.learner, "custom", params, x=table.x, y=table.y,
+            gamma=gamma if uses else None, extra=extra,
+        )  # fmt: skip
+        policies.save(out, fn, params, card)
+    except (ValueError, OSError, RuntimeError, ImportError, KeyError) as err:
+        return _fail(str(err))
+    print(f"{args.learner} on {table.x.shape[0]} steps of {len(labels)} demonstrators")
+    print(f"wrote {out}")
     return 0
 
 
@@ -486,6 +601,8 @@ def _command(args) -> int:
         return _evaluate(args)
     if args.command == "leverages":
         return _leverages(args)
+    if args.command == "train":
+        return _train(args)
     if args.command in ("sweep", "curve"):
         return _study(args)
     return _run_pipeline(args.scale, args)

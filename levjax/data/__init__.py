@@ -12,7 +12,8 @@ ends. (So an aggressive driver's samples are its approaches to the cars it then 
 Modules: collection (:func:`collect`, :func:`collect_partitions`, user-defined
 :class:`Demonstrator` types, :class:`Episodes`: how every collection episode ended),
 files (:func:`save`/:func:`load` of collected data, :func:`load_table` of a user's own
-``.npz``/``.csv``), and :func:`partition` (divide a data set by demonstrator for
+``.npz``/``.csv``), Minari datasets (:func:`from_minari`; the ``minari`` extra), and
+:func:`partition` (divide a data set by demonstrator for
 :func:`levjax.leverage.optimize_partitions`)."""
 
 from levjax.data._collect import (
@@ -26,6 +27,7 @@ from levjax.data._collect import (
     mode_names,
 )
 from levjax.data._files import SCHEMA_VERSION, Table, load, load_table, save
+from levjax.data._minari import from_minari, minari_summary, open_minari
 from levjax.data._partition import partition
 
 __all__ = [
@@ -38,9 +40,12 @@ __all__ = [
     "Table",
     "collect",
     "collect_partitions",
+    "from_minari",
     "load",
     "load_table",
+    "minari_summary",
     "mode_names",
+    "open_minari",
     "partition",
     "save",
 ]

@@ -1,0 +1,151 @@
+"""Minari datasets in (Farama's offline-data format, D4RL's successor; the ``minari`` extra)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from levjax.data._files import Table
+
+__all__ = ["from_minari", "minari_summary", "open_minari"]
+
+
+def open_minari(dataset):
+    """A ``minari.MinariDataset`` from a dataset object, a local dataset id (in Minari's
+    local folder, ``$MINARI_DATASETS_PATH`` or ``~/.minari/datasets``; nothing is
+    downloaded) or the path of a dataset's folder (the one holding ``data/``, or
+    ``data/`` itself)."""
+    try:
+        import minari
+    except ImportError:
+        raise ImportError(
+            "reading Minari datasets needs minari: pip install 'levjax[minari]'"
+        ) from None
+    if isinstance(dataset, minari.MinariDataset):
+        return dataset
+    if not isinstance(dataset, (str, Path)):
+        kind = type(dataset).__name__
+        raise ValueError(f"dataset must be a MinariDataset, a dataset id or a folder, got {kind}")
+    path = Path(dataset)
+    if path.is_dir():
+        data = path / "data" if (path / "data").is_dir() else path
+        try:
+            return minari.MinariDataset(str(data))
+        except Exception as err:  # minari raises several types for a folder it cannot read
+            raise ValueError(f"{path}: not a Minari dataset folder ({err})") from None
+    try:
+        return minari.load_dataset(str(dataset))
+    except (FileNotFoundError, ValueError) as err:
+        raise ValueError(f"no local Minari dataset {str(dataset)!r}: {err}") from None
+
+
+def _box(space, what: str) -> int:
+    """The flat size of a ``Box`` space (the only kind a regression policy can use)."""
+    shape = getattr(space, "shape", None)
+    if type(space).__name__ != "Box" or not shape:
+        raise ValueError(
+            f"the dataset's {what} space must be a gymnasium Box (continuous), got {space}"
+        )
+    return int(np.prod(shape))
+
+
+def from_minari(dataset, *, demonstrator="episode") -> Table:
+    """The demonstrations of a Minari dataset as the arrays levjax's learners take.
+
+    Args:
+        dataset: a ``minari.MinariDataset``, a local dataset id or a dataset folder
+            (:func:`open_minari`).
+        demonstrator: who demonstrated each step: ``"episode"`` (every episode its own
+            demonstrator), the name of an ``infos`` key the collector recorded (the value
+            returned with each step: ``infos[key][1:]``), or a callable
+            ``episode -> label`` (one label per episode) or ``-> (T,)`` labels per step.
+
+    Returns:
+        a :class:`Table`: ``x`` ``(n, d)`` observations (flattened) before every action,
+        ``y`` ``(n, p)`` the actions, ``groups`` ``(n,)`` demonstrator indices and
+        ``labels`` ``(G,)`` the demonstrator of each index (sorted) — what
+        :func:`levjax.recipes.estimate_leverages` (``x, y, groups``) and
+        :func:`levjax.baselines.make_policy` take.
+
+    Raises ``ValueError`` naming the problem for a dataset that is not continuous
+    (``Box``) in both spaces, an unknown ``infos`` key, labels of the wrong length, NaN or
+    inf in the data, or fewer than two demonstrators.
+
+    Examples:
+        >>> import tempfile, gymnasium as gym
+        >>> from minari import DataCollector
+        >>> env = DataCollector(gym.make("Pendulum-v1"), record_infos=True)
+        >>> for ep in range(3):
+        ...     _ = env.reset(seed=ep)
+        ...     for _ in range(4):
+        ...         _ = env.step(env.action_space.sample())
+        >>> import os; os.environ["MINARI_DATASETS_PATH"] = tempfile.mkdtemp()
+        >>> ds = env.create_dataset("doc/pendulum-v0", algorithm_name="random",
+        ...                         ref_min_score=0.0, ref_max_score=1.0, description="d")
+        >>> from levjax import data
+        >>> table = data.from_minari(ds)
+        >>> table.x.shape, table.y.shape, table.labels.tolist()
+        ((12, 3), (12, 1), [0, 1, 2])
+    """
+    ds = open_minari(dataset)
+    d = _box(ds.observation_space, "observation")
+    p = _box(ds.action_space, "action")
+    xs, ys, who = [], [], []
+    for ep in ds.iterate_episodes():
+        T = len(ep)
+        if T == 0:
+            continue
+        obs = np.asarray(ep.observations, np.float64).reshape(T + 1, d)[:T]
+        act = np.asarray(ep.actions, np.float64).reshape(T, p)
+        if demonstrator == "episode":
+            lab = np.full(T, ep.id)
+        elif isinstance(demonstrator, str):
+            if demonstrator not in ep.infos:
+                raise ValueError(
+                    f"demonstrator={demonstrator!r}: episode {ep.id} has no such infos key "
+                    f"(recorded: {sorted(ep.infos)}); use 'episode', an infos key or a callable"
+                )
+            lab = np.asarray(ep.infos[demonstrator])[1:]
+        elif callable(demonstrator):
+            lab = np.asarray(demonstrator(ep))
+            if lab.ndim == 0:
+                lab = np.full(T, lab)
+        else:
+            raise ValueError(
+                f"demonstrator must be 'episode', an infos key or a callable, got {demonstrator!r}"
+            )
+        if lab.shape != (T,):
+            raise ValueError(
+                f"demonstrator labels of episode {ep.id}: one per step ({T},) expected, got "
+                f"shape {lab.shape}"
+            )
+        xs.append(obs)
+        ys.append(act)
+        who.append(lab)
+    if not xs:
+        raise ValueError("the dataset holds no steps")
+    x, y, labels_per_step = np.concatenate(xs), np.concatenate(ys), np.concatenate(who)
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        bad = "observations" if not np.all(np.isfinite(x)) else "actions"
+        raise ValueError(f"the dataset's {bad} hold NaN or inf")
+    labels, groups = np.unique(labels_per_step, return_inverse=True)
+    if labels.size < 2:
+        raise ValueError(
+            f"leverages need at least two demonstrators, got {labels.size} "
+            f"(demonstrator={demonstrator!r})"
+        )
+    return Table(x, y, groups.reshape(-1).astype(np.int32), labels)
+
+
+def minari_summary(dataset) -> dict:
+    """What a policy card records of a dataset: its id, spaces, episodes and steps."""
+    ds = open_minari(dataset)
+    return {
+        "dataset": str(ds.id),
+        "observation_space": str(ds.observation_space),
+        "action_space": str(ds.action_space),
+        "episodes": int(ds.total_episodes),
+        "steps": int(ds.total_steps),
+        "env": None if ds.env_spec is None else str(ds.env_spec.id),
+    }
