@@ -434,7 +434,7 @@ _NN_OPTIONS = (
 )
 
 
-_EXPERTISE_OPTIONS = ("hidden", "learning_rate", "epochs", "batch_size", "schedule")
+_EXPERTISE_OPTIONS = ("hidden", "learning_rate", "epochs", "batch_size", "schedule", "actions")
 
 
 def _expertise_policy(learner, x, y, key, options):

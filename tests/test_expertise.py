@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from levjax import baselines, expertise, sim
+from levjax import baselines, expertise, nn, sim
 
 OPTS = dict(hidden=(16,), epochs=300)
 
@@ -98,3 +98,28 @@ def test_bad_inputs():
         baselines.make_policy("ileed", x, y)
     with pytest.raises(ValueError, match="unknown options"):
         baselines.make_policy("dwbc_oracle", x, y, expert=g == 0, k=3)
+
+
+def test_box_actions_rate_a_random_demonstrator_low_and_fit_the_good_ones():
+    """actions="box" (Gymnasium-style throttles in [-1, 1]^2): two demonstrators follow
+    a = 0.5 tanh(x), a third acts uniformly at random. ILEED's expertise ranks it last and
+    its policy fits the good action; the DWBC oracle's discriminator scores the good
+    unlabelled points above the random ones; both refuse actions outside the box."""
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-2, 2, (300, 2))
+    g = np.repeat([0, 1, 2], 100)
+    good = 0.5 * np.tanh(x)
+    y = np.where((g == 2)[:, None], rng.uniform(-1, 1, (300, 2)), good)
+    kw = dict(hidden=(16,), epochs=300, actions="box")
+    res = expertise.train_ileed(jax.random.PRNGKey(0), x, y, g, **kw)
+    e = np.asarray(res.expertise)
+    assert min(e[0], e[1]) > e[2] + 0.3, e
+    out = np.asarray(nn.apply_mlp(res.policy, x[:100]))
+    assert out.shape == (100, 2) and np.abs(out - good[:100]).max() < 0.15
+    dw = expertise.train_dwbc(jax.random.PRNGKey(0), x, y, g == 0, **kw)
+    d = np.asarray(dw.expert_score)
+    assert d[100:200].mean() > d[200:].mean()
+    with pytest.raises(ValueError, match=r"in \[-1, 1\]"):
+        expertise.train_ileed(jax.random.PRNGKey(0), x, 2 * y, g, **kw)
+    with pytest.raises(ValueError, match="actions must be one of"):
+        expertise.train_dwbc(jax.random.PRNGKey(0), x, y, g == 0, hidden=(4,), actions="grid")

@@ -17,6 +17,8 @@ r"""Two later answers to "which demonstrations can I trust", as levjax learners.
   Gaussian :math:`\mathcal N(\theta; \mu_\theta(s), s^2)` with one learned standard
   deviation, and :math:`u` the uniform density :math:`1/\pi` over the steering range
   :math:`[-\pi/2, \pi/2]` (a broad density that any action of a driver falls in). The
+  With ``actions="box"`` (Gymnasium's continuous control, actions in ``[-1, 1]^p``) the
+  policy is a diagonal Gaussian on the action and :math:`u` uniform on the box. The
   *expertise* of demonstrator ``i`` is the mean of :math:`\sigma_i(s)` over its own
   states — reported beside the leverages.
 * **DWBC** — *Discriminator-Weighted Behavioral Cloning* (Xu, Zhan, Yin, Qin; ICML
@@ -45,16 +47,24 @@ they save, load and evaluate like every other network (:func:`levjax.nn.apply_ml
 A batch of keys trains one model per key in one ``vmap``.
 """
 
-from levjax.expertise._common import DWBC_ALPHA, DWBC_ETA, angle_log_density
+from levjax.expertise._common import (
+    ACTIONS,
+    DWBC_ALPHA,
+    DWBC_ETA,
+    angle_log_density,
+    box_log_density,
+)
 from levjax.expertise._dwbc import DWBCResult, train_dwbc
 from levjax.expertise._ileed import ILEEDResult, train_ileed
 
 __all__ = [
+    "ACTIONS",
     "DWBC_ALPHA",
     "DWBC_ETA",
     "DWBCResult",
     "ILEEDResult",
     "angle_log_density",
+    "box_log_density",
     "train_dwbc",
     "train_ileed",
 ]

@@ -9,7 +9,7 @@ import numpy as np
 from levjax import _checks
 from levjax.nn import MLPPolicy
 
-__all__ = ["DWBC_ALPHA", "DWBC_ETA", "angle_log_density"]
+__all__ = ["ACTIONS", "DWBC_ALPHA", "DWBC_ETA", "angle_log_density", "box_log_density"]
 
 #: The authors' defaults of DWBC's loss weights (α, η).
 DWBC_ALPHA, DWBC_ETA = 7.5, 0.5
@@ -30,16 +30,57 @@ def _heading(out):
     return jnp.arctan2(out[..., 1], out[..., 0])
 
 
+def box_log_density(a, mu, log_std):
+    """``Σ_j log N(a_j; μ_j, s²)`` over the action's dimensions, ``log s`` clipped to
+    ``[-5, 2]`` (the Gaussian policy of both learners for ``actions="box"``)."""
+    ls = jnp.clip(log_std, *_LOG_STD_RANGE)
+    z = (a - mu) / jnp.exp(ls)
+    return jnp.sum(-0.5 * z**2 - ls - 0.5 * jnp.log(2 * jnp.pi), axis=-1)
+
+
+#: the action models: ``"heading"``: ``y = (cos θ, sin θ)``, the policy a Gaussian on the
+#: angle, the "random" action uniform on [-π/2, π/2]; ``"box"``: ``y`` in ``[-1, 1]^p``
+#: (e.g. Gymnasium's continuous control), a diagonal Gaussian, uniform on the box
+ACTIONS = ("heading", "box")
+
+
+def _targets(y, actions: str):
+    """What the likelihood is of: the angle ``(n,)``, or the action itself ``(n, p)``."""
+    return _heading(y) if actions == "heading" else y
+
+
+def _policy_out(y_dim: int, actions: str) -> int:
+    return 2 if actions == "heading" else y_dim
+
+
+def _log_pi(out, target, log_std, actions: str):
+    """``(log π(a | s), μ)`` of the network output ``out``."""
+    if actions == "heading":
+        return angle_log_density(target, _heading(out), log_std)
+    return box_log_density(target, out, log_std)
+
+
+def _log_uniform(y_dim: int, actions: str) -> float:
+    return _LOG_UNIFORM if actions == "heading" else float(-y_dim * np.log(2.0))
+
+
 def _masked_mean(v, w):
     return jnp.sum(v * w) / jnp.maximum(jnp.sum(w), 1.0)
 
 
-def _check_common(x, y, epochs, learning_rate, batch_size, hidden, schedule):
+def _check_common(x, y, epochs, learning_rate, batch_size, hidden, schedule, actions="heading"):
     if schedule not in ("constant", "cosine"):
         raise ValueError(f"schedule must be 'constant' or 'cosine', got {schedule!r}")
+    if actions not in ACTIONS:
+        raise ValueError(f"actions must be one of {ACTIONS}, got {actions!r}")
     x, y, _, _ = _checks.training_data(x, y)
-    if y.shape[1] != 2:
+    if actions == "heading" and y.shape[1] != 2:
         raise ValueError(f"y must have 2 columns (cos θ, sin θ), got shape {tuple(y.shape)}")
+    if actions == "box" and float(jnp.max(jnp.abs(y))) > 1.0:
+        raise ValueError(
+            "actions='box' needs y in [-1, 1] (the uniform 'random' action lives on that "
+            f"box), got max |y| = {float(jnp.max(jnp.abs(y))):.3g}: rescale the actions"
+        )
     hidden = tuple(int(h) for h in hidden)
     if not hidden or min(hidden) < 1:
         raise ValueError(f"hidden must be a non-empty sequence of positive widths, got {hidden}")
@@ -62,7 +103,7 @@ def _total_steps(n, epochs, batch_size):
     return epochs * (1 if batch_size is None else n // batch_size)
 
 
-_STATIC = ("hidden", "epochs", "batch_size", "dtype", "schedule")
+_STATIC = ("hidden", "epochs", "batch_size", "dtype", "schedule", "actions")
 
 
 def _finish(cls, batched, keys, scaler, hidden, policy_params, **fields):

@@ -18,10 +18,11 @@ from levjax.expertise._common import (
     DWBC_ETA,
     _check_common,
     _finish,
-    _heading,
+    _log_pi,
     _masked_mean,
+    _policy_out,
+    _targets,
     _total_steps,
-    angle_log_density,
 )
 from levjax.nn import MLP, MLPPolicy, _as_key_batch, _init, _optimizer, scan_epochs
 from levjax.preprocessing import standardize
@@ -49,16 +50,17 @@ class _Discriminator(fnn.Module):
     hidden: tuple
 
     @fnn.compact
-    def __call__(self, z, theta, log_pi_norm):
-        h = jnp.concatenate([z, theta[..., None], log_pi_norm[..., None]], axis=-1)
+    def __call__(self, z, action, log_pi_norm):
+        a = action[..., None] if action.ndim == z.ndim - 1 else action
+        h = jnp.concatenate([z, a, log_pi_norm[..., None]], axis=-1)
         for w in self.hidden:
             h = jnp.tanh(fnn.Dense(w)(h))
         return jnp.clip(jax.nn.sigmoid(fnn.Dense(1)(h)[..., 0]), 0.1, 0.9)
 
 
-def _dwbc_terms(params, disc, z, theta, expert, *, hidden, alpha, eta):
-    mu = _heading(MLP(hidden, 2).apply({"params": params["policy"]}, z))
-    log_pi = angle_log_density(theta, mu, params["log_std"])
+def _dwbc_terms(params, disc, z, theta, expert, *, hidden, alpha, eta, actions, p):
+    out = MLP(hidden, _policy_out(p, actions)).apply({"params": params["policy"]}, z)
+    log_pi = _log_pi(out, theta, params["log_std"], actions)
     norm = (jnp.clip(log_pi, -20.0, 10.0) + 20.0) / 30.0
     d = _Discriminator(hidden).apply({"params": disc}, z, theta, jax.lax.stop_gradient(norm))
     e, o = expert, jnp.ones_like(expert)
@@ -75,12 +77,26 @@ def _dwbc_terms(params, disc, z, theta, expert, *, hidden, alpha, eta):
     return p_loss, d_loss, d
 
 
-@partial(jax.jit, static_argnames=_STATIC + ("alpha", "eta"))
+@partial(jax.jit, static_argnames=_STATIC + ("alpha", "eta", "p"))
 def _dwbc_fit(
-    keys, z, theta, expert, lr, *, hidden, epochs, batch_size, dtype, schedule, alpha, eta
+    keys,
+    z,
+    theta,
+    expert,
+    lr,
+    *,
+    hidden,
+    epochs,
+    batch_size,
+    dtype,
+    schedule,
+    alpha,
+    eta,
+    actions,
+    p,
 ):
     opt = _optimizer(lr, schedule, _total_steps(z.shape[0], epochs, batch_size))
-    terms = partial(_dwbc_terms, hidden=hidden, alpha=alpha, eta=eta)
+    terms = partial(_dwbc_terms, hidden=hidden, alpha=alpha, eta=eta, actions=actions, p=p)
     p_grad = jax.value_and_grad(lambda p, dc, *b: terms(p, dc, *b)[0])
     d_grad = jax.grad(lambda dc, p, *b: terms(p, dc, *b)[1])
 
@@ -95,11 +111,11 @@ def _dwbc_fit(
     def one(key):
         k1, k2, k3 = jax.random.split(key, 3)
         pp = {
-            "policy": _init(k1, z.shape[1], 2, hidden, dtype),
+            "policy": _init(k1, z.shape[1], _policy_out(p, actions), hidden, dtype),
             "log_std": jnp.asarray(np.log(0.1), dtype),
         }
         dummy = jnp.zeros((1,), dtype)
-        dp = _Discriminator(hidden).init(k2, z[:1], dummy, dummy)["params"]
+        dp = _Discriminator(hidden).init(k2, z[:1], theta[:1], dummy)["params"]
         dp = jax.tree_util.tree_map(lambda a: a.astype(dtype), dp)
         carry = ((pp, dp), (opt.init(pp), opt.init(dp)), k3)
         ((pp, dp), _, _), losses = scan_epochs(
@@ -124,6 +140,7 @@ def train_dwbc(
     batch_size: int | None = None,
     schedule: str = "constant",
     dtype=jnp.float32,
+    actions: str = "heading",
 ) -> DWBCResult:
     """Fit DWBC (module docs) with a labelled expert subset of the data.
 
@@ -134,7 +151,8 @@ def train_dwbc(
             pooled data :math:`D_o` is all ``n`` points). **Labels**: an oracle.
         hidden: widths of the policy and of the discriminator.
         alpha, eta: DWBC's weights (the authors' defaults 7.5 and 0.5).
-        learning_rate, epochs, batch_size, schedule, dtype: as :func:`train_ileed`.
+        learning_rate, epochs, batch_size, schedule, dtype, actions: as
+            :func:`train_ileed` (``actions="box"``: ``y`` ``(n, p)`` in ``[-1, 1]``).
 
     Returns:
         :class:`DWBCResult`.
@@ -154,7 +172,7 @@ def train_dwbc(
     """
     keys, batched = _as_key_batch(key)
     x, y, hidden, batch_size = _check_common(
-        x, y, epochs, learning_rate, batch_size, hidden, schedule
+        x, y, epochs, learning_rate, batch_size, hidden, schedule, actions
     )
     e = _checks.as_array("expert", expert, (1,))
     if e.shape[0] != x.shape[0] or e.dtype != jnp.bool_:
@@ -166,11 +184,10 @@ def train_dwbc(
     if not (alpha > 0 and 0 < eta < 1):
         raise ValueError(f"need alpha > 0 and 0 < eta < 1, got alpha={alpha}, eta={eta}")
     z, scaler = standardize(x, dtype)
-    theta = _heading(jnp.asarray(y, dtype))
     pp, score, losses = _dwbc_fit(
         keys,
         z,
-        theta,
+        _targets(jnp.asarray(y, dtype), actions),
         e.astype(dtype),
         jnp.asarray(learning_rate, dtype),
         hidden=hidden,
@@ -180,6 +197,8 @@ def train_dwbc(
         schedule=schedule,
         alpha=float(alpha),
         eta=float(eta),
+        actions=actions,
+        p=int(y.shape[1]),
     )
     return _finish(
         DWBCResult, batched, keys, scaler, hidden, pp["policy"], expert_score=score, loss=losses

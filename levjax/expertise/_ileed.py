@@ -12,13 +12,14 @@ import optax
 
 from levjax import _checks
 from levjax.expertise._common import (
-    _LOG_UNIFORM,
     _STATIC,
     _check_common,
     _finish,
-    _heading,
+    _log_pi,
+    _log_uniform,
+    _policy_out,
+    _targets,
     _total_steps,
-    angle_log_density,
 )
 from levjax.nn import MLP, MLPPolicy, _as_key_batch, _init, _optimizer, scan_epochs
 from levjax.preprocessing import standardize
@@ -42,21 +43,24 @@ class ILEEDResult(NamedTuple):
     loss: jax.Array
 
 
-def _ileed_nll(params, z, theta, g, *, hidden, embed):
-    mu = _heading(MLP(hidden, 2).apply({"params": params["policy"]}, z))
+def _ileed_nll(params, z, target, g, *, hidden, embed, actions, p):
+    out = MLP(hidden, _policy_out(p, actions)).apply({"params": params["policy"]}, z)
     h = MLP(hidden, embed).apply({"params": params["feat"]}, z)
     logit = jnp.sum(h * params["omega"][g], axis=-1)
-    log_pi = angle_log_density(theta, mu, params["log_std"])
+    log_pi = _log_pi(out, target, params["log_std"], actions)
     ll = jnp.logaddexp(
-        jax.nn.log_sigmoid(logit) + log_pi, jax.nn.log_sigmoid(-logit) + _LOG_UNIFORM
+        jax.nn.log_sigmoid(logit) + log_pi,
+        jax.nn.log_sigmoid(-logit) + _log_uniform(p, actions),
     )
     return -jnp.mean(ll), jax.nn.sigmoid(logit)
 
 
-@partial(jax.jit, static_argnames=_STATIC + ("embed", "G"))
-def _ileed_fit(keys, z, theta, g, lr, *, hidden, embed, G, epochs, batch_size, dtype, schedule):
+@partial(jax.jit, static_argnames=_STATIC + ("embed", "G", "p"))
+def _ileed_fit(
+    keys, z, theta, g, lr, *, hidden, embed, G, epochs, batch_size, dtype, schedule, actions, p
+):
     opt = _optimizer(lr, schedule, _total_steps(z.shape[0], epochs, batch_size))
-    loss_fn = partial(_ileed_nll, hidden=hidden, embed=embed)
+    loss_fn = partial(_ileed_nll, hidden=hidden, embed=embed, actions=actions, p=p)
     grad = jax.value_and_grad(lambda p, *b: loss_fn(p, *b)[0])
 
     def update(params, state, zb, tb, gb):
@@ -67,7 +71,7 @@ def _ileed_fit(keys, z, theta, g, lr, *, hidden, embed, G, epochs, batch_size, d
     def one(key):
         k1, k2, k3 = jax.random.split(key, 3)
         params = {
-            "policy": _init(k1, z.shape[1], 2, hidden, dtype),
+            "policy": _init(k1, z.shape[1], _policy_out(p, actions), hidden, dtype),
             "feat": _init(k2, z.shape[1], embed, hidden, dtype),
             "omega": jnp.zeros((G, embed), dtype),
             "log_std": jnp.asarray(np.log(0.1), dtype),
@@ -98,13 +102,15 @@ def train_ileed(
     batch_size: int | None = None,
     schedule: str = "constant",
     dtype=jnp.float32,
+    actions: str = "heading",
 ) -> ILEEDResult:
     """Fit ILEED (module docs) to demonstrations with demonstrator ids and no labels.
 
     Args:
         key: a PRNG key, or a batch of ``S`` keys (``S`` models in one ``vmap``).
         x: ``(n, d)`` raw inputs (standardised internally).
-        y: ``(n, 2)`` ``(cos θ, sin θ)`` of the demonstrated heading.
+        y: ``(n, 2)`` ``(cos θ, sin θ)`` of the demonstrated heading, or with
+            ``actions="box"`` ``(n, p)`` actions in ``[-1, 1]``.
         groups: ``(n,)`` int demonstrator id in ``[0, num_groups)``.
         num_groups: ``G``; default ``max(groups) + 1``.
         hidden: widths of the policy and of the state-feature network.
@@ -112,6 +118,10 @@ def train_ileed(
         learning_rate, epochs, batch_size, schedule: Adam and its data passes (as
             :func:`levjax.nn.train`).
         dtype: parameter dtype.
+        actions: ``"heading"`` (a Gaussian on the angle, the random action uniform on
+            ``[-π/2, π/2]``) or ``"box"`` (a diagonal Gaussian on ``y``, uniform on
+            ``[-1, 1]^p``: Gymnasium's continuous control); the policy outputs
+            ``(cos μ, sin μ)`` or ``μ``.
 
     Returns:
         :class:`ILEEDResult`.
@@ -132,7 +142,7 @@ def train_ileed(
     """
     keys, batched = _as_key_batch(key)
     x, y, hidden, batch_size = _check_common(
-        x, y, epochs, learning_rate, batch_size, hidden, schedule
+        x, y, epochs, learning_rate, batch_size, hidden, schedule, actions
     )
     gr = _checks.as_array("groups", groups, (1,))
     if gr.shape[0] != x.shape[0] or not jnp.issubdtype(gr.dtype, jnp.integer):
@@ -146,11 +156,10 @@ def train_ileed(
     if int(embed) < 1:
         raise ValueError(f"embed must be >= 1, got {embed}")
     z, scaler = standardize(x, dtype)
-    theta = _heading(jnp.asarray(y, dtype))
     params, expertise, losses = _ileed_fit(
         keys,
         z,
-        theta,
+        _targets(jnp.asarray(y, dtype), actions),
         jnp.asarray(gn, jnp.int32),
         jnp.asarray(learning_rate, dtype),
         hidden=hidden,
@@ -160,6 +169,8 @@ def train_ileed(
         batch_size=batch_size,
         dtype=jnp.dtype(dtype),
         schedule=schedule,
+        actions=actions,
+        p=int(y.shape[1]),
     )
     return _finish(
         ILEEDResult,
