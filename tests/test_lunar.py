@@ -1,0 +1,52 @@
+"""examples/lunar_lander.py's pieces: the demonstrators are Gymnasium's heuristic and its
+bad variants, recorded through Minari; flights count non-finite actions as failures."""
+
+import importlib.util
+import sys
+import types
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+pytest.importorskip("Box2D")
+pytest.importorskip("minari")
+pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
+
+from gymnasium.envs.box2d.lunar_lander import heuristic  # noqa: E402
+
+from levjax import data  # noqa: E402
+
+_path = Path(__file__).resolve().parent.parent / "examples" / "lunar_lander.py"
+_spec = importlib.util.spec_from_file_location("lunar_lander", _path)
+lunar = importlib.util.module_from_spec(_spec)
+sys.modules["lunar_lander"] = lunar  # minari re-creates the env from its wrapper's path
+_spec.loader.exec_module(lunar)
+
+
+def test_mix_spreads_the_bad_share_over_the_bad_kinds():
+    kinds = lunar.mix(0.4)
+    assert len(kinds) == 20 and kinds.count("good") == 12
+    assert sorted(set(kinds) - {"good"}) == ["negated", "noisy", "sluggish"]
+    assert lunar.mix(0.15).count("good") == 17
+
+
+def test_recorded_actions_are_the_heuristic_and_its_negation(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    ds = lunar.collect(0, ["good", "negated"], per_demonstrator=30)
+    table = data.from_minari(ds, demonstrator="demonstrator")
+    assert table.labels.tolist() == [0, 1]
+    env = types.SimpleNamespace(unwrapped=types.SimpleNamespace(continuous=True))
+    expected = np.stack([heuristic(env, s) for s in table.x])
+    expected = np.where((table.groups == 1)[:, None], expected * [1.0, -1.0], expected)
+    np.testing.assert_allclose(table.y, np.clip(expected, -1, 1), atol=1e-6)
+    assert np.bincount(table.groups).min() >= 30
+
+
+def test_flights_score_returns_and_fail_non_finite_actions():
+    idle = lunar.fly(lambda p, obs: jnp.zeros((obs.shape[0], 2)), None, [1, 2])
+    assert idle["solved"] == 0.0 and idle["non_finite"] == 0
+    assert np.all(np.isfinite(idle["returns"]))
+    nan = lunar.fly(lambda p, obs: jnp.full((obs.shape[0], 2), jnp.nan), None, [1, 2])
+    assert nan["non_finite"] == 2 and nan["solved"] == 0.0 and nan["mean_return"] is None
