@@ -431,6 +431,7 @@ def _leverages(args) -> int:
                 "noise": float(est.params.noise),
                 "note": "for standardised inputs and centred outputs",
             },
+            "support": np.asarray(est.support, np.float64).ravel().tolist(),
             "lml": np.asarray(est.lml).tolist(),
             "num_iters": np.asarray(est.num_iters).tolist(),
             "source": str(args.data),
@@ -448,8 +449,17 @@ def _leverages(args) -> int:
             print("matplotlib is not installed (pip install 'levjax[plot]'): no histogram")
         else:
             files.append(str(png))
-    for label, g in zip(labels, result["leverage"], strict=True):
-        print(f"{label}\t{g:+.3f}")
+    print("demonstrator\tleverage\tsupport")
+    for label, g, sup in zip(labels, result["leverage"], result["support"], strict=True):
+        print(f"{label}\t{g:+.3f}\t{sup:.2f}")
+    low = [str(v) for v, sup in zip(labels, result["support"], strict=True) if sup < 0.5]
+    if low:
+        names = ", ".join(low[:5]) + (", ..." if len(low) > 5 else "")
+        print(
+            f"note: {len(low)} demonstrator(s) ({names}) visit states nobody else does "
+            "(support < 0.5): their leverage is not identified by the data",
+            file=sys.stderr,
+        )
     print("wrote " + ", ".join(files))
     return 0
 

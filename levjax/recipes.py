@@ -46,6 +46,9 @@ class LeverageEstimate(NamedTuple):
         cv_scores: the ``"cv"`` rule's score grid (empty for ``"fit"``).
         cv_best: the chosen grid cell ``(a, b)``.
         seconds: wall time.
+        support: ``(P, G)`` (or ``(G,)``) :func:`levjax.leverage.support` of every
+            demonstrator in its partition: near 0, nobody else visits its states and its
+            leverage is not identified by the data (it stays near its start, +1).
     """
 
     gamma: np.ndarray
@@ -57,6 +60,7 @@ class LeverageEstimate(NamedTuple):
     cv_scores: np.ndarray
     cv_best: tuple
     seconds: float
+    support: np.ndarray | None = None
 
 
 def leverage_hyperparameters(z, yc, groups, *, rule: str, max_points: int, steps: int, ard=True):
@@ -154,6 +158,7 @@ def estimate_leverages(
         gamma, lml, iters = res.gamma, res.lml, res.num_iters
     else:
         gamma, lml, iters = _one_model(params, z, yc, g, G, grid, approx)
+    sup = leverage.support_partitions(params.lengthscale, z, g, num_groups=G)
     pick = (lambda a: np.asarray(a)) if partitioned else (lambda a: np.asarray(a)[0])
     return LeverageEstimate(
         gamma=pick(gamma),
@@ -165,6 +170,7 @@ def estimate_leverages(
         cv_scores=np.asarray(scores),
         cv_best=tuple(int(b) for b in np.asarray(best).tolist()),
         seconds=time.perf_counter() - t0,
+        support=pick(sup),
     )
 
 

@@ -439,3 +439,40 @@ def test_leverages_do_not_depend_on_the_id_numbering(seed):
     rows = rng.permutation(groups.size)
     again = lv.optimize(params, x[rows], y[rows], perm[groups][rows], grid=11)
     np.testing.assert_allclose(np.asarray(again.gamma)[perm], base, atol=1e-6)
+
+
+def _support_reference(ls, x, g, G):
+    """For every point the largest SE correlation with another demonstrator's point,
+    averaged per demonstrator (plain numpy, all pairs)."""
+    z = x / ls
+    d2 = ((z[:, None, :] - z[None]) ** 2).sum(-1)
+    k = np.where(g[:, None] != g[None], np.exp(-0.5 * d2), 0.0)
+    best = k.max(1)
+    return np.array([best[g == j].mean() if np.any(g == j) else np.nan for j in range(G)])
+
+
+def test_support_equals_an_all_pairs_reference_and_ignores_order_and_padding():
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(700, 3))  # more than one block of rows
+    x[600:] += 4.0  # demonstrator 6 drives elsewhere
+    g = np.repeat(np.arange(7), 100)
+    ls = np.array([0.7, 1.0, 1.3])
+    got = np.asarray(lv.support(ls, x, g, num_groups=8))
+    ref = _support_reference(ls, x, g, 8)
+    np.testing.assert_allclose(got[:7], ref[:7], rtol=1e-10, atol=1e-12)
+    assert np.isnan(got[7]) and got[6] < 0.2 < 0.8 < got[:6].min()
+    perm = rng.permutation(700)  # rows in any order, ids relabelled
+    relabel = np.array([3, 0, 6, 1, 5, 2, 4])
+    again = np.asarray(lv.support(ls, x[perm], relabel[g[perm]], num_groups=8))
+    np.testing.assert_allclose(again[relabel], got[:7], rtol=1e-12)
+    padded = np.concatenate([x, np.zeros((5, 3))])
+    gp_ = np.concatenate([g, -np.ones(5, int)])
+    np.testing.assert_allclose(lv.support(ls, padded, gp_, num_groups=8)[:7], got[:7])
+    parts = lv.support_partitions(ls, np.stack([x, x]), np.stack([g, g]), num_groups=8)
+    np.testing.assert_allclose(parts[1, :7], got[:7])
+    with pytest.raises(ValueError, match="lengthscale must be positive"):
+        lv.support(0.0, x, g)
+    with pytest.raises(ValueError, match="groups must lie"):
+        lv.support(1.0, x, g, num_groups=3)
+    with pytest.raises(ValueError, match="x contains NaN"):
+        lv.support(1.0, np.full((4, 1), np.nan), np.arange(4))

@@ -68,3 +68,18 @@ def test_the_rule_sees_at_most_max_points(monkeypatch):
     assert seen == [(51, 4)]  # never 2 m - 1, and every demonstrator kept
     with pytest.raises(ValueError, match="number of groups"):
         recipes.estimate_leverages(x, y, g, max_points=3, steps=5, grid=5)
+
+
+def test_the_estimate_reports_each_demonstrators_support(grouped):
+    """support: leverage.support of the standardised inputs with the ascent's
+    lengthscale; a demonstrator that drives where nobody else does is near 0."""
+    from levjax import leverage
+
+    x, y, g = _data()
+    z = np.asarray(grouped.scaler(x))
+    want = leverage.support(grouped.params.lengthscale, z, g)
+    np.testing.assert_allclose(grouped.support, want, rtol=1e-12)
+    assert grouped.support.shape == (4,) and grouped.support.min() > 0.9
+    far = x + np.where(g == 3, 50.0, 0.0)[:, None]  # demonstrator 3 elsewhere
+    est = recipes.estimate_leverages(far, y, g, max_points=60, steps=30, grid=11)
+    assert est.support[3] < 0.05 < 0.9 < est.support[:3].min()

@@ -33,7 +33,9 @@ are never moved (their ``gamma`` stays ``+1``).
 
 Inside the package: ``_problem`` (slot layout, group checks, full LML), ``_naive`` (the
 reference table), ``_blocks`` (identity 3 and the move update), ``_ascent``
-(:class:`AscentOptions`, the ``lax.while_loop``), ``_shard`` (many partitions per call).
+(:class:`AscentOptions`, the ``lax.while_loop``), ``_shard`` (many partitions per call),
+``_support`` (:func:`support`: how much of a demonstrator's states the others visit —
+what a leverage can see).
 """
 
 from __future__ import annotations
@@ -62,6 +64,7 @@ from levjax.leverage._problem import (
     canonical,
 )
 from levjax.leverage._shard import _batched_impl, _global_call, _sharded_fn
+from levjax.leverage._support import support, support_partitions
 
 __all__ = [
     "AscentOptions",
@@ -71,6 +74,8 @@ __all__ = [
     "make_grid",
     "optimize",
     "optimize_partitions",
+    "support",
+    "support_partitions",
 ]
 
 

@@ -1,0 +1,96 @@
+"""What a leverage can see: how much of a demonstrator's states the others also visit."""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from levjax import _checks
+
+__all__ = ["support", "support_partitions"]
+
+_BLOCK = 512
+
+
+@partial(jax.jit, static_argnames=("num_groups",))
+def _support_core(z, g, lengthscale, *, num_groups):
+    zs = z / lengthscale
+    n = zs.shape[0]
+    pad = (-n) % _BLOCK
+    zp = jnp.pad(zs, ((0, pad), (0, 0)))
+    gp_ = jnp.pad(g, (0, pad), constant_values=-1)
+    sq = jnp.sum(zs**2, axis=1)
+
+    def block(args):
+        zb, gb = args
+        d2 = jnp.sum(zb**2, axis=1)[:, None] - 2.0 * zb @ zs.T + sq[None]
+        other = (g[None, :] != gb[:, None]) & (g[None, :] >= 0)
+        k = jnp.where(other, jnp.exp(-0.5 * jnp.maximum(d2, 0.0)), 0.0)
+        return jnp.max(k, axis=1)
+
+    best = jax.lax.map(block, (zp.reshape(-1, _BLOCK, z.shape[1]), gp_.reshape(-1, _BLOCK)))
+    best = best.reshape(-1)[:n]
+    valid = g >= 0
+    sums = jax.ops.segment_sum(jnp.where(valid, best, 0.0), jnp.where(valid, g, 0), num_groups)
+    counts = jax.ops.segment_sum(valid.astype(z.dtype), jnp.where(valid, g, 0), num_groups)
+    return jnp.where(counts > 0, sums / jnp.maximum(counts, 1.0), jnp.nan)
+
+
+def support(lengthscale, x, groups, *, num_groups: int | None = None):
+    r"""How much each demonstrator's states are also visited by the others, in the
+    kernel's own units: for every point the largest correlation
+    :math:`\exp(-\lVert (x_i - x_j) / \ell \rVert^2 / 2)` with a point of *another*
+    demonstrator, averaged over the demonstrator's points.
+
+    A leverage is identified only where other demonstrators show what should have been
+    done: a demonstrator whose states nobody else visits (support near 0; e.g. one that
+    tilts and crashes early) fits the leveraged GP equally well at any leverage, so its
+    estimate (which starts, and stays, at +1) says nothing about its quality. Read its
+    leverage together with this number.
+
+    Args:
+        lengthscale: the kernel's lengthscale (scalar or ``(d,)``), for the inputs ``x``
+            as given (e.g. standardised ones with the estimate's ``params.lengthscale``).
+        x: ``(n, d)`` inputs; groups: ``(n,)`` int demonstrator ids in
+            ``[0, num_groups)`` (``-1``: padding, ignored).
+        num_groups: ``G``; default ``max(groups) + 1``.
+
+    Returns:
+        ``(G,)`` support in ``[0, 1]`` (NaN for a group with no points).
+
+    Examples:
+        Two demonstrators share the interval [0, 1], a third drives far away:
+
+        >>> import numpy as np
+        >>> from levjax import leverage
+        >>> x = np.concatenate([np.linspace(0, 1, 20), np.linspace(0, 1, 20) + 0.02,
+        ...                     np.linspace(5, 6, 20)])[:, None]
+        >>> g = np.repeat([0, 1, 2], 20)
+        >>> s = np.asarray(leverage.support(0.5, x, g)); s.round(2).tolist()
+        [1.0, 1.0, 0.0]
+    """
+    x = _checks.as_array("x", x, (2,))
+    _checks.check_finite("x", x)
+    g = np.asarray(groups)
+    if g.shape != (x.shape[0],) or not np.issubdtype(g.dtype, np.integer):
+        raise ValueError(f"groups must be ({x.shape[0]},) integer ids, got {g.dtype}{g.shape}")
+    G = int(g.max()) + 1 if num_groups is None else int(num_groups)
+    if g.min() < -1 or g.max() >= G:
+        raise ValueError(f"groups must lie in [0, {G}) (or -1), got [{g.min()}, {g.max()}]")
+    ls = jnp.broadcast_to(jnp.asarray(lengthscale, x.dtype), (x.shape[1],))
+    if not bool(jnp.all(ls > 0)):
+        raise ValueError(f"lengthscale must be positive, got {np.asarray(lengthscale)}")
+    return _support_core(x, jnp.asarray(g, jnp.int32), ls, num_groups=G)
+
+
+def support_partitions(lengthscale, x, groups, *, num_groups: int):
+    """:func:`support` of every partition of ``x`` ``(P, n, d)``, ``groups`` ``(P, n)``
+    (one vmapped call); returns ``(P, G)``."""
+    x = _checks.as_array("x", x, (3,))
+    g = jnp.asarray(groups, jnp.int32)
+    ls = jnp.broadcast_to(jnp.asarray(lengthscale, x.dtype), (x.shape[-1],))
+    fn = jax.vmap(partial(_support_core, num_groups=int(num_groups)), in_axes=(0, 0, None))
+    return fn(x, g, ls)
