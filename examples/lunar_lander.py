@@ -218,6 +218,12 @@ def run_cell(seed: int, bad_share: float, episodes: int, per_demonstrator: int) 
         "leverage": gamma.tolist(),
         "auc_good_vs_rest": auc(gamma, good),
         "per_kind": {k: float(gamma[kind_of == k].mean()) for k in KINDS if (kind_of == k).any()},
+        "support": np.asarray(est.support, np.float64).ravel().tolist(),
+        "support_per_kind": {
+            k: float(np.asarray(est.support)[kind_of == k].mean())
+            for k in KINDS
+            if (kind_of == k).any()
+        },
         "auc_per_kind": {
             k: auc(gamma[good | (kind_of == k)], good[good | (kind_of == k)])
             for k in KINDS[1:]
@@ -262,6 +268,8 @@ def render(result: dict) -> str:
         row(f"mean leverage, {k}", lambda c, k=k: c["per_kind"].get(k))
     for k in KINDS[1:]:
         row(f"AUC good vs {k}", lambda c, k=k: c["auc_per_kind"].get(k))
+    for k in KINDS:
+        row(f"support (others visit its states), {k}", lambda c, k=k: c["support_per_kind"].get(k))
     lines += ["", "Solved ratio (return ≥ 200) and mean return:", ""]
     lines += [
         "| learner | "
