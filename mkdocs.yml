@@ -9,6 +9,7 @@ nav:
   - Leverage fidelity study: leverage-fidelity.md
   - Leverages vs ILEED and DWBC: comparison.md
   - Where leverages matter: studies.md
+  - Beyond the simulator: beyond.md
   - Performance: performance.md
   - Scaling past partitions: scaling.md
   - API reference:
