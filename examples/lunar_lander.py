@@ -109,11 +109,16 @@ def mix(bad_share: float, total: int = 20) -> list[str]:
 
 def collect(seed: int, kinds, per_demonstrator: int = 150, folder=None):
     """Fly every demonstrator (episode seeds drawn from ``seed``) until it has
-    ``per_demonstrator`` steps, recorded as a Minari dataset; returns the dataset and the
-    kind of every demonstrator id."""
+    ``per_demonstrator`` steps, recorded as a Minari dataset (``infos["demonstrator"]``
+    holds the index into ``kinds``); returns the dataset. A dataset of the same seed and kinds recorded before
+    (Minari's local folder) is read instead."""
     import minari
 
     os.environ.setdefault("MINARI_DATASETS_PATH", folder or tempfile.mkdtemp())
+    name = f"levjax/lunarlander-mixed-s{seed}-b{sum(k != 'good' for k in kinds)}-v0"
+    if name in minari.list_local_datasets():  # the same seed and kinds fly the same data
+        print(f"reading the dataset {name} recorded before", flush=True)
+        return minari.load_dataset(name)
     wrapper = Demonstrator(gym.make("LunarLander-v3", continuous=True))
     env = minari.DataCollector(wrapper, record_infos=True)
     rng = np.random.default_rng(seed)
@@ -127,7 +132,6 @@ def collect(seed: int, kinds, per_demonstrator: int = 150, folder=None):
                 obs, _, term, trunc, _ = env.step(wrapper.act(obs))
                 steps += 1
                 done = term or trunc
-    name = f"levjax/lunarlander-mixed-s{seed}-b{sum(k != 'good' for k in kinds)}-v0"
     ds = env.create_dataset(
         name,
         algorithm_name="gymnasium heuristic + bad kinds (examples/lunar_lander.py)",
@@ -332,6 +336,8 @@ def main(argv=None) -> int:
         args.seeds, args.shares, args.episodes = [1], [0.15], 20
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    # the recorded datasets live beside the results unless MINARI_DATASETS_PATH says where
+    os.environ.setdefault("MINARI_DATASETS_PATH", str(out / "minari"))
     result = {
         "seeds": args.seeds,
         "episodes": args.episodes,
