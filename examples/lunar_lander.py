@@ -110,8 +110,8 @@ def mix(bad_share: float, total: int = 20) -> list[str]:
 def collect(seed: int, kinds, per_demonstrator: int = 150, folder=None):
     """Fly every demonstrator (episode seeds drawn from ``seed``) until it has
     ``per_demonstrator`` steps, recorded as a Minari dataset (``infos["demonstrator"]``
-    holds the index into ``kinds``); returns the dataset. A dataset of the same seed and kinds recorded before
-    (Minari's local folder) is read instead."""
+    holds the index into ``kinds``); returns the dataset. A dataset of the same seed and
+    kinds recorded before (Minari's local folder) is read instead."""
     import minari
 
     os.environ.setdefault("MINARI_DATASETS_PATH", folder or tempfile.mkdtemp())
