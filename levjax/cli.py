@@ -18,6 +18,7 @@ line on stderr and exit with status 2.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 from pathlib import Path
@@ -60,6 +61,14 @@ def _parser() -> argparse.ArgumentParser:
         )
         p.add_argument("--no-progress", action="store_true", help="no progress bars")
         p.add_argument("--no-plots", action="store_true", help="skip the figures")
+        p.add_argument(
+            "--policies",
+            nargs="+",
+            default=None,
+            metavar="NAME",
+            help="train and score only these pipeline policies (levjax.experiment.POLICIES; "
+            "e.g. leveraged_dnn leveraged_dnn_heads, which is not in the default list)",
+        )
 
     demo = sub.add_parser(
         "demo",
@@ -248,6 +257,8 @@ def _run_pipeline(scale: str, args) -> int:
     seeds = getattr(args, "seeds", None)
     try:
         cfg = experiment.config_for(scale, seed=args.seed)
+        if args.policies:
+            cfg = dataclasses.replace(cfg, policies=tuple(args.policies))
         if seeds:
             summary = experiment.run_seeds(cfg, seeds, args.out, **opts)
             print(experiment.render_seed_summary(summary))

@@ -257,6 +257,10 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert cli.main(["demo", "--out", str(blocker / "sub")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not writable" in err[0]
+    assert cli.main(["demo", "--policies", "bc", "nope", "--out", str(tmp_path / "p")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown policies ['nope']" in err[0]
+    assert not (tmp_path / "p").exists()
     with pytest.raises(SystemExit):
         cli.main(["--help"])
     assert "reproduce" in capsys.readouterr().out
