@@ -20,6 +20,7 @@ __all__ = [
     "render_report",
     "render_seed_summary",
     "render_sweep",
+    "spread_text",
     "summarize_seeds",
     "summary_rows",
 ]
@@ -409,7 +410,14 @@ def _share(v) -> str:
     return "none" if v is None else f"{v:.2f}"
 
 
-def _cell(values) -> str:
+def spread_text(values) -> str:
+    """``"mean [min–max]"`` of the finite ``values`` (one value: itself; none: ``—``).
+
+    Examples:
+        >>> from levjax.experiment.report import spread_text
+        >>> spread_text([0.1, 0.3, float("nan")]), spread_text([0.5]), spread_text([])
+        ('0.20 [0.10–0.30]', '0.50', '—')
+    """
     v = np.asarray(values, float)
     v = v[np.isfinite(v)]
     if v.size == 0:
@@ -460,7 +468,7 @@ def render_sweep(result: dict) -> str:
             for f in feats:
                 for p in st["cells"][0]["features"][f]["scores"]:
                     _, per = curves(st, f, p, metric)
-                    row = " | ".join(_cell(v) for v in per)
+                    row = " | ".join(spread_text(v) for v in per)
                     lines.append(f"| {f} | {LABELS.get(p, p)} | {row} |")
             lines.append("")
         lines += ["### Leverages", "", header.replace("learner", "statistic") + " |", rule]
@@ -470,7 +478,7 @@ def render_sweep(result: dict) -> str:
                 ("safe_crashed", "safe collection episodes crashed"),
             ):
                 _, per = curves(st, f, None, metric)
-                lines.append(f"| {f} | {label} | " + " | ".join(_cell(v) for v in per) + " |")
+                lines.append(f"| {f} | {label} | " + " | ".join(spread_text(v) for v in per) + " |")
         lines += ["", "### Breakdown points (share; per seed in brackets)", ""]
         lines += [breakdown_table(result, studies=(name,)), ""]
     return "\n".join(lines)
@@ -534,7 +542,7 @@ def curve_table(result: dict, metric: str = "max_collision") -> str:
     for f in feats:
         for p in result["config"]["policies"]:
             _, per = curve_values(result, f, p, metric)
-            cells = " | ".join(map(_cell, per))
+            cells = " | ".join(map(spread_text, per))
             lines.append(f"| {_FEATURE_NAMES.get(f, f)} | {LABELS.get(p, p)} | {cells} |")
     return "\n".join(lines)
 
@@ -592,12 +600,12 @@ def headline_tables(runs: dict) -> str:
     rows = []
     for f in feats:
         levs = [r["leverage"][f] for r in res]
-        cells = [_cell([lv["per_mode"][m]["mean"] for lv in levs]) for m in modes]
+        cells = [spread_text([lv["per_mode"][m]["mean"] for lv in levs]) for m in modes]
         aucs = [
             auc(np.ravel(lv["gamma"]), np.ravel(lv["mode"]) == 0)  # mode 0: safe
             for lv in levs
         ]
-        rows.append([_FEATURE_NAMES.get(f, f), *cells, _cell(aucs)])
+        rows.append([_FEATURE_NAMES.get(f, f), *cells, spread_text(aucs)])
     lines = [
         f"Seeds {list(runs)}; each cell: mean over seeds [min–max].",
         "",
@@ -617,12 +625,12 @@ def headline_tables(runs: dict) -> str:
         row = [LABELS.get(name, name)]
         for f in feats:
             row += [
-                _cell([max(r["scores"][f][name][t]["collision_ratio"]) for r in res])
+                spread_text([max(r["scores"][f][name][t]["collision_ratio"]) for r in res])
                 for t in TRACKS
             ]
         for f in feats:
             row.append(
-                _cell(
+                spread_text(
                     [
                         np.mean([r["scores"][f][name][t]["lane_deviation"] for t in TRACKS])
                         for r in res
@@ -650,7 +658,7 @@ def headline_tables(runs: dict) -> str:
             per = np.asarray(per)
             rows.append(
                 [LABELS.get(name, name), _FEATURE_NAMES.get(f, f), int(per[0, 3]),
-                 _cell(per[:, 0]), _cell(per[:, 1]), _cell(per[:, 2])]
+                 spread_text(per[:, 0]), spread_text(per[:, 1]), spread_text(per[:, 2])]
             )  # fmt: skip
     if rows:
         lines += [
