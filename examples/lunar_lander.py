@@ -13,7 +13,7 @@ episode seeds:
 * the leveraged DNN of eq. 10 (``leveraged_dnn``) and the two-head leveraged network
   (``leveraged_dnn_heads``: the leveraged kernel's structure, :mod:`levjax.nn`);
 * the leveraged GP (exact), plain BC on the mixture, BC on the demonstrators the
-  leverages rate ``>= 0.75`` (thresholded), ILEED (demonstrator ids, no labels), and two
+  leverages rate ``>= 0.75`` (thresholded), BC weighted by ``max(γ, 0)``, ILEED (demonstrator ids, no labels), and two
   oracles that know the labels: BC on the good ones only and DWBC.
 
 ``python examples/lunar_lander.py --out out/lunar`` runs seeds 1-3 at 15 % and 40 % bad
@@ -42,6 +42,7 @@ KINDS = ("good", "noisy", "sluggish", "negated")
 LEARNERS = (
     "bc_oracle",
     "bc_threshold",
+    "weighted_bc",
     "bc",
     "leveraged_dnn",
     "leveraged_dnn_heads",
@@ -52,6 +53,7 @@ LEARNERS = (
 LABELS = {
     "bc_oracle": "BC on the good ones (oracle: labels)",
     "bc_threshold": "BC on γ ≥ 0.75",
+    "weighted_bc": "BC weighted by max(γ, 0)",
     "bc": "BC on the mixture",
     "leveraged_dnn": "Leveraged DNN (eq. 10)",
     "leveraged_dnn_heads": "Leveraged DNN (two heads)",
@@ -166,7 +168,7 @@ def train(name, x, y, groups, gamma_per_demo, good_mask, key):
         return baselines.make_policy("bc", x[keep], y[keep], key=key, **NET)
     if name == "bc":
         return baselines.make_policy("bc", x, y, key=key, **NET)
-    if name in ("leveraged_dnn", "leveraged_dnn_heads"):
+    if name in ("leveraged_dnn", "leveraged_dnn_heads", "weighted_bc"):
         return baselines.make_policy(name, x, y, g, key=key, **NET)
     if name == "leveraged_gp":
         return baselines.make_policy("leveraged_gp", x, y, g)

@@ -17,6 +17,8 @@ learner             what
 ``leveraged_dnn_    the leveraged kernel's structure in a network: heads ``h₁, h₂``, a
 heads``             demonstrator at ``γ`` fits ``cos(πγ/2) h₁ + sin(πγ/2) h₂``, the
                     policy is ``h₂`` (:func:`levjax.nn.leveraged_heads_loss`)
+``weighted_bc``     BC with every point weighted by ``max(γ, 0)``
+                    (:func:`levjax.nn.weighted_bc_loss`)
 ``bc``              behaviour cloning: the same MLP with ``γ = 1`` (MSE) — not in the
                     paper, the baseline a user would try first
 ``knn``             k-nearest-neighbour regression on standardised features
@@ -76,6 +78,7 @@ LEARNERS = {
     "leveraged_gp_rf": True,
     "leveraged_dnn": True,
     "leveraged_dnn_heads": True,
+    "weighted_bc": True,
     "bc": False,
     "ileed": False,
     "dwbc_oracle": False,
@@ -84,12 +87,17 @@ LEARNERS = {
 }
 
 #: The learners that train an :class:`levjax.nn.MLP` (the rest are GP-based or KNN).
-NETWORK_LEARNERS = ("leveraged_dnn", "leveraged_dnn_heads", "bc")
+NETWORK_LEARNERS = ("leveraged_dnn", "leveraged_dnn_heads", "weighted_bc", "bc")
 
 #: The objective (:func:`levjax.nn.train`) of every network learner: eq. 10 for the
 #: paper's leveraged DNN (and BC: every leverage +1), the leveraged kernel's two heads
-#: for ``leveraged_dnn_heads``.
-NETWORK_OBJECTIVES = {"leveraged_dnn": "eq10", "leveraged_dnn_heads": "heads", "bc": "eq10"}
+#: for ``leveraged_dnn_heads``, leverage-weighted BC for ``weighted_bc``.
+NETWORK_OBJECTIVES = {
+    "leveraged_dnn": "eq10",
+    "leveraged_dnn_heads": "heads",
+    "weighted_bc": "weighted",
+    "bc": "eq10",
+}
 
 #: The learners of :mod:`levjax.expertise` (networks too): ``ileed`` needs ``groups=``
 #: (demonstrator ids), ``dwbc_oracle`` needs ``expert=`` (a labelled expert mask).

@@ -54,6 +54,7 @@ __all__ = [
     "OBJECTIVES",
     "leveraged_heads_loss",
     "leveraged_loss",
+    "weighted_bc_loss",
     "load",
     "save",
     "scan_epochs",
@@ -225,8 +226,37 @@ def leveraged_heads_loss(
     return data + weight_decay * weight_norm(params)
 
 
+def weighted_bc_loss(
+    apply_fn: Callable, params, x, y, gamma, *, weight_decay: float = 0.0, weights=None
+):
+    r"""Behaviour cloning weighted by the leverages (``objective="weighted"``):
+    :math:`\frac{1}{n}\sum_i \max(\gamma_i, 0)\, \lVert f_\theta(x_i) - y_i\rVert^2 +
+    \lambda \sum \lVert W \rVert^2` — every demonstrator's own action as the target,
+    trusted in proportion to its leverage (negative ones ignored). The baseline between
+    plain BC (every weight 1) and thresholding the leverages.
+
+    Args:
+        apply_fn, params, x, y, gamma, weight_decay, weights: as for :func:`leveraged_loss`.
+
+    Returns:
+        Scalar loss.
+    """
+    pred = apply_fn(params, x)
+    w = jnp.maximum(jnp.asarray(gamma, pred.dtype), 0.0)
+    err = jnp.sum((pred - y) ** 2, axis=-1)
+    if weights is None:
+        data = jnp.mean(w * err)
+    else:
+        data = jnp.sum(weights * w * err) / jnp.maximum(jnp.sum(weights), 1.0)
+    return data + weight_decay * weight_norm(params)
+
+
 #: ``objective`` of :func:`train` -> (its cost, network outputs per action dimension)
-OBJECTIVES = {"eq10": (leveraged_loss, 1), "heads": (leveraged_heads_loss, 2)}
+OBJECTIVES = {
+    "eq10": (leveraged_loss, 1),
+    "heads": (leveraged_heads_loss, 2),
+    "weighted": (weighted_bc_loss, 1),
+}
 
 
 # --------------------------------------------------------------------------------------
@@ -441,8 +471,10 @@ def train(
         objective: ``"eq10"``, the paper's leveraged cost (:func:`leveraged_loss`: the
             network is the policy), or ``"heads"``, the leveraged kernel's two-head
             structure (:func:`leveraged_heads_loss`: the policy is the ``γ = 1`` head and
-            a demonstrator at ``0 < γ < 1`` no longer teaches a shrunken action). Both
-            are behaviour cloning when every leverage is ``+1``.
+            a demonstrator at ``0 < γ < 1`` no longer teaches a shrunken action), or
+            ``"weighted"`` (:func:`weighted_bc_loss`: each demonstrator's own action,
+            weighted by ``max(γ, 0)``). All three are behaviour cloning when every
+            leverage is ``+1``.
 
     Returns:
         ``(policy, loss_history)``: an :class:`MLPPolicy` and the ``(epochs,)`` training

@@ -326,3 +326,15 @@ def test_heads_objective_does_not_shrink_a_sluggish_demonstrators_actions(proble
     back = nn.load(nn.save(tmp_path / "heads.msgpack", one))
     assert back.heads == 2
     np.testing.assert_array_equal(nn.apply_mlp(back, x), nn.apply_mlp(one, x))
+
+
+def test_weighted_bc_loss_weights_each_point_by_its_positive_leverage(problem, net):
+    apply_fn, params = net
+    x, y = problem
+    gamma = np.random.default_rng(6).uniform(-1, 1, len(x))
+    pred = np.asarray(apply_fn(params, x))
+    ref = np.mean(np.maximum(gamma, 0) * np.sum((pred - y) ** 2, 1))
+    got = nn.weighted_bc_loss(apply_fn, params, x, y, gamma)
+    np.testing.assert_allclose(got, ref, rtol=1e-6)
+    ones = nn.weighted_bc_loss(apply_fn, params, x, y, np.ones(len(x)))
+    np.testing.assert_allclose(ones, nn.leveraged_loss(apply_fn, params, x, y, np.ones(len(x))))

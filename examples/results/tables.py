@@ -70,6 +70,7 @@ def _lunar() -> str:
     labels = {
         "bc_oracle": "BC on the good ones (oracle: labels)",
         "bc_threshold": "BC on the demonstrators with γ ≥ 0.75",
+        "weighted_bc": "BC weighted by max(γ, 0)",
         "bc": "BC on the mixture",
         "leveraged_dnn": "Leveraged DNN (eq. 10)",
         "leveraged_dnn_heads": "Leveraged DNN (two heads)",
