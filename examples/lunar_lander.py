@@ -13,8 +13,9 @@ episode seeds:
 * the leveraged DNN of eq. 10 (``leveraged_dnn``) and the two-head leveraged network
   (``leveraged_dnn_heads``: the leveraged kernel's structure, :mod:`levjax.nn`);
 * the leveraged GP (exact), plain BC on the mixture, BC on the demonstrators the
-  leverages rate ``>= 0.75`` (thresholded), BC weighted by ``max(γ, 0)``, ILEED (demonstrator ids, no labels), and two
-  oracles that know the labels: BC on the good ones only and DWBC.
+  leverages rate ``>= 0.75`` (thresholded), BC weighted by ``max(γ, 0)``, ILEED
+  (demonstrator ids, no labels), and two oracles that know the labels: BC on the good
+  ones only and DWBC.
 
 ``python examples/lunar_lander.py --out out/lunar`` runs seeds 1-3 at 15 % and 40 % bad
 demonstrators (about 15 min on 2 cores) and writes ``lunar.json``, ``lunar.md`` and
