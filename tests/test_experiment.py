@@ -715,8 +715,8 @@ def test_learning_curve_cells_are_the_pipelines_at_equal_size(first_run, tmp_pat
 
 
 def test_readme_tables_are_generated_from_the_committed_results():
-    """Every result table in README.md is examples/results/tables.py's output for the
-    committed results: a typed number or a stale table fails here."""
+    """Every result table in README.md and the docs is examples/results/tables.py's
+    output for the committed results: a typed number or a stale table fails here."""
     import importlib.util
     from pathlib import Path
 
@@ -724,10 +724,11 @@ def test_readme_tables_are_generated_from_the_committed_results():
     spec = importlib.util.spec_from_file_location("tables", root / "examples/results/tables.py")
     tables = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tables)
+    for name in tables.FILES:
+        _, changed = tables.update((root / name).read_text())
+        assert changed == [], f"stale tables {changed} in {name}: run make tables"
     text = (root / "README.md").read_text()
-    new, changed = tables.update(text)
     assert "<!-- table: demo -->" in text
-    assert changed == [], f"stale README tables {changed}: run make tables"
     # the blocks are really regenerated: a changed number is found
     spoilt = text.replace("<!-- table: demo -->\n", "<!-- table: demo -->\nstale\n", 1)
     assert tables.update(spoilt)[1] == ["demo"]

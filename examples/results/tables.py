@@ -1,11 +1,11 @@
-"""README.md's result tables, generated from the results committed under examples/results/.
+"""The result tables of README.md and the docs, generated from the committed results.
 
-Each table in README.md sits between ``<!-- table: NAME -->`` and ``<!-- end table -->``;
-this script rewrites every such block from the files named in :data:`TABLES` (``make
-tables``), and ``--check`` only reports blocks that differ (the test suite runs it, so a
-typed number or a stale table fails CI).
+Each table sits between ``<!-- table: NAME -->`` and ``<!-- end table -->`` in one of
+:data:`FILES`; this script rewrites every such block from the files named in
+:data:`TABLES` (``make tables``), and ``--check`` only reports blocks that differ (the
+test suite checks every file, so a typed number or a stale table fails CI).
 
-    python examples/results/tables.py [--readme README.md] [--check]
+    python examples/results/tables.py [--root REPO] [--check]
 """
 
 from __future__ import annotations
@@ -118,21 +118,27 @@ def update(text: str) -> tuple[str, list[str]]:
     return _BLOCK.sub(fill, text), changed
 
 
+#: the files whose table blocks this script keeps current
+FILES = ("README.md", "docs/beyond.md", "docs/studies.md")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--readme", default=str(HERE.parent.parent / "README.md"))
+    ap.add_argument("--root", default=str(HERE.parent.parent), help="the repository")
     ap.add_argument("--check", action="store_true", help="only report stale tables")
     args = ap.parse_args(argv)
-    path = Path(args.readme)
-    new, changed = update(path.read_text())
-    if args.check:
-        if changed:
-            print(f"{path}: stale tables {changed}; run python {__file__}", file=sys.stderr)
-            return 1
-        return 0
-    path.write_text(new)
-    print(f"{path}: regenerated {changed or 'nothing (all current)'}")
-    return 0
+    stale = 0
+    for name in FILES:
+        path = Path(args.root) / name
+        new, changed = update(path.read_text())
+        if args.check:
+            if changed:
+                print(f"{path}: stale tables {changed}; run make tables", file=sys.stderr)
+                stale += 1
+            continue
+        path.write_text(new)
+        print(f"{path}: regenerated {changed or 'nothing (all current)'}")
+    return 1 if stale else 0
 
 
 if __name__ == "__main__":
