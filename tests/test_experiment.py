@@ -706,7 +706,7 @@ def test_learning_curve_cells_are_the_pipelines_at_equal_size(first_run, tmp_pat
             assert rows[200]["scores"][p][t]["max_collision"] == max(cr), (p, t)
     sizes, per = experiment.report.curve_values(cu, "front", "leveraged_gp", "lane_deviation")
     assert sizes == [100, 200] and len(per[0]) == 1 and per[1] == []
-    assert "| front | Leveraged GP | " in (tmp_path / "curve.md").read_text()
+    assert "| 4-d | Leveraged GP | " in (tmp_path / "curve.md").read_text()
     with pytest.raises(ValueError, match="multiples of the partition's 100"):
         experiment.run_curve(cfg, tmp_path, sizes=(150,), seeds=(0,))
     assert cli.main(["curve", "--sizes", "1500", "--out", str(tmp_path / "x")]) == 2

@@ -17,26 +17,34 @@ _BLOCK = 512
 
 @partial(jax.jit, static_argnames=("num_groups",))
 def _support_core(z, g, lengthscale, *, num_groups):
+    """``(P, G)`` support of ``z`` ``(P, n, d)``, ``g`` ``(P, n)``: the rows of every
+    partition in blocks, one ``lax.map`` over all partitions' blocks (each block compared
+    with its own partition's points)."""
     zs = z / lengthscale
-    n = zs.shape[0]
-    pad = (-n) % _BLOCK
-    zp = jnp.pad(zs, ((0, pad), (0, 0)))
-    gp_ = jnp.pad(g, (0, pad), constant_values=-1)
-    sq = jnp.sum(zs**2, axis=1)
+    P, n, d = zs.shape
+    B = min(_BLOCK, n)
+    pad = (-n) % B
+    nb = (n + pad) // B
+    zp = jnp.pad(zs, ((0, 0), (0, pad), (0, 0))).reshape(P * nb, B, d)
+    gb_all = jnp.pad(g, ((0, 0), (0, pad)), constant_values=-1).reshape(P * nb, B)
+    part = jnp.repeat(jnp.arange(P), nb)
+    sq = jnp.sum(zs**2, axis=-1)
 
     def block(args):
-        zb, gb = args
-        d2 = jnp.sum(zb**2, axis=1)[:, None] - 2.0 * zb @ zs.T + sq[None]
-        other = (g[None, :] != gb[:, None]) & (g[None, :] >= 0)
+        zb, gb, p = args
+        d2 = jnp.sum(zb**2, axis=1)[:, None] - 2.0 * zb @ zs[p].T + sq[p][None]
+        other = (g[p][None, :] != gb[:, None]) & (g[p][None, :] >= 0)
         k = jnp.where(other, jnp.exp(-0.5 * jnp.maximum(d2, 0.0)), 0.0)
         return jnp.max(k, axis=1)
 
-    best = jax.lax.map(block, (zp.reshape(-1, _BLOCK, z.shape[1]), gp_.reshape(-1, _BLOCK)))
-    best = best.reshape(-1)[:n]
+    best = jax.lax.map(block, (zp, gb_all, part)).reshape(P, nb * B)[:, :n]
     valid = g >= 0
-    sums = jax.ops.segment_sum(jnp.where(valid, best, 0.0), jnp.where(valid, g, 0), num_groups)
-    counts = jax.ops.segment_sum(valid.astype(z.dtype), jnp.where(valid, g, 0), num_groups)
-    return jnp.where(counts > 0, sums / jnp.maximum(counts, 1.0), jnp.nan)
+    ids = (jnp.where(valid, g, 0) + num_groups * jnp.arange(P)[:, None]).reshape(-1)
+    w = valid.reshape(-1).astype(z.dtype)
+    sums = jax.ops.segment_sum(w * best.reshape(-1), ids, P * num_groups)
+    counts = jax.ops.segment_sum(w, ids, P * num_groups)
+    out = jnp.where(counts > 0, sums / jnp.maximum(counts, 1.0), jnp.nan)
+    return out.reshape(P, num_groups)
 
 
 def support(lengthscale, x, groups, *, num_groups: int | None = None):
@@ -83,14 +91,16 @@ def support(lengthscale, x, groups, *, num_groups: int | None = None):
     ls = jnp.broadcast_to(jnp.asarray(lengthscale, x.dtype), (x.shape[1],))
     if not bool(jnp.all(ls > 0)):
         raise ValueError(f"lengthscale must be positive, got {np.asarray(lengthscale)}")
-    return _support_core(x, jnp.asarray(g, jnp.int32), ls, num_groups=G)
+    return _support_core(x[None], jnp.asarray(g, jnp.int32)[None], ls, num_groups=G)[0]
 
 
 def support_partitions(lengthscale, x, groups, *, num_groups: int):
     """:func:`support` of every partition of ``x`` ``(P, n, d)``, ``groups`` ``(P, n)``
-    (one vmapped call); returns ``(P, G)``."""
+    (one compiled call); returns ``(P, G)``."""
     x = _checks.as_array("x", x, (3,))
+    _checks.check_finite("x", x)
     g = jnp.asarray(groups, jnp.int32)
+    if g.shape != x.shape[:2]:
+        raise ValueError(f"groups must have shape {x.shape[:2]}, got {g.shape}")
     ls = jnp.broadcast_to(jnp.asarray(lengthscale, x.dtype), (x.shape[-1],))
-    fn = jax.vmap(partial(_support_core, num_groups=int(num_groups)), in_axes=(0, 0, None))
-    return fn(x, g, ls)
+    return _support_core(x, g, ls, num_groups=int(num_groups))
