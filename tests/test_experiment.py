@@ -231,7 +231,8 @@ def test_second_run_reuses_cache(first_run):
     third = experiment.run(changed, out, progress=False, plots=False)
     stages = [h.split("-")[0] for h in third["cache_hits"]]
     assert stages.count("eval") == 0 and "demos" in stages and "leverage" in stages
-    assert stages.count("policy") == 6  # the six networks
+    nets = [n for n in TINY.policies if experiment.stages.num_inits(TINY, n) == 2]
+    assert stages.count("policy") == len(nets)  # every network, none retrained
     assert len(third["scores"]["front"]["knn"]["straight"]["run_deviation"][0]) == 3
 
 
