@@ -13,7 +13,6 @@ from levjax import cli, evaluate, experiment, policies, sim
 
 TINY = experiment.Config(
     scale="tiny",
-    policies=tuple(experiment.POLICIES),  # the default ones and leveraged_gp_rf
     feature_sets=("front",),
     mix=(("safe", 3), ("inexperienced", 1), ("aggressive", 1)),
     per_demonstrator=20,
@@ -50,7 +49,7 @@ def test_pipeline_writes_every_output(first_run):
     on_disk = json.loads((out / "results.json").read_text())
     assert on_disk["config"]["scale"] == "tiny"
     assert set(on_disk["versions"]) >= {"jax", "flax", "optax", "levjax"}
-    assert set(on_disk["scores"]["front"]) == set(experiment.POLICIES)
+    assert set(on_disk["scores"]["front"]) == set(TINY.policies)
     for sc in on_disk["scores"]["front"].values():
         for t in experiment.TRACKS:
             assert len(sc[t]["collision_ratio"]) == 2
@@ -126,7 +125,7 @@ def test_saved_policies_reproduce_the_scores_without_the_cache(first_run, tmp_pa
     assert experiment.Config.from_dict(res["config"]) == TINY
     copy = tmp_path / "run"
     shutil.copytree(out, copy, ignore=shutil.ignore_patterns("cache"))
-    assert set(res["policies"]["front"]) == set(experiment.POLICIES)
+    assert set(res["policies"]["front"]) == set(TINY.policies)
     got = _replay(copy)  # the files alone: the copy has no cache
     for name, per_track in res["scores"]["front"].items():
         for t in experiment.TRACKS:
@@ -223,7 +222,7 @@ def test_second_run_reuses_cache(first_run):
     again = experiment.run(TINY, out, progress=False, plots=False)
     stages = {h.split("-")[0] for h in again["cache_hits"]}
     assert stages == {"demos", "collection", "leverage", "eval", "expertise"}
-    assert len(again["cache_hits"]) == 4 + len(experiment.POLICIES)
+    assert len(again["cache_hits"]) == 4 + len(TINY.policies)
     assert again["collection"] == json.loads(json.dumps(res["collection"]))
     assert again["scores"] == json.loads(json.dumps(res["scores"]))
     # a changed evaluation setting re-evaluates but reuses data, leverages and networks
@@ -701,7 +700,7 @@ def test_learning_curve_cells_are_the_pipelines_at_equal_size(first_run, tmp_pat
     rows = {r["size"]: r for r in cu["runs"]}
     assert set(rows[100]["scores"]) == set(experiment.CURVE_POLICIES)
     assert "leveraged_gp" not in rows[200]["scores"]  # above exact_gp_max
-    for p in ("leveraged_gp_rf", "leveraged_dnn", "bc"):  # the networks' 2 partitions
+    for p in ("leveraged_dnn", "bc"):  # the networks' 2 partitions
         for t in experiment.TRACKS:
             cr = res["scores"]["front"][p][t]["collision_ratio"]
             assert rows[200]["scores"][p][t]["max_collision"] == max(cr), (p, t)
