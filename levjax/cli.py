@@ -96,6 +96,19 @@ def _parser() -> argparse.ArgumentParser:
     )
     common(rep, "out/paper")
 
+    def study_common(p, default_out):
+        p.add_argument(
+            "--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds (default: 0 1 2)"
+        )
+        p.add_argument(
+            "--out", default=default_out, help=f"output directory (default: {default_out})"
+        )
+        p.add_argument(
+            "--fresh", action="store_true", help="ignore cached stages and recompute everything"
+        )
+        p.add_argument("--no-progress", action="store_true", help="no progress bar")
+        p.add_argument("--no-plots", action="store_true", help="skip the figures")
+
     sw = sub.add_parser(
         "sweep",
         help="contamination sweeps: every learner as bad demonstrators become more common",
@@ -113,15 +126,7 @@ def _parser() -> argparse.ArgumentParser:
         default=["aggressive", "inexperienced"],
         help="which studies (default: both)",
     )
-    sw.add_argument(
-        "--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds of every mix (0 1 2)"
-    )
-    sw.add_argument("--out", default="out/sweep", help="output directory (default: out/sweep)")
-    sw.add_argument(
-        "--fresh", action="store_true", help="ignore cached stages and recompute everything"
-    )
-    sw.add_argument("--no-progress", action="store_true", help="no progress bar")
-    sw.add_argument("--no-plots", action="store_true", help="skip the figures")
+    study_common(sw, "out/sweep")
 
     cu = sub.add_parser(
         "curve",
@@ -141,15 +146,7 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="training-set sizes, multiples of 1,000 (default: 1000 2000 4000 8000 20000 50000)",
     )
-    cu.add_argument(
-        "--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds (default: 0 1 2)"
-    )
-    cu.add_argument("--out", default="out/curve", help="output directory (default: out/curve)")
-    cu.add_argument(
-        "--fresh", action="store_true", help="ignore cached stages and recompute everything"
-    )
-    cu.add_argument("--no-progress", action="store_true", help="no progress bar")
-    cu.add_argument("--no-plots", action="store_true", help="skip the figure")
+    study_common(cu, "out/curve")
 
     ev = sub.add_parser(
         "evaluate",

@@ -245,15 +245,7 @@ def run_sweep(
         )
     result["seconds"] = time.perf_counter() - t_start
     result["breakdown_points"] = breakdown_points(result)
-    write_json(out / "sweep.json", result)
-    text = render_sweep(result)
-    atomic_write(out / "sweep.md", lambda f: f.write(text.encode()))
-    result["figures"] = []
-    if plots:
-        from levjax.experiment.figures import sweep_figures
-
-        result["figures"] = sweep_figures(result, out)
-    return result
+    return _write(out, "sweep", result, render_sweep, "sweep_figures" if plots else None)
 
 
 #: the learning curve's training-set sizes (multiples of the 1,000-point partition)
@@ -379,12 +371,19 @@ def run_curve(
             row["seconds"][name] = {"train": hit["train_s"], "eval": hit["eval_s"]}
         result["runs"].append(row)
     result["seconds"] = time.perf_counter() - t_start
-    write_json(out / "curve.json", result)
-    text = render_curve(result)
-    atomic_write(out / "curve.md", lambda f: f.write(text.encode()))
-    result["figures"] = []
-    if plots:
-        from levjax.experiment.figures import curve_figure
+    return _write(out, "curve", result, render_curve, "curve_figure" if plots else None)
 
-        result["figures"] = curve_figure(result, out)
+
+def _write(out, name: str, result: dict, render, figure: str | None) -> dict:
+    """``out/<name>.json``, ``out/<name>.md`` (``render(result)``) and, unless ``figure``
+    is None, the figures of :mod:`~levjax.experiment.figures` function ``figure``;
+    returns ``result`` with the figure names under ``"figures"``."""
+    write_json(out / f"{name}.json", result)
+    text = render(result)
+    atomic_write(out / f"{name}.md", lambda f: f.write(text.encode()))
+    result["figures"] = []
+    if figure is not None:
+        from levjax.experiment import figures
+
+        result["figures"] = getattr(figures, figure)(result, out)
     return result
