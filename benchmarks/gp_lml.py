@@ -13,7 +13,8 @@ Cosine(γ, scale 4)`` — the leveraged kernel, since ``cos(π/2 (γ - γ'))`` i
 ``Cosine`` with period 4 — one ``log_probability`` per output. All three LMLs must agree
 to 1e-8 (relative); the table prints the largest difference. Times are the best of
 several runs; the ratio is levjax over the faster peer. A second part times only the
-factorisation and solve of a given Gram (levjax.linalg vs scipy; GFLOP/s counts n³/3).
+factorisation and solve of a given Gram (levjax.linalg vs scipy; GFLOP/s counts n³/3); a
+third the LML's gradient in the hyperparameters against autodiff through the Cholesky.
 At n = 20,000 scipy runs in a subprocess: multi-threaded OpenBLAS ``potrf`` has been seen
 to segfault at that size, and the benchmark reports that instead of crashing.
 """
@@ -107,6 +108,43 @@ k = np.load(sys.argv[1]); y = np.load(sys.argv[2])
 t = time.perf_counter(); c = sla.cho_factor(k, lower=True, check_finite=False)
 a = sla.cho_solve(c, y, check_finite=False); print(time.perf_counter() - t)
 """
+
+
+def _gradient_pair(xs, ys, gs, jitter):
+    """Jitted value-and-gradient in the raw hyperparameters: levjax's, and autodiff's."""
+
+    def closed(raw):
+        return gp.masked_lml(gp.GPParams.from_unconstrained(raw), xs, ys, gs, jitter)
+
+    def autodiff(raw):
+        return lml_from_gram(gp.noisy_gram(gp.GPParams.from_unconstrained(raw), xs, gs, jitter), ys)
+
+    return jax.jit(jax.value_and_grad(closed)), jax.jit(jax.value_and_grad(autodiff))
+
+
+def gradient_rows(sizes):
+    """LML and its gradient in the hyperparameters (what every Adam step of a fit needs):
+    levjax's closed-form reverse mode (``gp.masked_lml`` / ``gp.gram_lml``) against JAX
+    differentiating through the Cholesky (the same LML otherwise; the baseline). (tinygp's
+    ``jax.grad`` is not timed: its ``Subspace`` transform keeps an index array as static
+    metadata, which ``grad`` cannot compare.)"""
+    rows = []
+    for n in sizes:
+        params, x, y, gamma, _ = problem(n)
+        xs, ys, gs = jnp.asarray(x), jnp.asarray(y), jnp.asarray(gamma)
+        jitter = gp.default_jitter(jnp.float64)
+        raw = params.to_unconstrained()
+
+        ours, base = _gradient_pair(xs, ys, gs, jitter)
+        reps = 5 if n <= 2000 else 2
+        t_ours, t_base = timeit(ours, raw, repeat=reps), timeit(base, raw, repeat=reps)
+        g1 = np.concatenate([np.ravel(v) for v in jax.tree_util.tree_leaves(ours(raw)[1])])
+        g2 = np.concatenate([np.ravel(v) for v in jax.tree_util.tree_leaves(base(raw)[1])])
+        diff = float(np.max(np.abs(g1 - g2)) / np.max(np.abs(g2)))
+        rows.append(
+            [f"{n:,}", f"{t_ours:.3f}", f"{t_base:.3f}", f"{t_base / t_ours:.2f}", f"{diff:.1e}"]
+        )
+    return rows
 
 
 def scipy_in_subprocess(k, y):
@@ -207,6 +245,20 @@ def main(argv=None):
         table(
             ["n", "compile s", "levjax s", "scipy s", "ratio", "levjax GFLOP/s", "note"],
             gram_rows,
+        )
+    )
+
+    print("\nLML + gradient in (amplitude, lengthscale, noise), float64, p = 2")
+    print(
+        table(
+            [
+                "n",
+                "levjax closed-form s",
+                "autodiff through Cholesky s",
+                "speed-up vs autodiff",
+                "max rel. grad diff",
+            ],
+            gradient_rows([n for n in sizes if n <= 4000]),
         )
     )
 

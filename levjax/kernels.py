@@ -16,6 +16,7 @@ cosines instead of ``n1 * n2``.
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 __all__ = ["leverage_factor", "leverage_gram", "leveraged_gram", "se_kernel", "sq_dist"]
 
@@ -62,7 +63,23 @@ def se_kernel(x1, x2, amplitude, lengthscale):
         ``(n1, n2)`` Gram matrix.
     """
     d2 = sq_dist(_scaled(x1, lengthscale), _scaled(x2, lengthscale))
-    return jnp.asarray(amplitude, x1.dtype) ** 2 * jnp.exp(-0.5 * d2)
+    return jnp.asarray(amplitude, x1.dtype) ** 2 * jnp.where(
+        d2 > _far_sq_dist(d2.dtype), 0.0, jnp.exp(-0.5 * d2)
+    )
+
+
+def _far_sq_dist(dtype) -> float:
+    """The scaled squared distance beyond which :func:`se_kernel` is exactly 0:
+    ``exp(-d²/2) < sqrt(tiny)`` (1.5e-154 in float64, 1.1e-19 in float32).
+
+    Such an entry is far below the round-off of the matrix it sits in (``eps g²``), but
+    the products of two of them are subnormal numbers, which the CPU handles 10-100x
+    slower: on well-separated points (short lengthscales) a Cholesky, a triangular
+    inverse and the selection rule's grid ran 10-20x slower with them (measured: the
+    leave-one-demonstrator-out grid of 500 points, 7.0-12.4 s -> 0.6 s, scores
+    identical). Zeroed, every product of two kernel entries stays a normal number.
+    """
+    return -float(np.log(np.finfo(dtype).tiny))
 
 
 def leverage_factor(gamma):

@@ -128,6 +128,37 @@ def test_jit_vmap_grad(data, params):
     np.testing.assert_allclose(gg[5], fd, rtol=1e-5)
 
 
+def test_closed_form_lml_gradient_equals_autodiff_through_the_cholesky(data):
+    """gp.gram_lml's hand-written reverse-mode gradient (R&W eq. 5.9) against JAX
+    differentiating the factorisation, with padding points and leverages: same value,
+    same gradient in every hyperparameter to float64 round-off."""
+    from levjax import linalg
+
+    x, y, _ = data
+    rng = np.random.default_rng(7)
+    gamma = jnp.asarray(rng.uniform(-1, 1, len(x)))
+    mask = jnp.arange(len(x)) < len(x) - 5
+    jit = gp.default_jitter(jnp.float64)
+
+    def closed(raw):
+        return gp.masked_lml(gp.GPParams.from_unconstrained(raw), x, y, gamma, jit, mask)
+
+    def autodiff(raw):
+        k = gp.noisy_gram(gp.GPParams.from_unconstrained(raw), x, gamma, jit, mask)
+        chol = linalg.cholesky(k)
+        y2 = jnp.where(mask[:, None], y, 0.0)
+        return gp.lml_from_chol(chol, True, y2, jnp.sum(mask).astype(y2.dtype))[0]
+
+    for ls in (0.3, jnp.array([0.7, 2.0])):
+        raw = gp.GPParams.create(AMP, ls, NOISE, dtype=jnp.float64).to_unconstrained()
+        (v1, g1), (v2, g2) = jax.value_and_grad(closed)(raw), jax.value_and_grad(autodiff)(raw)
+        np.testing.assert_allclose(v1, v2, rtol=1e-12)
+        # each component of the gradient is a sum of n² terms of size |LML|/n²
+        scale = 1e-10 * abs(float(v2))
+        for a, b in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g2), strict=True):
+            np.testing.assert_allclose(a, b, atol=scale)
+
+
 def test_posterior_pytree_roundtrip(data, params):
     x, y, xs = data
     post = gp.posterior(params, x, y)

@@ -30,6 +30,23 @@ def test_se_kernel_values_and_ard():
     np.testing.assert_allclose(k, ref, rtol=1e-12)
 
 
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_se_kernel_is_exactly_zero_where_products_would_be_subnormal(dtype):
+    """Entries below sqrt(tiny) are 0 (their products would be subnormal numbers, which
+    the CPU handles 10-100x slower); the entries just above stay the exact formula."""
+    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+        pytest.skip("float64 needs jax_enable_x64")
+    cut = -np.log(np.finfo(dtype).tiny)  # scaled squared distance of exp(-r²/2) = sqrt(tiny)
+    r = np.sqrt(np.array([0.0, 1.0, 0.99 * cut, 1.01 * cut, 4.0 * cut]))
+    x = jnp.asarray(r[:, None], dtype)
+    k = np.asarray(kernels.se_kernel(x, jnp.zeros((1, 1), dtype), 1.0, 1.0))
+    k = k[:, 0].astype(np.float64)
+    ref = np.exp(-0.5 * r.astype(np.float64) ** 2)
+    np.testing.assert_allclose(k[:3], ref[:3], rtol=200 * np.finfo(dtype).eps * cut)
+    assert k[2] > 0 and np.all(k[3:] == 0.0)
+    assert np.all(k[3:] <= np.sqrt(np.finfo(dtype).tiny))  # what was dropped is below it
+
+
 def test_leverage_factor_shape_and_values():
     g = jnp.array([[-1.0, 0.0], [0.5, 1.0]])
     u = kernels.leverage_factor(g)

@@ -26,7 +26,7 @@ from levjax import _checks
 
 # internals the other subpackages build on (not in __all__)
 from levjax.gp._core import _lml_impl as _lml_impl
-from levjax.gp._core import _posterior_impl, _predict_impl, noisy_gram
+from levjax.gp._core import _posterior_impl, _predict_impl, gram_lml, noisy_gram
 from levjax.gp._core import lml_from_chol as lml_from_chol
 from levjax.gp._core import masked_lml as masked_lml
 from levjax.gp._core import mean_core as mean_core
@@ -53,6 +53,7 @@ __all__ = [
     "check_params",
     "default_jitter",
     "fit_hyperparameters",
+    "gram_lml",
     "log_marginal_likelihood",
     "median_heuristic",
     "noise_variance",
