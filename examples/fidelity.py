@@ -32,7 +32,7 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-from levjax import baselines, data, experiment, leverage, preprocessing, selection  # noqa: E402
+from levjax import baselines, data, experiment, gp, leverage, preprocessing, selection  # noqa: E402
 from levjax._io import progress  # noqa: E402
 
 MIX = {"safe": 14, "inexperienced": 3, "aggressive": 3}
@@ -128,7 +128,7 @@ def study_grid(seed, kind, partitions, a_s, b_s, log):
     z, y, g, modes = prepared(collect(seed, kind, partitions, collection()))
     yc = y - y.reshape(-1, 2).mean(0)
     stride = 2
-    base = baselines.fit_gp_params(z[0], yc[0])
+    base = gp.fit_hyperparameters(z[0], yc[0], **baselines.FIT_DEFAULTS).params
     sel = selection.select_hyperparameters(
         z[0][::stride],
         yc[0][::stride],

@@ -20,9 +20,10 @@ The library is a set of subpackages, each one concept, imported on first use
 * :mod:`levjax.gym` — Gymnasium environments (the ``gym`` extra; not imported here)
 * :mod:`levjax.experiment` — the paper's §IV pipeline, report and figures (not imported here)
 
-Arrows point one way: ``kernels, linalg -> gp -> approx -> leverage -> selection``;
-``gp, nn -> baselines``; ``sim -> data, evaluate``; ``baselines, selection -> recipes``;
-``sim -> gym``; all of them ``-> experiment -> cli``.
+Arrows point one way, down the layers (lowest first; ``tests/test_layout.py`` enforces
+them): kernels, linalg, preprocessing -> gp -> approx -> leverage -> selection ->
+recipes, nn -> expertise -> baselines -> sim -> data, evaluate, policies, gym ->
+experiment -> cli; a package imports only lower layers.
 """
 
 from __future__ import annotations

@@ -41,17 +41,17 @@ from functools import lru_cache, partial
 import flax.struct
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from levjax import _checks, approx, expertise, gp, linalg, nn
 from levjax.kernels import se_kernel, sq_dist
-from levjax.preprocessing import Standardizer, standardize, subsample
+from levjax.preprocessing import Standardizer, standardize
 
 __all__ = [
     "DEFAULT_K",
     "EXPERTISE_LEARNERS",
     "KINDS",
     "LEARNERS",
+    "FIT_DEFAULTS",
     "NETWORK_KINDS",
     "NETWORK_LEARNERS",
     "NETWORK_OBJECTIVES",
@@ -62,7 +62,6 @@ __all__ = [
     "apply_gp",
     "apply_knn",
     "ensemble",
-    "fit_gp_params",
     "gp_policy",
     "knn_policy",
     "leveraged_gp_policy",
@@ -212,39 +211,26 @@ def leveraged_gp_rf_policy(
         raise ValueError("gamma is required for a leveraged GP policy")
     z, y, gamma, scaler = _prepare(x, y, gamma)
     if params is None:
-        params = fit_gp_params(z, y, gamma, **fit_options)
+        params = _fit(z, y, gamma, fit_options)
     key = jax.random.PRNGKey(0) if key is None else key
     rf = approx.RandomFeatures(key, num_features=int(num_features))
     post = approx.posterior(params, z, y, gamma, approx=rf, jitter=jitter)
     return FeatureGPPolicy(post.replace(chol=jnp.zeros((0, 0), z.dtype)), scaler)
 
 
-def fit_gp_params(
-    z, y, gamma=None, *, max_points: int = 1000, steps: int = 200, ard: bool = True
-) -> gp.GPParams:
-    """Fit GP hyperparameters by LML on at most ``max_points`` evenly spread points
-    (:func:`levjax.preprocessing.subsample`).
+#: The policies' hyperparameter fit when none is given (``fit_options`` override these):
+#: the ARD LML fit of :func:`levjax.gp.fit_hyperparameters` on 1,000 evenly spread points.
+FIT_DEFAULTS = {"max_points": 1000, "steps": 200, "ard": True}
 
-    ``ard`` fits one lengthscale per input dimension. The fit is an ``O(m³)`` Adam loop
-    (:func:`levjax.gp.fit_hyperparameters`); the subset keeps it cheap for large ``n``.
-    """
-    z = np.asarray(z)
-    idx = subsample(z.shape[0], max_points)
-    zs, ys = z[idx], np.asarray(y)[idx]
-    gs = None if gamma is None else np.asarray(gamma)[idx]
-    init = gp.median_heuristic(zs, ys)
-    if ard:
-        init = gp.GPParams.create(
-            init.amplitude, np.full((z.shape[1],), float(init.lengthscale)), init.noise
-        )
-    dtype = _checks.float_dtype(zs, ys)
-    return gp.fit_hyperparameters(zs, ys, gs, init=init.astype(dtype), steps=steps).params
+
+def _fit(z, y, gamma, fit_options) -> gp.GPParams:
+    return gp.fit_hyperparameters(z, y, gamma, **{**FIT_DEFAULTS, **fit_options}).params
 
 
 def _gp_policy(x, y, gamma, params, jitter, fit_options):
     z, y, gamma, scaler = _prepare(x, y, gamma)
     if params is None:
-        params = fit_gp_params(z, y, gamma, **fit_options)
+        params = _fit(z, y, gamma, fit_options)
     post = gp.posterior(params, z, y, gamma, jitter=jitter)
     return GPPolicy(post, scaler, jnp.ones((z.shape[0],), z.dtype))
 
@@ -255,7 +241,8 @@ def gp_policy(x, y, *, params: gp.GPParams | None = None, jitter=None, **fit_opt
     Args:
         x: ``(n, d)`` raw features; y: ``(n, p)`` outputs.
         params: hyperparameters for the *standardised* inputs; default
-            :func:`fit_gp_params` (``fit_options`` are passed to it).
+            :func:`levjax.gp.fit_hyperparameters` with :data:`FIT_DEFAULTS`
+            (``fit_options`` override them).
     """
     return _gp_policy(x, y, None, params, jitter, fit_options)
 
@@ -331,8 +318,8 @@ def robust_gp_policy(
     *JMLR* 12; EM is the simpler choice with the same fixed points for the weights.)
 
     The kernel hyperparameters are fitted once with a Gaussian likelihood
-    (:func:`fit_gp_params`) unless ``params`` is given, and then held fixed; EM starts
-    from their noise level.
+    (:func:`levjax.gp.fit_hyperparameters`, :data:`FIT_DEFAULTS`) unless ``params`` is
+    given, and then held fixed; EM starts from their noise level.
 
     Args:
         x: ``(n, d)`` raw features; y: ``(n, p)`` outputs.
@@ -346,7 +333,7 @@ def robust_gp_policy(
         raise ValueError(f"iters must be >= 1, got {iters}")
     z, y2, _, scaler = _prepare(x, y)
     if params is None:
-        params = fit_gp_params(z, y2, **fit_options)
+        params = _fit(z, y2, None, fit_options)
     gp.check_params(params, z.shape[1])
     params = params.astype(z.dtype)
     jit = gp.resolve_jitter(jitter, z.dtype)

@@ -24,7 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from levjax import _checks, baselines, gp, leverage, preprocessing, selection
+from levjax import _checks, gp, leverage, preprocessing, selection
 from levjax.approx import RandomFeatures
 
 __all__ = ["RULES", "LeverageEstimate", "estimate_leverages", "leverage_hyperparameters"]
@@ -73,7 +73,7 @@ def leverage_hyperparameters(z, yc, groups, *, rule: str, max_points: int, steps
     # grouped by demonstrator), at most max_points in all
     idx = preprocessing.subsample(z.shape[0], max_points, groups)
     zs, ys, gs = np.asarray(z)[idx], np.asarray(yc)[idx], np.asarray(groups)[idx]
-    base = baselines.fit_gp_params(zs, ys, max_points=max_points, steps=steps, ard=ard)
+    base = gp.fit_hyperparameters(zs, ys, steps=steps, ard=ard).params
     if rule == "fit":
         return base, np.zeros((0, 0)), (0, 0)
     _, dense = np.unique(gs, return_inverse=True)

@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from levjax import _checks, gp, leverage, linalg, preprocessing
+from levjax import _checks, gp, leverage, linalg
 from levjax.leverage._problem import _prepare_xy, _slots, _to_slots, _validate_groups
 
 __all__ = [
@@ -195,7 +195,7 @@ def select_hyperparameters(
     Args:
         x, y, groups: regression data with group ids (see :func:`group_cv_scores`).
         base: the hyperparameters the multipliers scale; default the ARD LML fit at
-            ``γ = 1`` on at most ``fit_points`` points (:func:`levjax.baselines.fit_gp_params`
+            ``γ = 1`` on at most ``fit_points`` points (:func:`levjax.gp.fit_hyperparameters`
             semantics: an evenly spread subset, ``fit_steps`` Adam steps).
         lengthscale_scales: ``(A,)`` multipliers of every lengthscale.
         noise_scales: ``(B,)`` multipliers of the noise standard deviation.
@@ -227,9 +227,7 @@ def select_hyperparameters(
         if v.size == 0 or not np.all(np.isfinite(v) & (v > 0)):
             raise ValueError(f"{name} must be a non-empty list of positive numbers, got {v}")
     if base is None:
-        from levjax import baselines  # fitting helper; baselines does not import us
-
-        base = baselines.fit_gp_params(x, y, max_points=fit_points, steps=fit_steps)
+        base = gp.fit_hyperparameters(x, y, max_points=fit_points, steps=fit_steps, ard=True).params
     gp.check_params(base, x.shape[1])
     base = base.astype(x.dtype)
     jit = gp.resolve_jitter(jitter, x.dtype)
@@ -307,7 +305,6 @@ def alternate(
     x, y, g, G, index, mmask = _prepared(x, y, groups, num_groups)
     params = params.astype(x.dtype)
     gamma = jnp.ones((G,), x.dtype)
-    fit_idx = preprocessing.subsample(x.shape[0], fit_points, g)
 
     def joint(p, gam):
         return float(gp.log_marginal_likelihood(p, x, y, gam[g]))
@@ -321,7 +318,7 @@ def alternate(
         gamma = res.gamma
         hist.append(joint(params, gamma))
         fit = gp.fit_hyperparameters(
-            x[fit_idx], y[fit_idx], gamma[g][fit_idx], init=params, steps=fit_steps
+            x, y, gamma[g], init=params, steps=fit_steps, max_points=fit_points, strata=g
         )
         cand = joint(fit.params, gamma)
         if cand > hist[-1]:

@@ -53,6 +53,71 @@ def find_cycle(graph: dict) -> list | None:
     return None
 
 
+#: The layer order (levjax/__init__.py, docs/design.md): a package imports only packages
+#: of lower layers and its own modules, never one of its own layer or above.
+LAYERS = (
+    ("_checks", "_fusion", "_io", "_sharding", "_train", "kernels", "linalg", "preprocessing"),
+    ("gp",),
+    ("approx",),
+    ("leverage",),
+    ("selection",),
+    ("recipes", "nn"),
+    ("expertise",),
+    ("baselines",),
+    ("sim",),
+    ("data", "evaluate", "policies", "gym"),
+    ("experiment",),
+    ("cli",),
+)
+LAYER = {pkg: i for i, layer in enumerate(LAYERS) for pkg in layer}
+
+
+def package_of(module: str) -> str:
+    return module.split(".")[1] if "." in module else module
+
+
+def arrows_against_layers(graph: dict) -> list[tuple[str, str]]:
+    """``(importer, imported)`` module pairs whose packages break :data:`LAYERS`."""
+    bad = []
+    for m, deps in graph.items():
+        a = package_of(m)
+        for dep in sorted(deps):
+            b = package_of(dep)
+            if b in ("levjax", a):
+                continue
+            if b not in LAYER or a not in LAYER or LAYER[b] >= LAYER[a]:
+                bad.append((m, dep))
+    return bad
+
+
+def test_every_package_has_a_layer():
+    packages = {package_of(m) for m in MODULES} - {"levjax"}
+    assert packages <= set(LAYER), sorted(packages - set(LAYER))
+
+
+def test_imports_follow_the_layers():
+    graph = {m: imports_of(m) for m in MODULES}
+    assert arrows_against_layers(graph) == []
+
+
+def test_layer_check_finds_a_planted_upward_import():
+    graph = {m: imports_of(m) for m in MODULES}
+    graph["levjax.recipes"] = graph["levjax.recipes"] | {"levjax.baselines"}  # upward
+    graph["levjax.nn"] = graph["levjax.nn"] | {"levjax.recipes"}  # within one layer
+    assert set(arrows_against_layers(graph)) == {
+        ("levjax.nn", "levjax.recipes"),
+        ("levjax.recipes", "levjax.baselines"),
+    }
+
+
+def test_recipes_load_no_learner():
+    code = (
+        "import sys, levjax.recipes; "
+        "print(sorted(m for m in sys.modules if m in ('levjax.baselines', 'levjax.nn')))"
+    )
+    assert run_fresh(code) == "[]"
+
+
 def test_cycle_finder_finds_a_planted_cycle():
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert find_cycle({"a": {"b"}, "b": set()}) is None

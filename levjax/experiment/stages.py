@@ -198,9 +198,9 @@ def leverage_stage(cfg: Config, features: str, demos, demos_key, cache: Cache):
     # the policies' hyperparameters (GP family): fitted at γ = 1 on the raw outputs
     z0 = est.scaler(np.asarray(demos.x[0], np.float64))
     y0 = np.asarray(demos.y[0], np.float64)
-    params = baselines.fit_gp_params(
+    params = gp.fit_hyperparameters(
         z0, y0, max_points=cfg.fit_points, steps=cfg.fit_steps, ard=True
-    )
+    ).params
     lev_params = est.params
     out = {
         "gamma": est.gamma,

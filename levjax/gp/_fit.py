@@ -10,6 +10,7 @@ import optax
 from levjax import _checks
 from levjax.gp._core import masked_lml
 from levjax.gp._params import FitResult, GPParams, prepare, resolve_jitter
+from levjax.preprocessing import subsample
 
 __all__: list[str] = []
 
@@ -78,26 +79,56 @@ def fit_hyperparameters(
     steps: int = 200,
     learning_rate: float = 0.05,
     jitter=None,
+    max_points: int | None = None,
+    strata=None,
+    ard: bool = False,
 ) -> FitResult:
     """Maximise the LML over ``(amplitude, lengthscale, noise)`` with Adam in log space.
 
-    The whole optimisation is one jitted ``lax.scan``.
+    The whole optimisation is one jitted ``lax.scan`` on at most ``max_points`` points
+    (an ``O(m³)`` step, so a subset keeps it cheap for large ``n``).
 
     Args:
         x, y, gamma: the data (see :func:`log_marginal_likelihood`).
-        init: starting :class:`GPParams`; default :func:`median_heuristic`. A ``(d,)``
-            lengthscale in ``init`` fits one lengthscale per input dimension.
+        init: starting :class:`GPParams`; default :func:`median_heuristic` of the points
+            fitted. A ``(d,)`` lengthscale in ``init`` fits one lengthscale per input
+            dimension.
         steps: Adam steps.
         learning_rate: Adam learning rate (on log-parameters).
         jitter: relative diagonal jitter.
+        max_points: fit on at most this many points, evenly spread
+            (:func:`levjax.preprocessing.subsample`); default all of them.
+        strata: optional ``(n,)`` ids (e.g. demonstrators) the subset keeps points of
+            every one of, in proportion to their sizes.
+        ard: one lengthscale per input dimension (a scalar starting lengthscale is
+            repeated ``d`` times).
 
     Returns:
         :class:`FitResult` with the fitted params and the LML trace ``(steps + 1,)``.
+
+    Examples:
+        >>> import numpy as np
+        >>> from levjax import gp
+        >>> x = np.linspace(0.0, 6.0, 200)[:, None]
+        >>> y = np.sin(x[:, 0]) + 0.1 * np.random.default_rng(0).normal(size=200)
+        >>> fit = gp.fit_hyperparameters(x, y, max_points=50, steps=100)
+        >>> bool(fit.lml_history[-1] > fit.lml_history[0]), 0.05 < float(fit.params.noise) < 0.3
+        (True, True)
     """
+    if max_points is not None:
+        idx = subsample(np.shape(x)[0], max_points, strata)
+        x, y = np.asarray(x)[idx], np.asarray(y)[idx]
+        gamma = None if gamma is None else np.asarray(gamma)[idx]
+    elif strata is not None:
+        raise ValueError("strata needs max_points (it says which points a subset keeps)")
     if init is None:
         _checks.check_finite("x", np.asarray(x, dtype=np.float64))
         _checks.check_finite("y", np.asarray(y, dtype=np.float64))
         init = median_heuristic(x, y)
+    if ard:
+        d = 1 if np.ndim(x) == 1 else np.shape(x)[1]
+        ls = np.broadcast_to(np.asarray(init.lengthscale, np.float64), (d,))
+        init = GPParams.create(init.amplitude, ls.copy(), init.noise)
     params, x, y2, gamma, _ = prepare(init, x, y, gamma)
     if y2 is None:
         raise ValueError("y must be an array, got None")

@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from levjax import _checks, gp, preprocessing
+from levjax import _checks, gp
 from levjax.approx import RandomFeatures
 from levjax.leverage._ascent import (
     AscentOptions,
@@ -340,10 +340,9 @@ def _optimize_features(params, x, y, g, G, init, options, approx, fit_steps, fit
         raise ValueError(f"fit_points must be >= 2, got {fit_points}")
     jitter = gp.resolve_jitter(jitter, x.dtype)
     if fit_steps:
-        idx = preprocessing.subsample(x.shape[0], fit_points)
-        xf, yf = x[idx], y[idx]
-        ones = jnp.ones((xf.shape[0],), x.dtype)
-        params, _ = gp.fit_core(params.to_unconstrained(), xf, yf, ones, jitter, fit_steps, 0.05)
+        params = gp.fit_hyperparameters(
+            x, y, init=params, steps=fit_steps, max_points=fit_points, jitter=jitter
+        ).params
     counts = np.bincount(g, minlength=G)
     m = int(counts.max())
     chunk = max(1, min(G, int(approx.chunk_points) // m))
