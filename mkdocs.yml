@@ -5,6 +5,8 @@ site_dir: out/site
 strict: true
 nav:
   - Home: index.md
+  - Using levjax: guide.md
+  - Results: results.md
   - Design notes: design.md
   - Leverage fidelity study: leverage-fidelity.md
   - Leverages vs ILEED and DWBC: comparison.md

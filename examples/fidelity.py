@@ -6,7 +6,7 @@ partitions of the paper's 20 demonstrators x 100 samples (14 safe, 3 inexperienc
 centred outputs, hyperparameters by the rule, one ``optimize_partitions`` call), and
 report the mean leverage per true mode. Three studies:
 
-* ``conditions``: collection and rule variants side by side (the README's "what we tried"
+* ``conditions``: collection and rule variants side by side (docs/results.md, "what we tried"
   table);
 * ``grid``: mean leverage per mode over the rule's own (lengthscale x, noise x) grid, the
   rule's choice marked (sensitivity figure a; on the 1,000 points of the first partition

@@ -29,7 +29,7 @@ sensitivity figures reuse. ``aggregate="group"`` scores the median over *groups*
 their joint held-out density per point instead (measured: it chose the base fit itself
 on the driving data, and the inexperienced drivers kept γ ≈ 1).
 
-:func:`alternate` is the other candidate measured (see the README's table): leverage
+:func:`alternate` is the other candidate measured (docs/results.md, "what we tried"): leverage
 ascent and an LML refit of ``θ`` at the current leverages in turn, each step accepted
 only if the joint LML rises (so it never falls).
 """

@@ -119,7 +119,7 @@ def update(text: str) -> tuple[str, list[str]]:
 
 
 #: the files whose table blocks this script keeps current
-FILES = ("README.md", "docs/beyond.md", "docs/studies.md")
+FILES = ("README.md", "docs/results.md", "docs/beyond.md", "docs/studies.md")
 
 
 def main(argv=None) -> int:

@@ -35,7 +35,7 @@ class Config:
     # inexperienced drivers visit the same lane deviations (measured on held-out seeds
     # 10, 11 with the cv rule: safe 0.88-0.99 -> 1.00, aggressive -0.12..-0.03 ->
     # -0.02..0.05; random starts changed nothing, cars 5-30 per demonstrator made the 4-d
-    # safe leverages worse: 0.66-0.85; see examples/fidelity.py and the README).
+    # safe leverages worse: 0.66-0.85; see examples/fidelity.py and docs/results.md).
     noise_scale: float = 2.0
     noise_time: float = 1.0
     # ... switched off while a car is closer ahead than the driver's own lane-change
@@ -85,7 +85,7 @@ class Config:
     # are those of the first (the network a single initialisation trains), and the report
     # gives the spread over all of them and their ensemble (the mean output). One
     # initialisation moved a 7-d network's max collision ratio from 0.03 to 0.27 on the
-    # same data (README): one draw is not a result.
+    # same data (docs/results.md): one draw is not a result.
     inits: int = 1
     knn_k: int = baselines.DEFAULT_K
     robust_iters: int = 10
