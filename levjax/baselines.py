@@ -36,7 +36,11 @@ lane deviation of about one metre, and one isotropic lengthscale cannot serve bo
 
 from __future__ import annotations
 
+import inspect
+from collections.abc import Callable, Mapping
 from functools import lru_cache, partial
+from types import MappingProxyType
+from typing import Any, NamedTuple
 
 import flax.struct
 import jax
@@ -47,14 +51,11 @@ from levjax.kernels import se_kernel, sq_dist
 from levjax.preprocessing import Standardizer, standardize
 
 __all__ = [
+    "BUILTIN_LEARNERS",
     "DEFAULT_K",
-    "EXPERTISE_LEARNERS",
-    "KINDS",
     "LEARNERS",
+    "Learner",
     "FIT_DEFAULTS",
-    "NETWORK_KINDS",
-    "NETWORK_LEARNERS",
-    "NETWORK_OBJECTIVES",
     "FeatureGPPolicy",
     "GPPolicy",
     "KNNPolicy",
@@ -62,48 +63,15 @@ __all__ = [
     "apply_gp",
     "apply_knn",
     "ensemble",
+    "get_learner",
     "gp_policy",
     "knn_policy",
     "leveraged_gp_policy",
     "leveraged_gp_rf_policy",
     "make_policy",
+    "register_learner",
     "robust_gp_policy",
 ]
-
-#: learner -> does it use leverages?
-LEARNERS = {
-    "gp": False,
-    "leveraged_gp": True,
-    "leveraged_gp_rf": True,
-    "leveraged_dnn": True,
-    "leveraged_dnn_heads": True,
-    "weighted_bc": True,
-    "bc": False,
-    "ileed": False,
-    "dwbc_oracle": False,
-    "knn": False,
-    "robust_gp": False,
-}
-
-#: The learners that train an :class:`levjax.nn.MLP` (the rest are GP-based or KNN).
-NETWORK_LEARNERS = ("leveraged_dnn", "leveraged_dnn_heads", "weighted_bc", "bc")
-
-#: The objective (:func:`levjax.nn.train`) of every network learner: eq. 10 for the
-#: paper's leveraged DNN (and BC: every leverage +1), the leveraged kernel's two heads
-#: for ``leveraged_dnn_heads``, leverage-weighted BC for ``weighted_bc``.
-NETWORK_OBJECTIVES = {
-    "leveraged_dnn": "eq10",
-    "leveraged_dnn_heads": "heads",
-    "weighted_bc": "weighted",
-    "bc": "eq10",
-}
-
-#: The learners of :mod:`levjax.expertise` (networks too): ``ileed`` needs ``groups=``
-#: (demonstrator ids), ``dwbc_oracle`` needs ``expert=`` (a labelled expert mask).
-EXPERTISE_LEARNERS = ("ileed", "dwbc_oracle")
-
-#: Deprecated names of :data:`LEARNERS` and :data:`NETWORK_LEARNERS`.
-KINDS, NETWORK_KINDS = LEARNERS, NETWORK_LEARNERS
 
 #: Default number of neighbours of :func:`knn`.
 DEFAULT_K = 5
@@ -415,36 +383,89 @@ def knn_policy(x, y, *, k: int = DEFAULT_K) -> KNNPolicy:
 # One interface
 # --------------------------------------------------------------------------------------
 
-_NN_OPTIONS = (
-    "hidden",
-    "learning_rate",
-    "epochs",
-    "batch_size",
-    "weight_decay",
-    "schedule",
-    "groups",
-    "holdout",
-    "patience",
-    "progress",
-)
+
+class Learner(NamedTuple):
+    """Everything levjax needs to know about one learner: one record, one registration.
+
+    :func:`make_policy`, the policy files (:mod:`levjax.policies`: the ``apply`` function
+    and the pytree ``types`` they may hold) and the pipeline (which learners take
+    leverages, train networks, need demonstrator ids or labels) all read it.
+
+    Attributes:
+        name: the learner's name (``make_policy(name, ...)``, a policy card's learner).
+        train: ``train(x, y, gamma, *, key, **options) -> params``: raw features
+            ``(n, d)``, actions ``(n, p)``, leverages ``(n,)`` or ``None``.
+        apply: ``apply(params, features) -> actions``: a module-level pure function (a
+            policy file stores its name), ``(F,)`` -> ``(p,)`` and ``(B, F)`` -> ``(B, p)``.
+        types: the ``flax.struct`` classes ``params`` is built from (a policy file may
+            hold them).
+        leverages: whether ``train`` needs ``gamma`` (else it refuses one).
+        requires: a keyword option it cannot train without (``"groups"``: demonstrator
+            ids; ``"expert"``: a labelled expert mask), or ``None``.
+        network: whether it trains :mod:`levjax.nn` networks (the pipeline trains several
+            initialisations of those in one vmapped call).
+        options: every option ``train`` accepts, with its default (``inspect.Parameter.
+            empty`` for a required one); :func:`make_policy` refuses any other.
+    """
+
+    name: str
+    train: Callable[..., Any]
+    apply: Callable[..., Any]
+    types: tuple = ()
+    leverages: bool = False
+    requires: str | None = None
+    network: bool = False
+    options: Mapping[str, Any] = MappingProxyType({})
 
 
-_EXPERTISE_OPTIONS = ("hidden", "learning_rate", "epochs", "batch_size", "schedule", "actions")
+#: name -> :class:`Learner`, the built-in ones first (:func:`register_learner` adds more).
+LEARNERS: dict[str, Learner] = {}
 
 
-def _expertise_policy(learner, x, y, key, options):
-    label = "groups" if learner == "ileed" else "expert"
-    opts = dict(options)
-    if label not in opts:
-        raise ValueError(f"learner {learner!r} needs {label}=")
-    labels = opts.pop(label)
-    extra = ("num_groups", "embed") if learner == "ileed" else ("alpha", "eta")
-    unknown = set(opts) - set(_EXPERTISE_OPTIONS) - set(extra)
-    if unknown:
-        raise ValueError(f"unknown options for {learner!r}: {sorted(unknown)}")
-    key = jax.random.PRNGKey(0) if key is None else key
-    train = expertise.train_ileed if learner == "ileed" else expertise.train_dwbc
-    return train(key, x, y, labels, **opts).policy
+def register_learner(learner: Learner, *, replace: bool = False) -> Learner:
+    """Add ``learner`` to :data:`LEARNERS`: :func:`make_policy` trains it, policy files
+    save and load it, ``levjax train --learner`` offers it.
+
+    A name already registered is refused unless ``replace=True``.
+
+    Examples:
+        A user's learner (here: the mean action, whatever the input):
+
+        >>> import jax.numpy as jnp
+        >>> from levjax import baselines
+        >>> def apply_mean(params, features):
+        ...     f = jnp.asarray(features)
+        ...     return jnp.broadcast_to(params["mean"], f.shape[:-1] + params["mean"].shape)
+        >>> def train_mean(x, y, gamma, *, key, shrink=0.0):
+        ...     return {"mean": (1.0 - shrink) * jnp.mean(jnp.asarray(y), axis=0)}
+        >>> _ = baselines.register_learner(baselines.Learner(
+        ...     "mean_action", train_mean, apply_mean, options={"shrink": 0.0}), replace=True)
+        >>> fn, params = baselines.make_policy("mean_action", jnp.zeros((4, 3)), jnp.ones((4, 2)))
+        >>> fn(params, jnp.zeros((5, 3))).shape
+        (5, 2)
+    """
+    if not isinstance(learner, Learner):
+        raise ValueError(f"learner must be a levjax.baselines.Learner, got {type(learner)}")
+    if not (isinstance(learner.name, str) and learner.name.isidentifier()):
+        raise ValueError(f"a learner's name must be an identifier, got {learner.name!r}")
+    if not (callable(learner.train) and callable(learner.apply)):
+        raise ValueError(f"learner {learner.name!r}: train and apply must be callable")
+    if learner.requires is not None and learner.requires not in learner.options:
+        raise ValueError(
+            f"learner {learner.name!r} requires {learner.requires!r}, which is not one of "
+            f"its options {sorted(learner.options)}"
+        )
+    if learner.name in LEARNERS and not replace:
+        raise ValueError(f"a learner {learner.name!r} is already registered (replace=True)")
+    LEARNERS[learner.name] = learner
+    return learner
+
+
+def get_learner(name: str) -> Learner:
+    """The registered :class:`Learner` ``name`` (a ``ValueError`` naming the known ones)."""
+    if not isinstance(name, str) or name not in LEARNERS:
+        raise ValueError(f"unknown learner {name!r}; use one of {sorted(LEARNERS)}")
+    return LEARNERS[name]
 
 
 def make_policy(learner: str, x, y, gamma=None, *, key=None, **options):
@@ -483,28 +504,139 @@ def make_policy(learner: str, x, y, gamma=None, *, key=None, **options):
         >>> fn(policy, x[:5]).shape
         (5, 2)
     """
-    if learner not in LEARNERS:
-        raise ValueError(f"unknown learner {learner!r}; use one of {sorted(LEARNERS)}")
-    if LEARNERS[learner] and gamma is None:
+    spec = get_learner(learner)
+    if spec.leverages and gamma is None:
         raise ValueError(f"gamma is required for learner {learner!r}")
-    if not LEARNERS[learner] and gamma is not None:
+    if not spec.leverages and gamma is not None:
         raise ValueError(f"learner {learner!r} does not use leverages; pass gamma=None")
-    if learner in EXPERTISE_LEARNERS:
-        return nn.apply_mlp, _expertise_policy(learner, x, y, key, options)
-    if learner in NETWORK_LEARNERS:
-        unknown = set(options) - set(_NN_OPTIONS)
-        if unknown:
-            raise ValueError(f"unknown options for {learner!r}: {sorted(unknown)}")
-        key = jax.random.PRNGKey(0) if key is None else key
-        objective = NETWORK_OBJECTIVES[learner]
-        policy, _ = nn.train(key, x, y, gamma, desc=learner, objective=objective, **options)
-        return nn.apply_mlp, policy
-    if learner == "knn":
-        return apply_knn, knn_policy(x, y, **options)
-    if learner == "robust_gp":
-        return apply_gp, robust_gp_policy(x, y, **options)
-    if learner == "gp":
-        return apply_gp, gp_policy(x, y, **options)
-    if learner == "leveraged_gp_rf":
-        return apply_feature_gp, leveraged_gp_rf_policy(x, y, gamma, key=key, **options)
-    return apply_gp, leveraged_gp_policy(x, y, gamma, **options)
+    unknown = set(options) - set(spec.options)
+    if unknown:
+        raise ValueError(
+            f"unknown options for {learner!r}: {sorted(unknown)}; it takes {sorted(spec.options)}"
+        )
+    if spec.requires is not None and spec.requires not in options:
+        raise ValueError(f"learner {learner!r} needs {spec.requires}=")
+    key = jax.random.PRNGKey(0) if key is None else key
+    return spec.apply, spec.train(x, y, gamma, key=key, **options)
+
+
+def _keyword_options(fn, drop=()) -> dict:
+    """``fn``'s keyword parameters and their defaults (the options a learner passes on)."""
+    return {
+        k: v.default
+        for k, v in inspect.signature(fn).parameters.items()
+        if v.kind == v.KEYWORD_ONLY and k not in drop
+    }
+
+
+def _register_builtins() -> None:
+    gp_types = (GPPolicy, gp.GPPosterior, gp.GPParams, Standardizer)
+    fit = {"params": None, "jitter": None, **FIT_DEFAULTS}
+
+    def train_gp(x, y, gamma, *, key, **o):
+        return gp_policy(x, y, **o)
+
+    def train_leveraged_gp(x, y, gamma, *, key, **o):
+        return leveraged_gp_policy(x, y, gamma, **o)
+
+    def train_rf(x, y, gamma, *, key, **o):
+        return leveraged_gp_rf_policy(x, y, gamma, key=key, **o)
+
+    def train_robust(x, y, gamma, *, key, **o):
+        return robust_gp_policy(x, y, **o)
+
+    def train_knn(x, y, gamma, *, key, **o):
+        return knn_policy(x, y, **o)
+
+    def network(name, objective):
+        def train_network(x, y, gamma, *, key, **o):
+            return nn.train(key, x, y, gamma, desc=name, objective=objective, **o)[0]
+
+        return train_network
+
+    def expert_trainer(train, label):
+        def train_expertise(x, y, gamma, *, key, **o):
+            labels = o.pop(label)
+            return train(key, x, y, labels, **o).policy
+
+        return train_expertise
+
+    net_types = (nn.MLPPolicy, Standardizer)
+    net_opts = _keyword_options(nn.train, drop=("desc", "objective", "chunk"))
+    rf_opts = {**fit, **_keyword_options(leveraged_gp_rf_policy, drop=("key",))}
+    builtins = [
+        Learner("gp", train_gp, apply_gp, gp_types, options=fit),
+        Learner("leveraged_gp", train_leveraged_gp, apply_gp, gp_types, True, options=fit),
+        Learner(
+            "leveraged_gp_rf",
+            train_rf,
+            apply_feature_gp,
+            (FeatureGPPolicy, approx.FeaturePosterior, gp.GPParams, Standardizer),
+            True,
+            options=rf_opts,
+        ),
+        Learner(
+            "leveraged_dnn",
+            network("leveraged_dnn", "eq10"),
+            nn.apply_mlp,
+            net_types,
+            True,
+            None,
+            True,
+            net_opts,
+        ),
+        Learner(
+            "leveraged_dnn_heads",
+            network("leveraged_dnn_heads", "heads"),
+            nn.apply_mlp,
+            net_types,
+            True,
+            None,
+            True,
+            net_opts,
+        ),
+        Learner(
+            "weighted_bc",
+            network("weighted_bc", "weighted"),
+            nn.apply_mlp,
+            net_types,
+            True,
+            None,
+            True,
+            net_opts,
+        ),
+        Learner("bc", network("bc", "eq10"), nn.apply_mlp, net_types, False, None, True, net_opts),
+        Learner(
+            "ileed",
+            expert_trainer(expertise.train_ileed, "groups"),
+            nn.apply_mlp,
+            net_types,
+            requires="groups",
+            network=True,
+            options={"groups": inspect.Parameter.empty, **_keyword_options(expertise.train_ileed)},
+        ),
+        Learner(
+            "dwbc_oracle",
+            expert_trainer(expertise.train_dwbc, "expert"),
+            nn.apply_mlp,
+            net_types,
+            requires="expert",
+            network=True,
+            options={"expert": inspect.Parameter.empty, **_keyword_options(expertise.train_dwbc)},
+        ),
+        Learner("knn", train_knn, apply_knn, (KNNPolicy, Standardizer), options={"k": DEFAULT_K}),
+        Learner(
+            "robust_gp",
+            train_robust,
+            apply_gp,
+            gp_types,
+            options={**fit, **_keyword_options(robust_gp_policy, drop=("params", "jitter"))},
+        ),
+    ]
+    for learner in builtins:
+        register_learner(learner)
+
+
+_register_builtins()
+#: The names of the built-in learners (what :data:`LEARNERS` holds before any user's).
+BUILTIN_LEARNERS = tuple(LEARNERS)

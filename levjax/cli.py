@@ -502,6 +502,12 @@ def _train(args) -> int:
             raise ValueError(
                 f"--learner {args.learner!r} is not one of {sorted(baselines.LEARNERS)}"
             )
+        spec = baselines.get_learner(args.learner)
+        if spec.requires is not None:
+            raise ValueError(
+                f"--learner {args.learner} needs {spec.requires}= (labels or ids); "
+                "use the Python API"
+            )
         if args.epochs < 1 or min(args.hidden) < 1:
             raise ValueError("--epochs and --hidden must be >= 1")
         table = _read_demonstrations(args.data, args.demonstrator)
@@ -521,13 +527,11 @@ def _train(args) -> int:
         gamma = per_demo[table.groups]
         key = jax.random.PRNGKey(args.seed)
         opts = {}
-        if args.learner in baselines.NETWORK_LEARNERS:
+        if spec.network:
             opts = dict(hidden=tuple(args.hidden), epochs=args.epochs, batch_size=256,
                         learning_rate=3e-3, schedule="cosine")  # fmt: skip
             opts["batch_size"] = min(256, table.x.shape[0])
-        elif args.learner in baselines.EXPERTISE_LEARNERS:
-            raise ValueError(f"--learner {args.learner} needs labels or ids; use the Python API")
-        uses = baselines.LEARNERS[args.learner]
+        uses = spec.leverages
         fn, params = baselines.make_policy(
             args.learner, table.x, table.y, gamma if uses else None, key=key, **opts
         )

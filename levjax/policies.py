@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import importlib
 import io
 import json
 import math
@@ -51,32 +50,33 @@ __all__ = [
 FORMAT = "levjax-policy"
 VERSION = 1
 
-# name -> "module:attribute", imported on first use (so this module imports no learner)
-_FNS = {
-    "apply_gp": "levjax.baselines:apply_gp",
-    "apply_feature_gp": "levjax.baselines:apply_feature_gp",
-    "apply_knn": "levjax.baselines:apply_knn",
-    "apply_mlp": "levjax.nn:apply_mlp",
-}
-_TYPES = {
-    "GPPolicy": "levjax.baselines:GPPolicy",
-    "FeatureGPPolicy": "levjax.baselines:FeatureGPPolicy",
-    "FeaturePosterior": "levjax.approx:FeaturePosterior",
-    "KNNPolicy": "levjax.baselines:KNNPolicy",
-    "MLPPolicy": "levjax.nn:MLPPolicy",
-    "GPPosterior": "levjax.gp:GPPosterior",
-    "GPParams": "levjax.gp:GPParams",
-    "Standardizer": "levjax.preprocessing:Standardizer",
-}
+
+# The built-in policy functions and pytree types are the registered learners' own
+# (levjax.baselines.LEARNERS: each Learner names its apply function and types), looked
+# up on first use so that this module imports no learner; register_policy_fn and
+# register_type add others.
+def _learner_fns() -> dict:
+    from levjax import baselines
+
+    return {spec.apply.__name__: spec.apply for spec in baselines.LEARNERS.values()}
+
+
+def _learner_types() -> dict:
+    from levjax import baselines
+
+    return {t.__name__: t for spec in baselines.LEARNERS.values() for t in spec.types}
+
+
 _CUSTOM_FNS: dict = {}
 _CUSTOM_TYPES: dict = {}
 
 
-def _resolve(ref):
-    if not isinstance(ref, str):
-        return ref
-    module, attr = ref.split(":")
-    return getattr(importlib.import_module(module), attr)
+def _known_fns() -> dict:
+    return {**_learner_fns(), **_CUSTOM_FNS}
+
+
+def _known_types() -> dict:
+    return {**_learner_types(), **_CUSTOM_TYPES}
 
 
 def register_policy_fn(name: str, fn) -> None:
@@ -84,8 +84,8 @@ def register_policy_fn(name: str, fn) -> None:
     ``(params, features)``). Registering the same function twice is a no-op."""
     if not callable(fn):
         raise ValueError(f"fn must be callable, got {type(fn).__name__}")
-    known = _CUSTOM_FNS.get(name, _FNS.get(name))
-    if known is not None and _resolve(known) is not fn:
+    known = _known_fns().get(name)
+    if known is not None and known is not fn:
         raise ValueError(f"a different policy function is already registered as {name!r}")
     _CUSTOM_FNS[name] = fn
 
@@ -94,19 +94,19 @@ def register_type(cls) -> None:
     """Make instances of the ``flax.struct.dataclass`` ``cls`` savable inside ``params``."""
     if not dataclasses.is_dataclass(cls):
         raise ValueError(f"cls must be a (flax.struct) dataclass, got {cls!r}")
-    known = _CUSTOM_TYPES.get(cls.__name__, _TYPES.get(cls.__name__))
-    if known is not None and _resolve(known) is not cls:
+    known = _known_types().get(cls.__name__)
+    if known is not None and known is not cls:
         raise ValueError(f"a different class is already registered as {cls.__name__!r}")
     _CUSTOM_TYPES[cls.__name__] = cls
 
 
 def _fn_name(fn) -> str:
-    for name, ref in {**_FNS, **_CUSTOM_FNS}.items():
-        if _resolve(ref) is fn:
+    for name, known in _known_fns().items():
+        if known is fn:
             return name
     raise ValueError(
         f"policy_fn {getattr(fn, '__name__', fn)!r} is not a registered policy function; "
-        f"use one of {sorted({**_FNS, **_CUSTOM_FNS})} or register it with "
+        f"use one of {sorted(_known_fns())} or register it with "
         "levjax.policies.register_policy_fn"
     )
 
@@ -352,8 +352,7 @@ def _encode(obj, arrays: list):
         return {type(obj).__name__: [_encode(v, arrays) for v in obj]}
     if dataclasses.is_dataclass(obj):
         name = type(obj).__name__
-        ref = _CUSTOM_TYPES.get(name, _TYPES.get(name))
-        if ref is None or _resolve(ref) is not type(obj):
+        if _known_types().get(name) is not type(obj):
             raise ValueError(
                 f"params holds a {name}, which is not a registered type; register it with "
                 "levjax.policies.register_type"
@@ -389,10 +388,10 @@ def _decode(node, arrays):
         items = [_decode(v, arrays) for v in val]
         return tuple(items) if tag == "tuple" else items
     if tag == "type":
-        ref = _CUSTOM_TYPES.get(val, _TYPES.get(val)) if isinstance(val, str) else None
-        if ref is None:
+        cls = _known_types().get(val) if isinstance(val, str) else None
+        if cls is None:
             raise ValueError(f"unknown type {val!r} (register it with register_type)")
-        fields, cls = node["fields"], _resolve(ref)
+        fields = node["fields"]
         want = set(_fields(cls))
         if not isinstance(fields, dict) or set(fields) != want:
             got = sorted(fields) if isinstance(fields, dict) else fields
@@ -493,8 +492,8 @@ def load(path):
             raise ValueError("params may hold only bool, integer and float arrays")
         params = _decode(meta["params"], arrays)
         name = meta["policy_fn"]
-        ref = _CUSTOM_FNS.get(name, _FNS.get(name)) if isinstance(name, str) else None
-        if ref is None:
+        fn = _known_fns().get(name) if isinstance(name, str) else None
+        if fn is None:
             raise ValueError(f"unknown policy function {name!r:.60}")
         card = PolicyCard.from_dict(meta["card"])
         mean = np.shape(getattr(getattr(params, "scaler", None), "mean", None))
@@ -505,4 +504,4 @@ def load(path):
             )
     except (KeyError, TypeError, ValueError, IndexError, AttributeError) as err:
         raise ValueError(f"{path} is a damaged levjax policy file: {err}") from None
-    return _resolve(ref), params, card
+    return fn, params, card

@@ -99,8 +99,10 @@ def trained(policy_data):
     """Every learner of make_policy trained once on policy_data (shared by the tests)."""
     x, y, gamma = policy_data
     out = {}
-    for kind, uses in baselines.LEARNERS.items():
-        opts = NN if kind in baselines.NETWORK_LEARNERS else {}
+    for kind in baselines.BUILTIN_LEARNERS:
+        spec = baselines.get_learner(kind)
+        uses = spec.leverages
+        opts = NN if spec.network else {}
         if kind in ("gp", "leveraged_gp", "robust_gp"):
             opts = dict(steps=50)
         if kind == "robust_gp":

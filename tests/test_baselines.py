@@ -6,7 +6,7 @@ import pytest
 from levjax import baselines, gp, sim
 
 
-@pytest.mark.parametrize("kind", list(baselines.LEARNERS))
+@pytest.mark.parametrize("kind", baselines.BUILTIN_LEARNERS)
 def test_policy_interface(kind, trained, policy_data):
     x, _, _ = policy_data
     fn, params = trained[kind]
@@ -132,3 +132,67 @@ def test_float32_policies(policy_data):
     assert out.dtype == jnp.float32 and np.all(np.isfinite(out))
     knn = baselines.knn_policy(x32, y32)
     assert baselines.apply_knn(knn, x32[:5]).dtype == jnp.float32
+
+
+def _apply_mean(params, features):
+    f = jnp.asarray(features)
+    return jnp.broadcast_to(params["mean"], f.shape[:-1] + params["mean"].shape)
+
+
+def _train_mean(x, y, gamma, *, key, shrink=0.0):
+    w = jnp.ones(len(y)) if gamma is None else jnp.clip(jnp.asarray(gamma), 0.0, 1.0)
+    mean = jnp.sum(w[:, None] * jnp.asarray(y), axis=0) / jnp.sum(w)
+    return {"mean": (1.0 - shrink) * mean}
+
+
+@pytest.fixture
+def user_learner():
+    """A user's learner, registered for one test and removed after it."""
+    spec = baselines.register_learner(
+        baselines.Learner(
+            "weighted_mean", _train_mean, _apply_mean, leverages=True, options={"shrink": 0.0}
+        )
+    )
+    yield spec
+    del baselines.LEARNERS[spec.name]
+
+
+def test_a_registered_learner_is_trained_saved_and_loaded_like_a_builtin(
+    user_learner, policy_data, tmp_path
+):
+    from levjax import policies
+
+    x, y, gamma = policy_data
+    fn, params = baselines.make_policy("weighted_mean", x, y, gamma, shrink=0.5)
+    w = np.clip(gamma, 0, 1)
+    np.testing.assert_allclose(params["mean"], 0.5 * (w @ y) / w.sum(), rtol=1e-12)
+    assert fn(params, x[:3]).shape == (3, 2)
+    card = policies.make_card("weighted_mean", "front", params, x=x, y=y, gamma=gamma)
+    fn2, params2, card2 = policies.load(policies.save(tmp_path / "m.npz", fn, params, card))
+    assert fn2 is _apply_mean and card2.learner == "weighted_mean"
+    np.testing.assert_array_equal(params2["mean"], params["mean"])
+    # its record decides what make_policy accepts
+    with pytest.raises(ValueError, match=r"unknown options for 'weighted_mean': \['k'\]"):
+        baselines.make_policy("weighted_mean", x, y, gamma, k=3)
+    with pytest.raises(ValueError, match="gamma is required"):
+        baselines.make_policy("weighted_mean", x, y)
+    with pytest.raises(ValueError, match="already registered"):
+        baselines.register_learner(user_learner)
+    with pytest.raises(ValueError, match="unknown learner 'nope'"):
+        baselines.make_policy("nope", x, y)
+
+
+def test_learner_records_say_what_the_learners_need(policy_data):
+    x, y, gamma = policy_data
+    for name in baselines.BUILTIN_LEARNERS:
+        spec = baselines.get_learner(name)
+        assert spec.name == name and callable(spec.train) and callable(spec.apply)
+    assert baselines.get_learner("ileed").requires == "groups"
+    with pytest.raises(ValueError, match="needs expert="):
+        baselines.make_policy("dwbc_oracle", x, y, epochs=1)
+    with pytest.raises(ValueError, match="does not use leverages"):
+        baselines.make_policy("knn", x, y, gamma)
+    with pytest.raises(ValueError, match="requires 'labels'"):
+        baselines.register_learner(
+            baselines.Learner("bad", _train_mean, _apply_mean, requires="labels")
+        )

@@ -525,8 +525,9 @@ def _key_changes():
     from levjax.experiment import names
 
     learner = {n: names.POLICIES[n][0] for n in names.POLICIES}
-    nets = {n for n, m in learner.items() if m in baselines.NETWORK_LEARNERS}
-    trained = nets | {n for n, m in learner.items() if m in baselines.EXPERTISE_LEARNERS}
+    spec = {n: baselines.get_learner(m) for n, m in learner.items()}
+    nets = {n for n, s in spec.items() if s.network and s.requires is None}
+    trained = {n for n, s in spec.items() if s.network}  # ILEED and DWBC too
     paper = set(names.PAPER_RECIPE_POLICIES)
     gp_set = {n for n in names.POLICIES if names.POLICIES[n][1] == "gp"}
     every, none = (lambda k: True), (lambda k: False)

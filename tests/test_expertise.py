@@ -71,7 +71,7 @@ def test_dwbc_discriminator_separates_expert_from_noise():
     assert np.median(np.abs(np.arctan2(out[:, 1], out[:, 0]) - good)) < 0.05
 
 
-@pytest.mark.parametrize("learner", baselines.EXPERTISE_LEARNERS)
+@pytest.mark.parametrize("learner", ["ileed", "dwbc_oracle"])
 def test_learners_jit_and_drive(learner, trained):
     fn, params = trained[learner]
     scen = sim.make_scenario([(80.0, 1)], start_lane=1)

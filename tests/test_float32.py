@@ -101,7 +101,7 @@ def test_random_feature_posterior_with_a_tiny_noise_level():
 
 
 @in_float32
-@pytest.mark.parametrize("learner", sorted(baselines.LEARNERS))
+@pytest.mark.parametrize("learner", sorted(baselines.BUILTIN_LEARNERS))
 def test_every_policy_trains_and_drives_in_float32(learner, policy_data):
     x, y, gamma = policy_data
     opts = {"hidden": (8,), "epochs": 5} if learner in ("leveraged_dnn", "bc") else {}
@@ -119,7 +119,7 @@ def test_every_policy_trains_and_drives_in_float32(learner, policy_data):
         learner,
         x,
         y,
-        gamma if baselines.LEARNERS[learner] else None,
+        gamma if baselines.get_learner(learner).leverages else None,
         key=jax.random.PRNGKey(0),
         **opts,
     )

@@ -11,7 +11,7 @@ import pytest
 from levjax import baselines, policies, sim
 
 
-@pytest.mark.parametrize("learner", list(baselines.LEARNERS))
+@pytest.mark.parametrize("learner", baselines.BUILTIN_LEARNERS)
 def test_every_learner_round_trips_exactly(learner, trained, policy_data, tmp_path):
     x, y, gamma = policy_data
     fn, params = trained[learner]

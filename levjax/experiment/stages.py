@@ -277,7 +277,7 @@ def policy_card(cfg: Config, features: str, name: str, policy, demos, lev, eval_
         "car_counts": list(cfg.car_counts),
         "runs": cfg.runs,
     }
-    gamma = g if baselines.LEARNERS[mk] else None
+    gamma = g if baselines.get_learner(mk).leverages else None
     return policies.make_card(mk, features, policy, x=x, y=y, gamma=gamma, extra=extra)
 
 
@@ -306,7 +306,7 @@ def _net_options(cfg: Config, features: str, name: str = "leveraged_dnn") -> dic
 
 def _stopping_options(cfg: Config, name: str) -> dict:
     """:func:`levjax.nn.train`'s early-stopping options of network policy ``name``."""
-    if POLICIES[name][0] not in baselines.NETWORK_LEARNERS:  # ILEED, DWBC: no leverages
+    if "holdout" not in baselines.get_learner(POLICIES[name][0]).options:  # ILEED, DWBC
         return {"holdout": 0.0, "patience": None}
     if name in PAPER_RECIPE_POLICIES:
         return {"holdout": PAPER_RECIPE["holdout"], "patience": PAPER_RECIPE["patience"]}
@@ -314,8 +314,7 @@ def _stopping_options(cfg: Config, name: str) -> dict:
 
 
 def _is_network(name: str) -> bool:
-    mk = POLICIES[name][0]
-    return mk in baselines.NETWORK_LEARNERS or mk in baselines.EXPERTISE_LEARNERS
+    return baselines.get_learner(POLICIES[name][0]).network
 
 
 def num_inits(cfg: Config, name: str) -> int:
@@ -368,9 +367,9 @@ def train_policy(cfg: Config, features: str, name: str, demos, lev, lev_key, cac
     network learners' params stacked over :func:`num_inits` initialisations when > 1)."""
     mk, which = POLICIES[name]
     x, y, g = _training_set(demos, lev, which, cfg)
-    gamma = g if baselines.LEARNERS[mk] else None
+    gamma = g if baselines.get_learner(mk).leverages else None
     t0 = time.perf_counter()
-    if mk in baselines.NETWORK_LEARNERS or mk in baselines.EXPERTISE_LEARNERS:
+    if _is_network(name):
         opts = _net_options(cfg, features, name)
         stop = _stopping_options(cfg, name)
         key = _policy_key(cfg, features, name, lev_key)
