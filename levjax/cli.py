@@ -127,6 +127,14 @@ def _parser() -> argparse.ArgumentParser:
         help="which studies (default: both)",
     )
     study_common(sw, "out/sweep")
+    sw.add_argument(
+        "--policies",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="train and score only these pipeline policies (default: the sweep's eight "
+        "learners, levjax.experiment.SWEEP_POLICIES)",
+    )
 
     cu = sub.add_parser(
         "curve",
@@ -287,7 +295,8 @@ def _study(args) -> int:
     opts = dict(seeds=args.seeds, fresh=args.fresh, progress=not args.no_progress)
     try:
         if args.command == "sweep":
-            cfg = experiment.sweep_config(args.scale)
+            only = {"policies": tuple(args.policies)} if args.policies else {}
+            cfg = experiment.sweep_config(args.scale, **only)
             result = experiment.run_sweep(
                 cfg, args.out, studies=args.studies, plots=not args.no_plots, **opts
             )

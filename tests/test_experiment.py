@@ -626,7 +626,12 @@ def test_sweep_cells_are_pipeline_runs_and_come_back_from_the_cache(first_run, t
     ]
     text = (tmp_path / "sweep.md").read_text()
     assert "Breakdown points" in text and "| Leveraged GP |" in text
-    for bad in (["--studies", "nope"], ["--seeds", "1", "1"], ["--scale", "huge"]):
+    for bad in (
+        ["--studies", "nope"],
+        ["--seeds", "1", "1"],
+        ["--scale", "huge"],
+        ["--policies", "leveraged_gp", "nope"],
+    ):
         assert cli.main(["sweep", "--out", str(tmp_path / "x"), *bad]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and err.startswith("levjax: error:"), err

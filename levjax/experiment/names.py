@@ -4,6 +4,7 @@ from __future__ import annotations
 
 __all__ = [
     "DEFAULT_POLICIES",
+    "check_policies",
     "LABELS",
     "PAPER_RECIPE",
     "PAPER_RECIPE_POLICIES",
@@ -63,3 +64,11 @@ PAPER_RECIPE = {
     "patience": None,
 }
 PAPER_RECIPE_POLICIES = ("leveraged_dnn_paper",)
+
+
+def check_policies(policies) -> None:
+    """A ``ValueError`` naming every entry of ``policies`` that is not in :data:`POLICIES`
+    (checked before a run writes anything)."""
+    unknown = set(policies) - set(POLICIES)
+    if unknown:
+        raise ValueError(f"unknown policies {sorted(unknown)}; use {sorted(POLICIES)}")

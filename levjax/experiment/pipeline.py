@@ -15,7 +15,7 @@ from levjax._io import progress as progress_bar
 from levjax.experiment.cache import Cache, check_output_dir
 from levjax.experiment.config import Config
 from levjax.experiment.flow import flow_fields
-from levjax.experiment.names import POLICIES
+from levjax.experiment.names import check_policies
 from levjax.experiment.report import (
     _params_dict,
     auc,
@@ -95,9 +95,7 @@ def run(
             f"{tuple(cfg.car_counts)}: the example trajectory is the first evaluation run "
             "with that many cars"
         )
-    unknown = set(cfg.policies) - set(POLICIES)
-    if unknown:
-        raise ValueError(f"unknown policies {sorted(unknown)}; use {sorted(POLICIES)}")
+    check_policies(cfg.policies)
     out = check_output_dir(out)
     cache = Cache(out / "cache", enabled=not fresh)
     tracks = make_tracks(cfg.track_length)

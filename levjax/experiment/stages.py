@@ -335,7 +335,12 @@ def policy_options(cfg: Config, features: str, name: str) -> dict:
             | (stop if stop["holdout"] else {})
             | ({"inits": K} if K > 1 else {})
         )
-    return {"knn": {"k": cfg.knn_k}, "robust_gp": {"iters": cfg.robust_iters}}.get(mk, {})
+    options = baselines.get_learner(mk).options
+    return {o: getattr(cfg, f) for o, f in _CONFIG_OPTIONS.items() if o in options}
+
+
+#: learner option -> the :class:`Config` field the pipeline sets it from (GP family, KNN)
+_CONFIG_OPTIONS = {"k": "knn_k", "iters": "robust_iters"}
 
 
 def _policy_key(cfg: Config, features: str, name: str, lev_key: str) -> str:
@@ -395,16 +400,12 @@ def train_policy(cfg: Config, features: str, name: str, demos, lev, lev_key, cac
         nn.save(cache.path("policy", key, ".msgpack"), policy)
         return fn, policy, time.perf_counter() - t0
     # the GP family shares the hyperparameters fitted in the leverage stage
-    z_params = _rescale_params(lev, x)
-    if mk == "knn":
-        fn, policy = baselines.make_policy(mk, x, y, k=cfg.knn_k)
-    elif mk == "robust_gp":
-        fn, policy = baselines.make_policy(mk, x, y, params=z_params, iters=cfg.robust_iters)
-    elif mk == "leveraged_gp_rf":  # frequencies drawn from the run's seed
-        k = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 100 + list(POLICIES).index(name))
-        fn, policy = baselines.make_policy(mk, x, y, gamma, params=z_params, key=k)
-    else:
-        fn, policy = baselines.make_policy(mk, x, y, gamma, params=z_params)
+    opts = policy_options(cfg, features, name)  # exactly what its cache keys hash
+    if "params" in baselines.get_learner(mk).options:
+        opts["params"] = _rescale_params(lev, x)
+    # the random features' frequencies are drawn from the run's seed
+    k = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 100 + list(POLICIES).index(name))
+    fn, policy = baselines.make_policy(mk, x, y, gamma, key=k, **opts)
     jax.block_until_ready(policy)
     return fn, policy, time.perf_counter() - t0
 

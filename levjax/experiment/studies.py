@@ -34,7 +34,7 @@ import numpy as np
 from levjax import sim
 from levjax._io import atomic_write, write_json
 from levjax._io import progress as progress_bar
-from levjax.experiment.names import TRACKS
+from levjax.experiment.names import TRACKS, check_policies
 from levjax.experiment.report import auc, breakdown_points, render_curve, render_sweep
 
 if TYPE_CHECKING:
@@ -195,6 +195,7 @@ def run_sweep(
     seeds = [int(s) for s in seeds]
     if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be a non-empty list of distinct integers, got {seeds}")
+    check_policies(cfg.policies)
     from levjax.experiment.cache import check_output_dir
     from levjax.experiment.pipeline import run, versions
 
@@ -322,9 +323,7 @@ def run_curve(
             f"sizes must be positive multiples of the partition's {part} demonstrations "
             f"(per_demonstrator x demonstrators), got {bad or 'none'}"
         )
-    unknown = set(cfg.policies) - set(POLICIES)
-    if unknown:
-        raise ValueError(f"unknown policies {sorted(unknown)}; use {sorted(POLICIES)}")
+    check_policies(cfg.policies)
     seeds = [int(s) for s in seeds]
     if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be a non-empty list of distinct integers, got {seeds}")
