@@ -548,22 +548,28 @@ def _register_builtins() -> None:
     def train_knn(x, y, gamma, *, key, **o):
         return knn_policy(x, y, **o)
 
-    def network(name, objective):
+    net_types = (nn.MLPPolicy, Standardizer)
+    net_opts = _keyword_options(nn.train, drop=("desc", "objective", "chunk"))
+    rf_opts = {**fit, **_keyword_options(leveraged_gp_rf_policy, drop=("key",))}
+
+    def network(name, objective, leverages=True):
         def train_network(x, y, gamma, *, key, **o):
             return nn.train(key, x, y, gamma, desc=name, objective=objective, **o)[0]
 
-        return train_network
+        return Learner(
+            name, train_network, nn.apply_mlp, net_types, leverages, None, True, net_opts
+        )
 
-    def expert_trainer(train, label):
+    def expertise_learner(name, train, label):
+        """ILEED or the DWBC oracle: MLP policies trained with ``label=`` (ids or labels)."""
+
         def train_expertise(x, y, gamma, *, key, **o):
             labels = o.pop(label)
             return train(key, x, y, labels, **o).policy
 
-        return train_expertise
+        options = {label: inspect.Parameter.empty, **_keyword_options(train)}
+        return Learner(name, train_expertise, nn.apply_mlp, net_types, False, label, True, options)
 
-    net_types = (nn.MLPPolicy, Standardizer)
-    net_opts = _keyword_options(nn.train, drop=("desc", "objective", "chunk"))
-    rf_opts = {**fit, **_keyword_options(leveraged_gp_rf_policy, drop=("key",))}
     builtins = [
         Learner("gp", train_gp, apply_gp, gp_types, options=fit),
         Learner("leveraged_gp", train_leveraged_gp, apply_gp, gp_types, True, options=fit),
@@ -575,55 +581,12 @@ def _register_builtins() -> None:
             True,
             options=rf_opts,
         ),
-        Learner(
-            "leveraged_dnn",
-            network("leveraged_dnn", "eq10"),
-            nn.apply_mlp,
-            net_types,
-            True,
-            None,
-            True,
-            net_opts,
-        ),
-        Learner(
-            "leveraged_dnn_heads",
-            network("leveraged_dnn_heads", "heads"),
-            nn.apply_mlp,
-            net_types,
-            True,
-            None,
-            True,
-            net_opts,
-        ),
-        Learner(
-            "weighted_bc",
-            network("weighted_bc", "weighted"),
-            nn.apply_mlp,
-            net_types,
-            True,
-            None,
-            True,
-            net_opts,
-        ),
-        Learner("bc", network("bc", "eq10"), nn.apply_mlp, net_types, False, None, True, net_opts),
-        Learner(
-            "ileed",
-            expert_trainer(expertise.train_ileed, "groups"),
-            nn.apply_mlp,
-            net_types,
-            requires="groups",
-            network=True,
-            options={"groups": inspect.Parameter.empty, **_keyword_options(expertise.train_ileed)},
-        ),
-        Learner(
-            "dwbc_oracle",
-            expert_trainer(expertise.train_dwbc, "expert"),
-            nn.apply_mlp,
-            net_types,
-            requires="expert",
-            network=True,
-            options={"expert": inspect.Parameter.empty, **_keyword_options(expertise.train_dwbc)},
-        ),
+        network("leveraged_dnn", "eq10"),
+        network("leveraged_dnn_heads", "heads"),
+        network("weighted_bc", "weighted"),
+        network("bc", "eq10", leverages=False),
+        expertise_learner("ileed", expertise.train_ileed, "groups"),
+        expertise_learner("dwbc_oracle", expertise.train_dwbc, "expert"),
         Learner("knn", train_knn, apply_knn, (KNNPolicy, Standardizer), options={"k": DEFAULT_K}),
         Learner(
             "robust_gp",
