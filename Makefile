@@ -32,6 +32,7 @@ tables: $(STAMP)
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
 	$(VENV)/bin/mkdocs build --strict --quiet --site-dir $(OUT)/site
 	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q $(PYTEST_PROCS) --durations=15
 

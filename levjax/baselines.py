@@ -36,6 +36,7 @@ lane deviation of about one metre, and one isotropic lengthscale cannot serve bo
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 from collections.abc import Callable, Mapping
 from functools import lru_cache, partial
@@ -116,7 +117,8 @@ class GPPolicy:
         to the bit; only the predictive variance needs the factor. What the pipeline
         saves (a 4,000-point GP policy: 128 MB with the factor, 0.3 MB without)."""
         post = self.posterior
-        return self.replace(posterior=post.replace(chol=jnp.zeros((0, 0), post.chol.dtype)))
+        light = dataclasses.replace(post, chol=jnp.zeros((0, 0), post.chol.dtype))
+        return dataclasses.replace(self, posterior=light)
 
 
 def apply_gp(policy: GPPolicy, features, key=None, step=None):
@@ -310,7 +312,7 @@ def robust_gp_policy(
     )
     if not bool(ok):
         raise gp.NotPositiveDefiniteError("robust_gp_policy: EM produced a singular Gram matrix")
-    params = params.replace(noise=noise)
+    params = dataclasses.replace(params, noise=noise)
     post = gp.GPPosterior(params, z, jnp.ones((z.shape[0],), z.dtype), chol, alpha, ok)
     return GPPolicy(post, scaler, w)
 

@@ -461,11 +461,11 @@ def _leverages(args) -> int:
     if not args.no_plot:
         from levjax.experiment.figures import leverage_histogram
 
-        png = leverage_histogram(result["leverage"], png)
-        if png is None:
+        drawn = leverage_histogram(result["leverage"], png)
+        if drawn is None:
             print("matplotlib is not installed (pip install 'levjax[plot]'): no histogram")
         else:
-            files.append(str(png))
+            files.append(str(drawn))
     print("demonstrator\tleverage\tsupport")
     for label, g, sup in zip(labels, result["leverage"], result["support"], strict=True):
         print(f"{label}\t{g:+.3f}\t{sup:.2f}")
@@ -593,13 +593,13 @@ def _compile_cache_dir(option: str | None) -> Path | None:
     value = option if option is not None else os.environ.get("LEVJAX_COMPILE_CACHE")
     if value is not None:
         return None if value.strip().lower() in ("", "none", "off") else Path(value)
-    base = os.environ.get("XDG_CACHE_HOME")
-    if not base:
-        try:
-            base = Path.home() / ".cache"
-        except RuntimeError:  # no home folder to find: no cache
-            return None
-    return Path(base) / "levjax" / "xla"
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    if xdg:
+        return Path(xdg) / "levjax" / "xla"
+    try:
+        return Path.home() / ".cache" / "levjax" / "xla"
+    except RuntimeError:  # no home folder to find: no cache
+        return None
 
 
 def _use_compile_cache(path: Path | None) -> None:

@@ -201,7 +201,7 @@ class TrackDriveEnv(gymnasium.Env):
         (1.0, False, False)
     """
 
-    metadata = {"render_modes": []}
+    metadata: dict = {"render_modes": []}
 
     def __init__(
         self,

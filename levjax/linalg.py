@@ -118,7 +118,7 @@ def cholesky(a, *, block_size: int | None = None):
     b = min(block_size or BLOCK_SIZE, n)
     nb = math.ceil(n / b)
     eye_b = jnp.eye(b, dtype=a.dtype)
-    cols = []  # cols[j]: rows j*b: of block column j of L, shape (n - j*b, w_j)
+    cols: list = []  # cols[j]: rows j*b: of block column j of L, shape (n - j*b, w_j)
     for j in range(nb):
         s, e = j * b, min((j + 1) * b, n)
         w = e - s

@@ -92,8 +92,8 @@ def register_policy_fn(name: str, fn) -> None:
 
 def register_type(cls) -> None:
     """Make instances of the ``flax.struct.dataclass`` ``cls`` savable inside ``params``."""
-    if not dataclasses.is_dataclass(cls):
-        raise ValueError(f"cls must be a (flax.struct) dataclass, got {cls!r}")
+    if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)):
+        raise ValueError(f"cls must be a (flax.struct) dataclass class, got {cls!r}")
     known = _known_types().get(cls.__name__)
     if known is not None and known is not cls:
         raise ValueError(f"a different class is already registered as {cls.__name__!r}")
@@ -230,7 +230,7 @@ EXTRA_KEYS = {
 }
 
 
-def _expect(ok: bool, name: str, what: str, d: dict) -> None:
+def _expect(ok: object, name: str, what: str, d: dict) -> None:
     if not ok:
         value = d.get(name, d)
         raise ValueError(f"bad policy card: {name} must be {what}, got {value!r:.80}")

@@ -107,6 +107,9 @@ def test_a_users_learner_registers(tmp_path, policy_data):
     np.testing.assert_array_equal(fn(p2, x[:2]), apply_linear(params, x[:2]))
     with pytest.raises(ValueError, match="already registered"):
         policies.register_policy_fn("linear", lambda p, f: f)
+    # an instance is not a class (found by the type check: it used to be accepted)
+    with pytest.raises(ValueError, match="dataclass class, got Linear"):
+        policies.register_type(params)
 
 
 def test_gp_policy_without_factor_predicts_the_same(trained, policy_data, tmp_path):

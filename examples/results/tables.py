@@ -45,8 +45,8 @@ def _paper() -> str:
     return report.headline_tables(_runs({s: f"paper/seed-{s}/results.json" for s in (0, 1, 2)}))
 
 
-def _sweep() -> str:
-    return report.breakdown_table(_load("sweep-demo/sweep.json"))
+def _sweep(folder: str = "sweep-demo") -> str:
+    return report.breakdown_table(_load(f"{folder}/sweep.json"))
 
 
 def _curve() -> str:
@@ -95,6 +95,7 @@ TABLES = {
     "demo": _demo,
     "paper": _paper,
     "sweep-demo": _sweep,
+    "sweep-paper": lambda: _sweep("sweep-paper"),
     "curve": _curve,
     "lunar": _lunar,
 }

@@ -464,7 +464,7 @@ def collect_partitions(
     Dc = sum(g[2] for g in groups)
     k_c = jax.random.fold_in(k_sc, 7919)  # the user-defined demonstrators' own stream
     scen_c = _scenarios(k_c, P, Dc, E, counts, track, *start) if Dc else None
-    demos, episodes, enough = _partitions_impl(
+    demos, ended_eps, enough = _partitions_impl(
         jax.random.split(k, P),
         scen,
         scen_c,
@@ -482,18 +482,20 @@ def collect_partitions(
         groups=tuple(groups),
         own_gate=own_gate,
     )
-    episodes = episodes.replace(mode_names=names)
-    short = ~np.asarray(enough).all(axis=0)  # per group: the built-in ones, each type
+    ended_eps = ended_eps.replace(mode_names=names)
+    short = np.logical_not(np.asarray(enough).all(axis=0)).reshape(
+        -1
+    )  # per group: the built-in ones, each type
     if short.any():
         labels = (["built-in"] if D else []) + [dm.mode for dm in demonstrators]
         ended = "; ".join(
             f"{name}: {v['crashed']:.0%} crashed, median {v['median_steps']:.0f} steps"
-            for name, v in episodes.summary().items()
+            for name, v in ended_eps.summary().items()
         )
         raise RuntimeError(
-            f"a {'/'.join(w for w, s_ in zip(labels, short, strict=True) if s_)} "
+            f"a {'/'.join(w for w, s_ in zip(labels, short.tolist(), strict=True) if s_)} "
             f"demonstrator ended its {E} episodes before driving {per_demonstrator} steps "
             f"({ended}): pass a larger episodes= or less execution noise"
         )
     demos = demos.replace(mode_names=names)
-    return (demos, episodes) if return_episodes else demos
+    return (demos, ended_eps) if return_episodes else demos

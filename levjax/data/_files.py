@@ -30,7 +30,12 @@ def save(path, demos: Demonstrations) -> Path:
     names = np.asarray(demos.mode_names, dtype=np.str_)
     return atomic_write(
         path,
-        lambda f: np.savez(f, schema_version=np.int64(SCHEMA_VERSION), mode_names=names, **arrays),
+        lambda f: np.savez(
+            f,
+            schema_version=np.int64(SCHEMA_VERSION),
+            mode_names=names,
+            **arrays,  # type: ignore[arg-type]  # numpy's stub: **kwds could be allow_pickle
+        ),
     )
 
 

@@ -235,8 +235,10 @@ def sweep_figures(result: dict, out) -> list[str]:
                 for ax, metric in zip(
                     axes[i, :2], ("max_collision", "lane_deviation"), strict=True
                 ):
-                    _band(ax, *curves(st, f, p, metric), POLICY_COLOURS.get(p), LABELS.get(p, p))
-            _band(axes[i, 2], *curves(st, f, None, "auc"), "k", "leverage AUC")
+                    shares, per = curves(st, f, p, metric)
+                    _band(ax, shares, per, POLICY_COLOURS.get(p), LABELS.get(p, p))
+            shares, per = curves(st, f, None, "auc")
+            _band(axes[i, 2], shares, per, "k", "leverage AUC")
             axes[i, 0].axhline(result["breakdown"], color="k", lw=0.6, ls=":")
             axes[i, 0].set_ylim(-0.03, 1.03)
             axes[i, 2].set_ylim(-0.03, 1.03)
@@ -285,7 +287,8 @@ def curve_figure(result: dict, out) -> list[str]:
     for i, f in enumerate(feats):
         for p in result["config"]["policies"]:
             for ax, metric in zip(axes[i], ("max_collision", "lane_deviation"), strict=True):
-                _band(ax, *curve_values(result, f, p, metric), POLICY_COLOURS.get(p), LABELS[p])
+                sizes, per = curve_values(result, f, p, metric)
+                _band(ax, sizes, per, POLICY_COLOURS.get(p), LABELS[p])
         axes[i, 0].set_ylim(-0.03, 1.03)
         axes[i, 0].set_ylabel(f"{f}\nmax collision ratio")
         axes[i, 1].set_ylabel("lane deviation (m)")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import platform
 import time
+from typing import Any
 
 import jax
 import numpy as np
@@ -100,7 +101,7 @@ def run(
     cache = Cache(out / "cache", enabled=not fresh)
     tracks = make_tracks(cfg.track_length)
     t_start = time.perf_counter()
-    results = {
+    results: dict[str, Any] = {
         "config": cfg.as_dict(),
         "seed": cfg.seed,
         "versions": versions(),
@@ -145,7 +146,8 @@ def run(
             if hit is None:
                 trained = train_policy(cfg, features, name, demos, lev, lev_key, cache, progress)
                 t1 = time.perf_counter()
-                hit = evaluate_stage(cfg, features, *trained[:2], tracks, num_inits(cfg, name))
+                fn, policy = trained[0], trained[1]
+                hit = evaluate_stage(cfg, features, fn, policy, tracks, num_inits(cfg, name))
                 hit["train_s"], hit["eval_s"] = trained[2], time.perf_counter() - t1
                 cache.save_json("eval", ekey, hit)
             if save and (trained is not None or not _saved(path, ekey)):

@@ -363,7 +363,7 @@ def curves(study: dict, features: str, policy: str | None, metric: str):
     learner ``policy``'s on its worst track, ``"lane_deviation"`` its mean over tracks;
     ``"auc"`` and ``"safe_crashed"`` the cell's own (``policy`` unused)."""
     n = len(study["counts"])
-    per = [[] for _ in range(n)]
+    per: list[list] = [[] for _ in range(n)]
     for cell in study["cells"]:
         f = cell["features"].get(features)
         if f is None:
@@ -384,7 +384,7 @@ def breakdown_points(result: dict) -> dict:
     within the study's shares), with the same point of every seed alone (``None`` for
     the seeds when some cell lacks a seed)."""
     thr = result["breakdown"]
-    out = {}
+    out: dict = {}
     for name, st in result["studies"].items():
         feats = sorted({f for c in st["cells"] for f in c["features"]})
         for f in feats:
@@ -518,7 +518,7 @@ def curve_values(result: dict, features: str, policy: str, metric: str):
     seeds' ``metric`` of ``policy`` (``"max_collision"`` / ``"mean_collision"``: the worst
     track's; ``"lane_deviation"``: the mean over tracks); empty where it was not trained."""
     sizes = result["sizes"]
-    per = [[] for _ in sizes]
+    per: list[list] = [[] for _ in sizes]
     for row in result["runs"]:
         sc = row["scores"].get(policy)
         if row["features"] != features or sc is None:
@@ -649,13 +649,13 @@ def headline_tables(runs: dict) -> str:
         for name, sc in res[0]["scores"][f].items():
             if "members" not in sc[TRACKS[0]]:
                 continue
-            per = []
+            members: list = []
             for r in res:
                 v = r["scores"][f][name]
                 m = np.max([np.max(v[t]["members"]["collision_ratio"], axis=1) for t in TRACKS], 0)
                 ens = max(max(v[t]["ensemble"]["collision_ratio"]) for t in TRACKS)
-                per.append((m.mean(), m.max(), ens, len(m)))
-            per = np.asarray(per)
+                members.append((m.mean(), m.max(), ens, len(m)))
+            per = np.asarray(members)
             rows.append(
                 [LABELS.get(name, name), _FEATURE_NAMES.get(f, f), int(per[0, 3]),
                  spread_text(per[:, 0]), spread_text(per[:, 1]), spread_text(per[:, 2])]

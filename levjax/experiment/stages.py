@@ -106,7 +106,7 @@ def stage_keys(cfg: Config) -> dict:
     reads from), so changing a :class:`Config` field recomputes the stages that depend
     on it and no others (tests/test_experiment.py changes every field in turn).
     """
-    keys = {}
+    keys: dict[tuple, str] = {}
     for f in cfg.feature_sets:
         keys["collect", f] = _collect_key(cfg, f)
         keys["leverage", f] = lev = _leverage_key(cfg, keys["collect", f])
@@ -131,7 +131,7 @@ def collect_stage(cfg: Config, features: str, tracks, cache: Cache, log):
     parts, ended = {}, {}
     cells = list(dict.fromkeys(plan))  # first-appearance order
     for i, name in enumerate(progress_bar(cells, desc=f"collect {features}", enabled=log)):
-        parts[name], episodes = data.collect_partitions(
+        parts[name], episodes = data.collect_partitions(  # type: ignore[misc]  # a pair
             jax.random.fold_in(k, i),
             plan.count(name),
             tracks[name],

@@ -342,7 +342,7 @@ def run_curve(
     }
     t_start = time.perf_counter()
     jobs = [(s, f, n) for s in seeds for f in cfg.feature_sets for n in sizes]
-    data_of = {}
+    data_of: dict = {}
     for s, f, n in progress_bar(jobs, desc="curve", enabled=progress):
         c = dataclasses.replace(cfg, seed=s, gp_partitions=P, dnn_partitions=P)
         if (s, f) not in data_of:

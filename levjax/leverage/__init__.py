@@ -40,6 +40,8 @@ what a leverage can see).
 
 from __future__ import annotations
 
+import dataclasses
+
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -107,6 +109,13 @@ class LeverageResult:
     num_moves: jax.Array | None = None
 
 
+def _result(out) -> LeverageResult:
+    """The :class:`LeverageResult` of an exact ascent's outputs (one group moves per
+    iteration, so ``num_moves`` is ``num_iters``)."""
+    gamma, gpt, lml, hist, iters, done, params = out
+    return LeverageResult(gamma, gpt, lml, hist, iters, done, params, num_moves=iters)
+
+
 def canonical_leverages(gamma, counts):
     r"""The convention that fixes what the likelihood cannot: the consensus at ``+1``.
 
@@ -164,7 +173,9 @@ def _canonical_result(res: LeverageResult, g) -> LeverageResult:
     gamma = canonical_leverages(res.gamma, counts).astype(res.gamma.dtype)
     per_point = jnp.take_along_axis(gamma, jnp.asarray(np.maximum(g, 0)), axis=-1)
     gpt = jnp.where(jnp.asarray(g) >= 0, per_point, jnp.ones((), gamma.dtype))
-    return res.replace(gamma=gamma, gamma_per_point=gpt.astype(res.gamma_per_point.dtype))
+    return dataclasses.replace(
+        res, gamma=gamma, gamma_per_point=gpt.astype(res.gamma_per_point.dtype)
+    )
 
 
 def _resolve_params(params, x, y, d):
@@ -321,7 +332,7 @@ def optimize(
         options=options,
         fit_steps=fit,
     )
-    return _canonical_result(LeverageResult(*out, num_moves=out[4]), g)
+    return _canonical_result(_result(out), g)
 
 
 def _slot_args(x, y, g, index, mmask, grid):
@@ -468,4 +479,4 @@ def optimize_partitions(
         out = jax.tree_util.tree_map(lambda a: a[:P], out)
     else:
         out = _batched_impl(shared, *arrays, **static)
-    return _canonical_result(LeverageResult(*out, num_moves=out[4]), garr)
+    return _canonical_result(_result(out), garr)
