@@ -97,14 +97,6 @@ class MLPPolicy:
     hidden: tuple = flax.struct.field(pytree_node=False, default=(256, 256))
     heads: int = flax.struct.field(pytree_node=False, default=1)
 
-    @property
-    def x_mean(self):
-        return self.scaler.mean
-
-    @property
-    def x_std(self):
-        return self.scaler.std
-
 
 def apply_mlp(policy: MLPPolicy, x, key=None, step=None):
     """The policy's action for raw inputs ``x`` ``(..., d)`` -> ``(..., p)`` (the
@@ -112,7 +104,7 @@ def apply_mlp(policy: MLPPolicy, x, key=None, step=None):
     (``key`` and ``step`` are accepted and ignored)."""
     z = policy.scaler(x)
     out = MLP(tuple(policy.hidden), _out_dim(policy.params)).apply(
-        {"params": policy.params}, z.astype(policy.x_mean.dtype)
+        {"params": policy.params}, z.astype(policy.scaler.mean.dtype)
     )
     # the policy is the last head (the only one, or the γ = +1 head of objective="heads")
     return out[..., -(out.shape[-1] // policy.heads) :]
@@ -618,8 +610,8 @@ def save(path, policy: MLPPolicy) -> Path:
         "format": FORMAT,
         "hidden": list(policy.hidden),
         "heads": int(policy.heads),
-        "x_mean": np.asarray(policy.x_mean),
-        "x_std": np.asarray(policy.x_std),
+        "x_mean": np.asarray(policy.scaler.mean),
+        "x_std": np.asarray(policy.scaler.std),
         "params": jax.tree_util.tree_map(
             np.asarray, flax.serialization.to_state_dict(policy.params)
         ),

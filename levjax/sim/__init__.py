@@ -21,7 +21,6 @@ from levjax.sim.drivers import (
 from levjax.sim.env import (
     DEFAULT_PARAMS,
     FEATURE_CONVENTIONS,
-    FEATURE_KINDS,
     FEATURE_NAMES,
     FEATURE_SETS,
     Scenario,
@@ -56,7 +55,6 @@ __all__ = [
     "DEFAULT_PARAMS",
     "DriverParams",
     "FEATURE_CONVENTIONS",
-    "FEATURE_KINDS",
     "FEATURE_NAMES",
     "FEATURE_SETS",
     "INEXPERIENCED",

@@ -47,7 +47,6 @@ from levjax.sim.track import (
 __all__ = [
     "DEFAULT_PARAMS",
     "FEATURE_CONVENTIONS",
-    "FEATURE_KINDS",
     "FEATURE_NAMES",
     "FEATURE_SETS",
     "Scenario",
@@ -67,8 +66,6 @@ __all__ = [
 ]
 
 FEATURE_SETS = {"front": 4, "front_back": 7}
-#: Deprecated name of :data:`FEATURE_SETS`.
-FEATURE_KINDS = FEATURE_SETS
 
 #: The features of each set, in the order :func:`features` returns them.
 FEATURE_NAMES = {
