@@ -157,6 +157,11 @@ def test_closed_form_lml_gradient_equals_autodiff_through_the_cholesky(data):
         scale = 1e-10 * abs(float(v2))
         for a, b in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g2), strict=True):
             np.testing.assert_allclose(a, b, atol=scale)
+        # forward mode uses the same rule: a directional derivative = <gradient, direction>
+        ones = jax.tree_util.tree_map(jnp.ones_like, raw)
+        _, fwd = jax.jvp(closed, (raw,), (ones,))
+        total = sum(float(jnp.sum(v)) for v in jax.tree_util.tree_leaves(g2))
+        np.testing.assert_allclose(fwd, total, atol=scale * 4)
 
 
 def test_posterior_pytree_roundtrip(data, params):

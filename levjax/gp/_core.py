@@ -76,10 +76,10 @@ def masked_lml(params, x, y2, gamma, jitter, mask=None):
     return gram_lml(noisy_gram(params, x, gamma, jitter, mask), y2, num)
 
 
-@jax.custom_vjp
+@jax.custom_jvp
 def gram_lml(k, y2, num_points=None):
     r"""The LML of outputs ``y2`` ``(n, p)`` under the Gram matrix ``k`` (``-inf`` if ``k``
-    does not factorise), with the closed-form reverse-mode gradient
+    does not factorise), with its closed-form derivative
 
     .. math::
 
@@ -87,10 +87,12 @@ def gram_lml(k, y2, num_points=None):
         - p\,K^{-1}\big), \qquad \frac{\partial \mathrm{LML}}{\partial Y} = -\alpha,
         \qquad \alpha = K^{-1} Y
 
-    (Rasmussen & Williams eq. 5.9): one Cholesky and one inverse from it per gradient,
-    where differentiating the factorisation itself costs several triangular solves
-    against ``n x n`` right-hand sides (measured: 4x slower at ``n = 500``). Any
-    ``K(θ)`` upstream is then differentiated by JAX as usual.
+    (Rasmussen & Williams eq. 5.9) as a custom JVP rule, so forward mode (``jax.jvp``,
+    ``jacfwd``) and reverse mode (``jax.grad``, by transposing it) both use it: one
+    Cholesky and one inverse from it, where differentiating the factorisation itself
+    costs several triangular solves against ``n x n`` right-hand sides (1.6x slower at
+    ``n = 1,000-2,000``, ``benchmarks/gp_lml.py``). Any ``K(θ)`` upstream is then
+    differentiated by JAX as usual.
 
     Examples:
         >>> import jax, jax.numpy as jnp
@@ -106,24 +108,17 @@ def gram_lml(k, y2, num_points=None):
     return lml_from_chol(chol, linalg.chol_ok(chol), y2, num_points)[0]
 
 
-def _gram_lml_fwd(k, y2, num_points=None):
+@gram_lml.defjvp
+def _gram_lml_jvp(primals, tangents):
+    k, y2, num_points = primals
+    dk, dy = tangents[0], tangents[1]  # num_points counts points: no derivative
     chol = linalg.cholesky(k)
     lml, alpha = lml_from_chol(chol, linalg.chol_ok(chol), y2, num_points)
-    return lml, (chol, alpha, num_points)
-
-
-def _gram_lml_bwd(res, g):
-    chol, alpha, num_points = res
-    p = alpha.shape[1]
     # K⁻¹ by two LAPACK triangular solves: measured 10x faster at n = 500 than
     # linalg.cho_inverse's block recursion in the same program as the factorisation
     kinv = linalg.cho_solve(chol, jnp.eye(chol.shape[0], dtype=chol.dtype))
-    dk = 0.5 * g * (alpha @ alpha.T - p * kinv)
-    dnum = None if num_points is None else jnp.zeros_like(num_points)
-    return dk, -g * alpha, dnum
-
-
-gram_lml.defvjp(_gram_lml_fwd, _gram_lml_bwd)
+    w = 0.5 * (alpha @ alpha.T - alpha.shape[1] * kinv)
+    return lml, jnp.sum(w * dk) - jnp.sum(alpha * dy)
 
 
 @jax.jit
