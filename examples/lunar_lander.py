@@ -53,7 +53,7 @@ LEARNERS = (
 )
 LABELS = {
     "bc_oracle": "BC on the good ones (oracle: labels)",
-    "bc_threshold": "BC on γ ≥ 0.75",
+    "bc_threshold": "BC on the demonstrators with γ ≥ 0.75",
     "weighted_bc": "BC weighted by max(γ, 0)",
     "bc": "BC on the mixture",
     "leveraged_dnn": "Leveraged DNN (eq. 10)",
@@ -346,6 +346,7 @@ def main(argv=None) -> int:
         "episodes": args.episodes,
         "per_demonstrator": args.per_demonstrator,
         "network": {k: list(v) if isinstance(v, tuple) else v for k, v in NET.items()},
+        "labels": LABELS,  # what the tables call each learner (examples/results/tables.py)
         "cells": [],
     }
     for s in args.seeds:

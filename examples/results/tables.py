@@ -67,21 +67,11 @@ def _lunar() -> str:
     cells = result["cells"]
     shares = sorted({c["bad_share"] for c in cells})
     names = list(cells[0]["scores"])
-    labels = {
-        "bc_oracle": "BC on the good ones (oracle: labels)",
-        "bc_threshold": "BC on the demonstrators with γ ≥ 0.75",
-        "weighted_bc": "BC weighted by max(γ, 0)",
-        "bc": "BC on the mixture",
-        "leveraged_dnn": "Leveraged DNN (eq. 10)",
-        "leveraged_dnn_heads": "Leveraged DNN (two heads)",
-        "leveraged_gp": "Leveraged GP",
-        "ileed": "ILEED (ids, no labels)",
-        "dwbc_oracle": "DWBC (oracle: labels)",
-    }
+    labels = result["labels"]  # written by examples/lunar_lander.py
     head = " | ".join(f"solved, {s:.0%} bad" for s in shares)
     lines = [f"| learner | {head} |", "|---|" + "---|" * len(shares)]
     rows = [("leverage AUC, good vs the rest", lambda c: c["auc_good_vs_rest"])]
-    rows += [(labels.get(n, n), lambda c, n=n: c["scores"][n]["solved"]) for n in names]
+    rows += [(labels[n], lambda c, n=n: c["scores"][n]["solved"]) for n in names]
     for label, get in rows:
         per = [[get(c) for c in cells if c["bad_share"] == s] for s in shares]
         lines.append(f"| {label} | " + " | ".join(report.spread_text(v) for v in per) + " |")
