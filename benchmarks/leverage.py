@@ -35,13 +35,13 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 sys.path.insert(0, os.path.dirname(__file__))
 from _util import limited, table, timeit  # noqa: E402
 
 from levjax import gp  # noqa: E402
 from levjax import leverage as lv  # noqa: E402
-from levjax.leverage import _naive, _problem  # noqa: E402
 
 
 def demonstrations(seed, G, m, d=4):
@@ -212,10 +212,20 @@ def per_datum_row(rows, params, n_datum, K, quick, blas):
     # The naive table is a sequential lax.map over G*K entries: time the first rows.
     sub = 20 if quick else 10
     xs, ys = jnp.asarray(xd), jnp.asarray(yd)
-    index, mmask = _problem._slots(gd, n_datum)
-    prob = _problem._problem(params, xs, ys, jnp.asarray(mmask), gp.default_jitter(jnp.float64))
     cand = jnp.broadcast_to(jnp.linspace(-1, 1, K), (n_datum, K))
-    naive_rows = jax.jit(lambda c: _naive._naive_table(prob, jnp.ones(n_datum), c))
+
+    @jax.jit
+    def naive_rows(c):
+        """Row r, entry k: the LML with datum r's leverage set to ``c[r, k]``, one
+        ``gp.log_marginal_likelihood`` (one n x n Cholesky) each, mapped sequentially."""
+        rows, k = jnp.repeat(jnp.arange(c.shape[0]), K), c.reshape(-1)
+
+        def one(rv):
+            gamma = jnp.ones(n_datum).at[rv[0]].set(rv[1])
+            return gp.log_marginal_likelihood(params, xs, ys, gamma)
+
+        return lax.map(one, (rows, k)).reshape(c.shape)
+
     _, t_naive_sub = first_and_rest(naive_rows, cand[:sub])
     t_naive_d = t_naive_sub * n_datum / sub
     np.testing.assert_allclose(block_d()[:sub], naive_rows(cand[:sub]), rtol=1e-8)

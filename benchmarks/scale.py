@@ -45,7 +45,7 @@ PER_PARTITION = 2000
 def collect(n, seed=0):
     """``(P, 2000, 7)`` demonstrations, ``P = n / 2000``, collected in batches."""
     from levjax import data
-    from levjax.experiment import config_for, stages
+    from levjax.experiment import TRACKS, config_for, keys, stages
 
     cfg = config_for("paper", seed=seed)
     tracks = stages.make_tracks(cfg.track_length)
@@ -55,7 +55,7 @@ def collect(n, seed=0):
     batch = 50
     for i, start in enumerate(range(0, P, batch)):
         size = min(batch, P - start)
-        track = tracks[stages.TRACKS[i % 2]]
+        track = tracks[TRACKS[i % 2]]
         part = data.collect_partitions(
             jax.random.fold_in(key, i),
             size,
@@ -63,7 +63,7 @@ def collect(n, seed=0):
             MIX,
             per_demonstrator=100,
             features="front_back",
-            **stages.collect_options(cfg),
+            **keys.collect_options(cfg),
         )
         out.append(jax.tree_util.tree_map(np.asarray, part))
     cat = [np.concatenate([getattr(o, f) for o in out]) for f in ("x", "y", "demonstrator", "mode")]

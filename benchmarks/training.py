@@ -105,7 +105,7 @@ RECIPES = {
 def simulated_data():
     """Paper-scale 7-d demonstrations: ``(x, y, gamma, held_out)`` (float32)."""
     from levjax import data, sim
-    from levjax.experiment import config_for, stages
+    from levjax.experiment import config_for, keys
 
     cfg = config_for("paper")
     demos = data.collect_partitions(
@@ -115,7 +115,7 @@ def simulated_data():
         dict(cfg.mix),
         per_demonstrator=cfg.per_demonstrator,
         features="front_back",
-        **stages.collect_options(cfg),
+        **keys.collect_options(cfg),
     )
     mode = np.asarray(demos.mode).reshape(-1)
     gamma = np.select([mode == sim.SAFE, mode == sim.INEXPERIENCED], [1.0, 0.5], -1.0)
@@ -201,7 +201,7 @@ def training_rows(epochs, baseline_epochs, peak):
                 f"{per_epoch_b / per_epoch:.2f}",
                 f"{rate:.0f}",
                 f"{rate / peak:.2f}",
-                f"{hist[0]:.3g} -> {hist[-1]:.3g}",
+                f"{hist.loss[0]:.3g} -> {hist.loss[-1]:.3g}",
             ]
         )
     return rows

@@ -32,8 +32,7 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-from levjax import baselines, data, experiment, gp, leverage, preprocessing, selection  # noqa: E402
-from levjax._io import progress  # noqa: E402
+from levjax import baselines, data, experiment, gp, leverage, preprocessing, recipes, selection  # noqa: E402
 
 MIX = {"safe": 14, "inexperienced": 3, "aggressive": 3}
 
@@ -56,6 +55,15 @@ CONDITIONS = {
         "cv",
     ),
 }
+
+
+def progress(items, *, desc: str, enabled: bool):
+    """A tqdm bar over ``items`` when ``enabled`` and tqdm (the ``progress`` extra) is there."""
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:
+        return items
+    return tqdm(items, desc=desc, leave=False, disable=not enabled)
 
 
 def collection(**overrides) -> dict:
@@ -90,12 +98,12 @@ def leverages(z, y, groups, modes, rule, grid=None):
     """Per-mode summary of the leverages under ``rule``; also the rule's choice."""
     yc = y - y.reshape(-1, 2).mean(0)
     if rule == "fit_raw":  # the first round's recipe with the fitted lengthscales (x 1)
-        params, _, best = experiment.leverage_hyperparameters(
+        params, _, best = recipes.leverage_hyperparameters(
             z[0], y[0], groups[0], rule="fit", max_points=1000, steps=200
         )
         yc = y
     else:
-        params, _, best = experiment.leverage_hyperparameters(
+        params, _, best = recipes.leverage_hyperparameters(
             z[0], yc[0], groups[0], rule=rule, max_points=1000, steps=200
         )
     res = leverage.optimize_partitions(params, z, yc, groups, num_groups=20)

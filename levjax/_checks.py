@@ -25,6 +25,7 @@ __all__ = [
     "is_concrete",
     "stack_size",
     "training_data",
+    "training_xy",
     "TrainingData",
 ]
 
@@ -165,3 +166,10 @@ def training_data(x, y=None, gamma=None, *, lead: int = 0, vectors: bool = False
         gamma = gamma.astype(dtype)
         check_leverage("gamma", gamma)
     return TrainingData(x, y, gamma, vector_output)
+
+
+def training_xy(x, y, *, lead: int = 0):
+    """``x``, ``y`` of a grouped problem validated and converted: :func:`training_data`
+    with ``vectors=True`` (a 1-d ``x`` or ``y`` is one column), without leverages."""
+    x, y, _, _ = training_data(x, y, lead=lead, vectors=True)
+    return x, y

@@ -1,12 +1,13 @@
-"""The epoch loop every network learner shares (:func:`levjax.nn.train`,
-:mod:`levjax.expertise`)."""
+"""What every network learner shares (:func:`levjax.nn.train`, :mod:`levjax.expertise`):
+the epoch loop, the optimiser, a batch of PRNG keys."""
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import optax
 
-__all__ = ["scan_epochs"]
+__all__ = ["key_batch", "make_optimizer", "scan_epochs"]
 
 
 def scan_epochs(update, carry, data, *, epochs: int, batch_size: int | None):
@@ -38,3 +39,20 @@ def scan_epochs(update, carry, data, *, epochs: int, batch_size: int | None):
         return (params, state, key), jnp.mean(losses)
 
     return jax.lax.scan(epoch, carry, None, length=epochs)
+
+
+def make_optimizer(lr, schedule: str, total_steps: int):
+    """Adam at ``lr``, constant or (``schedule="cosine"``) decayed to 0 over ``total_steps``."""
+    if schedule == "cosine":
+        return optax.adam(optax.cosine_decay_schedule(lr, total_steps))
+    return optax.adam(lr)
+
+
+def key_batch(key):
+    """``(keys (S, ...), batched)``: accepts one PRNG key or a batch of them."""
+    key = jnp.asarray(key) if not isinstance(key, jax.Array) else key
+    typed = jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
+    single = key.ndim == (0 if typed else 1)
+    if not typed and (key.ndim not in (1, 2) or key.shape[-1] != 2):
+        raise ValueError(f"key must be a PRNG key or a batch of keys, got shape {key.shape}")
+    return (key[None] if single else key), not single

@@ -45,7 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from levjax import _checks, gp, leverage, linalg
-from levjax.leverage._problem import _prepare_xy, _slots, _to_slots, _validate_groups
+from levjax._groups import slot_layout, to_slots, validate_groups
 
 __all__ = [
     "DEFAULT_LENGTHSCALE_SCALES",
@@ -127,9 +127,9 @@ def _grid_scores(base, a, b, xs, ys, mmask, jitter, *, G, m, aggregate):
 
 
 def _prepared(x, y, groups, num_groups):
-    x, y = _prepare_xy(x, y)
-    g, G = _validate_groups(groups, x.shape[0], num_groups, allow_padding=False)
-    index, mmask = _slots(g, G)
+    x, y = _checks.training_xy(x, y)
+    g, G = validate_groups(groups, x.shape[0], num_groups, allow_padding=False)
+    index, mmask = slot_layout(g, G)
     return x, y, g, G, index, mmask
 
 
@@ -166,8 +166,8 @@ def group_cv_scores(params: gp.GPParams, x, y, groups, gamma=None, *, num_groups
     jit = gp.resolve_jitter(jitter, x.dtype)
     total, count, _ = _cv_core(
         params.astype(x.dtype),
-        _to_slots(x, index),
-        _to_slots(y, index),
+        to_slots(x, index),
+        to_slots(y, index),
         jnp.asarray(mmask),
         gam,
         jit,
@@ -232,7 +232,7 @@ def select_hyperparameters(
     gp.check_params(base, x.shape[1])
     base = base.astype(x.dtype)
     jit = gp.resolve_jitter(jitter, x.dtype)
-    xs, ys, mm = _to_slots(x, index), _to_slots(y, index), jnp.asarray(mmask)
+    xs, ys, mm = to_slots(x, index), to_slots(y, index), jnp.asarray(mmask)
     aa, bb = np.meshgrid(a_s, b_s, indexing="ij")
     scores = np.asarray(
         _grid_scores(

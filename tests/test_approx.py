@@ -6,10 +6,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from levjax import approx, gp, kernels
+from levjax import _groups, approx, gp, kernels
 from levjax import leverage as lv
-from levjax.approx._blr import _lml_from_stats, _stats
-from levjax.leverage import _blocks, _features, _problem
+from levjax._blr import feature_stats, lml_from_stats
+from levjax.leverage import _blocks, _features
 
 PARAMS = gp.GPParams.create(1.0, 0.9, 0.2, dtype=jnp.float64)
 
@@ -101,21 +101,21 @@ def test_group_table_equals_dense_lml_of_every_candidate(equal):
     """Identity: the Woodbury leave-group-out table == one dense LML per entry."""
     G = 5
     x, y, groups = problem(2, G=G, equal=equal)
-    index, mm = _problem._slots(groups, G)
-    xs, ys = _problem._to_slots(jnp.asarray(x), index), _problem._to_slots(jnp.asarray(y), index)
+    index, mm = _groups.slot_layout(groups, G)
+    xs, ys = _groups.to_slots(jnp.asarray(x), index), _groups.to_slots(jnp.asarray(y), index)
     mm = jnp.asarray(mm)
     gg = jnp.asarray(np.random.default_rng(5).uniform(-1, 1, G))
     om = approx.frequencies(RF, 2, jnp.float64)
     nv = gp.noise_variance(PARAMS, gp.default_jitter(jnp.float64))
     u = kernels.leverage_factor(jnp.repeat(gg, mm.shape[1]))
     phi = approx.feature_map(PARAMS, om, xs) * mm.reshape(-1, 1)
-    st = _stats(lambda f: f, phi, ys, u[:, 0], u[:, 1], mm.reshape(-1), 16)
-    lml, chol, _ = _lml_from_stats(st, nv)
+    st = feature_stats(lambda f: f, phi, ys, u[:, 0], u[:, 1], mm.reshape(-1), 16)
+    lml, chol, _ = lml_from_stats(st, nv)
     np.testing.assert_allclose(lml, dense_lml(PARAMS, RF, x, y, np.asarray(gg)[groups]), rtol=1e-10)
-    proj = _features._projections(chol, st.psy, nv)
-    pre = _features._chunk_pre(phi, proj, nv, lml, ys, mm, gg)
+    proj = _features.projections(chol, st.psy, nv)
+    pre = _features.chunk_pre(phi, proj, nv, lml, ys, mm, gg)
     cand = jnp.linspace(-1, 1, 5)
-    table = _blocks._block_candidates(pre, jnp.broadcast_to(cand, (G, 5)), mm)
+    table = _blocks.block_candidates(pre, jnp.broadcast_to(cand, (G, 5)), mm)
     ref = [
         [dense_lml(PARAMS, RF, x, y, np.asarray(gg.at[g].set(v))[groups]) for v in cand]
         for g in range(G)
@@ -198,6 +198,10 @@ def test_bad_inputs_name_the_argument():
         approx.predict(post, np.zeros((3, 5)))
     with pytest.raises(ValueError, match="groups"):
         lv.optimize(PARAMS, x, y, groups[:-1], approx=RF)
+    # exact-ascent options the random-feature ascent cannot use are refused, not ignored
+    for option in ({"method": "naive"}, {"refresh_every": 5}):
+        with pytest.raises(ValueError, match=f"{next(iter(option))}.*do not apply with approx"):
+            lv.optimize(PARAMS, x, y, groups, approx=RF, **option)
 
 
 def test_recipe_estimates_all_partitions_in_one_model():
@@ -230,7 +234,8 @@ def test_the_streamed_qr_factor_is_the_precision_cholesky():
     the normal-equation precision, checked in float64 where both are accurate."""
     from functools import partial
 
-    from levjax.approx import _blr, feature_map, frequencies
+    from levjax import _blr
+    from levjax.approx import feature_map, frequencies
     from levjax.kernels import leverage_factor
 
     rng = np.random.default_rng(4)
@@ -242,8 +247,8 @@ def test_the_streamed_qr_factor_is_the_precision_cholesky():
     feat = partial(feature_map, params, frequencies(rf, 2, jnp.float64))
     mask = jnp.ones(50, bool)
     nv = gp.noise_variance(params, 1e-10)
-    st = _blr._stats(feat, x, y2, u[:, 0], u[:, 1], mask, 16)
-    lam = _blr._precision(st, nv)
-    chol = _blr._qr_factor(feat, x, u[:, 0], u[:, 1], mask, nv, 16)  # 4 chunks, padded
+    st = _blr.feature_stats(feat, x, y2, u[:, 0], u[:, 1], mask, 16)
+    lam = _blr.weight_precision(st, nv)
+    chol = _blr.qr_factor(feat, x, u[:, 0], u[:, 1], mask, nv, 16)  # 4 chunks, padded
     np.testing.assert_allclose(chol @ chol.T, lam, rtol=1e-10, atol=1e-10 * float(lam.max()))
     np.testing.assert_allclose(chol, jnp.linalg.cholesky(lam), rtol=1e-8, atol=1e-10)

@@ -65,4 +65,9 @@ def test_docstring_examples(name):
 
 
 def test_the_main_modules_have_examples():
-    assert MUST_HAVE <= set(MODULES), sorted(MUST_HAVE - set(MODULES))
+    """Each of :data:`MUST_HAVE` (a module, or a package whose modules hold the code)."""
+
+    def covered(name):
+        return any(m == name or m.startswith(name + ".") for m in MODULES)
+
+    assert [m for m in sorted(MUST_HAVE) if not covered(m)] == []

@@ -80,7 +80,7 @@ def test_pipeline_writes_every_output(first_run):
     assert "How the collection episodes ended" in report
     # every network policy: K = 2 initialisations, the scores the first one's, and the
     # ensemble of both
-    nets = {n for n in experiment.POLICIES if experiment.stages.num_inits(TINY, n) == 2}
+    nets = {n for n in experiment.POLICIES if experiment.keys.num_inits(TINY, n) == 2}
     assert {"leveraged_dnn", "bc", "ileed", "dwbc_oracle"} <= nets
     assert "knn" not in nets and "leveraged_gp" not in nets
     for name, sc in on_disk["scores"]["front"].items():
@@ -230,7 +230,7 @@ def test_second_run_reuses_cache(first_run):
     third = experiment.run(changed, out, progress=False, plots=False)
     stages = [h.split("-")[0] for h in third["cache_hits"]]
     assert stages.count("eval") == 0 and "demos" in stages and "leverage" in stages
-    nets = [n for n in TINY.policies if experiment.stages.num_inits(TINY, n) == 2]
+    nets = [n for n in TINY.policies if experiment.keys.num_inits(TINY, n) == 2]
     assert stages.count("policy") == len(nets)  # every network, none retrained
     assert len(third["scores"]["front"]["knn"]["straight"]["run_deviation"][0]) == 3
 
@@ -574,16 +574,16 @@ def _key_changes():
 
 
 def test_every_config_field_changes_exactly_the_stages_that_read_it():
-    from levjax.experiment import stages
+    from levjax.experiment import keys
 
     base = experiment.config_for("paper")
     changes = _key_changes()
     assert set(changes) == {f.name for f in dataclasses.fields(base)}, "a field has no case"
-    before = stages.stage_keys(base)
+    before = keys.stage_keys(base)
     assert len(set(before.values())) == len(before)  # no two stages share a key
     for field, (value, touched) in changes.items():
         assert getattr(base, field) != value, field
-        after = stages.stage_keys(dataclasses.replace(base, **{field: value}))
+        after = keys.stage_keys(dataclasses.replace(base, **{field: value}))
         common = set(before) & set(after)
         assert common, field
         changed = {k for k in common if before[k] != after[k]}
@@ -710,7 +710,7 @@ def test_learning_curve_cells_are_the_pipelines_at_equal_size(first_run, tmp_pat
         for t in experiment.TRACKS:
             cr = res["scores"]["front"][p][t]["collision_ratio"]
             assert rows[200]["scores"][p][t]["max_collision"] == max(cr), (p, t)
-    sizes, per = experiment.report.curve_values(cu, "front", "leveraged_gp", "lane_deviation")
+    sizes, per = experiment.tables.curve_values(cu, "front", "leveraged_gp", "lane_deviation")
     assert sizes == [100, 200] and len(per[0]) == 1 and per[1] == []
     assert "| 4-d | Leveraged GP | " in (tmp_path / "curve.md").read_text()
     with pytest.raises(ValueError, match="multiples of the partition's 100"):

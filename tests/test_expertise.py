@@ -37,7 +37,7 @@ def test_ileed_recovers_planted_expertise(ileed_fit):
         assert e[s, :3].min() > e[s, 3] + 0.3, e[s]
     # its policy learned the good demonstrators' heading, not the noise
     pol = jax.tree_util.tree_map(lambda a: a[0], res.policy)
-    out = np.asarray(baselines.nn.apply_mlp(pol, x))
+    out = np.asarray(nn.apply_mlp(pol, x))
     err = np.abs(np.arctan2(out[:, 1], out[:, 0]) - good)
     assert np.median(err) < 0.05
 
@@ -67,7 +67,7 @@ def test_dwbc_discriminator_separates_expert_from_noise():
         assert d[s, g == 0].mean() > d[s, g == 3].mean() + 0.2
         assert d[s, (g == 1) | (g == 2)].mean() > d[s, g == 3].mean() + 0.2
     pol = jax.tree_util.tree_map(lambda a: a[0], res.policy)
-    out = np.asarray(baselines.nn.apply_mlp(pol, x))
+    out = np.asarray(nn.apply_mlp(pol, x))
     assert np.median(np.abs(np.arctan2(out[:, 1], out[:, 0]) - good)) < 0.05
 
 

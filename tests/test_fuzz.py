@@ -240,7 +240,7 @@ def test_fuzz_covers_every_loader():
     assert covered == {
         "levjax.data._files.load",
         "levjax.data._files.load_table",
-        "levjax.policies.load",
-        "levjax.nn.load",
+        "levjax.policies._files.load",
+        "levjax.nn._files.load",
     }
     assert jax.config.jax_enable_x64  # the suite's setting (the loaders do not need it)

@@ -20,10 +20,19 @@ MODULES = {module_name(p): p for p in sorted(ROOT.rglob("*.py"))}
 
 
 def imports_of(name: str) -> set[str]:
-    """levjax modules that ``name`` imports at its top level or inside functions."""
+    """levjax modules that ``name`` imports at its top level or inside functions (not
+    those under ``if TYPE_CHECKING:``, which never run)."""
     tree = ast.parse(MODULES[name].read_text())
+    typing_only = {
+        id(n)
+        for node in ast.walk(tree)
+        if isinstance(node, ast.If) and getattr(node.test, "id", None) == "TYPE_CHECKING"
+        for n in ast.walk(node)
+    }
     out = set()
     for node in ast.walk(tree):
+        if id(node) in typing_only:
+            continue
         if isinstance(node, ast.Import):
             out |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
@@ -56,8 +65,18 @@ def find_cycle(graph: dict) -> list | None:
 #: The layer order (levjax/__init__.py, docs/design.md): a package imports only packages
 #: of lower layers and its own modules, never one of its own layer or above.
 LAYERS = (
-    ("_checks", "_fusion", "_io", "_sharding", "_train", "kernels", "linalg", "preprocessing"),
-    ("gp",),
+    (
+        "_checks",
+        "_fusion",
+        "_groups",
+        "_io",
+        "_sharding",
+        "_train",
+        "kernels",
+        "linalg",
+        "preprocessing",
+    ),
+    ("_blr", "gp"),
     ("approx",),
     ("leverage",),
     ("selection",),
@@ -168,3 +187,79 @@ def test_figures_import_no_learner():
     assert "levjax.experiment.figures" in loaded
     for heavy in ("levjax.leverage", "levjax.nn", "levjax.gp", "levjax.baselines"):
         assert heavy not in loaded, loaded
+
+
+SCRIPTS = sorted(
+    p
+    for d in ("benchmarks", "examples")
+    for p in (ROOT.parent / d).rglob("*.py")
+    if "results" not in p.parts
+)
+
+
+def private_crossings(path: Path, module: str | None) -> list[str]:
+    """The ways ``path`` reaches behind another module's back: an underscore name
+    imported from a levjax module or read off one (``gp._x``), and a private module
+    (``levjax.pkg._m``) imported from outside ``levjax.pkg`` (by a script: any private
+    module). ``module`` is the file's own module name (None for a script)."""
+    tree = ast.parse(path.read_text())
+    own_pkg = None if module is None else module.split(".")[:2]
+    bad, bound = [], set()
+
+    def private_module(name: str) -> bool:
+        parts = name.split(".")
+        hidden = [i for i, p in enumerate(parts) if p.startswith("_") and not p.startswith("__")]
+        if not hidden:
+            return False
+        if module is None:
+            return True
+        return parts[: hidden[0]] != own_pkg[: hidden[0]]
+
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("levjax"):
+            for a in node.names:
+                full = f"{node.module}.{a.name}"
+                if a.name.startswith("_") and not a.name.startswith("__"):
+                    if full not in MODULES:
+                        bad.append(f"{node.lineno}: imports {a.name} from {node.module}")
+                        continue
+                if private_module(full if full in MODULES else node.module):
+                    bad.append(f"{node.lineno}: imports the private module of {full}")
+                bound.add(a.asname or a.name)
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name.startswith("levjax"):
+                    if private_module(a.name):
+                        bad.append(f"{node.lineno}: imports the private module {a.name}")
+                    bound.add(a.asname or a.name.split(".")[0])
+    for node in ast.walk(tree):
+        if (
+            isinstance(node, ast.Attribute)
+            and isinstance(node.value, ast.Name)
+            and node.value.id in bound
+            and node.attr.startswith("_")
+            and not node.attr.startswith("__")
+        ):
+            bad.append(f"{node.lineno}: reads {node.value.id}.{node.attr}")
+    return bad
+
+
+def test_no_module_reaches_into_another_modules_private_names():
+    found = {m: private_crossings(p, m) for m, p in MODULES.items()}
+    found |= {str(p.relative_to(ROOT.parent)): private_crossings(p, None) for p in SCRIPTS}
+    assert {k: v for k, v in found.items() if v} == {}
+
+
+def test_private_boundary_check_finds_planted_crossings(tmp_path):
+    planted = tmp_path / "planted.py"
+    planted.write_text(
+        "from levjax.gp._core import lml_jit\n"  # another package's private module
+        "from levjax.leverage import _blocks\n"  # the same, as a module
+        "from levjax.nn import _model\n"  # the same, from a script's point of view
+        "from levjax import gp\n"
+        "gp._something\n"  # an underscore attribute of a levjax module
+    )
+    as_leverage = private_crossings(planted, "levjax.leverage.anything")
+    assert [line.split(":")[0] for line in as_leverage] == ["1", "3", "5"]
+    assert len(private_crossings(planted, None)) == 4
+    assert private_crossings(planted, "levjax.gp.other")[0].startswith("2:")

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from levjax import data, gp
+from levjax import _groups, data, gp
 from levjax import leverage as lv
 from levjax.leverage import _blocks, _naive, _problem
 
@@ -32,11 +32,11 @@ def random_problem(seed, G, m, p, d=2, equal=True):
 
 def slot_problem(x, y, groups, G):
     """The ascent's internal problem (slot layout) of ``x, y, groups``."""
-    index, mmask = _problem._slots(groups, G)
-    return _problem._problem(
+    index, mmask = _groups.slot_layout(groups, G)
+    return _problem.make_problem(
         PARAMS,
-        _problem._to_slots(jnp.asarray(x), index),
-        _problem._to_slots(jnp.asarray(y), index),
+        _groups.to_slots(jnp.asarray(x), index),
+        _groups.to_slots(jnp.asarray(y), index),
         jnp.asarray(mmask),
         1e-10,
     )
@@ -65,21 +65,21 @@ def test_incremental_updates_match_rebuild():
     prob = slot_problem(x, y, groups, G)
     rng = np.random.default_rng(5)
     gamma = jnp.ones(G)
-    state = _blocks._block_init(prob, gamma)
-    move = jax.jit(_blocks._block_move)
+    state = _blocks.block_init(prob, gamma)
+    move = jax.jit(_blocks.block_move)
     for _ in range(50):  # as many moves as the float64 default makes without a rebuild
         b = int(rng.integers(G))
         new = float(rng.uniform(-1, 1))
         state = move(prob, state, gamma, b, new)
         gamma = gamma.at[b].set(new)
-    rebuilt = _blocks._block_init(prob, gamma)
+    rebuilt = _blocks.block_init(prob, gamma)
     for name in ("minv", "q", "t", "a", "alpha", "logdet"):
         a, r = getattr(state, name), getattr(rebuilt, name)
         np.testing.assert_allclose(a, r, rtol=1e-8, atol=1e-8 * float(jnp.abs(r).max()))
     # ... and the tables computed from the maintained state agree with a rebuild too.
     cand = jnp.broadcast_to(jnp.linspace(-1, 1, 7), (G, 7))
-    t_upd = _blocks._block_candidates(_blocks._block_pre(prob, state), cand, prob.member_mask)
-    t_new = _naive._naive_table(prob, gamma, cand)
+    t_upd = _blocks.block_candidates(_blocks.block_pre(prob, state), cand, prob.member_mask)
+    t_new = _naive.naive_table(prob, gamma, cand)
     # within the default float64 move tolerance (1e-9 |LML|): a decision cannot flip
     np.testing.assert_allclose(t_upd, t_new, rtol=1e-9)
 
@@ -91,14 +91,14 @@ def test_uniform_start_blocks_equal_the_product(value):
     x, y, groups, _ = random_problem(7, 5, 6, 2, equal=False)
     prob = slot_problem(x, y, groups, 5)
     gamma = jnp.full(5, value)
-    fast = jax.jit(_blocks._block_init)(prob, gamma)
-    slow = _blocks._block_init(prob, gamma, shortcut=False)
+    fast = jax.jit(_blocks.block_init)(prob, gamma)
+    slow = _blocks.block_init(prob, gamma, shortcut=False)
     for name in ("q", "t"):
         a, r = getattr(fast, name), getattr(slow, name)
         np.testing.assert_allclose(a, r, rtol=1e-9, atol=1e-10 * float(jnp.abs(r).max()))
     # one group off the common value: the product is used
-    off = _blocks._block_init(prob, gamma.at[2].set(0.5))
-    ref = _blocks._block_init(prob, gamma.at[2].set(0.5), shortcut=False)
+    off = _blocks.block_init(prob, gamma.at[2].set(0.5))
+    ref = _blocks.block_init(prob, gamma.at[2].set(0.5), shortcut=False)
     np.testing.assert_array_equal(off.q, ref.q)
 
 

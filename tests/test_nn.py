@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from levjax import nn
+from levjax.nn import _train as nn_train
 
 HIDDEN = (32, 32)
 
@@ -103,8 +104,8 @@ def trained(problem):
 def test_training_fits_smooth_function(problem, trained):
     x, y = problem
     _, policies, hist = trained
-    assert hist.shape == (2, 300)
-    assert np.all(hist[:, -1] < 0.05 * hist[:, 0])
+    assert hist.loss.shape == (2, 300) and hist.val_loss is None and hist.best_epoch is None
+    assert np.all(hist.loss[:, -1] < 0.05 * hist.loss[:, 0])
     single = jax.tree_util.tree_map(lambda a: a[0], policies)
     rng = np.random.default_rng(9)
     xt = rng.uniform(-1.8, 1.8, (100, 3))
@@ -128,7 +129,7 @@ def test_vmapped_seeds_equal_separate_training(problem):
     policies, hist = nn.train(keys, x, y, **kw)
     for i in range(2):
         pol, h = nn.train(keys[i], x, y, chunk=15, **kw)
-        np.testing.assert_allclose(h, hist[i], rtol=1e-8)
+        np.testing.assert_allclose(h.loss, hist.loss[i], rtol=1e-8)
         out_v = nn.apply_mlp(jax.tree_util.tree_map(lambda a, i=i: a[i], policies), x)
         np.testing.assert_allclose(nn.apply_mlp(pol, x), out_v, rtol=1e-8, atol=1e-10)
 
@@ -138,7 +139,7 @@ def test_full_batch_and_raw_inputs(problem):
     # raw inputs on a very different scale: standardisation inside the policy copes
     xs = x * np.array([100.0, 0.01, 1.0]) + np.array([500.0, 0.0, -3.0])
     pol, hist = nn.train(jax.random.PRNGKey(0), xs, y, hidden=HIDDEN, epochs=200)
-    assert hist.shape == (200,) and hist[-1] < 0.1 * hist[0]
+    assert hist.loss.shape == (200,) and hist.loss[-1] < 0.1 * hist.loss[0]
     np.testing.assert_allclose(pol.scaler.mean, xs.mean(0), rtol=1e-5)
     # a single feature vector works (as in a rollout) and jit-compiles
     out = jax.jit(nn.apply_mlp)(pol, xs[0])
@@ -153,9 +154,9 @@ def test_cosine_schedule_carries_across_chunks(problem):
     kw = dict(hidden=HIDDEN, epochs=120, batch_size=64, schedule="cosine")
     a, ha = nn.train(jax.random.PRNGKey(4), x, y, chunk=120, **kw)
     b, hb = nn.train(jax.random.PRNGKey(4), x, y, chunk=17, **kw)
-    np.testing.assert_allclose(ha, hb, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(ha.loss, hb.loss, rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(nn.apply_mlp(a, x), nn.apply_mlp(b, x), rtol=1e-4, atol=1e-5)
-    assert ha[-1] < 0.05 * ha[0]
+    assert ha.loss[-1] < 0.05 * ha.loss[0]
 
 
 def test_leveraged_training_flips_negative_demonstrations(problem):
@@ -248,7 +249,7 @@ def test_held_out_demonstrators_and_early_stopping(problem):
     assert float(h.val_loss[best]) == float(np.min(h.val_loss))
     assert ran < 400 and ran - 1 - best >= 15  # stopped early, after `patience` epochs
     # the same split passed explicitly: the same run
-    held = nn._holdout_split(jax.random.fold_in(jax.random.PRNGKey(2), 7), groups, 0.25)
+    held = nn_train._holdout_split(jax.random.fold_in(jax.random.PRNGKey(2), 7), groups, 0.25)
     assert np.unique(groups[held]).size == 2
     v = (x[held], yo[held], gamma[held])
     pol2, h2 = nn.train(

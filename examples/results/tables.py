@@ -16,7 +16,7 @@ import re
 import sys
 from pathlib import Path
 
-from levjax.experiment import report
+from levjax.experiment import report, tables
 
 HERE = Path(__file__).resolve().parent
 
@@ -30,7 +30,7 @@ def _runs(paths: dict) -> dict:
 
 
 def _demo() -> str:
-    return report.headline_tables(
+    return tables.headline_tables(
         _runs(
             {
                 0: "demo/results.json",
@@ -42,11 +42,11 @@ def _demo() -> str:
 
 
 def _paper() -> str:
-    return report.headline_tables(_runs({s: f"paper/seed-{s}/results.json" for s in (0, 1, 2)}))
+    return tables.headline_tables(_runs({s: f"paper/seed-{s}/results.json" for s in (0, 1, 2)}))
 
 
 def _sweep(folder: str = "sweep-demo") -> str:
-    return report.breakdown_table(_load(f"{folder}/sweep.json"))
+    return tables.breakdown_table(_load(f"{folder}/sweep.json"))
 
 
 def _curve() -> str:
@@ -54,9 +54,9 @@ def _curve() -> str:
     return "\n\n".join(
         [
             "Max collision ratio (worst car count and track):",
-            report.curve_table(result, "max_collision"),
+            tables.curve_table(result, "max_collision"),
             "Lane deviation (m, mean over car counts and tracks):",
-            report.curve_table(result, "lane_deviation"),
+            tables.curve_table(result, "lane_deviation"),
         ]
     )
 

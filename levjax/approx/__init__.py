@@ -25,7 +25,13 @@ import jax
 import jax.numpy as jnp
 
 from levjax import _checks, gp, linalg
-from levjax.approx._blr import _lml_from_factor, _precision, _qr_factor, _stats, _weights
+from levjax._blr import (
+    feature_stats,
+    lml_from_factor,
+    posterior_weights,
+    qr_factor,
+    weight_precision,
+)
 from levjax.approx._features import RandomFeatures, feature_map, frequencies
 from levjax.kernels import leverage_factor
 
@@ -76,17 +82,17 @@ def _prepare(params, x, y, gamma, approx):
 def _core_stats(params, x, y2, gamma, approx, jitter):
     """Frequencies, statistics, noise variance and the factor of the weight precision:
     a Cholesky of the normal equations in float64, a streamed QR otherwise (float32:
-    :func:`levjax.approx._blr._qr_factor` says why)."""
+    :func:`levjax._blr.qr_factor` says why)."""
     omega = frequencies(approx, x.shape[1], x.dtype)
     u = leverage_factor(gamma).astype(x.dtype)
     mask = jnp.ones(x.shape[:1], bool)
     featurize = partial(feature_map, params, omega)
-    st = _stats(featurize, x, y2, u[:, 0], u[:, 1], mask, approx.chunk_points)
+    st = feature_stats(featurize, x, y2, u[:, 0], u[:, 1], mask, approx.chunk_points)
     nv = gp.noise_variance(params, jitter)
     if jnp.dtype(x.dtype) == jnp.float64:
-        chol = linalg.cholesky(_precision(st, nv))
+        chol = linalg.cholesky(weight_precision(st, nv))
     else:
-        chol = _qr_factor(featurize, x, u[:, 0], u[:, 1], mask, nv, approx.chunk_points)
+        chol = qr_factor(featurize, x, u[:, 0], u[:, 1], mask, nv, approx.chunk_points)
     return omega, st, nv, chol
 
 
@@ -122,7 +128,7 @@ def log_marginal_likelihood(params, x, y, gamma=None, *, approx: RandomFeatures,
 @jax.jit
 def _lml_jit(params, x, y2, g, approx, jitter):
     _, st, nv, chol = _core_stats(params, x, y2, g, approx, jitter)
-    return _lml_from_factor(st, chol, nv)[0]
+    return lml_from_factor(st, chol, nv)[0]
 
 
 def posterior(params, x, y, gamma=None, *, approx: RandomFeatures, jitter=None):
@@ -144,15 +150,15 @@ def posterior(params, x, y, gamma=None, *, approx: RandomFeatures, jitter=None):
     x, y2, g, vector, params = _prepare(params, x, y, gamma, approx)
     jitter = gp.resolve_jitter(jitter, x.dtype)
     post = _posterior_jit(params, x, y2, g, approx, jitter)
-    gp._raise_if_failed(post.ok, "the random-feature posterior precision")
+    gp.raise_if_failed(post.ok, "the random-feature posterior precision")
     return post
 
 
 @jax.jit
 def _posterior_jit(params, x, y2, g, approx, jitter):
     omega, st, nv, chol = _core_stats(params, x, y2, g, approx, jitter)
-    _, chol, ok = _lml_from_factor(st, chol, nv)
-    return FeaturePosterior(params, omega, _weights(chol, st.psy, nv), chol, nv, ok)
+    _, chol, ok = lml_from_factor(st, chol, nv)
+    return FeaturePosterior(params, omega, posterior_weights(chol, st.psy, nv), chol, nv, ok)
 
 
 def mean_core(post: FeaturePosterior, x_star, gamma_star=1.0):

@@ -16,19 +16,18 @@ files (:func:`save`/:func:`load` of collected data, :func:`load_table` of a user
 :func:`partition` (divide a data set by demonstrator for
 :func:`levjax.leverage.optimize_partitions`)."""
 
-from levjax.data._collect import (
+from levjax.data._collect import collect, collect_partitions
+from levjax.data._files import SCHEMA_VERSION, Table, load, load_table, save
+from levjax.data._minari import from_minari, minari_summary, open_minari
+from levjax.data._partition import partition
+from levjax.data._types import (
     BUILTIN_NAMES,
     OUTCOMES,
     Demonstrations,
     Demonstrator,
     Episodes,
-    collect,
-    collect_partitions,
     mode_names,
 )
-from levjax.data._files import SCHEMA_VERSION, Table, load, load_table, save
-from levjax.data._minari import from_minari, minari_summary, open_minari
-from levjax.data._partition import partition
 
 __all__ = [
     "BUILTIN_NAMES",

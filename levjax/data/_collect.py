@@ -2,122 +2,23 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from collections.abc import Callable
 from functools import partial
-from typing import Any
 
-import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from levjax import _checks, sim
+from levjax import sim
+from levjax.data._types import (
+    Demonstrations,
+    Demonstrator,
+    Episodes,
+    mode_names,
+)
 from levjax.sim import Track
 
-__all__ = [
-    "OUTCOMES",
-    "Demonstrations",
-    "Demonstrator",
-    "Episodes",
-    "collect",
-    "collect_partitions",
-    "mode_names",
-]
-
-#: The names of the built-in modes, by id.
-BUILTIN_NAMES = tuple(sim.MODE_NAMES[i] for i in sorted(sim.MODE_NAMES))
-
-
-@flax.struct.dataclass
-class Demonstrations:
-    """Demonstrations (optionally with a leading partition axis ``P``).
-
-    Attributes:
-        x: ``(n, d)`` features.
-        y: ``(n, 2)`` ``(cos, sin)`` of the demonstrator's intended heading.
-        demonstrator: ``(n,)`` int demonstrator id (the group for leverage optimisation).
-        mode: ``(n,)`` int true mode, an index into ``mode_names``: for evaluation only;
-            no learning code reads it.
-        mode_names: static; the name of every mode id: the built-in ``("safe",
-            "inexperienced", "aggressive")`` followed by the labels of any user-defined
-            :class:`Demonstrator` types.
-    """
-
-    x: jax.Array
-    y: jax.Array
-    demonstrator: jax.Array
-    mode: jax.Array
-    mode_names: tuple = flax.struct.field(pytree_node=False, default=BUILTIN_NAMES)
-
-    @property
-    def num_demonstrations(self) -> int:
-        return int(self.x.shape[-2])
-
-
-#: How a collection episode ended (:attr:`Episodes.outcome`).
-OUTCOMES = ("drove", "collision", "off_road")
-
-
-@flax.struct.dataclass
-class Episodes:
-    """How every collection episode ended (optionally with a leading partition axis).
-
-    Attributes:
-        outcome: ``(D, E)`` int: 0 the demonstrator drove until the horizon (the end of
-            the track), 1 a collision, 2 off the road (an index into :data:`OUTCOMES`).
-        steps: ``(D, E)`` int: active steps of the episode (when it drove: the horizon,
-            or a step less when the end of the track came on its last step).
-        progress: ``(D, E)`` ``steps`` over the horizon: 1 drove the whole track (the
-            ego's speed is constant, so this is the share of the track driven).
-        mode: ``(D,)`` int mode of every demonstrator (as :attr:`Demonstrations.mode`).
-        mode_names: static, as :attr:`Demonstrations.mode_names`.
-
-    ``D`` counts every demonstrator in the order of the :class:`Demonstrations` ids,
-    ``E`` the episodes each drove.
-    """
-
-    outcome: jax.Array
-    steps: jax.Array
-    progress: jax.Array
-    mode: jax.Array
-    mode_names: tuple = flax.struct.field(pytree_node=False, default=BUILTIN_NAMES)
-
-    def summary(self) -> dict:
-        """Per mode (over every partition and episode): ``episodes``, the shares ending
-        in a ``collision``, ``off_road`` and either (``crashed``), and the
-        ``median_steps`` and ``median_progress`` of an episode.
-
-        Example:
-            >>> import jax
-            >>> from levjax import data, sim
-            >>> _, ep = data.collect(jax.random.PRNGKey(0), sim.straight(300.0),
-            ...                      {"safe": 2, "aggressive": 1}, per_demonstrator=10,
-            ...                      num_cars=4, return_episodes=True)
-            >>> s = ep.summary()
-            >>> s["safe"]["crashed"], s["aggressive"]["crashed"], s["safe"]["median_progress"]
-            (0.0, 1.0, 1.0)
-        """
-        outcome = np.asarray(self.outcome)
-        mode = np.broadcast_to(np.asarray(self.mode)[..., None], outcome.shape).reshape(-1)
-        outcome = outcome.reshape(-1)
-        steps = np.asarray(self.steps).reshape(-1)
-        progress = np.asarray(self.progress).reshape(-1)
-        out = {}
-        for k, name in enumerate(self.mode_names):
-            m = mode == k
-            if not m.any():
-                continue
-            out[name] = {
-                "episodes": int(m.sum()),
-                "collision": float(np.mean(outcome[m] == 1)),
-                "off_road": float(np.mean(outcome[m] == 2)),
-                "crashed": float(np.mean(outcome[m] != 0)),
-                "median_steps": float(np.median(steps[m])),
-                "median_progress": float(np.median(progress[m])),
-            }
-        return out
+__all__ = ["collect", "collect_partitions"]
 
 
 def _episode_outcomes(traj, D):
@@ -128,54 +29,6 @@ def _episode_outcomes(traj, D):
     steps = jnp.sum(traj.active, axis=-1, dtype=jnp.int32)
     progress = steps / traj.active.shape[-1]
     return tuple(a.reshape(D, -1) for a in (outcome, steps, progress))
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class Demonstrator:
-    """A user-defined demonstrator type, collected beside the built-in ones.
-
-    Attributes:
-        mode: its label (a new name gets the next mode id; a built-in name shares that
-            mode's id).
-        policy_fn: ``policy_fn(params, features) -> (cos θ, sin θ)`` as for
-            :func:`levjax.sim.rollout`, or with ``step_info=True``
-            ``policy_fn(params, features, key=..., step=...)``: a fresh PRNG key and the
-            step index every step (for random or time-dependent drivers); a
-            ``policy_fn`` that also takes ``episode_key`` and ``episode`` gets the
-            episode's own key and its index among this demonstrator's episodes (for a
-            choice that holds for a stretch of an episode; :func:`levjax.sim.rollout`).
-        params: a pytree whose leaves have a leading axis ``D``: one entry per
-            demonstrator of this type (the same ``D`` demonstrators drive in every
-            partition, each in its own scenarios).
-        noise: execution-noise standard deviation (rad), a scalar or ``(D,)``; it is
-            multiplied by ``noise_scale`` like the built-in drivers' own levels.
-        noise_gate: its distance (m), a scalar or ``(D,)``, for
-            ``collect_partitions(noise_gate="own")``: the perturbation stops while a car
-            is that close ahead or beside (0: always perturbed; see
-            :func:`levjax.sim.rollout`).
-        step_info: pass ``key`` and ``step`` (and ``episode_key``, ``episode``) to
-            ``policy_fn``.
-    """
-
-    mode: str
-    policy_fn: Callable
-    params: Any
-    noise: Any = 0.0
-    noise_gate: Any = 0.0
-    step_info: bool = False
-
-    @property
-    def count(self) -> int:
-        return _checks.stack_size(f"Demonstrator {self.mode!r}: params", self.params)
-
-
-def mode_names(demonstrators=()) -> tuple:
-    """The ``mode_names`` of data collected with these user-defined demonstrators."""
-    names = list(BUILTIN_NAMES)
-    for dm in demonstrators:
-        if dm.mode not in names:
-            names.append(dm.mode)
-    return tuple(names)
 
 
 def _episodes(per_demonstrator: int, num_counts: int = 1) -> int:
@@ -273,7 +126,7 @@ _STATIC = ("per", "features", "T", "mix", "offset", "tie", "E", "groups", "own_g
 
 
 @partial(jax.jit, static_argnames=_STATIC)
-def _partitions_impl(keys, scen, scen_c, track, sim_params, noise, custom, **static):
+def _partitions_jit(keys, scen, scen_c, track, sim_params, noise, custom, **static):
     def one(k, sc, scc):
         return _collect_core(k, sc, scc, track, sim_params, noise, custom, **static)
 
@@ -413,21 +266,11 @@ def collect_partitions(
     if int(per_demonstrator) < 1:
         raise ValueError(f"per_demonstrator must be >= 1, got {per_demonstrator}")
     counts = _car_counts(num_cars)
-    if not (float(noise_scale) >= 0 and float(noise_time) >= 0):
-        raise ValueError(
-            f"noise_scale and noise_time must be >= 0, got {noise_scale}, {noise_time}"
-        )
+    rho, own_gate, gate = _noise_settings(noise_scale, noise_time, noise_gate, sim_params)
     demonstrators = tuple(demonstrators)
     for dm in demonstrators:
         if not isinstance(dm, Demonstrator):
             raise ValueError(f"demonstrators must be Demonstrator objects, got {type(dm).__name__}")
-    rho = math.exp(-float(sim_params.dt) / float(noise_time)) if noise_time > 0 else 0.0
-    own_gate = isinstance(noise_gate, str)
-    if own_gate and noise_gate != "own":
-        raise ValueError(f"noise_gate must be 'own' or a distance >= 0 (m), got {noise_gate!r}")
-    if not own_gate and not float(noise_gate) >= 0:
-        raise ValueError(f"noise_gate must be 'own' or a distance >= 0 (m), got {noise_gate}")
-    gate = 0.0 if own_gate else float(noise_gate)
     offset = tuple(float(v) for v in inexperienced_offset)
     mix = {m: int(v) for m, v in mix.items() if int(v) != 0 or m not in sim.MODES}
     if mix or not demonstrators:
@@ -438,17 +281,7 @@ def collect_partitions(
     else:
         D = 0
     names = mode_names(demonstrators)
-    groups, custom = [], []
-    for dm in demonstrators:
-        n = dm.count
-        sd = jnp.broadcast_to(jnp.asarray(dm.noise, jnp.result_type(float)), (n,))
-        if not np.all(np.asarray(dm.noise_gate, np.float64) >= 0):
-            raise ValueError(
-                f"Demonstrator {dm.mode!r}: noise_gate must be >= 0 (m), got {dm.noise_gate}"
-            )
-        gt = jnp.broadcast_to(jnp.asarray(dm.noise_gate, jnp.result_type(float)), (n,))
-        groups.append((dm.policy_fn, bool(dm.step_info), n, names.index(dm.mode)))
-        custom.append((dm.params, sd, gt))
+    groups, custom = _custom_groups(demonstrators, names)
     P = int(num_partitions)
     if episodes is None:
         E = _episodes(int(per_demonstrator), len(counts))
@@ -464,7 +297,7 @@ def collect_partitions(
     Dc = sum(g[2] for g in groups)
     k_c = jax.random.fold_in(k_sc, 7919)  # the user-defined demonstrators' own stream
     scen_c = _scenarios(k_c, P, Dc, E, counts, track, *start) if Dc else None
-    demos, ended_eps, enough = _partitions_impl(
+    demos, ended_eps, enough = _partitions_jit(
         jax.random.split(k, P),
         scen,
         scen_c,
@@ -499,3 +332,36 @@ def collect_partitions(
         )
     demos = demos.replace(mode_names=names)
     return (demos, ended_eps) if return_episodes else demos
+
+
+def _noise_settings(noise_scale, noise_time, noise_gate, sim_params):
+    """``(ρ, own_gate, gate)``: the execution noise's AR(1) coefficient, whether each
+    demonstrator's own gate applies, and the common gate distance (all checked)."""
+    if not (float(noise_scale) >= 0 and float(noise_time) >= 0):
+        raise ValueError(
+            f"noise_scale and noise_time must be >= 0, got {noise_scale}, {noise_time}"
+        )
+    rho = math.exp(-float(sim_params.dt) / float(noise_time)) if noise_time > 0 else 0.0
+    own_gate = isinstance(noise_gate, str)
+    if own_gate and noise_gate != "own":
+        raise ValueError(f"noise_gate must be 'own' or a distance >= 0 (m), got {noise_gate!r}")
+    if not own_gate and not float(noise_gate) >= 0:
+        raise ValueError(f"noise_gate must be 'own' or a distance >= 0 (m), got {noise_gate}")
+    return rho, own_gate, 0.0 if own_gate else float(noise_gate)
+
+
+def _custom_groups(demonstrators, names):
+    """The static ``(policy_fn, step_info, count, mode id)`` and the traced ``(params,
+    noise, gate)`` of every user-defined demonstrator type."""
+    groups, custom = [], []
+    for dm in demonstrators:
+        n = dm.count
+        sd = jnp.broadcast_to(jnp.asarray(dm.noise, jnp.result_type(float)), (n,))
+        if not np.all(np.asarray(dm.noise_gate, np.float64) >= 0):
+            raise ValueError(
+                f"Demonstrator {dm.mode!r}: noise_gate must be >= 0 (m), got {dm.noise_gate}"
+            )
+        gt = jnp.broadcast_to(jnp.asarray(dm.noise_gate, jnp.result_type(float)), (n,))
+        groups.append((dm.policy_fn, bool(dm.step_info), n, names.index(dm.mode)))
+        custom.append((dm.params, sd, gt))
+    return groups, custom

@@ -10,7 +10,7 @@ from typing import NamedTuple
 import numpy as np
 
 from levjax._io import atomic_write
-from levjax.data._collect import BUILTIN_NAMES, Demonstrations
+from levjax.data._types import BUILTIN_NAMES, Demonstrations
 
 __all__ = ["SCHEMA_VERSION", "Table", "load", "load_table", "save"]
 

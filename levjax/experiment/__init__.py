@@ -1,9 +1,11 @@
 """The paper's §IV pipeline: collect → leverages → train → evaluate → report.
 
 Modules: :mod:`~levjax.experiment.config` (:class:`Config`, :data:`SCALES`),
-:mod:`~levjax.experiment.stages` (one function per stage), :mod:`~levjax.experiment.cache`,
+:mod:`~levjax.experiment.stages` (one function per stage), :mod:`~levjax.experiment.keys`
+(what each stage reads and its cache key), :mod:`~levjax.experiment.cache`,
 :mod:`~levjax.experiment.pipeline` (:func:`run`, :func:`run_seeds`),
-:mod:`~levjax.experiment.report` (markdown), :mod:`~levjax.experiment.studies`
+:mod:`~levjax.experiment.report` (markdown), :mod:`~levjax.experiment.tables` (the
+studies' and README's tables), :mod:`~levjax.experiment.studies`
 (contamination sweeps and learning curves built from the stages),
 :mod:`~levjax.experiment.figures` (PNG; reads only a results dict, so it imports no
 learner), :mod:`~levjax.experiment.flow` (Fig. 4 data).
@@ -64,15 +66,15 @@ _EXPORTS = {
     "Cache": "cache",
     "CacheError": "cache",
     "check_output_dir": "cache",
-    "collect_options": "stages",
+    "collect_options": "keys",
+    "stage_keys": "keys",
     "collect_stage": "stages",
     "collection_plan": "stages",
     "auc": "report",
     "ileed_expertise": "stages",
     "evaluate_stage": "stages",
-    "evaluation_key": "stages",
+    "evaluation_key": "keys",
     "policy_card": "stages",
-    "leverage_hyperparameters": "stages",
     "leverage_stage": "stages",
     "leverage_summary": "stages",
     "make_tracks": "stages",
@@ -90,8 +92,8 @@ _EXPORTS = {
     "BREAKDOWN": "studies",
     "STUDIES": "studies",
     "Study": "studies",
-    "breakdown_points": "report",
-    "render_sweep": "report",
+    "breakdown_points": "tables",
+    "render_sweep": "tables",
     "run_sweep": "studies",
     "sweep_config": "studies",
     "CURVE_POLICIES": "studies",
@@ -99,8 +101,8 @@ _EXPORTS = {
     "EXACT_GP_MAX_POINTS": "studies",
     "curve_config": "studies",
     "curve_figure": "figures",
-    "render_curve": "report",
-    "headline_tables": "report",
+    "render_curve": "tables",
+    "headline_tables": "tables",
     "run_curve": "studies",
 }
 

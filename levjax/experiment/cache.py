@@ -12,14 +12,14 @@ import numpy as np
 
 from levjax._io import atomic_write, write_json
 
-__all__ = ["Cache", "CacheError", "check_output_dir"]
+__all__ = ["Cache", "CacheError", "check_output_dir", "damaged_message", "digest"]
 
 
 class CacheError(RuntimeError):
     """A cache file exists but cannot be read."""
 
 
-def _digest(obj) -> str:
+def digest(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -49,7 +49,7 @@ class Cache:
         try:
             out = loader(path)
         except Exception as err:
-            raise CacheError(_damaged(path, err)) from None
+            raise CacheError(damaged_message(path, err)) from None
         if path.name not in self._written:
             self.hits.append(path.name)
         return out
@@ -74,7 +74,7 @@ def _read_npz(path):
         return {k: z[k] for k in z.files}
 
 
-def _damaged(path, err) -> str:
+def damaged_message(path, err) -> str:
     return (
         f"cache file {path} is damaged ({type(err).__name__}); delete it "
         "(or the whole cache folder) or re-run with --fresh"

@@ -218,7 +218,7 @@ def sweep_figures(result: dict, out) -> list[str]:
     dict: per feature set the max collision ratio, the lane deviation and the leverage AUC
     against the contaminated share, one line per learner (the seed mean), the seeds'
     range shaded. Returns the file names (empty without matplotlib)."""
-    from levjax.experiment.report import curves
+    from levjax.experiment.tables import curves
 
     plt = _plt()
     if plt is None:
@@ -274,7 +274,7 @@ def curve_figure(result: dict, out) -> list[str]:
     set the max collision ratio and the lane deviation against the training-set size (log
     axis), one line per learner (the seed mean), the seeds' range shaded. Returns the
     file names (empty without matplotlib)."""
-    from levjax.experiment.report import curve_values
+    from levjax.experiment.tables import curve_values
 
     plt = _plt()
     if plt is None:

@@ -16,16 +16,16 @@ from levjax._io import progress as progress_bar
 from levjax.experiment.cache import Cache, check_output_dir
 from levjax.experiment.config import Config
 from levjax.experiment.flow import flow_fields
+from levjax.experiment.keys import eval_key, num_inits
 from levjax.experiment.names import check_policies
 from levjax.experiment.report import (
-    _params_dict,
     auc,
+    params_dict,
     render_report,
     render_seed_summary,
     summarize_seeds,
 )
 from levjax.experiment.stages import (
-    _eval_key,
     collect_stage,
     evaluate_stage,
     first_member,
@@ -33,7 +33,6 @@ from levjax.experiment.stages import (
     leverage_stage,
     leverage_summary,
     make_tracks,
-    num_inits,
     policy_card,
     train_policy,
 )
@@ -77,26 +76,7 @@ def run(
             ``False`` writes only ``out/cache`` and returns the results (what a sweep of
             many configurations sharing one cache needs, :func:`~levjax.experiment.run_sweep`).
     """
-    if jax.numpy.result_type(float) != np.float64:
-        raise ValueError(
-            "the pipeline computes in float64: enable it with "
-            "jax.config.update('jax_enable_x64', True) before calling run (the levjax "
-            "command does)"
-        )
-    for features in cfg.feature_sets:
-        sim.feature_dim(features)
-    if cfg.leverage_rule not in ("cv", "fit"):
-        raise ValueError(f"leverage_rule must be 'cv' or 'fit', got {cfg.leverage_rule!r}")
-    lf = cfg.leverage_features
-    if not (isinstance(lf, int) and lf >= 0 and lf % 2 == 0):
-        raise ValueError(f"leverage_features must be 0 or an even int >= 2, got {lf!r}")
-    if cfg.trajectory_cars not in cfg.car_counts:
-        raise ValueError(
-            f"trajectory_cars ({cfg.trajectory_cars}) must be one of car_counts "
-            f"{tuple(cfg.car_counts)}: the example trajectory is the first evaluation run "
-            "with that many cars"
-        )
-    check_policies(cfg.policies)
+    _check_config(cfg)
     out = check_output_dir(out)
     cache = Cache(out / "cache", enabled=not fresh)
     tracks = make_tracks(cfg.track_length)
@@ -122,65 +102,17 @@ def run(
         lev, lev_key = leverage_stage(cfg, features, demos, demos_key, cache)
         timings["leverage_s"] = lev["seconds"]
         modes = np.asarray(demos.mode[:, :: cfg.per_demonstrator])
-        results["leverage"][features] = leverage_summary(lev["gamma"], modes, demos.mode_names) | {
-            "gamma": np.asarray(lev["gamma"]).tolist(),
-            "mode": modes.tolist(),
-            "mode_names": list(demos.mode_names),
-            "num_iters": np.asarray(lev["num_iters"]).tolist(),
-            "params": _params_dict(lev["params"]),
-            "leverage_params": _params_dict(lev["leverage_params"]),
-            "rule": {
-                "name": cfg.leverage_rule,
-                "lengthscale_scales": list(selection.DEFAULT_LENGTHSCALE_SCALES),
-                "noise_scales": list(selection.DEFAULT_NOISE_SCALES),
-                "scores": np.asarray(lev["cv_scores"]).tolist(),
-                "best": np.asarray(lev["cv_best"]).tolist(),
-            },
-        }
+        results["leverage"][features] = _leverage_record(cfg, lev, modes, demos.mode_names)
         scores = results["scores"].setdefault(features, {})
         for name in progress_bar(cfg.policies, desc=f"policies {features}", enabled=progress):
-            ekey = _eval_key(cfg, lev_key, features, name)
-            hit = cache.load_json("eval", ekey)
-            path = out / "policies" / f"{features}-{name}.npz"
-            trained = None
-            if hit is None:
-                trained = train_policy(cfg, features, name, demos, lev, lev_key, cache, progress)
-                t1 = time.perf_counter()
-                fn, policy = trained[0], trained[1]
-                hit = evaluate_stage(cfg, features, fn, policy, tracks, num_inits(cfg, name))
-                hit["train_s"], hit["eval_s"] = trained[2], time.perf_counter() - t1
-                cache.save_json("eval", ekey, hit)
-            if save and (trained is not None or not _saved(path, ekey)):
-                fn, policy, _ = trained or train_policy(
-                    cfg, features, name, demos, lev, lev_key, cache, progress
-                )
-                policy = first_member(policy, num_inits(cfg, name))  # the file: one network
-                if isinstance(policy, baselines.GPPolicy):
-                    policy = policy.without_factor()  # the mean needs no Cholesky factor
-                card = policy_card(cfg, features, name, policy, demos, lev, ekey)
-                policies.save(path, fn, policy, card)
-            scores[name] = hit
+            stage = (cfg, features, name, demos, lev, lev_key, cache, progress)
+            scores[name], path = _policy_stages(*stage, tracks, out, save)
             if save:
                 results["policies"].setdefault(features, {})[name] = str(path.relative_to(out))
         if "ileed" in cfg.policies:
             e = ileed_expertise(cfg, features, demos, lev, lev_key, cache, progress)
-            P = e.shape[0]
-            g, m = np.asarray(lev["gamma"])[:P], modes[:P]
-            safe = m == sim.SAFE
-            results["leverage"][features]["ileed"] = {
-                "expertise": e.tolist(),
-                "per_mode": {
-                    name: {
-                        "leverage": float(g[m == k].mean()),
-                        "expertise": float(e[m == k].mean()),
-                    }
-                    for k, name in enumerate(demos.mode_names)
-                    if np.any(m == k)
-                },
-                "auc_leverage": auc(g, safe),
-                "auc_expertise": auc(e, safe),
-                "partitions": P,
-            }
+            record = _ileed_record(e, np.asarray(lev["gamma"]), modes, demos.mode_names)
+            results["leverage"][features]["ileed"] = record
     results["flow"] = flow_fields()
     results["timings"]["total_s"] = time.perf_counter() - t_start
     results["cache_hits"] = list(cache.hits)
@@ -222,3 +154,93 @@ def run_seeds(cfg: Config, seeds, out, **options) -> dict:
     text = render_seed_summary(summary)
     atomic_write(out / "summary.md", lambda f: f.write(text.encode()))
     return summary
+
+
+def _check_config(cfg: Config) -> None:
+    """What :func:`run` needs of the process and of ``cfg`` before any work."""
+    if jax.numpy.result_type(float) != np.float64:
+        raise ValueError(
+            "the pipeline computes in float64: enable it with "
+            "jax.config.update('jax_enable_x64', True) before calling run (the levjax "
+            "command does)"
+        )
+    for features in cfg.feature_sets:
+        sim.feature_dim(features)
+    if cfg.leverage_rule not in ("cv", "fit"):
+        raise ValueError(f"leverage_rule must be 'cv' or 'fit', got {cfg.leverage_rule!r}")
+    lf = cfg.leverage_features
+    if not (isinstance(lf, int) and lf >= 0 and lf % 2 == 0):
+        raise ValueError(f"leverage_features must be 0 or an even int >= 2, got {lf!r}")
+    if cfg.trajectory_cars not in cfg.car_counts:
+        raise ValueError(
+            f"trajectory_cars ({cfg.trajectory_cars}) must be one of car_counts "
+            f"{tuple(cfg.car_counts)}: the example trajectory is the first evaluation run "
+            "with that many cars"
+        )
+    check_policies(cfg.policies)
+
+
+def _leverage_record(cfg: Config, lev: dict, modes, mode_names) -> dict:
+    """``results["leverage"][features]``: the leverage stage's output as JSON."""
+    return leverage_summary(lev["gamma"], modes, mode_names) | {
+        "gamma": np.asarray(lev["gamma"]).tolist(),
+        "mode": modes.tolist(),
+        "mode_names": list(mode_names),
+        "num_iters": np.asarray(lev["num_iters"]).tolist(),
+        "params": params_dict(lev["params"]),
+        "leverage_params": params_dict(lev["leverage_params"]),
+        "rule": {
+            "name": cfg.leverage_rule,
+            "lengthscale_scales": list(selection.DEFAULT_LENGTHSCALE_SCALES),
+            "noise_scales": list(selection.DEFAULT_NOISE_SCALES),
+            "scores": np.asarray(lev["cv_scores"]).tolist(),
+            "best": np.asarray(lev["cv_best"]).tolist(),
+        },
+    }
+
+
+def _policy_stages(cfg, features, name, demos, lev, lev_key, cache, progress, tracks, out, save):
+    """Train (unless cached) and score policy ``name``, and save its file: ``(scores,
+    path of the file)``."""
+    ekey = eval_key(cfg, lev_key, features, name)
+    hit = cache.load_json("eval", ekey)
+    path = out / "policies" / f"{features}-{name}.npz"
+    trained = None
+    if hit is None:
+        trained = train_policy(cfg, features, name, demos, lev, lev_key, cache, progress)
+        t1 = time.perf_counter()
+        fn, policy = trained[0], trained[1]
+        hit = evaluate_stage(cfg, features, fn, policy, tracks, num_inits(cfg, name))
+        hit["train_s"], hit["eval_s"] = trained[2], time.perf_counter() - t1
+        cache.save_json("eval", ekey, hit)
+    if save and (trained is not None or not _saved(path, ekey)):
+        fn, policy, _ = trained or train_policy(
+            cfg, features, name, demos, lev, lev_key, cache, progress
+        )
+        policy = first_member(policy, num_inits(cfg, name))  # the file: one network
+        if isinstance(policy, baselines.GPPolicy):
+            policy = policy.without_factor()  # the mean needs no Cholesky factor
+        card = policy_card(cfg, features, name, policy, demos, lev, ekey)
+        policies.save(path, fn, policy, card)
+    return hit, path
+
+
+def _ileed_record(expertise, gamma, modes, mode_names) -> dict:
+    """ILEED's expertise beside the leverages of the same demonstrators, per mode."""
+    P = expertise.shape[0]
+    g, m = gamma[:P], modes[:P]
+    safe = m == sim.SAFE
+    return {
+        "expertise": expertise.tolist(),
+        "per_mode": {
+            name: {
+                "leverage": float(g[m == k].mean()),
+                "expertise": float(expertise[m == k].mean()),
+            }
+            for k, name in enumerate(mode_names)
+            if np.any(m == k)
+        },
+        "auc_leverage": auc(g, safe),
+        "auc_expertise": auc(expertise, safe),
+        "partitions": P,
+    }

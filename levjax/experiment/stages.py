@@ -12,25 +12,31 @@ from levjax import baselines, data, expertise, gp, nn, policies, preprocessing, 
 from levjax import evaluate as ev
 from levjax._io import progress as progress_bar
 from levjax.approx import RandomFeatures
-from levjax.experiment.cache import Cache, CacheError, _damaged, _digest
+from levjax.experiment.cache import Cache, CacheError, damaged_message
 from levjax.experiment.config import Config
-from levjax.experiment.names import PAPER_RECIPE, PAPER_RECIPE_POLICIES, POLICIES, TRACKS
-from levjax.recipes import leverage_hyperparameters
+from levjax.experiment.keys import (
+    collect_key,
+    collect_options,
+    evaluation_key,
+    is_network,
+    leverage_key,
+    net_options,
+    num_inits,
+    policy_key,
+    policy_options,
+    stopping_options,
+)
+from levjax.experiment.names import POLICIES, TRACKS
 
 __all__ = [
     "ileed_expertise",
-    "collect_options",
     "collect_stage",
     "collection_plan",
     "evaluate_stage",
-    "evaluation_key",
-    "leverage_hyperparameters",
     "leverage_stage",
     "leverage_summary",
     "make_tracks",
     "policy_card",
-    "policy_options",
-    "stage_keys",
     "train_policy",
 ]
 
@@ -50,78 +56,11 @@ def collection_plan(cfg: Config) -> list[str]:
     return [TRACKS[j % 2] for j in range(cfg.num_partitions)]
 
 
-def collect_options(cfg: Config) -> dict:
-    """The :func:`levjax.data.collect_partitions` keywords of ``cfg``'s collection."""
-    return dict(
-        num_cars=tuple(int(c) for c in cfg.collect_cars),
-        noise_scale=cfg.noise_scale,
-        noise_time=cfg.noise_time,
-        noise_gate=cfg.noise_gate,
-        start_offset=cfg.start_offset,
-        start_heading=cfg.start_heading,
-        inexperienced_offset=tuple(cfg.inexperienced_offset),
-        tie_break=cfg.tie_break,
-    )
-
-
-def _collect_key(cfg: Config, features: str) -> str:
-    return _digest(
-        [
-            "collect",
-            cfg.seed,
-            features,
-            cfg.mix,
-            cfg.per_demonstrator,
-            cfg.num_partitions,
-            cfg.track_length,
-            data.SCHEMA_VERSION,
-            sorted(collect_options(cfg).items()),
-        ]
-    )
-
-
-def _leverage_key(cfg: Config, demos_key: str) -> str:
-    return _digest(
-        [
-            "leverage",
-            demos_key,
-            cfg.grid,
-            cfg.fit_points,
-            cfg.fit_steps,
-            cfg.leverage_rule,
-            # (absent for the default, so caches of the exact estimate stay valid)
-            *([f"features={cfg.leverage_features}"] if cfg.leverage_features else []),
-            # leverages in the convention of leverage.canonical_leverages
-            "canonical",
-        ]
-    )
-
-
-def stage_keys(cfg: Config) -> dict:
-    """The cache key of every stage the pipeline runs for ``cfg``: ``("collect", f)``,
-    ``("leverage", f)``, ``("policy", f, name)`` (trained networks and ILEED's expertise)
-    and ``("eval", f, name)`` for every feature set ``f`` and policy ``name``.
-
-    Each key hashes exactly the options its stage reads (and the key of the stage it
-    reads from), so changing a :class:`Config` field recomputes the stages that depend
-    on it and no others (tests/test_experiment.py changes every field in turn).
-    """
-    keys: dict[tuple, str] = {}
-    for f in cfg.feature_sets:
-        keys["collect", f] = _collect_key(cfg, f)
-        keys["leverage", f] = lev = _leverage_key(cfg, keys["collect", f])
-        for name in cfg.policies:
-            if _is_network(name):
-                keys["policy", f, name] = _policy_key(cfg, f, name, lev)
-            keys["eval", f, name] = _eval_key(cfg, lev, f, name)
-    return keys
-
-
 def collect_stage(cfg: Config, features: str, tracks, cache: Cache, log):
     """Demonstrations ``(P, n, ...)`` following :func:`collection_plan`, how their
     episodes ended (per track, :meth:`levjax.data.Episodes.summary`) and the stage's
     cache key."""
-    key = _collect_key(cfg, features)
+    key = collect_key(cfg, features)
     demos = cache.load("demos", key, ".npz", data.load)
     ended = cache.load_json("collection", key)
     if demos is not None and ended is not None:
@@ -168,7 +107,7 @@ def _leverage_approx(cfg: Config):
 
 def leverage_stage(cfg: Config, features: str, demos, demos_key, cache: Cache):
     """Standardise, fit hyperparameters once, optimise all partitions' leverages."""
-    key = _leverage_key(cfg, demos_key)
+    key = leverage_key(cfg, demos_key)
     fields = ("gamma", "lml", "num_iters", "mean", "std", "cv_scores", "cv_best")
     hit = cache.load_npz("leverage", key)
     if hit is not None:
@@ -181,7 +120,7 @@ def leverage_stage(cfg: Config, features: str, demos, demos_key, cache: Cache):
                 "seconds": float(hit["seconds"]),
             }, key
         except KeyError as err:
-            raise CacheError(_damaged(cache.path("leverage", key, ".npz"), err)) from None
+            raise CacheError(damaged_message(cache.path("leverage", key, ".npz"), err)) from None
     t0 = time.perf_counter()
     G = sum(c for _, c in cfg.mix)
     est = recipes.estimate_leverages(
@@ -290,70 +229,6 @@ def _training_set(demos, lev, which: str, cfg: Config):
     return x.reshape(-1, d), y.reshape(-1, 2), g.reshape(-1)
 
 
-def _net_options(cfg: Config, features: str, name: str = "leveraged_dnn") -> dict:
-    """The optimiser settings of network policy ``name`` (ILEED and DWBC take them too)."""
-    opts = dict(
-        hidden=cfg.hidden(features),
-        epochs=cfg.epochs,
-        learning_rate=cfg.learning_rate,
-        batch_size=cfg.batch_size,
-        schedule=cfg.schedule,
-    )
-    if name in PAPER_RECIPE_POLICIES:
-        opts.update({k: v for k, v in PAPER_RECIPE.items() if k in opts})
-    return opts
-
-
-def _stopping_options(cfg: Config, name: str) -> dict:
-    """:func:`levjax.nn.train`'s early-stopping options of network policy ``name``."""
-    if "holdout" not in baselines.get_learner(POLICIES[name][0]).options:  # ILEED, DWBC
-        return {"holdout": 0.0, "patience": None}
-    if name in PAPER_RECIPE_POLICIES:
-        return {"holdout": PAPER_RECIPE["holdout"], "patience": PAPER_RECIPE["patience"]}
-    return {"holdout": cfg.holdout, "patience": cfg.patience}
-
-
-def _is_network(name: str) -> bool:
-    return baselines.get_learner(POLICIES[name][0]).network
-
-
-def num_inits(cfg: Config, name: str) -> int:
-    """How many initialisations pipeline policy ``name`` trains (``cfg.inits`` for the
-    network learners, 1 for the others)."""
-    return max(1, int(cfg.inits)) if _is_network(name) else 1
-
-
-def policy_options(cfg: Config, features: str, name: str) -> dict:
-    """Exactly the :class:`Config` options the training of pipeline policy ``name``
-    reads (beyond its data): what its cache keys hash."""
-    mk = POLICIES[name][0]
-    if _is_network(name):
-        stop = _stopping_options(cfg, name)
-        K = num_inits(cfg, name)  # (absent for one, so those caches stay valid)
-        return (
-            _net_options(cfg, features, name)
-            | (stop if stop["holdout"] else {})
-            | ({"inits": K} if K > 1 else {})
-        )
-    options = baselines.get_learner(mk).options
-    return {o: getattr(cfg, f) for o, f in _CONFIG_OPTIONS.items() if o in options}
-
-
-#: learner option -> the :class:`Config` field the pipeline sets it from (GP family, KNN)
-_CONFIG_OPTIONS = {"k": "knn_k", "iters": "robust_iters"}
-
-
-def _policy_key(cfg: Config, features: str, name: str, lev_key: str) -> str:
-    """Cache key of a trained network policy (and of ILEED's expertise)."""
-    opts = policy_options(cfg, features, name)
-    return _digest(["policy", lev_key, name, _partitions(cfg, name), opts, cfg.seed])
-
-
-def _partitions(cfg: Config, name: str) -> int:
-    """How many partitions policy ``name`` trains on (its training set)."""
-    return cfg.gp_partitions if POLICIES[name][1] == "gp" else cfg.dnn_partitions
-
-
 def member_keys(key, K: int):
     """The PRNG keys of ``K`` initialisations: ``key`` itself for one; else a batch whose
     first entry is ``key`` (so the first member is the network one initialisation trains)."""
@@ -374,10 +249,10 @@ def train_policy(cfg: Config, features: str, name: str, demos, lev, lev_key, cac
     x, y, g = _training_set(demos, lev, which, cfg)
     gamma = g if baselines.get_learner(mk).leverages else None
     t0 = time.perf_counter()
-    if _is_network(name):
-        opts = _net_options(cfg, features, name)
-        stop = _stopping_options(cfg, name)
-        key = _policy_key(cfg, features, name, lev_key)
+    if is_network(name):
+        opts = net_options(cfg, features, name)
+        stop = stopping_options(cfg, name)
+        key = policy_key(cfg, features, name, lev_key)
         policy = cache.load("policy", key, ".msgpack", nn.load)
         if policy is not None:
             return nn.apply_mlp, policy, 0.0
@@ -422,7 +297,7 @@ def _global_ids(demos, cfg: Config, which: str = "dnn"):
 
 def ileed_expertise(cfg: Config, features: str, demos, lev, lev_key, cache: Cache, log):
     """ILEED's per-demonstrator expertise ``(dnn_partitions, D)`` (trained, or cached)."""
-    key = _policy_key(cfg, features, "ileed", lev_key)
+    key = policy_key(cfg, features, "ileed", lev_key)
     hit = cache.load_json("expertise", key)
     if hit is None:
         train_policy(cfg, features, "ileed", demos, lev, lev_key, cache, log)
@@ -436,14 +311,6 @@ def _rescale_params(lev, x):
     _, std = preprocessing.input_stats(x)
     p = lev["params"]
     return p.replace(lengthscale=jnp.asarray(p.lengthscale) * jnp.asarray(lev["std"] / std))
-
-
-def evaluation_key(seed: int, track: str):
-    """The PRNG key of the pipeline's evaluation scenarios on ``track`` for ``seed``
-    (``levjax evaluate --seed`` uses it, so its scores equal the pipeline's)."""
-    if track not in TRACKS:
-        raise ValueError(f"track must be one of {TRACKS}, got {track!r}")
-    return jax.random.fold_in(jax.random.PRNGKey(int(seed)), 1000 + TRACKS.index(track))
 
 
 def evaluate_stage(cfg, features, fn, policy, tracks, inits: int = 1):
@@ -496,21 +363,3 @@ def evaluate_stage(cfg, features, fn, policy, tracks, inits: int = 1):
             | extra
         )
     return out
-
-
-def _eval_key(cfg, lev_key, features, name):
-    return _digest(
-        [
-            "eval",
-            lev_key,
-            name,
-            _partitions(cfg, name),
-            policy_options(cfg, features, name),
-            cfg.seed,
-            list(cfg.car_counts),
-            cfg.runs,
-            cfg.trajectory_cars,
-            "example: the first grid run",
-            "scores with non_finite",
-        ]
-    )

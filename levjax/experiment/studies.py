@@ -35,7 +35,8 @@ from levjax import sim
 from levjax._io import atomic_write, write_json
 from levjax._io import progress as progress_bar
 from levjax.experiment.names import TRACKS, check_policies
-from levjax.experiment.report import auc, breakdown_points, render_curve, render_sweep
+from levjax.experiment.report import auc
+from levjax.experiment.tables import breakdown_points, render_curve, render_sweep
 
 if TYPE_CHECKING:
     from levjax.experiment.config import Config
@@ -303,15 +304,14 @@ def run_curve(
     Returns the curve dict (``curve.json``).
     """
     from levjax.experiment.cache import Cache, check_output_dir
+    from levjax.experiment.keys import eval_key, num_inits
     from levjax.experiment.names import POLICIES
     from levjax.experiment.pipeline import versions
     from levjax.experiment.stages import (
-        _eval_key,
         collect_stage,
         evaluate_stage,
         leverage_stage,
         make_tracks,
-        num_inits,
         train_policy,
     )
 
@@ -356,7 +356,7 @@ def run_curve(
         for name in cfg.policies:
             if POLICIES[name][0] == "leveraged_gp" and n > exact_gp_max:
                 continue
-            ekey = _eval_key(ck, lkey, f, name)
+            ekey = eval_key(ck, lkey, f, name)
             hit = cache.load_json("eval", ekey)
             if hit is None:
                 fn, policy, train_s = train_policy(ck, f, name, demos, lev, lkey, cache, False)

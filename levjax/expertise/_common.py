@@ -44,31 +44,31 @@ def box_log_density(a, mu, log_std):
 ACTIONS = ("heading", "box")
 
 
-def _targets(y, actions: str):
+def action_targets(y, actions: str):
     """What the likelihood is of: the angle ``(n,)``, or the action itself ``(n, p)``."""
     return _heading(y) if actions == "heading" else y
 
 
-def _policy_out(y_dim: int, actions: str) -> int:
+def policy_out(y_dim: int, actions: str) -> int:
     return 2 if actions == "heading" else y_dim
 
 
-def _log_pi(out, target, log_std, actions: str):
+def log_policy(out, target, log_std, actions: str):
     """``(log π(a | s), μ)`` of the network output ``out``."""
     if actions == "heading":
         return angle_log_density(target, _heading(out), log_std)
     return box_log_density(target, out, log_std)
 
 
-def _log_uniform(y_dim: int, actions: str) -> float:
+def log_uniform(y_dim: int, actions: str) -> float:
     return _LOG_UNIFORM if actions == "heading" else float(-y_dim * np.log(2.0))
 
 
-def _masked_mean(v, w):
+def masked_mean(v, w):
     return jnp.sum(v * w) / jnp.maximum(jnp.sum(w), 1.0)
 
 
-def _check_common(x, y, epochs, learning_rate, batch_size, hidden, schedule, actions="heading"):
+def check_common(x, y, epochs, learning_rate, batch_size, hidden, schedule, actions="heading"):
     if schedule not in ("constant", "cosine"):
         raise ValueError(f"schedule must be 'constant' or 'cosine', got {schedule!r}")
     if actions not in ACTIONS:
@@ -99,14 +99,14 @@ def _check_common(x, y, epochs, learning_rate, batch_size, hidden, schedule, act
 # --------------------------------------------------------------------------------------
 
 
-def _total_steps(n, epochs, batch_size):
+def count_steps(n, epochs, batch_size):
     return epochs * (1 if batch_size is None else n // batch_size)
 
 
-_STATIC = ("hidden", "epochs", "batch_size", "dtype", "schedule", "actions")
+STATIC = ("hidden", "epochs", "batch_size", "dtype", "schedule", "actions")
 
 
-def _finish(cls, batched, keys, scaler, hidden, policy_params, **fields):
+def finish_result(cls, batched, keys, scaler, hidden, policy_params, **fields):
     S = keys.shape[0]
     d = scaler.mean.shape[-1]
     sc = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (S, d)), scaler)

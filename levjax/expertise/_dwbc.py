@@ -12,19 +12,20 @@ import numpy as np
 import optax
 
 from levjax import _checks
+from levjax._train import key_batch, make_optimizer, scan_epochs
 from levjax.expertise._common import (
-    _STATIC,
     DWBC_ALPHA,
     DWBC_ETA,
-    _check_common,
-    _finish,
-    _log_pi,
-    _masked_mean,
-    _policy_out,
-    _targets,
-    _total_steps,
+    STATIC,
+    action_targets,
+    check_common,
+    count_steps,
+    finish_result,
+    log_policy,
+    masked_mean,
+    policy_out,
 )
-from levjax.nn import MLP, MLPPolicy, _as_key_batch, _init, _optimizer, scan_epochs
+from levjax.nn import MLP, MLPPolicy, init_mlp
 from levjax.preprocessing import standardize
 
 __all__ = ["DWBCResult", "train_dwbc"]
@@ -59,25 +60,25 @@ class _Discriminator(fnn.Module):
 
 
 def _dwbc_terms(params, disc, z, theta, expert, *, hidden, alpha, eta, actions, p):
-    out = MLP(hidden, _policy_out(p, actions)).apply({"params": params["policy"]}, z)
-    log_pi = _log_pi(out, theta, params["log_std"], actions)
+    out = MLP(hidden, policy_out(p, actions)).apply({"params": params["policy"]}, z)
+    log_pi = log_policy(out, theta, params["log_std"], actions)
     norm = (jnp.clip(log_pi, -20.0, 10.0) + 20.0) / 30.0
     d = _Discriminator(hidden).apply({"params": disc}, z, theta, jax.lax.stop_gradient(norm))
     e, o = expert, jnp.ones_like(expert)
     d_loss = (
-        eta * _masked_mean(-jnp.log(d), e)
-        + _masked_mean(-jnp.log(1 - d), o)
-        - eta * _masked_mean(-jnp.log(1 - d), e)
+        eta * masked_mean(-jnp.log(d), e)
+        + masked_mean(-jnp.log(1 - d), o)
+        - eta * masked_mean(-jnp.log(1 - d), e)
     )
     ds = jax.lax.stop_gradient(d)
     w_e = eta / (ds * (1 - ds)) + 1.0
     w_o = jnp.where(ds < 0.5, 0.0, 1.0 / (1 - ds) - 1.0)
     nll = -log_pi
-    p_loss = alpha * _masked_mean(nll, e) - _masked_mean(nll * w_e, e) + _masked_mean(nll * w_o, o)
+    p_loss = alpha * masked_mean(nll, e) - masked_mean(nll * w_e, e) + masked_mean(nll * w_o, o)
     return p_loss, d_loss, d
 
 
-@partial(jax.jit, static_argnames=_STATIC + ("alpha", "eta", "p"))
+@partial(jax.jit, static_argnames=STATIC + ("alpha", "eta", "p"))
 def _dwbc_fit(
     keys,
     z,
@@ -95,7 +96,7 @@ def _dwbc_fit(
     actions,
     p,
 ):
-    opt = _optimizer(lr, schedule, _total_steps(z.shape[0], epochs, batch_size))
+    opt = make_optimizer(lr, schedule, count_steps(z.shape[0], epochs, batch_size))
     terms = partial(_dwbc_terms, hidden=hidden, alpha=alpha, eta=eta, actions=actions, p=p)
     p_grad = jax.value_and_grad(lambda p, dc, *b: terms(p, dc, *b)[0])
     d_grad = jax.grad(lambda dc, p, *b: terms(p, dc, *b)[1])
@@ -111,7 +112,7 @@ def _dwbc_fit(
     def one(key):
         k1, k2, k3 = jax.random.split(key, 3)
         pp = {
-            "policy": _init(k1, z.shape[1], _policy_out(p, actions), hidden, dtype),
+            "policy": init_mlp(k1, z.shape[1], policy_out(p, actions), hidden, dtype),
             "log_std": jnp.asarray(np.log(0.1), dtype),
         }
         dummy = jnp.zeros((1,), dtype)
@@ -170,8 +171,8 @@ def train_dwbc(
         >>> d = np.asarray(res.expert_score); bool(d[100:200].mean() > d[200:].mean())
         True
     """
-    keys, batched = _as_key_batch(key)
-    x, y, hidden, batch_size = _check_common(
+    keys, batched = key_batch(key)
+    x, y, hidden, batch_size = check_common(
         x, y, epochs, learning_rate, batch_size, hidden, schedule, actions
     )
     e = _checks.as_array("expert", expert, (1,))
@@ -187,7 +188,7 @@ def train_dwbc(
     pp, score, losses = _dwbc_fit(
         keys,
         z,
-        _targets(jnp.asarray(y, dtype), actions),
+        action_targets(jnp.asarray(y, dtype), actions),
         e.astype(dtype),
         jnp.asarray(learning_rate, dtype),
         hidden=hidden,
@@ -200,6 +201,6 @@ def train_dwbc(
         actions=actions,
         p=int(y.shape[1]),
     )
-    return _finish(
+    return finish_result(
         DWBCResult, batched, keys, scaler, hidden, pp["policy"], expert_score=score, loss=losses
     )

@@ -11,17 +11,18 @@ import numpy as np
 import optax
 
 from levjax import _checks
+from levjax._train import key_batch, make_optimizer, scan_epochs
 from levjax.expertise._common import (
-    _STATIC,
-    _check_common,
-    _finish,
-    _log_pi,
-    _log_uniform,
-    _policy_out,
-    _targets,
-    _total_steps,
+    STATIC,
+    action_targets,
+    check_common,
+    count_steps,
+    finish_result,
+    log_policy,
+    log_uniform,
+    policy_out,
 )
-from levjax.nn import MLP, MLPPolicy, _as_key_batch, _init, _optimizer, scan_epochs
+from levjax.nn import MLP, MLPPolicy, init_mlp
 from levjax.preprocessing import standardize
 
 __all__ = ["ILEEDResult", "train_ileed"]
@@ -44,22 +45,22 @@ class ILEEDResult(NamedTuple):
 
 
 def _ileed_nll(params, z, target, g, *, hidden, embed, actions, p):
-    out = MLP(hidden, _policy_out(p, actions)).apply({"params": params["policy"]}, z)
+    out = MLP(hidden, policy_out(p, actions)).apply({"params": params["policy"]}, z)
     h = MLP(hidden, embed).apply({"params": params["feat"]}, z)
     logit = jnp.sum(h * params["omega"][g], axis=-1)
-    log_pi = _log_pi(out, target, params["log_std"], actions)
+    log_pi = log_policy(out, target, params["log_std"], actions)
     ll = jnp.logaddexp(
         jax.nn.log_sigmoid(logit) + log_pi,
-        jax.nn.log_sigmoid(-logit) + _log_uniform(p, actions),
+        jax.nn.log_sigmoid(-logit) + log_uniform(p, actions),
     )
     return -jnp.mean(ll), jax.nn.sigmoid(logit)
 
 
-@partial(jax.jit, static_argnames=_STATIC + ("embed", "G", "p"))
+@partial(jax.jit, static_argnames=STATIC + ("embed", "G", "p"))
 def _ileed_fit(
     keys, z, theta, g, lr, *, hidden, embed, G, epochs, batch_size, dtype, schedule, actions, p
 ):
-    opt = _optimizer(lr, schedule, _total_steps(z.shape[0], epochs, batch_size))
+    opt = make_optimizer(lr, schedule, count_steps(z.shape[0], epochs, batch_size))
     loss_fn = partial(_ileed_nll, hidden=hidden, embed=embed, actions=actions, p=p)
     grad = jax.value_and_grad(lambda p, *b: loss_fn(p, *b)[0])
 
@@ -71,8 +72,8 @@ def _ileed_fit(
     def one(key):
         k1, k2, k3 = jax.random.split(key, 3)
         params = {
-            "policy": _init(k1, z.shape[1], _policy_out(p, actions), hidden, dtype),
-            "feat": _init(k2, z.shape[1], embed, hidden, dtype),
+            "policy": init_mlp(k1, z.shape[1], policy_out(p, actions), hidden, dtype),
+            "feat": init_mlp(k2, z.shape[1], embed, hidden, dtype),
             "omega": jnp.zeros((G, embed), dtype),
             "log_std": jnp.asarray(np.log(0.1), dtype),
         }
@@ -140,8 +141,8 @@ def train_ileed(
         >>> e = np.asarray(res.expertise); bool(min(e[0], e[1]) > e[2] + 0.3)
         True
     """
-    keys, batched = _as_key_batch(key)
-    x, y, hidden, batch_size = _check_common(
+    keys, batched = key_batch(key)
+    x, y, hidden, batch_size = check_common(
         x, y, epochs, learning_rate, batch_size, hidden, schedule, actions
     )
     gr = _checks.as_array("groups", groups, (1,))
@@ -159,7 +160,7 @@ def train_ileed(
     params, expertise, losses = _ileed_fit(
         keys,
         z,
-        _targets(jnp.asarray(y, dtype), actions),
+        action_targets(jnp.asarray(y, dtype), actions),
         jnp.asarray(gn, jnp.int32),
         jnp.asarray(learning_rate, dtype),
         hidden=hidden,
@@ -172,7 +173,7 @@ def train_ileed(
         actions=actions,
         p=int(y.shape[1]),
     )
-    return _finish(
+    return finish_result(
         ILEEDResult,
         batched,
         keys,

@@ -16,6 +16,11 @@ can be raised, so :func:`log_marginal_likelihood` returns ``-inf`` and
 Validation. Shapes are checked always; values (NaN/inf, leverages outside ``[-1, 1]``,
 non-positive hyperparameters) are checked when the inputs are concrete, i.e. on every
 eager call (see :mod:`levjax._checks`).
+
+Building blocks. :func:`noisy_gram`, :func:`gram_lml`, :func:`lml_from_chol`,
+:func:`masked_lml`, :func:`mean_core` and :func:`fit_core` are traceable and check nothing:
+what the other packages (and users' own jitted code) compose. A ``*_core`` function is such
+a traceable, unchecked core; its compiled form inside a package is ``*_jit``.
 """
 
 from __future__ import annotations
@@ -23,27 +28,29 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from levjax import _checks
-
-# internals the other subpackages build on (not in __all__)
-from levjax.gp._core import _lml_impl as _lml_impl
-from levjax.gp._core import _posterior_impl, _predict_impl, gram_lml, noisy_gram
-from levjax.gp._core import lml_from_chol as lml_from_chol
-from levjax.gp._core import masked_lml as masked_lml
-from levjax.gp._core import mean_core as mean_core
-from levjax.gp._fit import fit_core as fit_core
-from levjax.gp._fit import fit_hyperparameters, median_heuristic
+from levjax.gp._core import (
+    gram_lml,
+    lml_from_chol,
+    lml_jit,
+    masked_lml,
+    mean_core,
+    noisy_gram,
+    posterior_jit,
+    predict_jit,
+)
+from levjax.gp._fit import fit_core, fit_hyperparameters, median_heuristic
 from levjax.gp._params import (
     FitResult,
     GPParams,
     GPPosterior,
     NotPositiveDefiniteError,
-    _raise_if_failed,
     check_params,
     default_jitter,
     noise_variance,
+    prepare,
+    raise_if_failed,
     resolve_jitter,
 )
-from levjax.gp._params import prepare as prepare
 
 __all__ = [
     "FitResult",
@@ -52,14 +59,19 @@ __all__ = [
     "NotPositiveDefiniteError",
     "check_params",
     "default_jitter",
+    "fit_core",
     "fit_hyperparameters",
     "gram_lml",
+    "lml_from_chol",
     "log_marginal_likelihood",
+    "masked_lml",
+    "mean_core",
     "median_heuristic",
     "noise_variance",
     "noisy_gram",
     "posterior",
     "predict",
+    "raise_if_failed",
     "resolve_jitter",
 ]
 
@@ -107,8 +119,8 @@ def log_marginal_likelihood(params: GPParams, x, y, gamma=None, *, jitter=None):
     params, x, y2, gamma, _ = prepare(params, x, y, gamma)
     if y2 is None:
         raise ValueError("y must be an array, got None")
-    lml, ok = _lml_impl(params, x, y2, gamma, resolve_jitter(jitter, x.dtype))
-    _raise_if_failed(ok, "log_marginal_likelihood")
+    lml, ok = lml_jit(params, x, y2, gamma, resolve_jitter(jitter, x.dtype))
+    raise_if_failed(ok, "log_marginal_likelihood")
     return lml
 
 
@@ -135,8 +147,8 @@ def posterior(params: GPParams, x, y, gamma=None, *, jitter=None) -> GPPosterior
     params, x, y2, gamma, vector_output = prepare(params, x, y, gamma)
     if y2 is None:
         raise ValueError("y must be an array, got None")
-    chol, alpha, ok = _posterior_impl(params, x, y2, gamma, resolve_jitter(jitter, x.dtype))
-    _raise_if_failed(ok, "posterior")
+    chol, alpha, ok = posterior_jit(params, x, y2, gamma, resolve_jitter(jitter, x.dtype))
+    raise_if_failed(ok, "posterior")
     return GPPosterior(params, x, gamma, chol, alpha, ok, vector_output)
 
 
@@ -184,4 +196,4 @@ def predict(post: GPPosterior, x_star, gamma_star=1.0, *, include_noise: bool = 
     _checks.check_finite("x_star", x_star)
     gamma_star = jnp.broadcast_to(jnp.asarray(gamma_star, post.x.dtype), (x_star.shape[0],))
     _checks.check_leverage("gamma_star", gamma_star)
-    return _predict_impl(post, x_star, gamma_star, include_noise, post.vector_output)
+    return predict_jit(post, x_star, gamma_star, include_noise, post.vector_output)

@@ -122,13 +122,13 @@ def _gram_lml_jvp(primals, tangents):
 
 
 @jax.jit
-def _lml_impl(params, x, y2, gamma, jitter):
+def lml_jit(params, x, y2, gamma, jitter):
     lml = gram_lml(noisy_gram(params, x, gamma, jitter), y2)
     return lml, jnp.isfinite(lml)
 
 
 @jax.jit
-def _posterior_impl(params, x, y2, gamma, jitter):
+def posterior_jit(params, x, y2, gamma, jitter):
     chol, ok = _factor(params, x, gamma, jitter)
     alpha = linalg.cho_solve(chol, y2)
     return chol, alpha, ok
@@ -143,7 +143,7 @@ def _cross_kernel(post, x_star, gamma_star):
 
 
 @partial(jax.jit, static_argnames=("include_noise", "vector_output"))
-def _predict_impl(post, x_star, gamma_star, include_noise, vector_output):
+def predict_jit(post, x_star, gamma_star, include_noise, vector_output):
     p = post.params
     k_star = _cross_kernel(post, x_star, gamma_star)
     mean = k_star @ post.alpha

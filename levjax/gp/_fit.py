@@ -67,7 +67,7 @@ def fit_core(raw0, x, y2, gamma, jitter, steps: int, learning_rate, mask=None):
     return GPParams.from_unconstrained(raw), jnp.concatenate([hist, final[None]])
 
 
-_fit_impl = jax.jit(fit_core, static_argnames=("steps",))
+fit_jit = jax.jit(fit_core, static_argnames=("steps",))
 
 
 def fit_hyperparameters(
@@ -134,7 +134,7 @@ def fit_hyperparameters(
         raise ValueError("y must be an array, got None")
     if int(steps) < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
-    fitted, hist = _fit_impl(
+    fitted, hist = fit_jit(
         params.to_unconstrained(),
         x,
         y2,

@@ -143,7 +143,20 @@ def noise_variance(params: GPParams, jitter):
     return params.noise**2 + jitter * params.amplitude**2
 
 
-def _raise_if_failed(ok, what: str) -> None:
+def raise_if_failed(ok, what: str) -> None:
+    """Raise :class:`NotPositiveDefiniteError` naming ``what`` if a concrete ``ok`` flag
+    (a factorisation's success, e.g. ``GPPosterior.ok`` of a jitted posterior) is False;
+    a traced flag passes (no error can be raised under ``jit``).
+
+    Examples:
+        >>> import jax.numpy as jnp
+        >>> from levjax import gp
+        >>> gp.raise_if_failed(jnp.array(True), "my posterior")
+        >>> gp.raise_if_failed(jnp.array(False), "my posterior")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        levjax.gp._params.NotPositiveDefiniteError: my posterior: the noisy Gram matrix ...
+    """
     if _checks.is_concrete(ok) and not bool(np.all(np.asarray(ok))):
         raise NotPositiveDefiniteError(
             f"{what}: the noisy Gram matrix is not numerically positive definite even with "

@@ -40,32 +40,30 @@ what a leverage can see).
 
 from __future__ import annotations
 
-import dataclasses
-
-import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from levjax import _checks, gp
+from levjax._groups import slot_layout, to_slots, validate_groups
 from levjax.approx import RandomFeatures
 from levjax.leverage._ascent import (
     AscentOptions,
-    _default_tol,
-    _optimize_impl,
-    _table_impl,
     make_grid,
+    optimize_jit,
     resolve_options,
+    table_jit,
 )
-from levjax.leverage._features import _optimize_features_impl
-from levjax.leverage._problem import (
-    _prepare_xy,
-    _slots,
-    _to_slots,
-    _validate_groups,
-    canonical,
+from levjax.leverage._features import optimize_features
+from levjax.leverage._result import (
+    LeverageResult,
+    canonical_leverages,
+    canonical_result,
+    exact_result,
+    resolve_params,
+    slot_args,
 )
-from levjax.leverage._shard import _batched_impl, _global_call, _sharded_fn
+from levjax.leverage._shard import batched_jit, global_call, sharded_fn
 from levjax.leverage._support import support, support_partitions
 
 __all__ = [
@@ -79,112 +77,6 @@ __all__ = [
     "support",
     "support_partitions",
 ]
-
-
-@flax.struct.dataclass
-class LeverageResult:
-    """Result of :func:`optimize` (leading partition axis ``P`` for :func:`optimize_partitions`).
-
-    Attributes:
-        gamma: ``(G,)`` optimised leverage of each group.
-        gamma_per_point: ``(n,)`` each point's leverage (``+1`` for padding points).
-        lml: final log marginal likelihood (recomputed from scratch).
-        lml_history: ``(max_iters + 1,)`` LML at the start and after every move; entries
-            after the last move repeat the final value.
-        num_iters: number of moves made.
-        converged: True when the ascent stopped because no candidate improved the LML
-            (False when ``max_iters`` stopped it).
-        params: the GP hyperparameters used (fitted or given).
-        num_moves: group moves made (the random-feature ascent moves many groups per
-            iteration; the exact ascent one, so there it equals ``num_iters``).
-    """
-
-    gamma: jax.Array
-    gamma_per_point: jax.Array
-    lml: jax.Array
-    lml_history: jax.Array
-    num_iters: jax.Array
-    converged: jax.Array
-    params: gp.GPParams
-    num_moves: jax.Array | None = None
-
-
-def _result(out) -> LeverageResult:
-    """The :class:`LeverageResult` of an exact ascent's outputs (one group moves per
-    iteration, so ``num_moves`` is ``num_iters``)."""
-    gamma, gpt, lml, hist, iters, done, params = out
-    return LeverageResult(gamma, gpt, lml, hist, iters, done, params, num_moves=iters)
-
-
-def canonical_leverages(gamma, counts):
-    r"""The convention that fixes what the likelihood cannot: the consensus at ``+1``.
-
-    The leveraged kernel depends on leverages only through their differences
-    (:math:`\cos(\pi/2\,(\gamma_i - \gamma_j))`, an even function), so ``γ`` and
-    ``s γ + c`` (``s = ±1``, any shift ``c`` that keeps every leverage in ``[-1, 1]``)
-    have the same log marginal likelihood: the ascent's answer is one of a family, and
-    which one it returns would depend on the order of the group ids (which group moved
-    first). This picks one member by the data alone:
-
-    1. for each sign ``s``, shift ``s γ`` so that its largest leverage is ``+1``;
-    2. keep the sign under which the **consensus** — the group with the most points (the
-       mean of the largest groups when several tie) — has the larger leverage; on a tie,
-       the larger point-weighted mean leverage; on a tie again, ``s = +1``.
-
-    So the consensus sits at ``+1`` whenever it lies at either end of the leverages (always
-    with two groups, and in every result of the ascent from all ``+1`` where it was not
-    moved), and the answer never depends on how the ids are numbered. Empty groups
-    (count 0) stay at ``+1`` and do not take part. :func:`optimize` and
-    :func:`optimize_partitions` return canonical leverages; the LML is unchanged.
-
-    Args:
-        gamma: ``(G,)`` leverages (or ``(..., G)``: the convention applies per row).
-        counts: ``(G,)`` (``(..., G)``) points per group.
-
-    Returns:
-        the canonical ``(..., G)`` leverages.
-
-    Examples:
-        A reversed demonstrator of 20 points at ``+1`` and the consensus of 40 at ``-1``
-        describe the same fit as the other way round:
-
-        >>> import numpy as np
-        >>> from levjax import leverage
-        >>> leverage.canonical_leverages(np.array([1.0, -1.0]), np.array([20, 40])).tolist()
-        [-1.0, 1.0]
-        >>> g = leverage.canonical_leverages(np.array([0.5, 0.9, -0.2]), np.array([5, 9, 5]))
-        >>> [round(float(v), 3) for v in g]
-        [0.6, 1.0, -0.1]
-    """
-    gamma = jnp.asarray(gamma)
-    counts = jnp.broadcast_to(jnp.asarray(counts), gamma.shape)
-    flat = jax.vmap(canonical)(
-        gamma.reshape(-1, gamma.shape[-1]), counts.reshape(-1, gamma.shape[-1])
-    )
-    return flat.reshape(gamma.shape)
-
-
-def _canonical_result(res: LeverageResult, g) -> LeverageResult:
-    """``res`` with its leverages in the convention of :func:`canonical_leverages`
-    (``g`` ``(..., n)`` the group ids, -1 padding)."""
-    G = res.gamma.shape[-1]
-    g = np.asarray(g)
-    counts = (g[..., None] == np.arange(G)).sum(-2)  # points per group (-1 padding: none)
-    gamma = canonical_leverages(res.gamma, counts).astype(res.gamma.dtype)
-    per_point = jnp.take_along_axis(gamma, jnp.asarray(np.maximum(g, 0)), axis=-1)
-    gpt = jnp.where(jnp.asarray(g) >= 0, per_point, jnp.ones((), gamma.dtype))
-    return dataclasses.replace(
-        res, gamma=gamma, gamma_per_point=gpt.astype(res.gamma_per_point.dtype)
-    )
-
-
-def _resolve_params(params, x, y, d):
-    dtype = jnp.result_type(x)
-    if params is None:
-        x, y = np.asarray(x).reshape(-1, d), np.asarray(y)
-        return gp.median_heuristic(x, y).astype(dtype), True
-    gp.check_params(params, d)
-    return params.astype(dtype), False
 
 
 def line_search_table(
@@ -217,18 +109,18 @@ def line_search_table(
     """
     if method not in ("block", "naive"):
         raise ValueError(f"method must be 'block' or 'naive', got {method!r}")
-    x, y = _prepare_xy(x, y)
+    x, y = _checks.training_xy(x, y)
     n, d = x.shape
-    g, G = _validate_groups(groups, n, num_groups, allow_padding=False)
+    g, G = validate_groups(groups, n, num_groups, allow_padding=False)
     gp.check_params(params, d)
     gamma_groups = _checks.as_array("gamma_groups", gamma_groups, (1,), x.dtype)
     if gamma_groups.shape[0] != G:
         raise ValueError(f"gamma_groups must have shape ({G},), got {tuple(gamma_groups.shape)}")
     _checks.check_leverage("gamma_groups", gamma_groups)
     grid = make_grid(grid, x.dtype)
-    index, mmask = _slots(g, G)
-    xs, ys = _to_slots(x, index), _to_slots(y, index)
-    return _table_impl(
+    index, mmask = slot_layout(g, G)
+    xs, ys = to_slots(x, index), to_slots(y, index)
+    return table_jit(
         params.astype(x.dtype),
         xs,
         ys,
@@ -280,7 +172,7 @@ def optimize(
             model for any number of points, ``O(n D²)`` per iteration, data streamed in
             chunks), whose ascent moves many groups per iteration (module
             :mod:`levjax.leverage._features`); ``max_iters`` then counts iterations
-            (default 100), ``method``/``refresh_every`` do not apply.
+            (default 100); ``method`` and ``refresh_every`` do not apply and are refused.
         fit_points: with ``approx``, hyperparameters are fitted (exact GP, ``γ = 1``) on
             at most this many points, evenly spread (:func:`levjax.preprocessing.subsample`).
         **ascent: fields of :class:`AscentOptions` given as keywords (they replace those
@@ -306,10 +198,10 @@ def optimize(
         True
     """
     options = resolve_options(options, ascent)
-    x, y = _prepare_xy(x, y)
+    x, y = _checks.training_xy(x, y)
     n, d = x.shape
-    g, G = _validate_groups(groups, n, num_groups, allow_padding=False)
-    params, fit_default = _resolve_params(params, x, y, d)
+    g, G = validate_groups(groups, n, num_groups, allow_padding=False)
+    params, fit_default = resolve_params(params, x, y, d)
     if init_gamma is None:
         init = jnp.ones((G,), x.dtype)
     else:
@@ -320,58 +212,17 @@ def optimize(
         init = jnp.asarray(init, x.dtype)
     fit = int(fit_steps) if (fit_params or fit_default) else 0
     if approx is not None:
-        return _optimize_features(
-            params, x, y, g, G, init, options, approx, fit, fit_points, jitter
-        )
-    index, mmask = _slots(g, G)
-    out = _optimize_impl(
+        return optimize_features(params, x, y, g, G, init, options, approx, fit, fit_points, jitter)
+    index, mmask = slot_layout(g, G)
+    out = optimize_jit(
         params,
-        *_slot_args(x, y, g, index, mmask, options.grid),
+        *slot_args(x, y, g, index, mmask, options.grid),
         gp.resolve_jitter(jitter, x.dtype),
         init,
         options=options,
         fit_steps=fit,
     )
-    return _canonical_result(_result(out), g)
-
-
-def _slot_args(x, y, g, index, mmask, grid):
-    """The slot-layout arguments of both compiled ascents: ``x`` and ``y`` in slots, the
-    member mask, the group ids in the caller's order and the candidate grid."""
-    xs, ys = _to_slots(x, index), _to_slots(y, index)
-    return xs, ys, jnp.asarray(mmask), jnp.asarray(g), make_grid(grid, x.dtype)
-
-
-def _optimize_features(params, x, y, g, G, init, options, approx, fit_steps, fit_points, jitter):
-    """:func:`optimize` with ``approx``: slot layout padded to whole chunks of groups."""
-    if not isinstance(approx, RandomFeatures):
-        raise ValueError(f"approx must be a levjax.approx.RandomFeatures, got {type(approx)}")
-    approx.checked()
-    if int(fit_points) < 2:
-        raise ValueError(f"fit_points must be >= 2, got {fit_points}")
-    jitter = gp.resolve_jitter(jitter, x.dtype)
-    if fit_steps:
-        params = gp.fit_hyperparameters(
-            x, y, init=params, steps=fit_steps, max_points=fit_points, jitter=jitter
-        ).params
-    counts = np.bincount(g, minlength=G)
-    m = int(counts.max())
-    chunk = max(1, min(G, int(approx.chunk_points) // m))
-    G_pad = -(-G // chunk) * chunk
-    index, mmask = _slots(g, G_pad, m)
-    init = jnp.concatenate([init, jnp.ones((G_pad - G,), x.dtype)])
-    tol = _default_tol(x.dtype) if options.tol is None else float(options.tol)
-    gamma, gpt, lml, hist, it, done, params, moves = _optimize_features_impl(
-        params,
-        *_slot_args(x, y, g, index, mmask, options.grid),
-        jitter,
-        init,
-        approx,
-        options=options,
-        chunk=chunk,
-        tol=tol,
-    )
-    return _canonical_result(LeverageResult(gamma[:G], gpt, lml, hist, it, done, params, moves), g)
+    return canonical_result(exact_result(out), g)
 
 
 def optimize_partitions(
@@ -435,24 +286,24 @@ def optimize_partitions(
         [[1.0, 1.0, -1.0], [-1.0, 1.0, 1.0]]
     """
     options = resolve_options(options, ascent)
-    x, y = _prepare_xy(x, y, lead=(0,))
+    x, y = _checks.training_xy(x, y, lead=1)
     P, n, d = x.shape
     garr = np.asarray(groups)
     if garr.shape != (P, n):
         raise ValueError(f"groups must have shape ({P}, {n}), got {garr.shape}")
     checked = [
-        _validate_groups(garr[i], n, num_groups, allow_padding=True, where=f"[{i}]")
+        validate_groups(garr[i], n, num_groups, allow_padding=True, where=f"[{i}]")
         for i in range(P)
     ]
     G = max(Gi for _, Gi in checked) if num_groups is None else int(num_groups)
     m_max = max(int(np.bincount(gi[gi >= 0], minlength=G).max()) for gi, _ in checked)
-    slots = [_slots(gi, G, m_max) for gi, _ in checked]
+    slots = [slot_layout(gi, G, m_max) for gi, _ in checked]
     mmask = np.stack([sl[1] for sl in slots])
     garr = np.stack([gi for gi, _ in checked])
-    xs = jnp.stack([_to_slots(x[i], sl[0]) for i, sl in enumerate(slots)])
-    ys = jnp.stack([_to_slots(y[i], sl[0]) for i, sl in enumerate(slots)])
+    xs = jnp.stack([to_slots(x[i], sl[0]) for i, sl in enumerate(slots)])
+    ys = jnp.stack([to_slots(y[i], sl[0]) for i, sl in enumerate(slots)])
     real = garr >= 0
-    params, fit_default = _resolve_params(params, np.asarray(x)[real], np.asarray(y)[real], d)
+    params, fit_default = resolve_params(params, np.asarray(x)[real], np.asarray(y)[real], d)
     if vectorize == "auto":
         vectorize = "map" if jax.default_backend() == "cpu" else "vmap"
     if vectorize not in ("vmap", "map"):
@@ -471,12 +322,12 @@ def optimize_partitions(
         pad = (-P) % len(devices)
         if pad:
             arrays = [jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]) for a in arrays]
-        run = _sharded_fn(devices, tuple(sorted(static.items())))
+        run = sharded_fn(devices, tuple(sorted(static.items())))
         if all(dv.process_index == jax.process_index() for dv in devices):
             out = run(shared, *arrays)
         else:  # devices of several processes (jax.distributed): global arrays in and out
-            out = _global_call(run, devices, shared, arrays)
+            out = global_call(run, devices, shared, arrays)
         out = jax.tree_util.tree_map(lambda a: a[:P], out)
     else:
-        out = _batched_impl(shared, *arrays, **static)
-    return _canonical_result(_result(out), garr)
+        out = batched_jit(shared, *arrays, **static)
+    return canonical_result(exact_result(out), garr)

@@ -11,9 +11,9 @@ import numpy as np
 from jax import lax
 
 from levjax import _checks, gp
-from levjax.leverage._blocks import _block_candidates, _block_init, _block_move, _block_pre
-from levjax.leverage._naive import _naive_table
-from levjax.leverage._problem import _full_lml, _lml_const, _problem
+from levjax.leverage._blocks import block_candidates, block_init, block_move, block_pre
+from levjax.leverage._naive import naive_table
+from levjax.leverage._problem import full_lml, lml_const, make_problem
 
 __all__ = ["AscentOptions", "make_grid"]
 
@@ -31,7 +31,7 @@ def make_grid(grid, dtype=jnp.float32):
     return g
 
 
-def _table_fn(prob, gamma_groups, method, state=None):
+def select_table(prob, gamma_groups, method, state=None):
     """Line-search functions for the current leverages.
 
     Returns ``(table, single)``: ``table(cand (G, K))`` and ``single(b, values (K,))`` (one
@@ -41,45 +41,45 @@ def _table_fn(prob, gamma_groups, method, state=None):
     if method == "naive":
 
         def single_naive(b, values):
-            return lax.map(lambda v: _full_lml(prob, gamma_groups.at[b].set(v)), values)
+            return lax.map(lambda v: full_lml(prob, gamma_groups.at[b].set(v)), values)
 
-        return (lambda cand: _naive_table(prob, gamma_groups, cand)), single_naive
+        return (lambda cand: naive_table(prob, gamma_groups, cand)), single_naive
     if state is None:
-        state = _block_init(prob, gamma_groups)
-    pre = _block_pre(prob, state)
+        state = block_init(prob, gamma_groups)
+    pre = block_pre(prob, state)
 
     def table(cand):
-        return _block_candidates(pre, cand, prob.member_mask)
+        return block_candidates(pre, cand, prob.member_mask)
 
     def single(b, values):
         pre_b = jax.tree_util.tree_map(lambda a: lax.dynamic_slice_in_dim(a, b, 1), pre)
         mm_b = lax.dynamic_slice_in_dim(prob.member_mask, b, 1)
-        return _block_candidates(pre_b, values[None], mm_b)[0]
+        return block_candidates(pre_b, values[None], mm_b)[0]
 
     return table, single
 
 
 @partial(jax.jit, static_argnames=("method",))
-def _table_impl(params, x, y2, member_mask, gamma_groups, grid, jitter, method):
-    prob = _problem(params, x, y2, member_mask, jitter)
+def table_jit(params, x, y2, member_mask, gamma_groups, grid, jitter, method):
+    prob = make_problem(params, x, y2, member_mask, jitter)
     cand = jnp.broadcast_to(grid, (member_mask.shape[0], grid.shape[0]))
-    return _table_fn(prob, gamma_groups, method)[0](cand)
+    return select_table(prob, gamma_groups, method)[0](cand)
 
 
-def _state_lml(prob, state):
+def state_lml(prob, state):
     """The LML from a fresh block state's ``α`` and ``log|K|`` (no second factorisation)."""
     p = prob.y.shape[1]
-    return -0.5 * jnp.sum(prob.y * state.alpha) - 0.5 * p * state.logdet + _lml_const(prob)
+    return -0.5 * jnp.sum(prob.y * state.alpha) - 0.5 * p * state.logdet + lml_const(prob)
 
 
-def _refine_grid(best, grid, num):
+def refine_grid(best, grid, num):
     """``num`` fine candidates spanning ± one coarse step around ``best`` (clipped)."""
     h = 2.0 / max(grid.shape[0] - 1, 1) if grid.shape[0] > 1 else 0.1
     offs = jnp.linspace(-1.0, 1.0, num, dtype=grid.dtype) * h
     return jnp.clip(best + offs, -1.0, 1.0)
 
 
-def _ascent(prob, grid, *, max_iters, refine, method, refresh_every, tol, init_gamma):
+def coordinate_ascent(prob, grid, *, max_iters, refine, method, refresh_every, tol, init_gamma):
     """Coordinate ascent as nested ``lax.while_loop``s (runs of moves between rebuilds of
     the block state); traceable and vmappable.
 
@@ -88,6 +88,11 @@ def _ascent(prob, grid, *, max_iters, refine, method, refresh_every, tol, init_g
     move is made — with ``refine``, to the best of a fine grid around that candidate for
     group ``b`` alone (the coarse value is on the fine grid, so this never does worse);
     otherwise the loop stops (converged: no coarse candidate improves the LML).
+
+    Long on purpose: the loop bodies are closures over ``prob`` and the grids, and the
+    carried state (block state, leverages, history, counters) is threaded through
+    ``lax.while_loop``; split into module functions, every piece would take and return
+    that whole state, which reads worse than the nested bodies here.
     """
     G = prob.member_mask.shape[0]
     dtype = prob.x.dtype
@@ -96,14 +101,14 @@ def _ascent(prob, grid, *, max_iters, refine, method, refresh_every, tol, init_g
     coarse = jnp.broadcast_to(grid, (G, grid.shape[0]))
 
     def propose(gamma, state):
-        table_fn, single_fn = _table_fn(prob, gamma, method, state)
+        table_fn, single_fn = select_table(prob, gamma, method, state)
         lml = table_fn(coarse)
         flat = jnp.argmax(lml)
         b, k = flat // lml.shape[1], flat % lml.shape[1]
         best, new = lml[b, k], coarse[b, k]
         coarse_best = best
         if refine:
-            values = _refine_grid(new, grid, num_fine)
+            values = refine_grid(new, grid, num_fine)
             lml_f = single_fn(b, values)
             j = jnp.argmax(lml_f)
             better = lml_f[j] > best
@@ -112,7 +117,7 @@ def _ascent(prob, grid, *, max_iters, refine, method, refresh_every, tol, init_g
         return b, new, best, coarse_best
 
     block = method == "block"
-    init = (lambda gamma: _block_init(prob, gamma)) if block else (lambda gamma: None)
+    init = (lambda gamma: block_init(prob, gamma)) if block else (lambda gamma: None)
     hist0 = jnp.zeros((max_iters + 1,), dtype)
 
     def improves(gamma, lml, prop):
@@ -143,9 +148,9 @@ def _ascent(prob, grid, *, max_iters, refine, method, refresh_every, tol, init_g
         # The first run takes the starting LML from its fresh state (no second factor);
         # the naive reference factorises only in the first run (a scalar ``cond``).
         if block:
-            lml0 = _state_lml(prob, state)
+            lml0 = state_lml(prob, state)
         else:
-            lml0 = lax.cond(it == 0, lambda: _full_lml(prob, gamma), lambda: lml)
+            lml0 = lax.cond(it == 0, lambda: full_lml(prob, gamma), lambda: lml)
         lml = jnp.where(it == 0, lml0, lml)
         hist = jnp.where(it == 0, jnp.full_like(hist, lml0), hist)
 
@@ -161,7 +166,7 @@ def _ascent(prob, grid, *, max_iters, refine, method, refresh_every, tol, init_g
             prop = propose(gamma, state)
             go = (j < refresh_every - 1) & (it < max_iters) & improves(gamma, lml, prop)
             if block:
-                state = _block_move(prob, state, gamma, prop[0], prop[1])
+                state = block_move(prob, state, gamma, prop[0], prop[1])
             moved = accept(it, gamma, hist, prop)
             it, gamma, lml, hist = (
                 jnp.where(go, a, b) for a, b in zip(moved, (it, gamma, lml, hist), strict=True)
@@ -179,7 +184,7 @@ def _ascent(prob, grid, *, max_iters, refine, method, refresh_every, tol, init_g
 
     carry0 = (jnp.zeros((), jnp.int32), gamma0, jnp.zeros((), dtype), hist0, ~false, false)
     it, gamma, _, hist, _, done = lax.while_loop(run_cond, run_body, carry0)
-    final = _full_lml(prob, gamma)
+    final = full_lml(prob, gamma)
     # Pad the history after the last move with the final value (monotone, plot-friendly);
     # with no move at all (``max_iters = 0`` never starts a run) it is the final LML.
     hist = jnp.where(jnp.arange(max_iters + 1) > it, hist[it], hist)
@@ -187,11 +192,11 @@ def _ascent(prob, grid, *, max_iters, refine, method, refresh_every, tol, init_g
     return gamma, final, hist, it, done
 
 
-def _default_tol(dtype):
+def default_tol(dtype):
     return 1e-9 if jnp.dtype(dtype) == jnp.float64 else 1e-5
 
 
-def _default_refresh(dtype):
+def default_refresh(dtype):
     return 50 if jnp.dtype(dtype) == jnp.float64 else 10
 
 
@@ -268,7 +273,7 @@ def resolve_options(options: AscentOptions | None, overrides: dict) -> AscentOpt
     return (options or AscentOptions()).replace(**overrides).checked()
 
 
-def _optimize_core(
+def optimize_core(
     params,
     x,
     y2,
@@ -288,18 +293,18 @@ def _optimize_core(
         params, _ = gp.fit_core(
             params.to_unconstrained(), x, y2, ones, jitter, fit_steps, 0.05, mask
         )
-    prob = _problem(params, x, y2, member_mask, jitter)
+    prob = make_problem(params, x, y2, member_mask, jitter)
     dtype = x.dtype
-    tol = _default_tol(dtype) if options.tol is None else options.tol
+    tol = default_tol(dtype) if options.tol is None else options.tol
     max_iters = 5 * member_mask.shape[0] if options.max_iters is None else options.max_iters
-    out = _ascent(
+    out = coordinate_ascent(
         prob,
         grid,
         max_iters=max_iters,
         refine=options.refine,
         method=options.method,
         refresh_every=(
-            _default_refresh(dtype) if options.refresh_every is None else options.refresh_every
+            default_refresh(dtype) if options.refresh_every is None else options.refresh_every
         ),
         tol=tol,
         init_gamma=init_gamma,
@@ -310,5 +315,5 @@ def _optimize_core(
     return gamma, gpt, final, hist, it, done, params
 
 
-_STATIC = ("options", "fit_steps")
-_optimize_impl = jax.jit(_optimize_core, static_argnames=_STATIC)
+STATIC = ("options", "fit_steps")
+optimize_jit = jax.jit(optimize_core, static_argnames=STATIC)

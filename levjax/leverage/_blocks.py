@@ -28,12 +28,12 @@ from jax import lax
 
 from levjax import linalg
 from levjax.kernels import leverage_factor
-from levjax.leverage._problem import _gram, _lml_const, _point_factors, _Problem
+from levjax.leverage._problem import Problem, lml_const, point_factors, slot_gram
 
 __all__: list[str] = []
 
 
-class _BlockState(NamedTuple):
+class BlockState(NamedTuple):
     """What the block line search maintains across moves (all exact up to round-off)."""
 
     minv: jax.Array  # (n, n) M = K⁻¹
@@ -44,39 +44,39 @@ class _BlockState(NamedTuple):
     logdet: jax.Array  # log|K|
 
 
-def _diag_blocks(a, G, m):
+def diag_blocks(a, G, m):
     """The ``G`` diagonal ``m x m`` blocks of a ``(G*m, G*m)`` matrix, as ``(G, m, m)``."""
     return jnp.moveaxis(jnp.diagonal(a.reshape(G, m, G, m), axis1=0, axis2=2), -1, 0)
 
 
-def _t(a):
+def swap_last(a):
     return jnp.swapaxes(a, -1, -2)
 
 
-def _own_blocks(prob: _Problem):
+def own_blocks(prob: Problem):
     """Each group's own block ``K_SE[B_g, B_g] + σ²I`` (identity on padding slots),
     ``(G, m, m)``: the block-diagonal part of every Gram matrix, whatever the leverages."""
     G, m = prob.member_mask.shape
     mm2 = prob.member_mask[:, :, None] & prob.member_mask[:, None, :]
-    kbb = jnp.where(mm2, _diag_blocks(prob.kse, G, m), 0.0)
+    kbb = jnp.where(mm2, diag_blocks(prob.kse, G, m), 0.0)
     return kbb + jax.vmap(jnp.diag)(prob.diag.reshape(G, m))
 
 
-def _block_init(prob: _Problem, gamma_groups, *, shortcut: bool = True) -> _BlockState:
+def block_init(prob: Problem, gamma_groups, *, shortcut: bool = True) -> BlockState:
     """The state from scratch: one ``n x n`` factorisation and inverse, then the blocks.
 
     With every group at the same leverage (the ascent's usual start, all ``+1``) the
-    blocks follow from ``M``'s diagonal blocks alone (:func:`_uniform_blocks`) instead of
+    blocks follow from ``M``'s diagonal blocks alone (:func:`uniform_blocks`) instead of
     the ``2n x n`` by ``n x n`` product ``W M``; ``shortcut=False`` always takes the
     product (tests compare the two).
     """
     G, m = prob.member_mask.shape
     n = G * m
-    _, c, s = _point_factors(prob, gamma_groups)
+    _, c, s = point_factors(prob, gamma_groups)
     # Both n x n matrices are symmetric: handing LAPACK (column-major) their transposes
     # lets XLA keep the Gram, K_SE and M row-major, as every product of the moves reads
     # them, instead of copying them between layouts at every move.
-    chol = linalg.cholesky(_gram(prob, c, s).T)
+    chol = linalg.cholesky(slot_gram(prob, c, s).T)
     # M = L⁻ᵀ L⁻¹ by 2 x 2 blocks in XLA products on every core: 9-11 % of a whole
     # ``optimize`` less than a LAPACK solve against the identity and a dense product.
     minv = linalg.cho_inverse(chol)
@@ -87,21 +87,23 @@ def _block_init(prob: _Problem, gamma_groups, *, shortcut: bool = True) -> _Bloc
     def by_product():
         tw = (w @ minv).reshape(2, G, m, n)  # rows B_g of [A_uᵀ M; A_v ᵀ M]
         wb = w.reshape(2, G, m, n)
-        q = jnp.stack([tw[0] @ _t(wb[0]), tw[0] @ _t(wb[1]), tw[1] @ _t(wb[1])])
-        t = jnp.stack([_diag_blocks(tw[k].reshape(n, n), G, m) for k in range(2)])
+        q = jnp.stack(
+            [tw[0] @ swap_last(wb[0]), tw[0] @ swap_last(wb[1]), tw[1] @ swap_last(wb[1])]
+        )
+        t = jnp.stack([diag_blocks(tw[k].reshape(n, n), G, m) for k in range(2)])
         return q, t
 
     if shortcut:
         uniform = jnp.all(gamma_groups == gamma_groups[0])
-        q, t = lax.cond(uniform, lambda: _uniform_blocks(prob, minv, c[0], s[0]), by_product)
+        q, t = lax.cond(uniform, lambda: uniform_blocks(prob, minv, c[0], s[0]), by_product)
     else:
         q, t = by_product()
     alpha = minv @ prob.y
     a = (w @ alpha).reshape(2, G, m, -1)
-    return _BlockState(minv, q, t, a, alpha, linalg.chol_logdet(chol))
+    return BlockState(minv, q, t, a, alpha, linalg.chol_logdet(chol))
 
 
-def _uniform_blocks(prob: _Problem, minv, c, s):
+def uniform_blocks(prob: Problem, minv, c, s):
     r"""``q`` and ``t`` of the state when every slot has the same factors ``(c, s)``.
 
     Then ``K = κ K_c + B`` with ``κ = c² + s²`` and ``B`` block diagonal (each group's own
@@ -115,15 +117,15 @@ def _uniform_blocks(prob: _Problem, minv, c, s):
     ``O(G m³)`` in all instead of ``O(n³)`` (padding slots give zeros, as in the product).
     """
     G, m = prob.member_mask.shape
-    bmat = _own_blocks(prob)
-    bm = bmat @ _diag_blocks(minv, G, m)  # B_g M_gg
+    bmat = own_blocks(prob)
+    bm = bmat @ diag_blocks(minv, G, m)  # B_g M_gg
     kappa = c * c + s * s
     r = (jnp.eye(m, dtype=bm.dtype) - bm) / kappa
     h = (bm @ bmat - bmat) / (kappa * kappa)
     return jnp.stack([c * c * h, c * s * h, s * s * h]), jnp.stack([c * r, s * r])
 
 
-class _Pre(NamedTuple):
+class Precomputed(NamedTuple):
     """Per-group quantities of identity 3, each with a leading group axis ``G``."""
 
     kbb: jax.Array  # (G, m, m) K_BB + noise (identity on padded slots)
@@ -136,7 +138,7 @@ class _Pre(NamedTuple):
     base: jax.Array  # (G,) LML of the other groups' points alone (constant included)
 
 
-def _block_pre(prob: _Problem, st: _BlockState) -> _Pre:
+def block_pre(prob: Problem, st: BlockState) -> Precomputed:
     """The Schur-complement pieces of every group from the maintained blocks, ``O(n m²)``."""
     mm = prob.member_mask
     G, m = mm.shape
@@ -144,14 +146,14 @@ def _block_pre(prob: _Problem, st: _BlockState) -> _Pre:
     mm2 = mm[:, :, None] & mm[:, None, :]
     eye = jnp.eye(m, dtype=dtype)
     tu_bb, tv_bb = (jnp.where(mm2, t, 0.0) for t in st.t)
-    m_bb = jnp.where(mm2, _diag_blocks(st.minv, G, m), eye)
+    m_bb = jnp.where(mm2, diag_blocks(st.minv, G, m), eye)
     chol_m = jnp.linalg.cholesky(m_bb)
 
     mmf = mm[:, :, None].astype(dtype)
     p = st.alpha.shape[1]
     alpha_b = st.alpha.reshape(G, m, p)
     # M_BB⁻¹ [T_uᵀ, T_vᵀ, α_B], batched over groups: one pair of triangular solves.
-    rhs = jnp.concatenate([_t(tu_bb), _t(tv_bb), alpha_b], axis=-1)
+    rhs = jnp.concatenate([swap_last(tu_bb), swap_last(tv_bb), alpha_b], axis=-1)
     sol = jax.vmap(linalg.cho_solve)(chol_m, rhs)
     mi_tut, mi_tvt, mi_alpha = sol[..., :m], sol[..., m : 2 * m], sol[..., 2 * m :]
     quu, quv, qvv = (jnp.where(mm2, q, 0.0) for q in st.q)
@@ -162,12 +164,12 @@ def _block_pre(prob: _Problem, st: _BlockState) -> _Pre:
     qv = st.a[1] * mmf - tv_bb @ mi_alpha
     yay = jnp.sum(prob.y * st.alpha) - jnp.sum(alpha_b * mi_alpha, axis=(1, 2))
     logdet_rr = st.logdet + linalg.chol_logdet(chol_m)
-    base = -0.5 * yay - 0.5 * p * logdet_rr + _lml_const(prob)
+    base = -0.5 * yay - 0.5 * p * logdet_rr + lml_const(prob)
     yb = prob.y.reshape(G, m, p)
-    return _Pre(_own_blocks(prob), puu, puv, pvv, qu, qv, yb, base)
+    return Precomputed(own_blocks(prob), puu, puv, pvv, qu, qv, yb, base)
 
 
-def _block_candidates(pre: _Pre, cand, member_mask):
+def block_candidates(pre: Precomputed, cand, member_mask):
     """``(G, K)`` LML for per-group candidates ``cand (G, K)``: ``pre.base`` plus the log
     density of the group's outputs given the others' (an ``m x m`` Cholesky each).
 
@@ -192,7 +194,7 @@ def _block_candidates(pre: _Pre, cand, member_mask):
         [
             jnp.where(mm2, pre.kbb, eye),
             jnp.where(mm2, pre.puu, 0.0),
-            jnp.where(mm2, pre.puv + _t(pre.puv), 0.0),
+            jnp.where(mm2, pre.puv + swap_last(pre.puv), 0.0),
             jnp.where(mm2, pre.pvv, 0.0),
         ],
         axis=1,
@@ -209,7 +211,7 @@ def _block_candidates(pre: _Pre, cand, member_mask):
     # ``smat`` is symmetric: LAPACK (column-major) gets its transpose, which the pass above
     # writes directly, instead of a strided copy of every candidate; only its lower
     # triangle is read (no symmetrising pass over every candidate).
-    chol = lax.linalg.cholesky(_t(smat), symmetrize_input=False)
+    chol = lax.linalg.cholesky(swap_last(smat), symmetrize_input=False)
     z = jax.scipy.linalg.solve_triangular(chol, r, lower=True)
     quad = jnp.sum(z * z, axis=(-2, -1))
     logdet_s = linalg.chol_logdet(chol)
@@ -220,7 +222,7 @@ def _block_candidates(pre: _Pre, cand, member_mask):
     return jnp.where(valid & ok, lml, -jnp.inf)
 
 
-def _block_move(prob: _Problem, st: _BlockState, gamma_groups, b, new) -> _BlockState:
+def block_move(prob: Problem, st: BlockState, gamma_groups, b, new) -> BlockState:
     r"""The state after setting group ``b`` to leverage ``new``, in ``7 n² m`` multiply-adds.
 
     Block replacement rather than a Woodbury update (which amplifies round-off through an
@@ -245,7 +247,7 @@ def _block_move(prob: _Problem, st: _BlockState, gamma_groups, b, new) -> _Block
     """
     dtype = prob.x.dtype
     G, m = prob.member_mask.shape
-    _, c, s = _point_factors(prob, gamma_groups)
+    _, c, s = point_factors(prob, gamma_groups)
     u_new = leverage_factor(new).astype(dtype)
     u_old = leverage_factor(gamma_groups[b]).astype(dtype)
     d_c, d_s = u_new[0] - u_old[0], u_new[1] - u_old[1]
@@ -259,11 +261,11 @@ def _block_move(prob: _Problem, st: _BlockState, gamma_groups, b, new) -> _Block
     # Columns ``B`` of the symmetric ``K_SE`` and ``M`` are read as transposed rows: a row
     # slice is contiguous, and slicing columns made XLA keep both n x n matrices
     # column-major and copy them to row-major at every move (three n x n copies).
-    kse_b = _t(rows(prob.kse))  # K_SE[:, B]
+    kse_b = swap_last(rows(prob.kse))  # K_SE[:, B]
     kcols = kse_b * outside  # K_c[:, B] (zero rows at B and at padding)
     k = (u_new[0] * c + u_new[1] * s)[:, None] * kcols  # K_new[:, B] off-block
     minv = st.minv
-    pm = _t(rows(minv))  # P = M[:, B]
+    pm = swap_last(rows(minv))  # P = M[:, B]
     chol_mbb = jnp.linalg.cholesky(rows(pm))
     h = minv @ k  # M k, then A k
     h = h - pm @ linalg.cho_solve(chol_mbb, pm.T @ k)
@@ -282,7 +284,7 @@ def _block_move(prob: _Problem, st: _BlockState, gamma_groups, b, new) -> _Block
 
     # Y = [A_uᵀ U, A_vᵀ U] for every group: rows of K_c [c ⊙ U, s ⊙ U] (old factors).
     cu = jnp.concatenate([c[:, None] * um, s[:, None] * um], axis=1)  # (n, 4m)
-    kbb_g = _diag_blocks(prob.kse, G, m)  # K_c = K_SE minus these blocks
+    kbb_g = diag_blocks(prob.kse, G, m)  # K_c = K_SE minus these blocks
     y_all = (prob.kse @ cu).reshape(G, m, 4 * m) - kbb_g @ cu.reshape(G, m, 4 * m)
     yu, yv = y_all[..., : 2 * m], y_all[..., 2 * m :]  # (G, m, 2m)
     ub = rows(um)  # U_B (m, 2m)
@@ -295,18 +297,18 @@ def _block_move(prob: _Problem, st: _BlockState, gamma_groups, b, new) -> _Block
     yvc = jnp.concatenate([yv[..., :m] @ neg_mi_bb, yv[..., m:] @ s_inv], axis=-1)
     nu = yu[..., :m] + yuc @ ub.T  # A_uᵀ M' E_B
     nv = yv[..., :m] + yvc @ ub.T
-    dmd = d @ mbb_new @ _t(d)
-    xu, xv = d @ _t(nu), d @ _t(nv)  # nu dᵀ and nv dᵀ are their transposes
-    quu = st.q[0] + yuc @ _t(yu) + d_c * (xu + _t(xu)) + d_c * d_c * dmd
-    quv = st.q[1] + yuc @ _t(yv) + d_c * xv + d_s * _t(xu) + d_c * d_s * dmd
-    qvv = st.q[2] + yvc @ _t(yv) + d_s * (xv + _t(xv)) + d_s * d_s * dmd
-    m_bg = _t(pm.reshape(G, m, m)) + ub @ cmat @ _t(ug)  # M'[B, B_g]
-    tu = st.t[0] + yuc @ _t(ug) + d_c * d @ m_bg
-    tv = st.t[1] + yvc @ _t(ug) + d_s * d @ m_bg
+    dmd = d @ mbb_new @ swap_last(d)
+    xu, xv = d @ swap_last(nu), d @ swap_last(nv)  # nu dᵀ and nv dᵀ are their transposes
+    quu = st.q[0] + yuc @ swap_last(yu) + d_c * (xu + swap_last(xu)) + d_c * d_c * dmd
+    quv = st.q[1] + yuc @ swap_last(yv) + d_c * xv + d_s * swap_last(xu) + d_c * d_s * dmd
+    qvv = st.q[2] + yvc @ swap_last(yv) + d_s * (xv + swap_last(xv)) + d_s * d_s * dmd
+    m_bg = swap_last(pm.reshape(G, m, m)) + ub @ cmat @ swap_last(ug)  # M'[B, B_g]
+    tu = st.t[0] + yuc @ swap_last(ug) + d_c * d @ m_bg
+    tv = st.t[1] + yvc @ swap_last(ug) + d_s * d @ m_bg
     alpha_b = rows(alpha)
     au = st.a[0] + yu @ cuy + d_c * d @ alpha_b
     av = st.a[1] + yv @ cuy + d_s * d @ alpha_b
-    return _BlockState(
+    return BlockState(
         minv_new,
         jnp.stack([quu, quv, qvv]),
         jnp.stack([tu, tv]),

@@ -15,7 +15,7 @@ of :math:`y_B` under their posterior predictive,
 
 with :math:`G_{ab} = \Phi_B \Sigma_{ab} \Phi_B^\top`, :math:`J_a = c_B G_{ac} + s_B G_{as}`
 (the group's current factors) and :math:`\mu_a = \Phi_B \bar w_a`: exactly the structure of
-the exact block line search (:func:`levjax.leverage._blocks._block_candidates` evaluates
+the exact block line search (:func:`levjax.leverage._blocks.block_candidates` evaluates
 both). Every group and every candidate comes from one pass over the data costing
 ``O(n D²)`` (the projections :math:`\Phi_B [\Sigma_{cc}, \Sigma_{cs}, \Sigma_{ss}, \bar w]`),
 streamed in chunks of groups, then one ``m x m`` Cholesky per candidate.
@@ -37,21 +37,24 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from levjax import gp, linalg
-from levjax.approx._blr import _chunks, _lml_from_stats, _stats
-from levjax.approx._features import feature_map, frequencies
+from levjax._blr import chunked, feature_stats, lml_from_stats
+from levjax._groups import slot_layout
+from levjax.approx import RandomFeatures, feature_map, frequencies
 from levjax.kernels import leverage_factor
-from levjax.leverage._ascent import _refine_grid
-from levjax.leverage._blocks import _block_candidates, _Pre, _t
+from levjax.leverage._ascent import AscentOptions, default_tol, refine_grid
+from levjax.leverage._blocks import Precomputed, block_candidates, swap_last
+from levjax.leverage._result import LeverageResult, canonical_result, slot_args
 
-__all__: list[str] = []
+__all__ = ["feature_ascent", "optimize_features", "optimize_features_jit"]
 
-_NUM_FINE = 11
+NUM_FINE = 11
 
 
-def _chunk_pre(phi, proj, nv, lml, yc, mmc, gc) -> _Pre:
+def chunk_pre(phi, proj, nv, lml, yc, mmc, gc) -> Precomputed:
     """The line-search pieces of every group of one chunk (``C`` groups of ``m`` slots,
     features ``phi (C m, D)``, zero at padding slots);
     ``proj = [Σ_cc, Σ_cs, Σ_ss, w̄_c, w̄_s]`` (``(D, 3D + 2p)``), ``lml`` the current LML."""
@@ -61,30 +64,30 @@ def _chunk_pre(phi, proj, nv, lml, yc, mmc, gc) -> _Pre:
     D = phi.shape[1]
     f = (phi @ proj).reshape(C, m, -1)
     phib = phi.reshape(C, m, D)
-    gcc, gcs, gss = (f[..., k * D : (k + 1) * D] @ _t(phib) for k in range(3))
+    gcc, gcs, gss = (f[..., k * D : (k + 1) * D] @ swap_last(phib) for k in range(3))
     mu_c, mu_s = f[..., 3 * D : 3 * D + p], f[..., 3 * D + p :]
     u = leverage_factor(gc).astype(dtype)
     c, s = u[:, 0, None, None], u[:, 1, None, None]
-    h = c * c * gcc + c * s * (gcs + _t(gcs)) + s * s * gss  # Ψ_B Σ Ψ_Bᵀ
-    jc, js = c * gcc + s * gcs, c * _t(gcs) + s * gss
+    h = c * c * gcc + c * s * (gcs + swap_last(gcs)) + s * s * gss  # Ψ_B Σ Ψ_Bᵀ
+    jc, js = c * gcc + s * gcs, c * swap_last(gcs) + s * gss
     mm2 = mmc[:, :, None] & mmc[:, None, :]
     eye = jnp.eye(m, dtype=dtype)
     chol_e = jnp.linalg.cholesky(jnp.where(mm2, nv * eye - h, eye))
 
     yb = yc.reshape(C, m, p)
     # E [J_cᵀ, J_sᵀ, Ψ_B w̄ - y_B], batched over groups: one pair of triangular solves.
-    rhs = jnp.concatenate([_t(jc), _t(js), c * mu_c + s * mu_s - yb], axis=-1)
+    rhs = jnp.concatenate([swap_last(jc), swap_last(js), c * mu_c + s * mu_s - yb], axis=-1)
     sol = jax.vmap(linalg.cho_solve)(chol_e, rhs)
     ejc, ejs, res = sol[..., :m], sol[..., m : 2 * m], sol[..., 2 * m :]
     kbb = jnp.broadcast_to(nv * eye, (C, m, m))
     pcc, pcs, pss = gcc + jc @ ejc, gcs + jc @ ejs, gss + js @ ejs
     zero = jnp.zeros((C,), dtype)
-    pre = _Pre(kbb, -pcc, -pcs, -pss, mu_c + jc @ res, mu_s + js @ res, yb, zero)
-    here = _block_candidates(pre, gc[:, None], mmc)[:, 0]  # log p(y_B | rest) now
+    pre = Precomputed(kbb, -pcc, -pcs, -pss, mu_c + jc @ res, mu_s + js @ res, yb, zero)
+    here = block_candidates(pre, gc[:, None], mmc)[:, 0]  # log p(y_B | rest) now
     return pre._replace(base=lml - here)
 
 
-def _projections(chol, psy, nv):
+def projections(chol, psy, nv):
     """``[Σ_cc, Σ_cs, Σ_ss, w̄_c, w̄_s]`` from the Cholesky factor of the precision."""
     n2 = chol.shape[0]
     D = n2 // 2
@@ -93,18 +96,18 @@ def _projections(chol, psy, nv):
     return jnp.concatenate([sig[:D, :D], sig[:D, D:], sig[D:, D:], wbar[:D], wbar[D:]], axis=1)
 
 
-def _chunk_best(pre: _Pre, grid, refine, mmc):
+def chunk_best(pre: Precomputed, grid, refine, mmc):
     """Best candidate of every group of a chunk: ``(value (C,), LML if moved alone (C,))``:
     the coarse grid, then (``refine``) 11 values spanning ± one coarse step around it."""
     C = mmc.shape[0]
     coarse = jnp.broadcast_to(grid, (C, grid.shape[0]))
-    table = _block_candidates(pre, coarse, mmc)
+    table = block_candidates(pre, coarse, mmc)
     k = jnp.argmax(table, axis=1)
     best = jnp.take_along_axis(table, k[:, None], 1)[:, 0]
     value = grid[k]
     if refine:
-        fine = _refine_grid(value[:, None], grid, _NUM_FINE)  # (C, 11)
-        tf = _block_candidates(pre, fine, mmc)
+        fine = refine_grid(value[:, None], grid, NUM_FINE)  # (C, 11)
+        tf = block_candidates(pre, fine, mmc)
         j = jnp.argmax(tf, axis=1)
         bf = jnp.take_along_axis(tf, j[:, None], 1)[:, 0]
         better = bf > best
@@ -113,11 +116,15 @@ def _chunk_best(pre: _Pre, grid, refine, mmc):
     return value, best
 
 
-def _feature_ascent(
+def feature_ascent(
     params, omega, x, y2, member_mask, grid, nv, init_gamma, *, chunk, max_iters, refine, tol
 ):
     """The many-groups-per-iteration ascent on one problem in slot layout (``G`` a multiple
-    of the chunk's group count ``chunk``); traceable."""
+    of the chunk's group count ``chunk``); traceable.
+
+    Long for the reason :func:`levjax.leverage._ascent.coordinate_ascent` is: one
+    ``lax.while_loop`` whose body closes over the problem, with its state threaded
+    through the loop."""
     G, m = member_mask.shape
     dtype = x.dtype
     mask = member_mask.reshape(-1)
@@ -132,11 +139,11 @@ def _feature_ascent(
 
     def evaluate(gamma, total):
         c, s = point_factors(gamma)
-        st = _stats(lambda f: f, phi, y2, c, s, mask, pts, total)
-        lml, chol, _ = _lml_from_stats(st, nv)
+        st = feature_stats(lambda f: f, phi, y2, c, s, mask, pts, total)
+        lml, chol, _ = lml_from_stats(st, nv)
         return lml, chol, st
 
-    phis, ys = _chunks(phi, pts), _chunks(y2, pts)
+    phis, ys = chunked(phi, pts), chunked(y2, pts)
     real = jnp.any(member_mask, axis=1)
 
     def gauge(gamma):
@@ -151,12 +158,12 @@ def _feature_ascent(
     ms = member_mask.reshape(-1, chunk, m)
 
     def table(gamma, lml, chol, psy):
-        proj = _projections(chol, psy, nv)
+        proj = projections(chol, psy, nv)
 
         def one(args):
             fc, yc, mmc, gc = args
-            pre = _chunk_pre(fc, proj, nv, lml, yc, mmc, gc)
-            return _chunk_best(pre, grid, refine, mmc)
+            pre = chunk_pre(fc, proj, nv, lml, yc, mmc, gc)
+            return chunk_best(pre, grid, refine, mmc)
 
         value, best = lax.map(one, (phis, ys, ms, gamma.reshape(-1, chunk)))
         return value.reshape(G), best.reshape(G)
@@ -210,7 +217,7 @@ def _feature_ascent(
     return gamma, lml, hist, it, done, moves
 
 
-def _optimize_features_core(
+def optimize_features_core(
     params, x, y2, member_mask, groups, grid, jitter, init_gamma, approx, *, options, chunk, tol
 ):
     """Random-feature ascent of one problem in slot layout; returns the fields of
@@ -218,7 +225,7 @@ def _optimize_features_core(
     omega = frequencies(approx, x.shape[1], x.dtype)
     nv = gp.noise_variance(params, jitter)
     max_iters = options.max_iters if options.max_iters is not None else 100
-    gamma, lml, hist, it, done, moves = _feature_ascent(
+    gamma, lml, hist, it, done, moves = feature_ascent(
         params,
         omega,
         x,
@@ -236,6 +243,47 @@ def _optimize_features_core(
     return gamma, gpt, lml, hist, it, done, params, moves
 
 
-_optimize_features_impl = jax.jit(
-    _optimize_features_core, static_argnames=("options", "chunk", "tol")
-)
+optimize_features_jit = jax.jit(optimize_features_core, static_argnames=("options", "chunk", "tol"))
+
+
+def optimize_features(params, x, y, g, G, init, options, approx, fit_steps, fit_points, jitter):
+    """:func:`optimize` with ``approx``: slot layout padded to whole chunks of groups."""
+    if not isinstance(approx, RandomFeatures):
+        raise ValueError(f"approx must be a levjax.approx.RandomFeatures, got {type(approx)}")
+    approx.checked()
+    unusable = {
+        k: getattr(options, k)
+        for k in ("method", "refresh_every")
+        if getattr(options, k) != getattr(AscentOptions(), k)
+    }
+    if unusable:
+        raise ValueError(
+            f"ascent options {unusable} do not apply with approx= (the random-feature "
+            "ascent has no block state: it recomputes its statistics every iteration and "
+            "moves many groups at once; max_iters counts those iterations)"
+        )
+    if int(fit_points) < 2:
+        raise ValueError(f"fit_points must be >= 2, got {fit_points}")
+    jitter = gp.resolve_jitter(jitter, x.dtype)
+    if fit_steps:
+        params = gp.fit_hyperparameters(
+            x, y, init=params, steps=fit_steps, max_points=fit_points, jitter=jitter
+        ).params
+    counts = np.bincount(g, minlength=G)
+    m = int(counts.max())
+    chunk = max(1, min(G, int(approx.chunk_points) // m))
+    G_pad = -(-G // chunk) * chunk
+    index, mmask = slot_layout(g, G_pad, m)
+    init = jnp.concatenate([init, jnp.ones((G_pad - G,), x.dtype)])
+    tol = default_tol(x.dtype) if options.tol is None else float(options.tol)
+    gamma, gpt, lml, hist, it, done, params, moves = optimize_features_jit(
+        params,
+        *slot_args(x, y, g, index, mmask, options.grid),
+        jitter,
+        init,
+        approx,
+        options=options,
+        chunk=chunk,
+        tol=tol,
+    )
+    return canonical_result(LeverageResult(gamma[:G], gpt, lml, hist, it, done, params, moves), g)

@@ -11,15 +11,14 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from levjax import _checks, gp, linalg
+from levjax import gp, linalg
 from levjax.kernels import leverage_factor, se_kernel
 
 __all__: list[str] = []
 
 
-class _Problem(NamedTuple):
+class Problem(NamedTuple):
     """A leverage problem in *slot layout*: group ``g`` owns slots ``g*m .. g*m + m - 1``.
 
     Points are permuted so that every group is contiguous and padded to the largest group
@@ -43,105 +42,39 @@ class _Problem(NamedTuple):
         return jnp.repeat(jnp.arange(G), m)
 
 
-def _slots(groups: np.ndarray, num_groups: int, m_max: int | None = None):
-    """Slot layout of a concrete group-id vector (-1 = padding point, dropped).
-
-    Returns ``index (G*m,)``: the input row in each slot (-1 for a padding slot), and
-    ``member_mask (G, m)``.
-    """
-    counts = np.bincount(groups[groups >= 0], minlength=num_groups)
-    m = max(int(counts.max()) if m_max is None else int(m_max), 1)
-    order = np.argsort(np.where(groups >= 0, groups, num_groups), kind="stable")
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    rank = np.arange(m)[None, :]
-    mmask = rank < counts[:, None]
-    index = np.where(mmask, order[np.minimum(starts[:, None] + rank, len(order) - 1)], -1)
-    return index.reshape(-1), mmask
-
-
-def _to_slots(a, index):
-    """Rows of ``a`` (leading axis) placed in slots; zero in padding slots (traceable)."""
-    out = a[np.maximum(index, 0)]
-    keep = (index >= 0).reshape((-1,) + (1,) * (a.ndim - 1))
-    return jnp.where(keep, out, jnp.zeros((), a.dtype))
-
-
-def _validate_groups(groups, n: int, num_groups: int | None, *, allow_padding: bool, where=""):
-    g = np.asarray(groups)
-    if g.ndim != 1 or g.shape[0] != n:
-        raise ValueError(f"groups{where} must have shape ({n},), got {g.shape}")
-    if not np.issubdtype(g.dtype, np.integer):
-        if (
-            np.issubdtype(g.dtype, np.floating)
-            and np.all(np.isfinite(g))
-            and np.all(g == np.round(g))
-        ):
-            g = g.astype(np.int64)
-        else:
-            raise ValueError(f"groups{where} must hold integer group ids, got dtype {g.dtype}")
-    lo = -1 if allow_padding else 0
-    if g.size and g.min() < lo:
-        what = "-1 (padding) or a group id >= 0" if allow_padding else "group ids >= 0"
-        raise ValueError(f"groups{where} must hold {what}, got {g.min()}")
-    real = g[g >= 0]
-    if real.size == 0:
-        raise ValueError(f"groups{where} has no real points")
-    G = int(real.max()) + 1 if num_groups is None else int(num_groups)
-    if real.max() >= G:
-        raise ValueError(
-            f"groups{where} has id {real.max()} but num_groups is {G} (ids in [0, {G}))"
-        )
-    counts = np.bincount(real, minlength=G)
-    if not allow_padding and np.any(counts == 0):
-        empty = np.flatnonzero(counts == 0)[:5].tolist()
-        raise ValueError(f"groups{where}: group ids {empty} are empty (no points)")
-    if np.count_nonzero(counts) < 2:
-        raise ValueError(
-            f"groups{where} has a single group: leverages are only identifiable relative to "
-            "other groups (need at least 2)"
-        )
-    return g.astype(np.int32), G
-
-
-def _problem(params, x, y2, member_mask, jitter):
+def make_problem(params, x, y2, member_mask, jitter):
     mask = member_mask.reshape(-1)
     mf = mask.astype(x.dtype)
     kse = se_kernel(x, x, params.amplitude, params.lengthscale) * mf[:, None] * mf[None, :]
     nd = gp.noise_variance(params, jitter)
     diag = jnp.where(mask, nd, 1.0).astype(x.dtype)
     y2 = jnp.where(mask[:, None], y2, 0.0)
-    return _Problem(x, y2, member_mask, kse, diag)
+    return Problem(x, y2, member_mask, kse, diag)
 
 
-def _point_factors(prob: _Problem, gamma_groups):
+def point_factors(prob: Problem, gamma_groups):
     """Per-slot leverage and its ``(cos, sin)`` factors."""
     gpt = jnp.repeat(gamma_groups, prob.member_mask.shape[1])
     u = leverage_factor(gpt).astype(prob.x.dtype)
     return gpt, u[:, 0], u[:, 1]
 
 
-def _gram(prob: _Problem, c, s):
+def slot_gram(prob: Problem, c, s):
     return prob.kse * (c[:, None] * c[None, :] + s[:, None] * s[None, :]) + jnp.diag(prob.diag)
 
 
-def _num_points(prob):
+def count_points(prob):
     return jnp.sum(prob.mask).astype(prob.x.dtype)
 
 
-def _lml_const(prob):
-    return -0.5 * _num_points(prob) * prob.y.shape[1] * jnp.log(2.0 * jnp.pi).astype(prob.x.dtype)
+def lml_const(prob):
+    return -0.5 * count_points(prob) * prob.y.shape[1] * jnp.log(2.0 * jnp.pi).astype(prob.x.dtype)
 
 
-def _full_lml(prob: _Problem, gamma_groups):
-    _, c, s = _point_factors(prob, gamma_groups)
-    chol = linalg.cholesky(_gram(prob, c, s))
-    return gp.lml_from_chol(chol, linalg.chol_ok(chol), prob.y, _num_points(prob))[0]
-
-
-def _prepare_xy(x, y, lead: tuple[int, ...] = ()):
-    """``x``, ``y`` validated and converted (:func:`levjax._checks.training_data`)."""
-    x, y, _, _ = _checks.training_data(x, y, lead=len(lead), vectors=True)
-    return x, y
+def full_lml(prob: Problem, gamma_groups):
+    _, c, s = point_factors(prob, gamma_groups)
+    chol = linalg.cholesky(slot_gram(prob, c, s))
+    return gp.lml_from_chol(chol, linalg.chol_ok(chol), prob.y, count_points(prob))[0]
 
 
 def canonical(gamma, counts, tol=1e-6):

@@ -11,36 +11,36 @@ import numpy as np
 from jax import lax
 
 from levjax._sharding import shard_map as _shard_map
-from levjax.leverage._ascent import _STATIC, _optimize_core
+from levjax.leverage._ascent import STATIC, optimize_core
 
 __all__: list[str] = []
 
 
-def _batched_core(shared, xb, yb, mmb, gb, *, vectorize, **static):
-    """``_optimize_core`` over a leading partition axis (``shared`` is broadcast):
+def batched_core(shared, xb, yb, mmb, gb, *, vectorize, **static):
+    """``optimize_core`` over a leading partition axis (``shared`` is broadcast):
     ``vmap`` (one batched ascent) or ``lax.map`` (the partitions one after another)."""
     params, grid, jitter, ones = shared
 
     def one(xi, yi, mi, gi):
-        return _optimize_core(params, xi, yi, mi, gi, grid, jitter, ones, **static)
+        return optimize_core(params, xi, yi, mi, gi, grid, jitter, ones, **static)
 
     if vectorize == "vmap":
         return jax.vmap(one)(xb, yb, mmb, gb)
     return lax.map(lambda a: one(*a), (xb, yb, mmb, gb))
 
 
-_batched_impl = jax.jit(_batched_core, static_argnames=(*_STATIC, "vectorize"))
+batched_jit = jax.jit(batched_core, static_argnames=(*STATIC, "vectorize"))
 
 
 @functools.lru_cache(maxsize=16)
-def _sharded_fn(devices: tuple, static: tuple):
-    """A jitted, ``shard_map``-ped ``_batched_core`` over ``devices`` (cached, so repeated
+def sharded_fn(devices: tuple, static: tuple):
+    """A jitted, ``shard_map``-ped ``batched_core`` over ``devices`` (cached, so repeated
     calls with the same configuration do not recompile)."""
     from jax.sharding import Mesh
     from jax.sharding import PartitionSpec as Spec
 
     mesh = Mesh(np.array(devices), ("partitions",))
-    run = partial(_batched_core, **dict(static))
+    run = partial(batched_core, **dict(static))
     spec = Spec("partitions")
 
     def fn(shared, *arrays):
@@ -49,7 +49,7 @@ def _sharded_fn(devices: tuple, static: tuple):
     return jax.jit(fn)
 
 
-def _global_call(run, devices, shared, arrays):
+def global_call(run, devices, shared, arrays):
     """``run(shared, *arrays)`` over devices of several processes (``jax.distributed``).
 
     Every process holds the same full host arrays (it called ``optimize_partitions`` with

@@ -12,17 +12,17 @@ from levjax import _checks
 
 __all__ = ["support", "support_partitions"]
 
-_BLOCK = 512
+BLOCK = 512
 
 
 @partial(jax.jit, static_argnames=("num_groups",))
-def _support_core(z, g, lengthscale, *, num_groups):
+def support_core(z, g, lengthscale, *, num_groups):
     """``(P, G)`` support of ``z`` ``(P, n, d)``, ``g`` ``(P, n)``: the rows of every
     partition in blocks, one ``lax.map`` over all partitions' blocks (each block compared
     with its own partition's points)."""
     zs = z / lengthscale
     P, n, d = zs.shape
-    B = min(_BLOCK, n)
+    B = min(BLOCK, n)
     pad = (-n) % B
     nb = (n + pad) // B
     zp = jnp.pad(zs, ((0, 0), (0, pad), (0, 0))).reshape(P * nb, B, d)
@@ -91,7 +91,7 @@ def support(lengthscale, x, groups, *, num_groups: int | None = None):
     ls = jnp.broadcast_to(jnp.asarray(lengthscale, x.dtype), (x.shape[1],))
     if not bool(jnp.all(ls > 0)):
         raise ValueError(f"lengthscale must be positive, got {np.asarray(lengthscale)}")
-    return _support_core(x[None], jnp.asarray(g, jnp.int32)[None], ls, num_groups=G)[0]
+    return support_core(x[None], jnp.asarray(g, jnp.int32)[None], ls, num_groups=G)[0]
 
 
 def support_partitions(lengthscale, x, groups, *, num_groups: int):
@@ -103,4 +103,4 @@ def support_partitions(lengthscale, x, groups, *, num_groups: int):
     if g.shape != x.shape[:2]:
         raise ValueError(f"groups must have shape {x.shape[:2]}, got {g.shape}")
     ls = jnp.broadcast_to(jnp.asarray(lengthscale, x.dtype), (x.shape[-1],))
-    return _support_core(x, g, ls, num_groups=int(num_groups))
+    return support_core(x, g, ls, num_groups=int(num_groups))

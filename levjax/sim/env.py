@@ -26,13 +26,11 @@ are inactive (``Trajectory.active`` is False). Reaching the end of the track als
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import flax.struct
 import jax
 import jax.numpy as jnp
-from jax import lax
 
+from levjax.sim._stations import half_extents
 from levjax.sim.track import (
     LANE_WIDTH,
     NUM_LANES,
@@ -211,16 +209,9 @@ def features(
     return jnp.concatenate([front, dev[None], back]).astype(state.d.dtype)
 
 
-def _half_extents(psi, params):
-    """Half extents of the ego's rotated box along s and d."""
-    c, s = jnp.abs(jnp.cos(psi)), jnp.abs(jnp.sin(psi))
-    hl, hw = 0.5 * params.car_length, 0.5 * params.car_width
-    return hl * c + hw * s, hl * s + hw * c
-
-
 def collides(state: State, scenario: Scenario, params: SimParams = DEFAULT_PARAMS):
     """Whether the ego's box overlaps any valid car's box."""
-    ext_s, ext_d = _half_extents(state.psi, params)
+    ext_s, ext_d = half_extents(state.psi, params)
     ds = jnp.abs(scenario.car_s - state.s)
     dd = jnp.abs(lane_centre(scenario.car_lane) - state.d)
     hit = (ds < ext_s + 0.5 * params.car_length) & (dd < ext_d + 0.5 * params.car_width)
@@ -263,13 +254,13 @@ def integrate(state: State, omega, track: Track, params: SimParams = DEFAULT_PAR
     return jnp.stack([s, d, psi])
 
 
-def _move(state: State, action, track: Track, params: SimParams):
+def move_pose(state: State, action, track: Track, params: SimParams):
     """The pose after one control period, flags unchanged (no checks yet)."""
     y = integrate(state, controller(state, action, track, params), track, params)
     return State(y[0], y[1], y[2], state.done, state.collided, state.off_road)
 
 
-def _finish(state: State, moved: State, hit, track: Track):
+def finish_step(state: State, moved: State, hit, track: Track):
     """Set the end-of-episode flags of ``moved``; a finished ``state`` stays put."""
     off = is_off_road(moved, track)
     end = moved.s >= track.length
@@ -284,97 +275,5 @@ def step(
 
     A finished episode (``state.done``) stays where it is.
     """
-    moved = _move(state, action, track, params)
-    return _finish(state, moved, collides(moved, scenario, params), track)
-
-
-# --------------------------------------------------------------------------------------
-# Per-lane sorted stations: what a rollout uses instead of comparing with every car each
-# step. The cars are static, so each lane's stations are sorted once per scenario, and
-# the rollout carries, per lane, how many of them lie at or behind the ego (``idx``). The
-# nearest car ahead in a lane is then ``stations[lane, idx]`` and the nearest behind
-# ``stations[lane, idx - 1]``; both results equal :func:`features` and :func:`collides`
-# bit for bit (a minimum over cars of a monotone function of ``car_s`` is that function
-# of the nearest car, and a box overlap in ``s`` with a farther car of the same lane
-# implies one with the nearer), which tests/test_sim.py checks on random scenarios.
-# --------------------------------------------------------------------------------------
-
-
-def _lane_stations(scenario: Scenario):
-    """``(NUM_LANES, max_cars + 1)`` sorted car stations per lane, ``+inf`` padded (the
-    last column is always ``+inf``; invalid cars and cars off the lanes are dropped)."""
-    car_s = jnp.asarray(scenario.car_s)
-    lanes = jnp.arange(NUM_LANES)[:, None]
-    mine = (scenario.car_lane[None, :] == lanes) & scenario.car_valid[None, :]
-    st = jnp.sort(jnp.where(mine, car_s[None, :], jnp.inf), axis=1)
-    return jnp.concatenate([st, jnp.full((NUM_LANES, 1), jnp.inf, st.dtype)], axis=1)
-
-
-def _count_behind(stations, s):
-    """Per lane, how many cars stand at or behind ``s`` (``car_s <= s``)."""
-    return jnp.sum(stations <= s, axis=1).astype(jnp.int32)
-
-
-class _Near(NamedTuple):
-    """Per lane: how many cars stand at or behind the ego (``idx``), and the stations
-    of the nearest car ahead (``stations[idx]``) and behind (``stations[idx - 1]``,
-    ``-inf`` when there is none)."""
-
-    idx: jax.Array
-    ahead: jax.Array
-    behind: jax.Array
-
-
-def _near_at(stations, idx):
-    ahead = jnp.take_along_axis(stations, idx[:, None], axis=1)[:, 0]
-    prev = jnp.take_along_axis(stations, jnp.maximum(idx - 1, 0)[:, None], axis=1)[:, 0]
-    return _Near(idx, ahead, jnp.where(idx > 0, prev, -jnp.inf))
-
-
-def _near(stations, s):
-    """The :class:`_Near` cars of a station ``s`` (O(cars); once per rollout)."""
-    return _near_at(stations, _count_behind(stations, s))
-
-
-def _seek(stations, near: _Near, s):
-    """Move ``near`` to the new station ``s``. Comparing with the carried neighbours
-    decides whether anything changed; the ego moves a couple of metres a step, so that
-    is zero or one car per lane, but any jump (either way) works."""
-    last = stations.shape[1] - 1
-
-    def moves(n):
-        return ((n.idx < last) & (n.ahead <= s)).astype(jnp.int32) - (n.behind > s)
-
-    def body(n):
-        return _near_at(stations, n.idx + moves(n))
-
-    # one unconditional move covers every ordinary step; the loop only runs for jumps
-    return lax.while_loop(lambda n: jnp.any(moves(n) != 0), body, body(near))
-
-
-def _features_near(state: State, near: _Near, params: SimParams, features: str):
-    """:func:`features` from the :class:`_Near` cars (bit-identical)."""
-    lane = lane_of(state.d)
-    dev = state.d - lane_centre(lane)
-    rel = lane + jnp.array([1, 0, -1])
-    exists = (rel >= 0) & (rel < NUM_LANES)
-    li = jnp.clip(rel, 0, NUM_LANES - 1)
-    rng = jnp.asarray(params.sensor_range, state.d.dtype)
-    front = jnp.clip(near.ahead[li] - state.s - params.car_length, 0.0, rng)
-    front = jnp.where(exists, front, 0.0)
-    if features == "front":
-        return jnp.concatenate([front, dev[None]]).astype(state.d.dtype)
-    behind = -(near.behind[li] - state.s) - params.car_length  # no car: +inf
-    back = jnp.where(exists, jnp.clip(behind, 0.0, rng), 0.0)
-    return jnp.concatenate([front, dev[None], back]).astype(state.d.dtype)
-
-
-def _collides_near(state: State, near: _Near, params: SimParams):
-    """:func:`collides` against the nearest car on each side in each lane (``near`` is
-    for ``state.s``); the same boolean as checking every car."""
-    ext_s, ext_d = _half_extents(state.psi, params)
-    cars = jnp.stack([near.behind, near.ahead], axis=1)  # (lanes, 2)
-    ds = jnp.abs(cars - state.s)
-    dd = jnp.abs(lane_centre(jnp.arange(NUM_LANES)) - state.d)[:, None]
-    hit = (ds < ext_s + 0.5 * params.car_length) & (dd < ext_d + 0.5 * params.car_width)
-    return jnp.any(hit)
+    moved = move_pose(state, action, track, params)
+    return finish_step(state, moved, collides(moved, scenario, params), track)

@@ -12,19 +12,15 @@ import numpy as np
 from jax import lax
 
 from levjax._sharding import shard_map
+from levjax.sim._stations import collides_near, features_near, lane_stations, near_cars, seek_cars
 from levjax.sim.env import (
     DEFAULT_PARAMS,
     Scenario,
     SimParams,
     Trajectory,
-    _collides_near,
-    _features_near,
-    _finish,
-    _lane_stations,
-    _move,
-    _near,
-    _seek,
     feature_dim,
+    finish_step,
+    move_pose,
     num_steps,
     reset,
 )
@@ -111,7 +107,7 @@ def rollout(
     keys = jax.random.split(jax.random.PRNGKey(0) if key is None else key, T)
 
     rho = jnp.asarray(noise_corr, dtype)
-    stations = _lane_stations(scenario)  # sorted once: the cars are static
+    stations = lane_stations(scenario)  # sorted once: the cars are static
     per_episode = {}
     if step_info and _takes_episode(policy_fn):
         base = jax.random.PRNGKey(0) if key is None else key
@@ -131,7 +127,7 @@ def rollout(
 
     def body(carry, inputs):
         (state, prev, near), (k, t) = carry, inputs
-        feat = _features_near(state, near, params, features)
+        feat = features_near(state, near, params, features)
         if step_info:
             act = policy_fn(
                 policy_params, feat, key=jax.random.fold_in(k, 1), step=t, **per_episode
@@ -147,9 +143,9 @@ def rollout(
             noise = rho * prev + jnp.sqrt(1.0 - rho**2) * fresh
         applied = jnp.where(clear_road(state, near), noise, 0.0)
         executed = jnp.stack([jnp.cos(theta + applied), jnp.sin(theta + applied)])
-        moved = _move(state, executed, track, params)
-        moved_near = _seek(stations, near, moved.s)
-        new = _finish(state, moved, _collides_near(moved, moved_near, params), track)
+        moved = move_pose(state, executed, track, params)
+        moved_near = seek_cars(stations, near, moved.s)
+        new = finish_step(state, moved, collides_near(moved, moved_near, params), track)
         new_near = jax.tree_util.tree_map(
             lambda a, b: jnp.where(state.done, a, b), near, moved_near
         )
@@ -168,7 +164,7 @@ def rollout(
 
     steps = jnp.arange(T, dtype=jnp.int32)
     start = reset(scenario, dtype)
-    init = (start, jnp.zeros((), dtype), _near(stations, start.s))
+    init = (start, jnp.zeros((), dtype), near_cars(stations, start.s))
     _, outs = lax.scan(body, init, (keys, steps))
     return Trajectory(*outs)
 

@@ -31,7 +31,7 @@ from levjax import linalg
 __all__: list[str] = []
 
 
-class _Stats(NamedTuple):
+class Stats(NamedTuple):
     """Sufficient statistics of the leveraged BLR for one set of leverages."""
 
     scc: jax.Array  # (D, D) Φᵀ C² Φ
@@ -42,7 +42,7 @@ class _Stats(NamedTuple):
     num: jax.Array  # () number of real points
 
 
-def _chunks(a, size):
+def chunked(a, size):
     """``a`` with its leading axis padded with zeros to a multiple of ``size`` and split
     into ``(num_chunks, size, ...)``."""
     n = a.shape[0]
@@ -52,8 +52,8 @@ def _chunks(a, size):
     return a.reshape((-1, size) + a.shape[1:])
 
 
-def _stats(featurize, x, y2, c, s, mask, chunk, total=None):
-    """:class:`_Stats` of points ``x (n, ...)``, ``y2 (n, p)`` with per-point leverage
+def feature_stats(featurize, x, y2, c, s, mask, chunk, total=None):
+    """:class:`Stats` of points ``x (n, ...)``, ``y2 (n, p)`` with per-point leverage
     factors ``c``, ``s`` and a real-point ``mask``; streamed over chunks of ``chunk`` points
     and accumulated in a ``lax.scan`` carry. ``featurize`` maps a chunk of ``x`` to its
     ``(chunk, D)`` features (``x`` may already be the features: then the identity).
@@ -80,27 +80,27 @@ def _stats(featurize, x, y2, c, s, mask, chunk, total=None):
 
     zeros = jnp.zeros((D, 2 * D), dtype), jnp.zeros((D, D) if want_total else (), dtype)
     acc0 = (*zeros, jnp.zeros((D, 2 * p), dtype), jnp.zeros((), dtype))
-    parts = tuple(_chunks(a, size) for a in (x, y2, c, s, w))
+    parts = tuple(chunked(a, size) for a in (x, y2, c, s, w))
     (top, tot, psy, yy), _ = lax.scan(one, acc0, parts)
     tot = tot if want_total else total
     scc, scs = top[:, :D], top[:, D:]
     psy = jnp.concatenate([psy[:, :p], psy[:, p:]])  # (2D, p): [Φᵀ C y; Φᵀ S y]
-    return _Stats(scc, scs, tot - scc, psy, yy, jnp.sum(w))
+    return Stats(scc, scs, tot - scc, psy, yy, jnp.sum(w))
 
 
-def _precision(st: _Stats, noise_var):
+def weight_precision(st: Stats, noise_var):
     top = jnp.concatenate([st.scc, st.scs], axis=1)
     bot = jnp.concatenate([st.scs.T, st.sss], axis=1)
     lam = jnp.concatenate([top, bot], axis=0) / noise_var
     return lam + jnp.eye(lam.shape[0], dtype=lam.dtype)
 
 
-def _lml_from_stats(st: _Stats, noise_var):
+def lml_from_stats(st: Stats, noise_var):
     """``(lml, chol of Λ, ok)`` of the leveraged BLR from its statistics."""
-    return _lml_from_factor(st, linalg.cholesky(_precision(st, noise_var)), noise_var)
+    return lml_from_factor(st, linalg.cholesky(weight_precision(st, noise_var)), noise_var)
 
 
-def _qr_factor(featurize, x, c, s, mask, noise_var, chunk):
+def qr_factor(featurize, x, c, s, mask, noise_var, chunk):
     """Lower ``L`` with ``L Lᵀ = Λ = I + ΨᵀΨ/σ²`` from a QR factorisation of the stacked
     ``[I; Ψ/σ]``, streamed over chunks (``R ← qr([R; Ψ_chunk/σ])``), never forming
     ``ΨᵀΨ``.
@@ -122,13 +122,13 @@ def _qr_factor(featurize, x, c, s, mask, noise_var, chunk):
         psi = jnp.concatenate([cc[:, None] * phi, sc[:, None] * phi], axis=1)
         return jnp.linalg.qr(jnp.concatenate([r, psi]), mode="r"), None
 
-    parts = tuple(_chunks(a, size) for a in (x, c, s, w))
+    parts = tuple(chunked(a, size) for a in (x, c, s, w))
     r, _ = lax.scan(one, jnp.eye(2 * D, dtype=noise_var.dtype), parts)
     sign = jnp.where(jnp.diagonal(r) < 0, -1.0, 1.0).astype(r.dtype)
     return (r * sign[:, None]).T
 
 
-def _lml_from_factor(st: _Stats, chol, noise_var):
+def lml_from_factor(st: Stats, chol, noise_var):
     """``(lml, chol, ok)`` of the leveraged BLR from its statistics and ``chol`` of Λ."""
     ok = linalg.chol_ok(chol)
     beta = jax.scipy.linalg.solve_triangular(chol, st.psy, lower=True)
@@ -139,6 +139,6 @@ def _lml_from_factor(st: _Stats, chol, noise_var):
     return jnp.where(ok, lml, -jnp.inf).astype(st.yy.dtype), chol, ok
 
 
-def _weights(chol, psy, noise_var):
+def posterior_weights(chol, psy, noise_var):
     """Posterior mean ``Λ⁻¹ Ψᵀy / σ²`` of the ``2D`` weights (``(2D, p)``)."""
     return linalg.cho_solve(chol, psy) / noise_var

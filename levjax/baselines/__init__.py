@@ -1,0 +1,82 @@
+r"""Every policy of the paper's comparison behind one interface, plus behaviour cloning.
+
+:func:`make_policy` ``(learner, x, y, gamma=None, ...) -> (policy_fn, policy_params)``
+trains any of :data:`LEARNERS` on demonstrations; ``policy_fn(policy_params, features)``
+takes raw features ``(F,)`` or a batch ``(B, F)`` and returns ``(cos θ, sin θ)``
+``(2,)`` / ``(B, 2)`` (not necessarily unit norm; only the angle is used). Every
+``policy_fn`` is a module-level pure function, so ``jax.jit``, ``vmap`` and
+:func:`levjax.sim.rollout` compile it once per learner.
+
+==================  =============================================================
+learner             what
+==================  =============================================================
+``gp``              original GP: posterior mean of a GP on all data (``γ = 1``)
+``leveraged_gp``    leveraged GP (paper §III-A): posterior mean at ``γ* = 1``
+``leveraged_gp_rf`` the same with ``D`` random features (:mod:`levjax.approx`): any ``n``
+``leveraged_dnn``   leveraged DNN (eq. 10, :mod:`levjax.nn`)
+``leveraged_dnn_    the leveraged kernel's structure in a network: heads ``h₁, h₂``, a
+heads``             demonstrator at ``γ`` fits ``cos(πγ/2) h₁ + sin(πγ/2) h₂``, the
+                    policy is ``h₂`` (:func:`levjax.nn.leveraged_heads_loss`)
+``weighted_bc``     BC with every point weighted by ``max(γ, 0)``
+                    (:func:`levjax.nn.weighted_bc_loss`)
+``bc``              behaviour cloning: the same MLP with ``γ = 1`` (MSE) — not in the
+                    paper, the baseline a user would try first
+``knn``             k-nearest-neighbour regression on standardised features
+``robust_gp``       GP with a Student-t likelihood (EM on per-point noise precisions)
+``ileed``           ILEED (ICML 2022): per-demonstrator expertise embeddings, needs
+                    ``groups=`` (demonstrator ids, no labels; :mod:`levjax.expertise`)
+``dwbc_oracle``     DWBC (ICML 2022): discriminator-weighted BC, needs ``expert=`` — a
+                    labelled expert mask, so an oracle (:mod:`levjax.expertise`)
+==================  =============================================================
+
+All GP-based policies and KNN standardise the inputs with the training statistics
+(stored in the policy): raw driving features mix metres of free space (0-40) with a
+lane deviation of about one metre, and one isotropic lengthscale cannot serve both.
+"""
+
+from __future__ import annotations
+
+from levjax.baselines._common import ensemble
+from levjax.baselines._gp import (
+    FIT_DEFAULTS,
+    FeatureGPPolicy,
+    GPPolicy,
+    apply_feature_gp,
+    apply_gp,
+    gp_policy,
+    leveraged_gp_policy,
+    leveraged_gp_rf_policy,
+    robust_gp_policy,
+)
+from levjax.baselines._knn import DEFAULT_K, KNNPolicy, apply_knn, knn_policy
+from levjax.baselines._registry import (
+    BUILTIN_LEARNERS,
+    LEARNERS,
+    Learner,
+    get_learner,
+    make_policy,
+    register_learner,
+)
+
+__all__ = [
+    "BUILTIN_LEARNERS",
+    "DEFAULT_K",
+    "LEARNERS",
+    "Learner",
+    "FIT_DEFAULTS",
+    "FeatureGPPolicy",
+    "GPPolicy",
+    "KNNPolicy",
+    "apply_feature_gp",
+    "apply_gp",
+    "apply_knn",
+    "ensemble",
+    "get_learner",
+    "gp_policy",
+    "knn_policy",
+    "leveraged_gp_policy",
+    "leveraged_gp_rf_policy",
+    "make_policy",
+    "register_learner",
+    "robust_gp_policy",
+]

@@ -1,0 +1,53 @@
+"""What the policies share: input rows, standardised training data, ensembles."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import jax
+import jax.numpy as jnp
+
+from levjax import _checks
+from levjax.preprocessing import standardize
+
+__all__ = ["ensemble", "prepare", "rows"]
+
+
+def rows(x):
+    """``(F,) -> ((1, F), True)``, ``(B, F) -> ((B, F), False)``."""
+    x = jnp.asarray(x)
+    return (x[None], True) if x.ndim == 1 else (x, False)
+
+
+def prepare(x, y, gamma=None):
+    x, y, gamma, _ = _checks.training_data(x, y, gamma)
+    z, scaler = standardize(x, x.dtype)
+    return z, y, gamma, scaler
+
+
+@lru_cache(maxsize=64)
+def ensemble(policy_fn):
+    """The ensemble of ``K`` policies stacked on a leading axis: ``ensemble(policy_fn)
+    (stacked_params, features)`` is the mean of the members' outputs (for headings
+    ``(cos θ, sin θ)``, whose angle is all a rollout uses, the circular mean direction).
+
+    The same ``policy_fn`` always gives the same function (cached), so rollouts of an
+    ensemble compile once.
+
+    Examples:
+        >>> import jax, jax.numpy as jnp
+        >>> from levjax import baselines, nn
+        >>> x = jnp.linspace(-1, 1, 32)[:, None]
+        >>> y = jnp.concatenate([jnp.cos(x), jnp.sin(x)], 1)
+        >>> keys = jax.random.split(jax.random.PRNGKey(0), 5)  # 5 initialisations
+        >>> nets, _ = nn.train(keys, x, y, hidden=(8,), epochs=20)
+        >>> mean = baselines.ensemble(nn.apply_mlp)(nets, x)
+        >>> each = jax.vmap(nn.apply_mlp, (0, None))(nets, x)
+        >>> mean.shape, bool(jnp.allclose(mean, each.mean(0)))
+        ((32, 2), True)
+    """
+
+    def mean_policy(stacked, features, **kwargs):
+        return jnp.mean(jax.vmap(lambda p: policy_fn(p, features, **kwargs))(stacked), axis=0)
+
+    return mean_policy

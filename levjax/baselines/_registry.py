@@ -1,0 +1,255 @@
+"""One record per learner (:class:`Learner`), the registry, and :func:`make_policy`."""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable, Mapping
+from types import MappingProxyType
+from typing import Any, NamedTuple
+
+import jax
+
+from levjax import approx, expertise, gp, nn
+from levjax.baselines._gp import (
+    FIT_DEFAULTS,
+    FeatureGPPolicy,
+    GPPolicy,
+    apply_feature_gp,
+    apply_gp,
+    gp_policy,
+    leveraged_gp_policy,
+    leveraged_gp_rf_policy,
+    robust_gp_policy,
+)
+from levjax.baselines._knn import DEFAULT_K, KNNPolicy, apply_knn, knn_policy
+from levjax.preprocessing import Standardizer
+
+__all__ = [
+    "BUILTIN_LEARNERS",
+    "LEARNERS",
+    "Learner",
+    "get_learner",
+    "make_policy",
+    "register_learner",
+]
+
+
+class Learner(NamedTuple):
+    """Everything levjax needs to know about one learner: one record, one registration.
+
+    :func:`make_policy`, the policy files (:mod:`levjax.policies`: the ``apply`` function
+    and the pytree ``types`` they may hold) and the pipeline (which learners take
+    leverages, train networks, need demonstrator ids or labels) all read it.
+
+    Attributes:
+        name: the learner's name (``make_policy(name, ...)``, a policy card's learner).
+        train: ``train(x, y, gamma, *, key, **options) -> params``: raw features
+            ``(n, d)``, actions ``(n, p)``, leverages ``(n,)`` or ``None``.
+        apply: ``apply(params, features) -> actions``: a module-level pure function (a
+            policy file stores its name), ``(F,)`` -> ``(p,)`` and ``(B, F)`` -> ``(B, p)``.
+        types: the ``flax.struct`` classes ``params`` is built from (a policy file may
+            hold them).
+        leverages: whether ``train`` needs ``gamma`` (else it refuses one).
+        requires: a keyword option it cannot train without (``"groups"``: demonstrator
+            ids; ``"expert"``: a labelled expert mask), or ``None``.
+        network: whether it trains :mod:`levjax.nn` networks (the pipeline trains several
+            initialisations of those in one vmapped call).
+        options: every option ``train`` accepts, with its default (``inspect.Parameter.
+            empty`` for a required one); :func:`make_policy` refuses any other.
+    """
+
+    name: str
+    train: Callable[..., Any]
+    apply: Callable[..., Any]
+    types: tuple = ()
+    leverages: bool = False
+    requires: str | None = None
+    network: bool = False
+    options: Mapping[str, Any] = MappingProxyType({})
+
+
+#: name -> :class:`Learner`, the built-in ones first (:func:`register_learner` adds more).
+LEARNERS: dict[str, Learner] = {}
+
+
+def register_learner(learner: Learner, *, replace: bool = False) -> Learner:
+    """Add ``learner`` to :data:`LEARNERS`: :func:`make_policy` trains it, policy files
+    save and load it, ``levjax train --learner`` offers it.
+
+    A name already registered is refused unless ``replace=True``.
+
+    Examples:
+        A user's learner (here: the mean action, whatever the input):
+
+        >>> import jax.numpy as jnp
+        >>> from levjax import baselines
+        >>> def apply_mean(params, features):
+        ...     f = jnp.asarray(features)
+        ...     return jnp.broadcast_to(params["mean"], f.shape[:-1] + params["mean"].shape)
+        >>> def train_mean(x, y, gamma, *, key, shrink=0.0):
+        ...     return {"mean": (1.0 - shrink) * jnp.mean(jnp.asarray(y), axis=0)}
+        >>> _ = baselines.register_learner(baselines.Learner(
+        ...     "mean_action", train_mean, apply_mean, options={"shrink": 0.0}), replace=True)
+        >>> fn, params = baselines.make_policy("mean_action", jnp.zeros((4, 3)), jnp.ones((4, 2)))
+        >>> fn(params, jnp.zeros((5, 3))).shape
+        (5, 2)
+    """
+    if not isinstance(learner, Learner):
+        raise ValueError(f"learner must be a levjax.baselines.Learner, got {type(learner)}")
+    if not (isinstance(learner.name, str) and learner.name.isidentifier()):
+        raise ValueError(f"a learner's name must be an identifier, got {learner.name!r}")
+    if not (callable(learner.train) and callable(learner.apply)):
+        raise ValueError(f"learner {learner.name!r}: train and apply must be callable")
+    if learner.requires is not None and learner.requires not in learner.options:
+        raise ValueError(
+            f"learner {learner.name!r} requires {learner.requires!r}, which is not one of "
+            f"its options {sorted(learner.options)}"
+        )
+    if learner.name in LEARNERS and not replace:
+        raise ValueError(f"a learner {learner.name!r} is already registered (replace=True)")
+    LEARNERS[learner.name] = learner
+    return learner
+
+
+def get_learner(name: str) -> Learner:
+    """The registered :class:`Learner` ``name`` (a ``ValueError`` naming the known ones)."""
+    if not isinstance(name, str) or name not in LEARNERS:
+        raise ValueError(f"unknown learner {name!r}; use one of {sorted(LEARNERS)}")
+    return LEARNERS[name]
+
+
+def make_policy(learner: str, x, y, gamma=None, *, key=None, **options):
+    """Train a policy of any :data:`LEARNERS` on demonstrations.
+
+    Args:
+        learner: one of :data:`LEARNERS` (the learner, e.g. ``"leveraged_dnn"``).
+        x: ``(n, d)`` raw features; y: ``(n, p)`` actions ``(cos, sin)``.
+        gamma: ``(n,)`` leverages: required by the leveraged learners, refused by the others
+            (``LEARNERS[learner]`` says which).
+        key: PRNG key (the network learners; default ``PRNGKey(0)``).
+        options: passed to the learner: :func:`levjax.nn.train` (``hidden``,
+            ``learning_rate``, ``epochs``, ``batch_size``, ``weight_decay``,
+            ``progress``), :func:`gp_policy` / :func:`leveraged_gp_policy` (``params``,
+            ``jitter``, fit options), :func:`leveraged_gp_rf_policy` (``num_features``,
+            ``params``, ``jitter``, fit options; ``key`` draws the frequencies),
+            :func:`robust_gp_policy` (``dof``, ``iters``, ...),
+            :func:`knn_policy` (``k``), :func:`levjax.expertise.train_ileed` (``groups``,
+            ...), :func:`levjax.expertise.train_dwbc` (``expert``, ...).
+
+    Returns:
+        ``(policy_fn, policy_params)`` with ``policy_fn(policy_params, features)``.
+
+    Examples:
+        Every learner returns ``(policy_fn, params)`` with the same call:
+
+        >>> import jax.numpy as jnp
+        >>> from levjax import baselines
+        >>> x = jnp.linspace(-1.0, 1.0, 40)[:, None]
+        >>> y = jnp.concatenate([jnp.cos(x), jnp.sin(x)], axis=1)
+        >>> gamma = jnp.where(jnp.arange(40) < 30, 1.0, -1.0)  # the last 10 reversed
+        >>> fn, policy = baselines.make_policy("leveraged_gp", x, gamma[:, None] * y, gamma)
+        >>> bool(jnp.allclose(fn(policy, x[:5]), y[:5], atol=0.05))
+        True
+        >>> fn, policy = baselines.make_policy("knn", x, y, k=3)
+        >>> fn(policy, x[:5]).shape
+        (5, 2)
+    """
+    spec = get_learner(learner)
+    if spec.leverages and gamma is None:
+        raise ValueError(f"gamma is required for learner {learner!r}")
+    if not spec.leverages and gamma is not None:
+        raise ValueError(f"learner {learner!r} does not use leverages; pass gamma=None")
+    unknown = set(options) - set(spec.options)
+    if unknown:
+        raise ValueError(
+            f"unknown options for {learner!r}: {sorted(unknown)}; it takes {sorted(spec.options)}"
+        )
+    if spec.requires is not None and spec.requires not in options:
+        raise ValueError(f"learner {learner!r} needs {spec.requires}=")
+    key = jax.random.PRNGKey(0) if key is None else key
+    return spec.apply, spec.train(x, y, gamma, key=key, **options)
+
+
+def _keyword_options(fn, drop=()) -> dict:
+    """``fn``'s keyword parameters and their defaults (the options a learner passes on)."""
+    return {
+        k: v.default
+        for k, v in inspect.signature(fn).parameters.items()
+        if v.kind == v.KEYWORD_ONLY and k not in drop
+    }
+
+
+def _register_builtins() -> None:
+    gp_types = (GPPolicy, gp.GPPosterior, gp.GPParams, Standardizer)
+    fit = {"params": None, "jitter": None, **FIT_DEFAULTS}
+
+    def train_gp(x, y, gamma, *, key, **o):
+        return gp_policy(x, y, **o)
+
+    def train_leveraged_gp(x, y, gamma, *, key, **o):
+        return leveraged_gp_policy(x, y, gamma, **o)
+
+    def train_rf(x, y, gamma, *, key, **o):
+        return leveraged_gp_rf_policy(x, y, gamma, key=key, **o)
+
+    def train_robust(x, y, gamma, *, key, **o):
+        return robust_gp_policy(x, y, **o)
+
+    def train_knn(x, y, gamma, *, key, **o):
+        return knn_policy(x, y, **o)
+
+    net_types = (nn.MLPPolicy, Standardizer)
+    net_opts = _keyword_options(nn.train, drop=("desc", "objective", "chunk"))
+    rf_opts = {**fit, **_keyword_options(leveraged_gp_rf_policy, drop=("key",))}
+
+    def network(name, objective, leverages=True):
+        def train_network(x, y, gamma, *, key, **o):
+            return nn.train(key, x, y, gamma, desc=name, objective=objective, **o)[0]
+
+        return Learner(
+            name, train_network, nn.apply_mlp, net_types, leverages, None, True, net_opts
+        )
+
+    def expertise_learner(name, train, label):
+        """ILEED or the DWBC oracle: MLP policies trained with ``label=`` (ids or labels)."""
+
+        def train_expertise(x, y, gamma, *, key, **o):
+            labels = o.pop(label)
+            return train(key, x, y, labels, **o).policy
+
+        options = {label: inspect.Parameter.empty, **_keyword_options(train)}
+        return Learner(name, train_expertise, nn.apply_mlp, net_types, False, label, True, options)
+
+    builtins = [
+        Learner("gp", train_gp, apply_gp, gp_types, options=fit),
+        Learner("leveraged_gp", train_leveraged_gp, apply_gp, gp_types, True, options=fit),
+        Learner(
+            "leveraged_gp_rf",
+            train_rf,
+            apply_feature_gp,
+            (FeatureGPPolicy, approx.FeaturePosterior, gp.GPParams, Standardizer),
+            True,
+            options=rf_opts,
+        ),
+        network("leveraged_dnn", "eq10"),
+        network("leveraged_dnn_heads", "heads"),
+        network("weighted_bc", "weighted"),
+        network("bc", "eq10", leverages=False),
+        expertise_learner("ileed", expertise.train_ileed, "groups"),
+        expertise_learner("dwbc_oracle", expertise.train_dwbc, "expert"),
+        Learner("knn", train_knn, apply_knn, (KNNPolicy, Standardizer), options={"k": DEFAULT_K}),
+        Learner(
+            "robust_gp",
+            train_robust,
+            apply_gp,
+            gp_types,
+            options={**fit, **_keyword_options(robust_gp_policy, drop=("params", "jitter"))},
+        ),
+    ]
+    for learner in builtins:
+        register_learner(learner)
+
+
+_register_builtins()
+#: The names of the built-in learners (what :data:`LEARNERS` holds before any user's).
+BUILTIN_LEARNERS = tuple(LEARNERS)

@@ -1,0 +1,98 @@
+"""The ``levjax`` command: ``demo``, ``reproduce``, ``evaluate`` and ``leverages``.
+
+* ``levjax demo`` / ``levjax reproduce``: the paper's pipeline (:mod:`levjax.experiment`);
+* ``levjax evaluate POLICY_FILE``: score a saved policy (:mod:`levjax.policies`) on a
+  track; with the pipeline's ``--seed``, ``--cars`` and ``--runs`` the numbers are the
+  pipeline's own;
+* ``levjax leverages DATA --out FILE``: per-demonstrator leverages of your own
+  demonstrations (:func:`levjax.recipes.estimate_leverages`).
+
+The benchmarks are scripts in the source checkout (``benchmarks/``, ``make bench``), not
+part of the installed package, so they have no subcommand.
+
+Run ``levjax <command> --help`` for the options. Errors a user can cause (an output
+directory that cannot be written, an unknown scale, a damaged cache file) print one
+line on stderr and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+from levjax.cli import _commands
+from levjax.cli._parser import build_parser
+
+__all__ = ["main"]
+
+
+def main(argv=None) -> int:
+    # XLA's C++ warnings (a warm compilation cache logs "Assume version compatibility"
+    # for every program it reads back) are not the user's business; set before jaxlib
+    # loads, and a user's own TF_CPP_MIN_LOG_LEVEL wins
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.blas_threads < 0:
+        parser.error(f"--blas-threads must be >= 0, got {args.blas_threads}")
+    from levjax import linalg
+
+    _use_compile_cache(_compile_cache_dir(args.compile_cache))
+    with linalg.blas_threads(args.blas_threads or None):
+        return _command(args)
+
+
+def _compile_cache_dir(option: str | None) -> Path | None:
+    """The compilation cache folder ``--compile-cache`` names (``None``: off)."""
+    value = option if option is not None else os.environ.get("LEVJAX_COMPILE_CACHE")
+    if value is not None:
+        return None if value.strip().lower() in ("", "none", "off") else Path(value)
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    if xdg:
+        return Path(xdg) / "levjax" / "xla"
+    try:
+        return Path.home() / ".cache" / "levjax" / "xla"
+    except RuntimeError:  # no home folder to find: no cache
+        return None
+
+
+def _use_compile_cache(path: Path | None) -> None:
+    """Point JAX's persistent compilation cache at ``path`` for this process (a process
+    setting, like x64, so only the command sets it). A folder that cannot be created or
+    written only costs the speed-up: one line on stderr, and the run goes on."""
+    if path is None:
+        return
+    from levjax.experiment.cache import check_output_dir
+
+    try:
+        check_output_dir(path, what="compile cache")
+    except OSError as err:
+        print(f"levjax: {err}; running without it", file=sys.stderr)
+        return
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    # every program: most of a run's ~220 compilations take 0.1-4 s, and reading one back
+    # costs milliseconds (the demo's cache is ~5 MB). The folder is never pruned (a new
+    # jax version writes new entries beside the old ones): delete it at any time.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def _command(args) -> int:
+    if args.command == "demo":
+        return _commands.run_pipeline("demo", args)
+    if args.command == "evaluate":
+        return _commands.evaluate(args)
+    if args.command == "leverages":
+        return _commands.leverages(args)
+    if args.command == "train":
+        return _commands.train(args)
+    if args.command in ("sweep", "curve"):
+        return _commands.study(args)
+    return _commands.run_pipeline(args.scale, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

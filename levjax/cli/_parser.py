@@ -1,0 +1,242 @@
+"""The ``levjax`` command line: one ``argparse`` parser, built one command group at a time."""
+
+from __future__ import annotations
+
+import argparse
+
+__all__ = ["build_parser"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The parser of every ``levjax`` command."""
+    ap = argparse.ArgumentParser(
+        prog="levjax",
+        description="Robust learning from demonstrations of mixed quality (leveraged GPs and "
+        "DNNs, IROS 2017): run the paper's driving experiments.",
+    )
+    ap.add_argument(
+        "--blas-threads",
+        type=int,
+        default=1,
+        metavar="N",
+        help="threads of the BLAS/LAPACK library behind jaxlib's CPU linear algebra "
+        "(default: 1; XLA already uses every core, see levjax.linalg.blas_threads); "
+        "0 leaves the library's own setting",
+    )
+    ap.add_argument(
+        "--compile-cache",
+        default=None,
+        metavar="DIR",
+        help="folder of XLA programs compiled by earlier runs (JAX's persistent compilation "
+        "cache), so a second run skips most compilation; default: $LEVJAX_COMPILE_CACHE, "
+        "else $XDG_CACHE_HOME/levjax/xla (~/.cache/levjax/xla); 'none' turns it off",
+    )
+    sub = ap.add_subparsers(dest="command", required=True, metavar="command")
+    _pipeline_commands(sub)
+    _study_commands(sub)
+    _evaluate_command(sub)
+    _leverages_command(sub)
+    _train_command(sub)
+    return ap
+
+
+def _run_options(p, default_out) -> None:
+    """The options of ``demo`` and ``reproduce``."""
+    p.add_argument("--out", default=default_out, help=f"output directory (default: {default_out})")
+    p.add_argument("--seed", type=int, default=0, help="master PRNG seed (default: 0)")
+    p.add_argument(
+        "--fresh", action="store_true", help="ignore cached stages and recompute everything"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--no-plots", action="store_true", help="skip the figures")
+    p.add_argument(
+        "--policies",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="train and score only these pipeline policies (levjax.experiment.POLICIES; "
+        "e.g. leveraged_dnn leveraged_dnn_heads, which is not in the default list)",
+    )
+
+
+def _study_options(p, default_out) -> None:
+    """The options of ``sweep`` and ``curve``."""
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds (default: 0 1 2)")
+    p.add_argument("--out", default=default_out, help=f"output directory (default: {default_out})")
+    p.add_argument(
+        "--fresh", action="store_true", help="ignore cached stages and recompute everything"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-plots", action="store_true", help="skip the figures")
+
+
+def _pipeline_commands(sub) -> None:
+    demo = sub.add_parser(
+        "demo",
+        help="the quick end-to-end run (the reduced 'demo' scale, a few minutes on 2 cores)",
+        description="Collect demonstrations, optimise leverages, train every policy and "
+        "score it on both tracks at the reduced 'demo' scale; writes results.json, "
+        "report.md and the figures into --out.",
+    )
+    _run_options(demo, "out/demo")
+    rep = sub.add_parser(
+        "reproduce",
+        help="the paper's experiments at a chosen scale",
+        description="The whole §IV pipeline at --scale: 'paper' (20 x 2,000 "
+        "demonstrations, paper network sizes, minibatch training with early stopping and "
+        "one network with the paper's 1,000 full-batch epochs, 30 runs per car count) or "
+        "'demo' (reduced). Finished stages are cached in OUT/cache and reused.",
+    )
+    rep.add_argument("--scale", default="paper", help="'paper' (default) or 'demo'")
+    rep.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        help="run these seeds (each into OUT/seed-N) and write OUT/summary.{json,md} with "
+        "the mean and spread; replaces --seed",
+    )
+    _run_options(rep, "out/paper")
+
+
+def _study_commands(sub) -> None:
+    sw = sub.add_parser(
+        "sweep",
+        help="contamination sweeps: every learner as bad demonstrators become more common",
+        description="The pipeline for every mix of the chosen studies and every seed "
+        "(study 'aggressive': 0, 2, ..., 10 aggressive of 20 demonstrators, 3 "
+        "inexperienced; 'inexperienced': 0, 3, ..., 12 inexperienced, 3 aggressive); "
+        "writes OUT/sweep.json, OUT/sweep.md (each learner's scores against the share "
+        "and its breakdown point) and OUT/sweep_<study>.png. Finished cells are cached "
+        "in OUT/cache and reused.",
+    )
+    sw.add_argument("--scale", default="demo", help="'demo' (default) or 'paper'")
+    sw.add_argument(
+        "--studies",
+        nargs="+",
+        default=["aggressive", "inexperienced"],
+        help="which studies (default: both)",
+    )
+    _study_options(sw, "out/sweep")
+    sw.add_argument(
+        "--policies",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="train and score only these pipeline policies (default: the sweep's eight "
+        "learners, levjax.experiment.SWEEP_POLICIES)",
+    )
+
+    cu = sub.add_parser(
+        "curve",
+        help="learning curve: the leveraged GP (exact, random features), DNN and BC "
+        "against the number of demonstrations",
+        description="Collect partitions of 1,000 demonstrations (the --scale's mix), "
+        "optimise their leverages partition by partition and train the exact and the "
+        "random-feature leveraged GP, the leveraged DNN and BC on the first n / 1,000 "
+        "partitions for every size n (the exact GP up to 20,000); writes OUT/curve.json, "
+        "OUT/curve.md and OUT/curve.png. Finished stages are cached in OUT/cache.",
+    )
+    cu.add_argument("--scale", default="paper", help="'paper' (default) or 'demo'")
+    cu.add_argument(
+        "--sizes",
+        type=int,
+        nargs="+",
+        default=None,
+        help="training-set sizes, multiples of 1,000 (default: 1000 2000 4000 8000 20000 50000)",
+    )
+    _study_options(cu, "out/curve")
+
+
+def _evaluate_command(sub) -> None:
+    ev = sub.add_parser(
+        "evaluate",
+        help="score a saved policy file on a track",
+        description="Collision ratio and lane deviation of a policy saved by the pipeline "
+        "(OUT/policies/*.npz) or by levjax.policies.save, over --runs random scenarios "
+        "per car count. The scenarios depend only on --seed and the track, so the "
+        "pipeline's --seed, --cars and --runs reproduce its scores exactly.",
+    )
+    ev.add_argument("policy", help="the policy file (.npz)")
+    ev.add_argument("--track", choices=("straight", "curved"), default="straight")
+    ev.add_argument(
+        "--cars",
+        type=int,
+        nargs="+",
+        default=None,
+        help="car counts (default: the pipeline's, from the policy's card, else 5 10 ... 30); "
+        "at most 2 per 55 m row: 34 on the 1,000 m track",
+    )
+    ev.add_argument("--runs", type=int, default=None, help="scenarios per car count")
+    ev.add_argument("--seed", type=int, default=None, help="scenario seed (default: the card's)")
+    ev.add_argument(
+        "--length", type=float, default=None, help="track length in m (default: the card's)"
+    )
+    ev.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+
+def _leverages_command(sub) -> None:
+    lv = sub.add_parser(
+        "leverages",
+        help="estimate per-demonstrator leverages of your own demonstrations",
+        description="DATA is a .npz with arrays x (n, d), y (n, p) and demonstrator (n,), "
+        "or a .csv with a 'demonstrator' column, inputs x0, x1, ... and outputs y0, y1, "
+        "... . Writes --out as JSON (demonstrator, leverage, hyperparameters, rule) and a "
+        "histogram PNG beside it (if matplotlib is installed).",
+    )
+    lv.add_argument(
+        "data",
+        help="the demonstrations (.npz or .csv), or minari:ID-OR-FOLDER for a local Minari "
+        "dataset (the minari extra)",
+    )
+    lv.add_argument("--out", required=True, help="the JSON file to write")
+    lv.add_argument("--rule", choices=("cv", "fit"), default="cv", help="hyperparameter rule")
+    lv.add_argument("--max-points", type=int, default=1000, help="points for the rule")
+    lv.add_argument("--steps", type=int, default=200, help="likelihood-fit steps")
+    lv.add_argument("--grid", type=int, default=21, help="leverage grid size")
+    lv.add_argument(
+        "--random-features",
+        type=int,
+        default=0,
+        metavar="D",
+        help="estimate every demonstrator (all partitions) in one random-feature model with "
+        "D features (levjax.approx) instead of the exact GP per partition",
+    )
+    lv.add_argument("--no-plot", action="store_true", help="skip the histogram")
+    _demonstrator_option(lv)
+
+
+def _train_command(sub) -> None:
+    tr = sub.add_parser(
+        "train",
+        help="train and save a policy of any learner on your own demonstrations",
+        description="Estimate every demonstrator's leverage of DATA (as levjax leverages "
+        "does, or read them from --leverages), train --learner on all of it and save the "
+        "policy as a .npz with its card (the data source, e.g. the Minari dataset and its "
+        "spaces, and every demonstrator's leverage); levjax.policies.load reads it.",
+    )
+    tr.add_argument("data", help="as for levjax leverages (.npz, .csv or minari:ID-OR-FOLDER)")
+    tr.add_argument("--out", required=True, help="the policy file to write (.npz)")
+    tr.add_argument(
+        "--learner",
+        default="leveraged_dnn_heads",
+        help="a levjax.baselines.LEARNERS name (default: leveraged_dnn_heads)",
+    )
+    tr.add_argument(
+        "--leverages", default=None, metavar="LEV.json", help="leverages from levjax leverages"
+    )
+    tr.add_argument(
+        "--hidden", type=int, nargs="+", default=[128, 128], help="network widths (128 128)"
+    )
+    tr.add_argument("--epochs", type=int, default=200, help="network epochs (200)")
+    tr.add_argument("--seed", type=int, default=0, help="initialisation seed (0)")
+    _demonstrator_option(tr)
+
+
+def _demonstrator_option(p) -> None:
+    p.add_argument(
+        "--demonstrator",
+        default=None,
+        metavar="KEY",
+        help="for minari: data, who demonstrated each step: 'episode' (default: every "
+        "episode its own demonstrator) or an infos key the dataset recorded",
+    )

@@ -1,0 +1,189 @@
+"""What every pipeline stage reads from a :class:`Config`, and the cache keys that hash it.
+
+Each key hashes exactly the options its stage reads (and the key of the stage it reads
+from), so changing a :class:`Config` field recomputes the stages that depend on it and no
+others (tests/test_experiment.py changes every field in turn).
+"""
+
+from __future__ import annotations
+
+import jax
+
+from levjax import baselines, data
+from levjax.experiment.cache import digest
+from levjax.experiment.config import Config
+from levjax.experiment.names import PAPER_RECIPE, PAPER_RECIPE_POLICIES, POLICIES, TRACKS
+
+__all__ = [
+    "CONFIG_OPTIONS",
+    "collect_key",
+    "collect_options",
+    "eval_key",
+    "evaluation_key",
+    "is_network",
+    "leverage_key",
+    "net_options",
+    "num_inits",
+    "policy_key",
+    "policy_options",
+    "stage_keys",
+    "stopping_options",
+    "training_partitions",
+]
+
+
+def collect_options(cfg: Config) -> dict:
+    """The :func:`levjax.data.collect_partitions` keywords of ``cfg``'s collection."""
+    return dict(
+        num_cars=tuple(int(c) for c in cfg.collect_cars),
+        noise_scale=cfg.noise_scale,
+        noise_time=cfg.noise_time,
+        noise_gate=cfg.noise_gate,
+        start_offset=cfg.start_offset,
+        start_heading=cfg.start_heading,
+        inexperienced_offset=tuple(cfg.inexperienced_offset),
+        tie_break=cfg.tie_break,
+    )
+
+
+def collect_key(cfg: Config, features: str) -> str:
+    return digest(
+        [
+            "collect",
+            cfg.seed,
+            features,
+            cfg.mix,
+            cfg.per_demonstrator,
+            cfg.num_partitions,
+            cfg.track_length,
+            data.SCHEMA_VERSION,
+            sorted(collect_options(cfg).items()),
+        ]
+    )
+
+
+def leverage_key(cfg: Config, demos_key: str) -> str:
+    return digest(
+        [
+            "leverage",
+            demos_key,
+            cfg.grid,
+            cfg.fit_points,
+            cfg.fit_steps,
+            cfg.leverage_rule,
+            # (absent for the default, so caches of the exact estimate stay valid)
+            *([f"features={cfg.leverage_features}"] if cfg.leverage_features else []),
+            # leverages in the convention of leverage.canonical_leverages
+            "canonical",
+        ]
+    )
+
+
+def stage_keys(cfg: Config) -> dict:
+    """The cache key of every stage the pipeline runs for ``cfg``: ``("collect", f)``,
+    ``("leverage", f)``, ``("policy", f, name)`` (trained networks and ILEED's expertise)
+    and ``("eval", f, name)`` for every feature set ``f`` and policy ``name``.
+
+    Each key hashes exactly the options its stage reads (and the key of the stage it
+    reads from), so changing a :class:`Config` field recomputes the stages that depend
+    on it and no others (tests/test_experiment.py changes every field in turn).
+    """
+    keys: dict[tuple, str] = {}
+    for f in cfg.feature_sets:
+        keys["collect", f] = collect_key(cfg, f)
+        keys["leverage", f] = lev = leverage_key(cfg, keys["collect", f])
+        for name in cfg.policies:
+            if is_network(name):
+                keys["policy", f, name] = policy_key(cfg, f, name, lev)
+            keys["eval", f, name] = eval_key(cfg, lev, f, name)
+    return keys
+
+
+def net_options(cfg: Config, features: str, name: str = "leveraged_dnn") -> dict:
+    """The optimiser settings of network policy ``name`` (ILEED and DWBC take them too)."""
+    opts = dict(
+        hidden=cfg.hidden(features),
+        epochs=cfg.epochs,
+        learning_rate=cfg.learning_rate,
+        batch_size=cfg.batch_size,
+        schedule=cfg.schedule,
+    )
+    if name in PAPER_RECIPE_POLICIES:
+        opts.update({k: v for k, v in PAPER_RECIPE.items() if k in opts})
+    return opts
+
+
+def stopping_options(cfg: Config, name: str) -> dict:
+    """:func:`levjax.nn.train`'s early-stopping options of network policy ``name``."""
+    if "holdout" not in baselines.get_learner(POLICIES[name][0]).options:  # ILEED, DWBC
+        return {"holdout": 0.0, "patience": None}
+    if name in PAPER_RECIPE_POLICIES:
+        return {"holdout": PAPER_RECIPE["holdout"], "patience": PAPER_RECIPE["patience"]}
+    return {"holdout": cfg.holdout, "patience": cfg.patience}
+
+
+def is_network(name: str) -> bool:
+    return baselines.get_learner(POLICIES[name][0]).network
+
+
+def num_inits(cfg: Config, name: str) -> int:
+    """How many initialisations pipeline policy ``name`` trains (``cfg.inits`` for the
+    network learners, 1 for the others)."""
+    return max(1, int(cfg.inits)) if is_network(name) else 1
+
+
+def policy_options(cfg: Config, features: str, name: str) -> dict:
+    """Exactly the :class:`Config` options the training of pipeline policy ``name``
+    reads (beyond its data): what its cache keys hash."""
+    mk = POLICIES[name][0]
+    if is_network(name):
+        stop = stopping_options(cfg, name)
+        K = num_inits(cfg, name)  # (absent for one, so those caches stay valid)
+        return (
+            net_options(cfg, features, name)
+            | (stop if stop["holdout"] else {})
+            | ({"inits": K} if K > 1 else {})
+        )
+    options = baselines.get_learner(mk).options
+    return {o: getattr(cfg, f) for o, f in CONFIG_OPTIONS.items() if o in options}
+
+
+#: learner option -> the :class:`Config` field the pipeline sets it from (GP family, KNN)
+CONFIG_OPTIONS = {"k": "knn_k", "iters": "robust_iters"}
+
+
+def policy_key(cfg: Config, features: str, name: str, lev_key: str) -> str:
+    """Cache key of a trained network policy (and of ILEED's expertise)."""
+    opts = policy_options(cfg, features, name)
+    return digest(["policy", lev_key, name, training_partitions(cfg, name), opts, cfg.seed])
+
+
+def training_partitions(cfg: Config, name: str) -> int:
+    """How many partitions policy ``name`` trains on (its training set)."""
+    return cfg.gp_partitions if POLICIES[name][1] == "gp" else cfg.dnn_partitions
+
+
+def evaluation_key(seed: int, track: str):
+    """The PRNG key of the pipeline's evaluation scenarios on ``track`` for ``seed``
+    (``levjax evaluate --seed`` uses it, so its scores equal the pipeline's)."""
+    if track not in TRACKS:
+        raise ValueError(f"track must be one of {TRACKS}, got {track!r}")
+    return jax.random.fold_in(jax.random.PRNGKey(int(seed)), 1000 + TRACKS.index(track))
+
+
+def eval_key(cfg, lev_key, features, name):
+    return digest(
+        [
+            "eval",
+            lev_key,
+            name,
+            training_partitions(cfg, name),
+            policy_options(cfg, features, name),
+            cfg.seed,
+            list(cfg.car_counts),
+            cfg.runs,
+            cfg.trajectory_cars,
+            "example: the first grid run",
+            "scores with non_finite",
+        ]
+    )

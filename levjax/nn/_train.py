@@ -1,0 +1,380 @@
+"""Training an :class:`MLP` on a leveraged cost: jitted ``lax.scan`` chunks of Adam epochs,
+a batch of seeds as one ``vmap``, demonstrators held out for early stopping."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from levjax import _checks, _io
+from levjax._train import key_batch, make_optimizer, scan_epochs
+from levjax.nn._model import MLP, OBJECTIVES, MLPPolicy, init_mlp
+from levjax.preprocessing import standardize
+
+__all__ = ["TrainHistory", "train"]
+
+
+def train_chunk(
+    carry,
+    z,
+    y,
+    gamma,
+    val,
+    *,
+    hidden,
+    lr,
+    weight_decay,
+    batch_size,
+    epochs,
+    schedule,
+    total_steps,
+    objective,
+):
+    """``epochs`` epochs of Adam from ``carry``; traceable.
+
+    Without validation data (``val=None``) ``carry = (params, opt_state, key)`` and the
+    output is the loss per epoch. With ``val = (z_val, y_val, gamma_val)`` the carry also
+    holds the best parameters so far, their validation loss, the epoch they came from and
+    an epoch counter, and the output is ``(loss, validation loss)`` per epoch.
+    """
+    cost, heads = OBJECTIVES[objective]
+    model = MLP(tuple(hidden), y.shape[1] * heads)
+    opt = make_optimizer(lr, schedule, total_steps)
+
+    def apply_fn(params, xb):
+        return model.apply({"params": params}, xb)
+
+    def loss_fn(params, xb, yb, gb):
+        return cost(apply_fn, params, xb, yb, gb, weight_decay=weight_decay)
+
+    grad_fn = jax.value_and_grad(loss_fn)
+
+    def update(params, state, xb, yb, gb):
+        loss, g = grad_fn(params, xb, yb, gb)
+        upd, state = opt.update(g, state, params)
+        return optax.apply_updates(params, upd), state, loss
+
+    data = (z, y, gamma)
+    if val is None:
+        return scan_epochs(update, carry, data, epochs=epochs, batch_size=batch_size)
+
+    def epoch(c, _):
+        inner, best, best_loss, best_epoch, count = c
+        inner, loss = scan_epochs(update, inner, data, epochs=1, batch_size=batch_size)
+        v = cost(apply_fn, inner[0], *val)  # the data term only
+        better = v < best_loss
+        best = jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), inner[0], best)
+        best_loss = jnp.where(better, v, best_loss)
+        best_epoch = jnp.where(better, count, best_epoch)
+        return (inner, best, best_loss, best_epoch, count + 1), (loss[0], v)
+
+    return jax.lax.scan(epoch, carry, None, length=epochs)
+
+
+STATIC = (
+    "hidden",
+    "weight_decay",
+    "batch_size",
+    "epochs",
+    "schedule",
+    "total_steps",
+    "objective",
+)
+
+
+@partial(jax.jit, static_argnames=("hidden", "dtype", "schedule", "total_steps", "heads"))
+def _start(keys, z, y, *, hidden, dtype, lr, schedule, total_steps, heads=1):
+    opt = make_optimizer(lr, schedule, total_steps)
+
+    def one(key):
+        k_init, k_data = jax.random.split(key)
+        params = init_mlp(k_init, z.shape[1], y.shape[1] * heads, hidden, dtype)
+        return params, opt.init(params), k_data
+
+    return jax.vmap(one)(keys)
+
+
+@partial(jax.jit, static_argnames=STATIC, donate_argnums=(0,))
+def _run_chunk(carry, z, y, gamma, val, lr, **static):
+    return jax.vmap(
+        lambda c: train_chunk(c, z, y, gamma, val, lr=lr, **static),
+    )(carry)
+
+
+def _with_best(carry):
+    """Extend a ``(params, opt_state, key)`` carry for early stopping."""
+    params = carry[0]
+    leaf = jax.tree_util.tree_leaves(params)[0]
+    S = leaf.shape[0]
+    inf = jnp.full((S,), jnp.inf, leaf.dtype)
+    zeros = jnp.zeros((S,), jnp.int32)
+    return (carry, jax.tree_util.tree_map(jnp.copy, params), inf, zeros - 1, zeros)
+
+
+class TrainHistory(NamedTuple):
+    """What :func:`train` returns beside the policy (always this type).
+
+    Attributes:
+        loss: ``(epochs_run,)`` training loss per epoch: the mean minibatch loss of each
+            epoch (leading axis ``S`` for a batch of seeds).
+        val_loss: ``(epochs_run,)`` leveraged loss (data term) on the held-out data after
+            each epoch; ``None`` when nothing was held out.
+        best_epoch: index of the epoch whose parameters the policy holds (lowest
+            validation loss); ``None`` when nothing was held out (the policy holds the
+            last epoch's parameters).
+    """
+
+    loss: jax.Array
+    val_loss: jax.Array | None = None
+    best_epoch: jax.Array | None = None
+
+
+def _holdout_split(key, groups, holdout: float):
+    """Boolean ``(n,)`` mask of the points of ``round(holdout * G)`` demonstrators drawn
+    with ``key`` (at least one, and at least one left for training)."""
+    groups = np.asarray(groups)
+    ids = np.unique(groups)
+    if ids.size < 2:
+        raise ValueError(f"holdout needs at least 2 demonstrators in groups, got {ids.size}")
+    k = min(max(1, round(holdout * ids.size)), ids.size - 1)
+    order = np.asarray(jax.random.permutation(key, ids.size))
+    return np.isin(groups, ids[order[:k]])
+
+
+def train(
+    key,
+    x,
+    y,
+    gamma=None,
+    *,
+    hidden: Sequence[int] = (256, 256),
+    learning_rate: float = 1e-2,
+    epochs: int = 1000,
+    batch_size: int | None = None,
+    weight_decay: float = 0.0,
+    schedule: str = "constant",
+    dtype=jnp.float32,
+    chunk: int | None = None,
+    groups=None,
+    holdout: float = 0.0,
+    validation=None,
+    patience: int | None = None,
+    progress: bool = False,
+    desc: str = "train",
+    objective: str = "eq10",
+):
+    """Train an :class:`MLP` on the leveraged cost with Adam.
+
+    Args:
+        key: a PRNG key, or a batch of ``S`` keys to train ``S`` networks at once (one
+            ``vmap``; every seed gets its own init and minibatch order).
+        x: ``(n, d)`` raw inputs (standardised internally; statistics kept in the policy).
+        y: ``(n, p)`` outputs.
+        gamma: ``(n,)`` leverages in ``[-1, 1]``; ``None`` means all ``+1`` (plain
+            behaviour cloning, i.e. mean squared error).
+        hidden: hidden layer widths (the paper: ``(256, 256)`` for 4-d, ``(512, 512)``
+            for 7-d features).
+        learning_rate: Adam's step size (the paper: 0.01).
+        epochs: passes over the data (the paper: 1,000).
+        batch_size: ``None`` for full-batch steps (one per epoch), or a minibatch size:
+            each epoch shuffles and takes ``n // batch_size`` full minibatches (the
+            ``n mod batch_size`` left over change every epoch).
+        weight_decay: ``λ`` of the l2 penalty on weights (not biases).
+        schedule: ``"constant"`` (the paper: Adam at ``learning_rate`` throughout) or
+            ``"cosine"`` (decays to 0 over the run: the last epochs settle the weights,
+            which matters for a driving policy, where a heading bias of 0.01 rad already
+            shifts the car by about 0.1 m in its lane).
+        dtype: parameter and compute dtype (default float32, also under x64).
+        chunk: epochs per compiled ``lax.scan`` chunk (default: about 20 chunks); the
+            progress bar advances between chunks, and early stopping is decided there.
+        groups: ``(n,)`` demonstrator id of every point (needed for ``holdout``).
+        holdout: fraction of the *demonstrators* (not points) held out of training to
+            measure a validation loss after every epoch (their points are correlated in
+            time, so a split by points would measure memorisation). The policy then holds
+            the parameters of the epoch with the lowest validation loss.
+        validation: ``(x_val, y_val, gamma_val)``: explicit held-out data instead of
+            ``holdout`` (raw inputs; ``gamma_val`` may be None for all ``+1``).
+        patience: with held-out data, stop once the validation loss has not improved for
+            this many epochs (checked between chunks; every seed must have stalled).
+        progress: show a tqdm bar (if tqdm is installed).
+        objective: ``"eq10"``, the paper's leveraged cost (:func:`leveraged_loss`: the
+            network is the policy), or ``"heads"``, the leveraged kernel's two-head
+            structure (:func:`leveraged_heads_loss`: the policy is the ``γ = 1`` head and
+            a demonstrator at ``0 < γ < 1`` no longer teaches a shrunken action), or
+            ``"weighted"`` (:func:`weighted_bc_loss`: each demonstrator's own action,
+            weighted by ``max(γ, 0)``). All three are behaviour cloning when every
+            leverage is ``+1``.
+
+    Returns:
+        ``(policy, history)``: an :class:`MLPPolicy` and a :class:`TrainHistory` (the
+        training loss per epoch; with ``holdout`` or ``validation`` also the validation
+        loss and the best epoch); with a batch of keys both have a leading axis ``S``.
+
+    Examples:
+        >>> import jax, jax.numpy as jnp
+        >>> from levjax import nn
+        >>> x = jnp.linspace(-1.0, 1.0, 64)[:, None]
+        >>> y = jnp.concatenate([jnp.cos(x), jnp.sin(x)], axis=1)
+        >>> policy, hist = nn.train(jax.random.PRNGKey(0), x, y, hidden=(16,), epochs=300)
+        >>> hist.loss.shape, bool(hist.loss[-1] < 0.01 * hist.loss[0])
+        ((300,), True)
+        >>> nn.apply_mlp(policy, x[:3]).shape
+        (3, 2)
+    """
+    keys, batched = key_batch(key)
+    x, y, gamma, _ = _checks.training_data(x, y, gamma)
+    gamma = jnp.ones((x.shape[0],)) if gamma is None else gamma
+    hidden = tuple(int(h) for h in hidden)
+    epochs = int(epochs)
+    chunk = max(1, math.ceil(epochs / 20)) if chunk is None else int(chunk)
+    _check_options(
+        x.shape[0],
+        hidden,
+        epochs,
+        chunk,
+        batch_size,
+        learning_rate,
+        weight_decay,
+        objective,
+        schedule,
+        holdout,
+        validation,
+        patience,
+    )
+    (x, y, gamma), held = _held_out(keys[0], x, y, gamma, groups, holdout, validation)
+    if batch_size is not None and int(batch_size) > x.shape[0]:
+        raise ValueError(f"batch_size {batch_size} exceeds the {x.shape[0]} training points left")
+    z, scaler = standardize(x, dtype)
+    val = None
+    if held is not None:
+        xv, yv, gv = held
+        val = (scaler(xv).astype(dtype), yv.astype(dtype), gv.astype(dtype))
+    y, gamma = y.astype(dtype), gamma.astype(dtype)
+    steps_per_epoch = 1 if batch_size is None else x.shape[0] // int(batch_size)
+    sched = dict(schedule=schedule, total_steps=epochs * steps_per_epoch)
+    static = dict(
+        hidden=hidden,
+        weight_decay=float(weight_decay),
+        batch_size=None if batch_size is None else int(batch_size),
+        objective=objective,
+        **sched,
+    )
+    heads = OBJECTIVES[objective][1]
+    lr = jnp.asarray(learning_rate, dtype)
+    carry = _start(keys, z, y, hidden=hidden, dtype=jnp.dtype(dtype), lr=lr, heads=heads, **sched)
+
+    def run(carry, epochs):
+        return _run_chunk(carry, z, y, gamma, val, lr, epochs=epochs, **static)
+
+    carry, hist = _epochs(run, carry, val is not None, epochs, chunk, patience, progress, desc)
+    S = keys.shape[0]
+    batch = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (S, x.shape[1])), scaler)
+    policy = MLPPolicy(carry[0] if val is None else carry[1], batch, hidden, heads)
+    if not batched:
+        policy = jax.tree_util.tree_map(lambda a: a[0], policy)
+        hist = jax.tree_util.tree_map(lambda a: a[0], hist)
+    return policy, hist
+
+
+def _check_options(
+    n,
+    hidden,
+    epochs,
+    chunk,
+    batch_size,
+    learning_rate,
+    weight_decay,
+    objective,
+    schedule,
+    holdout,
+    validation,
+    patience,
+) -> None:
+    """:func:`train`'s option checks (each error names the option)."""
+    if not hidden or min(hidden) < 1:
+        raise ValueError(f"hidden must be a non-empty sequence of positive widths, got {hidden}")
+    if epochs < 1:
+        raise ValueError(f"epochs must be >= 1, got {epochs}")
+    if batch_size is not None and not 1 <= int(batch_size) <= n:
+        raise ValueError(f"batch_size must be in [1, {n}] (the number of points), got {batch_size}")
+    if not learning_rate > 0:
+        raise ValueError(f"learning_rate must be positive, got {learning_rate}")
+    if weight_decay < 0:
+        raise ValueError(f"weight_decay must be >= 0, got {weight_decay}")
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective must be one of {sorted(OBJECTIVES)}, got {objective!r}")
+    if schedule not in ("constant", "cosine"):
+        raise ValueError(f"schedule must be 'constant' or 'cosine', got {schedule!r}")
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    if not 0.0 <= float(holdout) < 1.0:
+        raise ValueError(f"holdout must be in [0, 1), got {holdout}")
+    if holdout and validation is not None:
+        raise ValueError("pass either holdout (with groups) or validation, not both")
+    held_out = bool(holdout) or validation is not None
+    if patience is not None and (not held_out or int(patience) < 1):
+        raise ValueError(
+            f"patience needs held-out data (holdout or validation) and must be >= 1, got {patience}"
+        )
+
+
+def _held_out(key, x, y, gamma, groups, holdout, validation):
+    """``((x, y, gamma) to train on, (x_val, y_val, gamma_val) or None)``: ``validation``
+    checked, or the points of the ``holdout`` share of demonstrators split off."""
+    if validation is not None:
+        if len(validation) != 3:
+            raise ValueError("validation must be (x_val, y_val, gamma_val)")
+        xv, yv, gv, _ = _checks.training_data(*validation)
+        gv = jnp.ones((xv.shape[0],)) if gv is None else gv
+        if xv.shape[1] != x.shape[1] or yv.shape[1] != y.shape[1]:
+            raise ValueError(
+                f"validation has {xv.shape[1]} inputs / {yv.shape[1]} outputs, the training "
+                f"data {x.shape[1]} / {y.shape[1]}"
+            )
+        return (x, y, gamma), (xv, yv, gv)
+    if not holdout:
+        return (x, y, gamma), None
+    if groups is None:
+        raise ValueError("holdout needs groups (the demonstrator id of every point)")
+    groups = np.asarray(groups)
+    if groups.shape != (x.shape[0],):
+        raise ValueError(f"groups must have shape ({x.shape[0]},), got {groups.shape}")
+    held = _holdout_split(jax.random.fold_in(key, 7), groups, float(holdout))
+    return (x[~held], y[~held], gamma[~held]), (x[held], y[held], gamma[held])
+
+
+def _epochs(run, carry, validate: bool, epochs, chunk, patience, progress, desc):
+    """Run ``epochs`` epochs in chunks of ``chunk`` (a progress bar between chunks; early
+    stopping decided there): ``(carry, TrainHistory)``."""
+    if validate:
+        carry = _with_best(carry)
+    history = []
+    bar = _io.progress(total=epochs, desc=desc, enabled=progress, unit="epoch")
+    done = 0
+    while done < epochs:
+        e = min(chunk, epochs - done)
+        carry, out = run(carry, epochs=e)
+        history.append(out)
+        done += e
+        last = out[0] if validate else out
+        if bar is not None:
+            bar.update(e)
+            bar.set_postfix(loss=f"{float(jnp.mean(last[:, -1])):.4g}")
+        if patience is not None and bool(jnp.all(done - 1 - carry[3] >= int(patience))):
+            break
+    if bar is not None:
+        bar.close()
+    if not validate:
+        return carry, TrainHistory(jnp.concatenate(history, axis=1))
+    return carry, TrainHistory(
+        jnp.concatenate([h[0] for h in history], axis=1),
+        jnp.concatenate([h[1] for h in history], axis=1),
+        carry[3],
+    )

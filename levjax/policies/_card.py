@@ -1,0 +1,245 @@
+"""The :class:`PolicyCard`: what a policy file promises about its inputs, and its checks."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+
+import jax
+import numpy as np
+
+from levjax import __version__
+
+__all__ = [
+    "EXTRA_KEYS",
+    "PolicyCard",
+    "data_hash",
+    "field_names",
+    "is_int",
+    "is_number",
+    "make_card",
+]
+
+
+def is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def field_names(obj):
+    return [f.name for f in dataclasses.fields(obj)]
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyCard:
+    """What a saved policy expects and where it came from (all JSON-able).
+
+    Attributes:
+        learner: the learner that trained it (a :data:`levjax.baselines.LEARNERS` key,
+            or any name of a user's learner).
+        features: the feature set (:data:`levjax.sim.FEATURE_SETS`), or ``"custom"``.
+        feature_names: the input order.
+        conventions: units and signs of every input and of the output.
+        sim_params: the :class:`levjax.sim.SimParams` the features were computed with.
+        scaler: ``{"mean": [...], "std": [...]}`` — the input standardisation inside the
+            policy (informational: the parameters hold it).
+        dtype: the floating dtype of the parameters (``"float32"`` / ``"float64"``).
+        levjax_version: the version that wrote the file.
+        data_hash: :func:`data_hash` of the training data.
+        extra: anything else (e.g. the pipeline's name and key of the policy).
+    """
+
+    learner: str
+    features: str
+    feature_names: tuple
+    conventions: dict
+    sim_params: dict
+    scaler: dict
+    dtype: str
+    levjax_version: str
+    data_hash: str
+    extra: dict = dataclasses.field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> PolicyCard:
+        """The card of a JSON dict, every field validated: a missing, unknown (e.g. a
+        field of a future version) or mistyped field is a ``ValueError`` naming it.
+
+        Unknown fields are an error, not ignored: a card is the policy's input contract,
+        and a field this version does not understand may change what the inputs mean.
+        ``extra`` is free-form except for the keys levjax itself reads
+        (:data:`EXTRA_KEYS`), which are checked too.
+        """
+        if not isinstance(d, dict):
+            raise ValueError(f"bad policy card: a JSON object expected, got {type(d).__name__}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        missing = sorted(n for n in names - set(d) if n != "extra")
+        if missing or set(d) - names:
+            raise ValueError(
+                f"bad policy card: missing {missing}, unknown {sorted(set(d) - names)}"
+            )
+        for name in ("learner", "features", "levjax_version", "data_hash", "dtype"):
+            _expect(isinstance(d[name], str) and d[name] != "", name, "a non-empty string", d)
+        _expect(
+            d["dtype"] in ("float16", "bfloat16", "float32", "float64"),
+            "dtype",
+            "a float dtype name",
+            d,
+        )
+        fn = d["feature_names"]
+        _expect(
+            isinstance(fn, list) and fn and all(isinstance(v, str) for v in fn),
+            "feature_names",
+            "a non-empty list of strings",
+            d,
+        )
+        conv = d["conventions"]
+        _expect(
+            isinstance(conv, dict) and all(isinstance(v, str) for v in conv.values()),
+            "conventions",
+            "an object of strings",
+            d,
+        )
+        _check_sim_params(d["sim_params"])
+        _check_scaler(d["scaler"], len(fn))
+        extra = d.get("extra", {})
+        _expect(isinstance(extra, dict), "extra", "a JSON object", {"extra": extra})
+        for key, (ok, what) in EXTRA_KEYS.items():
+            if key in extra:
+                _expect(ok(extra[key]), f"extra.{key}", what, {f"extra.{key}": extra[key]})
+        if d["features"] != "custom":
+            from levjax import sim
+
+            _expect(
+                d["features"] in sim.FEATURE_SETS,
+                "features",
+                f"'custom' or one of {list(sim.FEATURE_SETS)}",
+                d,
+            )
+            if tuple(fn) != sim.FEATURE_NAMES[d["features"]]:
+                raise ValueError(
+                    f"bad policy card: feature_names has {len(fn)} features {fn}, but the "
+                    f"feature set {d['features']!r} has {sim.feature_dim(d['features'])} "
+                    f"{list(sim.FEATURE_NAMES[d['features']])}"
+                )
+        return cls(**{**d, "feature_names": tuple(fn), "extra": dict(extra)})
+
+
+#: The keys of :attr:`PolicyCard.extra` that levjax reads (``levjax evaluate`` takes its
+#: defaults from them), with the check each value must pass when present.
+EXTRA_KEYS = {
+    "seed": (is_int, "an integer"),
+    "runs": (lambda v: is_int(v) and v >= 1, "an integer >= 1"),
+    "car_counts": (
+        lambda v: isinstance(v, list) and bool(v) and all(is_int(c) and c >= 0 for c in v),
+        "a non-empty list of integers >= 0",
+    ),
+    "track_length": (lambda v: is_number(v) and v > 0, "a positive finite number"),
+}
+
+
+def _expect(ok: object, name: str, what: str, d: dict) -> None:
+    if not ok:
+        value = d.get(name, d)
+        raise ValueError(f"bad policy card: {name} must be {what}, got {value!r:.80}")
+
+
+def _check_sim_params(sp) -> None:
+    from levjax import sim
+
+    want = set(field_names(sim.DEFAULT_PARAMS))
+    _expect(isinstance(sp, dict), "sim_params", "a JSON object", {"sim_params": sp})
+    if set(sp) != want:
+        raise ValueError(
+            f"bad policy card: sim_params must have the fields {sorted(want)}, got missing "
+            f"{sorted(want - set(sp))}, unknown {sorted(set(sp) - want)}"
+        )
+    for k, v in sp.items():
+        _expect(
+            is_number(v) and v > 0,
+            f"sim_params.{k}",
+            "a positive finite number",
+            {f"sim_params.{k}": v},
+        )
+
+
+def _check_scaler(sc, num_features: int) -> None:
+    _expect(isinstance(sc, dict), "scaler", "a JSON object", {"scaler": sc})
+    if not sc:
+        return
+    if set(sc) != {"mean", "std"}:
+        raise ValueError(
+            f"bad policy card: scaler must be {{}} or have mean and std, got {sorted(sc)}"
+        )
+    for k in ("mean", "std"):
+        v = sc[k]
+        _expect(
+            isinstance(v, list) and all(is_number(a) for a in v),
+            f"scaler.{k}",
+            "a list of finite numbers",
+            {f"scaler.{k}": v},
+        )
+        if len(v) != num_features:
+            raise ValueError(
+                f"bad policy card: scaler.{k} has {len(v)} features but feature_names has "
+                f"{num_features}"
+            )
+
+
+def data_hash(x, y, gamma=None) -> str:
+    """SHA-256 (hex, 16 digits) of the training data ``x``, ``y`` (and leverages),
+    taken over their float64 values, so it does not depend on the dtype they were held in."""
+    h = hashlib.sha256()
+    for a in (x, y) + (() if gamma is None else (gamma,)):
+        a = np.ascontiguousarray(np.asarray(a, np.float64))
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:16]
+
+
+def make_card(
+    learner: str, features: str, params, *, x, y, gamma=None, sim_params=None, extra=None
+) -> PolicyCard:
+    """The card of a policy trained on ``x``, ``y`` (``gamma``) with feature set ``features``.
+
+    ``params`` is the trained policy's pytree; its ``scaler`` (if any) and dtype go on
+    the card. ``sim_params`` defaults to :data:`levjax.sim.DEFAULT_PARAMS`.
+    """
+    from levjax import sim
+
+    if features == "custom":
+        d = int(np.shape(x)[-1])
+        names = tuple(f"x{i}" for i in range(d))
+        conventions = {}
+    else:
+        sim.feature_dim(features)
+        names = sim.FEATURE_NAMES[features]
+        conventions = {k: sim.FEATURE_CONVENTIONS[k] for k in (*names, "output", "distances")}
+    if np.shape(x)[-1] != len(names):
+        raise ValueError(f"x has {np.shape(x)[-1]} features but {features!r} has {len(names)}")
+    sp = sim.DEFAULT_PARAMS if sim_params is None else sim_params
+    scaler = getattr(params, "scaler", None)
+    dtypes = [np.asarray(a).dtype for a in jax.tree_util.tree_leaves(params)]
+    floats = [dt for dt in dtypes if np.issubdtype(dt, np.floating)]
+    return PolicyCard(
+        learner=str(learner),
+        features=str(features),
+        feature_names=tuple(names),
+        conventions=conventions,
+        sim_params={k: float(getattr(sp, k)) for k in field_names(sp)},
+        scaler={}
+        if scaler is None
+        else {"mean": np.asarray(scaler.mean).tolist(), "std": np.asarray(scaler.std).tolist()},
+        dtype=str(np.result_type(*floats)) if floats else "float32",
+        levjax_version=__version__,
+        data_hash=data_hash(x, y, gamma),
+        extra=dict(extra or {}),
+    )
