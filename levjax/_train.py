@@ -3,14 +3,22 @@ the epoch loop, the optimiser, a batch of PRNG keys."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
 import jax
 import jax.numpy as jnp
 import optax
 
+if TYPE_CHECKING:
+    from jax import Array
+
 __all__ = ["key_batch", "make_optimizer", "scan_epochs"]
 
 
-def scan_epochs(update, carry, data, *, epochs: int, batch_size: int | None):
+def scan_epochs(
+    update: Callable[..., Any], carry: Any, data: tuple, *, epochs: int, batch_size: int | None
+) -> tuple[Any, Array]:
     """``epochs`` epochs of ``update`` as one ``lax.scan``; traceable.
 
     ``carry = (params, opt_state, key)``; ``data`` a tuple of ``(n, ...)`` arrays;

@@ -19,8 +19,9 @@ Car placements and the ego's start lane come from :func:`levjax.sim.sample_scena
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from functools import lru_cache
+from typing import TYPE_CHECKING, Any, Literal, overload
 
 import flax.struct
 import jax
@@ -30,6 +31,9 @@ import numpy as np
 from levjax import _checks, sim
 from levjax.sim import Track
 from levjax.sim.track import padded
+
+if TYPE_CHECKING:
+    from jax.typing import ArrayLike
 
 __all__ = ["DEFAULT_CAR_COUNTS", "Scores", "evaluate", "scenarios"]
 
@@ -71,7 +75,7 @@ def _runner(policy_fn, features: str):
     return sim.make_batched_rollout(policy_fn, features=features)
 
 
-def scenarios(key, track: Track, num_cars: Sequence[int], runs: int) -> sim.Scenario:
+def scenarios(key: ArrayLike, track: Track, num_cars: Sequence[int], runs: int) -> sim.Scenario:
     """``runs`` scenarios per car count, stacked on one axis ``(C * runs,)`` with a shared
     car axis of ``max(num_cars)`` slots (the evaluation grid's layouts)."""
     counts = [int(c) for c in num_cars]
@@ -84,19 +88,51 @@ def scenarios(key, track: Track, num_cars: Sequence[int], runs: int) -> sim.Scen
     return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)
 
 
+@overload
 def evaluate(
-    policy_fn,
-    policy_params,
+    policy_fn: Callable[..., Any],
+    policy_params: Any,
+    track: Track,
+    *,
+    num_cars: Sequence[int] = ...,
+    runs: int = ...,
+    key: ArrayLike,
+    features: str = ...,
+    sim_params: sim.SimParams = ...,
+    return_trajectories: Literal[False] = ...,
+    members: bool = ...,
+) -> Scores: ...
+
+
+@overload
+def evaluate(
+    policy_fn: Callable[..., Any],
+    policy_params: Any,
+    track: Track,
+    *,
+    num_cars: Sequence[int] = ...,
+    runs: int = ...,
+    key: ArrayLike,
+    features: str = ...,
+    sim_params: sim.SimParams = ...,
+    return_trajectories: Literal[True],
+    members: bool = ...,
+) -> tuple[Scores, sim.Trajectory]: ...
+
+
+def evaluate(
+    policy_fn: Callable[..., Any],
+    policy_params: Any,
     track: Track,
     *,
     num_cars: Sequence[int] = DEFAULT_CAR_COUNTS,
     runs: int = 30,
-    key,
+    key: ArrayLike,
     features: str = "front",
     sim_params: sim.SimParams = sim.DEFAULT_PARAMS,
     return_trajectories: bool = False,
     members: bool = False,
-):
+) -> Scores | tuple[Scores, sim.Trajectory]:
     """Score ``policy_fn(policy_params, features) -> (cos, sin)`` on ``track``.
 
     Args:

@@ -36,7 +36,12 @@ whole batch through the JAX simulator in one compiled call.
 from __future__ import annotations
 
 import copy
+from collections.abc import Sequence
 from functools import lru_cache, partial
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from jax.typing import ArrayLike
 
 import gymnasium
 import jax
@@ -219,13 +224,15 @@ class TrackDriveEnv(gymnasium.Env):
         self.action_space = copy.deepcopy(self._core.action_space)
         self._state = None
 
-    def reset(self, *, seed=None, options=None):
+    def reset(
+        self, *, seed: int | None = None, options: dict | None = None
+    ) -> tuple[np.ndarray, dict]:
         super().reset(seed=_seed_value(seed))
         c = self._core
         self._state, self._scen, obs = c.reset(_key(self.np_random))
         return _obs(obs), {}
 
-    def step(self, action):
+    def step(self, action: ArrayLike) -> tuple[np.ndarray, float, bool, bool, dict]:
         if self._state is None:
             raise RuntimeError("call reset before step")
         theta = jnp.asarray(_headings(action, ((1,), ()), "action")[0])
@@ -281,14 +288,17 @@ class TrackDriveVectorEnv(VectorEnv):
         self._state = None
         self._ended = np.zeros(self.num_envs, bool)
 
-    def reset(self, *, seed=None, options=None):
+    def reset(
+        self, *, seed: int | Sequence[int] | None = None, options: dict | None = None
+    ) -> tuple[np.ndarray, dict]:
+        seeds: list[int | None]
         if seed is None:
             seeds = [None] * self.num_envs
         elif isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)):
             seeds = [int(seed) + i for i in range(self.num_envs)]
         else:
             try:
-                seeds = [_seed_value(s) for s in seed]
+                seeds = [_seed_value(s) for s in seed]  # type: ignore[union-attr]
             except TypeError:
                 msg = f"seed must be an int or {self.num_envs} seeds, got {seed!r}"
                 raise ValueError(msg) from None
@@ -301,7 +311,9 @@ class TrackDriveVectorEnv(VectorEnv):
         self._ended[:] = False
         return _obs(obs), {}
 
-    def step(self, actions):
+    def step(
+        self, actions: ArrayLike
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         if self._state is None:
             raise RuntimeError("call reset before step")
         c = self._core

@@ -15,8 +15,14 @@ cosines instead of ``n1 * n2``.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import jax.numpy as jnp
 import numpy as np
+
+if TYPE_CHECKING:
+    from jax import Array
+    from jax.typing import ArrayLike
 
 __all__ = ["leverage_factor", "leverage_gram", "leveraged_gram", "se_kernel", "sq_dist"]
 
@@ -30,7 +36,7 @@ def _scaled(x, lengthscale):
 DIRECT_DIMS = 16
 
 
-def sq_dist(x1, x2):
+def sq_dist(x1: ArrayLike, x2: ArrayLike) -> Array:
     """Pairwise squared Euclidean distances ``(n1, n2)``.
 
     For ``d <= DIRECT_DIMS`` inputs the sum of squared coordinate differences, which XLA
@@ -45,7 +51,7 @@ def sq_dist(x1, x2):
     return jnp.maximum(n1[:, None] + n2[None, :] - 2.0 * (x1 @ x2.T), 0.0)
 
 
-def se_kernel(x1, x2, amplitude, lengthscale):
+def se_kernel(x1: ArrayLike, x2: ArrayLike, amplitude: ArrayLike, lengthscale: ArrayLike) -> Array:
     r"""Squared-exponential Gram matrix.
 
     .. math::
@@ -82,7 +88,7 @@ def _far_sq_dist(dtype) -> float:
     return -float(np.log(np.finfo(dtype).tiny))
 
 
-def leverage_factor(gamma):
+def leverage_factor(gamma: ArrayLike) -> Array:
     r"""The rank-2 leverage feature :math:`u(\gamma) = (\cos(\pi\gamma/2), \sin(\pi\gamma/2))`.
 
     Args:
@@ -95,13 +101,20 @@ def leverage_factor(gamma):
     return jnp.stack([jnp.cos(half), jnp.sin(half)], axis=-1)
 
 
-def leverage_gram(gamma1, gamma2):
+def leverage_gram(gamma1: ArrayLike, gamma2: ArrayLike) -> Array:
     r"""The leverage factor matrix :math:`\cos(\tfrac{\pi}{2}(\gamma_i-\gamma_j))` ``(n1, n2)``,
     computed as :math:`U_1 U_2^\top` (identity 1)."""
     return leverage_factor(gamma1) @ leverage_factor(gamma2).T
 
 
-def leveraged_gram(x1, gamma1, x2, gamma2, amplitude, lengthscale):
+def leveraged_gram(
+    x1: ArrayLike,
+    gamma1: ArrayLike,
+    x2: ArrayLike,
+    gamma2: ArrayLike,
+    amplitude: ArrayLike,
+    lengthscale: ArrayLike,
+) -> Array:
     r"""Leveraged squared-exponential Gram matrix (eq. 3).
 
     .. math::

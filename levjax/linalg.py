@@ -22,10 +22,16 @@ from __future__ import annotations
 
 import contextlib
 import math
+from collections.abc import Iterator
+from typing import TYPE_CHECKING
 
 import jax.numpy as jnp
 from jax import lax
 from jax.scipy.linalg import solve_triangular
+
+if TYPE_CHECKING:
+    from jax import Array
+    from jax.typing import ArrayLike
 
 __all__ = [
     "BLOCK_SIZE",
@@ -54,7 +60,7 @@ INV_BASE = 512
 
 
 @contextlib.contextmanager
-def blas_threads(limit: int | None = 1):
+def blas_threads(limit: int | None = 1) -> Iterator[None]:
     """Limit the threads of the BLAS/LAPACK libraries loaded in this process, for a block.
 
     On CPU, jaxlib runs its LAPACK calls (``potrf``, ``trsm``: the Choleskys and triangular
@@ -97,7 +103,7 @@ def _use_blocked(n: int, block_size: int | None) -> bool:
     return block_size is not None or n > DIRECT_MAX
 
 
-def cholesky(a, *, block_size: int | None = None):
+def cholesky(a: ArrayLike, *, block_size: int | None = None) -> Array:
     """Lower Cholesky factor ``L`` of a symmetric positive-definite matrix, ``a = L Lᵀ``.
 
     Args:
@@ -136,7 +142,9 @@ def cholesky(a, *, block_size: int | None = None):
     return jnp.concatenate([jnp.pad(col, ((k * b, 0), (0, 0))) for k, col in enumerate(cols)], 1)
 
 
-def solve_lower(l, rhs, *, block_size: int | None = None, trans: bool = False):
+def solve_lower(
+    l: ArrayLike, rhs: ArrayLike, *, block_size: int | None = None, trans: bool = False
+) -> Array:
     """Solve ``L X = rhs`` (or ``Lᵀ X = rhs`` with ``trans=True``) for lower-triangular ``L``.
 
     Args:
@@ -172,7 +180,7 @@ def solve_lower(l, rhs, *, block_size: int | None = None, trans: bool = False):
     return x[:, 0] if vec else x
 
 
-def cho_solve(l, rhs, *, block_size: int | None = None):
+def cho_solve(l: ArrayLike, rhs: ArrayLike, *, block_size: int | None = None) -> Array:
     """Solve ``(L Lᵀ) X = rhs`` given the lower Cholesky factor ``L``."""
     z = solve_lower(l, rhs, block_size=block_size)
     return solve_lower(l, z, block_size=block_size, trans=True)
@@ -202,7 +210,7 @@ def _inverse_parts(l, base: int, *, inv: bool, gram: bool):
     return li, jnp.block([[ma + x.T @ x, m12], [m12.T, md]])
 
 
-def inv_lower(l, *, base_size: int | None = None):
+def inv_lower(l: ArrayLike, *, base_size: int | None = None) -> Array:
     """``L⁻¹`` of a lower-triangular ``(n, n)`` matrix (lower triangular, zeros above).
 
     A recursive 2 x 2 block inverse: base blocks of ``base_size`` rows (default
@@ -221,7 +229,7 @@ def inv_lower(l, *, base_size: int | None = None):
     return _inverse_parts(l, int(base_size or INV_BASE), inv=True, gram=False)[0]
 
 
-def cho_inverse(l, *, base_size: int | None = None):
+def cho_inverse(l: ArrayLike, *, base_size: int | None = None) -> Array:
     """``(L Lᵀ)⁻¹`` from the lower Cholesky factor ``L``: the inverse of the factorised
     matrix, exactly symmetric.
 
@@ -241,12 +249,12 @@ def cho_inverse(l, *, base_size: int | None = None):
     return 0.5 * (m + m.T)
 
 
-def chol_ok(l):
+def chol_ok(l: ArrayLike) -> Array:
     """Whether a (batch of) Cholesky factor(s) succeeded: every diagonal entry is finite
     (a failed factorisation leaves NaN there). Shape ``l.shape[:-2]``."""
     return jnp.all(jnp.isfinite(jnp.diagonal(l, axis1=-2, axis2=-1)), axis=-1)
 
 
-def chol_logdet(l):
+def chol_logdet(l: ArrayLike) -> Array:
     """``log|L Lᵀ|`` from the lower Cholesky factor."""
     return 2.0 * jnp.sum(jnp.log(jnp.diagonal(l, axis1=-2, axis2=-1)), axis=-1)

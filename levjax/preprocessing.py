@@ -7,15 +7,21 @@ simulator's (or your) raw features.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+if TYPE_CHECKING:
+    from jax import Array
+    from jax.typing import ArrayLike, DTypeLike
+
 __all__ = ["Standardizer", "input_stats", "standardize", "subsample"]
 
 
-def input_stats(x):
+def input_stats(x: ArrayLike) -> tuple[Array, Array]:
     """Per-feature mean and standard deviation of ``x`` ``(n, d)`` as float64 NumPy
     arrays (a constant feature gets std 1, so standardising never divides by zero).
 
@@ -40,7 +46,7 @@ def input_stats(x):
     return mean, np.where(std > 1e-12 * np.maximum(1.0, np.abs(mean)), std, 1.0)
 
 
-def subsample(n: int, max_points: int, groups=None) -> np.ndarray:
+def subsample(n: int, max_points: int, groups: ArrayLike | None = None) -> np.ndarray:
     """Indices (sorted) of at most ``max_points`` of ``n`` points, evenly spread.
 
     Without ``groups``: every ``n / max_points``-th point. With ``groups`` ``(n,)`` (any
@@ -123,7 +129,7 @@ class Standardizer:
         return (x - self.mean) / self.std
 
 
-def standardize(x, dtype):
+def standardize(x: ArrayLike, dtype: DTypeLike) -> tuple[Array, Standardizer]:
     """``(z, scaler)``: ``x`` standardised with :func:`input_stats` (the arithmetic in
     float64, ``z`` returned as a ``dtype`` array) and the :class:`Standardizer` used."""
     mean, std = input_stats(x)

@@ -20,12 +20,15 @@ stage, and what ``levjax leverages DATA`` runs on a user's file:
 from __future__ import annotations
 
 import time
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
 from levjax import _checks, gp, leverage, preprocessing, selection
 from levjax.approx import RandomFeatures
+
+if TYPE_CHECKING:
+    from jax.typing import ArrayLike
 
 __all__ = ["RULES", "LeverageEstimate", "estimate_leverages", "leverage_hyperparameters"]
 
@@ -63,7 +66,16 @@ class LeverageEstimate(NamedTuple):
     support: np.ndarray | None = None
 
 
-def leverage_hyperparameters(z, yc, groups, *, rule: str, max_points: int, steps: int, ard=True):
+def leverage_hyperparameters(
+    z: ArrayLike,
+    yc: ArrayLike,
+    groups: ArrayLike,
+    *,
+    rule: str,
+    max_points: int,
+    steps: int,
+    ard: bool = True,
+) -> tuple[gp.GPParams, np.ndarray, tuple[int, int]]:
     """The leverage ascent's hyperparameters for centred outputs ``yc`` by ``rule``
     (``"cv"`` or ``"fit"``); returns ``(params, cv score grid, chosen (a, b))`` (the grid
     is empty for ``"fit"``)."""
@@ -82,9 +94,9 @@ def leverage_hyperparameters(z, yc, groups, *, rule: str, max_points: int, steps
 
 
 def estimate_leverages(
-    x,
-    y,
-    groups,
+    x: ArrayLike,
+    y: ArrayLike,
+    groups: ArrayLike,
     *,
     num_groups: int | None = None,
     rule: str = "cv",

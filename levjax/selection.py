@@ -37,8 +37,9 @@ only if the joint LML rises (so it never falls).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from functools import partial
-from typing import NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -46,6 +47,10 @@ import numpy as np
 
 from levjax import _checks, gp, leverage, linalg
 from levjax._groups import slot_layout, to_slots, validate_groups
+
+if TYPE_CHECKING:
+    from jax import Array
+    from jax.typing import ArrayLike
 
 __all__ = [
     "DEFAULT_LENGTHSCALE_SCALES",
@@ -133,7 +138,16 @@ def _prepared(x, y, groups, num_groups):
     return x, y, g, G, index, mmask
 
 
-def group_cv_scores(params: gp.GPParams, x, y, groups, gamma=None, *, num_groups=None, jitter=None):
+def group_cv_scores(
+    params: gp.GPParams,
+    x: ArrayLike,
+    y: ArrayLike,
+    groups: ArrayLike,
+    gamma: ArrayLike | None = None,
+    *,
+    num_groups: int | None = None,
+    jitter: float | None = None,
+) -> Array:
     """Leave-one-group-out log predictive density of every group, per point.
 
     Args:
@@ -178,17 +192,17 @@ def group_cv_scores(params: gp.GPParams, x, y, groups, gamma=None, *, num_groups
 
 
 def select_hyperparameters(
-    x,
-    y,
-    groups,
+    x: ArrayLike,
+    y: ArrayLike,
+    groups: ArrayLike,
     *,
     base: gp.GPParams | None = None,
-    lengthscale_scales=DEFAULT_LENGTHSCALE_SCALES,
-    noise_scales=DEFAULT_NOISE_SCALES,
-    num_groups=None,
+    lengthscale_scales: Sequence[float] = DEFAULT_LENGTHSCALE_SCALES,
+    noise_scales: Sequence[float] = DEFAULT_NOISE_SCALES,
+    num_groups: int | None = None,
     fit_points: int = 1000,
     fit_steps: int = 200,
-    jitter=None,
+    jitter: float | None = None,
     aggregate: str = "point",
 ) -> Selection:
     """Hyperparameters for leverage estimation by the robust leave-one-group-out rule.
@@ -274,16 +288,16 @@ class AlternationResult(NamedTuple):
 
 def alternate(
     params: gp.GPParams,
-    x,
-    y,
-    groups,
+    x: ArrayLike,
+    y: ArrayLike,
+    groups: ArrayLike,
     *,
-    num_groups=None,
+    num_groups: int | None = None,
     max_rounds: int = 5,
     fit_points: int = 1000,
     fit_steps: int = 100,
     tol: float = 1e-6,
-    **ascent_options,
+    **ascent_options: Any,
 ) -> AlternationResult:
     """Joint ascent of the LML over leverages and hyperparameters, in turn.
 

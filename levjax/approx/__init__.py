@@ -19,6 +19,7 @@ Leverages of this model: ``levjax.leverage.optimize(..., approx=RandomFeatures(.
 from __future__ import annotations
 
 from functools import partial
+from typing import TYPE_CHECKING, Any
 
 import flax.struct
 import jax
@@ -34,6 +35,10 @@ from levjax._blr import (
 )
 from levjax.approx._features import RandomFeatures, feature_map, frequencies
 from levjax.kernels import leverage_factor
+
+if TYPE_CHECKING:
+    from jax import Array
+    from jax.typing import ArrayLike
 
 __all__ = [
     "FeaturePosterior",
@@ -96,7 +101,15 @@ def _core_stats(params, x, y2, gamma, approx, jitter):
     return omega, st, nv, chol
 
 
-def log_marginal_likelihood(params, x, y, gamma=None, *, approx: RandomFeatures, jitter=None):
+def log_marginal_likelihood(
+    params: Any,
+    x: ArrayLike,
+    y: ArrayLike,
+    gamma: ArrayLike | None = None,
+    *,
+    approx: RandomFeatures,
+    jitter: float | None = None,
+) -> Array:
     """Exact LML of the random-feature leveraged GP (``-inf`` if the precision cannot be
     factorised).
 
@@ -131,7 +144,15 @@ def _lml_jit(params, x, y2, g, approx, jitter):
     return lml_from_factor(st, chol, nv)[0]
 
 
-def posterior(params, x, y, gamma=None, *, approx: RandomFeatures, jitter=None):
+def posterior(
+    params: Any,
+    x: ArrayLike,
+    y: ArrayLike,
+    gamma: ArrayLike | None = None,
+    *,
+    approx: RandomFeatures,
+    jitter: float | None = None,
+) -> FeaturePosterior:
     """The weight posterior of the random-feature leveraged GP (:class:`FeaturePosterior`).
 
     Arguments as :func:`log_marginal_likelihood`.
@@ -161,7 +182,7 @@ def _posterior_jit(params, x, y2, g, approx, jitter):
     return FeaturePosterior(params, omega, posterior_weights(chol, st.psy, nv), chol, nv, ok)
 
 
-def mean_core(post: FeaturePosterior, x_star, gamma_star=1.0):
+def mean_core(post: FeaturePosterior, x_star: ArrayLike, gamma_star: ArrayLike = 1.0) -> Array:
     """Traceable predictive mean ``(m, p)`` at ``x_star`` (needs no Cholesky factor)."""
     phi = feature_map(post.params, post.omega, x_star)
     u = leverage_factor(jnp.broadcast_to(gamma_star, x_star.shape[:1])).astype(phi.dtype)
@@ -180,7 +201,13 @@ def predict_core(post: FeaturePosterior, x_star, gamma_star=1.0, include_noise=F
     return mean, var + (post.noise_var if include_noise else 0.0)
 
 
-def predict(post: FeaturePosterior, x_star, gamma_star=1.0, *, include_noise: bool = False):
+def predict(
+    post: FeaturePosterior,
+    x_star: ArrayLike,
+    gamma_star: ArrayLike = 1.0,
+    *,
+    include_noise: bool = False,
+) -> tuple[Array, Array]:
     """Predictive mean ``(m,)`` (or ``(m, p)``) and variance ``(m,)`` at ``x_star (m, d)``
     with leverage ``gamma_star`` (default 1: a good demonstrator).
 

@@ -16,9 +16,14 @@ directions with chi-distributed norms (orthogonal random features, Yu et al., Ne
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import flax.struct
 import jax
 import jax.numpy as jnp
+
+if TYPE_CHECKING:
+    from jax.typing import ArrayLike, DTypeLike
 
 __all__ = ["RandomFeatures", "feature_map", "frequencies"]
 
@@ -63,7 +68,7 @@ class RandomFeatures:
         return self
 
 
-def frequencies(approx: RandomFeatures, d: int, dtype=None) -> jax.Array:
+def frequencies(approx: RandomFeatures, d: int, dtype: DTypeLike | None = None) -> jax.Array:
     """The ``(d, D/2)`` unit-lengthscale frequencies of ``approx`` for ``d``-dim inputs.
 
     Examples:
@@ -87,7 +92,7 @@ def frequencies(approx: RandomFeatures, d: int, dtype=None) -> jax.Array:
     return jnp.moveaxis(omega, 0, 1).reshape(d, blocks * d)[:, :half]
 
 
-def feature_map(params, omega, x) -> jax.Array:
+def feature_map(params: Any, omega: ArrayLike, x: ArrayLike) -> jax.Array:
     r"""``(n, D)`` features :math:`\phi(x)` of the SE kernel with ``params``' amplitude and
     lengthscale (scalar or per dimension); ``omega`` from :func:`frequencies`.
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from functools import partial
+from typing import TYPE_CHECKING, Any
 
 import flax.struct
 import jax
@@ -13,6 +14,10 @@ from levjax import approx, gp, linalg
 from levjax.baselines._common import prepare, rows
 from levjax.kernels import se_kernel
 from levjax.preprocessing import Standardizer
+
+if TYPE_CHECKING:
+    from jax import Array
+    from jax.typing import ArrayLike
 
 __all__ = [
     "FIT_DEFAULTS",
@@ -53,7 +58,12 @@ class GPPolicy:
         return dataclasses.replace(self, posterior=light)
 
 
-def apply_gp(policy: GPPolicy, features, key=None, step=None):
+def apply_gp(
+    policy: GPPolicy,
+    features: ArrayLike,
+    key: ArrayLike | None = None,
+    step: ArrayLike | None = None,
+) -> Array:
     """Posterior mean at ``γ* = 1`` for raw features ``(F,)`` or ``(B, F)`` (``key`` and
     ``step`` are accepted and ignored)."""
     x, single = rows(features)
@@ -77,7 +87,12 @@ class FeatureGPPolicy:
     scaler: Standardizer
 
 
-def apply_feature_gp(policy: FeatureGPPolicy, features, key=None, step=None):
+def apply_feature_gp(
+    policy: FeatureGPPolicy,
+    features: ArrayLike,
+    key: ArrayLike | None = None,
+    step: ArrayLike | None = None,
+) -> Array:
     """Posterior mean at ``γ* = 1`` for raw features ``(F,)`` or ``(B, F)``."""
     x, single = rows(features)
     out = approx.mean_core(policy.posterior, policy.scaler(x))
@@ -85,15 +100,15 @@ def apply_feature_gp(policy: FeatureGPPolicy, features, key=None, step=None):
 
 
 def leveraged_gp_rf_policy(
-    x,
-    y,
-    gamma,
+    x: ArrayLike,
+    y: ArrayLike,
+    gamma: ArrayLike,
     *,
-    key=None,
+    key: ArrayLike | None = None,
     num_features: int = 1000,
     params: gp.GPParams | None = None,
-    jitter=None,
-    **fit_options,
+    jitter: float | None = None,
+    **fit_options: Any,
 ) -> FeatureGPPolicy:
     """The random-feature leveraged GP policy (``num_features`` = ``D``; frequencies
     drawn from ``key``, default ``PRNGKey(0)``): the leveraged GP's policy for any
@@ -117,7 +132,7 @@ def leveraged_gp_rf_policy(
     key = jax.random.PRNGKey(0) if key is None else key
     rf = approx.RandomFeatures(key, num_features=int(num_features))
     post = approx.posterior(params, z, y, gamma, approx=rf, jitter=jitter)
-    return FeatureGPPolicy(post.replace(chol=jnp.zeros((0, 0), z.dtype)), scaler)
+    return FeatureGPPolicy(dataclasses.replace(post, chol=jnp.zeros((0, 0), z.dtype)), scaler)
 
 
 #: The policies' hyperparameter fit when none is given (``fit_options`` override these):
@@ -137,7 +152,14 @@ def _gp_policy(x, y, gamma, params, jitter, fit_options):
     return GPPolicy(post, scaler, jnp.ones((z.shape[0],), z.dtype))
 
 
-def gp_policy(x, y, *, params: gp.GPParams | None = None, jitter=None, **fit_options):
+def gp_policy(
+    x: ArrayLike,
+    y: ArrayLike,
+    *,
+    params: gp.GPParams | None = None,
+    jitter: float | None = None,
+    **fit_options: Any,
+) -> GPPolicy:
     """The original GP policy: every demonstration counts as good (``γ = 1``).
 
     Args:
@@ -150,8 +172,14 @@ def gp_policy(x, y, *, params: gp.GPParams | None = None, jitter=None, **fit_opt
 
 
 def leveraged_gp_policy(
-    x, y, gamma, *, params: gp.GPParams | None = None, jitter=None, **fit_options
-):
+    x: ArrayLike,
+    y: ArrayLike,
+    gamma: ArrayLike,
+    *,
+    params: gp.GPParams | None = None,
+    jitter: float | None = None,
+    **fit_options: Any,
+) -> GPPolicy:
     """The leveraged GP policy: posterior mean at ``γ* = 1`` given per-point leverages."""
     if gamma is None:
         raise ValueError("gamma is required for a leveraged GP policy")
@@ -193,15 +221,15 @@ def _robust_core(params, z, y2, dof, iters, jitter):
 
 
 def robust_gp_policy(
-    x,
-    y,
+    x: ArrayLike,
+    y: ArrayLike,
     *,
     params: gp.GPParams | None = None,
     dof: float = 4.0,
     iters: int = 20,
-    jitter=None,
-    **fit_options,
-):
+    jitter: float | None = None,
+    **fit_options: Any,
+) -> GPPolicy:
     r"""A GP with a multivariate Student-t likelihood, fitted by EM.
 
     The Student-t noise is a scale mixture of Gaussians,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -9,6 +11,10 @@ import jax.numpy as jnp
 from levjax.baselines._common import prepare, rows
 from levjax.kernels import sq_dist
 from levjax.preprocessing import Standardizer
+
+if TYPE_CHECKING:
+    from jax import Array
+    from jax.typing import ArrayLike
 
 __all__ = ["DEFAULT_K", "KNNPolicy", "apply_knn", "knn_policy"]
 
@@ -27,7 +33,12 @@ class KNNPolicy:
     k: int = flax.struct.field(pytree_node=False, default=DEFAULT_K)
 
 
-def apply_knn(policy: KNNPolicy, features, key=None, step=None):
+def apply_knn(
+    policy: KNNPolicy,
+    features: ArrayLike,
+    key: ArrayLike | None = None,
+    step: ArrayLike | None = None,
+) -> Array:
     """KNN prediction for raw features ``(F,)`` or ``(B, F)`` (``key`` and ``step`` are
     accepted and ignored)."""
     x, single = rows(features)
@@ -39,7 +50,7 @@ def apply_knn(policy: KNNPolicy, features, key=None, step=None):
     return out[0] if single else out
 
 
-def knn_policy(x, y, *, k: int = DEFAULT_K) -> KNNPolicy:
+def knn_policy(x: ArrayLike, y: ArrayLike, *, k: int = DEFAULT_K) -> KNNPolicy:
     """Fit (store) a KNN policy; ``k`` defaults to :data:`DEFAULT_K` = 5."""
     z, y2, _, scaler = prepare(x, y)
     if not 1 <= int(k) <= z.shape[0]:

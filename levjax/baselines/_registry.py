@@ -5,7 +5,7 @@ from __future__ import annotations
 import inspect
 from collections.abc import Callable, Mapping
 from types import MappingProxyType
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 
@@ -23,6 +23,9 @@ from levjax.baselines._gp import (
 )
 from levjax.baselines._knn import DEFAULT_K, KNNPolicy, apply_knn, knn_policy
 from levjax.preprocessing import Standardizer
+
+if TYPE_CHECKING:
+    from jax.typing import ArrayLike
 
 __all__ = [
     "BUILTIN_LEARNERS",
@@ -118,7 +121,15 @@ def get_learner(name: str) -> Learner:
     return LEARNERS[name]
 
 
-def make_policy(learner: str, x, y, gamma=None, *, key=None, **options):
+def make_policy(
+    learner: str,
+    x: ArrayLike,
+    y: ArrayLike,
+    gamma: ArrayLike | None = None,
+    *,
+    key: ArrayLike | None = None,
+    **options: Any,
+) -> tuple[Callable[..., Any], Any]:
     """Train a policy of any :data:`LEARNERS` on demonstrations.
 
     Args:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import os
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 from levjax.cli import _commands
@@ -27,7 +28,7 @@ from levjax.cli._parser import build_parser
 __all__ = ["main"]
 
 
-def main(argv=None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     # XLA's C++ warnings (a warm compilation cache logs "Assume version compatibility"
     # for every program it reads back) are not the user's business; set before jaxlib
     # loads, and a user's own TF_CPP_MIN_LOG_LEVEL wins

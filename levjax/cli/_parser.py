@@ -40,15 +40,20 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _run_options(p, default_out) -> None:
-    """The options of ``demo`` and ``reproduce``."""
+def _output_options(p, default_out) -> None:
+    """Where a pipeline command writes and what it shows (every pipeline and study command)."""
     p.add_argument("--out", default=default_out, help=f"output directory (default: {default_out})")
-    p.add_argument("--seed", type=int, default=0, help="master PRNG seed (default: 0)")
     p.add_argument(
         "--fresh", action="store_true", help="ignore cached stages and recompute everything"
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
+
+
+def _run_options(p, default_out) -> None:
+    """The options of ``demo`` and ``reproduce``."""
+    _output_options(p, default_out)
+    p.add_argument("--seed", type=int, default=0, help="master PRNG seed (default: 0)")
     p.add_argument(
         "--policies",
         nargs="+",
@@ -62,12 +67,7 @@ def _run_options(p, default_out) -> None:
 def _study_options(p, default_out) -> None:
     """The options of ``sweep`` and ``curve``."""
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds (default: 0 1 2)")
-    p.add_argument("--out", default=default_out, help=f"output directory (default: {default_out})")
-    p.add_argument(
-        "--fresh", action="store_true", help="ignore cached stages and recompute everything"
-    )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--no-plots", action="store_true", help="skip the figures")
+    _output_options(p, default_out)
 
 
 def _pipeline_commands(sub) -> None:

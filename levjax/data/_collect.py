@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from functools import partial
+from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
@@ -17,6 +19,9 @@ from levjax.data._types import (
     mode_names,
 )
 from levjax.sim import Track
+
+if TYPE_CHECKING:
+    from jax.typing import ArrayLike
 
 __all__ = ["collect", "collect_partitions"]
 
@@ -143,7 +148,7 @@ def _car_counts(num_cars) -> tuple[int, ...]:
 
 
 def collect(
-    key, track: Track, mix: dict[str, int], **options
+    key: ArrayLike, track: Track, mix: dict[str, int], **options: Any
 ) -> Demonstrations | tuple[Demonstrations, Episodes]:
     """Collect ``per_demonstrator`` samples from each demonstrator of ``mix``, batched.
 
@@ -192,18 +197,18 @@ def _scenarios(key, P, D, E, counts, track, start_offset, start_heading):
 
 
 def collect_partitions(
-    key,
+    key: ArrayLike,
     num_partitions: int,
     track: Track,
     mix: dict[str, int],
     *,
-    demonstrators=(),
+    demonstrators: Sequence[Demonstrator] = (),
     per_demonstrator: int = 100,
     features: str = "front",
-    num_cars=15,
+    num_cars: int | Sequence[int] = 15,
     start_offset: float = 0.0,
     start_heading: float = 0.0,
-    inexperienced_offset=sim.INEXPERIENCED_OFFSET,
+    inexperienced_offset: tuple[float, float] = sim.INEXPERIENCED_OFFSET,
     tie_break: str = "left",
     noise_scale: float = 1.0,
     noise_time: float = 0.0,

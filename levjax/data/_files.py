@@ -20,7 +20,7 @@ SCHEMA_VERSION = 2
 _FIELDS = {"x": np.floating, "y": np.floating, "demonstrator": np.integer, "mode": np.integer}
 
 
-def save(path, demos: Demonstrations) -> Path:
+def save(path: str | Path, demos: Demonstrations) -> Path:
     """Write ``demos`` to ``path`` (``.npz``) atomically: a temporary file in the same
     folder, then a rename, so an existing file is never left half-written."""
     path = Path(path)
@@ -39,7 +39,7 @@ def save(path, demos: Demonstrations) -> Path:
     )
 
 
-def load(path) -> Demonstrations:
+def load(path: str | Path) -> Demonstrations:
     """Read a file written by :func:`save` (no pickle); clear errors for bad files.
 
     The arrays come back as NumPy arrays with the dtypes they were saved in (float64
@@ -214,7 +214,7 @@ def _check_ids(path, demo: np.ndarray) -> np.ndarray:
     )
 
 
-def load_table(path) -> Table:
+def load_table(path: str | Path) -> Table:
     """Read a user's demonstrations for leverage estimation (``levjax leverages``).
 
     * ``.npz``: arrays ``x`` ``(n, d)``, ``y`` ``(n, p)`` (or ``(n,)``) and

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -11,7 +12,7 @@ from levjax.data._files import Table
 __all__ = ["from_minari", "minari_summary", "open_minari"]
 
 
-def open_minari(dataset):
+def open_minari(dataset: Any) -> Any:
     """A ``minari.MinariDataset`` from a dataset object, a local dataset id (in Minari's
     local folder, ``$MINARI_DATASETS_PATH`` or ``~/.minari/datasets``; nothing is
     downloaded) or the path of a dataset's folder (the one holding ``data/``, or
@@ -50,7 +51,7 @@ def _box(space, what: str) -> int:
     return int(np.prod(shape))
 
 
-def from_minari(dataset, *, demonstrator="episode") -> Table:
+def from_minari(dataset: Any, *, demonstrator: str = "episode") -> Table:
     """The demonstrations of a Minari dataset as the arrays levjax's learners take.
 
     Args:
@@ -138,7 +139,7 @@ def from_minari(dataset, *, demonstrator="episode") -> Table:
     return Table(x, y, groups.reshape(-1).astype(np.int32), labels)
 
 
-def minari_summary(dataset) -> dict:
+def minari_summary(dataset: Any) -> dict:
     """What a policy card records of a dataset: its id, spaces, episodes and steps."""
     ds = open_minari(dataset)
     return {

@@ -2,13 +2,20 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import jax
 import numpy as np
+
+if TYPE_CHECKING:
+    from jax.typing import ArrayLike
 
 __all__ = ["partition"]
 
 
-def partition(x, y, groups, size: int, *, key=None):
+def partition(
+    x: ArrayLike, y: ArrayLike, groups: ArrayLike, size: int, *, key: ArrayLike | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Split a data set by group into partitions of about ``size`` points, groups kept whole.
 
     Groups are dealt (in a random order when ``key`` is given) into

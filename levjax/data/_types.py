@@ -4,7 +4,7 @@ adds to it (:class:`Demonstrator`)."""
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import flax.struct
@@ -155,7 +155,7 @@ class Demonstrator:
         return _checks.stack_size(f"Demonstrator {self.mode!r}: params", self.params)
 
 
-def mode_names(demonstrators=()) -> tuple:
+def mode_names(demonstrators: Sequence[Demonstrator] = ()) -> tuple:
     """The ``mode_names`` of data collected with these user-defined demonstrators."""
     names = list(BUILTIN_NAMES)
     for dm in demonstrators:

@@ -6,7 +6,12 @@ from __future__ import annotations
 import hashlib
 import json
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from jax.typing import ArrayLike
 
 import numpy as np
 
@@ -19,7 +24,7 @@ class CacheError(RuntimeError):
     """A cache file exists but cannot be read."""
 
 
-def digest(obj) -> str:
+def digest(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -40,7 +45,7 @@ class Cache:
     def path(self, stage: str, key: str, suffix: str) -> Path:
         return self.root / f"{stage}-{key}{suffix}"
 
-    def load(self, stage, key, suffix, loader):
+    def load(self, stage: str, key: str, suffix: str, loader: Callable[[Path], Any]) -> Any:
         """``loader(path)`` of a cached file, or None when absent (or the cache is off);
         any failure to read it is a :class:`CacheError`."""
         path = self.path(stage, key, suffix)
@@ -54,17 +59,17 @@ class Cache:
             self.hits.append(path.name)
         return out
 
-    def load_npz(self, stage, key):
+    def load_npz(self, stage: str, key: str) -> dict[str, np.ndarray] | None:
         return self.load(stage, key, ".npz", _read_npz)
 
-    def save_npz(self, stage, key, **arrays):
+    def save_npz(self, stage: str, key: str, **arrays: ArrayLike) -> None:
         self._written.add(self.path(stage, key, ".npz").name)
         atomic_write(self.path(stage, key, ".npz"), lambda f: np.savez(f, **arrays))
 
-    def load_json(self, stage, key):
+    def load_json(self, stage: str, key: str) -> Any:
         return self.load(stage, key, ".json", lambda p: json.loads(p.read_text()))
 
-    def save_json(self, stage, key, obj):
+    def save_json(self, stage: str, key: str, obj: Any) -> None:
         self._written.add(self.path(stage, key, ".json").name)
         write_json(self.path(stage, key, ".json"), obj, indent=None)
 
@@ -74,14 +79,14 @@ def _read_npz(path):
         return {k: z[k] for k in z.files}
 
 
-def damaged_message(path, err) -> str:
+def damaged_message(path: str | Path, err: BaseException) -> str:
     return (
         f"cache file {path} is damaged ({type(err).__name__}); delete it "
         "(or the whole cache folder) or re-run with --fresh"
     )
 
 
-def check_output_dir(out, what: str = "output directory") -> Path:
+def check_output_dir(out: str | Path, what: str = "output directory") -> Path:
     """Create ``out`` if needed and make sure it is writable (``OSError`` otherwise,
     naming it as ``what``)."""
     out = Path(out)

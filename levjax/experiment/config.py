@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from typing import Any
 
 from levjax import baselines, sim
 from levjax import evaluate as ev
@@ -22,35 +23,21 @@ class Config:
     policies: tuple = DEFAULT_POLICIES
     mix: tuple = (("safe", 14), ("inexperienced", 3), ("aggressive", 3))
     per_demonstrator: int = 100
-    # Traffic densities: every demonstrator's episodes cycle through these car counts
-    # (each partition holds all of them). Dense traffic: with 15 cars even a network
-    # trained on the safe demonstrators alone collided in 90 % of 30-car runs; with 30 it
-    # had no collision at 5-30 cars. (The previous design, one density per partition,
-    # was worse at paper scale: on sparse partitions the aggressive drivers seldom see
-    # a car and look safe.)
+    # traffic densities every demonstrator's episodes cycle through: dense, so that the
+    # policies see traffic (why: docs/results.md, "Why the pipeline's defaults")
     collect_cars: tuple = (30,)
-    # DART-style execution noise of the demonstrators: x their own level and correlation
-    # time (s; 0 = white), and random start poses (m, rad) — state-coverage levers.
-    # Correlated noise (x 2, 1 s) makes every driver sway across its lane, so safe and
-    # inexperienced drivers visit the same lane deviations (measured on held-out seeds
-    # 10, 11 with the cv rule: safe 0.88-0.99 -> 1.00, aggressive -0.12..-0.03 ->
-    # -0.02..0.05; random starts changed nothing, cars 5-30 per demonstrator made the 4-d
-    # safe leverages worse: 0.66-0.85; see examples/fidelity.py and docs/results.md).
+    # DART-style execution noise (x each driver's own level; correlation time in s, 0 =
+    # white) and random start poses (m, rad): state coverage (why: docs/results.md)
     noise_scale: float = 2.0
     noise_time: float = 1.0
-    # ... switched off while a car is closer ahead than the driver's own lane-change
-    # threshold or beside it, or the car's body crosses the road edge ("own";
-    # data.collect_partitions): the safe drivers then crash in 1-2 % of their episodes and
-    # drive the whole track (0 = always on, as before the gate: 84-93 % crashed, measured on
-    # seeds 0-2, both tracks, demo and paper scale)
+    # ... switched off near cars and the road edge ("own", data.collect_partitions), so
+    # the safe drivers drive the whole track (why: docs/results.md)
     noise_gate: float | str = "own"
     start_offset: float = 0.0
     start_heading: float = 0.0
     inexperienced_offset: tuple = sim.INEXPERIENCED_OFFSET
-    # Every demonstrator overtakes on the left when both neighbours are free: with a
-    # per-demonstrator coin ("random") the labels are bimodal there and every learned
-    # policy averages them into driving straight on (measured: the cause of the 7-d and
-    # seed-2 collisions; docs/leverage-fidelity.md).
+    # every demonstrator overtakes on the left when both neighbours are free: one label
+    # per state (why: docs/results.md)
     tie_break: str = "left"
     gp_partitions: int = 2
     dnn_partitions: int = 10
@@ -150,10 +137,7 @@ SCALES = {
         policies=tuple(p for p in DEFAULT_POLICIES if p not in PAPER_RECIPE_POLICIES),
         hidden_front=(64, 64),
         hidden_front_back=(64, 64),
-        # the small demo networks keep their own recipe: measured, the paper scale's
-        # default (60 epochs at 3e-3, 20 % of the demonstrators held out) left them
-        # undertrained on the demo's 2,000-4,000 points (4-d DNN-small collided in 50-100 %
-        # of the runs instead of none)
+        # the small demo networks keep their own recipe (why: docs/results.md)
         epochs=200,
         learning_rate=1e-2,
         batch_size=256,
@@ -168,7 +152,7 @@ SCALES = {
 }
 
 
-def config_for(scale: str, **overrides) -> Config:
+def config_for(scale: str, **overrides: Any) -> Config:
     """The :data:`SCALES` entry ``scale`` with fields replaced by ``overrides``."""
     if scale not in SCALES:
         raise ValueError(f"unknown scale {scale!r}; use one of {sorted(SCALES)}")

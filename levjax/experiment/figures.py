@@ -10,13 +10,18 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from levjax import sim
 from levjax._io import atomic_write
 from levjax.experiment.names import LABELS, TRACKS
+
+if TYPE_CHECKING:
+    from jax.typing import ArrayLike
 
 __all__ = [
     "MODE_COLOURS",
@@ -64,7 +69,7 @@ def _car(ax, plt, s, d):
     ax.add_patch(plt.Rectangle((corner_s, corner_d), length, width, color="k", alpha=0.6))
 
 
-def all_figures(results: dict, out) -> list[str]:
+def all_figures(results: dict, out: str | Path) -> list[str]:
     """Write every figure into ``out``; returns the file names (empty without matplotlib)."""
     plt = _plt()
     if plt is None:
@@ -79,7 +84,9 @@ def all_figures(results: dict, out) -> list[str]:
     return names
 
 
-def leverage_histogram(leverages, path, labels=None) -> Path | None:
+def leverage_histogram(
+    leverages: ArrayLike, path: str | Path, labels: Sequence[str] | None = None
+) -> Path | None:
     """A histogram of per-demonstrator leverages (``levjax leverages``) saved as PNG at
     ``path``; stacked by ``labels`` (e.g. true modes) when given. Returns the path, or
     None without matplotlib."""
@@ -113,7 +120,7 @@ def _save(fig, plt, path: Path) -> Path:
         plt.close(fig)
 
 
-def flow_figure(results, plt):
+def flow_figure(results: dict, plt: Any) -> Any:
     flow = results["flow"]
     s, d = np.asarray(flow["s"]), np.asarray(flow["d"])
     S, D = np.meshgrid(s, d)
@@ -138,7 +145,7 @@ def flow_figure(results, plt):
     return fig, "fig4_flow.png"
 
 
-def leverage_figure(results, plt):
+def leverage_figure(results: dict, plt: Any) -> Any:
     kinds = list(results["leverage"])
     fig, axes = plt.subplots(1, len(kinds), figsize=(7 * len(kinds), 3.6), squeeze=False)
     for ax, kind in zip(axes[0], kinds, strict=True):
@@ -161,7 +168,7 @@ def leverage_figure(results, plt):
     return fig, "fig5_leverages.png"
 
 
-def metrics_figure(results, plt):
+def metrics_figure(results: dict, plt: Any) -> Any:
     kinds = list(results["scores"])
     cars = results["config"]["car_counts"]
     fig, axes = plt.subplots(
@@ -184,7 +191,7 @@ def metrics_figure(results, plt):
     return fig, "fig6_metrics.png"
 
 
-def trajectory_figure(results, plt):
+def trajectory_figure(results: dict, plt: Any) -> Any:
     """Each policy's example run in track coordinates (arc length s, lateral offset d):
     the curved track's bends are taken out, so both tracks read the same way."""
     kind = list(results["scores"])[0]
@@ -213,7 +220,7 @@ def trajectory_figure(results, plt):
     return fig, "fig7_trajectories.png"
 
 
-def sweep_figures(result: dict, out) -> list[str]:
+def sweep_figures(result: dict, out: str | Path) -> list[str]:
     """``sweep_<study>.png`` for every study of a :func:`~levjax.experiment.studies.run_sweep`
     dict: per feature set the max collision ratio, the lane deviation and the leverage AUC
     against the contaminated share, one line per learner (the seed mean), the seeds'
@@ -269,7 +276,7 @@ def _band(ax, shares, per, colour, label):
     ax.fill_between(x, lo, hi, color=colour, alpha=0.15, lw=0)
 
 
-def curve_figure(result: dict, out) -> list[str]:
+def curve_figure(result: dict, out: str | Path) -> list[str]:
     """``curve.png`` of a :func:`~levjax.experiment.studies.run_curve` dict: per feature
     set the max collision ratio and the lane deviation against the training-set size (log
     axis), one line per learner (the seed mean), the seeds' range shaded. Returns the

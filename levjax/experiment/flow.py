@@ -11,7 +11,7 @@ from levjax import sim
 __all__ = ["flow_fields"]
 
 
-def flow_fields(features: str = "front", grid=(41, 15)) -> dict:
+def flow_fields(features: str = "front", grid: tuple[int, int] = (41, 15)) -> dict:
     """Fig. 4 data: each demonstrator mode's desired heading over a grid of positions
     ``(s, d)`` on a straight road with one car in the centre lane at s = 60 m."""
     track = sim.straight(200.0)

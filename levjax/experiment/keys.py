@@ -7,12 +7,17 @@ others (tests/test_experiment.py changes every field in turn).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import jax
 
 from levjax import baselines, data
 from levjax.experiment.cache import digest
 from levjax.experiment.config import Config
 from levjax.experiment.names import PAPER_RECIPE, PAPER_RECIPE_POLICIES, POLICIES, TRACKS
+
+if TYPE_CHECKING:
+    from jax import Array
 
 __all__ = [
     "CONFIG_OPTIONS",
@@ -163,7 +168,7 @@ def training_partitions(cfg: Config, name: str) -> int:
     return cfg.gp_partitions if POLICIES[name][1] == "gp" else cfg.dnn_partitions
 
 
-def evaluation_key(seed: int, track: str):
+def evaluation_key(seed: int, track: str) -> Array:
     """The PRNG key of the pipeline's evaluation scenarios on ``track`` for ``seed``
     (``levjax evaluate --seed`` uses it, so its scores equal the pipeline's)."""
     if track not in TRACKS:
@@ -171,7 +176,7 @@ def evaluation_key(seed: int, track: str):
     return jax.random.fold_in(jax.random.PRNGKey(int(seed)), 1000 + TRACKS.index(track))
 
 
-def eval_key(cfg, lev_key, features, name):
+def eval_key(cfg: Config, lev_key: str, features: str, name: str) -> str:
     return digest(
         [
             "eval",

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 __all__ = [
     "DEFAULT_POLICIES",
     "check_policies",
@@ -66,7 +68,7 @@ PAPER_RECIPE = {
 PAPER_RECIPE_POLICIES = ("leveraged_dnn_paper",)
 
 
-def check_policies(policies) -> None:
+def check_policies(policies: Sequence[str]) -> None:
     """A ``ValueError`` naming every entry of ``policies`` that is not in :data:`POLICIES`
     (checked before a run writes anything)."""
     unknown = set(policies) - set(POLICIES)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import platform
 import time
+from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -57,13 +59,13 @@ def versions() -> dict:
 
 def run(
     cfg: Config,
-    out,
+    out: str | Path,
     *,
     fresh: bool = False,
     progress: bool = True,
     plots: bool = True,
     save: bool = True,
-):
+) -> dict:
     """Run the pipeline for ``cfg`` into ``out``; returns the results dict.
 
     Args:
@@ -137,7 +139,7 @@ def _saved(path, eval_key) -> bool:
         return False
 
 
-def run_seeds(cfg: Config, seeds, out, **options) -> dict:
+def run_seeds(cfg: Config, seeds: Sequence[int], out: str | Path, **options: Any) -> dict:
     """:func:`run` once per seed into ``out/seed-<s>/``, then the spread over seeds.
 
     Writes ``out/summary.json`` and ``out/summary.md`` (mean, min and max over seeds of

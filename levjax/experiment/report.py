@@ -4,9 +4,17 @@ read only result dicts."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
 import numpy as np
 
 from levjax.experiment.names import LABELS, TRACKS
+
+if TYPE_CHECKING:
+    from jax.typing import ArrayLike
+
+    from levjax.gp import GPParams
 
 __all__ = [
     "FEATURE_LABELS",
@@ -25,7 +33,7 @@ __all__ = [
 FEATURE_LABELS = {"front": "4-d", "front_back": "7-d"}
 
 
-def auc(scores, positive) -> float:
+def auc(scores: ArrayLike, positive: ArrayLike) -> float:
     """Area under the ROC curve of ``scores`` for the ``positive`` labels (ties count
     half): the probability that a random positive scores above a random negative."""
     s, pos = np.ravel(scores), np.ravel(positive).astype(bool)
@@ -87,7 +95,7 @@ def summarize_seeds(runs: dict) -> dict:
 _COLLECTION_STATS = ("crashed", "median_progress")
 
 
-def render_seed_summary(summary) -> str:
+def render_seed_summary(summary: dict) -> str:
     cfg = summary["config"]
 
     def cell(sp, fmt="{:.2f}"):
@@ -150,7 +158,7 @@ def render_seed_summary(summary) -> str:
     return "\n".join(lines)
 
 
-def params_dict(p) -> dict:
+def params_dict(p: GPParams) -> dict:
     return {
         "amplitude": float(p.amplitude),
         "lengthscale": np.asarray(p.lengthscale).tolist(),
@@ -158,7 +166,7 @@ def params_dict(p) -> dict:
     }
 
 
-def summary_rows(results) -> list[list[str]]:
+def summary_rows(results: dict) -> list[list[str]]:
     """One row per (kind, track, policy): collision ratio and lane deviation per car count."""
     rows = []
     for kind, per_policy in results["scores"].items():
@@ -177,7 +185,7 @@ def summary_rows(results) -> list[list[str]]:
     return rows
 
 
-def md_table(headers, rows) -> str:
+def md_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     lines = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
     lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
     return "\n".join(lines)
@@ -308,7 +316,7 @@ def leverage_section(results) -> list[str]:
     return lines
 
 
-def render_report(results) -> str:
+def render_report(results: dict) -> str:
     cfg = results["config"]
     lines = [
         f"# levjax reproduction of the paper's §IV — scale `{cfg['scale']}`",
@@ -356,7 +364,7 @@ def render_report(results) -> str:
     return "\n".join(lines)
 
 
-def spread_text(values) -> str:
+def spread_text(values: ArrayLike) -> str:
     """``"mean [min–max]"`` of the finite ``values`` (one value: itself; none: ``—``).
 
     Examples:

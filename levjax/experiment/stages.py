@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
@@ -27,6 +29,13 @@ from levjax.experiment.keys import (
     stopping_options,
 )
 from levjax.experiment.names import POLICIES, TRACKS
+
+if TYPE_CHECKING:
+    from jax.typing import ArrayLike
+
+    from levjax.data import Demonstrations
+    from levjax.policies import PolicyCard
+    from levjax.sim import Track
 
 __all__ = [
     "ileed_expertise",
@@ -56,7 +65,9 @@ def collection_plan(cfg: Config) -> list[str]:
     return [TRACKS[j % 2] for j in range(cfg.num_partitions)]
 
 
-def collect_stage(cfg: Config, features: str, tracks, cache: Cache, log):
+def collect_stage(
+    cfg: Config, features: str, tracks: dict[str, Track], cache: Cache, log: bool
+) -> tuple[Demonstrations, dict, str]:
     """Demonstrations ``(P, n, ...)`` following :func:`collection_plan`, how their
     episodes ended (per track, :meth:`levjax.data.Episodes.summary`) and the stage's
     cache key."""
@@ -105,7 +116,9 @@ def _leverage_approx(cfg: Config):
     return RandomFeatures(key, num_features=int(cfg.leverage_features))
 
 
-def leverage_stage(cfg: Config, features: str, demos, demos_key, cache: Cache):
+def leverage_stage(
+    cfg: Config, features: str, demos: Demonstrations, demos_key: str, cache: Cache
+) -> tuple[dict, str]:
     """Standardise, fit hyperparameters once, optimise all partitions' leverages."""
     key = leverage_key(cfg, demos_key)
     fields = ("gamma", "lml", "num_iters", "mean", "std", "cv_scores", "cv_best")
@@ -165,7 +178,9 @@ def leverage_stage(cfg: Config, features: str, demos, demos_key, cache: Cache):
 _PARAM_FIELDS = ("amplitude", "lengthscale", "noise")
 
 
-def leverage_summary(gamma, modes, mode_names=None) -> dict:
+def leverage_summary(
+    gamma: ArrayLike, modes: ArrayLike, mode_names: Sequence[str] | None = None
+) -> dict:
     """Per-mode leverage statistics and how well thresholds recover the modes.
 
     ``gamma``, ``modes``: ``(P, D)``; ``mode_names`` the name of every mode id (default
@@ -204,7 +219,15 @@ def leverage_summary(gamma, modes, mode_names=None) -> dict:
     }
 
 
-def policy_card(cfg: Config, features: str, name: str, policy, demos, lev, eval_key: str):
+def policy_card(
+    cfg: Config,
+    features: str,
+    name: str,
+    policy: Any,
+    demos: Demonstrations,
+    lev: dict,
+    eval_key: str,
+) -> PolicyCard:
     """The :class:`levjax.policies.PolicyCard` of pipeline policy ``name``."""
     mk, which = POLICIES[name]
     x, y, g = _training_set(demos, lev, which, cfg)
@@ -242,7 +265,16 @@ def first_member(policy, K: int):
     return policy if K == 1 else jax.tree_util.tree_map(lambda a: a[0], policy)
 
 
-def train_policy(cfg: Config, features: str, name: str, demos, lev, lev_key, cache: Cache, log):
+def train_policy(
+    cfg: Config,
+    features: str,
+    name: str,
+    demos: Demonstrations,
+    lev: dict,
+    lev_key: str,
+    cache: Cache,
+    log: bool,
+) -> tuple[Callable[..., Any], Any, float]:
     """Train (or load) policy ``name``; returns ``(policy_fn, params, seconds)`` (the
     network learners' params stacked over :func:`num_inits` initialisations when > 1)."""
     mk, which = POLICIES[name]
@@ -295,7 +327,15 @@ def _global_ids(demos, cfg: Config, which: str = "dnn"):
     return (g + D * np.arange(g.shape[0])[:, None]).reshape(-1)
 
 
-def ileed_expertise(cfg: Config, features: str, demos, lev, lev_key, cache: Cache, log):
+def ileed_expertise(
+    cfg: Config,
+    features: str,
+    demos: Demonstrations,
+    lev: dict,
+    lev_key: str,
+    cache: Cache,
+    log: bool,
+) -> np.ndarray:
     """ILEED's per-demonstrator expertise ``(dnn_partitions, D)`` (trained, or cached)."""
     key = policy_key(cfg, features, "ileed", lev_key)
     hit = cache.load_json("expertise", key)
@@ -313,7 +353,14 @@ def _rescale_params(lev, x):
     return p.replace(lengthscale=jnp.asarray(p.lengthscale) * jnp.asarray(lev["std"] / std))
 
 
-def evaluate_stage(cfg, features, fn, policy, tracks, inits: int = 1):
+def evaluate_stage(
+    cfg: Config,
+    features: str,
+    fn: Callable[..., Any],
+    policy: Any,
+    tracks: dict[str, Track],
+    inits: int = 1,
+) -> dict:
     """Scores on both tracks (+ one example trajectory per track) for one policy.
 
     With ``inits > 1`` ``policy`` holds that many stacked initialisations: all drive the
@@ -325,7 +372,7 @@ def evaluate_stage(cfg, features, fn, policy, tracks, inits: int = 1):
     # The example trajectory is the first evaluation run with ``trajectory_cars`` cars:
     # no rollout (and no compiled program) of its own.
     c, R = list(cfg.car_counts).index(cfg.trajectory_cars), int(cfg.runs)
-    grid = dict(num_cars=cfg.car_counts, runs=R, features=features)
+    grid: dict[str, Any] = dict(num_cars=cfg.car_counts, runs=R, features=features)
     for t_name in TRACKS:
         k = evaluation_key(cfg.seed, t_name)
         s, traj = ev.evaluate(

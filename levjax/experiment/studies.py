@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import TYPE_CHECKING, NamedTuple
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -119,7 +121,7 @@ STUDIES = {
 }
 
 
-def sweep_config(scale: str, **overrides) -> Config:
+def sweep_config(scale: str, **overrides: Any) -> Config:
     """The pipeline configuration a sweep runs at ``scale``: :func:`config_for` with
     :data:`SWEEP_POLICIES` and one initialisation per network (the spread comes from the
     seeds, each with its own data and initialisation)."""
@@ -162,10 +164,10 @@ def cell_summary(results: dict) -> dict:
 
 def run_sweep(
     cfg: Config,
-    out,
+    out: str | Path,
     *,
-    studies=("aggressive", "inexperienced"),
-    seeds=(0, 1, 2),
+    studies: Sequence[str] | dict[str, Study] = ("aggressive", "inexperienced"),
+    seeds: Sequence[int] = (0, 1, 2),
     fresh: bool = False,
     progress: bool = True,
     plots: bool = True,
@@ -184,6 +186,7 @@ def run_sweep(
 
     Returns the sweep dict (``sweep.json``).
     """
+    named: dict[str, Study]
     if isinstance(studies, dict):
         named = dict(studies)
     else:
@@ -207,7 +210,7 @@ def run_sweep(
         for i, mix in enumerate(study.mixes())
         for s in seeds
     ]
-    result = {
+    result: dict[str, Any] = {
         "config": cfg.as_dict(),
         "seeds": seeds,
         "versions": versions(),
@@ -261,7 +264,7 @@ EXACT_GP_MAX_POINTS = 20000
 _CURVE_PER_DEMONSTRATOR = 50
 
 
-def curve_config(scale: str, **overrides) -> Config:
+def curve_config(scale: str, **overrides: Any) -> Config:
     """The pipeline configuration a learning curve runs at ``scale``: :func:`config_for`
     with :data:`CURVE_POLICIES`, 50 demonstrations per demonstrator (1,000 per partition
     of 20) and one initialisation per network."""
@@ -277,10 +280,10 @@ def curve_config(scale: str, **overrides) -> Config:
 
 def run_curve(
     cfg: Config,
-    out,
+    out: str | Path,
     *,
-    sizes=CURVE_SIZES,
-    seeds=(0, 1, 2),
+    sizes: Sequence[int] = CURVE_SIZES,
+    seeds: Sequence[int] = (0, 1, 2),
     exact_gp_max: int = EXACT_GP_MAX_POINTS,
     fresh: bool = False,
     progress: bool = True,
@@ -331,7 +334,7 @@ def run_curve(
     cache = Cache(out / "cache", enabled=not fresh)
     tracks = make_tracks(cfg.track_length)
     P = sizes[-1] // part
-    result = {
+    result: dict[str, Any] = {
         "config": cfg.as_dict(),
         "seeds": seeds,
         "sizes": sizes,
@@ -352,7 +355,7 @@ def run_curve(
         demos, lev, lkey = data_of[s, f]
         k = n // part
         ck = dataclasses.replace(c, gp_partitions=k, dnn_partitions=k)
-        row = {"seed": s, "features": f, "size": n, "scores": {}, "seconds": {}}
+        row: dict[str, Any] = {"seed": s, "features": f, "size": n, "scores": {}, "seconds": {}}
         for name in cfg.policies:
             if POLICIES[name][0] == "leveraged_gp" and n > exact_gp_max:
                 continue

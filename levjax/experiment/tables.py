@@ -3,6 +3,8 @@ learning curves) and of README's headline results — all read only result dicts
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from levjax.experiment.names import LABELS, TRACKS
@@ -20,7 +22,9 @@ __all__ = [
 ]
 
 
-def curves(study: dict, features: str, policy: str | None, metric: str):
+def curves(
+    study: dict, features: str, policy: str | None, metric: str
+) -> tuple[list, list[list[float]]]:
     """``(shares, values)`` of ``metric`` along one study of a :func:`run_sweep` dict: for every
     share the list of the seeds' values. ``"max_collision"`` and ``"mean_collision"`` are
     learner ``policy``'s on its worst track, ``"lane_deviation"`` its mean over tracks;
@@ -130,7 +134,7 @@ def render_sweep(result: dict) -> str:
     return "\n".join(lines)
 
 
-def breakdown_table(result: dict, studies=None) -> str:
+def breakdown_table(result: dict, studies: Sequence[str] | None = None) -> str:
     """One markdown table of a :func:`run_sweep` dict's breakdown points: a row per
     learner, a column per study (``studies``: default all) and feature set; each cell the
     share at the seed mean and, in brackets, every seed's own."""
@@ -159,7 +163,7 @@ def breakdown_table(result: dict, studies=None) -> str:
     return "\n".join(lines)
 
 
-def curve_values(result: dict, features: str, policy: str, metric: str):
+def curve_values(result: dict, features: str, policy: str, metric: str) -> tuple[list, list]:
     """``(sizes, values)`` of a :func:`run_curve` dict: for every size the list of the
     seeds' ``metric`` of ``policy`` (``"max_collision"`` / ``"mean_collision"``: the worst
     track's; ``"lane_deviation"``: the mean over tracks); empty where it was not trained."""

@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from levjax import _checks
 from levjax.nn import MLPPolicy
+
+if TYPE_CHECKING:
+    from jax import Array
+    from jax.typing import ArrayLike
 
 __all__ = ["ACTIONS", "DWBC_ALPHA", "DWBC_ETA", "angle_log_density", "box_log_density"]
 
@@ -18,7 +24,7 @@ _LOG_UNIFORM = float(-np.log(np.pi))  # u(θ) = 1/π on [-π/2, π/2]
 _LOG_STD_RANGE = (-5.0, 2.0)
 
 
-def angle_log_density(theta, mu, log_std):
+def angle_log_density(theta: ArrayLike, mu: ArrayLike, log_std: ArrayLike) -> Array:
     """``log N(θ; μ, s²)`` with the difference wrapped to ``(-π, π]`` and ``log s`` clipped
     to ``[-5, 2]`` (the Gaussian heading policy of both learners)."""
     ls = jnp.clip(log_std, *_LOG_STD_RANGE)
@@ -30,7 +36,7 @@ def _heading(out):
     return jnp.arctan2(out[..., 1], out[..., 0])
 
 
-def box_log_density(a, mu, log_std):
+def box_log_density(a: ArrayLike, mu: ArrayLike, log_std: ArrayLike) -> Array:
     """``Σ_j log N(a_j; μ_j, s²)`` over the action's dimensions, ``log s`` clipped to
     ``[-5, 2]`` (the Gaussian policy of both learners for ``actions="box"``)."""
     ls = jnp.clip(log_std, *_LOG_STD_RANGE)

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from functools import partial
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import flax.linen as fnn
 import jax
@@ -27,6 +28,9 @@ from levjax.expertise._common import (
 )
 from levjax.nn import MLP, MLPPolicy, init_mlp
 from levjax.preprocessing import standardize
+
+if TYPE_CHECKING:
+    from jax.typing import ArrayLike, DTypeLike
 
 __all__ = ["DWBCResult", "train_dwbc"]
 
@@ -128,19 +132,19 @@ def _dwbc_fit(
 
 
 def train_dwbc(
-    key,
-    x,
-    y,
-    expert,
+    key: ArrayLike,
+    x: ArrayLike,
+    y: ArrayLike,
+    expert: ArrayLike,
     *,
-    hidden=(256, 256),
+    hidden: Sequence[int] = (256, 256),
     alpha: float = DWBC_ALPHA,
     eta: float = DWBC_ETA,
     learning_rate: float = 1e-2,
     epochs: int = 1000,
     batch_size: int | None = None,
     schedule: str = "constant",
-    dtype=jnp.float32,
+    dtype: DTypeLike = jnp.float32,
     actions: str = "heading",
 ) -> DWBCResult:
     """Fit DWBC (module docs) with a labelled expert subset of the data.

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from functools import partial
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -24,6 +25,9 @@ from levjax.expertise._common import (
 )
 from levjax.nn import MLP, MLPPolicy, init_mlp
 from levjax.preprocessing import standardize
+
+if TYPE_CHECKING:
+    from jax.typing import ArrayLike, DTypeLike
 
 __all__ = ["ILEEDResult", "train_ileed"]
 
@@ -90,19 +94,19 @@ def _ileed_fit(
 
 
 def train_ileed(
-    key,
-    x,
-    y,
-    groups,
+    key: ArrayLike,
+    x: ArrayLike,
+    y: ArrayLike,
+    groups: ArrayLike,
     *,
     num_groups: int | None = None,
-    hidden=(256, 256),
+    hidden: Sequence[int] = (256, 256),
     embed: int = 8,
     learning_rate: float = 1e-2,
     epochs: int = 1000,
     batch_size: int | None = None,
     schedule: str = "constant",
-    dtype=jnp.float32,
+    dtype: DTypeLike = jnp.float32,
     actions: str = "heading",
 ) -> ILEEDResult:
     """Fit ILEED (module docs) to demonstrations with demonstrator ids and no labels.

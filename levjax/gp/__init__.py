@@ -25,6 +25,8 @@ a traceable, unchecked core; its compiled form inside a package is ``*_jit``.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import jax.numpy as jnp
 
 from levjax import _checks
@@ -52,6 +54,10 @@ from levjax.gp._params import (
     resolve_jitter,
 )
 
+if TYPE_CHECKING:
+    from jax import Array
+    from jax.typing import ArrayLike
+
 __all__ = [
     "FitResult",
     "GPParams",
@@ -76,7 +82,14 @@ __all__ = [
 ]
 
 
-def log_marginal_likelihood(params: GPParams, x, y, gamma=None, *, jitter=None):
+def log_marginal_likelihood(
+    params: GPParams,
+    x: ArrayLike,
+    y: ArrayLike,
+    gamma: ArrayLike | None = None,
+    *,
+    jitter: float | None = None,
+) -> Array:
     r"""Log marginal likelihood of a leveraged GP.
 
     .. math::
@@ -124,7 +137,14 @@ def log_marginal_likelihood(params: GPParams, x, y, gamma=None, *, jitter=None):
     return lml
 
 
-def posterior(params: GPParams, x, y, gamma=None, *, jitter=None) -> GPPosterior:
+def posterior(
+    params: GPParams,
+    x: ArrayLike,
+    y: ArrayLike,
+    gamma: ArrayLike | None = None,
+    *,
+    jitter: float | None = None,
+) -> GPPosterior:
     """Condition a leveraged GP on data; returns the :class:`GPPosterior` for :func:`predict`.
 
     Args: as :func:`log_marginal_likelihood`.
@@ -152,7 +172,13 @@ def posterior(params: GPParams, x, y, gamma=None, *, jitter=None) -> GPPosterior
     return GPPosterior(params, x, gamma, chol, alpha, ok, vector_output)
 
 
-def predict(post: GPPosterior, x_star, gamma_star=1.0, *, include_noise: bool = False):
+def predict(
+    post: GPPosterior,
+    x_star: ArrayLike,
+    gamma_star: ArrayLike = 1.0,
+    *,
+    include_noise: bool = False,
+) -> tuple[Array, Array]:
     r"""Posterior predictive mean and variance (eqs. 1-2 with the leveraged kernel).
 
     .. math::

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from functools import partial
+from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
@@ -12,10 +13,20 @@ from levjax._fusion import materialize
 from levjax.gp._params import GPParams, GPPosterior, noise_variance
 from levjax.kernels import leverage_factor, se_kernel
 
+if TYPE_CHECKING:
+    from jax import Array
+    from jax.typing import ArrayLike
+
 __all__: list[str] = []
 
 
-def noisy_gram(params: GPParams, x, gamma, jitter, mask=None):
+def noisy_gram(
+    params: GPParams,
+    x: ArrayLike,
+    gamma: ArrayLike,
+    jitter: float | None,
+    mask: ArrayLike | None = None,
+) -> Array:
     """``K_lev(x, x) + (σ² + ε g²) I`` — the matrix every GP quantity factorises.
 
     ``mask`` (``(n,)`` bool, optional) marks real points; a padding point (False) gets a
@@ -45,7 +56,9 @@ def _factor(params, x, gamma, jitter, mask=None):
     return chol, linalg.chol_ok(chol)
 
 
-def lml_from_chol(chol, ok, y2, num_points=None):
+def lml_from_chol(
+    chol: ArrayLike, ok: ArrayLike, y2: ArrayLike, num_points: int | None = None
+) -> tuple[Array, Array]:
     """LML and weights ``α = K⁻¹ y`` from a Cholesky factor (``-inf`` when ``ok`` is False).
 
     ``num_points`` is the number of real points (padding excluded) for the constant term.
@@ -64,7 +77,14 @@ def lml_from_chol(chol, ok, y2, num_points=None):
     return jnp.where(ok, lml, -jnp.inf), alpha
 
 
-def masked_lml(params, x, y2, gamma, jitter, mask=None):
+def masked_lml(
+    params: Any,
+    x: ArrayLike,
+    y2: ArrayLike,
+    gamma: ArrayLike,
+    jitter: float | None,
+    mask: ArrayLike | None = None,
+) -> Array:
     """Traceable LML of the real points of a (possibly padded) problem; ``y2`` is ``(n, p)``.
 
     Differentiable in reverse mode through :func:`gram_lml`'s closed-form gradient (what
@@ -155,7 +175,7 @@ def predict_jit(post, x_star, gamma_star, include_noise, vector_output):
     return (mean[:, 0] if vector_output else mean), var
 
 
-def mean_core(post: GPPosterior, x_star, gamma_star=1.0):
+def mean_core(post: GPPosterior, x_star: ArrayLike, gamma_star: ArrayLike = 1.0) -> Array:
     """Traceable posterior mean ``(n*, p)`` only (no checks, no variance): ``k_*ᵀ α``.
 
     What a GP *policy* evaluates at every simulator step: ``O(n* n (d + p))``, against

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,10 +14,14 @@ from levjax.gp._core import masked_lml
 from levjax.gp._params import FitResult, GPParams, prepare, resolve_jitter
 from levjax.preprocessing import subsample
 
+if TYPE_CHECKING:
+    from jax import Array
+    from jax.typing import ArrayLike
+
 __all__: list[str] = []
 
 
-def median_heuristic(x, y, *, max_points: int = 512) -> GPParams:
+def median_heuristic(x: ArrayLike, y: ArrayLike, *, max_points: int = 512) -> GPParams:
     """Initial hyperparameters from the data.
 
     ``lengthscale`` = median pairwise distance (on at most ``max_points`` evenly strided
@@ -34,7 +40,16 @@ def median_heuristic(x, y, *, max_points: int = 512) -> GPParams:
     return GPParams.create(amp, ls, 0.1 * amp)
 
 
-def fit_core(raw0, x, y2, gamma, jitter, steps: int, learning_rate, mask=None):
+def fit_core(
+    raw0: ArrayLike,
+    x: ArrayLike,
+    y2: ArrayLike,
+    gamma: ArrayLike,
+    jitter: float | None,
+    steps: int,
+    learning_rate: float,
+    mask: ArrayLike | None = None,
+) -> tuple[GPParams, Array]:
     """Traceable Adam maximisation of :func:`masked_lml` over log-hyperparameters.
 
     Returns ``(params, lml_history (steps + 1,))``; vmap it to fit many problems at once.
@@ -71,16 +86,16 @@ fit_jit = jax.jit(fit_core, static_argnames=("steps",))
 
 
 def fit_hyperparameters(
-    x,
-    y,
-    gamma=None,
+    x: ArrayLike,
+    y: ArrayLike,
+    gamma: ArrayLike | None = None,
     *,
     init: GPParams | None = None,
     steps: int = 200,
     learning_rate: float = 0.05,
-    jitter=None,
+    jitter: float | None = None,
     max_points: int | None = None,
-    strata=None,
+    strata: ArrayLike | None = None,
     ard: bool = False,
 ) -> FitResult:
     """Maximise the LML over ``(amplitude, lengthscale, noise)`` with Adam in log space.

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import flax.struct
 import jax
@@ -10,6 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from levjax import _checks
+
+if TYPE_CHECKING:
+    from jax import Array
+    from jax.typing import ArrayLike, DTypeLike
 
 __all__: list[str] = []
 
@@ -51,7 +55,7 @@ class GPParams:
         """Inverse of :meth:`to_unconstrained`."""
         return jax.tree_util.tree_map(jnp.exp, raw)
 
-    def astype(self, dtype) -> GPParams:
+    def astype(self, dtype: DTypeLike) -> GPParams:
         return jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype), self)
 
 
@@ -91,7 +95,7 @@ class FitResult(NamedTuple):
     lml_history: jax.Array
 
 
-def default_jitter(dtype) -> float:
+def default_jitter(dtype: DTypeLike) -> float:
     """Relative diagonal jitter ``ε`` (added as ``ε g²``): 1e-10 for float64, 1e-6 otherwise."""
     return 1e-10 if jnp.dtype(dtype) == jnp.float64 else 1e-6
 
@@ -133,17 +137,17 @@ def prepare(params, x, y=None, gamma=None):
     return params.astype(x.dtype), x, y, gamma, vector_output
 
 
-def resolve_jitter(jitter, dtype) -> float:
+def resolve_jitter(jitter: float | None, dtype: DTypeLike) -> float:
     """``jitter`` as a float, or :func:`default_jitter` of ``dtype`` when it is ``None``."""
     return default_jitter(dtype) if jitter is None else float(jitter)
 
 
-def noise_variance(params: GPParams, jitter):
+def noise_variance(params: GPParams, jitter: float | None) -> Array:
     """The diagonal every noisy Gram matrix adds: ``σ² + ε g²`` (``ε`` the relative jitter)."""
     return params.noise**2 + jitter * params.amplitude**2
 
 
-def raise_if_failed(ok, what: str) -> None:
+def raise_if_failed(ok: ArrayLike, what: str) -> None:
     """Raise :class:`NotPositiveDefiniteError` naming ``what`` if a concrete ``ok`` flag
     (a factorisation's success, e.g. ``GPPosterior.ok`` of a jitted posterior) is False;
     a traced flag passes (no error can be raised under ``jit``).

@@ -40,6 +40,9 @@ what a leverage can see).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -66,6 +69,10 @@ from levjax.leverage._result import (
 from levjax.leverage._shard import batched_jit, global_call, sharded_fn
 from levjax.leverage._support import support, support_partitions
 
+if TYPE_CHECKING:
+    from jax import Array
+    from jax.typing import ArrayLike
+
 __all__ = [
     "AscentOptions",
     "LeverageResult",
@@ -81,16 +88,16 @@ __all__ = [
 
 def line_search_table(
     params: gp.GPParams,
-    x,
-    y,
-    groups,
-    gamma_groups,
-    grid=21,
+    x: ArrayLike,
+    y: ArrayLike,
+    groups: ArrayLike,
+    gamma_groups: ArrayLike,
+    grid: int | Sequence[float] = 21,
     *,
     method: str = "block",
     num_groups: int | None = None,
-    jitter=None,
-):
+    jitter: float | None = None,
+) -> Array:
     """The line-search table: LML if group ``g`` alone were set to ``grid[k]``.
 
     Args:
@@ -134,19 +141,19 @@ def line_search_table(
 
 def optimize(
     params: gp.GPParams | None,
-    x,
-    y,
-    groups,
+    x: ArrayLike,
+    y: ArrayLike,
+    groups: ArrayLike,
     *,
     options: AscentOptions | None = None,
     num_groups: int | None = None,
     fit_params: bool = False,
     fit_steps: int = 200,
-    jitter=None,
-    init_gamma=None,
+    jitter: float | None = None,
+    init_gamma: ArrayLike | None = None,
     approx: RandomFeatures | None = None,
     fit_points: int = 2000,
-    **ascent,
+    **ascent: Any,
 ) -> LeverageResult:
     """Optimise one leverage per group by coordinate ascent on the LML (one jitted loop).
 
@@ -227,18 +234,18 @@ def optimize(
 
 def optimize_partitions(
     params: gp.GPParams | None,
-    x,
-    y,
-    groups,
+    x: ArrayLike,
+    y: ArrayLike,
+    groups: ArrayLike,
     *,
     options: AscentOptions | None = None,
     num_groups: int | None = None,
     fit_params: bool = False,
     fit_steps: int = 200,
-    jitter=None,
-    devices=None,
+    jitter: float | None = None,
+    devices: Sequence[Any] | None = None,
     vectorize: str = "auto",
-    **ascent,
+    **ascent: Any,
 ) -> LeverageResult:
     """:func:`optimize` on many independent partitions in one vmapped (and sharded) call.
 

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from functools import partial
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -15,10 +16,14 @@ from levjax.leverage._blocks import block_candidates, block_init, block_move, bl
 from levjax.leverage._naive import naive_table
 from levjax.leverage._problem import full_lml, lml_const, make_problem
 
+if TYPE_CHECKING:
+    from jax import Array
+    from jax.typing import DTypeLike
+
 __all__ = ["AscentOptions", "make_grid"]
 
 
-def make_grid(grid, dtype=jnp.float32):
+def make_grid(grid: int | Sequence[float], dtype: DTypeLike = jnp.float32) -> Array:
     """The candidate leverages: an int ``K`` gives ``linspace(-1, 1, K)``; arrays pass through."""
     if isinstance(grid, int | np.integer):
         if grid < 3 or grid % 2 == 0:

@@ -4,6 +4,7 @@ likelihood cannot (:func:`canonical_leverages`), and the inputs every entry poin
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
 import flax.struct
 import jax
@@ -14,6 +15,10 @@ from levjax import gp
 from levjax._groups import to_slots
 from levjax.leverage._ascent import make_grid
 from levjax.leverage._problem import canonical
+
+if TYPE_CHECKING:
+    from jax import Array
+    from jax.typing import ArrayLike
 
 __all__ = [
     "LeverageResult",
@@ -60,7 +65,7 @@ def exact_result(out) -> LeverageResult:
     return LeverageResult(gamma, gpt, lml, hist, iters, done, params, num_moves=iters)
 
 
-def canonical_leverages(gamma, counts):
+def canonical_leverages(gamma: ArrayLike, counts: ArrayLike) -> Array:
     r"""The convention that fixes what the likelihood cannot: the consensus at ``+1``.
 
     The leveraged kernel depends on leverages only through their differences

@@ -3,12 +3,17 @@
 from __future__ import annotations
 
 from functools import partial
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from levjax import _checks
+
+if TYPE_CHECKING:
+    from jax import Array
+    from jax.typing import ArrayLike
 
 __all__ = ["support", "support_partitions"]
 
@@ -47,7 +52,9 @@ def support_core(z, g, lengthscale, *, num_groups):
     return out.reshape(P, num_groups)
 
 
-def support(lengthscale, x, groups, *, num_groups: int | None = None):
+def support(
+    lengthscale: ArrayLike, x: ArrayLike, groups: ArrayLike, *, num_groups: int | None = None
+) -> Array:
     r"""How much each demonstrator's states are also visited by the others, in the
     kernel's own units: for every point the largest correlation
     :math:`\exp(-\lVert (x_i - x_j) / \ell \rVert^2 / 2)` with a point of *another*
@@ -94,7 +101,9 @@ def support(lengthscale, x, groups, *, num_groups: int | None = None):
     return support_core(x[None], jnp.asarray(g, jnp.int32)[None], ls, num_groups=G)[0]
 
 
-def support_partitions(lengthscale, x, groups, *, num_groups: int):
+def support_partitions(
+    lengthscale: ArrayLike, x: ArrayLike, groups: ArrayLike, *, num_groups: int
+) -> Array:
     """:func:`support` of every partition of ``x`` ``(P, n, d)``, ``groups`` ``(P, n)``
     (one compiled call); returns ``(P, G)``."""
     x = _checks.as_array("x", x, (3,))

@@ -18,7 +18,7 @@ __all__ = ["FORMAT", "load", "save"]
 FORMAT = "levjax.nn.MLPPolicy/1"
 
 
-def save(path, policy: MLPPolicy) -> Path:
+def save(path: str | Path, policy: MLPPolicy) -> Path:
     """Write ``policy`` to ``path`` (msgpack) atomically; an existing file is replaced only
     once the new one is complete."""
     if not isinstance(policy, MLPPolicy):
@@ -38,7 +38,7 @@ def save(path, policy: MLPPolicy) -> Path:
     return atomic_write(path, lambda f: f.write(payload))
 
 
-def load(path) -> MLPPolicy:
+def load(path: str | Path) -> MLPPolicy:
     """Read a policy written by :func:`save` (raises ``ValueError`` on a bad file)."""
     path = Path(path)
     if not path.is_file():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
 
 import flax.linen as fnn
 import flax.struct
@@ -11,6 +12,10 @@ import jax.numpy as jnp
 
 from levjax.kernels import leverage_factor
 from levjax.preprocessing import Standardizer
+
+if TYPE_CHECKING:
+    from jax import Array
+    from jax.typing import ArrayLike, DTypeLike
 
 __all__ = [
     "MLP",
@@ -58,7 +63,9 @@ class MLPPolicy:
     heads: int = flax.struct.field(pytree_node=False, default=1)
 
 
-def apply_mlp(policy: MLPPolicy, x, key=None, step=None):
+def apply_mlp(
+    policy: MLPPolicy, x: ArrayLike, key: ArrayLike | None = None, step: ArrayLike | None = None
+) -> Array:
     """The policy's action for raw inputs ``x`` ``(..., d)`` -> ``(..., p)`` (the
     network's output, or its ``γ = 1`` head when ``policy.heads == 2``); jit/vmap-safe
     (``key`` and ``step`` are accepted and ignored)."""
@@ -75,7 +82,7 @@ def out_dim(params) -> int:
     return int(last.shape[-1])
 
 
-def weight_norm(params) -> jax.Array:
+def weight_norm(params: Any) -> jax.Array:
     """``‖W‖²``: the sum of squares of every ``kernel`` leaf (biases excluded); a bare
     array (e.g. the weights of a user's own linear model) counts as one kernel."""
     leaves = jax.tree_util.tree_flatten_with_path(params)[0]
@@ -88,8 +95,15 @@ def weight_norm(params) -> jax.Array:
 
 
 def leveraged_loss(
-    apply_fn: Callable, params, x, y, gamma, *, weight_decay: float = 0.0, weights=None
-):
+    apply_fn: Callable,
+    params: Any,
+    x: ArrayLike,
+    y: ArrayLike,
+    gamma: ArrayLike,
+    *,
+    weight_decay: float = 0.0,
+    weights: ArrayLike | None = None,
+) -> Array:
     r"""The leveraged cost (eq. 10).
 
     .. math::
@@ -120,8 +134,15 @@ def leveraged_loss(
 
 
 def leveraged_heads_loss(
-    apply_fn: Callable, params, x, y, gamma, *, weight_decay: float = 0.0, weights=None
-):
+    apply_fn: Callable,
+    params: Any,
+    x: ArrayLike,
+    y: ArrayLike,
+    gamma: ArrayLike,
+    *,
+    weight_decay: float = 0.0,
+    weights: ArrayLike | None = None,
+) -> Array:
     r"""The leveraged kernel's structure as a network cost (``objective="heads"``).
 
     A leveraged GP models a demonstrator of leverage :math:`\gamma` as
@@ -175,8 +196,15 @@ def leveraged_heads_loss(
 
 
 def weighted_bc_loss(
-    apply_fn: Callable, params, x, y, gamma, *, weight_decay: float = 0.0, weights=None
-):
+    apply_fn: Callable,
+    params: Any,
+    x: ArrayLike,
+    y: ArrayLike,
+    gamma: ArrayLike,
+    *,
+    weight_decay: float = 0.0,
+    weights: ArrayLike | None = None,
+) -> Array:
     r"""Behaviour cloning weighted by the leverages (``objective="weighted"``):
     :math:`\frac{1}{n}\sum_i \max(\gamma_i, 0)\, \lVert f_\theta(x_i) - y_i\rVert^2 +
     \lambda \sum \lVert W \rVert^2` — every demonstrator's own action as the target,
@@ -207,7 +235,9 @@ OBJECTIVES = {
 }
 
 
-def init_mlp(key, d: int, p: int, hidden: Sequence[int], dtype=jnp.float32) -> dict:
+def init_mlp(
+    key: ArrayLike, d: int, p: int, hidden: Sequence[int], dtype: DTypeLike = jnp.float32
+) -> dict:
     """Fresh parameters of an :class:`MLP` with ``d`` inputs and ``p`` outputs, cast to
     ``dtype`` (traceable; what every network learner starts from).
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from functools import partial
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -17,6 +17,9 @@ from levjax import _checks, _io
 from levjax._train import key_batch, make_optimizer, scan_epochs
 from levjax.nn._model import MLP, OBJECTIVES, MLPPolicy, init_mlp
 from levjax.preprocessing import standardize
+
+if TYPE_CHECKING:
+    from jax.typing import ArrayLike, DTypeLike
 
 __all__ = ["TrainHistory", "train"]
 
@@ -149,10 +152,10 @@ def _holdout_split(key, groups, holdout: float):
 
 
 def train(
-    key,
-    x,
-    y,
-    gamma=None,
+    key: ArrayLike,
+    x: ArrayLike,
+    y: ArrayLike,
+    gamma: ArrayLike | None = None,
     *,
     hidden: Sequence[int] = (256, 256),
     learning_rate: float = 1e-2,
@@ -160,16 +163,16 @@ def train(
     batch_size: int | None = None,
     weight_decay: float = 0.0,
     schedule: str = "constant",
-    dtype=jnp.float32,
+    dtype: DTypeLike = jnp.float32,
     chunk: int | None = None,
-    groups=None,
+    groups: ArrayLike | None = None,
     holdout: float = 0.0,
-    validation=None,
+    validation: tuple | None = None,
     patience: int | None = None,
     progress: bool = False,
     desc: str = "train",
     objective: str = "eq10",
-):
+) -> tuple[MLPPolicy, TrainHistory]:
     """Train an :class:`MLP` on the leveraged cost with Adam.
 
     Args:

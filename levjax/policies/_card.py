@@ -6,11 +6,17 @@ import dataclasses
 import hashlib
 import json
 import math
+from typing import TYPE_CHECKING, Any
 
 import jax
 import numpy as np
 
 from levjax import __version__
+
+if TYPE_CHECKING:
+    from jax.typing import ArrayLike
+
+    from levjax.sim import SimParams
 
 __all__ = [
     "EXTRA_KEYS",
@@ -194,7 +200,7 @@ def _check_scaler(sc, num_features: int) -> None:
             )
 
 
-def data_hash(x, y, gamma=None) -> str:
+def data_hash(x: ArrayLike, y: ArrayLike, gamma: ArrayLike | None = None) -> str:
     """SHA-256 (hex, 16 digits) of the training data ``x``, ``y`` (and leverages),
     taken over their float64 values, so it does not depend on the dtype they were held in."""
     h = hashlib.sha256()
@@ -206,7 +212,15 @@ def data_hash(x, y, gamma=None) -> str:
 
 
 def make_card(
-    learner: str, features: str, params, *, x, y, gamma=None, sim_params=None, extra=None
+    learner: str,
+    features: str,
+    params: Any,
+    *,
+    x: ArrayLike,
+    y: ArrayLike,
+    gamma: ArrayLike | None = None,
+    sim_params: SimParams | None = None,
+    extra: dict | None = None,
 ) -> PolicyCard:
     """The card of a policy trained on ``x``, ``y`` (``gamma``) with feature set ``features``.
 

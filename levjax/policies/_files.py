@@ -5,7 +5,9 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import jax
 import numpy as np
@@ -89,7 +91,7 @@ def _decode(node, arrays):
     raise ValueError(f"unknown node {tag!r}")
 
 
-def save(path, policy_fn, params, card: PolicyCard) -> Path:
+def save(path: str | Path, policy_fn: Callable[..., Any], params: Any, card: PolicyCard) -> Path:
     """Write a policy to ``path`` (``.npz``), atomically: an existing file is replaced only
     once the new one is complete, and a failure leaves it as it was.
 
@@ -140,7 +142,7 @@ def save(path, policy_fn, params, card: PolicyCard) -> Path:
     return atomic_write(path, write)
 
 
-def load(path):
+def load(path: str | Path) -> tuple[Callable[..., Any], Any, PolicyCard]:
     """Read a policy file: ``(policy_fn, params, card)``.
 
     The arrays come back as NumPy arrays with the dtypes they were saved in (pass them
@@ -160,7 +162,7 @@ def load(path):
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise ValueError(f"{path} is not a levjax policy file")
     version = meta.get("version")
-    if not is_int(version) or version < 1:
+    if not isinstance(version, int) or not is_int(version) or version < 1:
         raise ValueError(f"{path}: version must be an integer >= 1, got {version!r:.40}")
     if version > VERSION:
         raise ValueError(
@@ -183,7 +185,8 @@ def load(path):
         if fn is None:
             raise ValueError(f"unknown policy function {name!r:.60}")
         card = PolicyCard.from_dict(meta["card"])
-        mean = np.shape(getattr(getattr(params, "scaler", None), "mean", None))
+        scaler_mean = getattr(getattr(params, "scaler", None), "mean", None)
+        mean = () if scaler_mean is None else np.shape(scaler_mean)
         if mean and mean[-1] != len(card.feature_names):
             raise ValueError(
                 f"its parameters take {mean[-1]} features but its card lists "

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
+from typing import Any
 
 __all__ = ["fn_name", "known_fns", "known_types", "register_policy_fn", "register_type"]
 
@@ -35,7 +37,7 @@ def known_types() -> dict:
     return {**learner_types(), **_CUSTOM_TYPES}
 
 
-def register_policy_fn(name: str, fn) -> None:
+def register_policy_fn(name: str, fn: Callable[..., Any]) -> None:
     """Make ``fn`` savable under ``name`` (a module-level pure function of
     ``(params, features)``). Registering the same function twice is a no-op."""
     if not callable(fn):

@@ -20,12 +20,19 @@ metres, clipped to ``±max_angle``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
 import flax.struct
 import jax
 import jax.numpy as jnp
 
 from levjax.sim.env import DEFAULT_PARAMS
 from levjax.sim.track import LANE_WIDTH
+
+if TYPE_CHECKING:
+    from jax import Array
+    from jax.typing import ArrayLike
 
 __all__ = [
     "AGGRESSIVE",
@@ -102,7 +109,12 @@ class DriverParams:
 _SEEN_BELOW = DEFAULT_PARAMS.sensor_range - 0.1
 
 
-def driver_policy(params: DriverParams, feat, key=None, step=None):
+def driver_policy(
+    params: DriverParams,
+    feat: ArrayLike,
+    key: ArrayLike | None = None,
+    step: ArrayLike | None = None,
+) -> Array:
     """Desired heading ``(cos θ, sin θ)`` of a demonstrator from features ``(F >= 4,)``
     (deterministic: ``key`` and ``step`` are accepted and ignored)."""
     f_left, f_centre, f_right, dev = feat[0], feat[1], feat[2], feat[3]
@@ -149,10 +161,10 @@ TIE_BREAKS = ("left", "right", "random")
 
 
 def sample_demonstrators(
-    key,
+    key: ArrayLike,
     mix: dict[str, int],
     *,
-    inexperienced_offset=INEXPERIENCED_OFFSET,
+    inexperienced_offset: Sequence[float] = INEXPERIENCED_OFFSET,
     tie_break: str = "left",
 ) -> DriverParams:
     """Draw demonstrators with individual parameters, e.g. ``{"safe": 14,

@@ -26,6 +26,8 @@ are inactive (``Trajectory.active`` is False). Reaching the end of the track als
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -41,6 +43,10 @@ from levjax.sim.track import (
     project,
     to_cartesian,
 )
+
+if TYPE_CHECKING:
+    from jax import Array
+    from jax.typing import ArrayLike, DTypeLike
 
 __all__ = [
     "DEFAULT_PARAMS",
@@ -165,7 +171,7 @@ def num_steps(track: Track, params: SimParams = DEFAULT_PARAMS) -> int:
     return int(float(track.length) / (params.speed * params.dt)) + 1
 
 
-def reset(scenario: Scenario, dtype=jnp.float32) -> State:
+def reset(scenario: Scenario, dtype: DTypeLike = jnp.float32) -> State:
     """The ego at the start of the track: in its start lane, ``start_d`` off its centre,
     at heading ``start_psi`` relative to it."""
     z = jnp.zeros((), dtype)
@@ -182,8 +188,8 @@ def feature_dim(features: str) -> int:
 
 
 def features(
-    state: State, scenario: Scenario, params: SimParams = DEFAULT_PARAMS, features="front"
-):
+    state: State, scenario: Scenario, params: SimParams = DEFAULT_PARAMS, features: str = "front"
+) -> Array:
     """Policy inputs, relative to the ego's current lane (conventions: docs/design.md).
 
     ``"front"`` (4-d): ``(d_L^F, d_C^F, d_R^F, d_dev)`` — the free distance to the nearest car
@@ -209,7 +215,7 @@ def features(
     return jnp.concatenate([front, dev[None], back]).astype(state.d.dtype)
 
 
-def collides(state: State, scenario: Scenario, params: SimParams = DEFAULT_PARAMS):
+def collides(state: State, scenario: Scenario, params: SimParams = DEFAULT_PARAMS) -> Array:
     """Whether the ego's box overlaps any valid car's box."""
     ext_s, ext_d = half_extents(state.psi, params)
     ds = jnp.abs(scenario.car_s - state.s)
@@ -218,18 +224,22 @@ def collides(state: State, scenario: Scenario, params: SimParams = DEFAULT_PARAM
     return jnp.any(hit & scenario.car_valid)
 
 
-def car_box(s, d, params: SimParams = DEFAULT_PARAMS):
+def car_box(
+    s: float, d: float, params: SimParams = DEFAULT_PARAMS
+) -> tuple[float, float, float, float]:
     """A car's rectangle centred at ``(s, d)`` as ``(corner_s, corner_d, length, width)``
     (for drawing; the ego and the static cars share this size)."""
     length, width = float(params.car_length), float(params.car_width)
     return float(s) - length / 2, float(d) - width / 2, length, width
 
 
-def is_off_road(state: State, track: Track):
+def is_off_road(state: State, track: Track) -> Array:
     return jnp.abs(state.d) > 0.5 * NUM_LANES * LANE_WIDTH
 
 
-def controller(state: State, action, track: Track, params: SimParams = DEFAULT_PARAMS):
+def controller(
+    state: State, action: ArrayLike, track: Track, params: SimParams = DEFAULT_PARAMS
+) -> Array:
     """Angular velocity that turns the ego towards the desired heading ``action``."""
     theta = jnp.arctan2(action[1], action[0])
     err = jnp.arctan2(jnp.sin(theta - state.psi), jnp.cos(theta - state.psi))
@@ -237,7 +247,9 @@ def controller(state: State, action, track: Track, params: SimParams = DEFAULT_P
     return jnp.clip(ff + params.heading_gain * err, -params.max_omega, params.max_omega)
 
 
-def integrate(state: State, omega, track: Track, params: SimParams = DEFAULT_PARAMS):
+def integrate(
+    state: State, omega: ArrayLike, track: Track, params: SimParams = DEFAULT_PARAMS
+) -> Array:
     """Advance the pose by one control period ``dt`` at constant ``omega``, exactly.
 
     The unicycle moves on a circular arc (a line when ``omega = 0``) in Cartesian
@@ -269,8 +281,12 @@ def finish_step(state: State, moved: State, hit, track: Track):
 
 
 def step(
-    state: State, action, scenario: Scenario, track: Track, params: SimParams = DEFAULT_PARAMS
-):
+    state: State,
+    action: ArrayLike,
+    scenario: Scenario,
+    track: Track,
+    params: SimParams = DEFAULT_PARAMS,
+) -> State:
     """One control period: controller, dynamics, then collision / off-road / end checks.
 
     A finished episode (``state.done``) stays where it is.

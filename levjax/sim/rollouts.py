@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import inspect
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from functools import partial
+from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
@@ -26,6 +27,9 @@ from levjax.sim.env import (
 )
 from levjax.sim.track import LANE_WIDTH, NUM_LANES, Track, lane_centre, lane_of
 
+if TYPE_CHECKING:
+    from jax.typing import ArrayLike
+
 __all__ = ["PolicyFn", "make_batched_rollout", "rollout", "rollout_batch"]
 
 PolicyFn = Callable[..., jax.Array]
@@ -33,19 +37,19 @@ PolicyFn = Callable[..., jax.Array]
 
 def rollout(
     policy_fn: PolicyFn,
-    policy_params,
+    policy_params: Any,
     scenario: Scenario,
     track: Track,
     params: SimParams = DEFAULT_PARAMS,
     *,
     features: str = "front",
-    key=None,
-    exec_noise=0.0,
-    noise_corr=0.0,
-    noise_gate=0.0,
+    key: ArrayLike | None = None,
+    exec_noise: ArrayLike = 0.0,
+    noise_corr: ArrayLike = 0.0,
+    noise_gate: ArrayLike = 0.0,
     horizon: int | None = None,
     step_info: bool = False,
-    episode=0,
+    episode: ArrayLike = 0,
 ) -> Trajectory:
     """Drive one episode with ``policy_fn(policy_params, features) -> (cos, sin)``.
 
@@ -183,20 +187,20 @@ def _takes_episode(fn) -> bool:
 
 def rollout_batch(
     policy_fn: PolicyFn,
-    policy_params,
+    policy_params: Any,
     scenarios: Scenario,
     track: Track,
     params: SimParams = DEFAULT_PARAMS,
     *,
     features: str = "front",
-    keys=None,
-    exec_noise=0.0,
-    noise_corr=0.0,
-    noise_gate=0.0,
+    keys: ArrayLike | None = None,
+    exec_noise: ArrayLike = 0.0,
+    noise_corr: ArrayLike = 0.0,
+    noise_gate: ArrayLike = 0.0,
     policy_axis: int | None = None,
     horizon: int | None = None,
     step_info: bool = False,
-    episodes=None,
+    episodes: ArrayLike | None = None,
 ) -> Trajectory:
     """:func:`rollout` vmapped over a batch of scenarios (leading axis ``B``).
 
@@ -247,10 +251,10 @@ def make_batched_rollout(
     policy_fn: PolicyFn,
     *,
     features: str = "front",
-    policy_axis=None,
+    policy_axis: int | None = None,
     step_info: bool = False,
-    devices=None,
-):
+    devices: Sequence[Any] | None = None,
+) -> Callable[..., Trajectory]:
     """A compiled batched rollout for one policy function.
 
     Returns ``run(policy_params, scenarios, track, params=SimParams(), keys=None,

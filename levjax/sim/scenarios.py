@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from functools import partial
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -13,6 +15,9 @@ from levjax.sim.env import (
     Scenario,
 )
 from levjax.sim.track import LANE_WIDTH, NUM_LANES, Track
+
+if TYPE_CHECKING:
+    from jax.typing import ArrayLike
 
 __all__ = ["END_MARGIN", "ROW_GAP", "START_CLEAR", "make_scenario", "max_rows", "sample_scenarios"]
 
@@ -31,7 +36,7 @@ def max_rows(track: Track) -> int:
 
 
 def sample_scenarios(
-    key,
+    key: ArrayLike,
     num: int,
     num_cars: int,
     track: Track,
@@ -39,7 +44,7 @@ def sample_scenarios(
     max_cars: int | None = None,
     start_offset: float = 0.0,
     start_heading: float = 0.0,
-):
+) -> Scenario:
     """Random passable layouts of ``num_cars`` static cars (``num`` of them, batched).
 
     The layout rule (uniform placement mostly measures the layout, not the policy): cars
@@ -175,7 +180,7 @@ def _sample_core(key, num_cars, length, start_offset, start_heading, fit, num, m
 
 
 def make_scenario(
-    cars,
+    cars: Sequence[tuple[float, int]],
     start_lane: int = 1,
     *,
     max_cars: int | None = None,

@@ -12,10 +12,16 @@ integrated in closed form), for plots and for checking the dynamics.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+if TYPE_CHECKING:
+    from jax import Array
+    from jax.typing import ArrayLike
 
 __all__ = [
     "LANE_WIDTH",
@@ -86,7 +92,7 @@ def _arc(delta, kappa):
     return delta * s_fac, delta * c_fac
 
 
-def from_segments(lengths, curvatures, name: str = "track") -> Track:
+def from_segments(lengths: ArrayLike, curvatures: ArrayLike, name: str = "track") -> Track:
     """Build a :class:`Track` from segment lengths (m) and curvatures (1/m)."""
     lengths = np.asarray(lengths, np.float64)
     kappa = np.asarray(curvatures, np.float64)
@@ -193,13 +199,13 @@ def _segment(track: Track, s):
     return jnp.clip(idx, 0, track.seg_start.shape[0] - 1)
 
 
-def curvature(track: Track, s):
+def curvature(track: Track, s: ArrayLike) -> Array:
     """Curvature ``κ(s)`` of the centreline (any shape of ``s``)."""
     track = _device(track)
     return track.seg_kappa[_segment(track, jnp.asarray(s))]
 
 
-def centreline(track: Track, s):
+def centreline(track: Track, s: ArrayLike) -> tuple[Array, Array, Array]:
     """Cartesian pose ``(x, y, θ)`` of the centreline at arc length ``s``."""
     track = _device(track)
     s = jnp.asarray(s)
@@ -213,18 +219,20 @@ def centreline(track: Track, s):
     return x, y, th0 + k * delta
 
 
-def to_cartesian(track: Track, s, d, psi):
+def to_cartesian(
+    track: Track, s: ArrayLike, d: ArrayLike, psi: ArrayLike
+) -> tuple[Array, Array, Array]:
     """Map Frenet ``(s, d, ψ)`` to Cartesian ``(x, y, heading)``."""
     x, y, th = centreline(track, s)
     return x - d * jnp.sin(th), y + d * jnp.cos(th), th + psi
 
 
-def lane_centre(lane):
+def lane_centre(lane: ArrayLike) -> Array:
     """Lateral offset of a lane's centre (lane 0 = right, 1 = centre, 2 = left)."""
     return (jnp.asarray(lane) - (NUM_LANES - 1) / 2) * LANE_WIDTH
 
 
-def lane_lines():
+def lane_lines() -> tuple[tuple[float, float], tuple[float, ...]]:
     """Lateral offsets (m) of the road's lines: ``(edges, dividers)``, each a tuple from
     right to left (``(-5.25, 5.25)`` and ``(-1.75, 1.75)`` for 3 lanes of 3.5 m)."""
     half = NUM_LANES * LANE_WIDTH / 2
@@ -233,7 +241,7 @@ def lane_lines():
     return edges, dividers
 
 
-def lane_of(d):
+def lane_of(d: ArrayLike) -> Array:
     """Index of the lane containing lateral offset ``d`` (clipped to the road)."""
     return jnp.clip(jnp.round(d / LANE_WIDTH + (NUM_LANES - 1) / 2), 0, NUM_LANES - 1).astype(
         jnp.int32
@@ -244,7 +252,9 @@ def _wrap(a):
     return jnp.arctan2(jnp.sin(a), jnp.cos(a))
 
 
-def project(track: Track, x, y, heading):
+def project(
+    track: Track, x: ArrayLike, y: ArrayLike, heading: ArrayLike
+) -> tuple[Array, Array, Array]:
     """Inverse of :func:`to_cartesian`: the Frenet pose ``(s, d, ψ)`` of a Cartesian pose.
 
     Closed form on every segment (a line or an arc); the segment whose arc-length
