@@ -656,3 +656,110 @@ def test_padded_track_is_the_same_road(make):
     np.testing.assert_array_equal(np.asarray(a.states), np.asarray(b.states))
     with pytest.raises(ValueError, match="segments"):
         trk.padded(sim.curved(700.0), segments=2)
+
+
+# --- the float32 fast path (levjax.sim._trig, windowed projection) --------------------
+
+
+def test_float32_trigonometry_is_within_a_few_ulps_and_float64_is_xlas():
+    from levjax.sim import _trig
+
+    rng = np.random.default_rng(0)
+    x = np.concatenate([np.linspace(-50, 50, 200_001), rng.uniform(-1e4, 1e4, 100_000)])
+    x32 = x.astype(np.float32)
+    ref = x32.astype(np.float64)  # the exact values at the float32 inputs
+    s, c = (np.asarray(v, np.float64) for v in jax.jit(_trig.sincos)(x32))
+    assert _trig.sin(x32).dtype == jnp.float32
+    # |sin| <= 1: a float32 ulp there is 6e-8; the polynomials are good to about 1.3 ulp
+    assert np.abs(s - np.sin(ref)).max() < 1.2e-7 and np.abs(c - np.cos(ref)).max() < 1.2e-7
+    y32 = (rng.normal(size=100_000) * rng.choice([1e-3, 1.0, 1e3], 100_000)).astype(np.float32)
+    xx32 = (rng.normal(size=100_000) * rng.choice([1e-3, 1.0, 1e3], 100_000)).astype(np.float32)
+    y32[:4], xx32[:4] = [0.0, 0.0, -0.0, 1.0], [1.0, -1.0, -1.0, 0.0]
+    a = np.asarray(jax.jit(_trig.arctan2)(y32, xx32), np.float64)
+    want = np.arctan2(y32.astype(np.float64), xx32.astype(np.float64))
+    assert np.abs(a - want).max() < 4e-7  # XLA's own float32 arctan2: 2.5e-7
+    w = np.asarray(jax.jit(_trig.wrap)(x32), np.float64)
+    dw = np.abs(w - np.arctan2(np.sin(ref), np.cos(ref)))
+    assert np.minimum(dw, 2 * np.pi - dw).max() < 2e-7  # the same angle
+    # in [-π, π] up to the float32 rounding of x / 2π (about 2e-7 of its turns)
+    assert np.all(np.abs(w) <= np.pi + 2 * np.pi * 2e-7 * (1 + np.abs(ref) / (2 * np.pi)))
+    # float64: XLA's functions themselves, bit for bit (the pipeline's rollouts)
+    x64 = jnp.asarray(x[:1000])
+    assert np.array_equal(_trig.sin(x64), jnp.sin(x64))
+    assert np.array_equal(_trig.arctan2(x64, x64[::-1]), jnp.arctan2(x64, x64[::-1]))
+    assert np.array_equal(_trig.wrap(x64), jnp.arctan2(jnp.sin(x64), jnp.cos(x64)))
+
+
+@pytest.mark.parametrize("make", [sim.curved, lambda n: trk.padded(sim.curved(n))])
+def test_windowed_projection_equals_the_search_over_every_segment(make):
+    track = make(1000.0)
+    rng = np.random.default_rng(3)
+    s = rng.uniform(-5.0, 1005.0, 4000)
+    d = rng.uniform(-6.0, 6.0, 4000)
+    psi = rng.uniform(-1.0, 1.0, 4000)
+    x, y, h = sim.to_cartesian(track, s, d, psi)
+    step = rng.uniform(-2.5, 2.5, 4000)  # the arc length a rollout passes: a step before
+
+    def both(x, y, h, hint):
+        return trk.project(track, x, y, h), trk.project(track, x, y, h, near=hint)
+
+    every, window = jax.jit(jax.vmap(both))(x, y, h, s - step)
+    for a, b in zip(every, window, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_allclose(np.asarray(every[0]), s, atol=1e-6)
+
+
+FLOAT32_ROLLOUTS = """
+import json, sys
+import numpy as np, jax
+from levjax import sim
+z = np.load(sys.argv[1])
+out = {}
+for name, track in (("straight", sim.straight(1000.0)), ("curved", sim.curved(1000.0))):
+    sc = sim.Scenario(**{k: jax.numpy.asarray(z[f"{name}_sc_{k}"]) for k in
+                         ("car_s", "car_lane", "car_valid", "start_lane", "start_d", "start_psi")})
+    dp = sim.DriverParams(**{k[len(name) + 4:]: jax.numpy.asarray(z[k]) for k in z.files
+                             if k.startswith(f"{name}_dp_")})
+    tr = sim.make_batched_rollout(sim.driver_policy, policy_axis=0)(dp, sc, track)
+    both = np.asarray(tr.active) & z[f"{name}_active"]
+    diff = np.abs(np.asarray(tr.states, np.float64) - z[f"{name}_states"])[..., :2][both]
+    ended = np.asarray(tr.collision).any(-1) | np.asarray(tr.off_road).any(-1)
+    out[name] = {"dtype": str(tr.states.dtype), "median": float(np.median(diff)),
+                 "same": float(np.mean(ended == z[f"{name}_ended"])),
+                 "ended": float(np.mean(z[f"{name}_ended"]))}
+print(json.dumps(out))
+"""
+
+
+def test_float32_rollouts_stay_within_the_float32_tolerance_of_float64(tmp_path):
+    """The float32 fast path (polynomial trigonometry) against float64 rollouts (XLA's
+    functions) of the same mixed drivers and layouts: the positions differ by a median
+    below 1e-3 m (float32 round-off; the rollout before the fast path differed from
+    float64 by 8e-4 m here on the straight track, 6e-5 m on the curved one) and the same
+    episodes end in a collision or off the road (99.9 % over 1,024 episodes, measured)."""
+    N = 256
+    arrays = {}
+    for name, track in (("straight", sim.straight(1000.0)), ("curved", sim.curved(1000.0))):
+        sc = sim.sample_scenarios(jax.random.PRNGKey(7), N, 30, track)
+        mix = {"safe": N // 2, "inexperienced": N // 4, "aggressive": N // 4}
+        dp = sim.sample_demonstrators(jax.random.PRNGKey(8), mix)
+        tr = sim.make_batched_rollout(sim.driver_policy, policy_axis=0)(dp, sc, track)
+        assert tr.states.dtype == jnp.float64
+        arrays |= {f"{name}_sc_{k}": np.asarray(getattr(sc, k)) for k in sc.__dataclass_fields__}
+        arrays |= {f"{name}_dp_{k}": np.asarray(getattr(dp, k)) for k in dp.__dataclass_fields__}
+        arrays[f"{name}_states"] = np.asarray(tr.states)
+        arrays[f"{name}_active"] = np.asarray(tr.active)
+        arrays[f"{name}_ended"] = np.asarray(tr.collision).any(-1) | np.asarray(tr.off_road).any(-1)
+    np.savez(tmp_path / "ref.npz", **arrays)
+    env32 = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+    run = subprocess.run(
+        [sys.executable, "-c", FLOAT32_ROLLOUTS, str(tmp_path / "ref.npz")],
+        capture_output=True, text=True, env=env32, timeout=600,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    import json
+
+    got = json.loads(run.stdout.strip().splitlines()[-1])
+    for name, g in got.items():
+        assert g["dtype"] == "float32" and g["ended"] > 0.1, (name, g)  # aggressive crash
+        assert g["median"] < 1e-3 and g["same"] >= 0.99, (name, g)

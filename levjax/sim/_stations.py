@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from levjax.sim import _trig
 from levjax.sim.track import NUM_LANES, lane_centre, lane_of
 
 if TYPE_CHECKING:
@@ -39,7 +40,7 @@ __all__ = [
 
 def half_extents(psi, params):
     """Half extents of the ego's rotated box along s and d."""
-    c, s = jnp.abs(jnp.cos(psi)), jnp.abs(jnp.sin(psi))
+    c, s = jnp.abs(_trig.cos(psi)), jnp.abs(_trig.sin(psi))
     hl, hw = 0.5 * params.car_length, 0.5 * params.car_width
     return hl * c + hw * s, hl * s + hw * c
 

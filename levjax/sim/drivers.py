@@ -27,6 +27,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+from levjax.sim import _trig
 from levjax.sim.env import DEFAULT_PARAMS
 from levjax.sim.track import LANE_WIDTH
 
@@ -139,9 +140,9 @@ def driver_policy(
     attack = jnp.where(jnp.isinf(jnp.minimum(jnp.minimum(s_left, s_centre), s_right)), 0.0, attack)
     target = jnp.where(params.mode == AGGRESSIVE, attack, careful)
     theta = jnp.clip(
-        jnp.arctan2(target - dev, params.lookahead), -params.max_angle, params.max_angle
+        _trig.arctan2(target - dev, params.lookahead), -params.max_angle, params.max_angle
     )
-    return jnp.stack([jnp.cos(theta), jnp.sin(theta)])
+    return jnp.stack([_trig.cos(theta), _trig.sin(theta)])
 
 
 #: Default range (m) of the inexperienced drivers' offset to the right of the centre.

@@ -32,6 +32,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+from levjax.sim import _trig
 from levjax.sim._stations import half_extents
 from levjax.sim.track import (
     LANE_WIDTH,
@@ -241,8 +242,12 @@ def controller(
     state: State, action: ArrayLike, track: Track, params: SimParams = DEFAULT_PARAMS
 ) -> Array:
     """Angular velocity that turns the ego towards the desired heading ``action``."""
-    theta = jnp.arctan2(action[1], action[0])
-    err = jnp.arctan2(jnp.sin(theta - state.psi), jnp.cos(theta - state.psi))
+    return heading_controller(state, jnp.arctan2(action[1], action[0]), track, params)
+
+
+def heading_controller(state: State, theta, track: Track, params: SimParams):
+    """:func:`controller` for a desired heading given as an angle ``theta`` (rad)."""
+    err = _trig.wrap(theta - state.psi)
     ff = curvature(track, state.s) * params.speed
     return jnp.clip(ff + params.heading_gain * err, -params.max_omega, params.max_omega)
 
@@ -260,15 +265,16 @@ def integrate(
     h, v = params.dt, params.speed
     small = jnp.abs(omega) < 1e-9
     w = jnp.where(small, 1.0, omega)
-    dx = jnp.where(small, v * h * jnp.cos(th), v / w * (jnp.sin(th + w * h) - jnp.sin(th)))
-    dy = jnp.where(small, v * h * jnp.sin(th), -v / w * (jnp.cos(th + w * h) - jnp.cos(th)))
-    s, d, psi = project(track, x + dx, y + dy, th + omega * h)
+    dx = jnp.where(small, v * h * _trig.cos(th), v / w * (_trig.sin(th + w * h) - _trig.sin(th)))
+    dy = jnp.where(small, v * h * _trig.sin(th), -v / w * (_trig.cos(th + w * h) - _trig.cos(th)))
+    s, d, psi = project(track, x + dx, y + dy, th + omega * h, near=state.s)
     return jnp.stack([s, d, psi])
 
 
-def move_pose(state: State, action, track: Track, params: SimParams):
-    """The pose after one control period, flags unchanged (no checks yet)."""
-    y = integrate(state, controller(state, action, track, params), track, params)
+def move_pose(state: State, theta, track: Track, params: SimParams):
+    """The pose after one control period towards heading ``theta`` (rad), flags
+    unchanged (no checks yet)."""
+    y = integrate(state, heading_controller(state, theta, track, params), track, params)
     return State(y[0], y[1], y[2], state.done, state.collided, state.off_road)
 
 
@@ -291,5 +297,5 @@ def step(
 
     A finished episode (``state.done``) stays where it is.
     """
-    moved = move_pose(state, action, track, params)
+    moved = move_pose(state, jnp.arctan2(action[1], action[0]), track, params)
     return finish_step(state, moved, collides(moved, scenario, params), track)

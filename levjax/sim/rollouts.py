@@ -13,6 +13,7 @@ import numpy as np
 from jax import lax
 
 from levjax._sharding import shard_map
+from levjax.sim import _trig
 from levjax.sim._stations import collides_near, features_near, lane_stations, near_cars, seek_cars
 from levjax.sim.env import (
     DEFAULT_PARAMS,
@@ -139,15 +140,14 @@ def rollout(
         else:
             act = policy_fn(policy_params, feat)
         act = jnp.asarray(act, dtype)
-        theta = jnp.arctan2(act[1], act[0])
+        theta = jnp.arctan2(act[1], act[0])  # XLA's: see levjax.sim._trig
         if key is None:
             noise = jnp.zeros((), dtype)
         else:
             fresh = exec_noise * jax.random.normal(k, (), dtype)
             noise = rho * prev + jnp.sqrt(1.0 - rho**2) * fresh
         applied = jnp.where(clear_road(state, near), noise, 0.0)
-        executed = jnp.stack([jnp.cos(theta + applied), jnp.sin(theta + applied)])
-        moved = move_pose(state, executed, track, params)
+        moved = move_pose(state, _trig.heading_angle(theta + applied), track, params)
         moved_near = seek_cars(stations, near, moved.s)
         new = finish_step(state, moved, collides_near(moved, moved_near, params), track)
         new_near = jax.tree_util.tree_map(

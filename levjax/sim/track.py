@@ -19,6 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from levjax.sim import _trig
+
 if TYPE_CHECKING:
     from jax import Array
     from jax.typing import ArrayLike
@@ -87,8 +89,8 @@ def _arc(delta, kappa):
     a = kappa * delta
     small = jnp.abs(a) < 1e-6
     a_safe = jnp.where(small, 1.0, a)
-    s_fac = jnp.where(small, 1.0 - a * a / 6.0, jnp.sin(a_safe) / a_safe)
-    c_fac = jnp.where(small, a / 2.0, (1.0 - jnp.cos(a_safe)) / a_safe)
+    s_fac = jnp.where(small, 1.0 - a * a / 6.0, _trig.sin(a_safe) / a_safe)
+    c_fac = jnp.where(small, a / 2.0, (1.0 - _trig.cos(a_safe)) / a_safe)
     return delta * s_fac, delta * c_fac
 
 
@@ -210,12 +212,12 @@ def centreline(track: Track, s: ArrayLike) -> tuple[Array, Array, Array]:
     track = _device(track)
     s = jnp.asarray(s)
     i = _segment(track, s)
-    delta = s - track.seg_start[i]
-    k = track.seg_kappa[i]
-    th0 = track.seg_theta[i]
+    start, k, th0 = track.seg_start[i], track.seg_kappa[i], track.seg_theta[i]
+    x0, y0 = track.seg_x[i], track.seg_y[i]
+    delta = s - start
     ds, dc = _arc(delta, k)
-    x = track.seg_x[i] + jnp.cos(th0) * ds - jnp.sin(th0) * dc
-    y = track.seg_y[i] + jnp.sin(th0) * ds + jnp.cos(th0) * dc
+    x = x0 + _trig.cos(th0) * ds - _trig.sin(th0) * dc
+    y = y0 + _trig.sin(th0) * ds + _trig.cos(th0) * dc
     return x, y, th0 + k * delta
 
 
@@ -224,7 +226,7 @@ def to_cartesian(
 ) -> tuple[Array, Array, Array]:
     """Map Frenet ``(s, d, ψ)`` to Cartesian ``(x, y, heading)``."""
     x, y, th = centreline(track, s)
-    return x - d * jnp.sin(th), y + d * jnp.cos(th), th + psi
+    return x - d * _trig.sin(th), y + d * _trig.cos(th), th + psi
 
 
 def lane_centre(lane: ArrayLike) -> Array:
@@ -249,23 +251,48 @@ def lane_of(d: ArrayLike) -> Array:
 
 
 def _wrap(a):
-    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
+    return _trig.wrap(a)
 
 
 def project(
-    track: Track, x: ArrayLike, y: ArrayLike, heading: ArrayLike
+    track: Track,
+    x: ArrayLike,
+    y: ArrayLike,
+    heading: ArrayLike,
+    *,
+    near: ArrayLike | None = None,
 ) -> tuple[Array, Array, Array]:
     """Inverse of :func:`to_cartesian`: the Frenet pose ``(s, d, ψ)`` of a Cartesian pose.
 
     Closed form on every segment (a line or an arc); the segment whose arc-length
     parameter falls inside it and that is nearest wins (the first and last segments
     extend beyond the track's ends). Scalar inputs.
+
+    ``near``: an arc length close to the pose's own (a rollout passes the previous step's
+    ``s``): only the segment holding it and its neighbour across the nearer of its ends
+    are tried, 2 closed forms instead of one per segment. The same result whenever the
+    pose lies within half a segment's length of ``near`` (every segment is at least 100 m
+    long; the ego moves 2 m a step); tests/test_sim.py checks it against the search over
+    every segment.
     """
     track = _device(track)
-    x0, y0, th0, k = track.seg_x, track.seg_y, track.seg_theta, track.seg_kappa
-    seg_len = jnp.diff(jnp.concatenate([track.seg_start, track.length[None]]))
+    S = track.seg_start.shape[0]
+    real = jnp.isfinite(track.seg_start)  # False on the padding of padded()
+    num_real = jnp.sum(real)
+    ends = jnp.concatenate([track.seg_start, track.length[None]])
+    fields = jnp.stack(
+        [track.seg_x, track.seg_y, track.seg_theta, track.seg_kappa, ends[1:] - ends[:-1]], 1
+    )
+    if near is None or S <= 2:
+        cand = jnp.arange(S)
+    else:  # near's segment, and its neighbour across the nearer of its two ends
+        near = jnp.asarray(near)
+        i = _segment(track, near)
+        j = jnp.where(near - ends[i] < ends[i + 1] - near, i - 1, i + 1)
+        cand = jnp.clip(jnp.stack([i, j]), 0, num_real - 1)
+    x0, y0, th0, k, seg_len = jnp.moveaxis(fields[cand], -1, 0)  # one gather
     px, py = x - x0, y - y0
-    tx, ty = jnp.cos(th0), jnp.sin(th0)
+    tx, ty = _trig.cos(th0), _trig.sin(th0)
     # straight segments
     u_line = px * tx + py * ty
     d_line = -px * ty + py * tx
@@ -275,18 +302,15 @@ def project(
     cx, cy = -ty / k_safe, tx / k_safe  # centre relative to p0
     qx, qy = px - cx, py - cy
     sg = jnp.sign(k_safe)
-    phi = jnp.arctan2(qx * sg, -qy * sg)
+    phi = _trig.arctan2(qx * sg, -qy * sg)
     u_arc = _wrap(phi - th0) / k_safe
-    d_arc = sg * (1.0 / jnp.abs(k_safe) - jnp.hypot(qx, qy))
+    d_arc = sg * (1.0 / jnp.abs(k_safe) - _trig.hypot(qx, qy))
     u = jnp.where(curved_, u_arc, u_line)
     d = jnp.where(curved_, d_arc, d_line)
-    S = seg_len.shape[0]
-    real = jnp.isfinite(track.seg_start)  # False on the padding of padded()
-    last = jnp.arange(S) == jnp.sum(real) - 1
-    lo = jnp.where(jnp.arange(S) == 0, -jnp.inf, jnp.where(real, -1e-6, jnp.inf))
-    hi = jnp.where(last, jnp.inf, seg_len + 1e-6)
+    lo = jnp.where(cand == 0, -jnp.inf, jnp.where(real[cand], -1e-6, jnp.inf))
+    hi = jnp.where(cand == num_real - 1, jnp.inf, seg_len + 1e-6)
     inside = (u >= lo) & (u <= hi)
     best = jnp.argmin(jnp.where(inside, jnp.abs(d), jnp.inf))
-    s = track.seg_start[best] + u[best]
+    s = track.seg_start[cand[best]] + u[best]
     psi = _wrap(heading - (th0[best] + k[best] * u[best]))
     return s, d[best], psi
