@@ -170,9 +170,12 @@ def main(argv=None):
     if args.large:
         sizes.append(20_000)
     f = jax.jit(lml_from_gram)
-    tiny = tinygp_lml_fn()
     full_rows, gram_rows = [], []
     for n in sizes:
+        # a fresh tinygp program per size: tinygp's Subspace keeps its axes (an array) as
+        # static metadata, and retracing for a new size compares it with the cached one,
+        # which raises (seen at n = 8,000 with tinygp 0.3.1, equinox 0.13.8)
+        tiny = tinygp_lml_fn()
         params, x, y, gamma, k = problem(n)
         y = jnp.asarray(y)
         big = n > 8000

@@ -9,7 +9,8 @@ device and once spread over one CPU device per core (``make_batched_rollout(devi
 the script asks XLA for ``os.cpu_count()`` host devices before JAX starts). The baseline is
 the same simulator on the straight track written as a plain NumPy loop over rollouts
 and time steps (vectorised over cars only), timed on a few rollouts and scaled; its
-trajectories are checked against the JAX ones. Compile time is printed apart.
+trajectories are checked against the JAX ones. Run times are the best of 3; compile time
+is printed apart.
 """
 
 from __future__ import annotations
@@ -125,9 +126,11 @@ def main(argv=None):
             t0 = time.perf_counter()
             jax.block_until_ready(run(dp1, sc, track))
             first = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            tr = jax.block_until_ready(run(dp1, sc, track))
-            dt = time.perf_counter() - t0
+            dt = float("inf")
+            for _ in range(3):  # best of 3: the machine's speed drifts between runs
+                t0 = time.perf_counter()
+                tr = jax.block_until_ready(run(dp1, sc, track))
+                dt = min(dt, time.perf_counter() - t0)
             rate = B * T / dt
             note = ""
             if ndev == 1:
