@@ -22,7 +22,7 @@ import numpy as np
 
 from levjax import data, recipes, sim
 from levjax.experiment.figures import leverage_histogram
-from levjax.experiment.stages import leverage_summary
+from levjax.experiment.metrics import leverage_summary
 
 
 def drowsy_policy(params, features, key=None, step=None):

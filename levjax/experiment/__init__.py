@@ -2,11 +2,12 @@
 
 Modules: :mod:`~levjax.experiment.config` (:class:`Config`, :data:`SCALES`),
 :mod:`~levjax.experiment.stages` (one function per stage), :mod:`~levjax.experiment.keys`
-(what each stage reads and its cache key), :mod:`~levjax.experiment.cache`,
+(what each stage reads and its cache key), :mod:`~levjax.experiment.metrics`,
+:mod:`~levjax.experiment.cache`,
 :mod:`~levjax.experiment.pipeline` (:func:`run`, :func:`run_seeds`),
 :mod:`~levjax.experiment.report` (markdown), :mod:`~levjax.experiment.tables` (the
 studies' and README's tables), :mod:`~levjax.experiment.studies`
-(contamination sweeps and learning curves built from the stages),
+(contamination sweeps), :mod:`~levjax.experiment.curves` (learning curves),
 :mod:`~levjax.experiment.figures` (PNG; reads only a results dict, so it imports no
 learner), :mod:`~levjax.experiment.flow` (Fig. 4 data).
 Names are imported from their submodule on first use, so ``import levjax.experiment.figures``
@@ -76,7 +77,7 @@ _EXPORTS = {
     "evaluation_key": "keys",
     "policy_card": "stages",
     "leverage_stage": "stages",
-    "leverage_summary": "stages",
+    "leverage_summary": "metrics",
     "make_tracks": "stages",
     "train_policy": "stages",
     "flow_fields": "flow",
@@ -96,14 +97,14 @@ _EXPORTS = {
     "render_sweep": "tables",
     "run_sweep": "studies",
     "sweep_config": "studies",
-    "CURVE_POLICIES": "studies",
-    "CURVE_SIZES": "studies",
-    "EXACT_GP_MAX_POINTS": "studies",
-    "curve_config": "studies",
+    "CURVE_POLICIES": "curves",
+    "CURVE_SIZES": "curves",
+    "EXACT_GP_MAX_POINTS": "curves",
+    "curve_config": "curves",
     "curve_figure": "figures",
     "render_curve": "tables",
     "headline_tables": "tables",
-    "run_curve": "studies",
+    "run_curve": "curves",
 }
 
 __all__ = sorted(_EXPORTS)

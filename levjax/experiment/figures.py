@@ -277,7 +277,7 @@ def _band(ax, shares, per, colour, label):
 
 
 def curve_figure(result: dict, out: str | Path) -> list[str]:
-    """``curve.png`` of a :func:`~levjax.experiment.studies.run_curve` dict: per feature
+    """``curve.png`` of a :func:`~levjax.experiment.curves.run_curve` dict: per feature
     set the max collision ratio and the lane deviation against the training-set size (log
     axis), one line per learner (the seed mean), the seeds' range shaded. Returns the
     file names (empty without matplotlib)."""

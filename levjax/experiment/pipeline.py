@@ -19,6 +19,7 @@ from levjax.experiment.cache import Cache, check_output_dir
 from levjax.experiment.config import Config
 from levjax.experiment.flow import flow_fields
 from levjax.experiment.keys import eval_key, num_inits
+from levjax.experiment.metrics import leverage_summary
 from levjax.experiment.names import check_policies
 from levjax.experiment.report import (
     auc,
@@ -33,7 +34,6 @@ from levjax.experiment.stages import (
     first_member,
     ileed_expertise,
     leverage_stage,
-    leverage_summary,
     make_tracks,
     policy_card,
     train_policy,

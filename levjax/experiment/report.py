@@ -4,7 +4,7 @@ read only result dicts."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -142,15 +142,7 @@ def render_seed_summary(summary: dict) -> str:
         lines += [md_table(headers, rows), ""]
     counts = " ".join(str(c) for c in cfg["car_counts"])
     lines += ["## Collision ratio and lane deviation", "", f"Per number of cars ({counts}).", ""]
-    rows = []
-    for kind, per_policy in summary["scores"].items():
-        for t_name in TRACKS:
-            for name, sc in per_policy.items():
-                s = sc[t_name]
-                rows.append(
-                    [kind, t_name, LABELS[name], cell(s["collision_ratio"]),
-                     cell(s["lane_deviation"])]
-                )  # fmt: skip
+    rows = summary_rows(summary, cell)
     lines += [
         md_table(["features", "track", "policy", "collision ratio", "lane deviation (m)"], rows),
         "",
@@ -166,23 +158,20 @@ def params_dict(p: GPParams) -> dict:
     }
 
 
-def summary_rows(results: dict) -> list[list[str]]:
-    """One row per (kind, track, policy): collision ratio and lane deviation per car count."""
-    rows = []
-    for kind, per_policy in results["scores"].items():
-        for t_name in TRACKS:
-            for name, sc in per_policy.items():
-                s = sc[t_name]
-                rows.append(
-                    [
-                        kind,
-                        t_name,
-                        LABELS[name],
-                        " ".join(f"{v:.2f}" for v in s["collision_ratio"]),
-                        " ".join(f"{v:.2f}" for v in s["lane_deviation"]),
-                    ]
-                )
-    return rows
+def _per_car_count(values) -> str:
+    return " ".join(f"{v:.2f}" for v in values)
+
+
+def summary_rows(results: dict, cell: Callable[[Any], str] = _per_car_count) -> list[list[str]]:
+    """One row per (kind, track, policy): ``cell`` of its collision ratio and of its lane
+    deviation (default: the values per car count, as a run's results hold them)."""
+    return [
+        [kind, t_name, LABELS[name], cell(sc[t_name]["collision_ratio"]),
+         cell(sc[t_name]["lane_deviation"])]
+        for kind, per_policy in results["scores"].items()
+        for t_name in TRACKS
+        for name, sc in per_policy.items()
+    ]  # fmt: skip
 
 
 def md_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from levjax.sim import _trig
+import levjax.sim._trig as _trig
 from levjax.sim.track import NUM_LANES, lane_centre, lane_of
 
 if TYPE_CHECKING:

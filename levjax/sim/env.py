@@ -32,7 +32,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from levjax.sim import _trig
+import levjax.sim._trig as _trig
 from levjax.sim._stations import half_extents
 from levjax.sim.track import (
     LANE_WIDTH,

@@ -12,8 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+import levjax.sim._trig as _trig
 from levjax._sharding import shard_map
-from levjax.sim import _trig
 from levjax.sim._stations import collides_near, features_near, lane_stations, near_cars, seek_cars
 from levjax.sim.env import (
     DEFAULT_PARAMS,

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from levjax.sim import _trig
+import levjax.sim._trig as _trig
 
 if TYPE_CHECKING:
     from jax import Array
