@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
@@ -244,7 +244,9 @@ def run_sweep(
     return write_study(out, "sweep", result, render_sweep, "sweep_figures" if plots else None)
 
 
-def write_study(out, name: str, result: dict, render, figure: str | None) -> dict:
+def write_study(
+    out: Path, name: str, result: dict, render: Callable[[dict], str], figure: str | None
+) -> dict:
     """``out/<name>.json``, ``out/<name>.md`` (``render(result)``) and, unless ``figure``
     is None, the figures of :mod:`~levjax.experiment.figures` function ``figure``;
     returns ``result`` with the figure names under ``"figures"``."""
