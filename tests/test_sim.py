@@ -669,7 +669,7 @@ def test_float32_trigonometry_is_within_a_few_ulps_and_float64_is_xlas():
     x32 = x.astype(np.float32)
     ref = x32.astype(np.float64)  # the exact values at the float32 inputs
     s, c = (np.asarray(v, np.float64) for v in jax.jit(_trig.sincos)(x32))
-    assert _trig.sin(x32).dtype == jnp.float32
+    assert _trig.sincos(x32)[0].dtype == jnp.float32
     # |sin| <= 1: a float32 ulp there is 6e-8; the polynomials are good to about 1.3 ulp
     assert np.abs(s - np.sin(ref)).max() < 1.2e-7 and np.abs(c - np.cos(ref)).max() < 1.2e-7
     y32 = (rng.normal(size=100_000) * rng.choice([1e-3, 1.0, 1e3], 100_000)).astype(np.float32)
@@ -685,7 +685,7 @@ def test_float32_trigonometry_is_within_a_few_ulps_and_float64_is_xlas():
     assert np.all(np.abs(w) <= np.pi + 2 * np.pi * 2e-7 * (1 + np.abs(ref) / (2 * np.pi)))
     # float64: XLA's functions themselves, bit for bit (the pipeline's rollouts)
     x64 = jnp.asarray(x[:1000])
-    assert np.array_equal(_trig.sin(x64), jnp.sin(x64))
+    assert np.array_equal(_trig.sincos(x64)[0], jnp.sin(x64))
     assert np.array_equal(_trig.arctan2(x64, x64[::-1]), jnp.arctan2(x64, x64[::-1]))
     assert np.array_equal(_trig.wrap(x64), jnp.arctan2(jnp.sin(x64), jnp.cos(x64)))
 

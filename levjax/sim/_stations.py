@@ -40,7 +40,7 @@ __all__ = [
 
 def half_extents(psi, params):
     """Half extents of the ego's rotated box along s and d."""
-    c, s = jnp.abs(_trig.cos(psi)), jnp.abs(_trig.sin(psi))
+    s, c = (jnp.abs(v) for v in _trig.sincos(psi))
     hl, hw = 0.5 * params.car_length, 0.5 * params.car_width
     return hl * c + hw * s, hl * s + hw * c
 

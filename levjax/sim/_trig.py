@@ -26,7 +26,7 @@ if TYPE_CHECKING:
     from jax import Array
     from jax.typing import ArrayLike
 
-__all__ = ["arctan2", "cos", "heading_angle", "hypot", "sin", "sincos", "wrap"]
+__all__ = ["arctan2", "heading_angle", "hypot", "sincos", "wrap"]
 
 # π/2 in three parts whose products with a small integer are exact in float32
 _PIO2 = (1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8)
@@ -56,16 +56,6 @@ def sincos(x: ArrayLike) -> tuple[Array, Array]:
     if _fast(x):
         return _sincos32(x)
     return jnp.sin(x), jnp.cos(x)
-
-
-def sin(x: ArrayLike) -> Array:
-    """``sin x``."""
-    return sincos(x)[0]
-
-
-def cos(x: ArrayLike) -> Array:
-    """``cos x``."""
-    return sincos(x)[1]
 
 
 def _atan_poly(u):

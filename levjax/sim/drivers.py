@@ -142,7 +142,8 @@ def driver_policy(
     theta = jnp.clip(
         _trig.arctan2(target - dev, params.lookahead), -params.max_angle, params.max_angle
     )
-    return jnp.stack([_trig.cos(theta), _trig.sin(theta)])
+    sin, cos = _trig.sincos(theta)
+    return jnp.stack([cos, sin])
 
 
 #: Default range (m) of the inexperienced drivers' offset to the right of the centre.

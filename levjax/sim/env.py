@@ -265,8 +265,10 @@ def integrate(
     h, v = params.dt, params.speed
     small = jnp.abs(omega) < 1e-9
     w = jnp.where(small, 1.0, omega)
-    dx = jnp.where(small, v * h * _trig.cos(th), v / w * (_trig.sin(th + w * h) - _trig.sin(th)))
-    dy = jnp.where(small, v * h * _trig.sin(th), -v / w * (_trig.cos(th + w * h) - _trig.cos(th)))
+    s0, c0 = _trig.sincos(th)
+    s1, c1 = _trig.sincos(th + w * h)
+    dx = jnp.where(small, v * h * c0, v / w * (s1 - s0))
+    dy = jnp.where(small, v * h * s0, -v / w * (c1 - c0))
     s, d, psi = project(track, x + dx, y + dy, th + omega * h, near=state.s)
     return jnp.stack([s, d, psi])
 

@@ -89,8 +89,9 @@ def _arc(delta, kappa):
     a = kappa * delta
     small = jnp.abs(a) < 1e-6
     a_safe = jnp.where(small, 1.0, a)
-    s_fac = jnp.where(small, 1.0 - a * a / 6.0, _trig.sin(a_safe) / a_safe)
-    c_fac = jnp.where(small, a / 2.0, (1.0 - _trig.cos(a_safe)) / a_safe)
+    sin, cos = _trig.sincos(a_safe)
+    s_fac = jnp.where(small, 1.0 - a * a / 6.0, sin / a_safe)
+    c_fac = jnp.where(small, a / 2.0, (1.0 - cos) / a_safe)
     return delta * s_fac, delta * c_fac
 
 
@@ -216,8 +217,9 @@ def centreline(track: Track, s: ArrayLike) -> tuple[Array, Array, Array]:
     x0, y0 = track.seg_x[i], track.seg_y[i]
     delta = s - start
     ds, dc = _arc(delta, k)
-    x = x0 + _trig.cos(th0) * ds - _trig.sin(th0) * dc
-    y = y0 + _trig.sin(th0) * ds + _trig.cos(th0) * dc
+    sin, cos = _trig.sincos(th0)
+    x = x0 + cos * ds - sin * dc
+    y = y0 + sin * ds + cos * dc
     return x, y, th0 + k * delta
 
 
@@ -226,7 +228,8 @@ def to_cartesian(
 ) -> tuple[Array, Array, Array]:
     """Map Frenet ``(s, d, ψ)`` to Cartesian ``(x, y, heading)``."""
     x, y, th = centreline(track, s)
-    return x - d * _trig.sin(th), y + d * _trig.cos(th), th + psi
+    sin, cos = _trig.sincos(th)
+    return x - d * sin, y + d * cos, th + psi
 
 
 def lane_centre(lane: ArrayLike) -> Array:
@@ -248,10 +251,6 @@ def lane_of(d: ArrayLike) -> Array:
     return jnp.clip(jnp.round(d / LANE_WIDTH + (NUM_LANES - 1) / 2), 0, NUM_LANES - 1).astype(
         jnp.int32
     )
-
-
-def _wrap(a):
-    return _trig.wrap(a)
 
 
 def project(
@@ -292,7 +291,7 @@ def project(
         cand = jnp.clip(jnp.stack([i, j]), 0, num_real - 1)
     x0, y0, th0, k, seg_len = jnp.moveaxis(fields[cand], -1, 0)  # one gather
     px, py = x - x0, y - y0
-    tx, ty = _trig.cos(th0), _trig.sin(th0)
+    ty, tx = _trig.sincos(th0)
     # straight segments
     u_line = px * tx + py * ty
     d_line = -px * ty + py * tx
@@ -303,7 +302,7 @@ def project(
     qx, qy = px - cx, py - cy
     sg = jnp.sign(k_safe)
     phi = _trig.arctan2(qx * sg, -qy * sg)
-    u_arc = _wrap(phi - th0) / k_safe
+    u_arc = _trig.wrap(phi - th0) / k_safe
     d_arc = sg * (1.0 / jnp.abs(k_safe) - _trig.hypot(qx, qy))
     u = jnp.where(curved_, u_arc, u_line)
     d = jnp.where(curved_, d_arc, d_line)
@@ -312,5 +311,5 @@ def project(
     inside = (u >= lo) & (u <= hi)
     best = jnp.argmin(jnp.where(inside, jnp.abs(d), jnp.inf))
     s = track.seg_start[cand[best]] + u[best]
-    psi = _wrap(heading - (th0[best] + k[best] * u[best]))
+    psi = _trig.wrap(heading - (th0[best] + k[best] * u[best]))
     return s, d[best], psi
