@@ -738,3 +738,32 @@ def test_readme_tables_are_generated_from_the_committed_results():
     # the blocks are really regenerated: a changed number is found
     spoilt = text.replace("<!-- table: demo -->\n", "<!-- table: demo -->\nstale\n", 1)
     assert tables.update(spoilt)[1] == ["demo"]
+
+
+def test_feature_sets_in_threads_give_the_serial_results(tmp_path):
+    """``workers``: the feature sets run one thread each (the default on 2 cores) or one
+    after the other, with the same results, assembled in ``feature_sets`` order."""
+    cfg = dataclasses.replace(
+        TINY,
+        feature_sets=("front_back", "front"),
+        policies=("knn",),
+        car_counts=(2,),
+        runs=1,
+        trajectory_cars=2,
+    )
+    opts = dict(progress=False, plots=False, save=False)
+    both = experiment.run(cfg, tmp_path / "both", workers=2, **opts)
+    serial = experiment.run(cfg, tmp_path / "serial", workers=1, **opts)
+
+    def untimed(tree):  # the wall times (train_s, eval_s, ...) aside
+        if isinstance(tree, dict):
+            return {k: untimed(v) for k, v in tree.items() if not k.endswith("_s")}
+        return tree
+
+    for field in ("collection", "leverage", "scores"):
+        assert list(both[field]) == ["front_back", "front"]
+        assert json.dumps(untimed(both[field])) == json.dumps(untimed(serial[field]))
+    assert both["cache_hits"] == serial["cache_hits"] == []
+    with pytest.raises(ValueError, match="workers must be a positive int"):
+        experiment.run(cfg, tmp_path / "bad", workers=0, **opts)
+    assert not (tmp_path / "bad").exists()  # refused before anything is written

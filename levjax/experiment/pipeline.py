@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 import platform
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -65,6 +67,7 @@ def run(
     progress: bool = True,
     plots: bool = True,
     save: bool = True,
+    workers: int | None = None,
 ) -> dict:
     """Run the pipeline for ``cfg`` into ``out``; returns the results dict.
 
@@ -77,8 +80,12 @@ def run(
         save: write the run's files (results, report, demonstrations, policies, figures);
             ``False`` writes only ``out/cache`` and returns the results (what a sweep of
             many configurations sharing one cache needs, :func:`~levjax.experiment.run_sweep`).
+        workers: feature sets run at the same time, one thread each (default: one per
+            feature set, at most the machine's cores; 1 runs them one after the other).
+            The results do not depend on it, only the wall time does.
     """
     _check_config(cfg)
+    threads = _workers(workers, len(cfg.feature_sets))
     out = check_output_dir(out)
     cache = Cache(out / "cache", enabled=not fresh)
     tracks = make_tracks(cfg.track_length)
@@ -93,31 +100,21 @@ def run(
         "policies": {},
         "timings": {},
     }
-    for features in cfg.feature_sets:
-        timings = results["timings"].setdefault(features, {})
-        t0 = time.perf_counter()
-        demos, ended, demos_key = collect_stage(cfg, features, tracks, cache, progress)
-        results["collection"][features] = ended
-        if save:
-            data.save(out / "demonstrations" / f"{features}.npz", demos)
-        timings["collect_s"] = time.perf_counter() - t0
-        lev, lev_key = leverage_stage(cfg, features, demos, demos_key, cache)
-        timings["leverage_s"] = lev["seconds"]
-        modes = np.asarray(demos.mode[:, :: cfg.per_demonstrator])
-        results["leverage"][features] = _leverage_record(cfg, lev, modes, demos.mode_names)
-        scores = results["scores"].setdefault(features, {})
-        for name in progress_bar(cfg.policies, desc=f"policies {features}", enabled=progress):
-            stage = (cfg, features, name, demos, lev, lev_key, cache, progress)
-            scores[name], path = _policy_stages(*stage, tracks, out, save)
-            if save:
-                results["policies"].setdefault(features, {})[name] = str(path.relative_to(out))
-        if "ileed" in cfg.policies:
-            e = ileed_expertise(cfg, features, demos, lev, lev_key, cache, progress)
-            record = _ileed_record(e, np.asarray(lev["gamma"]), modes, demos.mode_names)
-            results["leverage"][features]["ileed"] = record
+
+    def one(features):
+        return _feature_set(cfg, features, tracks, cache, out, progress, save)
+
+    # the feature sets are independent runs: one thread each, so that their compilations
+    # and computations share the cores (XLA releases the GIL); every part is assembled in
+    # cfg.feature_sets order, so the results do not depend on which thread ends first
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        parts = list(pool.map(one, cfg.feature_sets))
+    for features, part in zip(cfg.feature_sets, parts, strict=True):
+        for field, value in part.items():
+            results[field][features] = value
     results["flow"] = flow_fields()
     results["timings"]["total_s"] = time.perf_counter() - t_start
-    results["cache_hits"] = list(cache.hits)
+    results["cache_hits"] = sorted(cache.hits)  # sorted: the threads append in any order
     if not save:
         return results | {"figures": []}
     write_json(out / "results.json", results)
@@ -129,6 +126,40 @@ def run(
 
         results["figures"] = plots_mod.all_figures(results, out)
     return results
+
+
+def _feature_set(cfg, features, tracks, cache, out, progress, save) -> dict:
+    """Every stage of one feature set: ``{results field: this feature set's entry}``."""
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    demos, ended, demos_key = collect_stage(cfg, features, tracks, cache, progress)
+    if save:
+        data.save(out / "demonstrations" / f"{features}.npz", demos)
+    timings["collect_s"] = time.perf_counter() - t0
+    lev, lev_key = leverage_stage(cfg, features, demos, demos_key, cache)
+    timings["leverage_s"] = lev["seconds"]
+    modes = np.asarray(demos.mode[:, :: cfg.per_demonstrator])
+    record = _leverage_record(cfg, lev, modes, demos.mode_names)
+    scores, paths = {}, {}
+    for name in progress_bar(cfg.policies, desc=f"policies {features}", enabled=progress):
+        stage = (cfg, features, name, demos, lev, lev_key, cache, progress)
+        scores[name], path = _policy_stages(*stage, tracks, out, save)
+        paths[name] = str(path.relative_to(out))
+    if "ileed" in cfg.policies:
+        e = ileed_expertise(cfg, features, demos, lev, lev_key, cache, progress)
+        record["ileed"] = _ileed_record(e, np.asarray(lev["gamma"]), modes, demos.mode_names)
+    part = {"collection": ended, "leverage": record, "scores": scores, "timings": timings}
+    return part | ({"policies": paths} if save else {})
+
+
+def _workers(workers: int | None, feature_sets: int) -> int:
+    """Threads for ``feature_sets`` feature sets: ``workers``, or one per feature set up
+    to the machine's cores."""
+    if workers is None:
+        return max(1, min(feature_sets, os.cpu_count() or 1))
+    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+        raise ValueError(f"workers must be a positive int or None, got {workers!r}")
+    return workers
 
 
 def _saved(path, eval_key) -> bool:
