@@ -40,15 +40,19 @@ if XLA_CACHE.strip().lower() != "none" and importlib.util.find_spec("filelock"):
 os.environ["LEVJAX_COMPILE_CACHE"] = "none"
 # Most of the suite's time is XLA compiling small programs once each. XLA's classic CPU
 # emitters and LLVM optimisation level 1 compile them in about half the time (measured,
-# 2 cores: the float32 doctests 95 -> 64 s, the whole suite 690 -> 390 s); the code runs
-# somewhat slower (a rollout 0-15 %), which a compile-bound suite does not feel. The
+# 2 cores: the float32 doctests 95 -> 64 s, the whole suite 690 -> 390 s), and without
+# LLVM's expensive passes a little faster again (the suite 544 -> 512 s, the float32 pass
+# alone 59 -> 50 s); the code runs somewhat slower (a rollout 0-15 %), which a
+# compile-bound suite does not feel. (Level 0 is faster still, but a stacked policy's
+# members then score a few ulps away from the same policy alone.) The
 # suite checks properties with tolerances that hold under any code generation (`make
 # test-all` runs it under XLA's defaults). Set here, for the suite's processes and those
 # they start, before JAX starts its CPU backend; LEVJAX_TEST_XLA_FLAGS replaces it
 # (empty: XLA's defaults).
 TEST_XLA_FLAGS = os.environ.setdefault(
     "LEVJAX_TEST_XLA_FLAGS",
-    "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=1",
+    "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=1"
+    " --xla_llvm_disable_expensive_passes=true",
 )
 os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
 
