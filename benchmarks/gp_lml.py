@@ -70,6 +70,14 @@ def scipy_full_lml(x, y, gamma, amplitude, lengthscale, noise_var):
     return scipy_lml(k, y)
 
 
+def _space(row):
+    return row[:-1]
+
+
+def _leverage(row):
+    return row[-1]
+
+
 def tinygp_lml_fn():
     """The same LML with tinygp (None when it is not installed: ``pip install '.[bench]'``)."""
     try:
@@ -78,11 +86,13 @@ def tinygp_lml_fn():
         return None
 
     def lml(x, y, gamma, amplitude, lengthscale, noise_var):
-        d = x.shape[1]
+        # the inputs are (x, γ) rows; module-level functions pick the parts (a Subspace
+        # keeps its axes as an array in static metadata, which JAX cannot compare when
+        # tinygp's inner programs are traced again at the next size)
         kernel = (
             amplitude**2
-            * tinygp.transforms.Subspace(np.arange(d), tinygp.kernels.ExpSquared(lengthscale))
-            * tinygp.transforms.Subspace(d, tinygp.kernels.Cosine(4.0))
+            * tinygp.transforms.Transform(_space, tinygp.kernels.ExpSquared(lengthscale))
+            * tinygp.transforms.Transform(_leverage, tinygp.kernels.Cosine(4.0))
         )
         gp_ = tinygp.GaussianProcess(
             kernel, jnp.concatenate([x, gamma[:, None]], 1), diag=noise_var
@@ -170,12 +180,9 @@ def main(argv=None):
     if args.large:
         sizes.append(20_000)
     f = jax.jit(lml_from_gram)
+    tiny = tinygp_lml_fn()
     full_rows, gram_rows = [], []
     for n in sizes:
-        # a fresh tinygp program per size: tinygp's Subspace keeps its axes (an array) as
-        # static metadata, and retracing for a new size compares it with the cached one,
-        # which raises (seen at n = 8,000 with tinygp 0.3.1, equinox 0.13.8)
-        tiny = tinygp_lml_fn()
         params, x, y, gamma, k = problem(n)
         y = jnp.asarray(y)
         big = n > 8000
