@@ -78,6 +78,18 @@ def _leverage(row):
     return row[-1]
 
 
+def tinygp_kernel(tinygp, amplitude, lengthscale):
+    """The leveraged kernel in tinygp on ``(x, γ)`` rows. Module-level functions pick the
+    parts: a ``Subspace`` keeps its axes as an array in static metadata, which JAX cannot
+    compare when tinygp's inner programs are traced again at the next size (it raised at
+    n = 4,000 and 8,000 with tinygp 0.3.1, equinox 0.13.8)."""
+    return (
+        amplitude**2
+        * tinygp.transforms.Transform(_space, tinygp.kernels.ExpSquared(lengthscale))
+        * tinygp.transforms.Transform(_leverage, tinygp.kernels.Cosine(4.0))
+    )
+
+
 def tinygp_lml_fn():
     """The same LML with tinygp (None when it is not installed: ``pip install '.[bench]'``)."""
     try:
@@ -86,14 +98,7 @@ def tinygp_lml_fn():
         return None
 
     def lml(x, y, gamma, amplitude, lengthscale, noise_var):
-        # the inputs are (x, γ) rows; module-level functions pick the parts (a Subspace
-        # keeps its axes as an array in static metadata, which JAX cannot compare when
-        # tinygp's inner programs are traced again at the next size)
-        kernel = (
-            amplitude**2
-            * tinygp.transforms.Transform(_space, tinygp.kernels.ExpSquared(lengthscale))
-            * tinygp.transforms.Transform(_leverage, tinygp.kernels.Cosine(4.0))
-        )
+        kernel = tinygp_kernel(tinygp, amplitude, lengthscale)
         gp_ = tinygp.GaussianProcess(
             kernel, jnp.concatenate([x, gamma[:, None]], 1), diag=noise_var
         )
