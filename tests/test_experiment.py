@@ -764,6 +764,9 @@ def test_feature_sets_in_threads_give_the_serial_results(tmp_path):
         assert list(both[field]) == ["front_back", "front"]
         assert json.dumps(untimed(both[field])) == json.dumps(untimed(serial[field]))
     assert both["cache_hits"] == serial["cache_hits"] == []
+    assert (both["timings"]["workers"], serial["timings"]["workers"]) == (2, 1)
+    assert "ran 2 at a time" in experiment.render_report(both)  # the rows overlap
+    assert "at a time" not in experiment.render_report(serial)
     with pytest.raises(ValueError, match="workers must be a positive int"):
         experiment.run(cfg, tmp_path / "bad", workers=0, **opts)
     assert not (tmp_path / "bad").exists()  # refused before anything is written

@@ -114,6 +114,7 @@ def run(
             results[field][features] = value
     results["flow"] = flow_fields()
     results["timings"]["total_s"] = time.perf_counter() - t_start
+    results["timings"]["workers"] = min(threads, len(cfg.feature_sets))
     results["cache_hits"] = sorted(cache.hits)  # sorted: the threads append in any order
     if not save:
         return results | {"figures": []}

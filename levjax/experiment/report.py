@@ -349,7 +349,11 @@ def render_report(results: dict) -> str:
                 [kind, f"{LABELS[name]} train / eval", f"{sc['train_s']:.1f} / {sc['eval_s']:.1f}"]
             )
     lines += [md_table(["features", "stage", "seconds"], rows), ""]
-    lines += [f"Total: {results['timings']['total_s']:.1f} s (cached stages count 0).", ""]
+    total = f"Total: {results['timings']['total_s']:.1f} s (cached stages count 0"
+    threads = results["timings"].get("workers", 1)  # older results: one at a time
+    if threads > 1:
+        total += f"; the feature sets ran {threads} at a time, so their rows overlap"
+    lines += [total + ").", ""]
     return "\n".join(lines)
 
 
