@@ -159,3 +159,17 @@ def test_the_pipeline_refuses_to_run_in_float32(tmp_path):
     with pytest.raises(ValueError, match="jax_enable_x64"):
         experiment.run(experiment.config_for("demo"), tmp_path)
     assert not any(tmp_path.iterdir())
+
+
+@in_float32
+def test_pipeline_threads_compute_in_the_callers_float64():
+    """The pipeline needs float64; a caller may give it by a thread-local
+    ``with jax.enable_x64(True)`` block, which the feature sets' threads must keep."""
+    from levjax.experiment import pipeline
+
+    def dtype(_):
+        return str(jnp.asarray(1.0).dtype)
+
+    with jax.enable_x64(True):
+        assert pipeline._in_threads(dtype, ["front", "front_back"], 2) == ["float64"] * 2
+    assert pipeline._in_threads(dtype, ["front", "front_back"], 2) == ["float32"] * 2

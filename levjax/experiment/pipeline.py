@@ -82,7 +82,9 @@ def run(
             many configurations sharing one cache needs, :func:`~levjax.experiment.run_sweep`).
         workers: feature sets run at the same time, one thread each (default: one per
             feature set, at most the machine's cores; 1 runs them one after the other).
-            The results do not depend on it, only the wall time does.
+            The results do not depend on it, only the wall time does. The threads run
+            with the caller's float64 setting; other thread-local JAX settings (e.g. a
+            ``jax.default_device`` block) do not reach them: use 1 for those.
     """
     _check_config(cfg)
     threads = _workers(workers, len(cfg.feature_sets))
@@ -107,8 +109,7 @@ def run(
     # the feature sets are independent runs: one thread each, so that their compilations
     # and computations share the cores (XLA releases the GIL); every part is assembled in
     # cfg.feature_sets order, so the results do not depend on which thread ends first
-    with ThreadPoolExecutor(max_workers=threads) as pool:
-        parts = list(pool.map(one, cfg.feature_sets))
+    parts = _in_threads(one, cfg.feature_sets, threads)
     for features, part in zip(cfg.feature_sets, parts, strict=True):
         for field, value in part.items():
             results[field][features] = value
@@ -151,6 +152,32 @@ def _feature_set(cfg, features, tracks, cache, out, progress, save) -> dict:
         record["ileed"] = _ileed_record(e, np.asarray(lev["gamma"]), modes, demos.mode_names)
     part = {"collection": ended, "leverage": record, "scores": scores, "timings": timings}
     return part | ({"policies": paths} if save else {})
+
+
+def _in_threads(fn, items, threads: int) -> list:
+    """``[fn(item) for item in items]``, ``threads`` at a time, in ``items``' order.
+
+    Each thread runs with the caller's float64 setting: a ``with jax.enable_x64(True)``
+    block is thread-local, and its threads would otherwise compute in float32."""
+    x64 = bool(jax.numpy.result_type(float) == np.float64)
+    if threads <= 1:
+        return [fn(item) for item in items]
+
+    def call(item):
+        with _enable_x64(x64):
+            return fn(item)
+
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        return list(pool.map(call, items))
+
+
+def _enable_x64(value: bool):
+    """JAX's thread-local x64 context (``jax.enable_x64``; ``jax.experimental``'s before)."""
+    if hasattr(jax, "enable_x64"):
+        return jax.enable_x64(value)
+    from jax.experimental import enable_x64  # type: ignore[attr-defined]
+
+    return enable_x64(value)
 
 
 def _workers(workers: int | None, feature_sets: int) -> int:
