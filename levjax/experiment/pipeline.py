@@ -115,7 +115,7 @@ def run(
             results[field][features] = value
     results["flow"] = flow_fields()
     results["timings"]["total_s"] = time.perf_counter() - t_start
-    results["timings"]["workers"] = min(threads, len(cfg.feature_sets))
+    results["timings"]["workers"] = threads
     results["cache_hits"] = sorted(cache.hits)  # sorted: the threads append in any order
     if not save:
         return results | {"figures": []}
@@ -159,9 +159,9 @@ def _in_threads(fn, items, threads: int) -> list:
 
     Each thread runs with the caller's float64 setting: a ``with jax.enable_x64(True)``
     block is thread-local, and its threads would otherwise compute in float32."""
-    x64 = bool(jax.numpy.result_type(float) == np.float64)
     if threads <= 1:
         return [fn(item) for item in items]
+    x64 = bool(jax.numpy.result_type(float) == np.float64)
 
     def call(item):
         with _enable_x64(x64):
@@ -181,13 +181,13 @@ def _enable_x64(value: bool):
 
 
 def _workers(workers: int | None, feature_sets: int) -> int:
-    """Threads for ``feature_sets`` feature sets: ``workers``, or one per feature set up
-    to the machine's cores."""
+    """Threads for ``feature_sets`` feature sets: ``workers`` (default: the machine's
+    cores), at most one per feature set."""
     if workers is None:
-        return max(1, min(feature_sets, os.cpu_count() or 1))
-    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+        workers = os.cpu_count() or 1
+    elif not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
         raise ValueError(f"workers must be a positive int or None, got {workers!r}")
-    return workers
+    return max(1, min(workers, feature_sets))
 
 
 def _saved(path, eval_key) -> bool:
