@@ -113,7 +113,8 @@ def evaluate(args) -> int:
         )
     except (ValueError, OSError) as err:
         return fail(str(err))
-    out = scores.as_dict() | {
+    table = scores.as_dict()
+    out = table | {
         "policy": str(args.policy),
         "learner": card.learner,
         "features": card.features,
@@ -133,17 +134,17 @@ def evaluate(args) -> int:
         "|---:|---:|---:|---:|"
     )
     for c, cr, ld, nf in zip(
-        out["num_cars"],
-        out["collision_ratio"],
-        out["lane_deviation"],
-        out["non_finite_runs"],
+        table["num_cars"],
+        table["collision_ratio"],
+        table["lane_deviation"],
+        table["non_finite_runs"],
         strict=True,
     ):
         print(f"| {c} | {cr:.2f} | {ld:.3f} | {nf} |")
-    bad = sum(out["non_finite_runs"])
+    bad = sum(table["non_finite_runs"])
     if bad:
         print(
-            f"warning: the policy output NaN or inf in {bad} of {runs * len(out['num_cars'])} "
+            f"warning: the policy output NaN or inf in {bad} of {runs * len(table['num_cars'])} "
             "runs; each counts as a collision",
             file=sys.stderr,
         )
