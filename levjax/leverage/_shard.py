@@ -44,7 +44,9 @@ def sharded_fn(devices: tuple, static: tuple):
     spec = Spec("partitions")
 
     def fn(shared, *arrays):
-        return _shard_map(partial(run, shared), mesh, spec)(*arrays)
+        shared_specs = jax.tree_util.tree_map(lambda _: Spec(), shared)
+        in_specs = (shared_specs, *(spec for _ in arrays))
+        return _shard_map(run, mesh, spec, in_specs)(shared, *arrays)
 
     return jax.jit(fn)
 
