@@ -9,7 +9,8 @@ under tracing or raises a ``ConcretizationTypeError``.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import operator
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -17,10 +18,14 @@ import numpy as np
 
 __all__ = [
     "as_array",
+    "check_count",
     "check_finite",
+    "check_key",
     "check_leverage",
     "check_positive",
+    "check_real",
     "check_same_length",
+    "check_values",
     "float_dtype",
     "is_concrete",
     "stack_size",
@@ -173,3 +178,91 @@ def training_xy(x, y, *, lead: int = 0):
     with ``vectors=True`` (a 1-d ``x`` or ``y`` is one column), without leverages."""
     x, y, _, _ = training_data(x, y, lead=lead, vectors=True)
     return x, y
+
+
+def check_count(name: str, value, minimum: int = 1) -> int:
+    """``value`` as a Python int: an integer (Python, NumPy, or a 0-d integer array) that
+    is at least ``minimum``. A bool, a float (even ``3.0``), a string or a smaller value
+    is a ``ValueError`` naming ``name``."""
+    bad = isinstance(value, (bool, np.bool_)) or np.dtype(getattr(value, "dtype", int)).kind == "b"
+    try:
+        n = None if bad else operator.index(value)
+    except TypeError:
+        n = None
+    if n is None or n < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r:.80}")
+    return n
+
+
+def _range_text(lo, hi, lo_open, hi_open) -> str:
+    parts = []
+    if lo is not None:
+        parts.append(f"{'>' if lo_open else '>='} {lo:g}")
+    if hi is not None:
+        parts.append(f"{'<' if hi_open else '<='} {hi:g}")
+    return " and ".join(parts)
+
+
+def check_values(
+    name: str, x, lo=None, hi=None, *, lo_open: bool = False, hi_open: bool = False
+) -> None:
+    """Raise unless a concrete ``x`` (a number or an array of any shape) holds real
+    numbers (not bools, strings or complex), all finite and inside the range (``lo`` /
+    ``hi``, open or closed; None: unbounded). A traced ``x`` is not checked."""
+    if not is_concrete(x):
+        return
+    want = " ".join(w for w in ("a finite number", _range_text(lo, hi, lo_open, hi_open)) if w)
+    try:
+        v = np.asarray(x)
+    except (TypeError, ValueError):
+        v = np.asarray(None, dtype=object)
+    if v.dtype.kind not in "iuf":
+        raise ValueError(f"{name} must be {want}, got {x!r:.80}")
+    v = v.astype(np.float64)
+    ok = np.isfinite(v)
+    if lo is not None:
+        ok &= (v > lo) if lo_open else (v >= lo)
+    if hi is not None:
+        ok &= (v < hi) if hi_open else (v <= hi)
+    if not np.all(ok):
+        shown = v.tolist() if v.size <= 8 else f"{v[~ok].tolist()[:4]}... among {v.size} values"
+        raise ValueError(f"{name} must be {want}, got {shown}")
+
+
+def check_real(name: str, value, lo=None, hi=None, **bounds) -> Any:
+    """:func:`check_values` for one number; ``float(value)`` (a traced one comes back as
+    it is)."""
+    if not is_concrete(value):
+        return value
+    if np.ndim(value) != 0:
+        raise ValueError(f"{name} must be a single number, got shape {np.shape(value)}")
+    check_values(name, value, lo, hi, **bounds)
+    return float(value)
+
+
+def check_key(name: str, key, *, batch: bool = False):
+    """A PRNG key (``batch=False``) or a non-empty batch of them (leading axis ``S >= 1``)
+    as a JAX array: a typed key (``jax.random.key``) or raw ``uint32`` key data
+    (``jax.random.PRNGKey``); anything else is a ``ValueError`` naming ``name``."""
+    try:
+        k = key if isinstance(key, jax.Array) else jnp.asarray(key)
+    except TypeError:
+        raise ValueError(f"{name} must be a PRNG key, got {type(key).__name__}") from None
+    typed = jnp.issubdtype(k.dtype, jax.dtypes.prng_key)
+    raw = tuple(jax.random.key_data(jax.random.key(0)).shape)
+    one = () if typed else raw
+    what = "a batch of PRNG keys" if batch else "a PRNG key"
+    ok = typed or k.dtype == jnp.uint32
+    if batch:
+        ok = ok and k.ndim == len(one) + 1 and tuple(k.shape[1:]) == one
+    else:
+        ok = ok and tuple(k.shape) == one
+    if not ok:
+        shape = "(S" + "".join(f", {d}" for d in one) + ("" if one else ",") + ")" if batch else one
+        raise ValueError(
+            f"{name} must be {what} (jax.random.PRNGKey: uint32 of shape {shape}, or "
+            f"jax.random.key), got {k.dtype} of shape {tuple(k.shape)}"
+        )
+    if batch and k.shape[0] == 0:
+        raise ValueError(f"{name} must hold at least one key, got an empty batch {k.shape}")
+    return k
