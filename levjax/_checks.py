@@ -20,12 +20,14 @@ __all__ = [
     "as_array",
     "check_count",
     "check_finite",
+    "check_float_dtype",
     "check_key",
     "check_leverage",
     "check_positive",
     "check_real",
     "check_same_length",
     "check_values",
+    "check_widths",
     "float_dtype",
     "is_concrete",
     "stack_size",
@@ -266,3 +268,27 @@ def check_key(name: str, key, *, batch: bool = False):
     if batch and k.shape[0] == 0:
         raise ValueError(f"{name} must hold at least one key, got an empty batch {k.shape}")
     return k
+
+
+def check_widths(name: str, widths) -> tuple[int, ...]:
+    """A non-empty sequence of layer widths, each an integer >= 1, as a tuple of ints."""
+    if isinstance(widths, (str, bytes)) or not hasattr(widths, "__iter__"):
+        raise ValueError(
+            f"{name} must be a non-empty sequence of positive widths, got {widths!r:.80}"
+        )
+    out = tuple(check_count(f"{name}[{i}]", w) for i, w in enumerate(widths))
+    if not out:
+        raise ValueError(f"{name} must be a non-empty sequence of positive widths, got {widths!r}")
+    return out
+
+
+def check_float_dtype(name: str, dtype, allowed=("float32", "float64")):
+    """``jnp.dtype(dtype)`` if it is one of ``allowed`` (the floating dtypes a learner
+    computes in), else a ``ValueError`` naming ``name``."""
+    try:
+        dt = jnp.dtype(dtype)
+    except TypeError:
+        raise ValueError(f"{name} must be one of {list(allowed)}, got {dtype!r:.60}") from None
+    if dt.name not in allowed:
+        raise ValueError(f"{name} must be one of {list(allowed)}, got {dt.name}")
+    return dt
