@@ -11,8 +11,11 @@ The benchmarks are scripts in the source checkout (``benchmarks/``, ``make bench
 part of the installed package, so they have no subcommand.
 
 Run ``levjax <command> --help`` for the options. Errors a user can cause (an output
-directory that cannot be written, an unknown scale, a damaged cache file) print one
-line on stderr and exit with status 2.
+directory that cannot be written, an unknown scale, a damaged cache file, a size option
+out of its range) print one line on stderr and exit with status 2, having written
+nothing. No command writes onto one of its inputs or replaces a file the user did not
+name (:mod:`levjax.cli._paths` states the rules), and every output path is checked
+before any computation.
 """
 
 from __future__ import annotations
@@ -35,8 +38,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.blas_threads < 0:
-        parser.error(f"--blas-threads must be >= 0, got {args.blas_threads}")
+    if not 0 <= args.blas_threads <= 4096:
+        parser.error(f"--blas-threads must be >= 0 and at most 4096, got {args.blas_threads}")
     from levjax import linalg
 
     _use_compile_cache(_compile_cache_dir(args.compile_cache))
@@ -67,7 +70,7 @@ def _use_compile_cache(path: Path | None) -> None:
     from levjax.experiment.cache import check_output_dir
 
     try:
-        check_output_dir(path, what="compile cache")
+        check_output_dir(path, what="compile cache", marker=False)
     except OSError as err:
         print(f"levjax: {err}; running without it", file=sys.stderr)
         return

@@ -3,16 +3,76 @@
 from __future__ import annotations
 
 import dataclasses
-import os
+import json
+import math
 import sys
 from pathlib import Path
 
-__all__ = ["evaluate", "fail", "leverages", "run_pipeline", "study", "train"]
+import numpy as np
+
+from levjax.cli._paths import (
+    check_output_file,
+    check_output_folder,
+    file_digest,
+    may_replace_histogram,
+    minari_folder,
+)
+
+__all__ = ["LIMITS", "evaluate", "fail", "leverages", "run_pipeline", "study", "train"]
+
+#: The largest value of each size option (beyond them a run would exhaust memory or
+#: never end); ``levjax <command> --help`` shows them.
+LIMITS = {
+    "--runs": 100_000,
+    "--cars": 10_000,
+    "--max-points": 10_000_000,
+    "--steps": 100_000,
+    "--grid": 1_001,
+    "--random-features": 100_000,
+    "--epochs": 100_000,
+    "--hidden": 65_536,
+    "--sizes": 1_000_000,
+    "--seeds": 1_000,
+}
+#: at most this many simulator steps (runs x car counts x steps per episode) in one
+#: ``levjax evaluate``: every step of every run is held in memory (~100 bytes each)
+MAX_RUN_STEPS = 10_000_000
+#: the exact GP of ``levjax leverages`` holds an n x n matrix per partition
+MAX_EXACT_POINTS = 20_000
+#: the random-feature model holds an n x D matrix (float64)
+MAX_FEATURE_ENTRIES = 500_000_000
+#: network sizes ``levjax train`` builds (parameters; layers)
+MAX_NETWORK_PARAMS, MAX_LAYERS = 100_000_000, 64
 
 
 def fail(msg: str) -> int:
     print(f"levjax: error: {msg}", file=sys.stderr)
     return 2
+
+
+def check_count(option: str, value: int, lo: int, hi: int | None = None) -> None:
+    """``value`` of ``option`` is an integer in ``[lo, hi]`` (``hi``: its :data:`LIMITS`)."""
+    hi = LIMITS[option] if hi is None else hi
+    ok = isinstance(value, int) and not isinstance(value, bool) and lo <= value <= hi
+    if not ok:
+        raise ValueError(f"{option} must be an integer in [{lo}, {hi}], got {value!r}")
+
+
+def check_seed(option: str, value: int) -> None:
+    """A seed ``jax.random.PRNGKey`` takes: a 64-bit integer."""
+    from levjax.policies import SEED_RANGE
+
+    if not (isinstance(value, int) and SEED_RANGE[0] <= value < SEED_RANGE[1]):
+        raise ValueError(f"{option} must be an integer in [-2**63, 2**63), got {value!r}")
+
+
+def _check_seeds(option: str, seeds) -> None:
+    if seeds is None:
+        return
+    if len(seeds) > LIMITS["--seeds"]:
+        raise ValueError(f"{option} takes at most {LIMITS['--seeds']} seeds, got {len(seeds)}")
+    for s in seeds:
+        check_seed(option, s)
 
 
 def run_pipeline(scale: str, args) -> int:
@@ -24,6 +84,9 @@ def run_pipeline(scale: str, args) -> int:
     opts = dict(fresh=args.fresh, progress=not args.no_progress, plots=not args.no_plots)
     seeds = getattr(args, "seeds", None)
     try:
+        check_seed("--seed", args.seed)
+        _check_seeds("--seeds", seeds)
+        check_output_folder(Path(args.out))
         cfg = experiment.config_for(scale, seed=args.seed)
         if args.policies:
             cfg = dataclasses.replace(cfg, policies=tuple(args.policies))
@@ -57,6 +120,10 @@ def study(args) -> int:
 
     opts = dict(seeds=args.seeds, fresh=args.fresh, progress=not args.no_progress)
     try:
+        _check_seeds("--seeds", args.seeds)
+        for n in getattr(args, "sizes", None) or ():
+            check_count("--sizes", n, 1)
+        check_output_folder(Path(args.out))
         if args.command == "sweep":
             only = {"policies": tuple(args.policies)} if args.policies else {}
             cfg = experiment.sweep_config(args.scale, **only)
@@ -87,6 +154,7 @@ def evaluate(args) -> int:
     from levjax._io import dumps_json
 
     try:
+        _evaluate_options(args)
         fn, params, card = policies.load(args.policy)
         if card.features not in sim.FEATURE_SETS:
             raise ValueError(
@@ -101,6 +169,7 @@ def evaluate(args) -> int:
             track = experiment.make_tracks(length)[args.track]
         except ValueError as err:
             raise ValueError(f"--length {length}: {err}") from None
+        _check_run_steps(args.policy, card, length, len(cars), runs)
         scores = evaluate.evaluate(
             fn,
             params,
@@ -151,19 +220,73 @@ def evaluate(args) -> int:
     return 0
 
 
+def _evaluate_options(args) -> None:
+    """``levjax evaluate``'s options, before the policy file is read."""
+    from levjax.policies import MAX_TRACK_LENGTH
+
+    if args.runs is not None:
+        check_count("--runs", args.runs, 1)
+    for c in args.cars or ():
+        check_count("--cars", c, 0)
+    if args.seed is not None:
+        check_seed("--seed", args.seed)
+    if args.length is not None and not (
+        math.isfinite(args.length) and 0 < args.length <= MAX_TRACK_LENGTH
+    ):
+        raise ValueError(
+            f"--length must be a track length in (0, {MAX_TRACK_LENGTH:.0f}] m, got {args.length}"
+        )
+
+
+def _check_run_steps(policy, card, length: float, cars: int, runs: int) -> None:
+    """The evaluation fits in memory: its card's simulator at ``length`` m takes at most
+    :data:`levjax.policies.MAX_EPISODE_STEPS` steps per episode, and all runs together
+    at most :data:`MAX_RUN_STEPS`."""
+    from levjax.policies import episode_steps
+
+    try:
+        steps = episode_steps(card.sim_params, length)
+    except ValueError as err:
+        raise ValueError(f"{policy}: its card's {err}") from None
+    total = cars * runs * steps
+    if total > MAX_RUN_STEPS:
+        raise ValueError(
+            f"{cars} car counts x {runs} runs x {steps} steps per episode = {total:,} "
+            f"simulator steps, more than the {MAX_RUN_STEPS:,} one evaluation holds in "
+            "memory; use fewer --runs or --cars, or a shorter --length"
+        )
+
+
+def _data_inputs(source: str) -> dict[str, Path | None]:
+    """The input a DATA argument reads (a file, or a Minari dataset's folder)."""
+    if source.startswith("minari:"):
+        return {"DATA": minari_folder(source[len("minari:") :])}
+    return {"DATA": Path(source)}
+
+
+def label_list(labels) -> list:
+    """A table's demonstrator labels as JSON values: ints, or strings."""
+    values = np.asarray(labels)
+    if values.dtype.kind in "iu":
+        return [int(v) for v in values.tolist()]
+    return [str(v) for v in values.tolist()]
+
+
 def leverages(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
 
     from levjax import recipes
-    from levjax._io import write_json
+    from levjax._io import dumps_json, write_json
 
     out = Path(args.out)
     png = out.with_suffix(".png")
+    files = [str(out)]
     try:
-        rf = _leverages_arguments(args, out, png)
+        D = _leverages_arguments(args, out, png)
         table = read_demonstrations(args.data, args.demonstrator)
+        rf = _leverage_model(args.data, table, D)
         est = recipes.estimate_leverages(
             table.x,
             table.y,
@@ -175,20 +298,24 @@ def leverages(args) -> int:
             grid=args.grid,
             approx=rf,
         )
-        labels = [v.item() for v in table.labels]
+        labels = label_list(table.labels)
         result = _leverages_record(args, table, est, labels, rf)
-        write_json(out, result)
-    except (ValueError, OSError, RuntimeError) as err:
-        return fail(str(err))
-    files = [str(out)]
-    if not args.no_plot:
-        from levjax.experiment.figures import leverage_histogram
+        dumps_json(result)  # a value JSON cannot hold fails here, before any file is written
+        if not args.no_plot:
+            from levjax.experiment.figures import leverage_histogram
 
-        drawn = leverage_histogram(result["leverage"], png)
-        if drawn is None:
-            print("matplotlib is not installed (pip install 'levjax[plot]'): no histogram")
-        else:
-            files.append(str(drawn))
+            drawn = leverage_histogram(result["leverage"], png)
+            if drawn is None:
+                print("matplotlib is not installed (pip install 'levjax[plot]'): no histogram")
+            else:
+                files.append(str(drawn))
+                result["histogram"] = {"file": png.name, "sha256": file_digest(png)}
+        elif png.exists() and may_replace_histogram(out, png):
+            # an earlier run's figure stays levjax's (a later run may replace it)
+            result["histogram"] = json.loads(out.read_text())["histogram"]
+        write_json(out, result)
+    except (ValueError, OSError, RuntimeError, ImportError) as err:
+        return fail(str(err))
     print("demonstrator\tleverage\tsupport")
     for label, g, sup in zip(labels, result["leverage"], result["support"], strict=True):
         print(f"{label}\t{g:+.3f}\t{sup:.2f}")
@@ -204,30 +331,57 @@ def leverages(args) -> int:
     return 0
 
 
-def _leverages_arguments(args, out: Path, png: Path):
-    """Every argument and output path of ``levjax leverages``, checked before anything
-    is computed or written; the :class:`levjax.approx.RandomFeatures` asked for, or None."""
+def _leverages_arguments(args, out: Path, png: Path) -> int:
+    """Every option and output path of ``levjax leverages``, checked before anything
+    is read, computed or written; the random features ``D`` asked for (0: none)."""
+    if out.suffix != ".json":
+        raise ValueError(f"--out must be a .json file, got {out.name!r}")
+    inputs = _data_inputs(args.data)
+    check_output_file(out, "--out", inputs)
+    if not args.no_plot:
+        what = "the histogram (--out with .png)"
+        check_output_file(png, what, inputs)
+        if not may_replace_histogram(out, png):
+            raise ValueError(
+                f"{what} {png} exists and is not the figure an earlier levjax leverages "
+                f"--out {out} wrote; move it away, choose another --out, or pass --no-plot"
+            )
+    check_count("--max-points", args.max_points, 1)
+    check_count("--steps", args.steps, 1)
+    if args.grid < 3 or args.grid % 2 == 0:
+        raise ValueError(f"--grid must be an odd number >= 3 (to hold -1, 0, +1), got {args.grid}")
+    check_count("--grid", args.grid, 3)
+    D = args.random_features
+    if D:
+        if D < 2 or D % 2:
+            raise ValueError(f"--random-features must be an even D >= 2, got {D}")
+        check_count("--random-features", D, 2)
+    return D
+
+
+def _leverage_model(source: str, table, D: int):
+    """The :class:`levjax.approx.RandomFeatures` of ``--random-features D`` (None: the
+    exact GP), once the data's size shows the model fits in memory."""
     import jax
 
     from levjax import approx
 
-    if out.suffix != ".json":
-        raise ValueError(f"--out must be a .json file, got {out.name!r}")
-    check_writable_file(out, "--out")
-    if not args.no_plot:
-        check_writable_file(png, "the histogram (--out with .png)")
-    if min(args.max_points, args.steps) < 1:
-        raise ValueError("--max-points and --steps must be >= 1")
-    if args.grid < 3 or args.grid % 2 == 0:
-        raise ValueError(f"--grid must be an odd number >= 3 (to hold -1, 0, +1), got {args.grid}")
-    rf = None
-    if args.random_features:
-        if args.random_features < 2 or args.random_features % 2:
+    n = table.x.shape[-2]
+    if not D:
+        if n > MAX_EXACT_POINTS:
             raise ValueError(
-                f"--random-features must be an even D >= 2, got {args.random_features}"
+                f"{source}: {n:,} steps in one partition; the exact GP holds an n x n "
+                f"matrix and takes at most {MAX_EXACT_POINTS:,}: use --random-features D "
+                "(e.g. 1000)"
             )
-        rf = approx.RandomFeatures(jax.random.key(0), num_features=args.random_features)
-    return rf
+        return None
+    N = table.x.size // table.x.shape[-1]
+    if N * D > MAX_FEATURE_ENTRIES:
+        raise ValueError(
+            f"--random-features {D} on {N:,} steps holds {N * D:,} features, more than "
+            f"{MAX_FEATURE_ENTRIES:,} (about 4 GB); use a smaller D"
+        )
+    return approx.RandomFeatures(jax.random.key(0), num_features=D)
 
 
 def _leverages_record(args, table, est, labels, rf) -> dict:
@@ -263,19 +417,91 @@ def read_demonstrations(source: str, demonstrator: str | None):
     from levjax import data
 
     if source.startswith("minari:"):
-        return data.from_minari(source[len("minari:") :], demonstrator=demonstrator or "episode")
+        dataset = source[len("minari:") :]
+        if not dataset.strip():
+            raise ValueError("DATA minari: needs a dataset id or folder (minari:ID-OR-FOLDER)")
+        return data.from_minari(dataset, demonstrator=demonstrator or "episode")
     if demonstrator is not None:
         raise ValueError("--demonstrator applies to minari: data only")
     return data.load_table(source)
+
+
+def read_leverages(path: Path) -> dict:
+    """The ``{demonstrator: leverage}`` of a ``--leverages`` file (the JSON ``levjax
+    leverages`` writes: lists ``demonstrator`` and ``leverage`` of equal length): ids
+    integers (an integral number like ``2.0`` is 2) or non-blank strings, each once;
+    leverages finite numbers in [-1, 1]. A ``ValueError`` naming the first problem."""
+    what = f"--leverages {path}"
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ValueError(f"{what}: no such file") from None
+    except IsADirectoryError:
+        raise ValueError(f"{what}: is a directory, not a file") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{what}: not a UTF-8 text (JSON) file") from None
+    try:
+        record = json.loads(text)
+    except (json.JSONDecodeError, RecursionError) as err:
+        raise ValueError(f"{what}: not JSON ({err})") from None
+    if not (isinstance(record, dict) and {"demonstrator", "leverage"} <= set(record)):
+        kind = sorted(record) if isinstance(record, dict) else type(record).__name__
+        raise ValueError(
+            f"{what}: a JSON object with the lists 'demonstrator' and 'leverage' expected "
+            f"(as levjax leverages writes), got {kind}"
+        )
+    ids, values = record["demonstrator"], record["leverage"]
+    if not (isinstance(ids, list) and isinstance(values, list)):
+        raise ValueError(f"{what}: 'demonstrator' and 'leverage' must be lists")
+    if len(ids) != len(values) or not ids:
+        raise ValueError(
+            f"{what}: 'demonstrator' has {len(ids)} ids and 'leverage' {len(values)} values; "
+            "one leverage per demonstrator expected"
+        )
+    out: dict = {}
+    for i, (v, g) in enumerate(zip(ids, values, strict=True)):
+        if isinstance(v, float) and math.isfinite(v) and v == int(v):
+            v = int(v)
+        if not (
+            (isinstance(v, int) and not isinstance(v, bool)) or (isinstance(v, str) and v.strip())
+        ):
+            raise ValueError(
+                f"{what}: demonstrator[{i}] must be an integer or a non-blank string, got {v!r:.40}"
+            )
+        number = isinstance(g, (int, float)) and not isinstance(g, bool)
+        if not (number and math.isfinite(g) and -1.0 <= g <= 1.0):
+            raise ValueError(
+                f"{what}: leverage[{i}] (demonstrator {v!r}) must be a finite number in "
+                f"[-1, 1], got {g!r:.40}"
+            )
+        if v in out:
+            raise ValueError(f"{what}: demonstrator {v!r} appears more than once")
+        out[v] = float(g)
+    return out
+
+
+def _leverages_for(path: Path, by_label: dict, labels: list):
+    """Each of ``labels``' leverage from a :func:`read_leverages` dict: every one present,
+    and no leverage of a demonstrator the data does not have (a file of other data)."""
+    known = set(labels)
+    missing = [v for v in labels if v not in by_label]
+    unknown = [v for v in by_label if v not in known]
+    if missing or unknown:
+        parts = []
+        if missing:
+            parts.append(f"no leverage for the data's demonstrators {missing[:5]}")
+        if unknown:
+            parts.append(f"leverages of demonstrators the data does not have {unknown[:5]}")
+        kinds = {type(v).__name__ for v in labels} | {type(v).__name__ for v in by_label}
+        hint = "; the data's ids and the file's differ in type" if len(kinds) > 1 else ""
+        raise ValueError(f"--leverages {path}: " + " and ".join(parts) + hint)
+    return np.array([by_label[v] for v in labels], np.float64)
 
 
 def train(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import json
-
-    import numpy as np
 
     from levjax import baselines, data, policies, recipes
 
@@ -283,7 +509,8 @@ def train(args) -> int:
     try:
         if out.suffix != ".npz":
             raise ValueError(f"--out must be a .npz file, got {out.name!r}")
-        check_writable_file(out, "--out")
+        lev_path = None if args.leverages is None else Path(args.leverages)
+        check_output_file(out, "--out", _data_inputs(args.data) | {"--leverages": lev_path})
         if args.learner not in baselines.LEARNERS:
             raise ValueError(
                 f"--learner {args.learner!r} is not one of {sorted(baselines.LEARNERS)}"
@@ -294,19 +521,21 @@ def train(args) -> int:
                 f"--learner {args.learner} needs {spec.requires}= (labels or ids); "
                 "use the Python API"
             )
-        if args.epochs < 1 or min(args.hidden) < 1:
-            raise ValueError("--epochs and --hidden must be >= 1")
+        check_count("--epochs", args.epochs, 1)
+        if len(args.hidden) > MAX_LAYERS:
+            raise ValueError(f"--hidden takes at most {MAX_LAYERS} widths, got {len(args.hidden)}")
+        for h in args.hidden:
+            check_count("--hidden", h, 1)
+        check_seed("--seed", args.seed)
+        by_label = None if lev_path is None else read_leverages(lev_path)
         table = read_demonstrations(args.data, args.demonstrator)
         if table.x.ndim != 2:
             raise ValueError(f"{args.data}: a partitioned file; train on a flat table")
-        labels = [v.item() for v in table.labels]
-        if args.leverages is not None:
-            lev = json.loads(Path(args.leverages).read_text())
-            by_label = dict(zip(lev["demonstrator"], lev["leverage"], strict=True))
-            missing = [v for v in labels if v not in by_label]
-            if missing:
-                raise ValueError(f"--leverages {args.leverages} has no leverage for {missing[:5]}")
-            per_demo = np.array([by_label[v] for v in labels], np.float64)
+        if spec.network:
+            _check_network_size(table.x.shape[1], args.hidden, table.y.shape[1])
+        labels = label_list(table.labels)
+        if lev_path is not None and by_label is not None:
+            per_demo = _leverages_for(lev_path, by_label, labels)
         else:
             est = recipes.estimate_leverages(table.x, table.y, table.groups)
             per_demo = np.asarray(est.gamma, np.float64).ravel()
@@ -337,13 +566,13 @@ def train(args) -> int:
     return 0
 
 
-def check_writable_file(path: Path, what: str) -> None:
-    """``path`` can be written as a file: not a folder, and its nearest existing parent is
-    a writable folder (checked without creating anything)."""
-    if path.is_dir():
-        raise ValueError(f"{what} {path} is a directory")
-    parent = path.parent
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
-    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
-        raise ValueError(f"{what} {path} cannot be written ({parent} is not a writable folder)")
+def _check_network_size(inputs: int, hidden, outputs: int) -> None:
+    """The network ``--hidden`` asks for has at most :data:`MAX_NETWORK_PARAMS`
+    parameters (two output heads counted)."""
+    widths = [inputs, *hidden, 2 * outputs]
+    size = sum((a + 1) * b for a, b in zip(widths[:-1], widths[1:], strict=True))
+    if size > MAX_NETWORK_PARAMS:
+        raise ValueError(
+            f"--hidden {' '.join(map(str, hidden))} makes a network of {size:,} parameters, "
+            f"more than {MAX_NETWORK_PARAMS:,}; use smaller widths"
+        )

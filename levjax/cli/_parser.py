@@ -7,9 +7,18 @@ import argparse
 __all__ = ["build_parser"]
 
 
+class Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose errors (an unknown option, a value that is not an
+    integer) are one line on stderr and exit status 2, like every other error of the
+    command; the commands check the values' ranges themselves."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The parser of every ``levjax`` command."""
-    ap = argparse.ArgumentParser(
+    ap = Parser(
         prog="levjax",
         description="Robust learning from demonstrations of mixed quality (leveraged GPs and "
         "DNNs, IROS 2017): run the paper's driving experiments.",
@@ -42,7 +51,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _output_options(p, default_out) -> None:
     """Where a pipeline command writes and what it shows (every pipeline and study command)."""
-    p.add_argument("--out", default=default_out, help=f"output directory (default: {default_out})")
+    p.add_argument(
+        "--out",
+        default=default_out,
+        help=f"output directory (default: {default_out}); it must be new, empty, or one "
+        "levjax wrote before (it holds the marker file .levjax-output), so that no file "
+        "levjax did not write is replaced",
+    )
     p.add_argument(
         "--fresh", action="store_true", help="ignore cached stages and recompute everything"
     )
@@ -53,7 +68,9 @@ def _output_options(p, default_out) -> None:
 def _run_options(p, default_out) -> None:
     """The options of ``demo`` and ``reproduce``."""
     _output_options(p, default_out)
-    p.add_argument("--seed", type=int, default=0, help="master PRNG seed (default: 0)")
+    p.add_argument(
+        "--seed", type=int, default=0, help="master PRNG seed, in [-2**63, 2**63) (default: 0)"
+    )
     p.add_argument(
         "--policies",
         nargs="+",
@@ -66,7 +83,13 @@ def _run_options(p, default_out) -> None:
 
 def _study_options(p, default_out) -> None:
     """The options of ``sweep`` and ``curve``."""
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds (default: 0 1 2)")
+    p.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=[0, 1, 2],
+        help="distinct seeds in [-2**63, 2**63), at most 1000 (default: 0 1 2)",
+    )
     _output_options(p, default_out)
 
 
@@ -92,8 +115,8 @@ def _pipeline_commands(sub) -> None:
         "--seeds",
         type=int,
         nargs="+",
-        help="run these seeds (each into OUT/seed-N) and write OUT/summary.{json,md} with "
-        "the mean and spread; replaces --seed",
+        help="run these seeds (distinct, in [-2**63, 2**63), at most 1000; each into "
+        "OUT/seed-N) and write OUT/summary.{json,md} with the mean and spread; replaces --seed",
     )
     _run_options(rep, "out/paper")
 
@@ -142,7 +165,8 @@ def _study_commands(sub) -> None:
         type=int,
         nargs="+",
         default=None,
-        help="training-set sizes, multiples of 1,000 (default: 1000 2000 4000 8000 20000 50000)",
+        help="training-set sizes, multiples of 1,000 up to 1,000,000 (default: 1000 2000 4000 "
+        "8000 20000 50000)",
     )
     _study_options(cu, "out/curve")
 
@@ -166,10 +190,25 @@ def _evaluate_command(sub) -> None:
         help="car counts (default: the pipeline's, from the policy's card, else 5 10 ... 30); "
         "at most 2 per 55 m row: 34 on the 1,000 m track",
     )
-    ev.add_argument("--runs", type=int, default=None, help="scenarios per car count")
-    ev.add_argument("--seed", type=int, default=None, help="scenario seed (default: the card's)")
     ev.add_argument(
-        "--length", type=float, default=None, help="track length in m (default: the card's)"
+        "--runs",
+        type=int,
+        default=None,
+        help="scenarios per car count, 1 to 100,000 (default: the card's, else 30); car "
+        "counts x runs x steps per episode may not exceed 10,000,000",
+    )
+    ev.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="scenario seed in [-2**63, 2**63) (default: the card's)",
+    )
+    ev.add_argument(
+        "--length",
+        type=float,
+        default=None,
+        help="track length in m, up to 100,000 (default: the card's); the card's simulator "
+        "may take at most 100,000 steps (length / (speed x dt)) per episode",
     )
     ev.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
@@ -181,7 +220,10 @@ def _leverages_command(sub) -> None:
         description="DATA is a .npz with arrays x (n, d), y (n, p) and demonstrator (n,), "
         "or a .csv with a 'demonstrator' column, inputs x0, x1, ... and outputs y0, y1, "
         "... . Writes --out as JSON (demonstrator, leverage, hyperparameters, rule) and a "
-        "histogram PNG beside it (if matplotlib is installed).",
+        "histogram PNG beside it (if matplotlib is installed): OUT.png, replaced only when "
+        "an earlier run with the same --out wrote it (the JSON records it). --out may not "
+        "be DATA (nor a link to it, nor inside a Minari dataset folder). The exact GP "
+        "takes at most 20,000 steps per partition (beyond: --random-features).",
     )
     lv.add_argument(
         "data",
@@ -190,16 +232,20 @@ def _leverages_command(sub) -> None:
     )
     lv.add_argument("--out", required=True, help="the JSON file to write")
     lv.add_argument("--rule", choices=("cv", "fit"), default="cv", help="hyperparameter rule")
-    lv.add_argument("--max-points", type=int, default=1000, help="points for the rule")
-    lv.add_argument("--steps", type=int, default=200, help="likelihood-fit steps")
-    lv.add_argument("--grid", type=int, default=21, help="leverage grid size")
+    lv.add_argument(
+        "--max-points", type=int, default=1000, help="points for the rule (1 to 10,000,000)"
+    )
+    lv.add_argument("--steps", type=int, default=200, help="likelihood-fit steps (1 to 100,000)")
+    lv.add_argument(
+        "--grid", type=int, default=21, help="leverage grid size (odd, 3 to 1,001; default 21)"
+    )
     lv.add_argument(
         "--random-features",
         type=int,
         default=0,
         metavar="D",
         help="estimate every demonstrator (all partitions) in one random-feature model with "
-        "D features (levjax.approx) instead of the exact GP per partition",
+        "D features (levjax.approx; even, 2 to 100,000) instead of the exact GP per partition",
     )
     lv.add_argument("--no-plot", action="store_true", help="skip the histogram")
     _demonstrator_option(lv)
@@ -212,7 +258,10 @@ def _train_command(sub) -> None:
         description="Estimate every demonstrator's leverage of DATA (as levjax leverages "
         "does, or read them from --leverages), train --learner on all of it and save the "
         "policy as a .npz with its card (the data source, e.g. the Minari dataset and its "
-        "spaces, and every demonstrator's leverage); levjax.policies.load reads it.",
+        "spaces, and every demonstrator's leverage); levjax.policies.load reads it. "
+        "--out may not be DATA or --leverages (nor a link to either). A --leverages file "
+        "must give every demonstrator of DATA exactly one finite leverage in [-1, 1] and "
+        "no demonstrator DATA does not have; with it nothing is estimated.",
     )
     tr.add_argument("data", help="as for levjax leverages (.npz, .csv or minari:ID-OR-FOLDER)")
     tr.add_argument("--out", required=True, help="the policy file to write (.npz)")
@@ -225,10 +274,17 @@ def _train_command(sub) -> None:
         "--leverages", default=None, metavar="LEV.json", help="leverages from levjax leverages"
     )
     tr.add_argument(
-        "--hidden", type=int, nargs="+", default=[128, 128], help="network widths (128 128)"
+        "--hidden",
+        type=int,
+        nargs="+",
+        default=[128, 128],
+        help="network widths, 1 to 65,536 each, at most 64 layers and 100,000,000 "
+        "parameters (128 128)",
     )
-    tr.add_argument("--epochs", type=int, default=200, help="network epochs (200)")
-    tr.add_argument("--seed", type=int, default=0, help="initialisation seed (0)")
+    tr.add_argument("--epochs", type=int, default=200, help="network epochs, 1 to 100,000 (200)")
+    tr.add_argument(
+        "--seed", type=int, default=0, help="initialisation seed in [-2**63, 2**63) (0)"
+    )
     _demonstrator_option(tr)
 
 

@@ -117,17 +117,30 @@ def _read_npz(path: Path, what: str) -> dict:
         raise ValueError(f"{path}: not {what} (.npz archive; this is {kind})") from None
 
 
-def _columns(names, prefix):
-    cols = sorted(
-        (n for n in names if n.startswith(prefix) and n[len(prefix) :].isdigit()),
-        key=lambda n: int(n[len(prefix) :]),
-    )
+def _columns(path, names, prefix, what):
+    """The columns ``prefix0, prefix1, ...`` of a CSV header, in order: at least one,
+    numbered from 0 without gaps, none twice."""
+    cols = [n for n in names if n.startswith(prefix) and _number(n[len(prefix) :]) is not None]
+    twice = sorted({n for n in cols if cols.count(n) > 1})
+    if twice:
+        raise ValueError(f"{path}: column {twice[0]!r} appears more than once in the header")
+    if not cols:
+        raise ValueError(
+            f"{path}: no {what} columns {prefix}0, {prefix}1, ... (header: {', '.join(names)})"
+        )
+    cols.sort(key=lambda n: _number(n[len(prefix) :]))
     want = [f"{prefix}{i}" for i in range(len(cols))]
     if cols != want:
+        gap = next(w for w, c in zip(want, cols, strict=True) if w != c)
         raise ValueError(
-            f"columns {prefix}0, {prefix}1, ... must be numbered without gaps, got {cols}"
+            f"{path}: {what} columns {prefix}0, {prefix}1, ... must be numbered from 0 "
+            f"without gaps, got {', '.join(cols)} (no {gap})"
         )
     return cols
+
+
+def _number(text: str) -> int | None:
+    return int(text) if text.isascii() and text.isdecimal() else None
 
 
 def _read_csv(path: Path):
@@ -143,28 +156,40 @@ def _read_csv(path: Path):
     header = [h.strip() for h in rows[0]]
     if "demonstrator" not in header:
         raise ValueError(f"{path}: no 'demonstrator' column (header: {', '.join(header)})")
-    xc, yc = _columns(header, "x"), _columns(header, "y")
-    body = [r for r in rows[1:] if any(c.strip() for c in r)]
-    bad = [i + 2 for i, r in enumerate(body) if len(r) != len(header)]
+    if header.count("demonstrator") > 1:
+        raise ValueError(f"{path}: column 'demonstrator' appears more than once in the header")
+    xc, yc = _columns(path, header, "x", "input"), _columns(path, header, "y", "output")
+    # the data rows and their line numbers (blank lines skipped)
+    kept = [(i + 2, r) for i, r in enumerate(rows[1:]) if any(c.strip() for c in r)]
+    lines, body = [n for n, _ in kept], [r for _, r in kept]
+    bad = [n for n, r in zip(lines, body, strict=True) if len(r) != len(header)]
     if bad:
         raise ValueError(f"{path}: line {bad[0]} has a different number of fields than the header")
     idx = {h: i for i, h in enumerate(header)}
 
     def floats(cols):
-        try:
-            return np.array([[float(r[idx[c]]) for c in cols] for r in body], np.float64).reshape(
-                len(body), len(cols)
-            )
-        except ValueError as err:
-            raise ValueError(
-                f"{path}: a value in {cols[0]}..{cols[-1]} is not a number ({err})"
-            ) from None
+        out = np.empty((len(body), len(cols)), np.float64)
+        for i, r in enumerate(body):
+            for j, c in enumerate(cols):
+                try:
+                    out[i, j] = float(r[idx[c]])
+                except ValueError:
+                    raise ValueError(
+                        f"{path}: line {lines[i]}, column {c}: {r[idx[c]]!r:.40} is not a number"
+                    ) from None
+                if not np.isfinite(out[i, j]):
+                    raise ValueError(
+                        f"{path}: line {lines[i]}, column {c}: {r[idx[c]].strip()!r:.40} is "
+                        "not finite (NaN or inf)"
+                    )
+        return out
 
     raw = [r[idx["demonstrator"]].strip() for r in body]
-    blank = [i + 2 for i, v in enumerate(raw) if not v]
+    blank = [n for n, v in zip(lines, raw, strict=True) if not v]
     if blank:
         raise ValueError(f"{path}: line {blank[0]} has no demonstrator id")
-    return floats(xc), floats(yc), _parse_ids(path, raw)
+    x, y = floats(xc), floats(yc)
+    return x, y, _parse_ids(path, raw)
 
 
 def _parse_ids(path, raw: list[str]) -> np.ndarray:
@@ -187,30 +212,74 @@ def _parse_ids(path, raw: list[str]) -> np.ndarray:
     return np.array(values, np.int64)
 
 
-def _check_ids(path, demo: np.ndarray) -> np.ndarray:
-    """An ``.npz`` file's demonstrator ids: integers, strings, or integral floats; NaN,
-    inf, blank strings and other dtypes are errors."""
+def check_ids(where, demo: np.ndarray) -> np.ndarray:
+    """Demonstrator ids as integers (``int64``) or strings: integers and booleans as
+    they are, integral floats (``2.0``) as the integer, bytes decoded as UTF-8, strings
+    stripped of surrounding blanks; NaN, inf, non-integral numbers (``0.5``), blank or
+    undecodable strings, a mix of numbers and strings, and other dtypes are a
+    ``ValueError`` starting with ``where``."""
+    demo = np.asarray(demo)
+    if demo.dtype == object:
+        demo = _object_ids(where, demo)
     if demo.dtype.kind in "iu":
-        return demo
+        if demo.dtype.kind == "u" and demo.size and int(demo.max()) >= 2**63:
+            raise ValueError(
+                f"{where}: demonstrator id {int(demo.max())} is out of the 64-bit range"
+            )
+        return demo.astype(np.int64)
     if demo.dtype.kind == "b":
         return demo.astype(np.int64)
     if demo.dtype.kind == "f":
         if not np.all(np.isfinite(demo)):
-            raise ValueError(f"{path}: demonstrator holds NaN or inf ids")
-        if not np.all(demo == np.round(demo)) or np.any(np.abs(demo) >= 2**63):
+            raise ValueError(f"{where}: demonstrator holds NaN or inf ids")
+        frac = demo != np.round(demo)
+        if np.any(frac):
             raise ValueError(
-                f"{path}: demonstrator ids must be integers or strings, got {demo.dtype}"
+                f"{where}: demonstrator ids must be integers or strings, got the number "
+                f"{demo[frac].ravel()[0]!r} (of dtype {demo.dtype})"
             )
+        if np.any(np.abs(demo) >= 2**63):
+            raise ValueError(f"{where}: demonstrator ids beyond the 64-bit integer range")
         return demo.astype(np.int64)
-    if demo.dtype.kind in "US":
+    if demo.dtype.kind == "S":
+        try:
+            demo = np.array([v.decode("utf-8") for v in demo.ravel().tolist()]).reshape(demo.shape)
+        except UnicodeDecodeError:
+            raise ValueError(f"{where}: demonstrator holds ids that are not UTF-8 text") from None
+    if demo.dtype.kind == "U":
         text = np.char.strip(demo.astype(np.str_))
         if np.any(text == ""):
             raise ValueError(
-                f"{path}: demonstrator holds blank ids (row {int(np.argmax(text == ''))})"
+                f"{where}: demonstrator holds blank ids (row {int(np.argmax(text.ravel() == ''))})"
             )
         return text
     raise ValueError(
-        f"{path}: demonstrator ids must be integers or strings, got dtype {demo.dtype}"
+        f"{where}: demonstrator ids must be integers or strings, got dtype {demo.dtype}"
+    )
+
+
+def _object_ids(where, demo: np.ndarray) -> np.ndarray:
+    """An object array of ids (Python values, as a Minari dataset's ``infos`` may hold)
+    as a typed array: strings, bytes, integers or numbers, never a mix of them."""
+    items = demo.ravel().tolist()
+    if not items:
+        return np.zeros(demo.shape, np.int64)
+    if all(isinstance(v, (str, bytes)) for v in items):
+        try:
+            text = [v.decode("utf-8") if isinstance(v, bytes) else v for v in items]
+        except UnicodeDecodeError:
+            raise ValueError(f"{where}: demonstrator holds ids that are not UTF-8 text") from None
+        return np.array(text, dtype=np.str_).reshape(demo.shape)
+    if all(isinstance(v, (bool, int, np.integer, np.bool_)) for v in items):
+        big = [v for v in items if not -(2**63) <= int(v) < 2**63]
+        if big:
+            raise ValueError(f"{where}: demonstrator id {big[0]} is out of the 64-bit range")
+        return np.array([int(v) for v in items], np.int64).reshape(demo.shape)
+    if all(isinstance(v, (bool, int, float, np.number, np.bool_)) for v in items):
+        return np.array([float(v) for v in items], np.float64).reshape(demo.shape)
+    kinds = sorted({type(v).__name__ for v in items})
+    raise ValueError(
+        f"{where}: demonstrator ids must be all integers or all strings, got {', '.join(kinds)}"
     )
 
 
@@ -238,8 +307,10 @@ def load_table(path: str | Path) -> Table:
         ((3, 1), (3, 1), [0, 0, 1], ['ann', 'bob'])
     """
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path}: a directory, not a demonstrations file (.npz or .csv)")
     if not path.is_file():
-        raise ValueError(f"{path}: no such file")
+        raise ValueError(f"{path}: no such file" if not path.exists() else f"{path}: not a file")
     if path.suffix == ".csv":
         x, y, demo = _read_csv(path)
     elif path.suffix == ".npz":
@@ -250,12 +321,14 @@ def load_table(path: str | Path) -> Table:
         x, y, demo = arrays["x"], arrays["y"], arrays["demonstrator"]
         if "schema_version" in arrays and x.ndim == 3:
             return _partitioned(path, load(path))
-        demo = _check_ids(path, demo)
+        demo = check_ids(path, demo)
         if y.ndim == 1:
             y = y[:, None]
         for name, a in (("x", x), ("y", y)):
-            if a.ndim != 2 or a.dtype.kind not in "biuf":
-                raise ValueError(f"{path}: {name} must be a 2-d numeric array, got shape {a.shape}")
+            if a.dtype.kind not in "biuf":
+                raise ValueError(f"{path}: {name} must hold numbers, got dtype {a.dtype}")
+            if a.ndim != 2:
+                raise ValueError(f"{path}: {name} must be a 2-d array, got shape {a.shape}")
         x, y = x.astype(np.float64), y.astype(np.float64)
     else:
         raise ValueError(f"{path}: unknown file type {path.suffix!r}; use .npz or .csv")
@@ -267,8 +340,11 @@ def load_table(path: str | Path) -> Table:
         )
     if n == 0 or x.shape[1] == 0 or y.shape[1] == 0:
         raise ValueError(f"{path}: no data (x {x.shape}, y {y.shape})")
-    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
-        raise ValueError(f"{path}: x or y holds NaN or inf")
+    for name, a in (("x", x), ("y", y)):
+        bad = ~np.isfinite(a)
+        if np.any(bad):
+            row, col = (int(i) for i in np.argwhere(bad)[0])
+            raise ValueError(f"{path}: {name}[{row}, {col}] is {a[row, col]} (NaN or inf)")
     labels, groups = np.unique(demo, return_inverse=True)
     groups = groups.reshape(n)
     if labels.size < 2:

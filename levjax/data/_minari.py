@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from levjax.data._files import Table
+from levjax.data._files import Table, check_ids
 
 __all__ = ["from_minari", "minari_summary", "open_minari"]
 
@@ -69,9 +69,12 @@ def from_minari(dataset: Any, *, demonstrator: str = "episode") -> Table:
         :func:`levjax.recipes.estimate_leverages` (``x, y, groups``) and
         :func:`levjax.baselines.make_policy` take.
 
-    Raises ``ValueError`` naming the problem for a dataset that is not continuous
-    (``Box``) in both spaces, an unknown ``infos`` key, labels of the wrong length, NaN or
-    inf in the data, or fewer than two demonstrators.
+    Labels are integers or strings (bytes, as ``infos`` store text, come back decoded
+    as ``str``; an integral number like ``2.0`` is ``2``), the same kind in every
+    episode. Raises ``ValueError`` naming the problem for a dataset that is not
+    continuous (``Box``) in both spaces, an unknown ``infos`` key, labels of the wrong
+    length, labels that are NaN, non-integral numbers (``0.5``) or blank, NaN or inf in
+    the data, or fewer than two demonstrators.
 
     Examples:
         >>> import tempfile, gymnasium as gym
@@ -92,7 +95,9 @@ def from_minari(dataset: Any, *, demonstrator: str = "episode") -> Table:
     ds = open_minari(dataset)
     d = _box(ds.observation_space, "observation")
     p = _box(ds.action_space, "action")
-    xs, ys, who = [], [], []
+    xs: list[np.ndarray] = []
+    ys: list[np.ndarray] = []
+    who: list[np.ndarray] = []
     for ep in ds.iterate_episodes():
         T = len(ep)
         if T == 0:
@@ -120,6 +125,13 @@ def from_minari(dataset: Any, *, demonstrator: str = "episode") -> Table:
             raise ValueError(
                 f"demonstrator labels of episode {ep.id}: one per step ({T},) expected, got "
                 f"shape {lab.shape}"
+            )
+        lab = check_ids(f"demonstrator={demonstrator!r}, episode {ep.id}", lab)
+        if who and lab.dtype.kind != who[0].dtype.kind:
+            raise ValueError(
+                f"demonstrator={demonstrator!r}: episode {ep.id} has "
+                f"{'string' if lab.dtype.kind == 'U' else 'integer'} ids, an earlier "
+                "episode the other kind; use one kind for every episode"
             )
         xs.append(obs)
         ys.append(act)

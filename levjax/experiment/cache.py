@@ -17,7 +17,12 @@ import numpy as np
 
 from levjax._io import atomic_write, write_json
 
-__all__ = ["Cache", "CacheError", "check_output_dir", "damaged_message", "digest"]
+__all__ = ["MARKER", "Cache", "CacheError", "check_output_dir", "damaged_message", "digest"]
+
+#: The file that marks a folder as a levjax output folder (written by
+#: :func:`check_output_dir`): the ``levjax`` pipeline commands write only into a new or
+#: empty folder or one holding it, so they never replace files levjax did not write.
+MARKER = ".levjax-output"
 
 
 class CacheError(RuntimeError):
@@ -86,14 +91,20 @@ def damaged_message(path: str | Path, err: BaseException) -> str:
     )
 
 
-def check_output_dir(out: str | Path, what: str = "output directory") -> Path:
+def check_output_dir(
+    out: str | Path, what: str = "output directory", *, marker: bool = True
+) -> Path:
     """Create ``out`` if needed and make sure it is writable (``OSError`` otherwise,
-    naming it as ``what``)."""
+    naming it as ``what``); with ``marker``, mark it as levjax's output folder
+    (:data:`MARKER`)."""
     out = Path(out)
     try:
         out.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=out, prefix=".probe"):
             pass
+        if marker and not (out / MARKER).is_file():
+            note = "levjax writes its results into this folder (levjax demo, reproduce, ...)\n"
+            atomic_write(out / MARKER, lambda f: f.write(note.encode()))
     except OSError as err:
         raise OSError(f"{what} {out} is not writable: {err.strerror or err}") from None
     return out

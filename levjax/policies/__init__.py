@@ -16,21 +16,39 @@ import them by path.
 The card records what a user of the file needs to feed it: the learner, the feature set
 with its order, units and signs (:data:`levjax.sim.FEATURE_CONVENTIONS`), the simulator
 constants (:class:`levjax.sim.SimParams`), the input standardiser, the dtype, the levjax
-version and a hash of the training data (:func:`data_hash`).
+version and a hash of the training data (:func:`data_hash`). :func:`load` refuses a
+card whose simulator would take more than :data:`MAX_EPISODE_STEPS` steps per episode
+(:func:`episode_steps`) or step further than a car's length, and a file whose card,
+policy function and arrays do not fit together.
 """
 
 from __future__ import annotations
 
-from levjax.policies._card import EXTRA_KEYS, PolicyCard, data_hash, make_card
+from levjax.policies._card import (
+    EXTRA_KEYS,
+    MAX_EPISODE_STEPS,
+    MAX_RUNS,
+    MAX_TRACK_LENGTH,
+    SEED_RANGE,
+    PolicyCard,
+    data_hash,
+    episode_steps,
+    make_card,
+)
 from levjax.policies._files import FORMAT, VERSION, load, save
 from levjax.policies._registry import register_policy_fn, register_type
 
 __all__ = [
     "EXTRA_KEYS",
     "FORMAT",
+    "MAX_EPISODE_STEPS",
+    "MAX_RUNS",
+    "MAX_TRACK_LENGTH",
+    "SEED_RANGE",
     "VERSION",
     "PolicyCard",
     "data_hash",
+    "episode_steps",
     "load",
     "make_card",
     "register_policy_fn",

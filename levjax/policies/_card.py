@@ -20,17 +20,38 @@ if TYPE_CHECKING:
 
 __all__ = [
     "EXTRA_KEYS",
+    "MAX_EPISODE_STEPS",
+    "MAX_RUNS",
+    "MAX_TRACK_LENGTH",
     "PolicyCard",
+    "SEED_RANGE",
     "data_hash",
+    "episode_steps",
     "field_names",
     "is_int",
     "is_number",
+    "is_seed",
     "make_card",
 ]
+
+#: The seeds a PRNG key can be made of (``jax.random.PRNGKey`` takes a 64-bit integer:
+#: its two 32-bit halves are the key): ``lo <= seed < hi``.
+SEED_RANGE = (-(2**63), 2**63)
+#: The longest track (m) a policy is evaluated on (the paper's are 1,000 m).
+MAX_TRACK_LENGTH = 100_000.0
+#: The most simulator steps one episode may take (``length / (speed * dt)``; the paper's
+#: 1,000 m at 20 m/s and 0.1 s take 501): every step of every run is kept in memory.
+MAX_EPISODE_STEPS = 100_000
+#: The most evaluation runs per car count.
+MAX_RUNS = 100_000
 
 
 def is_int(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
+
+
+def is_seed(v) -> bool:
+    return is_int(v) and SEED_RANGE[0] <= v < SEED_RANGE[1]
 
 
 def is_number(v) -> bool:
@@ -121,6 +142,10 @@ class PolicyCard:
         for key, (ok, what) in EXTRA_KEYS.items():
             if key in extra:
                 _expect(ok(extra[key]), f"extra.{key}", what, {f"extra.{key}": extra[key]})
+        try:
+            episode_steps(d["sim_params"], float(extra.get("track_length", 1000.0)))
+        except ValueError as err:
+            raise ValueError(f"bad policy card: {err}") from None
         if d["features"] != "custom":
             from levjax import sim
 
@@ -142,13 +167,16 @@ class PolicyCard:
 #: The keys of :attr:`PolicyCard.extra` that levjax reads (``levjax evaluate`` takes its
 #: defaults from them), with the check each value must pass when present.
 EXTRA_KEYS = {
-    "seed": (is_int, "an integer"),
-    "runs": (lambda v: is_int(v) and v >= 1, "an integer >= 1"),
+    "seed": (is_seed, "an integer in [-2**63, 2**63)"),
+    "runs": (lambda v: is_int(v) and 1 <= v <= MAX_RUNS, f"an integer in [1, {MAX_RUNS}]"),
     "car_counts": (
         lambda v: isinstance(v, list) and bool(v) and all(is_int(c) and c >= 0 for c in v),
         "a non-empty list of integers >= 0",
     ),
-    "track_length": (lambda v: is_number(v) and v > 0, "a positive finite number"),
+    "track_length": (
+        lambda v: is_number(v) and 0 < v <= MAX_TRACK_LENGTH,
+        f"a number in (0, {MAX_TRACK_LENGTH:.0f}] (m)",
+    ),
 }
 
 
@@ -175,6 +203,32 @@ def _check_sim_params(sp) -> None:
             "a positive finite number",
             {f"sim_params.{k}": v},
         )
+    # a step longer than a car could pass through one unseen (collisions are checked
+    # once per step), so such a simulator would score crashes as clean runs
+    step = sp["speed"] * sp["dt"]
+    if not step <= sp["car_length"]:
+        raise ValueError(
+            f"bad policy card: sim_params.speed x sim_params.dt = {sp['speed']:g} m/s x "
+            f"{sp['dt']:g} s = {step:g} m per step exceeds sim_params.car_length "
+            f"({sp['car_length']:g} m): the ego could drive through a car between two steps"
+        )
+
+
+def episode_steps(sim_params, length: float) -> int:
+    """The simulator steps of one episode on a ``length`` m track
+    (:func:`levjax.sim.num_steps`: ``length / (speed * dt) + 1``) for a card's checked
+    ``sim_params``; a ``ValueError`` naming ``sim_params.dt`` when there would be more than
+    :data:`MAX_EPISODE_STEPS` (the rollout keeps every step in memory)."""
+    step = float(sim_params["speed"]) * float(sim_params["dt"])
+    steps = float(length) / step if step > 0 else float("inf")
+    if not steps < MAX_EPISODE_STEPS:
+        raise ValueError(
+            f"sim_params.dt = {sim_params['dt']:g} s at sim_params.speed = "
+            f"{sim_params['speed']:g} m/s ({step:g} m per step) makes {steps:.3g} simulator "
+            f"steps per episode on a {length:g} m track; at most {MAX_EPISODE_STEPS} are "
+            "allowed (every step of every run is kept in memory)"
+        )
+    return int(steps) + 1
 
 
 def _check_scaler(sc, num_features: int) -> None:

@@ -91,6 +91,171 @@ def _decode(node, arrays):
     raise ValueError(f"unknown node {tag!r}")
 
 
+def _references(node, found: list) -> list:
+    """Every ``{"array": i}`` index in the JSON tree ``node``, in order."""
+    if isinstance(node, dict):
+        if set(node) == {"array"}:
+            found.append(node["array"])
+        else:
+            for v in node.values():
+                _references(v, found)
+    elif isinstance(node, list):
+        for v in node:
+            _references(v, found)
+    return found
+
+
+def _arrays(members: dict, tree) -> list:
+    """The file's arrays ``a0, a1, ...`` in order: every one present, and each used by
+    exactly one node of ``params`` (as :func:`save` writes them), so that a member that is
+    missing, left over or shared by two fields is named rather than misread."""
+    numbered = {
+        k for k in members if k[:1] == "a" and k[1:].isdecimal() and k[1:] == str(int(k[1:]))
+    }
+    other = sorted(set(members) - numbered)
+    if other:
+        raise ValueError(f"unknown members {other} (a policy file holds meta, a0, a1, ...)")
+    refs = _references(tree, [])
+    bad = [r for r in refs if not is_int(r)]
+    if bad:
+        raise ValueError(f"params: array index {bad[0]!r:.40} is not an integer")
+    count = max([int(k[1:]) + 1 for k in numbered] + [0])
+    missing = [f"a{i}" for i in range(count) if f"a{i}" not in numbered]
+    if missing:
+        raise ValueError(f"array member {missing[0]!r} is missing")
+    beyond = [r for r in refs if not 0 <= r < count]
+    if beyond:
+        held = f"a0 to a{count - 1}" if count else "none"
+        raise ValueError(
+            f"params: array index {beyond[0]} is not one of the file's arrays ({held}): "
+            f"member 'a{beyond[0]}' is missing"
+        )
+    seen: dict[int, int] = {}
+    for r in refs:
+        seen[r] = seen.get(r, 0) + 1
+    twice = sorted(r for r, c in seen.items() if c > 1)
+    if twice:
+        raise ValueError(f"params uses array a{twice[0]} for {seen[twice[0]]} fields (one each)")
+    unused = sorted(set(range(count)) - set(seen))
+    if unused:
+        raise ValueError(f"array member a{unused[0]} is not used by params")
+    return [members[f"a{i}"] for i in range(count)]
+
+
+def _check_fits(name: str, fn, params, card: PolicyCard) -> None:
+    """A built-in learner's file: its card's learner, its policy function, its
+    parameters' type, their static fields and their array shapes agree (a trial call
+    of ``fn`` on the card's feature count, abstractly: nothing is computed)."""
+    from levjax import baselines
+
+    spec = baselines.LEARNERS.get(card.learner)
+    if spec is not None and spec.apply is not fn:
+        raise ValueError(
+            f"its card's learner {card.learner!r} applies {spec.apply.__name__!r}, but its "
+            f"policy_fn is {name!r}"
+        )
+    builtins = [baselines.LEARNERS[n] for n in baselines.BUILTIN_LEARNERS]
+    tops = {s.types[0] for s in builtins if s.apply is fn and s.types}
+    if not tops:
+        return  # a user's policy function: its parameters are the user's contract
+    if type(params) not in tops:
+        want = " or ".join(sorted(t.__name__ for t in tops))
+        raise ValueError(
+            f"policy_fn {name!r} takes a {want}, but params is a {type(params).__name__}"
+        )
+    features = len(card.feature_names)
+    if isinstance(params, _mlp_type()):
+        _check_mlp(params, features)
+    elif type(params).__name__ == "KNNPolicy":
+        points = int(np.shape(params.z)[-2]) if np.ndim(params.z) >= 2 else 0
+        if not (is_int(params.k) and 1 <= params.k <= points):
+            raise ValueError(
+                f"params.fields.k must be an integer in [1, {points}] (its stored points), "
+                f"got {params.k!r:.40}"
+            )
+    _trial_call(name, fn, params, card)
+
+
+def _mlp_type():
+    from levjax import nn
+
+    return nn.MLPPolicy
+
+
+def _check_mlp(p, features: int) -> None:
+    """An :class:`levjax.nn.MLPPolicy`'s ``hidden``, ``heads`` and layers agree."""
+    hidden = p.hidden
+    if not (isinstance(hidden, (list, tuple)) and all(is_int(h) and h >= 1 for h in hidden)):
+        raise ValueError(
+            f"params.fields.hidden must be a list of integers >= 1, got {hidden!r:.60}"
+        )
+    if not (is_int(p.heads) and p.heads >= 1):
+        raise ValueError(f"params.fields.heads must be an integer >= 1, got {p.heads!r:.40}")
+    layers = p.params
+    want = [f"Dense_{i}" for i in range(len(hidden) + 1)]
+    if not isinstance(layers, dict) or sorted(layers) != sorted(want):
+        got = sorted(layers) if isinstance(layers, dict) else type(layers).__name__
+        raise ValueError(
+            f"params.fields.hidden {list(hidden)} needs the layers {want} in "
+            f"params.fields.params, got {got}"
+        )
+    width = features
+    for i, layer in enumerate(want):
+        ws = layers[layer]
+        if not (isinstance(ws, dict) and set(ws) == {"kernel", "bias"}):
+            raise ValueError(f"params.fields.params.{layer} must hold a kernel and a bias")
+        k, b = np.shape(ws["kernel"]), np.shape(ws["bias"])
+        out = hidden[i] if i < len(hidden) else (k[-1] if k else 0)
+        if len(k) < 2 or k[-2:] != (width, out) or b != k[:-2] + (out,):
+            what = f"hidden[{i}] = {out}" if i < len(hidden) else "the output layer"
+            raise ValueError(
+                f"params.fields.params.{layer}: a kernel (..., {width}, {out}) and a bias "
+                f"(..., {out}) expected ({what}; the previous layer has {width} outputs), "
+                f"got kernel {k} and bias {b}"
+            )
+        width = out
+    if width < p.heads or width % p.heads:
+        raise ValueError(
+            f"params.fields.heads = {p.heads} does not divide the network's {width} outputs"
+        )
+
+
+def _trial_call(name: str, fn, params, card: PolicyCard) -> None:
+    """``fn(params, x)`` for two rows of the card's features, traced without computing:
+    it must run and return ``(2, p)`` actions (``p = 2`` for the simulator's features);
+    a stacked file (``K`` policies on a leading axis) is tried member by member."""
+    from levjax import sim
+
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+    is_array = [isinstance(a, (np.ndarray, np.generic, jax.Array)) for a in leaves]
+
+    def call(arrays, x):
+        it = iter(arrays)
+        full = [next(it) if a else leaf for leaf, a in zip(leaves, is_array, strict=True)]
+        return fn(jax.tree_util.tree_unflatten(treedef, full), x)
+
+    arrays = [a for a, ok in zip(leaves, is_array, strict=True) if ok]
+    x = jax.ShapeDtypeStruct((2, len(card.feature_names)), np.float32)
+    try:
+        shape = jax.eval_shape(call, arrays, x).shape
+    except Exception as err:  # flax, lax and numpy raise many types for a misfit
+        try:
+            shape = jax.eval_shape(jax.vmap(call, in_axes=(0, None)), arrays, x).shape[1:]
+        except Exception:
+            first = str(err).strip().splitlines()[0][:200] if str(err).strip() else ""
+            raise ValueError(
+                f"its arrays do not fit its policy_fn {name!r} on {len(card.feature_names)} "
+                f"features ({type(err).__name__}: {first})"
+            ) from None
+    outputs = 2 if card.features in sim.FEATURE_SETS else None
+    if len(shape) != 2 or shape[0] != 2 or shape[1] < 1 or shape[1] != (outputs or shape[1]):
+        want = f"(2, {outputs})" if outputs else "(2, p)"
+        raise ValueError(
+            f"its policy_fn {name!r} returns actions of shape {tuple(shape)} for 2 inputs, "
+            f"{want} expected"
+        )
+
+
 def save(path: str | Path, policy_fn: Callable[..., Any], params: Any, card: PolicyCard) -> Path:
     """Write a policy to ``path`` (``.npz``), atomically: an existing file is replaced only
     once the new one is complete, and a failure leaves it as it was.
@@ -176,7 +341,7 @@ def load(path: str | Path) -> tuple[Callable[..., Any], Any, PolicyCard]:
                 f"its header must have the fields {sorted(want)}, got missing "
                 f"{sorted(want - set(meta))}, unknown {sorted(set(meta) - want)}"
             )
-        arrays = [members[f"a{i}"] for i in range(len(members))]
+        arrays = _arrays(members, meta["params"])
         if any(a.dtype.kind not in "biuf" for a in arrays):
             raise ValueError("params may hold only bool, integer and float arrays")
         params = _decode(meta["params"], arrays)
@@ -192,6 +357,7 @@ def load(path: str | Path) -> tuple[Callable[..., Any], Any, PolicyCard]:
                 f"its parameters take {mean[-1]} features but its card lists "
                 f"{len(card.feature_names)} ({card.features!r})"
             )
+        _check_fits(name, fn, params, card)
     except (KeyError, TypeError, ValueError, IndexError, AttributeError) as err:
         raise ValueError(f"{path} is a damaged levjax policy file: {err}") from None
     return fn, params, card
