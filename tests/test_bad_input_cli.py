@@ -144,6 +144,15 @@ def test_output_folders_must_be_new_empty_or_levjax_s(tmp_path, capsys):
     check_output_folder(ours)
     cache = check_output_dir(tmp_path / "xla", what="compile cache", marker=False)
     assert not (cache / MARKER).exists()
+    # a run from before the marker: its results file records levjax's version
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "report.md").write_text("# report")
+    (old / "results.json").write_text(json.dumps({"versions": {"levjax": "0.1.0"}}))
+    check_output_folder(old)
+    (old / "results.json").write_text(json.dumps({"versions": {"numpy": "2"}}))
+    with pytest.raises(ValueError, match="levjax did not write"):
+        check_output_folder(old)
 
 
 def test_the_histogram_replaces_only_its_own_earlier_figure(files, tmp_path, capsys):
@@ -452,6 +461,11 @@ def test_a_leverages_file_is_used_as_given(files, tmp_path, capsys, monkeypatch)
     args = ["train", str(files["npz"]), "--out", str(out), "--leverages", str(lev)]
     assert cli.main([*args, "--learner", "knn"]) == 0
     assert policies.load(out)[2].extra["leverages"] == {"5": 1.0, "7": -1.0, "9": 0.0}
+    # string ids are matched as the CSV reader takes them: blanks around them dropped
+    lev.write_text(json.dumps({"demonstrator": [" d9", "d5 ", "d7"], "leverage": [0, 1, -1]}))
+    args = ["train", str(files["csv"]), "--out", str(out), "--leverages", str(lev)]
+    assert cli.main([*args, "--learner", "knn"]) == 0
+    assert policies.load(out)[2].extra["leverages"] == {"d5": 1.0, "d7": -1.0, "d9": 0.0}
     capsys.readouterr()
 
 
@@ -583,3 +597,15 @@ def test_the_exact_gp_refuses_more_points_than_fit(tmp_path, capsys):
     _refused(capsys, args, "--random-features")
     _refused(capsys, [*args, "--random-features", "40000"], "--random-features")
     assert not (tmp_path / "o.json").exists()
+    train = ["train", str(tmp_path / "big.npz"), "--out", str(tmp_path / "p.npz")]
+    _refused(capsys, train, "estimating the leverages")
+    lev = tmp_path / "lev.json"
+    lev.write_text(json.dumps({"demonstrator": [0, 1], "leverage": [1, 1]}))
+    _refused(capsys, [*train, "--leverages", str(lev), "--learner", "gp"], "--learner gp")
+    assert not (tmp_path / "p.npz").exists()
+
+
+def test_a_folder_is_not_a_policy_file(tmp_path, capsys):
+    with pytest.raises(ValueError, match="a directory"):
+        policies.load(tmp_path)
+    _refused(capsys, ["evaluate", str(tmp_path)], "a directory")

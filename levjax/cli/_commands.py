@@ -462,6 +462,8 @@ def read_leverages(path: Path) -> dict:
     for i, (v, g) in enumerate(zip(ids, values, strict=True)):
         if isinstance(v, float) and math.isfinite(v) and v == int(v):
             v = int(v)
+        elif isinstance(v, str):
+            v = v.strip()  # as the CSV and .npz readers take ids
         if not (
             (isinstance(v, int) and not isinstance(v, bool)) or (isinstance(v, str) and v.strip())
         ):
@@ -533,6 +535,15 @@ def train(args) -> int:
             raise ValueError(f"{args.data}: a partitioned file; train on a flat table")
         if spec.network:
             _check_network_size(table.x.shape[1], args.hidden, table.y.shape[1])
+        exact = [] if by_label is not None else ["estimating the leverages (exact GP)"]
+        if any(t.__name__ == "GPPosterior" for t in spec.types):
+            exact.append(f"--learner {args.learner} (an exact GP)")
+        if exact and table.x.shape[0] > MAX_EXACT_POINTS:
+            raise ValueError(
+                f"{args.data}: {table.x.shape[0]:,} steps; {' and '.join(exact)} holds an "
+                f"n x n matrix and takes at most {MAX_EXACT_POINTS:,} (pass --leverages from "
+                "levjax leverages --random-features, and a learner such as leveraged_dnn_heads)"
+            )
         labels = label_list(table.labels)
         if lev_path is not None and by_label is not None:
             per_demo = _leverages_for(lev_path, by_label, labels)

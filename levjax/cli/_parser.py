@@ -55,8 +55,9 @@ def _output_options(p, default_out) -> None:
         "--out",
         default=default_out,
         help=f"output directory (default: {default_out}); it must be new, empty, or one "
-        "levjax wrote before (it holds the marker file .levjax-output), so that no file "
-        "levjax did not write is replaced",
+        "levjax wrote before (it holds the marker file .levjax-output, or an earlier run's "
+        "results.json, summary.json, sweep.json or curve.json), so that no file levjax "
+        "did not write is replaced",
     )
     p.add_argument(
         "--fresh", action="store_true", help="ignore cached stages and recompute everything"

@@ -10,8 +10,10 @@ The rules (``levjax <command> --help`` states them):
   replaced only when it is the one an earlier run with the same ``--out`` wrote (its
   JSON records the figure's SHA-256);
 * an output folder (``--out`` of ``demo``, ``reproduce``, ``sweep``, ``curve``) must be
-  new, empty, or one levjax wrote before (it holds the marker file
-  :data:`levjax.experiment.cache.MARKER`, written when levjax creates or first uses it).
+  new, empty, or one levjax wrote before: it holds the marker file
+  :data:`levjax.experiment.cache.MARKER` (written when levjax creates or first uses it)
+  or, from a run before the marker existed, a results file of :data:`RESULTS_FILES` that
+  records the levjax version that wrote it.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from levjax.experiment.cache import MARKER
 
 __all__ = [
     "check_output_file",
+    "RESULTS_FILES",
     "check_output_folder",
     "file_digest",
     "may_replace_histogram",
@@ -90,8 +93,9 @@ def check_output_file(path: Path, what: str, inputs: dict[str, Path | None]) -> 
 
 def check_output_folder(out: Path, what: str = "--out") -> None:
     """``out`` may receive a pipeline's results: it does not exist, is an empty folder,
-    or holds levjax's marker file (nothing is created here; the pipeline creates the
-    folder and the marker once its own arguments are checked)."""
+    or was written by levjax (its marker file, or an earlier run's results file);
+    nothing is created here: the pipeline creates the folder and the marker once its own
+    arguments are checked."""
     if not out.exists():
         if out.is_symlink():
             raise ValueError(f"{what} {out} is a broken symbolic link")
@@ -99,7 +103,7 @@ def check_output_folder(out: Path, what: str = "--out") -> None:
         return
     if not out.is_dir():
         raise ValueError(f"{what} {out} exists and is not a folder")
-    if (out / MARKER).is_file():
+    if (out / MARKER).is_file() or _earlier_results(out):
         return
     try:
         entries = sorted(p.name for p in out.iterdir())
@@ -112,6 +116,24 @@ def check_output_folder(out: Path, what: str = "--out") -> None:
             f"writes only into a new or empty folder, or one it wrote before (holding "
             f"{MARKER}): choose another {what}"
         )
+
+
+#: the results files of the pipeline commands (each records ``versions.levjax``)
+RESULTS_FILES = ("results.json", "summary.json", "sweep.json", "curve.json")
+
+
+def _earlier_results(out: Path) -> bool:
+    """``out`` holds the results of a levjax run from before the marker file: one of
+    :data:`RESULTS_FILES` that parses and records the levjax version that wrote it."""
+    for name in RESULTS_FILES:
+        try:
+            record = json.loads((out / name).read_text())
+        except (OSError, ValueError):
+            continue
+        versions = record.get("versions") if isinstance(record, dict) else None
+        if isinstance(versions, dict) and "levjax" in versions:
+            return True
+    return False
 
 
 def minari_folder(source: str) -> Path | None:

@@ -126,7 +126,8 @@ def _columns(path, names, prefix, what):
         raise ValueError(f"{path}: column {twice[0]!r} appears more than once in the header")
     if not cols:
         raise ValueError(
-            f"{path}: no {what} columns {prefix}0, {prefix}1, ... (header: {', '.join(names)})"
+            f"{path}: no {what} columns {prefix}0, {prefix}1, ... in the header "
+            f"({', '.join(names)}), so no data for the {what}s"
         )
     cols.sort(key=lambda n: _number(n[len(prefix) :]))
     want = [f"{prefix}{i}" for i in range(len(cols))]

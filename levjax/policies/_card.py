@@ -72,7 +72,11 @@ class PolicyCard:
         features: the feature set (:data:`levjax.sim.FEATURE_SETS`), or ``"custom"``.
         feature_names: the input order.
         conventions: units and signs of every input and of the output.
-        sim_params: the :class:`levjax.sim.SimParams` the features were computed with.
+        sim_params: the :class:`levjax.sim.SimParams` the features were computed with:
+            positive finite numbers; a step (``speed * dt``) no longer than
+            ``car_length`` (else the ego could pass through a car unseen) and at most
+            :data:`MAX_EPISODE_STEPS` steps per episode on the card's track
+            (``extra.track_length``, default 1,000 m).
         scaler: ``{"mean": [...], "std": [...]}`` — the input standardisation inside the
             policy (informational: the parameters hold it).
         dtype: the floating dtype of the parameters (``"float32"`` / ``"float64"``).

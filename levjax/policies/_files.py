@@ -313,9 +313,16 @@ def load(path: str | Path) -> tuple[Callable[..., Any], Any, PolicyCard]:
     The arrays come back as NumPy arrays with the dtypes they were saved in (pass them
     to ``jax.numpy`` yourself to choose the device and dtype); ``policy_fn(params, x)``
     works on them as they are. A missing, truncated, foreign or newer-version file is a
-    ``ValueError`` naming the path.
+    ``ValueError`` naming the path, and so is a file whose parts disagree: an array
+    member missing, left over or used twice; a built-in learner's file whose card names
+    another learner's policy function, whose parameters are another learner's type,
+    whose static fields (``hidden``, ``heads``, ``k``) do not fit its arrays, or whose
+    arrays do not fit its policy function on the card's features (tried abstractly:
+    nothing is computed); a card the :class:`PolicyCard` checks refuse.
     """
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path} is a directory, not a policy file (.npz)")
     if not path.is_file():
         raise FileNotFoundError(f"no policy file at {path}")
     try:
