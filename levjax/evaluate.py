@@ -30,7 +30,8 @@ import numpy as np
 
 from levjax import _checks, sim
 from levjax.sim import Track
-from levjax.sim.track import padded
+from levjax.sim.scenarios import car_counts
+from levjax.sim.track import check_track, padded
 
 if TYPE_CHECKING:
     from jax.typing import ArrayLike
@@ -77,12 +78,15 @@ def _runner(policy_fn, features: str):
 
 def scenarios(key: ArrayLike, track: Track, num_cars: Sequence[int], runs: int) -> sim.Scenario:
     """``runs`` scenarios per car count, stacked on one axis ``(C * runs,)`` with a shared
-    car axis of ``max(num_cars)`` slots (the evaluation grid's layouts)."""
-    counts = [int(c) for c in num_cars]
+    car axis of ``max(num_cars)`` slots (the evaluation grid's layouts); the arguments
+    are checked as for :func:`evaluate`."""
+    key = _checks.check_key("key", key)
+    counts = car_counts(num_cars, track)
+    runs = _checks.check_count("runs", runs)
     m = max(counts)
     keys = jax.random.split(key, len(counts))
     parts = [
-        sim.sample_scenarios(k, int(runs), c, track, max_cars=m)
+        sim.sample_scenarios(k, runs, c, track, max_cars=m)
         for k, c in zip(keys, counts, strict=True)
     ]
     return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)
@@ -156,6 +160,13 @@ def evaluate(
     Returns:
         :class:`Scores` (and the trajectories when asked).
 
+    Raises:
+        ValueError: ``policy_fn`` returns anything but a real ``(2,)`` array (e.g. a
+            width-1 or width-3 output, a scalar), a car count or ``runs`` is not an
+            integer in range (no bools or floats), ``key`` is not one PRNG key, or a
+            field of ``sim_params`` is not finite and positive. (A NaN or inf output is
+            not an error: such runs count as failed, module docs.)
+
     Examples:
         >>> import jax, jax.numpy as jnp
         >>> from levjax import evaluate, sim
@@ -165,19 +176,13 @@ def evaluate(
         >>> scores.num_cars.tolist(), scores.collided.shape, float(scores.collision_ratio[0])
         ([0, 4], (2, 5), 0.0)
     """
+    if not callable(policy_fn):
+        raise ValueError(f"policy_fn must be callable, got {type(policy_fn).__name__}")
     sim.feature_dim(features)
-    counts = [int(c) for c in np.atleast_1d(np.asarray(num_cars))]
-    if not counts:
-        raise ValueError("num_cars must hold at least one car count")
-    limit = 2 * sim.max_rows(track)
-    if min(counts) < 0 or max(counts) > limit:
-        raise ValueError(
-            f"num_cars must lie in [0, {limit}] for this track (at most 2 cars in each of its "
-            f"sim.max_rows(track) = {limit // 2} rows), got {counts}"
-        )
-    if int(runs) < 1:
-        raise ValueError(f"runs must be >= 1, got {runs}")
-    R, C = int(runs), len(counts)
+    check_track(track)
+    sim.check_params(sim_params)
+    counts = list(car_counts(num_cars, track))
+    R, C = _checks.check_count("runs", runs), len(counts)
     scen = scenarios(key, track, counts, R)
     # padded: the straight and the curved track share one compiled rollout
     run = _runner(policy_fn, features)

@@ -51,7 +51,8 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 
-from levjax import sim
+from levjax import _checks, sim
+from levjax.sim.scenarios import check_car_count
 
 __all__ = ["ENV_ID", "MAX_HEADING", "TrackDriveEnv", "TrackDriveVectorEnv"]
 
@@ -93,10 +94,23 @@ def _core(*config) -> _Core:
     configuration (e.g. the ``N`` sub-envs of a Gymnasium ``SyncVectorEnv``) shares its
     compiled programs instead of compiling its own (an unhashable configuration gets its
     own)."""
+    config = _checked(*config)  # before the cache: it would take True for 1, 2.0 for 2
     try:
         return _shared_core(*config)
     except TypeError:  # unhashable (e.g. array-valued sim_params)
         return _Core(*config)
+
+
+def _checked(track, length, num_cars, features, sim_params, collision_penalty) -> tuple:
+    """The configuration checked and normalised (Python ints and floats)."""
+    if not isinstance(track, str) or track not in _TRACKS:
+        raise ValueError(f"track must be one of {sorted(_TRACKS)}, got {track!r}")
+    length = _checks.check_real("length", length, 0.0, lo_open=True)
+    sim.feature_dim(features)
+    sim.check_params(sim_params)
+    num_cars = check_car_count("num_cars", num_cars, _TRACKS[track](length))
+    collision_penalty = _checks.check_real("collision_penalty", collision_penalty, 0.0)
+    return track, length, num_cars, features, sim_params, collision_penalty
 
 
 @lru_cache(maxsize=32)
@@ -108,17 +122,10 @@ class _Core:
     """The compiled reset and step of one configuration, shared by both envs."""
 
     def __init__(self, track, length, num_cars, features, sim_params, collision_penalty):
-        if track not in _TRACKS:
-            raise ValueError(f"track must be one of {sorted(_TRACKS)}, got {track!r}")
-        if not float(length) > 0:
-            raise ValueError(f"length must be positive, got {length}")
-        sim.feature_dim(features)
-        self.track = _TRACKS[track](float(length))
-        cap = 2 * sim.max_rows(self.track)
-        if not 0 <= int(num_cars) <= cap:
-            raise ValueError(f"num_cars must lie in [0, {cap}] on this track, got {num_cars}")
-        if not float(collision_penalty) >= 0:
-            raise ValueError(f"collision_penalty must be >= 0, got {collision_penalty}")
+        track, length, num_cars, features, sim_params, collision_penalty = _checked(
+            track, length, num_cars, features, sim_params, collision_penalty
+        )
+        self.track = _TRACKS[track](length)
         self.params = sim_params
         world = dict(track=self.track, params=sim_params, features=features)
         reset = partial(_reset, num_cars=int(num_cars), **world)
@@ -188,8 +195,10 @@ class TrackDriveEnv(gymnasium.Env):
 
     Args:
         track: ``"straight"`` or ``"curved"``.
-        length: track length (m).
-        num_cars: static cars per episode (at most 2 per 55 m row: 34 on 1,000 m).
+        length: track length (m, finite and > 0; the curved track needs more than its
+            100 m lead-in).
+        num_cars: static cars per episode, an integer (at most 2 per 55 m row: 34 on
+            1,000 m; a track shorter than 90 m holds none).
         features: ``"front"`` or ``"front_back"``.
         sim_params: simulator constants.
         collision_penalty: subtracted from the reward on a collision or leaving the road.
@@ -272,9 +281,7 @@ class TrackDriveVectorEnv(VectorEnv):
         sim_params: sim.SimParams = sim.DEFAULT_PARAMS,
         collision_penalty: float = 10.0,
     ):
-        if int(num_envs) < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        self.num_envs = int(num_envs)
+        self.num_envs = _checks.check_count("num_envs", num_envs)
         self._core = _core(track, length, num_cars, features, sim_params, collision_penalty)
         self.single_observation_space = copy.deepcopy(self._core.observation_space)
         self.single_action_space = copy.deepcopy(self._core.action_space)

@@ -20,7 +20,7 @@ metres, clipped to ``±max_angle``.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING
 
 import flax.struct
@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 
 import levjax.sim._trig as _trig
+from levjax import _checks
 from levjax.sim.env import DEFAULT_PARAMS
 from levjax.sim.track import LANE_WIDTH
 
@@ -87,9 +88,16 @@ class DriverParams:
             >>> float(p.threshold), round(float(p.offset), 3), float(p.noise)
             (33.0, 0.725, 0.0)
         """
-        m = MODES.get(mode, -1) if isinstance(mode, str) else int(mode)
+        if isinstance(mode, str):
+            m = MODES.get(mode, -1)
+        else:
+            try:
+                m = _checks.check_count("mode", mode, 0)
+            except ValueError:
+                m = -1
         if m not in MODE_NAMES:
             raise ValueError(f"mode must be one of {sorted(MODES)} or 0, 1, 2, got {mode!r}")
+        noise = _checks.check_real("noise", noise, 0.0)
 
         def mid(r):
             return jnp.asarray(0.5 * (r[0] + r[1]))
@@ -117,7 +125,13 @@ def driver_policy(
     step: ArrayLike | None = None,
 ) -> Array:
     """Desired heading ``(cos θ, sin θ)`` of a demonstrator from features ``(F >= 4,)``
-    (deterministic: ``key`` and ``step`` are accepted and ignored)."""
+    (deterministic: ``key`` and ``step`` are accepted and ignored; other shapes of
+    ``feat`` are a ``ValueError``)."""
+    if jnp.ndim(feat) != 1 or jnp.shape(feat)[0] < 4:
+        raise ValueError(
+            f"feat must be one feature vector of shape (F,) with F >= 4 (a simulator "
+            f"feature set), got shape {jnp.shape(feat)}"
+        )
     f_left, f_centre, f_right, dev = feat[0], feat[1], feat[2], feat[3]
     # Safe / inexperienced decision: stay, or move to the freer adjacent lane.
     blocked = f_centre < params.threshold
@@ -186,9 +200,16 @@ def sample_demonstrators(
             straight on: measured at paper scale, that was the cause of most collisions
             of the learned policies (docs/leverage-fidelity.md).
 
-    Returns a :class:`DriverParams` with leading axis ``sum(mix.values())``.
+    Returns a :class:`DriverParams` with leading axis ``sum(mix.values())``. Counts must
+    be integers (no bools or floats), ``key`` one PRNG key.
     """
-    lo, hi = (float(v) for v in inexperienced_offset)
+    key = _checks.check_key("key", key)
+    try:
+        lo, hi = inexperienced_offset
+        lo = _checks.check_real("inexperienced_offset", lo)
+        hi = _checks.check_real("inexperienced_offset", hi)
+    except (TypeError, ValueError):
+        lo = hi = float("nan")
     if not 0.0 <= lo <= hi < LANE_WIDTH / 2:
         raise ValueError(
             f"inexperienced_offset must be (lo, hi) with 0 <= lo <= hi < {LANE_WIDTH / 2}, "
@@ -196,11 +217,18 @@ def sample_demonstrators(
         )
     if tie_break not in TIE_BREAKS:
         raise ValueError(f"tie_break must be one of {TIE_BREAKS}, got {tie_break!r}")
+    if not isinstance(mix, Mapping):
+        raise ValueError(f"mix must be a dict of counts per mode, got {type(mix).__name__}")
     unknown = set(mix) - set(MODES)
     if unknown:
-        raise ValueError(f"unknown demonstrator modes {sorted(unknown)}; use {sorted(MODES)}")
-    counts = [int(mix.get(name, 0)) for name in ("safe", "inexperienced", "aggressive")]
-    if any(c < 0 for c in counts) or sum(counts) == 0:
+        raise ValueError(
+            f"unknown demonstrator modes {sorted(map(str, unknown))}; use {sorted(MODES)}"
+        )
+    counts = [
+        _checks.check_count(f"mix[{name!r}]", mix.get(name, 0), 0)
+        for name in ("safe", "inexperienced", "aggressive")
+    ]
+    if sum(counts) == 0:
         raise ValueError(f"mix must hold non-negative counts, not all zero, got {mix}")
     mode = jnp.concatenate([jnp.full((c,), i, jnp.int32) for i, c in enumerate(counts)])
     n = mode.shape[0]

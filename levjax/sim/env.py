@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 
 import levjax.sim._trig as _trig
+from levjax import _checks
 from levjax.sim._stations import half_extents
 from levjax.sim.track import (
     LANE_WIDTH,
@@ -59,6 +60,8 @@ __all__ = [
     "State",
     "Trajectory",
     "car_box",
+    "check_action",
+    "check_params",
     "collides",
     "controller",
     "feature_dim",
@@ -112,6 +115,37 @@ class SimParams:
 
 
 DEFAULT_PARAMS = SimParams()
+
+
+def check_params(params: SimParams, name: str = "sim_params") -> SimParams:
+    """Raise a ``ValueError`` naming the field unless ``params`` is a :class:`SimParams`
+    whose (concrete) fields are all finite and positive; traced fields pass unchecked."""
+    if not isinstance(params, SimParams):
+        raise ValueError(f"{name} must be a levjax.sim.SimParams, got {type(params).__name__}")
+    for field in ("speed", "dt", "heading_gain", "max_omega", "sensor_range", "car_length"):
+        _checks.check_values(f"{name}.{field}", getattr(params, field), 0.0, lo_open=True)
+    _checks.check_values(f"{name}.car_width", params.car_width, 0.0, lo_open=True)
+    return params
+
+
+def check_action(action, who: str = "action") -> jax.Array:
+    """``action`` as a real ``(2,)`` array ``(cos θ, sin θ)`` (the shape is checked always,
+    also under tracing; NaN or inf only when concrete); a ``ValueError`` naming ``who``
+    and the shape it got otherwise."""
+    try:
+        a = jnp.asarray(action)
+    except TypeError:
+        raise ValueError(
+            f"{who} must be the heading (cos θ, sin θ), an array of shape (2,), "
+            f"got {type(action).__name__}"
+        ) from None
+    if a.shape != (2,) or a.dtype.kind not in "iuf":
+        raise ValueError(
+            f"{who} must be the heading (cos θ, sin θ), a real array of shape (2,), "
+            f"got {a.dtype} of shape {a.shape}"
+        )
+    _checks.check_values(who, a)
+    return a
 
 
 @flax.struct.dataclass
@@ -168,13 +202,17 @@ class Trajectory:
 
 
 def num_steps(track: Track, params: SimParams = DEFAULT_PARAMS) -> int:
-    """Episode length (static): enough steps to drive the whole track."""
+    """Episode length (static): enough steps to drive the whole track (``params`` checked:
+    every field finite and positive)."""
+    check_params(params)
     return int(float(track.length) / (params.speed * params.dt)) + 1
 
 
 def reset(scenario: Scenario, dtype: DTypeLike = jnp.float32) -> State:
     """The ego at the start of the track: in its start lane, ``start_d`` off its centre,
-    at heading ``start_psi`` relative to it."""
+    at heading ``start_psi`` relative to it (``dtype``: a floating dtype)."""
+    if not jnp.issubdtype(jnp.dtype(dtype), jnp.floating):
+        raise ValueError(f"dtype must be a floating dtype, got {jnp.dtype(dtype)}")
     z = jnp.zeros((), dtype)
     f = jnp.zeros((), bool)
     d = lane_centre(scenario.start_lane).astype(dtype) + jnp.asarray(scenario.start_d, dtype)
@@ -241,7 +279,9 @@ def is_off_road(state: State, track: Track) -> Array:
 def controller(
     state: State, action: ArrayLike, track: Track, params: SimParams = DEFAULT_PARAMS
 ) -> Array:
-    """Angular velocity that turns the ego towards the desired heading ``action``."""
+    """Angular velocity that turns the ego towards the desired heading ``action``
+    (``(2,)``: :func:`check_action`)."""
+    action = check_action(action)
     return heading_controller(state, jnp.arctan2(action[1], action[0]), track, params)
 
 
@@ -297,7 +337,9 @@ def step(
 ) -> State:
     """One control period: controller, dynamics, then collision / off-road / end checks.
 
-    A finished episode (``state.done``) stays where it is.
+    A finished episode (``state.done``) stays where it is. ``action`` must be a real
+    ``(2,)`` array, and finite when concrete (:func:`check_action`).
     """
+    action = check_action(action)
     moved = move_pose(state, jnp.arctan2(action[1], action[0]), track, params)
     return finish_step(state, moved, collides(moved, scenario, params), track)

@@ -13,6 +13,7 @@ import numpy as np
 from jax import lax
 
 import levjax.sim._trig as _trig
+from levjax import _checks
 from levjax._sharding import shard_map
 from levjax.sim._stations import collides_near, features_near, lane_stations, near_cars, seek_cars
 from levjax.sim.env import (
@@ -20,13 +21,15 @@ from levjax.sim.env import (
     Scenario,
     SimParams,
     Trajectory,
+    check_action,
+    check_params,
     feature_dim,
     finish_step,
     move_pose,
     num_steps,
     reset,
 )
-from levjax.sim.track import LANE_WIDTH, NUM_LANES, Track, lane_centre, lane_of
+from levjax.sim.track import LANE_WIDTH, NUM_LANES, Track, check_track, lane_centre, lane_of
 
 if TYPE_CHECKING:
     from jax.typing import ArrayLike
@@ -94,6 +97,15 @@ def rollout(
     Returns:
         :class:`Trajectory` with ``T`` steps.
 
+    Raises:
+        ValueError: ``policy_fn`` returns anything but a real ``(2,)`` array (checked when
+            it is traced: the shape is static), or an argument is out of range
+            (``exec_noise``, ``noise_gate`` finite and ``>= 0``, ``noise_corr`` in
+            ``[0, 1)``, ``exec_noise > 0`` without a ``key``, ``horizon`` an integer
+            ``>= 1``; values only when concrete). A NaN or inf output under a user's
+            ``jit`` is recorded in ``actions`` as it is (:func:`levjax.evaluate.evaluate`
+            scores such a run as failed).
+
     Examples:
         A policy that always aims along the lane, on an empty straight road:
 
@@ -106,9 +118,18 @@ def rollout(
         >>> bool(traj.collision.any() | traj.off_road.any()), float(abs(traj.lane_dev).max())
         (False, 0.0)
     """
-    T = num_steps(track, params) if horizon is None else int(horizon)
+    _check_policy_fn(policy_fn)
+    check_track(track)
+    check_params(params)
+    T = num_steps(track, params) if horizon is None else _checks.check_count("horizon", horizon)
     feature_dim(features)
+    if key is not None:
+        key = _checks.check_key("key", key)
+    _check_noise(exec_noise, noise_corr, noise_gate)
+    if key is None and _checks.is_concrete(exec_noise) and np.any(np.asarray(exec_noise) > 0):
+        raise ValueError("exec_noise > 0 needs a key (the PRNG key of the execution noise)")
     dtype = jnp.result_type(float)
+    who = f"the output of policy_fn {getattr(policy_fn, '__name__', type(policy_fn).__name__)!r}"
     keys = jax.random.split(jax.random.PRNGKey(0) if key is None else key, T)
 
     rho = jnp.asarray(noise_corr, dtype)
@@ -139,7 +160,7 @@ def rollout(
             )
         else:
             act = policy_fn(policy_params, feat)
-        act = jnp.asarray(act, dtype)
+        act = check_action(act, who).astype(dtype)
         theta = jnp.arctan2(act[1], act[0])  # XLA's: see levjax.sim._trig
         if key is None:
             noise = jnp.zeros((), dtype)
@@ -171,6 +192,18 @@ def rollout(
     init = (start, jnp.zeros((), dtype), near_cars(stations, start.s))
     _, outs = lax.scan(body, init, (keys, steps))
     return Trajectory(*outs)
+
+
+def _check_policy_fn(fn) -> None:
+    if not callable(fn):
+        raise ValueError(f"policy_fn must be callable, got {type(fn).__name__}")
+
+
+def _check_noise(exec_noise, noise_corr, noise_gate) -> None:
+    """The execution-noise arguments of :func:`rollout` (concrete values only)."""
+    _checks.check_values("exec_noise", exec_noise, 0.0)
+    _checks.check_values("noise_corr", noise_corr, 0.0, 1.0, hi_open=True)
+    _checks.check_values("noise_gate", noise_gate, 0.0)
 
 
 def _takes_episode(fn) -> bool:
@@ -209,7 +242,9 @@ def rollout_batch(
     ``policy_axis=0`` also batches ``policy_params`` (e.g. one trained network per seed, one
     demonstrator per rollout).
     ``episodes`` ``(B,)`` are the episode indices passed with ``step_info`` (default
-    ``arange(B)``).
+    ``arange(B)``). Every batched argument must have ``B`` entries (``keys`` ``(B, 2)``,
+    ``exec_noise`` and ``noise_gate`` a scalar or ``(B,)``, ``policy_params`` leaves
+    ``(B, ...)`` with ``policy_axis=0``); anything else is a ``ValueError``.
     Returns a :class:`Trajectory` with leading axes ``(B, T)``. Jit it at the call site
     (``jax.jit(rollout_batch, static_argnums=(0,), static_argnames=("features",))``) or use
     :func:`make_batched_rollout`.
@@ -232,10 +267,29 @@ def rollout_batch(
             episode=ep,
         )
 
+    _check_policy_fn(policy_fn)
+    B = _batch_size(scenarios)
+    _check_noise(exec_noise, noise_corr, noise_gate)
+    for name, v in (("exec_noise", exec_noise), ("noise_gate", noise_gate)):
+        if jnp.ndim(v) and jnp.shape(v) != (B,):
+            raise ValueError(
+                f"{name} must be a number or have shape ({B},) (one per scenario), "
+                f"got shape {jnp.shape(v)}"
+            )
+    if keys is not None:
+        keys = _checks.check_key("keys", keys, batch=True)
+        if keys.shape[0] != B:
+            raise ValueError(f"keys must hold {B} keys (one per scenario), got {keys.shape[0]}")
+    if policy_axis is not None:
+        _check_policy_axis(policy_params, policy_axis, B)
     noise_axis = 0 if jnp.ndim(exec_noise) else None
     gate_axis = 0 if jnp.ndim(noise_gate) else None
-    B = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
     episodes = jnp.arange(B, dtype=jnp.int32) if episodes is None else jnp.asarray(episodes)
+    if episodes.shape != (B,) or episodes.dtype.kind not in "iu":
+        raise ValueError(
+            f"episodes must be ({B},) integer episode indices, got {episodes.dtype} of "
+            f"shape {episodes.shape}"
+        )
     if keys is None:
         return jax.vmap(
             lambda pp, sc, sd, gt, ep: one(pp, sc, None, sd, gt, ep),
@@ -245,6 +299,40 @@ def rollout_batch(
     return jax.vmap(one, in_axes=in_axes)(
         policy_params, scenarios, keys, exec_noise, noise_gate, episodes
     )
+
+
+def _check_policy_axis(policy_params, policy_axis, B: int) -> None:
+    """Every leaf of ``policy_params`` has ``B`` entries along ``policy_axis``."""
+    if isinstance(policy_axis, bool) or not isinstance(policy_axis, (int, np.integer)):
+        raise ValueError(f"policy_axis must be None or an integer axis, got {policy_axis!r}")
+    leaves = jax.tree_util.tree_leaves(policy_params)
+    sizes = set()
+    for leaf in leaves:
+        shape = np.shape(leaf)
+        if not -len(shape) <= int(policy_axis) < len(shape):
+            raise ValueError(
+                f"policy_params: a leaf of shape {shape} has no axis {policy_axis} "
+                "(policy_axis batches the policies, one per scenario)"
+            )
+        sizes.add(shape[int(policy_axis)])
+    if not leaves or sizes != {B}:
+        raise ValueError(
+            f"policy_params with policy_axis={policy_axis} must hold {B} policies (one per "
+            f"scenario) along that axis of every leaf, got sizes {sorted(sizes)}"
+        )
+
+
+def _batch_size(scenarios: Scenario) -> int:
+    """``B``, the batch of a :class:`Scenario` pytree (every field ``(B, ...)``)."""
+    if not isinstance(scenarios, Scenario):
+        raise ValueError(f"scenarios must be a levjax.sim.Scenario, got {type(scenarios).__name__}")
+    B = _checks.stack_size("scenarios", scenarios)
+    if np.ndim(scenarios.car_s) != 2:
+        raise ValueError(
+            f"scenarios must be a batch (car_s of shape (B, max_cars)), got car_s of shape "
+            f"{np.shape(scenarios.car_s)}"
+        )
+    return B
 
 
 def make_batched_rollout(
@@ -283,6 +371,7 @@ def make_batched_rollout(
         >>> bool((spread(driver, scs, track).states == one.states).all())
         True
     """
+    _check_policy_fn(policy_fn)
     feature_dim(features)
     if devices is not None and policy_axis not in (None, 0):
         raise ValueError(f"with devices, policy_axis must be None or 0, got {policy_axis}")
@@ -308,6 +397,19 @@ def make_batched_rollout(
         _run = _spread(batch, tuple(devices), policy_axis)
 
     def run(policy_params, scenarios, track, params=DEFAULT_PARAMS, keys=None, exec_noise=0.0):
+        check_track(track)
+        B = _batch_size(scenarios)
+        _check_noise(exec_noise, 0.0, 0.0)
+        if jnp.ndim(exec_noise) and jnp.shape(exec_noise) != (B,):
+            raise ValueError(
+                f"exec_noise must be a number or have shape ({B},), got {jnp.shape(exec_noise)}"
+            )
+        if keys is not None:
+            keys = _checks.check_key("keys", keys, batch=True)
+            if keys.shape[0] != B:
+                raise ValueError(f"keys must hold {B} keys (one per scenario), got {keys.shape[0]}")
+        elif _checks.is_concrete(exec_noise) and np.any(np.asarray(exec_noise) > 0):
+            raise ValueError("exec_noise > 0 needs keys (one PRNG key per scenario)")
         return _run(
             policy_params, scenarios, track, params, keys, exec_noise, num_steps(track, params)
         )

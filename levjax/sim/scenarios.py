@@ -8,18 +8,29 @@ from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from levjax import _checks
 from levjax.sim.env import (
     Scenario,
 )
-from levjax.sim.track import LANE_WIDTH, NUM_LANES, Track
+from levjax.sim.track import LANE_WIDTH, NUM_LANES, Track, check_track
 
 if TYPE_CHECKING:
     from jax.typing import ArrayLike
 
-__all__ = ["END_MARGIN", "ROW_GAP", "START_CLEAR", "make_scenario", "max_rows", "sample_scenarios"]
+__all__ = [
+    "END_MARGIN",
+    "MIN_CAR_TRACK",
+    "ROW_GAP",
+    "START_CLEAR",
+    "car_counts",
+    "check_car_count",
+    "make_scenario",
+    "max_rows",
+    "sample_scenarios",
+]
 
 # --------------------------------------------------------------------------------------
 # Scenarios
@@ -30,9 +41,51 @@ __all__ = ["END_MARGIN", "ROW_GAP", "START_CLEAR", "make_scenario", "max_rows", 
 START_CLEAR, END_MARGIN, ROW_GAP = 60.0, 30.0, 55.0
 
 
+#: The shortest track (m) that holds a row of cars: a clear start and a clear end.
+MIN_CAR_TRACK = START_CLEAR + END_MARGIN
+
+
 def max_rows(track: Track) -> int:
-    """How many rows of cars fit on ``track`` under the layout rule."""
-    return int((float(track.length) - START_CLEAR - END_MARGIN) // ROW_GAP) + 1
+    """How many rows of cars fit on ``track`` under the layout rule (0 on a track shorter
+    than ``START_CLEAR + END_MARGIN`` = 90 m)."""
+    length = float(check_track(track).length)
+    if length < MIN_CAR_TRACK:
+        return 0
+    return int((length - START_CLEAR - END_MARGIN) // ROW_GAP) + 1
+
+
+def check_car_count(name: str, num_cars, track: Track) -> int:
+    """``num_cars`` as an int in ``[0, 2 * max_rows(track)]``, or a ``ValueError`` naming
+    ``name`` (saying so when the track is too short for any car)."""
+    n = _checks.check_count(name, num_cars, 0)
+    cap = 2 * max_rows(track)
+    if n > cap:
+        length = float(track.length)
+        if cap == 0:
+            raise ValueError(
+                f"{name} must be 0 on this {length:g} m track, got {n}: it is too short for "
+                f"any car (cars need a track of at least {MIN_CAR_TRACK:g} m: a "
+                f"{START_CLEAR:g} m clear start and a {END_MARGIN:g} m clear end)"
+            )
+        raise ValueError(
+            f"{name} must be in [0, {cap}] for a {length:.0f} m track (at most 2 cars in "
+            f"each of its sim.max_rows(track) = {cap // 2} rows), got {n}"
+        )
+    return n
+
+
+def car_counts(num_cars, track: Track, name: str = "num_cars") -> tuple[int, ...]:
+    """One car count or a non-empty list of them, each :func:`check_car_count`-ed."""
+    if isinstance(num_cars, (list, tuple)):
+        values = list(num_cars)  # each element as given: np.asarray would turn True into 1
+    else:
+        shape = np.shape(num_cars) if hasattr(num_cars, "shape") else ()
+        values = [num_cars] if shape == () else list(num_cars) if len(shape) == 1 else []
+    if not values:
+        raise ValueError(
+            f"{name} must be a car count or a non-empty list of them, got {num_cars!r:.80}"
+        )
+    return tuple(check_car_count(name, v, track) for v in values)
 
 
 def sample_scenarios(
@@ -71,22 +124,24 @@ def sample_scenarios(
 
     Returns:
         :class:`Scenario` with leading axis ``num``.
+
+    ``key`` must be one PRNG key, ``num >= 1`` and ``num_cars``, ``max_cars`` integers
+    (no bools or floats); a track shorter than 90 m holds no car.
     """
-    num_cars, max_cars = int(num_cars), int(num_cars if max_cars is None else max_cars)
+    key = _checks.check_key("key", key)
+    num = _checks.check_count("num", num)
+    num_cars = check_car_count("num_cars", num_cars, track)
     R_max = max_rows(track)
-    if num_cars < 0 or num_cars > 2 * R_max:
-        raise ValueError(
-            f"num_cars must be in [0, {2 * R_max}] for a {float(track.length):.0f} m track, "
-            f"got {num_cars}"
-        )
+    max_cars = num_cars if max_cars is None else _checks.check_count("max_cars", max_cars, 0)
     if max_cars < num_cars:
         raise ValueError(f"max_cars ({max_cars}) must be >= num_cars ({num_cars})")
-    if not 0.0 <= float(start_offset) < LANE_WIDTH / 2:
-        raise ValueError(f"start_offset must be in [0, {LANE_WIDTH / 2}), got {start_offset}")
-    if not 0.0 <= float(start_heading) < jnp.pi / 2:
-        raise ValueError(f"start_heading must be in [0, pi/2), got {start_heading}")
+    start_offset = _checks.check_real(
+        "start_offset", start_offset, 0.0, LANE_WIDTH / 2, hi_open=True
+    )
+    start_heading = _checks.check_real(
+        "start_heading", start_heading, 0.0, float(jnp.pi / 2), hi_open=True
+    )
     dtype = jnp.result_type(float)
-    num = int(num)
     # One compiled sampler serves a range of sizes: the batch, the car slots and the rows
     # are rounded up (powers of two) and the result is cut back. Every scenario depends
     # on its own key only, and every draw is prefix-consistent (partitionable threefry),
@@ -102,7 +157,7 @@ def sample_scenarios(
         jnp.asarray(R_max, jnp.int32),
         size(num, 8),
         size(max_cars, 8),
-        size(R_max, 8),
+        size(max(R_max, 1), 8),  # a track without rows: one masked row (no car is valid)
     )
     return jax.tree_util.tree_map(lambda a: a[:num, :max_cars] if a.ndim == 2 else a[:num], out)
 
@@ -187,9 +242,26 @@ def make_scenario(
     start_d: float = 0.0,
     start_psi: float = 0.0,
 ) -> Scenario:
-    """A hand-built scenario from ``[(s, lane), ...]`` (for tests and examples)."""
-    cars = list(cars)
-    m = len(cars) if max_cars is None else int(max_cars)
+    """A hand-built scenario from ``[(s, lane), ...]`` (for tests and examples).
+
+    Every ``s`` must be finite and every lane an integer (a lane outside ``[0, 2]`` puts
+    the car off the road), ``start_lane`` one of 0, 1, 2, ``start_d`` and ``start_psi``
+    finite, ``max_cars`` an integer.
+    """
+    try:
+        cars = [tuple(c) for c in cars]
+    except TypeError:
+        raise ValueError(f"cars must be a list of (s, lane) pairs, got {cars!r:.80}") from None
+    for i, car in enumerate(cars):
+        if len(car) != 2:
+            raise ValueError(f"cars[{i}] must be an (s, lane) pair, got {car!r:.80}")
+        _checks.check_real(f"cars[{i}] s", car[0])
+        if isinstance(car[1], (bool, np.bool_)) or np.asarray(car[1]).dtype.kind not in "iu":
+            raise ValueError(f"cars[{i}] lane must be an integer, got {car[1]!r:.40}")
+    _check_lane("start_lane", start_lane)
+    _checks.check_real("start_d", start_d)
+    _checks.check_real("start_psi", start_psi)
+    m = len(cars) if max_cars is None else _checks.check_count("max_cars", max_cars, 0)
     if m < len(cars):
         raise ValueError(f"max_cars ({m}) must be >= the number of cars ({len(cars)})")
     dtype = jnp.result_type(float)
@@ -206,3 +278,10 @@ def make_scenario(
         jnp.asarray(start_d, dtype),
         jnp.asarray(start_psi, dtype),
     )
+
+
+def _check_lane(name: str, lane) -> int:
+    n = _checks.check_count(name, lane, 0)
+    if n >= NUM_LANES:
+        raise ValueError(f"{name} must be a lane in [0, {NUM_LANES - 1}], got {n}")
+    return n

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import levjax.sim._trig as _trig
+from levjax import _checks
 
 if TYPE_CHECKING:
     from jax import Array
@@ -30,6 +31,7 @@ __all__ = [
     "NUM_LANES",
     "Track",
     "centreline",
+    "check_track",
     "curvature",
     "curved",
     "from_segments",
@@ -83,6 +85,16 @@ class Track:
         return 0.5 * NUM_LANES * LANE_WIDTH
 
 
+def check_track(track, name: str = "track") -> Track:
+    """``track`` itself if it is a :class:`Track`, else a ``ValueError`` naming ``name``."""
+    if not isinstance(track, Track):
+        raise ValueError(
+            f"{name} must be a levjax.sim.Track (sim.straight, sim.curved or "
+            f"sim.from_segments), got {type(track).__name__}"
+        )
+    return track
+
+
 def _arc(delta, kappa):
     """Displacement of a unit-speed arc of length ``delta``, in the segment's start frame:
     ``(Δ sinc-like S, Δ C)`` with ``S = sin(a)/a``, ``C = (1 - cos a)/a``, ``a = κΔ``."""
@@ -133,8 +145,7 @@ def from_segments(lengths: ArrayLike, curvatures: ArrayLike, name: str = "track"
 
 def straight(length: float = 1000.0) -> Track:
     """A straight 3-lane track of the given length (m, positive and finite)."""
-    if not (np.isfinite(length) and length > 0):
-        raise ValueError(f"length must be positive and finite, got {length}")
+    length = _checks.check_real("length", length, 0.0, lo_open=True)
     return from_segments([length], [0.0], name="straight")
 
 
@@ -142,11 +153,16 @@ def curved(length: float = 1000.0, radius: float = 150.0, lead_in: float = 100.0
     """S-curves: a straight lead-in, then arcs of alternating curvature ``±1/radius``,
     each turning one radian (``radius`` m long), up to ``length`` m in total.
 
-    ``radius >= 100`` keeps 20 m/s drivable (lateral acceleration ≤ 4 m/s²).
+    ``radius >= 100`` keeps 20 m/s drivable (lateral acceleration ≤ 4 m/s²); every
+    argument must be a finite number.
     """
-    if not radius >= 100.0:
-        raise ValueError(f"radius must be >= 100 m so that 20 m/s is drivable, got {radius}")
-    if not (np.isfinite(length) and np.isfinite(lead_in) and 0 < lead_in < length):
+    length = _checks.check_real("length", length, 0.0, lo_open=True)
+    lead_in = _checks.check_real("lead_in", lead_in, 0.0, lo_open=True)
+    try:
+        radius = _checks.check_real("radius", radius, 100.0)
+    except ValueError as err:
+        raise ValueError(f"{err} (radius >= 100 m keeps 20 m/s drivable)") from None
+    if not lead_in < length:
         raise ValueError(
             f"length must be finite and longer than the straight lead-in ({lead_in} m), "
             f"got length {length}"
@@ -171,9 +187,10 @@ def padded(track: Track, segments: int | None = None) -> Track:
     shape: a straight and a curved track padded alike share one compiled rollout
     (:func:`levjax.evaluate.evaluate` and :func:`levjax.data.collect_partitions` pad).
     """
-    S = int(np.shape(track.seg_start)[0])
+    S = int(np.shape(check_track(track).seg_start)[0])
     if segments is None:
         segments = max(PADDED_SEGMENTS, 1 << (S - 1).bit_length())
+    segments = _checks.check_count("segments", segments)
     if segments < S:
         raise ValueError(f"segments ({segments}) must be >= the track's {S} segments")
 
