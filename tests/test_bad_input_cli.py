@@ -609,3 +609,19 @@ def test_a_folder_is_not_a_policy_file(tmp_path, capsys):
     with pytest.raises(ValueError, match="a directory"):
         policies.load(tmp_path)
     _refused(capsys, ["evaluate", str(tmp_path)], "a directory")
+
+
+def test_demonstrations_files_name_the_bad_value_and_keep_their_name(tmp_path):
+    z = np.zeros((2, 3), np.int32)
+    demos = data.Demonstrations(np.zeros((2, 3, 4)), np.ones((2, 3, 2)), z, z)
+    path = data.save(tmp_path / "d.npz", demos)
+    with np.load(path) as f:
+        arrays = {k: f[k] for k in f.files}
+    arrays["y"][1, 2, 0] = np.nan
+    np.savez(tmp_path / "nan.npz", **arrays)
+    with pytest.raises(ValueError, match=r"y\[1, 2, 0\] is nan"):
+        data.load(tmp_path / "nan.npz")
+    (tmp_path / "e.npz").write_text("the user's")
+    with pytest.raises(ValueError, match=r"\.npz"):
+        data.save(tmp_path / "e.csv", demos)  # once written to e.npz, replacing it
+    assert (tmp_path / "e.npz").read_text() == "the user's"

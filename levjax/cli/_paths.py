@@ -128,7 +128,7 @@ def _earlier_results(out: Path) -> bool:
     for name in RESULTS_FILES:
         try:
             record = json.loads((out / name).read_text())
-        except (OSError, ValueError):
+        except (OSError, ValueError, RecursionError):
             continue
         versions = record.get("versions") if isinstance(record, dict) else None
         if isinstance(versions, dict) and "levjax" in versions:
@@ -170,5 +170,5 @@ def may_replace_histogram(out: Path, png: Path) -> bool:
             and figure.get("file") == png.name
             and figure.get("sha256") == file_digest(png)
         )
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return False

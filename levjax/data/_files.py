@@ -21,11 +21,13 @@ _FIELDS = {"x": np.floating, "y": np.floating, "demonstrator": np.integer, "mode
 
 
 def save(path: str | Path, demos: Demonstrations) -> Path:
-    """Write ``demos`` to ``path`` (``.npz``) atomically: a temporary file in the same
-    folder, then a rename, so an existing file is never left half-written."""
+    """Write ``demos`` to ``path`` atomically: a temporary file in the same folder, then
+    a rename, so an existing file is never left half-written. ``path`` must end in
+    ``.npz`` (a ``ValueError`` otherwise: another suffix is never swapped for it, which
+    would write a file not named)."""
     path = Path(path)
     if path.suffix != ".npz":
-        path = path.with_suffix(".npz")
+        raise ValueError(f"path must end in .npz, got {path.name!r}")
     arrays = {k: np.asarray(getattr(demos, k)) for k in _FIELDS}
     names = np.asarray(demos.mode_names, dtype=np.str_)
     return atomic_write(
@@ -70,8 +72,11 @@ def load(path: str | Path) -> Demonstrations:
     for name in ("demonstrator", "mode"):
         if data[name].shape != lead:
             raise ValueError(f"{path}: {name} must have shape {lead}, got {data[name].shape}")
-    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
-        raise ValueError(f"{path}: x or y holds NaN or inf")
+    for name, a in (("x", x), ("y", y)):
+        bad = ~np.isfinite(a)
+        if np.any(bad):
+            where = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise ValueError(f"{path}: {name}{list(where)} is {a[where]} (NaN or inf)")
     if "mode_names" in data and (
         data["mode_names"].dtype.kind != "U" or data["mode_names"].ndim != 1
     ):

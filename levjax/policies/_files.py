@@ -365,6 +365,6 @@ def load(path: str | Path) -> tuple[Callable[..., Any], Any, PolicyCard]:
                 f"{len(card.feature_names)} ({card.features!r})"
             )
         _check_fits(name, fn, params, card)
-    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as err:
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError, RecursionError) as err:
         raise ValueError(f"{path} is a damaged levjax policy file: {err}") from None
     return fn, params, card
