@@ -704,8 +704,13 @@ def test_windowed_projection_equals_the_search_over_every_segment(make):
         return trk.project(track, x, y, h), trk.project(track, x, y, h, near=hint)
 
     every, window = jax.jit(jax.vmap(both))(x, y, h, s - step)
+    # the same segment's arithmetic, gathered two ways: XLA may contract it into fused
+    # multiply-adds differently in each (jax 0.10: 1 ulp on 7 % of the points), so equal
+    # to a few ulps of the largest value (s reaches 1,005 m)
     for a, b in zip(every, window, strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        a, b = np.asarray(a), np.asarray(b)
+        ulps = 8 * np.finfo(a.dtype).eps * max(1.0, np.abs(a).max())
+        np.testing.assert_allclose(a, b, rtol=0, atol=ulps)
     np.testing.assert_allclose(np.asarray(every[0]), s, atol=1e-6)
 
 
