@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -237,10 +238,15 @@ def _trial_call(name: str, fn, params, card: PolicyCard) -> None:
     arrays = [a for a, ok in zip(leaves, is_array, strict=True) if ok]
     x = jax.ShapeDtypeStruct((2, len(card.feature_names)), np.float32)
     try:
-        shape = jax.eval_shape(call, arrays, x).shape
+        with warnings.catch_warnings():  # (float64 arrays traced with x64 off say so)
+            warnings.simplefilter("ignore")
+            shape = jax.eval_shape(call, arrays, x).shape
     except Exception as err:  # flax, lax and numpy raise many types for a misfit
         try:
-            shape = jax.eval_shape(jax.vmap(call, in_axes=(0, None)), arrays, x).shape[1:]
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                stacked = jax.vmap(call, in_axes=(0, None))
+                shape = jax.eval_shape(stacked, arrays, x).shape[1:]
         except Exception:
             first = str(err).strip().splitlines()[0][:200] if str(err).strip() else ""
             raise ValueError(
