@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from functools import partial
 from typing import TYPE_CHECKING, Any
 
@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from levjax import sim
+from levjax import _checks, sim
 from levjax.data._types import (
     Demonstrations,
     Demonstrator,
@@ -19,6 +19,8 @@ from levjax.data._types import (
     mode_names,
 )
 from levjax.sim import Track
+from levjax.sim.scenarios import car_counts
+from levjax.sim.track import check_track
 
 if TYPE_CHECKING:
     from jax.typing import ArrayLike
@@ -66,6 +68,12 @@ def _drive(
     )
 
 
+def _finite(traj):
+    """Whether every active step's action and features are finite (one flag)."""
+    ok = jnp.all(jnp.isfinite(traj.actions), axis=-1) & jnp.all(jnp.isfinite(traj.features), -1)
+    return jnp.all(ok | ~traj.active)
+
+
 def _pick(key, traj, D, per_demonstrator):
     """``per_demonstrator`` active steps of each of ``D`` demonstrators, uniformly."""
     F = traj.features.shape[-1]
@@ -89,7 +97,7 @@ def _collect_core(key, scen, scen_c, track, sim_params, noise, custom, *, groups
     )
     drive = partial(_drive, track=track, sim_params=sim_params, rho=noise[1], E=E, **static)
     k_drv, k_noise, k_pick = jax.random.split(key, 3)
-    xs, ys, modes, oks, ends, dmodes = [], [], [], [], [], []
+    xs, ys, modes, oks, ends, dmodes, fins = [], [], [], [], [], [], []
     if mix:
         demos = sim.sample_demonstrators(
             k_drv, dict(mix), inexperienced_offset=offset, tie_break=tie
@@ -103,15 +111,20 @@ def _collect_core(key, scen, scen_c, track, sim_params, noise, custom, *, groups
         )
         x, y, ok = _pick(k_pick, traj, D, per)
         xs, ys, modes, oks = [x], [y], [jnp.repeat(demos.mode, per)], [ok]
-        ends, dmodes = [_episode_outcomes(traj, D)], [demos.mode]
+        ends, dmodes, fins = [_episode_outcomes(traj, D)], [demos.mode], [_finite(traj)]
     start = 0
-    for i, ((fn, info, D, mode_id), (pp, sd, gt)) in enumerate(zip(groups, custom, strict=True)):
+    for i, (group, (pp, sd, gt)) in enumerate(zip(groups, custom, strict=True)):
+        fn, info, D, mode_id, label = group
         params = jax.tree_util.tree_map(lambda a: jnp.repeat(a, E, axis=0), pp)
         sc = jax.tree_util.tree_map(lambda a, s=start, n=D * E: a[s : s + n], scen_c)
         start += D * E
         keys = jax.random.split(jax.random.fold_in(k_noise, i + 1), D * E)
         gate = jnp.repeat(gt, E) if own else jnp.broadcast_to(noise[2], (D * E,))
-        traj = drive(fn, params, sc, keys, jnp.repeat(sd, E) * noise[0], gate, info=info)
+        try:
+            traj = drive(fn, params, sc, keys, jnp.repeat(sd, E) * noise[0], gate, info=info)
+        except ValueError as err:  # raised while tracing its policy_fn: name whose it is
+            raise ValueError(f"Demonstrator {label!r}: {err}") from None
+        fins.append(_finite(traj))
         x, y, ok = _pick(jax.random.fold_in(k_pick, i + 1), traj, D, per)
         xs.append(x)
         ys.append(y)
@@ -124,7 +137,7 @@ def _collect_core(key, scen, scen_c, track, sim_params, noise, custom, *, groups
     episodes = Episodes(
         *(jnp.concatenate(a) for a in zip(*ends, strict=True)), jnp.concatenate(dmodes)
     )
-    return Demonstrations(x, y, who, mode), episodes, jnp.stack(oks)
+    return Demonstrations(x, y, who, mode), episodes, jnp.stack(oks), jnp.stack(fins)
 
 
 _STATIC = ("per", "features", "T", "mix", "offset", "tie", "E", "groups", "own_gate")
@@ -136,15 +149,6 @@ def _partitions_jit(keys, scen, scen_c, track, sim_params, noise, custom, **stat
         return _collect_core(k, sc, scc, track, sim_params, noise, custom, **static)
 
     return jax.vmap(one)(keys, scen, scen_c)
-
-
-def _car_counts(num_cars) -> tuple[int, ...]:
-    counts = (num_cars,) if np.ndim(num_cars) == 0 else tuple(np.asarray(num_cars).tolist())
-    if not counts or any(int(c) != c or c < 0 for c in counts):
-        raise ValueError(
-            f"num_cars must be a count >= 0 or a non-empty list of them, got {num_cars}"
-        )
-    return tuple(int(c) for c in counts)
 
 
 def collect(
@@ -265,19 +269,30 @@ def collect_partitions(
     Adding user-defined demonstrators leaves the built-in ones' data unchanged (they
     draw from their own random streams).
     """
-    if int(num_partitions) < 1:
-        raise ValueError(f"num_partitions must be >= 1, got {num_partitions}")
+    key = _checks.check_key("key", key)
+    P = _checks.check_count("num_partitions", num_partitions)
     sim.feature_dim(features)
-    if int(per_demonstrator) < 1:
-        raise ValueError(f"per_demonstrator must be >= 1, got {per_demonstrator}")
-    counts = _car_counts(num_cars)
+    check_track(track)
+    sim.check_params(sim_params)
+    per_demonstrator = _checks.check_count("per_demonstrator", per_demonstrator)
     rho, own_gate, gate = _noise_settings(noise_scale, noise_time, noise_gate, sim_params)
+    if isinstance(demonstrators, Demonstrator):
+        demonstrators = (demonstrators,)
     demonstrators = tuple(demonstrators)
     for dm in demonstrators:
         if not isinstance(dm, Demonstrator):
             raise ValueError(f"demonstrators must be Demonstrator objects, got {type(dm).__name__}")
-    offset = tuple(float(v) for v in inexperienced_offset)
-    mix = {m: int(v) for m, v in mix.items() if int(v) != 0 or m not in sim.MODES}
+        dm.check()
+    try:
+        offset = tuple(float(v) for v in inexperienced_offset)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"inexperienced_offset must be (lo, hi), got {inexperienced_offset!r:.60}"
+        ) from None
+    if not isinstance(mix, Mapping):
+        raise ValueError(f"mix must be a dict of counts per mode, got {type(mix).__name__}")
+    mix = {m: _checks.check_count(f"mix[{m!r}]", v, 0) for m, v in mix.items()}
+    mix = {m: v for m, v in mix.items() if v != 0 or m not in sim.MODES}
     if mix or not demonstrators:
         demo0 = sim.sample_demonstrators(
             jax.random.PRNGKey(0), mix, inexperienced_offset=offset, tie_break=tie_break
@@ -285,24 +300,20 @@ def collect_partitions(
         D = int(demo0.mode.shape[0])
     else:
         D = 0
+    counts = car_counts(num_cars, track)
     names = mode_names(demonstrators)
     groups, custom = _custom_groups(demonstrators, names)
-    P = int(num_partitions)
     if episodes is None:
-        E = _episodes(int(per_demonstrator), len(counts))
-    elif int(episodes) != episodes or int(episodes) < len(counts):
-        raise ValueError(
-            f"episodes must be an integer >= {len(counts)} (one per car count), got {episodes}"
-        )
+        E = _episodes(per_demonstrator, len(counts))
     else:
-        E = int(episodes)
+        E = _checks.check_count("episodes (one per car count at least)", episodes, len(counts))
     k_sc, k = jax.random.split(key)
     start = (start_offset, start_heading)
     scen = _scenarios(k_sc, P, D, E, counts, track, *start) if D else None
     Dc = sum(g[2] for g in groups)
     k_c = jax.random.fold_in(k_sc, 7919)  # the user-defined demonstrators' own stream
     scen_c = _scenarios(k_c, P, Dc, E, counts, track, *start) if Dc else None
-    demos, ended_eps, enough = _partitions_jit(
+    demos, ended_eps, enough, finite = _partitions_jit(
         jax.random.split(k, P),
         scen,
         scen_c,
@@ -321,11 +332,19 @@ def collect_partitions(
         own_gate=own_gate,
     )
     ended_eps = ended_eps.replace(mode_names=names)
+    labels = (["built-in"] if D else []) + [dm.mode for dm in demonstrators]
+    bad = np.logical_not(np.asarray(finite).all(axis=0)).reshape(-1)
+    if bad.any():
+        who = ", ".join(repr(w) for w, b in zip(labels, bad.tolist(), strict=True) if b)
+        raise ValueError(
+            f"the {who} demonstrator's actions (or the states they led to) hold NaN or inf: "
+            "a Demonstrator's policy_fn must return a finite (cos θ, sin θ) at every step "
+            "(nothing was collected)"
+        )
     short = np.logical_not(np.asarray(enough).all(axis=0)).reshape(
         -1
     )  # per group: the built-in ones, each type
     if short.any():
-        labels = (["built-in"] if D else []) + [dm.mode for dm in demonstrators]
         ended = "; ".join(
             f"{name}: {v['crashed']:.0%} crashed, median {v['median_steps']:.0f} steps"
             for name, v in ended_eps.summary().items()
@@ -342,17 +361,20 @@ def collect_partitions(
 def _noise_settings(noise_scale, noise_time, noise_gate, sim_params):
     """``(ρ, own_gate, gate)``: the execution noise's AR(1) coefficient, whether each
     demonstrator's own gate applies, and the common gate distance (all checked)."""
-    if not (float(noise_scale) >= 0 and float(noise_time) >= 0):
-        raise ValueError(
-            f"noise_scale and noise_time must be >= 0, got {noise_scale}, {noise_time}"
-        )
-    rho = math.exp(-float(sim_params.dt) / float(noise_time)) if noise_time > 0 else 0.0
+    noise_scale = _checks.check_real("noise_scale", noise_scale, 0.0)
+    noise_time = _checks.check_real("noise_time", noise_time, 0.0)
+    rho = math.exp(-float(sim_params.dt) / noise_time) if noise_time > 0 else 0.0
     own_gate = isinstance(noise_gate, str)
     if own_gate and noise_gate != "own":
         raise ValueError(f"noise_gate must be 'own' or a distance >= 0 (m), got {noise_gate!r}")
-    if not own_gate and not float(noise_gate) >= 0:
-        raise ValueError(f"noise_gate must be 'own' or a distance >= 0 (m), got {noise_gate}")
-    return rho, own_gate, 0.0 if own_gate else float(noise_gate)
+    if not own_gate:
+        try:
+            noise_gate = _checks.check_real("noise_gate", noise_gate, 0.0)
+        except ValueError:
+            raise ValueError(
+                f"noise_gate must be 'own' or a finite distance >= 0 (m), got {noise_gate!r:.60}"
+            ) from None
+    return rho, own_gate, 0.0 if own_gate else noise_gate
 
 
 def _custom_groups(demonstrators, names):
@@ -361,12 +383,9 @@ def _custom_groups(demonstrators, names):
     groups, custom = [], []
     for dm in demonstrators:
         n = dm.count
+        # shapes () or (n,) and values finite and >= 0: checked when dm was made
         sd = jnp.broadcast_to(jnp.asarray(dm.noise, jnp.result_type(float)), (n,))
-        if not np.all(np.asarray(dm.noise_gate, np.float64) >= 0):
-            raise ValueError(
-                f"Demonstrator {dm.mode!r}: noise_gate must be >= 0 (m), got {dm.noise_gate}"
-            )
         gt = jnp.broadcast_to(jnp.asarray(dm.noise_gate, jnp.result_type(float)), (n,))
-        groups.append((dm.policy_fn, bool(dm.step_info), n, names.index(dm.mode)))
+        groups.append((dm.policy_fn, bool(dm.step_info), n, names.index(dm.mode), dm.mode))
         custom.append((dm.params, sd, gt))
     return groups, custom

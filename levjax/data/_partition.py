@@ -7,6 +7,8 @@ from typing import TYPE_CHECKING
 import jax
 import numpy as np
 
+from levjax import _checks
+
 if TYPE_CHECKING:
     from jax.typing import ArrayLike
 
@@ -25,8 +27,9 @@ def partition(
     ``0..G_p-1`` inside each partition.
 
     Args:
-        x: ``(n, d)``; y: ``(n,)`` or ``(n, p)``; groups: ``(n,)`` int ids.
-        size: target partition size (points).
+        x: ``(n, d)``; y: ``(n,)`` or ``(n, p)`` (finite, ``n >= 1``); groups: ``(n,)``
+            integer or string ids.
+        size: target partition size (points), an integer >= 1.
         key: optional PRNG key for the order in which groups are dealt.
 
     Returns:
@@ -36,17 +39,27 @@ def partition(
     x = np.asarray(x)
     y = np.asarray(y)
     g = np.asarray(groups)
+    if x.ndim != 2 or y.ndim not in (1, 2):
+        raise ValueError(f"x must be (n, d) and y (n,) or (n, p), got {x.shape} and {y.shape}")
     if x.shape[0] != y.shape[0] or g.shape != (x.shape[0],):
         raise ValueError(
             f"x, y and groups must share their first axis, got {x.shape}, {y.shape}, {g.shape}"
         )
-    if int(size) < 1:
-        raise ValueError(f"size must be >= 1, got {size}")
+    if x.shape[0] == 0:
+        raise ValueError("x must hold at least one point, got 0")
+    for name, a in (("x", x), ("y", y)):
+        if a.dtype.kind not in "iuf" or not np.all(np.isfinite(a)):
+            raise ValueError(f"{name} must hold finite numbers (no NaN or inf), got {a.dtype}")
+    if g.dtype.kind == "f" and not np.all(np.isfinite(g) & (g == np.round(g))):
+        raise ValueError("groups must be integer (or string) ids, got NaN, inf or fractions")
+    if g.dtype.kind not in "iufUS":
+        raise ValueError(f"groups must be integer or string ids, got dtype {g.dtype}")
+    size = _checks.check_count("size", size)
     ids, counts = np.unique(g, return_counts=True)
     order = np.arange(ids.size)
     if key is not None:
-        order = np.asarray(jax.random.permutation(key, ids.size))
-    P = max(1, int(round(x.shape[0] / int(size))))
+        order = np.asarray(jax.random.permutation(_checks.check_key("key", key), ids.size))
+    P = max(1, int(round(x.shape[0] / size)))
     P = min(P, ids.size)
     loads = np.zeros(P, np.int64)
     assign = np.empty(ids.size, np.int64)

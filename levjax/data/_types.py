@@ -9,6 +9,7 @@ from typing import Any
 
 import flax.struct
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from levjax import _checks, sim
@@ -141,6 +142,13 @@ class Demonstrator:
             :func:`levjax.sim.rollout`).
         step_info: pass ``key`` and ``step`` (and ``episode_key``, ``episode``) to
             ``policy_fn``.
+
+    Checked by :meth:`check` before anything is collected (``ValueError`` naming the
+    demonstrator): ``mode`` a non-empty string, ``policy_fn`` callable, ``params`` leaves
+    sharing their leading axis ``D`` with no NaN or inf in a floating leaf, ``noise``
+    and ``noise_gate`` finite, ``>= 0``, of shape ``()`` or ``(D,)``. What
+    ``policy_fn`` returns is checked while collecting: a ``(2,)`` array, finite at every
+    step.
     """
 
     mode: str
@@ -149,6 +157,28 @@ class Demonstrator:
     noise: Any = 0.0
     noise_gate: Any = 0.0
     step_info: bool = False
+
+    def check(self) -> None:
+        """The checks above (:func:`levjax.data.collect_partitions` runs them first)."""
+        if not isinstance(self.mode, str) or not self.mode:
+            raise ValueError(f"Demonstrator mode must be a non-empty string, got {self.mode!r}")
+        who = f"Demonstrator {self.mode!r}"
+        if not callable(self.policy_fn):
+            raise ValueError(f"{who}: policy_fn must be callable, got {self.policy_fn!r:.60}")
+        if not isinstance(self.step_info, (bool, np.bool_)):
+            raise ValueError(f"{who}: step_info must be True or False, got {self.step_info!r}")
+        D = self.count
+        for leaf in jax.tree_util.tree_leaves(self.params):
+            if jnp.issubdtype(jnp.result_type(leaf), jnp.floating):
+                _checks.check_finite(f"{who}: params", leaf)
+        for name in ("noise", "noise_gate"):
+            v = getattr(self, name)
+            if np.shape(v) not in ((), (D,)):
+                raise ValueError(
+                    f"{who}: {name} must be a number or have shape ({D},) (one per "
+                    f"demonstrator), got shape {np.shape(v)}"
+                )
+            _checks.check_values(f"{who}: {name}", v, 0.0)
 
     @property
     def count(self) -> int:
@@ -159,6 +189,10 @@ def mode_names(demonstrators: Sequence[Demonstrator] = ()) -> tuple:
     """The ``mode_names`` of data collected with these user-defined demonstrators."""
     names = list(BUILTIN_NAMES)
     for dm in demonstrators:
+        if not isinstance(dm, Demonstrator):
+            raise ValueError(f"demonstrators must be Demonstrator objects, got {type(dm).__name__}")
+        if not isinstance(dm.mode, str) or not dm.mode:
+            raise ValueError(f"Demonstrator mode must be a non-empty string, got {dm.mode!r}")
         if dm.mode not in names:
             names.append(dm.mode)
     return tuple(names)

@@ -126,6 +126,8 @@ def rollout(
     if key is not None:
         key = _checks.check_key("key", key)
     _check_noise(exec_noise, noise_corr, noise_gate)
+    if _checks.is_concrete(episode):
+        _checks.check_count("episode", episode, 0)
     if key is None and _checks.is_concrete(exec_noise) and np.any(np.asarray(exec_noise) > 0):
         raise ValueError("exec_noise > 0 needs a key (the PRNG key of the execution noise)")
     dtype = jnp.result_type(float)
