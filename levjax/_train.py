@@ -57,10 +57,27 @@ def make_optimizer(lr, schedule: str, total_steps: int):
 
 
 def key_batch(key):
-    """``(keys (S, ...), batched)``: accepts one PRNG key or a batch of them."""
-    key = jnp.asarray(key) if not isinstance(key, jax.Array) else key
+    """``(keys (S, ...), batched)``: accepts one PRNG key or a non-empty batch of them
+    (typed keys, or raw ``uint32`` key data); anything else is a ``ValueError``."""
+    try:
+        key = jnp.asarray(key) if not isinstance(key, jax.Array) else key
+    except TypeError:
+        raise ValueError(f"key must be a PRNG key or a batch of keys, got {key!r:.60}") from None
     typed = jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
-    single = key.ndim == (0 if typed else 1)
-    if not typed and (key.ndim not in (1, 2) or key.shape[-1] != 2):
+    raw = tuple(jax.random.key_data(jax.random.key(0)).shape)
+    single = key.ndim == (0 if typed else len(raw))
+    if not typed and (
+        key.dtype != jnp.uint32
+        or key.ndim not in (len(raw), len(raw) + 1)
+        or tuple(key.shape[key.ndim - len(raw) :]) != raw
+    ):
+        raise ValueError(
+            f"key must be a PRNG key or a batch of keys (jax.random.PRNGKey: uint32 of "
+            f"shape {raw}, a batch (S, {', '.join(map(str, raw))})), got {key.dtype} of "
+            f"shape {key.shape}"
+        )
+    if typed and key.ndim > 1:
         raise ValueError(f"key must be a PRNG key or a batch of keys, got shape {key.shape}")
+    if not single and key.shape[0] == 0:
+        raise ValueError(f"key must hold at least one key, got an empty batch of shape {key.shape}")
     return (key[None] if single else key), not single

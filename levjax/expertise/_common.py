@@ -87,17 +87,31 @@ def check_common(x, y, epochs, learning_rate, batch_size, hidden, schedule, acti
             "actions='box' needs y in [-1, 1] (the uniform 'random' action lives on that "
             f"box), got max |y| = {float(jnp.max(jnp.abs(y))):.3g}: rescale the actions"
         )
-    hidden = tuple(int(h) for h in hidden)
-    if not hidden or min(hidden) < 1:
-        raise ValueError(f"hidden must be a non-empty sequence of positive widths, got {hidden}")
-    if int(epochs) < 1:
-        raise ValueError(f"epochs must be >= 1, got {epochs}")
-    if not learning_rate > 0:
-        raise ValueError(f"learning_rate must be positive, got {learning_rate}")
+    hidden = _checks.check_widths("hidden", hidden)
+    _checks.check_count("epochs", epochs)
+    _checks.check_real("learning_rate", learning_rate, 0.0, lo_open=True)
     n = x.shape[0]
-    if batch_size is not None and not 1 <= int(batch_size) <= n:
-        raise ValueError(f"batch_size must be in [1, {n}] (the number of points), got {batch_size}")
-    return x, y, hidden, None if batch_size is None else int(batch_size)
+    if batch_size is not None:
+        batch_size = _checks.check_count("batch_size", batch_size)
+        if batch_size > n:
+            raise ValueError(
+                f"batch_size must be in [1, {n}] (the number of points), got {batch_size}"
+            )
+    return x, y, hidden, batch_size
+
+
+def check_fit(cls_name: str, params, loss, learning_rate) -> None:
+    """Refuse a fit that diverged: NaN or inf parameters for some key (per seed)."""
+    leaves = [np.asarray(a) for a in jax.tree_util.tree_leaves(params)]
+    bad = np.zeros(leaves[0].shape[0], bool)
+    for a in leaves:
+        bad |= ~np.isfinite(a.reshape(a.shape[0], -1)).all(axis=1)
+    if bad.any():
+        raise ValueError(
+            f"{cls_name} diverged: the parameters hold NaN or inf for seed(s) "
+            f"{np.flatnonzero(bad).tolist()}; lower learning_rate (got {learning_rate:g}) "
+            "or check the data's scale"
+        )
 
 
 # --------------------------------------------------------------------------------------

@@ -20,6 +20,7 @@ from levjax.expertise._common import (
     STATIC,
     action_targets,
     check_common,
+    check_fit,
     count_steps,
     finish_result,
     log_policy,
@@ -162,6 +163,10 @@ def train_dwbc(
     Returns:
         :class:`DWBCResult`.
 
+    Raises:
+        ValueError: as :func:`train_ileed` for the shared options; ``alpha`` not finite
+            and > 0, ``eta`` not in ``(0, 1)``.
+
     Examples:
         >>> import jax, numpy as np
         >>> from levjax import expertise
@@ -186,8 +191,9 @@ def train_dwbc(
         )
     if not bool(jnp.any(e)):
         raise ValueError("expert must mark at least one point")
-    if not (alpha > 0 and 0 < eta < 1):
-        raise ValueError(f"need alpha > 0 and 0 < eta < 1, got alpha={alpha}, eta={eta}")
+    alpha = _checks.check_real("alpha", alpha, 0.0, lo_open=True)
+    eta = _checks.check_real("eta", eta, 0.0, 1.0, lo_open=True, hi_open=True)
+    dtype = _checks.check_float_dtype("dtype", dtype)
     z, scaler = standardize(x, dtype)
     pp, score, losses = _dwbc_fit(
         keys,
@@ -198,13 +204,14 @@ def train_dwbc(
         hidden=hidden,
         epochs=int(epochs),
         batch_size=batch_size,
-        dtype=jnp.dtype(dtype),
+        dtype=dtype,
         schedule=schedule,
-        alpha=float(alpha),
-        eta=float(eta),
+        alpha=alpha,
+        eta=eta,
         actions=actions,
         p=int(y.shape[1]),
     )
+    check_fit("DWBC", pp, losses, learning_rate)
     return finish_result(
         DWBCResult, batched, keys, scaler, hidden, pp["policy"], expert_score=score, loss=losses
     )

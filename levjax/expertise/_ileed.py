@@ -17,6 +17,7 @@ from levjax.expertise._common import (
     STATIC,
     action_targets,
     check_common,
+    check_fit,
     count_steps,
     finish_result,
     log_policy,
@@ -117,7 +118,7 @@ def train_ileed(
         y: ``(n, 2)`` ``(cos θ, sin θ)`` of the demonstrated heading, or with
             ``actions="box"`` ``(n, p)`` actions in ``[-1, 1]``.
         groups: ``(n,)`` int demonstrator id in ``[0, num_groups)``.
-        num_groups: ``G``; default ``max(groups) + 1``.
+        num_groups: ``G``; default ``max(groups) + 1`` (an integer).
         hidden: widths of the policy and of the state-feature network.
         embed: dimension of :math:`f_\\phi(s)` and of each :math:`\\omega_i`.
         learning_rate, epochs, batch_size, schedule: Adam and its data passes (as
@@ -130,6 +131,12 @@ def train_ileed(
 
     Returns:
         :class:`ILEEDResult`.
+
+    Raises:
+        ValueError: a count (``epochs``, ``batch_size``, ``embed``, ``num_groups``, every
+            width of ``hidden``) that is not an integer >= 1 (bools and floats refused),
+            ``learning_rate`` not finite and > 0, ``dtype`` not float32 / float64, or a
+            fit that diverged (NaN or inf parameters).
 
     Examples:
         Two demonstrators follow ``θ = 0.3 tanh(x)``, a third one steers at random:
@@ -155,11 +162,11 @@ def train_ileed(
             f"groups must be ({x.shape[0]},) integer ids, got {gr.dtype}{tuple(gr.shape)}"
         )
     gn = np.asarray(gr)
-    G = int(gn.max()) + 1 if num_groups is None else int(num_groups)
+    G = int(gn.max()) + 1 if num_groups is None else _checks.check_count("num_groups", num_groups)
     if gn.min() < 0 or gn.max() >= G:
         raise ValueError(f"groups must lie in [0, {G}), got ids in [{gn.min()}, {gn.max()}]")
-    if int(embed) < 1:
-        raise ValueError(f"embed must be >= 1, got {embed}")
+    embed = _checks.check_count("embed", embed)
+    dtype = _checks.check_float_dtype("dtype", dtype)
     z, scaler = standardize(x, dtype)
     params, expertise, losses = _ileed_fit(
         keys,
@@ -168,15 +175,16 @@ def train_ileed(
         jnp.asarray(gn, jnp.int32),
         jnp.asarray(learning_rate, dtype),
         hidden=hidden,
-        embed=int(embed),
+        embed=embed,
         G=G,
         epochs=int(epochs),
         batch_size=batch_size,
-        dtype=jnp.dtype(dtype),
+        dtype=dtype,
         schedule=schedule,
         actions=actions,
         p=int(y.shape[1]),
     )
+    check_fit("ILEED", params, losses, learning_rate)
     return finish_result(
         ILEEDResult,
         batched,

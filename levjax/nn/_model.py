@@ -10,6 +10,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+from levjax import _checks
 from levjax.kernels import leverage_factor
 from levjax.preprocessing import Standardizer
 
@@ -68,13 +69,23 @@ def apply_mlp(
 ) -> Array:
     """The policy's action for raw inputs ``x`` ``(..., d)`` -> ``(..., p)`` (the
     network's output, or its ``γ = 1`` head when ``policy.heads == 2``); jit/vmap-safe
-    (``key`` and ``step`` are accepted and ignored)."""
+    (``key`` and ``step`` are accepted and ignored). ``x`` must end in the policy's
+    ``d`` features, and ``heads`` (1 or 2) must divide the network's outputs: otherwise a
+    ``ValueError`` (never a silently broadcast input or a narrower action)."""
+    heads, outs = policy.heads, out_dim(policy.params)
+    if heads not in (1, 2) or outs % heads:
+        raise ValueError(
+            f"policy.heads must be 1 or 2 and divide the network's {outs} outputs, got {heads!r}"
+        )
+    d = jnp.shape(policy.scaler.mean)[-1]
+    if jnp.ndim(x) < 1 or jnp.shape(x)[-1] != d:
+        raise ValueError(f"x must have shape (..., {d}) (the policy's inputs), got {jnp.shape(x)}")
     z = policy.scaler(x)
-    out = MLP(tuple(policy.hidden), out_dim(policy.params)).apply(
+    out = MLP(tuple(policy.hidden), outs).apply(
         {"params": policy.params}, z.astype(policy.scaler.mean.dtype)
     )
     # the policy is the last head (the only one, or the γ = +1 head of objective="heads")
-    return out[..., -(out.shape[-1] // policy.heads) :]
+    return out[..., -(outs // heads) :]
 
 
 def out_dim(params) -> int:
@@ -121,9 +132,12 @@ def leveraged_loss(
 
     Returns:
         Scalar loss.
+
+    Shapes are checked (``ValueError``): ``apply_fn`` must return ``y``'s shape
+    ``(n, p)``, ``gamma`` and ``weights`` be ``(n,)``.
     """
     pred = apply_fn(params, x)
-    gamma = jnp.asarray(gamma, pred.dtype)
+    gamma = _loss_inputs(pred, y, gamma, weights, jnp.shape(y))
     err = jnp.sum((pred - gamma[:, None] * y) ** 2, axis=-1)
     w = jnp.abs(gamma)
     if weights is None:
@@ -184,8 +198,9 @@ def leveraged_heads_loss(
         True
     """
     out = apply_fn(params, x)
-    p = y.shape[-1]
-    u = leverage_factor(jnp.asarray(gamma, out.dtype))
+    p = jnp.shape(y)[-1]
+    gamma = _loss_inputs(out, y, gamma, weights, jnp.shape(y)[:-1] + (2 * p,))
+    u = leverage_factor(gamma)
     pred = u[:, :1] * out[:, :p] + u[:, 1:] * out[:, p:]
     err = jnp.sum((pred - y) ** 2, axis=-1)
     if weights is None:
@@ -218,13 +233,30 @@ def weighted_bc_loss(
         Scalar loss.
     """
     pred = apply_fn(params, x)
-    w = jnp.maximum(jnp.asarray(gamma, pred.dtype), 0.0)
+    w = jnp.maximum(_loss_inputs(pred, y, gamma, weights, jnp.shape(y)), 0.0)
     err = jnp.sum((pred - y) ** 2, axis=-1)
     if weights is None:
         data = jnp.mean(w * err)
     else:
         data = jnp.sum(weights * w * err) / jnp.maximum(jnp.sum(weights), 1.0)
     return data + weight_decay * weight_norm(params)
+
+
+def _loss_inputs(pred, y, gamma, weights, want):
+    """``gamma`` in ``pred``'s dtype, once the shapes agree: ``y`` ``(n, p)``, the
+    network output ``want``, ``gamma`` and ``weights`` ``(n,)``."""
+    if jnp.ndim(y) != 2:
+        raise ValueError(f"y must have shape (n, p), got {jnp.shape(y)}")
+    if jnp.shape(pred) != tuple(want):
+        raise ValueError(
+            f"apply_fn must return shape {tuple(want)} for y of shape {jnp.shape(y)}, got "
+            f"{jnp.shape(pred)}"
+        )
+    n = jnp.shape(y)[0]
+    for name, v in (("gamma", gamma), ("weights", weights)):
+        if v is not None and jnp.shape(v) != (n,):
+            raise ValueError(f"{name} must have shape ({n},), got {jnp.shape(v)}")
+    return jnp.asarray(gamma, pred.dtype)
 
 
 #: ``objective`` of :func:`train` -> (its cost, network outputs per action dimension)
@@ -239,7 +271,8 @@ def init_mlp(
     key: ArrayLike, d: int, p: int, hidden: Sequence[int], dtype: DTypeLike = jnp.float32
 ) -> dict:
     """Fresh parameters of an :class:`MLP` with ``d`` inputs and ``p`` outputs, cast to
-    ``dtype`` (traceable; what every network learner starts from).
+    ``dtype`` (traceable; what every network learner starts from). ``d``, ``p`` and every
+    width must be integers >= 1 and ``dtype`` float32 or float64 (``ValueError``).
 
     Examples:
         >>> import jax
@@ -248,6 +281,8 @@ def init_mlp(
         >>> sorted(params), params["Dense_1"]["kernel"].shape
         (['Dense_0', 'Dense_1'], (8, 2))
     """
-    model = MLP(tuple(hidden), p)
+    d, p = _checks.check_count("d", d), _checks.check_count("p", p)
+    dtype = _checks.check_float_dtype("dtype", dtype)
+    model = MLP(_checks.check_widths("hidden", hidden), p)
     params = model.init(key, jnp.zeros((1, d), dtype))["params"]
     return jax.tree_util.tree_map(lambda a: a.astype(dtype), params)

@@ -194,7 +194,8 @@ def train(
             ``"cosine"`` (decays to 0 over the run: the last epochs settle the weights,
             which matters for a driving policy, where a heading bias of 0.01 rad already
             shifts the car by about 0.1 m in its lane).
-        dtype: parameter and compute dtype (default float32, also under x64).
+        dtype: parameter and compute dtype: float32 (default, also under x64) or
+            float64.
         chunk: epochs per compiled ``lax.scan`` chunk (default: about 20 chunks); the
             progress bar advances between chunks, and early stopping is decided there.
         groups: ``(n,)`` demonstrator id of every point (needed for ``holdout``).
@@ -215,6 +216,15 @@ def train(
             weighted by ``max(γ, 0)``). All three are behaviour cloning when every
             leverage is ``+1``.
 
+    Raises:
+        ValueError: a count (``epochs``, ``chunk``, ``batch_size``, ``patience``, every
+            width of ``hidden``) that is not an integer >= 1 (bools and floats refused),
+            ``learning_rate`` not finite and > 0, ``weight_decay`` not finite and >= 0,
+            a ``dtype`` other than float32 / float64; leverages with nothing to learn
+            from (every ``γ = 0``, or for ``"weighted"`` every ``γ <= 0``, in the
+            training or the held-out part); and a training that diverged (NaN or inf
+            parameters: lower ``learning_rate``).
+
     Returns:
         ``(policy, history)``: an :class:`MLPPolicy` and a :class:`TrainHistory` (the
         training loss per epoch; with ``holdout`` or ``validation`` also the validation
@@ -234,10 +244,7 @@ def train(
     keys, batched = key_batch(key)
     x, y, gamma, _ = _checks.training_data(x, y, gamma)
     gamma = jnp.ones((x.shape[0],)) if gamma is None else gamma
-    hidden = tuple(int(h) for h in hidden)
-    epochs = int(epochs)
-    chunk = max(1, math.ceil(epochs / 20)) if chunk is None else int(chunk)
-    _check_options(
+    opts = _check_options(
         x.shape[0],
         hidden,
         epochs,
@@ -250,10 +257,15 @@ def train(
         holdout,
         validation,
         patience,
+        dtype,
     )
+    hidden, epochs, chunk, batch_size, learning_rate, weight_decay, patience, dtype = opts
     (x, y, gamma), held = _held_out(keys[0], x, y, gamma, groups, holdout, validation)
     if batch_size is not None and int(batch_size) > x.shape[0]:
         raise ValueError(f"batch_size {batch_size} exceeds the {x.shape[0]} training points left")
+    _check_something_to_learn("gamma", gamma, objective)
+    if held is not None:
+        _check_something_to_learn("the held-out leverages", held[2], objective)
     z, scaler = standardize(x, dtype)
     val = None
     if held is not None:
@@ -280,6 +292,7 @@ def train(
     S = keys.shape[0]
     batch = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (S, x.shape[1])), scaler)
     policy = MLPPolicy(carry[0] if val is None else carry[1], batch, hidden, heads)
+    check_converged(policy.params, hist.loss, learning_rate, hist.best_epoch)
     if not batched:
         policy = jax.tree_util.tree_map(lambda a: a[0], policy)
         hist = jax.tree_util.tree_map(lambda a: a[0], hist)
@@ -299,32 +312,80 @@ def _check_options(
     holdout,
     validation,
     patience,
-) -> None:
-    """:func:`train`'s option checks (each error names the option)."""
-    if not hidden or min(hidden) < 1:
-        raise ValueError(f"hidden must be a non-empty sequence of positive widths, got {hidden}")
-    if epochs < 1:
-        raise ValueError(f"epochs must be >= 1, got {epochs}")
-    if batch_size is not None and not 1 <= int(batch_size) <= n:
-        raise ValueError(f"batch_size must be in [1, {n}] (the number of points), got {batch_size}")
-    if not learning_rate > 0:
-        raise ValueError(f"learning_rate must be positive, got {learning_rate}")
-    if weight_decay < 0:
-        raise ValueError(f"weight_decay must be >= 0, got {weight_decay}")
-    if objective not in OBJECTIVES:
+    dtype,
+):
+    """:func:`train`'s option checks (each error names the option): the checked
+    ``(hidden, epochs, chunk, batch_size, learning_rate, weight_decay, patience, dtype)``."""
+    hidden = _checks.check_widths("hidden", hidden)
+    epochs = _checks.check_count("epochs", epochs)
+    chunk = max(1, math.ceil(epochs / 20)) if chunk is None else _checks.check_count("chunk", chunk)
+    if batch_size is not None:
+        batch_size = _checks.check_count("batch_size", batch_size)
+        if batch_size > n:
+            raise ValueError(
+                f"batch_size must be in [1, {n}] (the number of points), got {batch_size}"
+            )
+    learning_rate = _checks.check_real("learning_rate", learning_rate, 0.0, lo_open=True)
+    weight_decay = _checks.check_real("weight_decay", weight_decay, 0.0)
+    if patience is not None:
+        patience = _checks.check_count("patience", patience)
+    dtype = _checks.check_float_dtype("dtype", dtype)
+    if not isinstance(objective, str) or objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {sorted(OBJECTIVES)}, got {objective!r}")
     if schedule not in ("constant", "cosine"):
         raise ValueError(f"schedule must be 'constant' or 'cosine', got {schedule!r}")
-    if chunk < 1:
-        raise ValueError(f"chunk must be >= 1, got {chunk}")
-    if not 0.0 <= float(holdout) < 1.0:
-        raise ValueError(f"holdout must be in [0, 1), got {holdout}")
+    _checks.check_real("holdout", holdout, 0.0, 1.0, hi_open=True)
     if holdout and validation is not None:
         raise ValueError("pass either holdout (with groups) or validation, not both")
     held_out = bool(holdout) or validation is not None
-    if patience is not None and (not held_out or int(patience) < 1):
+    if patience is not None and not held_out:
         raise ValueError(
             f"patience needs held-out data (holdout or validation) and must be >= 1, got {patience}"
+        )
+    return hidden, epochs, chunk, batch_size, learning_rate, weight_decay, patience, dtype
+
+
+def _check_something_to_learn(name: str, gamma, objective: str) -> None:
+    """Refuse leverages under which the cost has no data term (every ``|γ| = 0``, or
+    every ``γ <= 0`` for ``"weighted"``): the loss would be 0 from the start and the
+    random initialisation come back as "trained" (or, held out, the validation loss be
+    0 at every epoch and the first epoch's parameters kept)."""
+    g = np.asarray(gamma)
+    if objective == "weighted" and not np.any(g > 0):
+        raise ValueError(
+            f"{name} must hold a positive leverage for objective='weighted' (it weights "
+            f"each point by max(gamma, 0)): all {g.size} are <= 0, nothing to learn from"
+        )
+    if not np.any(g != 0):
+        raise ValueError(
+            f"{name} must hold a non-zero leverage: all {g.size} are 0, and a point of "
+            "leverage 0 is ignored (eq. 10), so there is nothing to learn from"
+        )
+
+
+def check_converged(params, loss, learning_rate, best_epoch=None) -> None:
+    """Refuse a training that diverged or never had a finite loss, per seed: parameters
+    holding NaN or inf, a non-finite loss at the last epoch run, or (with held-out data)
+    no epoch with a finite validation loss (the initialisation would come back)."""
+    leaves = [np.asarray(a) for a in jax.tree_util.tree_leaves(params)]
+    loss = np.asarray(loss).reshape(leaves[0].shape[0], -1)
+    bad = ~np.isfinite(loss[:, -1]) if best_epoch is None else np.zeros(loss.shape[0], bool)
+    for a in leaves:
+        bad |= ~np.isfinite(a.reshape(a.shape[0], -1)).all(axis=1)
+    if best_epoch is not None:
+        bad |= np.asarray(best_epoch).reshape(-1) < 0
+    if bad.any():
+        where = []
+        for i in np.flatnonzero(bad).tolist():
+            row = np.isfinite(loss[i])
+            where.append(
+                f"seed {i}"
+                + ("" if row.all() else f" (loss NaN or inf from epoch {int(np.argmin(row))})")
+            )
+        raise ValueError(
+            f"training diverged (NaN or inf parameters or loss) for {', '.join(where)}: lower "
+            f"learning_rate (got {learning_rate:g}), or rescale the data (or use "
+            "dtype=float64) if their squares overflow"
         )
 
 
@@ -349,6 +410,13 @@ def _held_out(key, x, y, gamma, groups, holdout, validation):
     groups = np.asarray(groups)
     if groups.shape != (x.shape[0],):
         raise ValueError(f"groups must have shape ({x.shape[0]},), got {groups.shape}")
+    if groups.dtype.kind not in "iufUS" or (
+        groups.dtype.kind == "f" and not np.all(np.isfinite(groups) & (groups == np.round(groups)))
+    ):
+        raise ValueError(
+            f"groups must be integer or string demonstrator ids, got {groups.dtype} values "
+            "(NaN, inf, fractions and other types are refused)"
+        )
     held = _holdout_split(jax.random.fold_in(key, 7), groups, float(holdout))
     return (x[~held], y[~held], gamma[~held]), (x[held], y[held], gamma[held])
 
