@@ -7,6 +7,7 @@ simulator's (or your) raw features.
 
 from __future__ import annotations
 
+import operator
 from typing import TYPE_CHECKING
 
 import flax.struct
@@ -54,7 +55,8 @@ def subsample(n: int, max_points: int, groups: ArrayLike | None = None) -> np.nd
     shared in proportion to the groups' sizes (largest remainders), each group's points
     evenly spread over its own rows — so interleaved rows never lose a group, and the
     choice does not depend on how the ids are numbered. A ``ValueError`` when there are
-    more groups than ``max_points``.
+    more groups than ``max_points``, and when ``n`` or ``max_points`` is not an integer
+    (``n >= 0``, ``max_points >= 1``; bools and floats refused).
 
     Examples:
         >>> import numpy as np
@@ -65,9 +67,7 @@ def subsample(n: int, max_points: int, groups: ArrayLike | None = None) -> np.nd
         >>> idx = subsample(12, 6, g); idx.tolist(), np.bincount(g[idx]).tolist()
         ([0, 1, 2, 6, 7, 8], [2, 2, 2])
     """
-    n, m = int(n), int(max_points)
-    if m < 1:
-        raise ValueError(f"max_points must be >= 1, got {max_points}")
+    n, m = _count("n", n, 0), _count("max_points", max_points, 1)
     if groups is None:
         if m >= n:
             return np.arange(n)
@@ -97,6 +97,19 @@ def subsample(n: int, max_points: int, groups: ArrayLike | None = None) -> np.nd
     owner = np.repeat(np.arange(G), quota)
     rank = np.arange(owner.size) - np.repeat(np.cumsum(quota) - quota, quota)
     return np.sort(rows[starts[owner] + (rank * counts[owner]) // quota[owner]])
+
+
+def _count(name: str, value, minimum: int) -> int:
+    """``value`` as an int >= ``minimum``; bools, floats and strings are refused."""
+    try:
+        if isinstance(value, (bool, np.bool_)):
+            raise TypeError
+        n = operator.index(value)
+    except TypeError:
+        n = None
+    if n is None or n < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r:.60}")
+    return n
 
 
 @flax.struct.dataclass

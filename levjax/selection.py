@@ -215,6 +215,7 @@ def select_hyperparameters(
         lengthscale_scales: ``(A,)`` multipliers of every lengthscale.
         noise_scales: ``(B,)`` multipliers of the noise standard deviation.
         num_groups, jitter: as :func:`group_cv_scores`.
+        fit_points, fit_steps: integers >= 1 (bools and floats are refused).
         aggregate: ``"point"`` (default): the median over points of their held-out log
             density (module docs); ``"group"``: the median over groups of
             :func:`group_cv_scores`.
@@ -235,6 +236,8 @@ def select_hyperparameters(
     """
     if aggregate not in ("point", "group"):
         raise ValueError(f"aggregate must be 'point' or 'group', got {aggregate!r}")
+    fit_points = _checks.check_count("fit_points", fit_points)
+    fit_steps = _checks.check_count("fit_steps", fit_steps)
     x, y, g, G, index, mmask = _prepared(x, y, groups, num_groups)
     a_s = np.asarray(lengthscale_scales, np.float64).reshape(-1)
     b_s = np.asarray(noise_scales, np.float64).reshape(-1)
@@ -305,7 +308,8 @@ def alternate(
     (:func:`levjax.leverage.optimize`, never lowers the LML), then an LML refit of the
     hyperparameters at the current leverages (Adam on at most ``fit_points`` points),
     accepted only if the full joint LML rises. Stops when a round raises the LML by less
-    than ``tol * max(1, |LML|)`` or after ``max_rounds``.
+    than ``tol * max(1, |LML|)`` or after ``max_rounds``. ``max_rounds``, ``fit_points``
+    and ``fit_steps`` must be integers >= 1 and ``tol`` finite and >= 0 (``ValueError``).
 
     Example:
         >>> import jax, jax.numpy as jnp
@@ -317,7 +321,12 @@ def alternate(
         >>> bool(jnp.all(jnp.diff(jnp.asarray(r.lml_history)) >= -1e-6)), float(r.gamma[3]) < 0
         (True, True)
     """
+    max_rounds = _checks.check_count("max_rounds", max_rounds)
+    fit_points = _checks.check_count("fit_points", fit_points)
+    fit_steps = _checks.check_count("fit_steps", fit_steps)
+    tol = _checks.check_real("tol", tol, 0.0)
     x, y, g, G, index, mmask = _prepared(x, y, groups, num_groups)
+    gp.check_params(params, x.shape[1])
     params = params.astype(x.dtype)
     gamma = jnp.ones((G,), x.dtype)
 
@@ -326,7 +335,7 @@ def alternate(
 
     hist = [joint(params, gamma)]
     rounds = 0
-    while rounds < int(max_rounds):
+    while rounds < max_rounds:
         rounds += 1
         start = hist[-1]
         res = leverage.optimize(params, x, y, g, num_groups=G, init_gamma=gamma, **ascent_options)
