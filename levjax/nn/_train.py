@@ -291,7 +291,7 @@ def train(
     carry, hist = _epochs(run, carry, val is not None, epochs, chunk, patience, progress, desc)
     S = keys.shape[0]
     batch = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (S, x.shape[1])), scaler)
-    policy = MLPPolicy(carry[0] if val is None else carry[1], batch, hidden, heads)
+    policy = MLPPolicy(carry[0] if val is None else carry[1], batch, tuple(hidden), heads)
     check_converged(policy.params, hist.loss, learning_rate, hist.best_epoch)
     if not batched:
         policy = jax.tree_util.tree_map(lambda a: a[0], policy)

@@ -249,10 +249,10 @@ def make_scenario(
     finite, ``max_cars`` an integer.
     """
     try:
-        cars = [tuple(c) for c in cars]
+        pairs = [tuple(c) for c in cars]
     except TypeError:
         raise ValueError(f"cars must be a list of (s, lane) pairs, got {cars!r:.80}") from None
-    for i, car in enumerate(cars):
+    for i, car in enumerate(pairs):
         if len(car) != 2:
             raise ValueError(f"cars[{i}] must be an (s, lane) pair, got {car!r:.80}")
         _checks.check_real(f"cars[{i}] s", car[0])
@@ -261,15 +261,17 @@ def make_scenario(
     _check_lane("start_lane", start_lane)
     _checks.check_real("start_d", start_d)
     _checks.check_real("start_psi", start_psi)
-    m = len(cars) if max_cars is None else _checks.check_count("max_cars", max_cars, 0)
-    if m < len(cars):
-        raise ValueError(f"max_cars ({m}) must be >= the number of cars ({len(cars)})")
+    m = len(pairs) if max_cars is None else _checks.check_count("max_cars", max_cars, 0)
+    if m < len(pairs):
+        raise ValueError(f"max_cars ({m}) must be >= the number of cars ({len(pairs)})")
     dtype = jnp.result_type(float)
-    s = jnp.zeros((m,), dtype).at[: len(cars)].set(jnp.asarray([c[0] for c in cars], dtype))
+    s = jnp.zeros((m,), dtype).at[: len(pairs)].set(jnp.asarray([c[0] for c in pairs], dtype))
     lane = (
-        jnp.zeros((m,), jnp.int32).at[: len(cars)].set(jnp.asarray([c[1] for c in cars], jnp.int32))
+        jnp.zeros((m,), jnp.int32)
+        .at[: len(pairs)]
+        .set(jnp.asarray([c[1] for c in pairs], jnp.int32))
     )
-    valid = jnp.arange(m) < len(cars)
+    valid = jnp.arange(m) < len(pairs)
     return Scenario(
         s,
         lane,
