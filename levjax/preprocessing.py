@@ -72,8 +72,8 @@ def subsample(n: int, max_points: int, groups: ArrayLike | None = None) -> np.nd
         if m >= n:
             return np.arange(n)
         return (np.arange(m) * n) // m
-    g = np.asarray(groups).reshape(-1)
-    if g.shape[0] != n:
+    g = np.asarray(groups)
+    if g.shape != (n,):
         raise ValueError(f"groups must have shape ({n},), got {np.shape(groups)}")
     if m >= n:
         return np.arange(n)
@@ -112,6 +112,16 @@ def _count(name: str, value, minimum: int) -> int:
     return n
 
 
+def _float_dtype(dtype) -> None:
+    """Refuse a dtype that would truncate standardised values (an integer one)."""
+    try:
+        ok = jnp.issubdtype(jnp.dtype(dtype), jnp.floating)
+    except TypeError:
+        ok = False
+    if not ok:
+        raise ValueError(f"dtype must be a floating dtype, got {dtype!r:.40}")
+
+
 @flax.struct.dataclass
 class Standardizer:
     """``x -> (x - mean) / std``, feature by feature (a pytree: it batches and jits).
@@ -133,7 +143,9 @@ class Standardizer:
 
     @classmethod
     def fit(cls, x, dtype=jnp.float32) -> Standardizer:
-        """Statistics of ``x`` ``(n, d)`` (computed in float64, stored as ``dtype``)."""
+        """Statistics of ``x`` ``(n, d)`` (computed in float64, stored as ``dtype``, a
+        floating dtype)."""
+        _float_dtype(dtype)
         mean, std = input_stats(x)
         return cls(jnp.asarray(mean, dtype), jnp.asarray(std, dtype))
 
@@ -144,7 +156,9 @@ class Standardizer:
 
 def standardize(x: ArrayLike, dtype: DTypeLike) -> tuple[Array, Standardizer]:
     """``(z, scaler)``: ``x`` standardised with :func:`input_stats` (the arithmetic in
-    float64, ``z`` returned as a ``dtype`` array) and the :class:`Standardizer` used."""
+    float64, ``z`` returned as a ``dtype`` array, a floating dtype) and the
+    :class:`Standardizer` used."""
+    _float_dtype(dtype)
     mean, std = input_stats(x)
     z = (np.asarray(x, np.float64) - mean) / std
     return jnp.asarray(z, dtype), Standardizer(jnp.asarray(mean, dtype), jnp.asarray(std, dtype))

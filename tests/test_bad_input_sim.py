@@ -332,6 +332,9 @@ def test_tracks_drivers_and_hand_made_scenarios_refuse_bad_numbers():
         (lambda: sim.make_scenario([], max_cars=2.0), "max_cars"),
         (lambda: sim.num_steps(TRACK, sim.SimParams(dt=0.0)), r"sim_params\.dt"),
         (lambda: sim.reset(sim.make_scenario([]), jnp.int32), "dtype"),
+        (lambda: sim.feature_dim(["front"]), "features must be one of"),
+        (lambda: sim.car_box(float("nan"), 0.0), "s must be"),
+        (lambda: sim.from_segments(["a"], [0.0]), "lengths and curvatures"),
     ]:
         with pytest.raises(ValueError, match=match):
             call()
@@ -390,6 +393,14 @@ def test_preprocessing_partition_and_selection_refuse_non_integer_counts():
         (lambda: preprocessing.subsample(10, 2.5), "max_points"),
         (lambda: preprocessing.subsample(10, True), "max_points"),
         (lambda: preprocessing.subsample(-1, 3), "n must be"),
+        (lambda: preprocessing.subsample(4, 2, np.zeros((2, 2))), "groups must have shape"),
+        (lambda: preprocessing.standardize(X4, jnp.int32), "dtype"),
+        (lambda: preprocessing.Standardizer.fit(X4, jnp.int32), "dtype"),
+        (lambda: nn.train(K, X4, Y2, hidden=(8,), epochs=2, validation=3), "validation must"),
+        (
+            lambda: data.collect(K, TRACK, {"safe": 1}, demonstrators=3, num_cars=2),
+            "demonstrators must be",
+        ),
         (lambda: data.partition(X4, Y2, np.arange(40) % 4, 2.5), "size"),
         (lambda: data.partition(X4, Y2, np.arange(40) % 4, True), "size"),
         (lambda: data.partition(X4[:, 0], Y2, np.arange(40) % 4, 10), r"x must be \(n, d\)"),

@@ -278,7 +278,12 @@ def collect_partitions(
     rho, own_gate, gate = _noise_settings(noise_scale, noise_time, noise_gate, sim_params)
     if isinstance(demonstrators, Demonstrator):
         demonstrators = (demonstrators,)
-    demonstrators = tuple(demonstrators)
+    try:
+        demonstrators = tuple(demonstrators)
+    except TypeError:
+        raise ValueError(
+            f"demonstrators must be a list of Demonstrator objects, got {demonstrators!r:.60}"
+        ) from None
     for dm in demonstrators:
         if not isinstance(dm, Demonstrator):
             raise ValueError(f"demonstrators must be Demonstrator objects, got {type(dm).__name__}")

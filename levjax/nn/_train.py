@@ -393,7 +393,7 @@ def _held_out(key, x, y, gamma, groups, holdout, validation):
     """``((x, y, gamma) to train on, (x_val, y_val, gamma_val) or None)``: ``validation``
     checked, or the points of the ``holdout`` share of demonstrators split off."""
     if validation is not None:
-        if len(validation) != 3:
+        if not isinstance(validation, (tuple, list)) or len(validation) != 3:
             raise ValueError("validation must be (x_val, y_val, gamma_val)")
         xv, yv, gv, _ = _checks.training_data(*validation)
         gv = jnp.ones((xv.shape[0],)) if gv is None else gv

@@ -221,7 +221,7 @@ def reset(scenario: Scenario, dtype: DTypeLike = jnp.float32) -> State:
 
 def feature_dim(features: str) -> int:
     """Length of the feature vector of the feature set ``features`` (4 or 7)."""
-    if features not in FEATURE_SETS:
+    if not isinstance(features, str) or features not in FEATURE_SETS:
         raise ValueError(f"features must be one of {sorted(FEATURE_SETS)}, got {features!r}")
     return FEATURE_SETS[features]
 
@@ -268,6 +268,7 @@ def car_box(
 ) -> tuple[float, float, float, float]:
     """A car's rectangle centred at ``(s, d)`` as ``(corner_s, corner_d, length, width)``
     (for drawing; the ego and the static cars share this size)."""
+    s, d = _checks.check_real("s", s), _checks.check_real("d", d)
     length, width = float(params.car_length), float(params.car_width)
     return float(s) - length / 2, float(d) - width / 2, length, width
 

@@ -109,8 +109,11 @@ def _arc(delta, kappa):
 
 def from_segments(lengths: ArrayLike, curvatures: ArrayLike, name: str = "track") -> Track:
     """Build a :class:`Track` from segment lengths (m) and curvatures (1/m)."""
-    lengths = np.asarray(lengths, np.float64)
-    kappa = np.asarray(curvatures, np.float64)
+    try:
+        lengths = np.asarray(lengths, np.float64)
+        kappa = np.asarray(curvatures, np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"lengths and curvatures must be arrays of numbers ({err})") from None
     if lengths.ndim != 1 or lengths.shape != kappa.shape or lengths.size == 0:
         raise ValueError("lengths and curvatures must be non-empty 1-d arrays of equal size")
     if not np.all(np.isfinite(lengths)) or not np.all(np.isfinite(kappa)):
