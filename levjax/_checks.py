@@ -70,19 +70,56 @@ def float_dtype(*xs):
 
 
 def as_array(name: str, x, ndim: tuple[int, ...], dtype=None):
-    """Convert ``x`` to a JAX array with one of the allowed ranks, or raise naming ``name``."""
+    """Convert ``x`` to a JAX array with one of the allowed ranks, or raise naming ``name``.
+
+    Refused: None, what NumPy cannot make a numeric array of (strings, ragged lists,
+    Python ints beyond int64), complex numbers, and finite values that the conversion
+    to JAX's dtype (float32 unless x64 is on) or to ``dtype`` would turn into inf.
+    """
     if x is None:
         raise ValueError(f"{name} must be an array, got None")
+    src = None
     try:
-        arr = x if isinstance(x, jax.Array) else jnp.asarray(x)
-    except TypeError as err:
-        raise ValueError(f"{name} must be array-like: {err}") from None
+        if isinstance(x, jax.Array):
+            arr = x
+        elif not is_concrete(x):  # e.g. a list of traced values: JAX stacks them
+            arr = jnp.asarray(x)
+        else:
+            src = np.asarray(x)
+            if src.dtype.kind not in "biuf":
+                raise TypeError(f"dtype {src.dtype} is not a real number type")
+            arr = jnp.asarray(src)
+    except (TypeError, ValueError, OverflowError) as err:
+        raise ValueError(f"{name} must be an array of real numbers: {err}") from None
+    if jnp.issubdtype(arr.dtype, jnp.complexfloating):
+        raise ValueError(f"{name} must hold real numbers, got dtype {arr.dtype}")
     if arr.ndim not in ndim:
         allowed = " or ".join(str(d) for d in ndim)
         raise ValueError(f"{name} must have {allowed} dimensions, got shape {tuple(arr.shape)}")
     if dtype is not None:
         arr = arr.astype(dtype)
+    _check_overflow(name, x if src is None else src, arr)
     return arr
+
+
+def _check_overflow(name: str, src, arr) -> None:
+    """Raise if a concrete conversion ``src -> arr`` turned finite values into inf (values
+    beyond the range of a narrower floating dtype), so that this is not reported later as
+    "NaN or inf" the caller never passed."""
+    if not (is_concrete(src, arr) and jnp.issubdtype(arr.dtype, jnp.floating)):
+        return
+    src_dtype = np.dtype(getattr(src, "dtype", np.float64))
+    if src_dtype.kind != "f" or src_dtype.itemsize <= np.dtype(arr.dtype).itemsize:
+        return
+    s = np.asarray(src)
+    lost = np.isfinite(s) & ~np.isfinite(np.asarray(arr))
+    if np.any(lost):
+        big = float(np.max(np.abs(s[lost])))
+        raise ValueError(
+            f"{name} has values too large for {np.dtype(arr.dtype).name} (largest "
+            f"magnitude {big:.3g}, the dtype's limit {float(jnp.finfo(arr.dtype).max):.3g}): "
+            "rescale it or enable float64 (jax.config.update('jax_enable_x64', True))"
+        )
 
 
 def check_finite(name: str, x) -> None:

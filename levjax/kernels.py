@@ -20,6 +20,8 @@ from typing import TYPE_CHECKING
 import jax.numpy as jnp
 import numpy as np
 
+from levjax import _checks
+
 if TYPE_CHECKING:
     from jax import Array
     from jax.typing import ArrayLike
@@ -29,6 +31,33 @@ __all__ = ["leverage_factor", "leverage_gram", "leveraged_gram", "se_kernel", "s
 
 def _scaled(x, lengthscale):
     return x / jnp.asarray(lengthscale, x.dtype)
+
+
+def _inputs(x1, x2):
+    """``x1`` ``(n1, d)`` and ``x2`` ``(n2, d)`` as arrays of one floating dtype: shapes
+    checked always, values (NaN/inf) when concrete."""
+    x1 = _checks.as_array("x1", x1, (2,))
+    x2 = _checks.as_array("x2", x2, (2,))
+    if x1.shape[1] != x2.shape[1]:
+        raise ValueError(
+            f"x1 and x2 must have the same number of features, got shapes "
+            f"{tuple(x1.shape)} and {tuple(x2.shape)}"
+        )
+    dtype = _checks.float_dtype(x1, x2)
+    x1, x2 = x1.astype(dtype), x2.astype(dtype)
+    _checks.check_finite("x1", x1)
+    _checks.check_finite("x2", x2)
+    return x1, x2
+
+
+def _kernel_params(amplitude, lengthscale, d):
+    if jnp.ndim(amplitude) != 0:
+        raise ValueError(f"amplitude must be a scalar, got shape {jnp.shape(amplitude)}")
+    ls_shape = jnp.shape(lengthscale)
+    if len(ls_shape) > 1 or (len(ls_shape) == 1 and ls_shape[0] != d):
+        raise ValueError(f"lengthscale must be a scalar or have shape ({d},), got {ls_shape}")
+    _checks.check_values("amplitude", amplitude, 0.0, lo_open=True)
+    _checks.check_values("lengthscale", lengthscale, 0.0, lo_open=True)
 
 
 #: Up to this many input dimensions :func:`sq_dist` sums squared differences directly
@@ -43,7 +72,10 @@ def sq_dist(x1: ArrayLike, x2: ArrayLike) -> Array:
     fuses with whatever follows (the kernel's ``exp``) into one pass over the ``n1 x n2``
     output: on CPU, a matrix product with an inner dimension of 4 is slower than that
     whole pass. Wider inputs use ``|x|² + |x'|² - 2 x·x'`` (one GEMM), clipped at zero.
+    ``x1`` ``(n1, d)`` and ``x2`` ``(n2, d)``: other shapes, or NaN/inf in concrete
+    inputs, are refused.
     """
+    x1, x2 = _inputs(x1, x2)
     if x1.shape[-1] <= DIRECT_DIMS:
         return jnp.sum(jnp.square(x1[:, None, :] - x2[None, :, :]), axis=-1)
     n1 = jnp.sum(x1 * x1, axis=-1)
@@ -67,7 +99,13 @@ def se_kernel(x1: ArrayLike, x2: ArrayLike, amplitude: ArrayLike, lengthscale: A
 
     Returns:
         ``(n1, n2)`` Gram matrix.
+
+    Raises:
+        ValueError: inputs of other shapes, a non-positive ``amplitude`` or
+            ``lengthscale``, NaN/inf (values are checked when concrete).
     """
+    x1, x2 = _inputs(x1, x2)
+    _kernel_params(amplitude, lengthscale, x1.shape[1])
     d2 = sq_dist(_scaled(x1, lengthscale), _scaled(x2, lengthscale))
     return jnp.asarray(amplitude, x1.dtype) ** 2 * jnp.where(
         d2 > _far_sq_dist(d2.dtype), 0.0, jnp.exp(-0.5 * d2)
@@ -103,8 +141,21 @@ def leverage_factor(gamma: ArrayLike) -> Array:
 
 def leverage_gram(gamma1: ArrayLike, gamma2: ArrayLike) -> Array:
     r"""The leverage factor matrix :math:`\cos(\tfrac{\pi}{2}(\gamma_i-\gamma_j))` ``(n1, n2)``,
-    computed as :math:`U_1 U_2^\top` (identity 1)."""
+    computed as :math:`U_1 U_2^\top` (identity 1); ``gamma1`` ``(n1,)`` and ``gamma2``
+    ``(n2,)`` in ``[-1, 1]``."""
+    gamma1, gamma2 = _leverages(gamma1, gamma2)
     return leverage_factor(gamma1) @ leverage_factor(gamma2).T
+
+
+def _leverages(gamma1, gamma2, n1=None, n2=None):
+    out = []
+    for name, g, n in (("gamma1", gamma1, n1), ("gamma2", gamma2, n2)):
+        g = _checks.as_array(name, g, (1,))
+        if n is not None and g.shape[0] != n:
+            raise ValueError(f"{name} must have shape ({n},) (one per row of x), got {g.shape}")
+        _checks.check_leverage(name, g)
+        out.append(g)
+    return out
 
 
 def leveraged_gram(
@@ -146,6 +197,8 @@ def leveraged_gram(
         >>> (np.round(np.asarray(K), 3) + 0.0).tolist()
         [[1.0, -1.0, 0.0], [-1.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
     """
+    x1, x2 = _inputs(x1, x2)
+    gamma1, gamma2 = _leverages(gamma1, gamma2, x1.shape[0], x2.shape[0])
     return leverage_gram(gamma1, gamma2).astype(x1.dtype) * se_kernel(
         x1, x2, amplitude, lengthscale
     )

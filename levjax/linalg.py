@@ -25,9 +25,12 @@ import math
 from collections.abc import Iterator
 from typing import TYPE_CHECKING
 
+import jax
 import jax.numpy as jnp
 from jax import lax
 from jax.scipy.linalg import solve_triangular
+
+from levjax import _checks
 
 if TYPE_CHECKING:
     from jax import Array
@@ -88,7 +91,7 @@ def blas_threads(limit: int | None = 1) -> Iterator[None]:
         >>> round(float(l[0, 0]) ** 2, 6)
         2.0
     """
-    if limit is not None and (not isinstance(limit, int) or limit < 1):
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 1):
         raise ValueError(f"limit must be a positive int or None, got {limit!r}")
     if limit is None:
         yield
@@ -101,6 +104,28 @@ def blas_threads(limit: int | None = 1) -> Iterator[None]:
 
 def _use_blocked(n: int, block_size: int | None) -> bool:
     return block_size is not None or n > DIRECT_MAX
+
+
+def _matrix(name, a, *, batch: bool = False):
+    """``a`` as a JAX array holding a square matrix (a batch of them where ``batch``):
+    a shape check, static under ``jit``."""
+    a = a if isinstance(a, jax.Array) else jnp.asarray(a)
+    ok = a.ndim >= 2 if batch else a.ndim == 2
+    if not ok or a.shape[-1] != a.shape[-2]:
+        want = "(..., n, n)" if batch else "(n, n)"
+        raise ValueError(f"{name} must be a square {want} matrix, got shape {tuple(a.shape)}")
+    return a
+
+
+def _block(block_size, name="block_size"):
+    return None if block_size is None else _checks.check_count(name, block_size)
+
+
+def _rhs(rhs, n):
+    rhs = rhs if isinstance(rhs, jax.Array) else jnp.asarray(rhs)
+    if rhs.ndim not in (1, 2) or rhs.shape[0] != n:
+        raise ValueError(f"rhs must have shape ({n},) or ({n}, k), got {tuple(rhs.shape)}")
+    return rhs
 
 
 def cholesky(a: ArrayLike, *, block_size: int | None = None) -> Array:
@@ -118,9 +143,13 @@ def cholesky(a: ArrayLike, *, block_size: int | None = None) -> Array:
         numerically positive definite yields NaNs in ``L``: callers test
         ``jnp.isfinite(L).all()`` (the GP functions turn this into a flag or an error).
     """
+    block_size = _block(block_size)
+    a = _matrix("a", a, batch=block_size is None)
     n = a.shape[-1]
     if not _use_blocked(n, block_size):
         return lax.linalg.cholesky(a, symmetrize_input=False)
+    if a.ndim != 2:
+        raise ValueError(f"a must be one (n, n) matrix for the blocked algorithm, got {a.shape}")
     b = min(block_size or BLOCK_SIZE, n)
     nb = math.ceil(n / b)
     eye_b = jnp.eye(b, dtype=a.dtype)
@@ -156,7 +185,10 @@ def solve_lower(
     Returns:
         ``X`` with the shape of ``rhs``.
     """
+    block_size = _block(block_size)
+    l = _matrix("l", l)
     n = l.shape[-1]
+    rhs = _rhs(rhs, n)
     if not _use_blocked(n, block_size):
         return solve_triangular(l, rhs, lower=True, trans=1 if trans else 0)
     vec = rhs.ndim == 1
@@ -181,14 +213,10 @@ def solve_lower(
 
 
 def cho_solve(l: ArrayLike, rhs: ArrayLike, *, block_size: int | None = None) -> Array:
-    """Solve ``(L Lᵀ) X = rhs`` given the lower Cholesky factor ``L``."""
+    """Solve ``(L Lᵀ) X = rhs`` given the lower Cholesky factor ``L`` (``(n, n)``; ``rhs``
+    ``(n,)`` or ``(n, k)``)."""
     z = solve_lower(l, rhs, block_size=block_size)
     return solve_lower(l, z, block_size=block_size, trans=True)
-
-
-def _check_square(name, a):
-    if a.ndim != 2 or a.shape[0] != a.shape[1]:
-        raise ValueError(f"{name} must be a square (n, n) matrix, got shape {tuple(a.shape)}")
 
 
 def _inverse_parts(l, base: int, *, inv: bool, gram: bool):
@@ -225,8 +253,9 @@ def inv_lower(l: ArrayLike, *, base_size: int | None = None) -> Array:
         >>> (linalg.inv_lower(l) @ l).round(6).tolist()
         [[1.0, 0.0], [0.0, 1.0]]
     """
-    _check_square("l", l)
-    return _inverse_parts(l, int(base_size or INV_BASE), inv=True, gram=False)[0]
+    l = _matrix("l", l)
+    base = INV_BASE if base_size is None else _checks.check_count("base_size", base_size)
+    return _inverse_parts(l, base, inv=True, gram=False)[0]
 
 
 def cho_inverse(l: ArrayLike, *, base_size: int | None = None) -> Array:
@@ -244,17 +273,20 @@ def cho_inverse(l: ArrayLike, *, base_size: int | None = None) -> Array:
         >>> (linalg.cho_inverse(linalg.cholesky(a)) @ a).round(6).tolist()
         [[1.0, 0.0], [0.0, 1.0]]
     """
-    _check_square("l", l)
-    m = _inverse_parts(l, int(base_size or INV_BASE), inv=False, gram=True)[1]
+    l = _matrix("l", l)
+    base = INV_BASE if base_size is None else _checks.check_count("base_size", base_size)
+    m = _inverse_parts(l, base, inv=False, gram=True)[1]
     return 0.5 * (m + m.T)
 
 
 def chol_ok(l: ArrayLike) -> Array:
     """Whether a (batch of) Cholesky factor(s) succeeded: every diagonal entry is finite
     (a failed factorisation leaves NaN there). Shape ``l.shape[:-2]``."""
+    l = _matrix("l", l, batch=True)
     return jnp.all(jnp.isfinite(jnp.diagonal(l, axis1=-2, axis2=-1)), axis=-1)
 
 
 def chol_logdet(l: ArrayLike) -> Array:
-    """``log|L Lᵀ|`` from the lower Cholesky factor."""
+    """``log|L Lᵀ|`` from the lower Cholesky factor (or a batch ``(..., n, n)`` of them)."""
+    l = _matrix("l", l, batch=True)
     return 2.0 * jnp.sum(jnp.log(jnp.diagonal(l, axis1=-2, axis2=-1)), axis=-1)

@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 
 from levjax import _checks, gp, leverage, preprocessing, selection
+from levjax._groups import integer_ids
 from levjax.approx import RandomFeatures
 
 if TYPE_CHECKING:
@@ -52,6 +53,8 @@ class LeverageEstimate(NamedTuple):
         support: ``(P, G)`` (or ``(G,)``) :func:`levjax.leverage.support` of every
             demonstrator in its partition: near 0, nobody else visits its states and its
             leverage is not identified by the data (it stays near its start, +1).
+        ids: ``(G,)`` the demonstrator id of each column of ``gamma`` and ``support``
+            (the distinct ids of ``groups``, ascending).
     """
 
     gamma: np.ndarray
@@ -64,6 +67,7 @@ class LeverageEstimate(NamedTuple):
     cv_best: tuple
     seconds: float
     support: np.ndarray | None = None
+    ids: np.ndarray | None = None
 
 
 def leverage_hyperparameters(
@@ -79,12 +83,16 @@ def leverage_hyperparameters(
     """The leverage ascent's hyperparameters for centred outputs ``yc`` by ``rule``
     (``"cv"`` or ``"fit"``); returns ``(params, cv score grid, chosen (a, b))`` (the grid
     is empty for ``"fit"``)."""
-    if rule not in RULES:
+    if not isinstance(rule, str) or rule not in RULES:
         raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+    max_points = _checks.check_count("max_points", max_points)
+    steps = _checks.check_count("steps", steps)
+    z, yc = _checks.training_xy(z, yc)
+    groups = integer_ids("groups", groups, (z.shape[0],))
     # one subsample for both steps: every demonstrator keeps points (rows need not be
     # grouped by demonstrator), at most max_points in all
     idx = preprocessing.subsample(z.shape[0], max_points, groups)
-    zs, ys, gs = np.asarray(z)[idx], np.asarray(yc)[idx], np.asarray(groups)[idx]
+    zs, ys, gs = np.asarray(z)[idx], np.asarray(yc)[idx], groups[idx]
     base = gp.fit_hyperparameters(zs, ys, steps=steps, ard=ard).params
     if rule == "fit":
         return base, np.zeros((0, 0)), (0, 0)
@@ -110,13 +118,19 @@ def estimate_leverages(
     Args:
         x: ``(n, d)`` inputs, or ``(P, n, d)`` for ``P`` partitions of equal size.
         y: ``(n, p)`` outputs (``(P, n, p)``).
-        groups: ``(n,)`` (``(P, n)``) int demonstrator id of every point, in
-            ``[0, num_groups)``; in each partition every id needs at least one point.
-        num_groups: ``G``; default ``max(groups) + 1``.
+        groups: ``(n,)`` (``(P, n)``) demonstrator id of every point: any integers
+            (negative ones too; integral floats such as ``2.0`` count as those integers).
+            The result has one column per distinct id, in ascending order (``ids``), so
+            neither the spelling nor the order of the ids changes it. Every partition
+            needs at least two demonstrators; an id without points in a partition gets
+            a NaN leverage there.
+        num_groups: optional ``G``: then the ids must be exactly ``0 .. G-1``, each with
+            points (refused otherwise), and column ``i`` is id ``i``.
         rule: ``"cv"`` or ``"fit"`` (module docs).
-        max_points: points of the first partition the hyperparameters are chosen on.
-        steps: Adam steps of the likelihood fit.
-        grid: leverage grid size of the line searches.
+        max_points: points of the first partition the hyperparameters are chosen on
+            (an integer >= 1).
+        steps: Adam steps of the likelihood fit (an integer >= 1).
+        grid: leverage grid size of the line searches (an odd int >= 3).
         approx: ``None`` (exact GP per partition) or a
             :class:`levjax.approx.RandomFeatures`: one model of every point; a
             demonstrator id is then ``(partition, id)`` (ids local to partitions stay
@@ -142,35 +156,56 @@ def estimate_leverages(
         (True, True)
     """
     t0 = time.perf_counter()
+    if not isinstance(rule, str) or rule not in RULES:
+        raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+    max_points = _checks.check_count("max_points", max_points)
+    steps = _checks.check_count("steps", steps)
     partitioned = np.ndim(x) == 3
     lead = 1 if partitioned else 0
     xs, ys, _, _ = _checks.training_data(x, y, lead=lead)
-    g = np.asarray(groups)
-    if g.shape != tuple(xs.shape[:-1]):
-        raise ValueError(f"groups must have shape {tuple(xs.shape[:-1])}, got {g.shape}")
-    if not np.issubdtype(g.dtype, np.integer):
-        raise ValueError(f"groups must hold integer demonstrator ids, got dtype {g.dtype}")
-    G = int(g.max()) + 1 if num_groups is None else int(num_groups)
-    if rule not in RULES:
-        raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+    g = integer_ids("groups", groups, tuple(xs.shape[:-1]))
+    ids, dense = np.unique(g, return_inverse=True)
+    dense = dense.reshape(g.shape).astype(np.int32)
+    if num_groups is not None:
+        G = _checks.check_count("num_groups", num_groups)
+        if ids[0] < 0 or ids[-1] >= G:
+            raise ValueError(
+                f"groups must lie in [0, num_groups={G}) when num_groups is given, got ids "
+                f"in [{ids[0]}, {ids[-1]}]"
+            )
+        if ids.size != G:
+            missing = np.setdiff1d(np.arange(G), ids)[:5].tolist()
+            raise ValueError(f"groups: ids {missing} in [0, num_groups={G}) have no points")
+    G = int(ids.size)
+    if not partitioned:
+        dense = dense[None]
+    for i, row in enumerate(dense):
+        if np.unique(row).size < 2:
+            where = f" (partition {i})" if partitioned else ""
+            raise ValueError(
+                f"groups{where} holds a single demonstrator: leverages are only identifiable "
+                "relative to other demonstrators (need at least 2)"
+            )
     xn = np.asarray(xs, np.float64)
     yn = np.asarray(ys, np.float64)
     if not partitioned:
-        xn, yn, g = xn[None], yn[None], g[None]
+        xn, yn = xn[None], yn[None]
     d = xn.shape[-1]
     mean, std = preprocessing.input_stats(xn.reshape(-1, d))
     z = (xn - mean) / std
     y_mean = yn.reshape(-1, yn.shape[-1]).mean(0)
     yc = yn - y_mean
     params, scores, best = leverage_hyperparameters(
-        z[0], yc[0], g[0], rule=rule, max_points=max_points, steps=steps
+        z[0], yc[0], dense[0], rule=rule, max_points=max_points, steps=steps
     )
     if approx is None:
-        res = leverage.optimize_partitions(params, z, yc, g, num_groups=G, grid=grid)
-        gamma, lml, iters = res.gamma, res.lml, res.num_iters
+        res = leverage.optimize_partitions(params, z, yc, dense, num_groups=G, grid=grid)
+        gamma, lml, iters = np.array(res.gamma, np.float64), res.lml, res.num_iters
     else:
-        gamma, lml, iters = _one_model(params, z, yc, g, G, grid, approx)
-    sup = leverage.support_partitions(params.lengthscale, z, g, num_groups=G)
+        gamma, lml, iters = _one_model(params, z, yc, dense, G, grid, approx)
+    present = (dense[..., None] == np.arange(G)).any(axis=1)  # (P, G)
+    gamma = np.where(present, gamma, np.nan)  # an id without points here: no leverage
+    sup = leverage.support_partitions(params.lengthscale, z, dense, num_groups=G)
     pick = (lambda a: np.asarray(a)) if partitioned else (lambda a: np.asarray(a)[0])
     return LeverageEstimate(
         gamma=pick(gamma),
@@ -183,12 +218,13 @@ def estimate_leverages(
         cv_best=tuple(int(b) for b in np.asarray(best).tolist()),
         seconds=time.perf_counter() - t0,
         support=pick(sup),
+        ids=ids,
     )
 
 
 def _one_model(params, z, yc, g, G, grid, approx):
     """All partitions' demonstrators in one random-feature model: ``(P, G)`` leverages
-    (``1`` for an id with no points in a partition) and the model's LML and iterations
+    (NaN for an id with no points in a partition) and the model's LML and iterations
     repeated per partition."""
     P, n, d = z.shape
     ids = (np.arange(P)[:, None] * G + g).reshape(-1)
@@ -202,7 +238,7 @@ def _one_model(params, z, yc, g, G, grid, approx):
         approx=approx,
         grid=grid,
     )
-    gamma = np.ones(P * G)
+    gamma = np.full(P * G, np.nan)
     gamma[present] = np.asarray(res.gamma)
     rep = np.ones(P)
     return gamma.reshape(P, G), rep * float(res.lml), (rep * int(res.num_iters)).astype(int)

@@ -218,7 +218,7 @@ def test_recipe_estimates_all_partitions_in_one_model():
     est = recipes.estimate_leverages(x, y, g, rule="fit", steps=30, grid=11, approx=rf)
     assert est.gamma.shape == (P, G) and est.lml.shape == (P,)
     assert est.gamma[0, 3] < -0.5 and np.all(est.gamma[0, :3] > 0.5)
-    assert est.gamma[1, 2] == 1.0  # absent: never moved
+    assert np.isnan(est.gamma[1, 2])  # absent from partition 1: no leverage there
     # == one optimize over the flattened data with (partition, id) as the demonstrator
     ids = (np.arange(P)[:, None] * G + g).reshape(-1)
     present, dense = np.unique(ids, return_inverse=True)

@@ -205,10 +205,10 @@ def test_not_positive_definite_raises_and_flags():
     with pytest.raises(gp.NotPositiveDefiniteError, match="positive definite"):
         gp.log_marginal_likelihood(params, x, y, jitter=0.0)
     with pytest.raises(gp.NotPositiveDefiniteError):
-        gp.posterior(params, x, y, jitter=-1e-3)
-    lml = jax.jit(lambda p: gp.log_marginal_likelihood(p, x, y, jitter=-1e-3))(params)
+        gp.posterior(params, x, y, jitter=0.0)
+    lml = jax.jit(lambda p: gp.log_marginal_likelihood(p, x, y, jitter=0.0))(params)
     assert lml == -jnp.inf
-    post = jax.jit(lambda p: gp.posterior(p, x, y, jitter=-1e-3))(params)
+    post = jax.jit(lambda p: gp.posterior(p, x, y, jitter=0.0))(params)
     assert not bool(post.ok)
 
 

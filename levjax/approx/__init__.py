@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from levjax import _checks, gp, linalg
 from levjax._blr import (
@@ -209,16 +210,33 @@ def predict(
     include_noise: bool = False,
 ) -> tuple[Array, Array]:
     """Predictive mean ``(m,)`` (or ``(m, p)``) and variance ``(m,)`` at ``x_star (m, d)``
-    with leverage ``gamma_star`` (default 1: a good demonstrator).
+    with leverage ``gamma_star`` in ``[-1, 1]``, a scalar or ``(m,)`` (default 1: a good
+    demonstrator); other shapes, NaN/inf in ``x_star`` are refused.
 
     Examples: see :func:`posterior`.
     """
+    if not isinstance(post, FeaturePosterior):
+        raise ValueError(f"post must be a FeaturePosterior, got {type(post).__name__}")
     d = post.omega.shape[0]
     x_star = _checks.as_array("x_star", x_star, (2,), post.weights.dtype)
     if x_star.shape[1] != d:
         raise ValueError(f"x_star must have shape (m, {d}), got {tuple(x_star.shape)}")
+    _checks.check_finite("x_star", x_star)
+    gamma_star = _checks.as_array("gamma_star", gamma_star, (0, 1), x_star.dtype)
+    if gamma_star.ndim == 1 and gamma_star.shape[0] != x_star.shape[0]:
+        raise ValueError(
+            f"gamma_star must be a scalar or have shape ({x_star.shape[0]},) (one per test "
+            f"point), got {tuple(gamma_star.shape)}"
+        )
     _checks.check_leverage("gamma_star", gamma_star)
-    mean, var = _predict_jit(post, x_star, gamma_star, include_noise)
+    if not isinstance(include_noise, bool | np.bool_):
+        raise ValueError(f"include_noise must be True or False, got {include_noise!r:.40}")
+    if post.chol.shape[0] == 0:
+        raise ValueError(
+            "post has no Cholesky factor (a policy's posterior keeps the weights only): "
+            "the variance needs approx.posterior's"
+        )
+    mean, var = _predict_jit(post, x_star, gamma_star, bool(include_noise))
     return (mean[:, 0] if mean.shape[1] == 1 else mean), var
 
 

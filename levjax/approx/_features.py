@@ -21,6 +21,9 @@ from typing import TYPE_CHECKING, Any
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+from levjax import _checks
 
 if TYPE_CHECKING:
     from jax.typing import ArrayLike, DTypeLike
@@ -55,16 +58,20 @@ class RandomFeatures:
     chunk_points: int = flax.struct.field(pytree_node=False, default=8192)
 
     def checked(self) -> RandomFeatures:
-        """Raise ``ValueError`` naming the field when an option is out of range."""
-        D = int(self.num_features)
-        if D < 2 or D % 2:
+        """Raise ``ValueError`` naming the field when an option is out of range:
+        ``num_features`` an even integer >= 2 and ``chunk_points`` an integer >= 1 (bools
+        and floats refused), ``orthogonal`` a bool, ``key`` one PRNG key (not a batch)."""
+        D = _checks.check_count("num_features", self.num_features, minimum=2)
+        if D % 2:
             raise ValueError(f"num_features must be an even int >= 2, got {self.num_features}")
-        if int(self.chunk_points) < 1:
-            raise ValueError(f"chunk_points must be >= 1, got {self.chunk_points}")
+        _checks.check_count("chunk_points", self.chunk_points)
+        if not isinstance(self.orthogonal, bool | np.bool_):
+            raise ValueError(f"orthogonal must be True or False, got {self.orthogonal!r:.40}")
         if not isinstance(self.key, jax.Array):
             raise ValueError(
                 f"key must be a jax PRNG key (jax.random.key(seed)), got {type(self.key)}"
             )
+        _checks.check_key("key", self.key)
         return self
 
 

@@ -13,9 +13,14 @@ from levjax.preprocessing import standardize
 __all__ = ["ensemble", "prepare", "rows"]
 
 
-def rows(x):
-    """``(F,) -> ((1, F), True)``, ``(B, F) -> ((B, F), False)``."""
-    x = jnp.asarray(x)
+def rows(x, features: int | None = None):
+    """``(F,) -> ((1, F), True)``, ``(B, F) -> ((B, F), False)``; with ``features`` the
+    policy's ``F``, any other shape is a ``ValueError`` (a static check, so also inside a
+    rollout's ``jit``), never a broadcast against the policy's statistics."""
+    x = x if isinstance(x, jax.Array) else _checks.as_array("features", x, (1, 2))
+    if x.ndim not in (1, 2) or (features is not None and x.shape[-1] != features):
+        want = f"({features},) or (B, {features})" if features is not None else "(F,) or (B, F)"
+        raise ValueError(f"features must have shape {want}, got {tuple(x.shape)}")
     return (x[None], True) if x.ndim == 1 else (x, False)
 
 
@@ -48,6 +53,7 @@ def ensemble(policy_fn):
     """
 
     def mean_policy(stacked, features, **kwargs):
+        _checks.stack_size("ensemble: the stacked policy parameters", stacked)
         return jnp.mean(jax.vmap(lambda p: policy_fn(p, features, **kwargs))(stacked), axis=0)
 
     return mean_policy

@@ -9,8 +9,9 @@ from typing import TYPE_CHECKING, Any
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from levjax import approx, gp, linalg
+from levjax import _checks, approx, gp, linalg
 from levjax.baselines._common import prepare, rows
 from levjax.kernels import se_kernel
 from levjax.preprocessing import Standardizer
@@ -66,7 +67,7 @@ def apply_gp(
 ) -> Array:
     """Posterior mean at ``γ* = 1`` for raw features ``(F,)`` or ``(B, F)`` (``key`` and
     ``step`` are accepted and ignored)."""
-    x, single = rows(features)
+    x, single = rows(features, policy.posterior.x.shape[-1])
     out = gp.mean_core(policy.posterior, policy.scaler(x))
     return out[0] if single else out
 
@@ -94,7 +95,7 @@ def apply_feature_gp(
     step: ArrayLike | None = None,
 ) -> Array:
     """Posterior mean at ``γ* = 1`` for raw features ``(F,)`` or ``(B, F)``."""
-    x, single = rows(features)
+    x, single = rows(features, policy.posterior.omega.shape[0])
     out = approx.mean_core(policy.posterior, policy.scaler(x))
     return out[0] if single else out
 
@@ -129,8 +130,8 @@ def leveraged_gp_rf_policy(
     z, y, gamma, scaler = prepare(x, y, gamma)
     if params is None:
         params = _fit(z, y, gamma, fit_options)
-    key = jax.random.PRNGKey(0) if key is None else key
-    rf = approx.RandomFeatures(key, num_features=int(num_features))
+    key = jax.random.PRNGKey(0) if key is None else _checks.check_key("key", key)
+    rf = approx.RandomFeatures(key, num_features=num_features).checked()
     post = approx.posterior(params, z, y, gamma, approx=rf, jitter=jitter)
     return FeatureGPPolicy(dataclasses.replace(post, chol=jnp.zeros((0, 0), z.dtype)), scaler)
 
@@ -254,13 +255,13 @@ def robust_gp_policy(
     Args:
         x: ``(n, d)`` raw features; y: ``(n, p)`` outputs.
         params: hyperparameters for the standardised inputs (default: fitted).
-        dof: degrees of freedom ``ν > 0`` (small = heavier tails = more robust).
-        iters: EM iterations (each one ``O(n³)``).
+        dof: degrees of freedom ``ν > 0``, finite (small = heavier tails = more robust).
+        iters: EM iterations (each one ``O(n³)``), an integer >= 1.
     """
-    if not dof > 0:
-        raise ValueError(f"dof must be positive, got {dof}")
-    if int(iters) < 1:
-        raise ValueError(f"iters must be >= 1, got {iters}")
+    if isinstance(dof, bool | np.bool_):
+        raise ValueError(f"dof must be a finite number > 0, got {dof!r}")
+    dof = _checks.check_real("dof", dof, 0.0, lo_open=True)
+    iters = _checks.check_count("iters", iters)
     z, y2, _, scaler = prepare(x, y)
     if params is None:
         params = _fit(z, y2, None, fit_options)

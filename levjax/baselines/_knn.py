@@ -8,6 +8,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+from levjax import _checks
 from levjax.baselines._common import prepare, rows
 from levjax.kernels import sq_dist
 from levjax.preprocessing import Standardizer
@@ -41,7 +42,7 @@ def apply_knn(
 ) -> Array:
     """KNN prediction for raw features ``(F,)`` or ``(B, F)`` (``key`` and ``step`` are
     accepted and ignored)."""
-    x, single = rows(features)
+    x, single = rows(features, policy.z.shape[-1])
     z = policy.scaler(x).astype(policy.z.dtype)
     # selection in float32: XLA's CPU top_k is ~80x slower on float64 keys (measured:
     # 68 s against 0.8 s for 180 rollouts x 501 steps over 4,000 points)
@@ -53,6 +54,7 @@ def apply_knn(
 def knn_policy(x: ArrayLike, y: ArrayLike, *, k: int = DEFAULT_K) -> KNNPolicy:
     """Fit (store) a KNN policy; ``k`` defaults to :data:`DEFAULT_K` = 5."""
     z, y2, _, scaler = prepare(x, y)
-    if not 1 <= int(k) <= z.shape[0]:
+    k = _checks.check_count("k", k)
+    if k > z.shape[0]:
         raise ValueError(f"k must be in [1, {z.shape[0]}] (the number of points), got {k}")
-    return KNNPolicy(z, y2, scaler, int(k))
+    return KNNPolicy(z, y2, scaler, k)

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 
-from levjax import approx, expertise, gp, nn
+from levjax import _checks, approx, expertise, gp, nn
 from levjax.baselines._gp import (
     FIT_DEFAULTS,
     FeatureGPPolicy,
@@ -137,7 +137,9 @@ def make_policy(
         x: ``(n, d)`` raw features; y: ``(n, p)`` actions ``(cos, sin)``.
         gamma: ``(n,)`` leverages: required by the leveraged learners, refused by the others
             (``LEARNERS[learner]`` says which).
-        key: PRNG key (the network learners; default ``PRNGKey(0)``).
+        key: PRNG key (the network learners; default ``PRNGKey(0)``): one key, or for
+            a network learner a non-empty batch of keys (one network each); anything
+            else, an empty batch included, is refused.
         options: passed to the learner: :func:`levjax.nn.train` (``hidden``,
             ``learning_rate``, ``epochs``, ``batch_size``, ``weight_decay``,
             ``progress``), :func:`gp_policy` / :func:`leveraged_gp_policy` (``params``,
@@ -177,8 +179,21 @@ def make_policy(
         )
     if spec.requires is not None and spec.requires not in options:
         raise ValueError(f"learner {learner!r} needs {spec.requires}=")
-    key = jax.random.PRNGKey(0) if key is None else key
+    if key is None:
+        key = jax.random.PRNGKey(0)
+    elif spec.network or learner not in BUILTIN_LEARNERS:
+        key = _one_or_batch(key)  # network learners train one network per key
+    else:
+        key = _checks.check_key("key", key)
     return spec.apply, spec.train(x, y, gamma, key=key, **options)
+
+
+def _one_or_batch(key):
+    """A PRNG key or a non-empty batch of them (``ValueError`` naming ``key`` otherwise)."""
+    try:
+        return _checks.check_key("key", key)
+    except ValueError:
+        return _checks.check_key("key", key, batch=True)
 
 
 def _keyword_options(fn, drop=()) -> dict:

@@ -28,6 +28,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import jax.numpy as jnp
+import numpy as np
 
 from levjax import _checks
 from levjax.gp._core import (
@@ -103,7 +104,8 @@ def log_marginal_likelihood(
         x: ``(n, d)`` (or ``(n,)``) inputs.
         y: ``(n,)`` or ``(n, p)`` outputs (``p`` independent outputs, one shared kernel).
         gamma: ``(n,)`` leverages in ``[-1, 1]``; ``None`` means all ``+1`` (ordinary GP).
-        jitter: relative diagonal jitter, default :func:`default_jitter`.
+        jitter: relative diagonal jitter, a finite number ``>= 0`` (default
+            :func:`default_jitter`).
 
     Returns:
         Scalar LML. Differentiable w.r.t. ``params``, ``x``, ``y`` and ``gamma``; jit- and
@@ -189,7 +191,8 @@ def predict(
     Args:
         post: from :func:`posterior`.
         x_star: ``(n*, d)`` test inputs (``(n*,)`` for 1-d inputs).
-        gamma_star: test leverage, scalar or ``(n*,)``; default ``1`` (a positive query).
+        gamma_star: test leverage in ``[-1, 1]``, scalar or ``(n*,)`` (another length is
+            refused, not broadcast); default ``1`` (a positive query).
         include_noise: add ``σ²`` to the variance (predictive variance of ``y*``
             rather than of the latent ``f*``).
 
@@ -220,6 +223,14 @@ def predict(
         raise ValueError(f"x_star must have {d} features (as x), got shape {x_star.shape}")
     x_star = x_star.astype(post.x.dtype)
     _checks.check_finite("x_star", x_star)
-    gamma_star = jnp.broadcast_to(jnp.asarray(gamma_star, post.x.dtype), (x_star.shape[0],))
+    gamma_star = _checks.as_array("gamma_star", gamma_star, (0, 1), post.x.dtype)
+    if gamma_star.ndim == 1 and gamma_star.shape[0] != x_star.shape[0]:
+        raise ValueError(
+            f"gamma_star must be a scalar or have shape ({x_star.shape[0]},) (one per test "
+            f"point), got {tuple(gamma_star.shape)}"
+        )
+    gamma_star = jnp.broadcast_to(gamma_star, (x_star.shape[0],))
     _checks.check_leverage("gamma_star", gamma_star)
-    return predict_jit(post, x_star, gamma_star, include_noise, post.vector_output)
+    if not isinstance(include_noise, bool | np.bool_):
+        raise ValueError(f"include_noise must be True or False, got {include_noise!r:.40}")
+    return predict_jit(post, x_star, gamma_star, bool(include_noise), post.vector_output)

@@ -10,6 +10,7 @@ import numpy as np
 import optax
 
 from levjax import _checks
+from levjax._groups import integer_ids
 from levjax.gp._core import masked_lml
 from levjax.gp._params import FitResult, GPParams, prepare, resolve_jitter
 from levjax.preprocessing import subsample
@@ -26,9 +27,12 @@ def median_heuristic(x: ArrayLike, y: ArrayLike, *, max_points: int = 512) -> GP
 
     ``lengthscale`` = median pairwise distance (on at most ``max_points`` evenly strided
     points), ``amplitude`` = standard deviation of ``y``, ``noise`` = 0.1 x amplitude.
+    ``x`` ``(n, d)`` or ``(n,)``, ``y`` ``(n,)`` or ``(n, p)``: finite, ``n >= 1``;
+    ``max_points`` an integer ``>= 1``.
     """
+    max_points = _checks.check_count("max_points", max_points)
+    x, y = _checks.training_xy(x, y)
     x = np.asarray(x, dtype=np.float64)
-    x = x[:, None] if x.ndim == 1 else x
     y = np.asarray(y, dtype=np.float64)
     xs = x[:: max(1, x.shape[0] // max_points)][:max_points]
     d2 = np.sum((xs[:, None, :] - xs[None, :, :]) ** 2, axis=-1)
@@ -108,8 +112,8 @@ def fit_hyperparameters(
         init: starting :class:`GPParams`; default :func:`median_heuristic` of the points
             fitted. A ``(d,)`` lengthscale in ``init`` fits one lengthscale per input
             dimension.
-        steps: Adam steps.
-        learning_rate: Adam learning rate (on log-parameters).
+        steps: Adam steps (an integer >= 1).
+        learning_rate: Adam learning rate (on log-parameters), a finite number > 0.
         jitter: relative diagonal jitter.
         max_points: fit on at most this many points, evenly spread
             (:func:`levjax.preprocessing.subsample`); default all of them.
@@ -130,12 +134,27 @@ def fit_hyperparameters(
         >>> bool(fit.lml_history[-1] > fit.lml_history[0]), 0.05 < float(fit.params.noise) < 0.3
         (True, True)
     """
+    if not _checks.is_concrete(x, y, gamma):
+        raise ValueError(
+            "fit_hyperparameters runs its own compiled fit: call it on concrete arrays, "
+            "not inside a jit (levjax.gp.fit_core is the traceable form)"
+        )
+    steps = _checks.check_count("steps", steps)
+    learning_rate = _checks.check_real("learning_rate", learning_rate, 0.0, lo_open=True)
+    if not isinstance(ard, bool | np.bool_):
+        raise ValueError(f"ard must be True or False, got {ard!r:.40}")
+    x, y, _, _ = _checks.training_data(x, y, gamma, vectors=True)
     if max_points is not None:
+        max_points = _checks.check_count("max_points", max_points)
+        if strata is not None:
+            strata = integer_ids("strata", strata, (x.shape[0],))
         idx = subsample(np.shape(x)[0], max_points, strata)
         x, y = np.asarray(x)[idx], np.asarray(y)[idx]
         gamma = None if gamma is None else np.asarray(gamma)[idx]
     elif strata is not None:
         raise ValueError("strata needs max_points (it says which points a subset keeps)")
+    if init is not None and not isinstance(init, GPParams):
+        raise ValueError(f"init must be a GPParams or None, got {type(init).__name__}")
     if init is None:
         _checks.check_finite("x", np.asarray(x, dtype=np.float64))
         _checks.check_finite("y", np.asarray(y, dtype=np.float64))
@@ -147,15 +166,13 @@ def fit_hyperparameters(
     params, x, y2, gamma, _ = prepare(init, x, y, gamma)
     if y2 is None:
         raise ValueError("y must be an array, got None")
-    if int(steps) < 1:
-        raise ValueError(f"steps must be >= 1, got {steps}")
     fitted, hist = fit_jit(
         params.to_unconstrained(),
         x,
         y2,
         gamma,
         resolve_jitter(jitter, x.dtype),
-        int(steps),
+        steps,
         jnp.asarray(learning_rate, x.dtype),
     )
     return FitResult(fitted, hist)

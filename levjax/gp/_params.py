@@ -106,7 +106,8 @@ def default_jitter(dtype: DTypeLike) -> float:
 
 
 def check_params(params: GPParams, d: int | None = None) -> None:
-    """Validate hyperparameter shapes (always) and positivity (when concrete)."""
+    """Validate hyperparameter shapes (always) and values (when concrete): every field a
+    real, finite, positive number (bools and strings refused)."""
     if not isinstance(params, GPParams):
         raise ValueError(f"params must be a GPParams, got {type(params).__name__}")
     for name in ("amplitude", "noise"):
@@ -120,7 +121,10 @@ def check_params(params: GPParams, d: int | None = None) -> None:
             f"params.lengthscale must be a scalar or have shape ({d},), got shape {ls_shape}"
         )
     for name in ("amplitude", "lengthscale", "noise"):
-        _checks.check_positive(f"params.{name}", getattr(params, name))
+        value = getattr(params, name)
+        if _checks.is_concrete(value) and np.asarray(value).dtype.kind not in "iuf":
+            raise ValueError(f"params.{name} must be positive and finite, got {value!r:.60}")
+        _checks.check_positive(f"params.{name}", value)
 
 
 def prepare(params, x, y=None, gamma=None):
@@ -138,8 +142,18 @@ def prepare(params, x, y=None, gamma=None):
 
 
 def resolve_jitter(jitter: float | None, dtype: DTypeLike) -> float:
-    """``jitter`` as a float, or :func:`default_jitter` of ``dtype`` when it is ``None``."""
-    return default_jitter(dtype) if jitter is None else float(jitter)
+    """``jitter`` as a float, or :func:`default_jitter` of ``dtype`` when it is ``None``.
+
+    Refused (``ValueError``): anything but a finite number ``>= 0`` (a bool, a string,
+    NaN, inf or a negative jitter, which would otherwise surface as a matrix that is
+    "not positive definite"), and a traced one (it is a compile-time constant)."""
+    if jitter is None:
+        return default_jitter(dtype)
+    if isinstance(jitter, bool | np.bool_) or not _checks.is_concrete(jitter):
+        raise ValueError(
+            f"jitter must be a finite number >= 0 (a Python float), got {jitter!r:.60}"
+        )
+    return _checks.check_real("jitter", jitter, 0.0)
 
 
 def noise_variance(params: GPParams, jitter: float | None) -> Array:

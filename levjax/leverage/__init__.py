@@ -19,8 +19,26 @@ Two exact ways to compute the table (identity 3, derived in ``docs/design.md``):
     ``K`` (rank ``2m``), so ``M``, ``T_u``, ``T_v`` and ``α = M y`` are updated exactly
     (remove the group's couplings, add them back with the new leverage) in ``O(n² m)``
     instead of being rebuilt in ``O(n³)``; they are rebuilt from scratch every
-    ``refresh_every`` moves (50 in float64, 10 in float32) so that round-off cannot
-    accumulate.
+    ``refresh_every`` moves (50) so that round-off cannot accumulate. That is the float64
+    form. In float32 the explicit inverse cannot resolve the noise level (its table was
+    off by tens of nats where the naive one is within 0.05): there the same Schur
+    complements come from orthogonal projections of triangular solves, rebuilt at every
+    move (``_blocks.projection_state``), each table entry taken as its group's gain
+    over its current value on top of the exact current LML, and a move whose exact
+    LML does not rise is taken back (the ascent stops there).
+
+Canonical order. Inside every entry point the problem is put in one order that depends
+on the data only: rows sorted by their values, groups numbered by their first row in
+that order (:func:`levjax._groups.canonical_slots`, traceable), results mapped back to
+the caller's ids. Relabelling the groups or shuffling the rows therefore runs the same
+computation and gives the same leverages, to the bit (one exception: rows equal in
+every value that belong to different groups keep their original order between them).
+
+Under ``jit``. Group ids must be concrete (they fix the static layout; close over them).
+Values that an eager call refuses (NaN/inf in ``x`` or ``y``, non-positive
+hyperparameters, a Gram matrix that does not factorise) cannot raise inside a ``jit``:
+the result then has NaN leverages (``gamma`` and ``gamma_per_point``) and
+``converged = False``, never a plausible "every group agrees".
 
 Partitions (divide and conquer) are independent problems: :func:`optimize_partitions`
 vmaps the whole ascent over a leading partition axis and, when several JAX devices
@@ -48,7 +66,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from levjax import _checks, gp
-from levjax._groups import slot_layout, to_slots, validate_groups
+from levjax._groups import integer_ids, validate_groups
 from levjax.approx import RandomFeatures
 from levjax.leverage._ascent import (
     AscentOptions,
@@ -60,11 +78,12 @@ from levjax.leverage._ascent import (
 from levjax.leverage._features import optimize_features
 from levjax.leverage._result import (
     LeverageResult,
+    canonical_args,
     canonical_leverages,
     canonical_result,
     exact_result,
     resolve_params,
-    slot_args,
+    to_canonical,
 )
 from levjax.leverage._shard import batched_jit, global_call, sharded_fn
 from levjax.leverage._support import support, support_partitions
@@ -114,7 +133,7 @@ def line_search_table(
     Returns:
         ``(G, K)`` array of log marginal likelihoods.
     """
-    if method not in ("block", "naive"):
+    if not isinstance(method, str) or method not in ("block", "naive"):
         raise ValueError(f"method must be 'block' or 'naive', got {method!r}")
     x, y = _checks.training_xy(x, y)
     n, d = x.shape
@@ -124,19 +143,19 @@ def line_search_table(
     if gamma_groups.shape[0] != G:
         raise ValueError(f"gamma_groups must have shape ({G},), got {tuple(gamma_groups.shape)}")
     _checks.check_leverage("gamma_groups", gamma_groups)
-    grid = make_grid(grid, x.dtype)
-    index, mmask = slot_layout(g, G)
-    xs, ys = to_slots(x, index), to_slots(y, index)
-    return table_jit(
+    m = int(np.bincount(g, minlength=G).max())
+    (xs, ys, mmask, _, grid), label = canonical_args(x, y, g, G, m, grid)
+    table = table_jit(
         params.astype(x.dtype),
         xs,
         ys,
         mmask,
-        gamma_groups,
+        to_canonical(gamma_groups, label),
         grid,
         gp.resolve_jitter(jitter, x.dtype),
         method,
     )
+    return table[label]
 
 
 def optimize(
@@ -160,8 +179,11 @@ def optimize(
     Args:
         params: GP hyperparameters, or ``None`` to fit them (see ``fit_params``).
         x: ``(n, d)`` inputs; y: ``(n,)`` or ``(n, p)`` outputs.
-        groups: ``(n,)`` int group ids in ``[0, G)``; every group non-empty, ``G >= 2``.
-            ``groups = arange(n)`` gives per-datum leverages.
+        groups: ``(n,)`` int group ids in ``[0, G)`` (integral floats such as ``2.0``
+            count as those integers); every group non-empty, ``G >= 2``. ``-1`` is no
+            id here (it is padding in :func:`optimize_partitions`) and is refused, as
+            are ids beyond ``G``. ``groups = arange(n)`` gives per-datum leverages. The
+            result does not depend on the numbering or on the order of the rows.
         options: how the ascent runs (:class:`AscentOptions`: grid, refine, max_iters,
             method, refresh_every, tol); default ``AscentOptions()``.
         num_groups: ``G``; default ``max(groups) + 1``.
@@ -170,10 +192,11 @@ def optimize(
             ``None`` (starting from :func:`levjax.gp.median_heuristic`). They are then
             held fixed during the ascent, so the leverages explain the disagreement
             between groups instead of an inflated noise level.
-        fit_steps: Adam steps of that fit.
-        jitter: relative diagonal jitter (:func:`levjax.gp.default_jitter`).
-        init_gamma: ``(G,)`` leverages to start the ascent from; default all ``+1`` (the
-            paper's start).
+        fit_steps: Adam steps of that fit (an integer >= 1, checked also when unused).
+        jitter: relative diagonal jitter, a finite number >= 0
+            (:func:`levjax.gp.default_jitter`).
+        init_gamma: ``(G,)`` leverages in ``[-1, 1]`` to start the ascent from; default
+            all ``+1`` (the paper's start).
         approx: ``None`` (default): the exact leveraged GP. A
             :class:`levjax.approx.RandomFeatures`: the random-feature leveraged GP (one
             model for any number of points, ``O(n D²)`` per iteration, data streamed in
@@ -186,7 +209,14 @@ def optimize(
             of ``options``), e.g. ``grid=11, max_iters=40``.
 
     Returns:
-        :class:`LeverageResult`.
+        :class:`LeverageResult`. Inside a ``jit`` (``x``, ``y`` traced, ``groups``
+        closed over), inputs that cannot be used give NaN leverages and
+        ``converged = False`` (module docs).
+
+    Raises:
+        ValueError: bad shapes, values or options (named in the message).
+        levjax.gp.NotPositiveDefiniteError: an eager call whose Gram matrix cannot be
+            factorised.
 
     Examples:
         Two groups agree with ``sin x``; the third is reversed and gets a negative
@@ -208,28 +238,49 @@ def optimize(
     x, y = _checks.training_xy(x, y)
     n, d = x.shape
     g, G = validate_groups(groups, n, num_groups, allow_padding=False)
+    fit_steps = _checks.check_count("fit_steps", fit_steps)
+    if not isinstance(fit_params, bool | np.bool_):
+        raise ValueError(f"fit_params must be True or False, got {fit_params!r:.40}")
+    jitter = gp.resolve_jitter(jitter, x.dtype)
     params, fit_default = resolve_params(params, x, y, d)
     if init_gamma is None:
         init = jnp.ones((G,), x.dtype)
     else:
-        init = np.asarray(init_gamma, np.float64)
+        init = _checks.as_array("init_gamma", init_gamma, (1,), x.dtype)
         if init.shape != (G,):
-            raise ValueError(f"init_gamma must have shape ({G},), got {init.shape}")
+            raise ValueError(f"init_gamma must have shape ({G},), got {tuple(init.shape)}")
         _checks.check_leverage("init_gamma", init)
-        init = jnp.asarray(init, x.dtype)
-    fit = int(fit_steps) if (fit_params or fit_default) else 0
+    fit = fit_steps if (fit_params or fit_default) else 0
     if approx is not None:
-        return optimize_features(params, x, y, g, G, init, options, approx, fit, fit_points, jitter)
-    index, mmask = slot_layout(g, G)
+        res = optimize_features(params, x, y, g, G, init, options, approx, fit, fit_points, jitter)
+        return raise_if_unusable(res, "leverage.optimize")
+    m = int(np.bincount(g, minlength=G).max())
+    args, label = canonical_args(x, y, g, G, m, options.grid)
     out = optimize_jit(
         params,
-        *slot_args(x, y, g, index, mmask, options.grid),
-        gp.resolve_jitter(jitter, x.dtype),
-        init,
+        *args,
+        jitter,
+        to_canonical(init, label),
         options=options,
         fit_steps=fit,
     )
-    return canonical_result(exact_result(out), g)
+    return raise_if_unusable(
+        canonical_result(exact_result(out), args[3], label), "leverage.optimize"
+    )
+
+
+def raise_if_unusable(res: LeverageResult, what: str, where: str = "") -> LeverageResult:
+    """``res``, or (a concrete result the ascent's guard marked: NaN leverages) a
+    ``ValueError``; under ``jit`` the NaN leverages are the signal."""
+    if _checks.is_concrete(res.gamma):
+        bad = np.isnan(np.asarray(res.gamma)).reshape(-1, res.gamma.shape[-1]).any(axis=1)
+        if bad.any():
+            parts = f" (partitions {np.flatnonzero(bad)[:5].tolist()})" if where else ""
+            raise gp.NotPositiveDefiniteError(
+                f"{what}: the noisy Gram matrix is not numerically positive definite even "
+                f"with jitter{parts}; increase params.noise or pass a larger jitter="
+            )
+    return res
 
 
 def optimize_partitions(
@@ -256,7 +307,8 @@ def optimize_partitions(
             Partitions of different sizes are padded to a common ``n``: a point whose
             group id is ``-1`` is padding (see the module docs). Group ids are local to
             each partition, in ``[0, G)``; an id with no points in a partition is an empty
-            group there (never moved, ``gamma = 1``).
+            group there (never moved, ``gamma = 1``). Every partition needs two groups
+            with points.
         devices: the devices to shard the partition axis over (``shard_map``); default
             all of ``jax.devices()`` — after ``jax.distributed.initialize`` that is every
             process's devices: every process then calls this function with the same
@@ -295,36 +347,49 @@ def optimize_partitions(
     options = resolve_options(options, ascent)
     x, y = _checks.training_xy(x, y, lead=1)
     P, n, d = x.shape
-    garr = np.asarray(groups)
-    if garr.shape != (P, n):
-        raise ValueError(f"groups must have shape ({P}, {n}), got {garr.shape}")
+    garr = integer_ids("groups", groups, (P, n))
+    if num_groups is not None:
+        num_groups = _checks.check_count("num_groups", num_groups)
     checked = [
         validate_groups(garr[i], n, num_groups, allow_padding=True, where=f"[{i}]")
         for i in range(P)
     ]
-    G = max(Gi for _, Gi in checked) if num_groups is None else int(num_groups)
+    G = max(Gi for _, Gi in checked) if num_groups is None else num_groups
     m_max = max(int(np.bincount(gi[gi >= 0], minlength=G).max()) for gi, _ in checked)
-    slots = [slot_layout(gi, G, m_max) for gi, _ in checked]
-    mmask = np.stack([sl[1] for sl in slots])
     garr = np.stack([gi for gi, _ in checked])
-    xs = jnp.stack([to_slots(x[i], sl[0]) for i, sl in enumerate(slots)])
-    ys = jnp.stack([to_slots(y[i], sl[0]) for i, sl in enumerate(slots)])
+    fit_steps = _checks.check_count("fit_steps", fit_steps)
+    if not isinstance(fit_params, bool | np.bool_):
+        raise ValueError(f"fit_params must be True or False, got {fit_params!r:.40}")
+    jitter = gp.resolve_jitter(jitter, x.dtype)
     real = garr >= 0
-    params, fit_default = resolve_params(params, np.asarray(x)[real], np.asarray(y)[real], d)
+    if _checks.is_concrete(x, y):
+        params, fit_default = resolve_params(params, np.asarray(x)[real], np.asarray(y)[real], d)
+    else:
+        params, fit_default = resolve_params(params, x, y, d)
     if vectorize == "auto":
         vectorize = "map" if jax.default_backend() == "cpu" else "vmap"
-    if vectorize not in ("vmap", "map"):
+    if not isinstance(vectorize, str) or vectorize not in ("vmap", "map"):
         raise ValueError(f"vectorize must be 'auto', 'vmap' or 'map', got {vectorize!r}")
     static = dict(
         options=options,
-        fit_steps=int(fit_steps) if (fit_params or fit_default) else 0,
+        fit_steps=fit_steps if (fit_params or fit_default) else 0,
         vectorize=vectorize,
     )
+    (xs, ys, mmask, gc, grid), label = canonical_args(x, y, garr, G, m_max, options.grid)
     ones = jnp.ones((G,), x.dtype)
 
+    if devices is not None and (
+        isinstance(devices, str | bytes)
+        or not hasattr(devices, "__iter__")
+        or not all(isinstance(dv, jax.Device) for dv in devices)
+        or not len(tuple(devices))
+    ):
+        raise ValueError(
+            f"devices must be a non-empty sequence of JAX devices, got {devices!r:.80}"
+        )
     devices = tuple(jax.devices() if devices is None else devices)
-    arrays = [xs, ys, jnp.asarray(mmask), jnp.asarray(garr)]
-    shared = (params, make_grid(options.grid, x.dtype), gp.resolve_jitter(jitter, x.dtype), ones)
+    arrays = [xs, ys, mmask, gc]
+    shared = (params, grid, jitter, ones)
     if len(devices) > 1:
         pad = (-P) % len(devices)
         if pad:
@@ -337,4 +402,5 @@ def optimize_partitions(
         out = jax.tree_util.tree_map(lambda a: a[:P], out)
     else:
         out = batched_jit(shared, *arrays, **static)
-    return canonical_result(exact_result(out), garr)
+    res = canonical_result(exact_result(out), gc, label)
+    return raise_if_unusable(res, "leverage.optimize_partitions", where="partitions")

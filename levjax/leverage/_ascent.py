@@ -12,7 +12,13 @@ import numpy as np
 from jax import lax
 
 from levjax import _checks, gp
-from levjax.leverage._blocks import block_candidates, block_init, block_move, block_pre
+from levjax.leverage._blocks import (
+    block_candidates,
+    block_init,
+    block_move,
+    block_pre,
+    projection_state,
+)
 from levjax.leverage._naive import naive_table
 from levjax.leverage._problem import full_lml, lml_const, make_problem
 
@@ -24,11 +30,20 @@ __all__ = ["AscentOptions", "make_grid"]
 
 
 def make_grid(grid: int | Sequence[float], dtype: DTypeLike = jnp.float32) -> Array:
-    """The candidate leverages: an int ``K`` gives ``linspace(-1, 1, K)``; arrays pass through."""
+    """The candidate leverages: an int ``K`` gives ``linspace(-1, 1, K)``; arrays pass through.
+
+    Refused: a bool, a float or string in place of ``K``, an even or smaller ``K``, and a
+    candidate array that is not 1-d, is empty or leaves ``[-1, 1]``."""
+    if isinstance(grid, bool | np.bool_):
+        raise ValueError(f"grid must be an odd int >= 3 or a 1-d array of candidates, got {grid!r}")
     if isinstance(grid, int | np.integer):
         if grid < 3 or grid % 2 == 0:
             raise ValueError(f"grid must be an odd int >= 3 (to include -1, 0, +1), got {grid}")
         return jnp.linspace(-1.0, 1.0, int(grid), dtype=dtype)
+    if np.ndim(grid) == 0:
+        raise ValueError(
+            f"grid must be an odd int >= 3 or a 1-d array of candidates, got {grid!r:.40}"
+        )
     g = _checks.as_array("grid", grid, (1,), dtype)
     if g.shape[0] < 1:
         raise ValueError("grid must hold at least one value")
@@ -36,29 +51,61 @@ def make_grid(grid: int | Sequence[float], dtype: DTypeLike = jnp.float32) -> Ar
     return g
 
 
+def variant(method, dtype):
+    """How a method runs in ``dtype``: ``"naive"``; ``"block"`` (float64: the maintained
+    inverse, :func:`levjax.leverage._blocks.block_init`); ``"projection"`` (the block
+    method in any other dtype: :func:`levjax.leverage._blocks.projection_state`, rebuilt
+    at every move, because the maintained inverse is too inaccurate there)."""
+    if method == "naive":
+        return "naive"
+    return "block" if jnp.dtype(dtype) == jnp.float64 else "projection"
+
+
 def select_table(prob, gamma_groups, method, state=None):
     """Line-search functions for the current leverages.
 
     Returns ``(table, single)``: ``table(cand (G, K))`` and ``single(b, values (K,))`` (one
     group only), each giving the LML after the move. The block precomputation is done
-    once and shared by both.
+    once and shared by both. In the projection variant every entry is the group's *gain*
+    (its entry minus its entry at its current leverage, which differ by round-off
+    that is the same for both) added to the exact current LML.
     """
-    if method == "naive":
+    how = variant(method, prob.x.dtype)
+    if how == "naive":
 
         def single_naive(b, values):
             return lax.map(lambda v: full_lml(prob, gamma_groups.at[b].set(v)), values)
 
         return (lambda cand: naive_table(prob, gamma_groups, cand)), single_naive
+    mm = prob.member_mask
+    if how == "projection":
+        state = projection_state(prob, gamma_groups) if state is None else state
+        pre = state.pre
+        here = block_candidates(pre, gamma_groups[:, None], mm)[:, 0]
+        valid = jnp.any(mm, axis=1)
+
+        def rebase(lml, h, ok):
+            return jnp.where(ok, lml - h + state.lml, -jnp.inf)
+
+        def table(cand):
+            return rebase(block_candidates(pre, cand, mm), here[:, None], valid[:, None])
+
+        def single(b, values):
+            pre_b = jax.tree_util.tree_map(lambda a: lax.dynamic_slice_in_dim(a, b, 1), pre)
+            mm_b = lax.dynamic_slice_in_dim(mm, b, 1)
+            return rebase(block_candidates(pre_b, values[None], mm_b)[0], here[b], valid[b])
+
+        return table, single
     if state is None:
         state = block_init(prob, gamma_groups)
     pre = block_pre(prob, state)
 
     def table(cand):
-        return block_candidates(pre, cand, prob.member_mask)
+        return block_candidates(pre, cand, mm)
 
     def single(b, values):
         pre_b = jax.tree_util.tree_map(lambda a: lax.dynamic_slice_in_dim(a, b, 1), pre)
-        mm_b = lax.dynamic_slice_in_dim(prob.member_mask, b, 1)
+        mm_b = lax.dynamic_slice_in_dim(mm, b, 1)
         return block_candidates(pre_b, values[None], mm_b)[0]
 
     return table, single
@@ -121,8 +168,16 @@ def coordinate_ascent(prob, grid, *, max_iters, refine, method, refresh_every, t
             new = jnp.where(better, values[j], new)
         return b, new, best, coarse_best
 
-    block = method == "block"
-    init = (lambda gamma: block_init(prob, gamma)) if block else (lambda gamma: None)
+    how = variant(method, dtype)
+    block = how == "block"
+    projection = how == "projection"
+    if block:
+        init = lambda gamma: block_init(prob, gamma)  # noqa: E731
+    elif projection:
+        init = lambda gamma: projection_state(prob, gamma)  # noqa: E731
+        refresh_every = 1  # no incremental update: a fresh state for every move
+    else:
+        init = lambda gamma: None  # noqa: E731
     hist0 = jnp.zeros((max_iters + 1,), dtype)
 
     def improves(gamma, lml, prop):
@@ -144,20 +199,34 @@ def coordinate_ascent(prob, grid, *, max_iters, refine, method, refresh_every, t
     false = jnp.zeros((), bool)
 
     def run_cond(carry):
-        it, _, _, _, more, _ = carry
+        it, _, _, _, more, _, _ = carry
         return more & (it < max_iters)
 
     def run_body(carry):
-        it, gamma, lml, hist, _, _ = carry
+        it, gamma, lml, hist, _, _, before = carry
         state = init(gamma)
         # The first run takes the starting LML from its fresh state (no second factor);
         # the naive reference factorises only in the first run (a scalar ``cond``).
         if block:
             lml0 = state_lml(prob, state)
+        elif projection:
+            lml0 = state.lml
         else:
             lml0 = lax.cond(it == 0, lambda: full_lml(prob, gamma), lambda: lml)
-        lml = jnp.where(it == 0, lml0, lml)
-        hist = jnp.where(it == 0, jnp.full_like(hist, lml0), hist)
+        if projection:
+            # Every run starts from the exact LML of its leverages (the history records
+            # it, not the table's estimate). A move whose exact LML did not rise (the
+            # table's gain was round-off) is taken back, and the ascent stops there.
+            prev_gamma, prev_lml = before
+            worse = (it > 0) & ~(lml0 > prev_lml)
+            it = it - worse.astype(it.dtype)
+            gamma = jnp.where(worse, prev_gamma, gamma)
+            lml = jnp.where(worse, prev_lml, lml0)
+            hist = jnp.where(it == 0, jnp.full_like(hist, lml0), hist.at[it].set(lml))
+        else:
+            worse = false
+            lml = jnp.where(it == 0, lml0, lml)
+            hist = jnp.where(it == 0, jnp.full_like(hist, lml0), hist)
 
         # Each pass proposes from the current state and makes the move while it improves
         # (one traced copy of the line search, not one before the loop and one inside):
@@ -181,15 +250,29 @@ def coordinate_ascent(prob, grid, *, max_iters, refine, method, refresh_every, t
         prop0 = jax.tree_util.tree_map(jnp.zeros_like, jax.eval_shape(propose, gamma, state))
         moves0 = (jnp.zeros((), jnp.int32), it, gamma, lml, hist, state, prop0, ~false)
         _, it, gamma, lml, hist, _, prop, _ = lax.while_loop(move_cond, move_body, moves0)
-        gains = improves(gamma, lml, prop)
+        gains = improves(gamma, lml, prop) & ~worse
         more = gains & (it < max_iters)
         it2, gamma2, lml2, hist2 = accept(it, gamma, hist, prop)
         pick = lambda a, b: jnp.where(more, a, b)  # noqa: E731
-        return pick(it2, it), pick(gamma2, gamma), pick(lml2, lml), pick(hist2, hist), more, ~gains
+        out = pick(it2, it), pick(gamma2, gamma), pick(lml2, lml), pick(hist2, hist)
+        return (*out, more, ~gains, (gamma, lml))
 
-    carry0 = (jnp.zeros((), jnp.int32), gamma0, jnp.zeros((), dtype), hist0, ~false, false)
-    it, gamma, _, hist, _, done = lax.while_loop(run_cond, run_body, carry0)
+    carry0 = (
+        jnp.zeros((), jnp.int32),
+        gamma0,
+        jnp.zeros((), dtype),
+        hist0,
+        ~false,
+        false,
+        (gamma0, jnp.zeros((), dtype)),
+    )
+    it, gamma, _, hist, _, done, _ = lax.while_loop(run_cond, run_body, carry0)
     final = full_lml(prob, gamma)
+    if projection:
+        # the last move's entry is the table's estimate: the exact value instead; a line
+        # search that could not be built at the start (NaN) leaves no usable result
+        hist = hist.at[it].set(jnp.where(it > 0, final, hist[it]))
+        final = jnp.where((it > 0) | jnp.isfinite(hist[0]), final, jnp.nan)
     # Pad the history after the last move with the final value (monotone, plot-friendly);
     # with no move at all (``max_iters = 0`` never starts a run) it is the final LML.
     hist = jnp.where(jnp.arange(max_iters + 1) > it, hist[it], hist)
@@ -202,7 +285,7 @@ def default_tol(dtype):
 
 
 def default_refresh(dtype):
-    return 50 if jnp.dtype(dtype) == jnp.float64 else 10
+    return 50
 
 
 class AscentOptions(NamedTuple):
@@ -217,10 +300,13 @@ class AscentOptions(NamedTuple):
         max_iters: cap on the number of moves; ``None`` means ``5 * G``.
         method: ``"block"`` (identity 3, default) or ``"naive"`` (reference; slow).
         refresh_every: rebuild the block state from scratch after this many moves;
-            ``None`` means 50 in float64 and 10 in float32. In float64 the incremental
-            state drifts by about 1e-10 of the LML over 60 moves (n = 2,000, measured),
-            an order of magnitude below the default move tolerance (``1e-9 |LML|``); in
-            float32 the updates lose accuracy within ten moves.
+            ``None`` means 50. In float64 the incremental state drifts by about 1e-10 of
+            the LML over 60 moves (n = 2,000, measured), an order of magnitude below the
+            default move tolerance (``1e-9 |LML|``). In other dtypes the block method
+            keeps no state between moves: the maintained inverse cannot resolve the
+            noise level there (:func:`levjax.leverage._blocks.projection_state`), so
+            its line search is rebuilt from a fresh factorisation at every move,
+            whatever ``refresh_every`` says.
         tol: a move must raise the LML by more than ``tol * max(1, |LML|)``; ``None``
             means ``1e-9`` (float64) / ``1e-5`` (float32).
 
@@ -247,28 +333,60 @@ class AscentOptions(NamedTuple):
         return self._replace(**changes)
 
     def checked(self) -> AscentOptions:
-        """Options checked, with ``grid`` as an int or a tuple of floats (hashable)."""
-        if self.method not in ("block", "naive"):
+        """Options checked, with ``grid`` as an int or a tuple of floats (hashable).
+
+        Refused: an unknown ``method``; a non-bool ``refine``; ``max_iters`` or
+        ``refresh_every`` that is not an integer (bools and floats included) or is below
+        0 / 1; a ``tol`` that is not a finite number >= 0; a ``grid`` that is neither an
+        int nor a 1-d sequence of numbers in ``[-1, 1]``."""
+        if not isinstance(self.method, str) or self.method not in ("block", "naive"):
             raise ValueError(f"method must be 'block' or 'naive', got {self.method!r}")
-        if self.max_iters is not None and int(self.max_iters) < 0:
-            raise ValueError(f"max_iters must be >= 0, got {self.max_iters}")
-        if self.refresh_every is not None and int(self.refresh_every) < 1:
-            raise ValueError(f"refresh_every must be >= 1, got {self.refresh_every}")
+        if not isinstance(self.refine, bool | np.bool_):
+            raise ValueError(f"refine must be True or False, got {self.refine!r:.40}")
+        max_iters, refresh = self.max_iters, self.refresh_every
+        if max_iters is not None:
+            max_iters = _count("max_iters", max_iters, 0)
+        if refresh is not None:
+            refresh = _count("refresh_every", refresh, 1)
+        tol = self.tol
+        if tol is not None:
+            if isinstance(tol, bool | np.bool_):
+                raise ValueError(f"tol must be a finite number >= 0, got {tol!r}")
+            tol = _checks.check_real("tol", tol, 0.0)
         # canonical and hashable; the values are validated by make_grid when the
         # ascent builds the grid (one check, not two)
         grid = self.grid
-        if isinstance(grid, int | np.integer):
+        if isinstance(grid, int | np.integer) and not isinstance(grid, bool | np.bool_):
             grid = int(grid)
+        elif isinstance(grid, bool | np.bool_ | str | bytes) or np.ndim(grid) != 1:
+            raise ValueError(
+                f"grid must be an odd int >= 3 or a 1-d sequence of candidates, got {grid!r:.40}"
+            )
         else:
-            grid = tuple(float(v) for v in np.asarray(grid, np.float64).reshape(-1))
+            try:
+                arr = np.asarray(grid)
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"grid must be a 1-d sequence of numbers: {err}") from None
+            if arr.dtype.kind not in "iuf":
+                raise ValueError(f"grid must be a 1-d sequence of numbers, got dtype {arr.dtype}")
+            grid = tuple(float(v) for v in arr.astype(np.float64))
         return AscentOptions(
             grid=grid,
             refine=bool(self.refine),
-            max_iters=None if self.max_iters is None else int(self.max_iters),
+            max_iters=max_iters,
             method=self.method,
-            refresh_every=None if self.refresh_every is None else int(self.refresh_every),
-            tol=None if self.tol is None else float(self.tol),
+            refresh_every=refresh,
+            tol=tol,
         )
+
+
+def _count(name, value, minimum):
+    """:func:`levjax._checks.check_count`, with the message ``"{name} must be >= ..."``
+    for an integer below ``minimum``."""
+    n = _checks.check_count(name, value, minimum=-(2**63))
+    if n < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {n}")
+    return n
 
 
 def resolve_options(options: AscentOptions | None, overrides: dict) -> AscentOptions:
@@ -315,9 +433,30 @@ def optimize_core(
         init_gamma=init_gamma,
     )
     gamma, final, hist, it, done = out
+    gamma, done = guard(gamma, done, usable(params, x, y2, member_mask, init_gamma, final))
     # Each original point's leverage (``groups`` in the caller's order; -1 = padding -> 1).
     gpt = jnp.where(groups >= 0, gamma[jnp.maximum(groups, 0)], 1.0)
     return gamma, gpt, final, hist, it, done, params
+
+
+def usable(params, x, y2, member_mask, init_gamma, final):
+    """Whether an ascent's inputs and result can be trusted (traceable): finite inputs at
+    the real slots, positive finite hyperparameters, starting leverages in ``[-1, 1]``
+    and a finite final LML (the Gram matrix factorised). What the checks of an eager
+    call refuse, seen from inside a user's ``jit``."""
+    mask = member_mask.reshape(-1)
+    leaves = jax.tree_util.tree_leaves(params)
+    ok = jnp.all(jnp.isfinite(jnp.where(mask[:, None], x, 0.0)))
+    ok &= jnp.all(jnp.isfinite(jnp.where(mask[:, None], y2, 0.0)))
+    ok &= jnp.all(jnp.stack([jnp.all(jnp.isfinite(v) & (v > 0)) for v in leaves]))
+    ok &= jnp.all(jnp.abs(init_gamma) <= 1.0)
+    return ok & jnp.isfinite(final)
+
+
+def guard(gamma, done, ok):
+    """NaN leverages and ``converged = False`` where ``ok`` is False: a result that cannot
+    be mistaken for "every group agrees" (all ``+1``, no move)."""
+    return jnp.where(ok, gamma, jnp.nan), done & ok
 
 
 STATIC = ("options", "fit_steps")

@@ -316,3 +316,89 @@ def block_move(prob: Problem, st: BlockState, gamma_groups, b, new) -> BlockStat
         alpha,
         logdet,
     )
+
+
+class ProjectionState(NamedTuple):
+    """The line-search pieces of every group from a fresh factorisation (the projection
+    form below), and the exact LML of the current leverages."""
+
+    pre: Precomputed
+    lml: jax.Array
+
+
+def cholesky_qr(a):
+    """``(q, r)`` with ``a = q rᵀ`` for a batch of tall ``a`` (``r`` lower triangular) by
+    CholeskyQR2: the Cholesky factor of ``aᵀa`` and a triangular solve, twice (the second
+    pass restores orthogonality to round-off). Matrix products only, on every core; as
+    accurate as a Householder QR while ``cond(a)² < 1/ε``."""
+
+    def once(b):
+        r = jnp.linalg.cholesky(swap_last(b) @ b)
+        return swap_last(jax.scipy.linalg.solve_triangular(r, swap_last(b), lower=True)), r
+
+    q1, r1 = once(a)
+    q, r2 = once(q1)
+    return q, r2 @ r1
+
+
+def projection_state(prob: Problem, gamma_groups) -> ProjectionState:
+    r"""Every group's Schur-complement pieces without removing the group from ``M = K⁻¹``.
+
+    :func:`block_pre` removes group ``B`` from ``M`` (:math:`K_{RR}^{-1} = M_{RR} - M_{RB}
+    M_{BB}^{-1} M_{BR}`): when the other groups predict ``B`` well, ``P = A^	op K_{RR}^{-1}
+    A`` is then ``K_BB`` up to the noise level, obtained as a difference of terms as large
+    as ``A^	op M A``, each carrying ``M``'s relative error ``κ(K) ε``. In float32
+    (``κ ε ≈ 1e-3`` at ``κ = 10⁴``) that error exceeds the noise level itself: the table
+    was off by up to 77 nats on a 100-point problem whose naive table is within 0.05.
+
+    Here, with ``K = L Lᵀ`` and :math:`\Lambda = L^{-1}`, :math:`K_{RR}^{-1} =
+    \Lambda_{:,R}^	op \Pi_B^\perp \Lambda_{:,R}` where :math:`\Pi_B^\perp` projects out
+    :math:`\operatorname{span}(\Lambda_{:,B})` (an orthonormal basis ``Q_B R_Bᵀ =
+    Λ[:, B]`` by :func:`cholesky_qr`, ``n x m``). So with ``W = Λ A`` and ``z = L⁻¹ y``:
+    ``P = (Π⊥W)ᵀ(Π⊥W)``, ``q = (Π⊥W)ᵀ(Π⊥z)``, ``y_Rᵀ K_RR⁻¹ y_R = |Π⊥z|²`` and
+    ``log|K_RR| = log|K| + log|R_B R_Bᵀ|``: the projection is applied to the vectors
+    before their Gram matrices are formed, so the error is ``ε |W| |Π⊥W|``, not
+    ``ε |W|²`` (measured on that problem: within 0.15 nats everywhere, 0.05 near the
+    best entries, like the naive table). About ``2.5 n³`` multiply-adds in matrix
+    products (one Cholesky, :func:`levjax.linalg.inv_lower`, ``Λ`` times ``2n``
+    columns) plus ``O(n² m)``, rebuilt at every move: what the ascent uses outside
+    float64. ``lml`` is NaN when a factorisation failed.
+    """
+    G, m = prob.member_mask.shape
+    n = G * m
+    p = prob.y.shape[1]
+    _, c, s = point_factors(prob, gamma_groups)
+    chol = linalg.cholesky(slot_gram(prob, c, s))
+    lam = linalg.inv_lower(chol)
+    sg = prob.slot_group
+    kc = jnp.where(sg[:, None] != sg[None, :], prob.kse, 0.0)
+    w = lam @ jnp.concatenate([c[:, None] * kc, s[:, None] * kc], axis=1)  # [W_u, W_v]
+    z = linalg.solve_lower(chol, prob.y)
+
+    def by_group(a):  # (n, G*m) -> (G, n, m): the columns of each group
+        return jnp.moveaxis(a.reshape(n, G, m), 1, 0)
+
+    q, r = cholesky_qr(by_group(lam))
+
+    def perp(a):  # Π⊥_B a for every group
+        return a - q @ (swap_last(q) @ a)
+
+    pu, pv = perp(by_group(w[:, :n])), perp(by_group(w[:, n:]))
+    pz = perp(jnp.broadcast_to(z, (G, n, p)))
+    logdet = linalg.chol_logdet(chol)
+    logdet_rr = logdet + linalg.chol_logdet(r)
+    yay = jnp.sum(pz * pz, axis=(1, 2))
+    const = lml_const(prob)
+    pre = Precomputed(
+        own_blocks(prob),
+        swap_last(pu) @ pu,
+        swap_last(pu) @ pv,
+        swap_last(pv) @ pv,
+        swap_last(pu) @ pz,
+        swap_last(pv) @ pz,
+        prob.y.reshape(G, m, p),
+        -0.5 * yay - 0.5 * p * logdet_rr + const,
+    )
+    lml = -0.5 * jnp.sum(z * z) - 0.5 * p * logdet + const
+    ok = linalg.chol_ok(chol) & jnp.all(jnp.isfinite(pre.base))
+    return ProjectionState(pre, jnp.where(ok, lml, jnp.nan))

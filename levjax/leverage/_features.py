@@ -40,14 +40,18 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from levjax import gp, linalg
+from levjax import _checks, gp, linalg
 from levjax._blr import chunked, feature_stats, lml_from_stats
-from levjax._groups import slot_layout
 from levjax.approx import RandomFeatures, feature_map, frequencies
 from levjax.kernels import leverage_factor
-from levjax.leverage._ascent import AscentOptions, default_tol, refine_grid
+from levjax.leverage._ascent import AscentOptions, default_tol, guard, refine_grid, usable
 from levjax.leverage._blocks import Precomputed, block_candidates, swap_last
-from levjax.leverage._result import LeverageResult, canonical_result, slot_args
+from levjax.leverage._result import (
+    LeverageResult,
+    canonical_args,
+    canonical_result,
+    to_canonical,
+)
 
 __all__ = ["feature_ascent", "optimize_features", "optimize_features_jit"]
 
@@ -239,6 +243,7 @@ def optimize_features_core(
         refine=options.refine,
         tol=tol,
     )
+    gamma, done = guard(gamma, done, usable(params, x, y2, member_mask, init_gamma, lml))
     gpt = jnp.where(groups >= 0, gamma[jnp.maximum(groups, 0)], 1.0)
     return gamma, gpt, lml, hist, it, done, params, moves
 
@@ -262,9 +267,7 @@ def optimize_features(params, x, y, g, G, init, options, approx, fit_steps, fit_
             "ascent has no block state: it recomputes its statistics every iteration and "
             "moves many groups at once; max_iters counts those iterations)"
         )
-    if int(fit_points) < 2:
-        raise ValueError(f"fit_points must be >= 2, got {fit_points}")
-    jitter = gp.resolve_jitter(jitter, x.dtype)
+    fit_points = _checks.check_count("fit_points", fit_points, minimum=2)
     if fit_steps:
         params = gp.fit_hyperparameters(
             x, y, init=params, steps=fit_steps, max_points=fit_points, jitter=jitter
@@ -273,17 +276,19 @@ def optimize_features(params, x, y, g, G, init, options, approx, fit_steps, fit_
     m = int(counts.max())
     chunk = max(1, min(G, int(approx.chunk_points) // m))
     G_pad = -(-G // chunk) * chunk
-    index, mmask = slot_layout(g, G_pad, m)
+    # groups G .. G_pad - 1 have no points: the canonical layout puts them last
+    args, label = canonical_args(x, y, g, G_pad, m, options.grid)
     init = jnp.concatenate([init, jnp.ones((G_pad - G,), x.dtype)])
     tol = default_tol(x.dtype) if options.tol is None else float(options.tol)
     gamma, gpt, lml, hist, it, done, params, moves = optimize_features_jit(
         params,
-        *slot_args(x, y, g, index, mmask, options.grid),
+        *args,
         jitter,
-        init,
+        to_canonical(init, label),
         approx,
         options=options,
         chunk=chunk,
         tol=tol,
     )
-    return canonical_result(LeverageResult(gamma[:G], gpt, lml, hist, it, done, params, moves), g)
+    res = LeverageResult(gamma[:G], gpt, lml, hist, it, done, params, moves)
+    return canonical_result(res, args[3], label[:G])

@@ -4,6 +4,7 @@ likelihood cannot (:func:`canonical_leverages`), and the inputs every entry poin
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 from typing import TYPE_CHECKING
 
 import flax.struct
@@ -11,8 +12,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from levjax import gp
-from levjax._groups import to_slots
+from levjax import _checks, gp
+from levjax._groups import canonical_slots, to_slots
 from levjax.leverage._ascent import make_grid
 from levjax.leverage._problem import canonical
 
@@ -25,8 +26,9 @@ __all__ = [
     "canonical_leverages",
     "canonical_result",
     "exact_result",
+    "canonical_args",
     "resolve_params",
-    "slot_args",
+    "to_canonical",
 ]
 
 
@@ -87,8 +89,10 @@ def canonical_leverages(gamma: ArrayLike, counts: ArrayLike) -> Array:
     :func:`optimize_partitions` return canonical leverages; the LML is unchanged.
 
     Args:
-        gamma: ``(G,)`` leverages (or ``(..., G)``: the convention applies per row).
-        counts: ``(G,)`` (``(..., G)``) points per group.
+        gamma: ``(G,)`` leverages in ``[-1, 1]`` (or ``(..., G)``: the convention applies
+            per row).
+        counts: ``(G,)`` (or ``gamma``'s shape) points per group, finite and ``>= 0``;
+            another shape is refused, not broadcast.
 
     Returns:
         the canonical ``(..., G)`` leverages.
@@ -105,39 +109,95 @@ def canonical_leverages(gamma: ArrayLike, counts: ArrayLike) -> Array:
         >>> [round(float(v), 3) for v in g]
         [0.6, 1.0, -0.1]
     """
-    gamma = jnp.asarray(gamma)
-    counts = jnp.broadcast_to(jnp.asarray(counts), gamma.shape)
+    gamma = _checks.as_array("gamma", gamma, tuple(range(1, 33)))
+    if gamma.shape[-1] == 0:
+        raise ValueError("gamma must hold at least one group, got shape (..., 0)")
+    counts = _checks.as_array("counts", counts, tuple(range(1, 33)))
+    if counts.shape not in (gamma.shape, gamma.shape[-1:]):
+        want = {tuple(gamma.shape), tuple(gamma.shape[-1:])}
+        raise ValueError(
+            f"counts must have shape {' or '.join(map(str, sorted(want)))} (gamma's or one "
+            f"per group), got {tuple(counts.shape)}"
+        )
+    if not jnp.issubdtype(gamma.dtype, jnp.floating):
+        gamma = gamma.astype(jnp.float32)
+    _checks.check_leverage("gamma", gamma)
+    _checks.check_values("counts", counts, 0.0)
+    return canonical_rows(gamma, counts)
+
+
+def canonical_rows(gamma, counts):
+    """:func:`canonical_leverages` without the checks (traceable; NaN stays NaN)."""
+    counts = jnp.broadcast_to(counts, gamma.shape)
     flat = jax.vmap(canonical)(
         gamma.reshape(-1, gamma.shape[-1]), counts.reshape(-1, gamma.shape[-1])
     )
     return flat.reshape(gamma.shape)
 
 
-def canonical_result(res: LeverageResult, g) -> LeverageResult:
+def canonical_result(res: LeverageResult, g, label=None) -> LeverageResult:
     """``res`` with its leverages in the convention of :func:`canonical_leverages`
-    (``g`` ``(..., n)`` the group ids, -1 padding)."""
+    (``g`` ``(..., n)`` the group ids of ``res``'s groups, -1 padding; traceable).
+
+    With ``label`` ``(..., G)`` (a canonical layout's, :func:`canonical_args`), ``res``
+    holds the groups in canonical order and ``g`` canonical ids: the convention is applied
+    in that order (its sums do not depend on the caller's numbering), and ``gamma`` comes
+    back in the caller's order (``gamma[..., i]`` for caller id ``i``)."""
     G = res.gamma.shape[-1]
-    g = np.asarray(g)
-    counts = (g[..., None] == np.arange(G)).sum(-2)  # points per group (-1 padding: none)
-    gamma = canonical_leverages(res.gamma, counts).astype(res.gamma.dtype)
-    per_point = jnp.take_along_axis(gamma, jnp.asarray(np.maximum(g, 0)), axis=-1)
-    gpt = jnp.where(jnp.asarray(g) >= 0, per_point, jnp.ones((), gamma.dtype))
+    g = jnp.asarray(g)
+    counts = jnp.sum(g[..., None] == jnp.arange(G), axis=-2)  # points per group (-1: none)
+    gamma = canonical_rows(res.gamma, counts).astype(res.gamma.dtype)
+    # a guarded (NaN) result stays NaN, empty groups included
+    gamma = jnp.where(jnp.isnan(res.gamma), jnp.nan, gamma).astype(res.gamma.dtype)
+    per_point = jnp.take_along_axis(gamma, jnp.maximum(g, 0), axis=-1)
+    gpt = jnp.where(g >= 0, per_point, jnp.ones((), gamma.dtype))
+    if label is not None:
+        gamma = jnp.take_along_axis(gamma, jnp.asarray(label), axis=-1)
     return dataclasses.replace(
         res, gamma=gamma, gamma_per_point=gpt.astype(res.gamma_per_point.dtype)
     )
 
 
 def resolve_params(params, x, y, d):
+    """``params`` checked and cast to ``x``'s dtype, or (``None``) the median heuristic of
+    the data; returns ``(params, fitted-by-default)``."""
     dtype = jnp.result_type(x)
     if params is None:
+        if not _checks.is_concrete(x, y):
+            raise ValueError(
+                "params=None starts from the median heuristic of concrete data; inside a "
+                "jit pass params (e.g. from levjax.gp.median_heuristic outside it)"
+            )
         x, y = np.asarray(x).reshape(-1, d), np.asarray(y)
         return gp.median_heuristic(x, y).astype(dtype), True
     gp.check_params(params, d)
     return params.astype(dtype), False
 
 
-def slot_args(x, y, g, index, mmask, grid):
-    """The slot-layout arguments of both compiled ascents: ``x`` and ``y`` in slots, the
-    member mask, the group ids in the caller's order and the candidate grid."""
-    xs, ys = to_slots(x, index), to_slots(y, index)
-    return xs, ys, jnp.asarray(mmask), jnp.asarray(g), make_grid(grid, x.dtype)
+def canonical_args(x, y, g, G, m, grid):
+    """The arguments of both compiled ascents in the canonical slot layout
+    (:func:`levjax._groups.canonical_slots`): ``x`` and ``y`` in slots, the member mask,
+    every point's canonical group id (-1 padding) and the candidate grid; plus ``label``,
+    the caller's ids' canonical positions. ``x`` ``(..., n, d)``, ``y`` ``(..., n, p)``
+    and ``g`` ``(..., n)`` may carry one leading partition axis."""
+    g = jnp.asarray(g, jnp.int32)
+    slots = partial(canonical_slots, num_groups=G, m=m)
+    if g.ndim == 2:
+        index, mmask, label = jax.vmap(slots)(x, y, g)
+        xs, ys = jax.vmap(to_slots)(x, index), jax.vmap(to_slots)(y, index)
+    else:
+        index, mmask, label = slots(x, y, g)
+        xs, ys = to_slots(x, index), to_slots(y, index)
+    per_point = jnp.take_along_axis(label, jnp.maximum(g, 0), axis=-1)
+    gc = jnp.where(g >= 0, per_point, -1)
+    return (xs, ys, mmask, gc, make_grid(grid, x.dtype)), label
+
+
+def to_canonical(values, label):
+    """Per-group ``values`` ``(..., G)`` in the caller's order -> canonical order."""
+    values = jnp.asarray(values)
+    out = jnp.zeros_like(values)
+    if values.ndim == 1:
+        return out.at[label].set(values)
+    rows = jnp.arange(values.shape[0])[:, None]
+    return out.at[rows, label].set(values)

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from levjax import _checks
+from levjax._groups import integer_ids
 
 if TYPE_CHECKING:
     from jax import Array
@@ -73,6 +74,8 @@ def support(
             ``[0, num_groups)`` (``-1``: padding, ignored).
         num_groups: ``G``; default ``max(groups) + 1``.
 
+    Refused as :func:`support_partitions` says.
+
     Returns:
         ``(G,)`` support in ``[0, 1]`` (NaN for a group with no points).
 
@@ -88,28 +91,42 @@ def support(
         [1.0, 1.0, 0.0]
     """
     x = _checks.as_array("x", x, (2,))
-    _checks.check_finite("x", x)
-    g = np.asarray(groups)
-    if g.shape != (x.shape[0],) or not np.issubdtype(g.dtype, np.integer):
-        raise ValueError(f"groups must be ({x.shape[0]},) integer ids, got {g.dtype}{g.shape}")
-    G = int(g.max()) + 1 if num_groups is None else int(num_groups)
-    if g.min() < -1 or g.max() >= G:
-        raise ValueError(f"groups must lie in [0, {G}) (or -1), got [{g.min()}, {g.max()}]")
-    ls = jnp.broadcast_to(jnp.asarray(lengthscale, x.dtype), (x.shape[1],))
-    if not bool(jnp.all(ls > 0)):
-        raise ValueError(f"lengthscale must be positive, got {np.asarray(lengthscale)}")
-    return support_core(x[None], jnp.asarray(g, jnp.int32)[None], ls, num_groups=G)[0]
+    g = integer_ids("groups", groups, (x.shape[0],))
+    return support_partitions(lengthscale, x[None], g[None], num_groups=num_groups)[0]
 
 
 def support_partitions(
-    lengthscale: ArrayLike, x: ArrayLike, groups: ArrayLike, *, num_groups: int
+    lengthscale: ArrayLike, x: ArrayLike, groups: ArrayLike, *, num_groups: int | None = None
 ) -> Array:
     """:func:`support` of every partition of ``x`` ``(P, n, d)``, ``groups`` ``(P, n)``
-    (one compiled call); returns ``(P, G)``."""
+    (one compiled call); returns ``(P, G)``.
+
+    Refused (``ValueError``): ``x`` with NaN/inf or no points; ``groups`` of another
+    shape, not integers (integral floats pass) or outside ``[0, G)`` apart from ``-1``
+    (padding); ``num_groups`` not an integer >= 1; a ``lengthscale`` that is not a
+    positive finite scalar or ``(d,)`` vector."""
     x = _checks.as_array("x", x, (3,))
+    if x.shape[1] == 0:
+        raise ValueError("x must hold at least one point, got 0")
     _checks.check_finite("x", x)
-    g = jnp.asarray(groups, jnp.int32)
-    if g.shape != x.shape[:2]:
-        raise ValueError(f"groups must have shape {x.shape[:2]}, got {g.shape}")
-    ls = jnp.broadcast_to(jnp.asarray(lengthscale, x.dtype), (x.shape[-1],))
-    return support_core(x, g, ls, num_groups=int(num_groups))
+    g = integer_ids("groups", groups, tuple(x.shape[:2]))
+    if num_groups is None:
+        G = int(g.max()) + 1
+        if G > g.shape[1] or G < 1:
+            raise ValueError(
+                f"groups must number the demonstrators 0..G-1 (or -1: padding), got ids in "
+                f"[{g.min()}, {g.max()}] for {g.shape[1]} points"
+            )
+    else:
+        G = _checks.check_count("num_groups", num_groups)
+    if g.min() < -1 or g.max() >= G:
+        raise ValueError(f"groups must lie in [0, {G}) (or -1), got [{g.min()}, {g.max()}]")
+    ls = _checks.as_array("lengthscale", lengthscale, (0, 1), x.dtype)
+    if ls.ndim == 1 and ls.shape[0] != x.shape[-1]:
+        raise ValueError(
+            f"lengthscale must be a scalar or have shape ({x.shape[-1]},), got {tuple(ls.shape)}"
+        )
+    if _checks.is_concrete(ls) and not bool(np.all(np.isfinite(ls) & (np.asarray(ls) > 0))):
+        raise ValueError(f"lengthscale must be positive and finite, got {np.asarray(ls).tolist()}")
+    ls = jnp.broadcast_to(ls, (x.shape[-1],))
+    return support_core(x, jnp.asarray(g, jnp.int32), ls, num_groups=G)
