@@ -56,6 +56,9 @@ from levjax.sim.scenarios import check_car_count
 
 __all__ = ["ENV_ID", "MAX_HEADING", "TrackDriveEnv", "TrackDriveVectorEnv"]
 
+# the optional extras the examples below need (the repository's conftest.py skips them without)
+__doctest_requires__ = ("gymnasium",)
+
 ENV_ID = "levjax/TrackDrive-v0"
 
 #: The action bound (rad): headings beyond ±π/2 would drive backwards along the lane.

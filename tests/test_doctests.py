@@ -44,9 +44,21 @@ def _with_examples():
             module = importlib.import_module(name)
         except ImportError:  # e.g. levjax.gym without gymnasium
             continue
+        if _absent(getattr(module, "__doctest_requires__", ())):  # examples need an extra
+            continue
         if sum(len(t.examples) for t in finder.find(module, name)):
             found[name] = module
     return found
+
+
+def _absent(names) -> list[str]:
+    out = []
+    for name in names:
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            out.append(name)
+    return out
 
 
 MODULES = _with_examples()
@@ -71,3 +83,37 @@ def test_the_main_modules_have_examples():
         return any(m == name or m.startswith(name + ".") for m in MODULES)
 
     assert [m for m in sorted(MUST_HAVE) if not covered(m)] == []
+
+
+def test_doctest_modules_collect_without_the_optional_extras(tmp_path):
+    """``pytest --doctest-modules levjax`` in an environment without the extras (the
+    examples of the modules that need them selected): the examples that need one are
+    skipped (the root conftest.py reads
+    ``__doctest_requires__``) and a module that imports one is left out, instead of
+    failing the run. The extras are hidden by modules of the same name that raise."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    for name in ("minari", "gymnasium"):
+        (tmp_path / f"{name}.py").write_text(f"raise ImportError('{name} is hidden')\n")
+    root = Path(__file__).resolve().parent.parent
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            "--doctest-modules",
+            *("-q", "-rs", "-p", "no:cacheprovider", "-p", "no:xdist"),
+            *("levjax", "-k", "from_minari or gym"),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=root,
+        env=dict(os.environ, PYTHONPATH=str(tmp_path), LEVJAX_TEST_X64="0"),
+        timeout=600,
+    )
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-2000:]
+    assert "error" not in run.stdout.lower().splitlines()[-1], run.stdout[-2000:]
+    assert "needs minari, gymnasium" in run.stdout, run.stdout[-2000:]

@@ -11,6 +11,9 @@ from levjax.data._files import Table, check_ids
 
 __all__ = ["from_minari", "minari_summary", "open_minari"]
 
+# the optional extras the examples below need (the repository's conftest.py skips them without)
+__doctest_requires__ = ("minari", "gymnasium")
+
 
 def open_minari(dataset: Any) -> Any:
     """A ``minari.MinariDataset`` from a dataset object, a local dataset id (in Minari's
