@@ -36,7 +36,7 @@ $(STAMP): $(LOCK) pyproject.toml $(UV)
 # the lock, from pyproject.toml's ranges (newest releases they allow, for Python >= 3.11 on
 # every platform), the build backend included
 lock: $(UV)
-	$(UV) pip compile pyproject.toml locks/build.in --all-extras --universal \
+	$(UV) pip compile pyproject.toml locks/build.in -c locks/constraints.txt --all-extras --universal \
 	  --python-version 3.11 --generate-hashes --upgrade --quiet -o $(LOCK)
 	$(UV) pip compile locks/uv.in --universal --python-version 3.11 --generate-hashes \
 	  --upgrade --quiet -o locks/uv.txt
@@ -76,12 +76,14 @@ test-newest: $(UV)
 	  -e '.[$(EXTRAS)]'
 	$(MAKE) --no-print-directory check VENV=.venv-newest
 
-# the suite with the oldest releases the ranges allow of levjax's own dependencies (jax,
-# flax, optax, numpy, ...); tools and extras as resolved for them
+# the suite with levjax's own dependencies (jax, flax, optax, numpy, threadpoolctl) at the
+# lower bounds pyproject.toml claims (locks/floors.py), the test tools and extras the newest
+# releases that fit them
 test-oldest: $(UV)
 	rm -rf .venv-oldest
 	$(UV) venv --quiet --python $(PYTHON) .venv-oldest
-	$(UV) pip install --quiet --python .venv-oldest/bin/python --resolution lowest-direct \
+	$(PYTHON) locks/floors.py > .venv-oldest/floors.txt
+	$(UV) pip install --quiet --python .venv-oldest/bin/python -c .venv-oldest/floors.txt \
 	  -e '.[$(EXTRAS)]'
 	OPENBLAS_NUM_THREADS=1 .venv-oldest/bin/python -m pytest -q $(PYTEST_PROCS)
 

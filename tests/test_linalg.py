@@ -96,7 +96,11 @@ print("ok")
 
 
 def test_installed_jax_does_not_deadlock_on_concurrent_batched_lapack():
-    """Guards the `jax<0.10` pin: jaxlib 0.10.x hangs here on a 2-core machine."""
+    """Two batched Choleskys in one program, ten times: jaxlib 0.10.x hangs here now and
+    then (each call waits for its chunks on the thread pool the other holds; 6 hangs in 60
+    runs of this script with 0.10.2 on a loaded 2-core machine, none in 26 with 0.9.2),
+    which is why locks/constraints.txt keeps 0.10.x out of the lock. A pass does not prove
+    the installed jaxlib free of it; a hang proves it is not."""
     import subprocess
     import sys
 
