@@ -88,7 +88,8 @@ def as_array(name: str, x, ndim: tuple[int, ...], dtype=None):
             src = np.asarray(x)
             if src.dtype.kind not in "biuf":
                 raise TypeError(f"dtype {src.dtype} is not a real number type")
-            arr = jnp.asarray(src)
+            with np.errstate(over="ignore"):  # an overflow is reported below, by name
+                arr = jnp.asarray(src)
     except (TypeError, ValueError, OverflowError) as err:
         raise ValueError(f"{name} must be an array of real numbers: {err}") from None
     if jnp.issubdtype(arr.dtype, jnp.complexfloating):
@@ -200,6 +201,11 @@ def training_data(x, y=None, gamma=None, *, lead: int = 0, vectors: bool = False
         raise ValueError(f"inputs must have the same number of points (leading axes): {desc}")
     if x.shape[lead] == 0:
         raise ValueError("x must hold at least one point, got 0")
+    for k, v in (("x", x), ("y", y)):
+        if v is not None and v.shape[-1] == 0:
+            raise ValueError(f"{k} must have at least one column, got shape {tuple(v.shape)}")
+    if lead and x.shape[0] == 0:
+        raise ValueError(f"x must hold at least one partition, got shape {tuple(x.shape)}")
     dtype = float_dtype(x, y)
     x = x.astype(dtype)
     check_finite("x", x)

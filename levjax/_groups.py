@@ -61,10 +61,12 @@ def integer_ids(name: str, groups, shape: tuple[int, ...]) -> np.ndarray:
     if g.shape != tuple(shape):
         raise ValueError(f"{name} must have shape {tuple(shape)}, got {g.shape}")
     if g.dtype.kind == "f":
-        lim = float(np.iinfo(np.int64).max)
-        if not (np.all(np.isfinite(g)) and np.all(g == np.round(g)) and np.all(np.abs(g) < lim)):
-            bad = g[~(np.isfinite(g) & (g == np.round(g)))][:3].tolist()
+        whole = np.isfinite(g) & (g == np.round(g))
+        if not np.all(whole):
+            bad = g[~whole][:3].tolist()
             raise ValueError(f"{name} must hold integer group ids, got non-integral values {bad}")
+        if g.size and np.abs(g).max() >= 2.0**63:
+            raise ValueError(f"{name} must hold integer group ids, got {np.abs(g).max():.3g}")
         return g.astype(np.int64)
     if g.dtype.kind == "u" and g.size and g.max() > np.iinfo(np.int64).max:
         raise ValueError(f"{name} has ids beyond the int64 range")

@@ -160,6 +160,11 @@ def estimate_leverages(
         raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
     max_points = _checks.check_count("max_points", max_points)
     steps = _checks.check_count("steps", steps)
+    leverage.make_grid(leverage.AscentOptions(grid=grid).checked().grid)
+    if approx is not None and not isinstance(approx, RandomFeatures):
+        raise ValueError(f"approx must be a levjax.approx.RandomFeatures, got {type(approx)}")
+    if approx is not None:
+        approx.checked()
     partitioned = np.ndim(x) == 3
     lead = 1 if partitioned else 0
     xs, ys, _, _ = _checks.training_data(x, y, lead=lead)

@@ -85,6 +85,7 @@ def frequencies(approx: RandomFeatures, d: int, dtype: DTypeLike | None = None) 
         (3, 5)
     """
     approx.checked()
+    d = _checks.check_count("d", d)
     dtype = dtype or jnp.result_type(float)
     half = int(approx.num_features) // 2
     if not approx.orthogonal:
@@ -117,6 +118,12 @@ def feature_map(params: Any, omega: ArrayLike, x: ArrayLike) -> jax.Array:
         >>> bool(jnp.abs(phi @ phi.T - k).max() < 0.05)
         True
     """
+    x, omega = jnp.asarray(x), jnp.asarray(omega)
+    if x.ndim != 2 or omega.ndim != 2 or x.shape[1] != omega.shape[0]:
+        raise ValueError(
+            f"x must be (n, d) and omega (d, D/2) with the same d, got shapes "
+            f"{tuple(x.shape)} and {tuple(omega.shape)}"
+        )
     dtype = x.dtype
     z = (x / jnp.asarray(params.lengthscale, dtype)) @ omega.astype(dtype)
     scale = jnp.asarray(params.amplitude, dtype) * jnp.sqrt(2.0 / (2 * omega.shape[1]))

@@ -141,7 +141,14 @@ def leveraged_gp_rf_policy(
 FIT_DEFAULTS = {"max_points": 1000, "steps": 200, "ard": True}
 
 
+#: The options of :func:`levjax.gp.fit_hyperparameters` a policy's fit passes on.
+FIT_OPTIONS = ("init", "steps", "learning_rate", "max_points", "strata", "ard")
+
+
 def _fit(z, y, gamma, fit_options) -> gp.GPParams:
+    unknown = sorted(set(fit_options) - set(FIT_OPTIONS))
+    if unknown:
+        raise ValueError(f"unknown fit options {unknown}; use {list(FIT_OPTIONS)}")
     return gp.fit_hyperparameters(z, y, gamma, **{**FIT_DEFAULTS, **fit_options}).params
 
 
