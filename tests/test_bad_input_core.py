@@ -418,3 +418,21 @@ def test_empty_widths_and_partitions_and_unknown_fit_options_are_named():
         baselines.gp_policy(x, y, stpes=3)  # was a TypeError from the fit
     with pytest.raises(ValueError, match="d must be an integer"):
         approx.frequencies(approx.RandomFeatures(jax.random.key(0), num_features=4), 2.5)
+
+
+@in_float64
+def test_a_gram_matrix_that_does_not_factorise_is_an_error_eagerly_and_nan_under_jit():
+    x, y, g = _demos(m=10)
+    same = np.zeros_like(x)  # identical inputs, no noise: a rank-one Gram matrix
+    bad = gp.GPParams.create(1.0, 1.0, 1e-30)
+    with pytest.raises(gp.NotPositiveDefiniteError, match="leverage.optimize"):
+        lv.optimize(bad, same, y, g, grid=5, jitter=0.0)
+    res = jax.jit(lambda p: lv.optimize(p, same, y, g, grid=5, jitter=0.0))(bad)
+    assert np.isnan(np.asarray(res.gamma)).all() and not bool(res.converged)
+    yp = np.stack([y, y])
+    yp[1, 0, 0] = np.nan  # only partition 1 is unusable
+    out = jax.jit(
+        lambda b: lv.optimize_partitions(P, np.stack([x, x]), b, np.stack([g, g]), grid=5)
+    )(yp)
+    assert np.isfinite(np.asarray(out.gamma[0])).all() and np.isnan(np.asarray(out.gamma[1])).all()
+    assert np.asarray(out.converged).tolist() == [True, False]
