@@ -37,7 +37,8 @@ class LeverageResult:
     """Result of :func:`optimize` (leading partition axis ``P`` for :func:`optimize_partitions`).
 
     Attributes:
-        gamma: ``(G,)`` optimised leverage of each group.
+        gamma: ``(G,)`` optimised leverage of each group (the caller's ids; NaN when the
+            inputs were unusable inside a ``jit``, see :mod:`levjax.leverage`).
         gamma_per_point: ``(n,)`` each point's leverage (``+1`` for padding points).
         lml: final log marginal likelihood (recomputed from scratch).
         lml_history: ``(max_iters + 1,)`` LML at the start and after every move; entries
