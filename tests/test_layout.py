@@ -65,17 +65,9 @@ def find_cycle(graph: dict) -> list | None:
 #: The layer order (levjax/__init__.py, docs/design.md): a package imports only packages
 #: of lower layers and its own modules, never one of its own layer or above.
 LAYERS = (
-    (
-        "_checks",
-        "_fusion",
-        "_groups",
-        "_io",
-        "_sharding",
-        "_train",
-        "kernels",
-        "linalg",
-        "preprocessing",
-    ),
+    ("_checks",),
+    ("_fusion", "_groups", "_io", "_sharding", "_train"),
+    ("kernels", "linalg", "preprocessing"),
     ("_blr", "gp"),
     ("approx",),
     ("leverage",),
