@@ -436,3 +436,15 @@ def test_a_gram_matrix_that_does_not_factorise_is_an_error_eagerly_and_nan_under
     )(yp)
     assert np.isfinite(np.asarray(out.gamma[0])).all() and np.isnan(np.asarray(out.gamma[1])).all()
     assert np.asarray(out.converged).tolist() == [True, False]
+
+
+@in_float64
+def test_predicting_a_variance_without_the_factor_is_named():
+    x, y, _ = _demos()
+    pol = baselines.make_policy("gp", x, y, params=gp.GPParams.create(1.0, 1.0, 0.1))[1]
+    light = pol.without_factor().posterior
+    with pytest.raises(ValueError, match="post has no Cholesky factor"):
+        gp.predict(light, x[:3])
+    pol = baselines.make_policy("leveraged_gp_rf", x, y, np.ones(len(x)), num_features=10)[1]
+    with pytest.raises(ValueError, match="post has no Cholesky factor"):
+        approx.predict(pol.posterior, x[:3])

@@ -213,6 +213,12 @@ def predict(
     """
     if not isinstance(post, GPPosterior):
         raise ValueError(f"post must be a GPPosterior, got {type(post).__name__}")
+    if tuple(post.chol.shape) != (post.x.shape[0],) * 2:
+        raise ValueError(
+            f"post has no Cholesky factor of its {post.x.shape[0]} points (got shape "
+            f"{tuple(post.chol.shape)}; a saved policy keeps the mean only): the variance "
+            "needs gp.posterior's; gp.mean_core gives the mean"
+        )
     x_star = _checks.as_array("x_star", x_star, (1, 2))
     d = post.x.shape[1]
     if x_star.ndim == 1:
