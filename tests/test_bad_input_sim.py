@@ -424,3 +424,65 @@ def test_preprocessing_partition_and_selection_refuse_non_integer_counts():
     ]:
         with pytest.raises(ValueError, match=match):
             selection.alternate(p, X4, Y2, np.arange(40) % 4, **kw)
+
+
+# --- nn.train(holdout=): the held-out demonstrators depend on the data alone ----------
+
+
+def _holdout_problem():
+    """5 demonstrators of 8 points; demonstrators 1 and 3 share their smallest row (a tie
+    that only their other rows break)."""
+    rng = np.random.default_rng(7)
+    g = np.repeat(np.arange(5), 8)
+    x = rng.normal(size=(40, 2))
+    y = rng.normal(size=(40, 1))
+    gamma = np.array([1.0, 0.5, -1.0, 0.5, 0.8])[g]
+    for d in (1, 3):
+        x[8 * d], y[8 * d] = -5.0, 0.25
+    return x, y, gamma, g
+
+
+def _spellings(x, y, gamma, g):
+    """The same data under other ids and row orders: ``(x, y, gamma, groups)`` each."""
+    perm = np.random.default_rng(8).permutation(40)
+    odd = np.array([-7, 10**12, 3, -(2**40), 5])
+    names = np.array(["e", "c", "a", "d", "b"])
+    return [
+        (x, y, gamma, np.array([3, 1, 4, 0, 2])[g]),
+        (x, y, gamma, odd[g]),
+        (x, y, gamma, names[g]),
+        (x[perm], y[perm], gamma[perm], g[perm]),
+        (x[perm], y[perm], gamma[perm], odd[g][perm]),
+    ]
+
+
+def _rows(x, y, gamma, mask):
+    r = np.column_stack([x, y, gamma])[mask]
+    return r[np.lexsort(r.T[::-1])]
+
+
+def test_holdout_picks_the_same_demonstrators_whatever_their_ids_or_row_order():
+    from levjax.nn import _train as nn_train
+
+    x, y, gamma, g = _holdout_problem()
+    for seed in range(8):
+        key = jax.random.PRNGKey(seed)
+        held = nn_train._holdout_split(key, g, 0.4, x, y, gamma)
+        assert np.unique(g[held]).size == 2
+        for xs, ys, gs, ids in _spellings(x, y, gamma, g):
+            other = nn_train._holdout_split(key, ids, 0.4, xs, ys, gs)
+            np.testing.assert_array_equal(_rows(xs, ys, gs, other), _rows(x, y, gamma, held))
+
+
+def test_holdout_training_does_not_depend_on_ids_or_row_order():
+    x, y, gamma, g = _holdout_problem()
+    kw = dict(hidden=(4,), epochs=6, chunk=3, dtype=jnp.float64, holdout=0.4)
+    pol, hist = nn.train(K, x, y, gamma, groups=g, **kw)
+    for xs, ys, gs, ids in _spellings(x, y, gamma, g)[1::3]:
+        pol2, hist2 = nn.train(K, xs, ys, gs, groups=ids, **kw)
+        assert int(hist2.best_epoch) == int(hist.best_epoch)
+        np.testing.assert_allclose(hist2.val_loss, hist.val_loss, rtol=1e-12)
+        for a, b in zip(
+            jax.tree_util.tree_leaves(pol2), jax.tree_util.tree_leaves(pol), strict=True
+        ):
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)

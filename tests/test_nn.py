@@ -249,7 +249,9 @@ def test_held_out_demonstrators_and_early_stopping(problem):
     assert float(h.val_loss[best]) == float(np.min(h.val_loss))
     assert ran < 400 and ran - 1 - best >= 15  # stopped early, after `patience` epochs
     # the same split passed explicitly: the same run
-    held = nn_train._holdout_split(jax.random.fold_in(jax.random.PRNGKey(2), 7), groups, 0.25)
+    held = nn_train._holdout_split(
+        jax.random.fold_in(jax.random.PRNGKey(2), 7), groups, 0.25, x, yo, gamma
+    )
     assert np.unique(groups[held]).size == 2
     v = (x[held], yo[held], gamma[held])
     pol2, h2 = nn.train(

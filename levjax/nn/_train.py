@@ -14,6 +14,7 @@ import numpy as np
 import optax
 
 from levjax import _checks, _io
+from levjax._groups import canonical_slots
 from levjax._train import key_batch, make_optimizer, scan_epochs
 from levjax.nn._model import MLP, OBJECTIVES, MLPPolicy, init_mlp
 from levjax.preprocessing import standardize
@@ -139,16 +140,50 @@ class TrainHistory(NamedTuple):
     best_epoch: jax.Array | None = None
 
 
-def _holdout_split(key, groups, holdout: float):
+def _holdout_split(key, groups, holdout: float, x, y, gamma):
     """Boolean ``(n,)`` mask of the points of ``round(holdout * G)`` demonstrators drawn
-    with ``key`` (at least one, and at least one left for training)."""
+    with ``key`` (at least one, and at least one left for training).
+
+    The draw is a permutation of the demonstrators in their canonical order (by content,
+    :func:`_content_order`), so it depends on the data alone, never on how the ids are
+    spelled or the rows ordered."""
     groups = np.asarray(groups)
-    ids = np.unique(groups)
+    ids, inv = np.unique(groups, return_inverse=True)
     if ids.size < 2:
         raise ValueError(f"holdout needs at least 2 demonstrators in groups, got {ids.size}")
     k = min(max(1, round(holdout * ids.size)), ids.size - 1)
+    canon = _content_order(x, y, gamma, inv.reshape(-1), ids.size)
     order = np.asarray(jax.random.permutation(key, ids.size))
-    return np.isin(groups, ids[order[:k]])
+    return np.isin(inv.reshape(-1), canon[order[:k]])
+
+
+def _content_order(x, y, gamma, g, G: int) -> np.ndarray:
+    """The groups ``0..G-1`` of ``g`` in canonical order, by content: ordered by their
+    lexicographically smallest row ``(x, y, gamma)`` (:func:`levjax._groups.canonical_slots`),
+    groups whose smallest rows coincide by their whole sorted content. Groups equal in
+    content are interchangeable (their order is then the caller's)."""
+    counts = np.bincount(g, minlength=G)
+    m = int(counts.max())
+    y = jnp.asarray(y)
+    yg = jnp.concatenate([y, jnp.asarray(gamma).astype(y.dtype)[:, None]], axis=1)
+    index, _, label = canonical_slots(
+        jnp.asarray(x), yg, jnp.asarray(g, jnp.int32), num_groups=G, m=m
+    )
+    index = np.asarray(index).reshape(G, m)
+    canon = np.argsort(np.asarray(label), kind="stable")  # caller's group at each position
+    rows = np.column_stack([np.asarray(x), np.asarray(yg)])
+    first = rows[index[:, 0]]
+    if np.any(np.all(first[1:] == first[:-1], axis=1)):
+        # runs of equal smallest rows: order each run by the groups' whole sorted rows
+        content = [tuple(map(tuple, rows[index[c, : counts[canon[c]]]].tolist())) for c in range(G)]
+        pos = np.arange(G)
+        start = 0
+        for c in range(1, G + 1):
+            if c == G or not np.array_equal(first[c], first[c - 1]):
+                pos[start:c] = sorted(range(start, c), key=lambda j: content[j])
+                start = c
+        canon = canon[pos]
+    return canon
 
 
 def train(
@@ -202,7 +237,10 @@ def train(
         holdout: fraction of the *demonstrators* (not points) held out of training to
             measure a validation loss after every epoch (their points are correlated in
             time, so a split by points would measure memorisation). The policy then holds
-            the parameters of the epoch with the lowest validation loss.
+            the parameters of the epoch with the lowest validation loss. Which
+            demonstrators are held out depends on ``key`` and the data alone (the
+            demonstrators are drawn from their order by content), not on how the ids in
+            ``groups`` are spelled or the rows ordered.
         validation: ``(x_val, y_val, gamma_val)``: explicit held-out data instead of
             ``holdout`` (raw inputs; ``gamma_val`` may be None for all ``+1``).
         patience: with held-out data, stop once the validation loss has not improved for
@@ -417,7 +455,7 @@ def _held_out(key, x, y, gamma, groups, holdout, validation):
             f"groups must be integer or string demonstrator ids, got {groups.dtype} values "
             "(NaN, inf, fractions and other types are refused)"
         )
-    held = _holdout_split(jax.random.fold_in(key, 7), groups, float(holdout))
+    held = _holdout_split(jax.random.fold_in(key, 7), groups, float(holdout), x, y, gamma)
     return (x[~held], y[~held], gamma[~held]), (x[held], y[held], gamma[held])
 
 
