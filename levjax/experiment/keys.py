@@ -160,6 +160,8 @@ CONFIG_OPTIONS = {"k": "knn_k", "iters": "robust_iters"}
 def policy_key(cfg: Config, features: str, name: str, lev_key: str) -> str:
     """Cache key of a trained network policy (and of ILEED's expertise)."""
     opts = policy_options(cfg, features, name)
+    if opts.get("holdout"):  # held-out demonstrators drawn in content order (nn.train)
+        opts = opts | {"holdout_order": "content"}
     return digest(["policy", lev_key, name, training_partitions(cfg, name), opts, cfg.seed])
 
 
