@@ -81,19 +81,22 @@ def select_table(prob, gamma_groups, method, state=None):
     if how == "projection":
         state = projection_state(prob, gamma_groups) if state is None else state
         pre = state.pre
-        here = block_candidates(pre, gamma_groups[:, None], mm)[:, 0]
-        valid = jnp.any(mm, axis=1)
 
-        def rebase(lml, h, ok):
-            return jnp.where(ok, lml - h + state.lml, -jnp.inf)
+        def gains(pre_g, mm_g, current, cand):
+            # each group's current value rides along as candidate 0 (one batched
+            # Cholesky per call: jaxlib 0.10 can deadlock on two concurrent ones)
+            both = block_candidates(pre_g, jnp.concatenate([current, cand], axis=1), mm_g)
+            ok = jnp.any(mm_g, axis=1)[:, None]
+            return jnp.where(ok, both[:, 1:] - both[:, :1] + state.lml, -jnp.inf)
 
         def table(cand):
-            return rebase(block_candidates(pre, cand, mm), here[:, None], valid[:, None])
+            return gains(pre, mm, gamma_groups[:, None], cand)
 
         def single(b, values):
             pre_b = jax.tree_util.tree_map(lambda a: lax.dynamic_slice_in_dim(a, b, 1), pre)
             mm_b = lax.dynamic_slice_in_dim(mm, b, 1)
-            return rebase(block_candidates(pre_b, values[None], mm_b)[0], here[b], valid[b])
+            current = lax.dynamic_slice_in_dim(gamma_groups, b, 1)[:, None]
+            return gains(pre_b, mm_b, current, values[None])[0]
 
         return table, single
     if state is None:
