@@ -301,6 +301,8 @@ def test_gp_functions_refuse_bad_numbers_and_shapes():
         gp.median_heuristic(np.full_like(x, np.nan), y)
     with pytest.raises(ValueError, match="params.amplitude must be positive"):
         gp.log_marginal_likelihood(gp.GPParams("1", 1.0, 0.1), x, y)
+    with pytest.raises(ValueError, match="noise must be a positive number"):
+        gp.GPParams.create(1.0, 1.0, "0.1")
 
 
 @in_float64

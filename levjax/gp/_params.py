@@ -40,11 +40,11 @@ class GPParams:
     def create(cls, amplitude=1.0, lengthscale=1.0, noise=0.1, dtype=None) -> GPParams:
         """Build params from Python numbers or arrays (``dtype`` defaults to JAX's float)."""
         dtype = dtype or jnp.result_type(float)
-        return cls(
-            amplitude=jnp.asarray(amplitude, dtype),
-            lengthscale=jnp.asarray(lengthscale, dtype),
-            noise=jnp.asarray(noise, dtype),
-        )
+        fields = {"amplitude": amplitude, "lengthscale": lengthscale, "noise": noise}
+        for name, value in fields.items():
+            if _checks.is_concrete(value) and np.asarray(value).dtype.kind not in "iuf":
+                raise ValueError(f"{name} must be a positive number, got {value!r:.60}")
+        return cls(**{k: jnp.asarray(v, dtype) for k, v in fields.items()})
 
     def to_unconstrained(self) -> GPParams:
         """Log-space copy: every field unconstrained on the real line (for optimisers)."""
