@@ -625,3 +625,28 @@ def test_demonstrations_files_name_the_bad_value_and_keep_their_name(tmp_path):
     with pytest.raises(ValueError, match=r"\.npz"):
         data.save(tmp_path / "e.csv", demos)  # once written to e.npz, replacing it
     assert (tmp_path / "e.npz").read_text() == "the user's"
+
+
+def test_csv_number_ids_are_integers_however_spelled(tmp_path):
+    def table(*ids):
+        rows = "".join(f"{d},{i},{i}\n" for i, d in enumerate(ids))
+        (tmp_path / "t.csv").write_text("demonstrator,x0,y0\n" + rows)
+        return data.load_table(tmp_path / "t.csv")
+
+    assert table("1", "2.0", "1", "2.0").labels.tolist() == [1, 2]
+    with pytest.raises(ValueError, match="line 3: demonstrator id '1.5'"):
+        table("0", "1.5", "0")
+    with pytest.raises(ValueError, match="same number"):
+        table("2", "2.0", "3")
+    assert table("ann", "1.5", "ann").labels.tolist() == ["1.5", "ann"]  # names
+
+
+def test_train_refuses_random_features_beyond_memory(tmp_path, capsys):
+    n = 500_001
+    np.savez(tmp_path / "big.npz", x=np.zeros((n, 1)), y=np.zeros((n, 1)),
+             demonstrator=np.arange(n) % 2)  # fmt: skip
+    lev = tmp_path / "lev.json"
+    lev.write_text(json.dumps({"demonstrator": [0, 1], "leverage": [1, 1]}))
+    args = ["train", str(tmp_path / "big.npz"), "--out", str(tmp_path / "p.npz")]
+    _refused(capsys, [*args, "--leverages", str(lev), "--learner", "leveraged_gp_rf"], "1000")
+    assert not (tmp_path / "p.npz").exists()

@@ -538,6 +538,13 @@ def train(args) -> int:
         exact = [] if by_label is not None else ["estimating the leverages (exact GP)"]
         if any(t.__name__ == "GPPosterior" for t in spec.types):
             exact.append(f"--learner {args.learner} (an exact GP)")
+        D = spec.options.get("num_features")
+        if any(t.__name__ == "FeaturePosterior" for t in spec.types) and isinstance(D, int):
+            if table.x.shape[0] * D > MAX_FEATURE_ENTRIES:
+                raise ValueError(
+                    f"{args.data}: --learner {args.learner} holds {table.x.shape[0]:,} x {D} "
+                    f"random features, more than {MAX_FEATURE_ENTRIES:,} (about 4 GB)"
+                )
         if exact and table.x.shape[0] > MAX_EXACT_POINTS:
             raise ValueError(
                 f"{args.data}: {table.x.shape[0]:,} steps; {' and '.join(exact)} holds an "

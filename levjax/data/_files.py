@@ -195,16 +195,29 @@ def _read_csv(path: Path):
     if blank:
         raise ValueError(f"{path}: line {blank[0]} has no demonstrator id")
     x, y = floats(xc), floats(yc)
-    return x, y, _parse_ids(path, raw)
+    return x, y, _parse_ids(path, raw, lines)
 
 
-def _parse_ids(path, raw: list[str]) -> np.ndarray:
-    """CSV demonstrator ids: integers when every id is one (then ``"1"`` and ``"01"``
-    would be one demonstrator: an error naming both), strings otherwise."""
-    try:
-        values = [int(v) for v in raw]
-    except ValueError:
-        return np.array(raw)
+def _parse_ids(path, raw: list[str], lines: list[int]) -> np.ndarray:
+    """CSV demonstrator ids: integers when every id is a number (``"2.0"`` is 2, as an
+    integral float id is in an ``.npz``; then ``"1"`` and ``"01"`` would be one
+    demonstrator: an error naming both; a number that is not an integer, NaN or inf is an
+    error naming its line), strings otherwise."""
+    numbers = []
+    for v in raw:
+        try:
+            numbers.append(float(v))
+        except ValueError:
+            return np.array(raw)
+    for n, v, s in zip(lines, numbers, raw, strict=True):
+        if not (np.isfinite(v) and v == int(v)):
+            raise ValueError(
+                f"{path}: line {n}: demonstrator id {s!r} is a number but not an integer; "
+                "ids are integers or names"
+            )
+    values = [
+        int(v) if v.lstrip("+-").isdecimal() else int(f) for v, f in zip(raw, numbers, strict=True)
+    ]
     spelled: dict[int, str] = {}
     for v, s in zip(values, raw, strict=True):
         if spelled.setdefault(v, s) != s:
