@@ -209,20 +209,20 @@ def _parse_ids(path, raw: list[str], lines: list[int]) -> np.ndarray:
             numbers.append(float(v))
         except ValueError:
             return np.array(raw)
-    for n, v, s in zip(lines, numbers, raw, strict=True):
-        if not (np.isfinite(v) and v == int(v)):
+    for n, f, s in zip(lines, numbers, raw, strict=True):
+        if not (np.isfinite(f) and f == int(f)):
             raise ValueError(
                 f"{path}: line {n}: demonstrator id {s!r} is a number but not an integer; "
                 "ids are integers or names"
             )
     values = [
-        int(v) if v.lstrip("+-").isdecimal() else int(f) for v, f in zip(raw, numbers, strict=True)
+        int(s) if s.lstrip("+-").isdecimal() else int(f) for s, f in zip(raw, numbers, strict=True)
     ]
     spelled: dict[int, str] = {}
-    for v, s in zip(values, raw, strict=True):
-        if spelled.setdefault(v, s) != s:
+    for i, s in zip(values, raw, strict=True):
+        if spelled.setdefault(i, s) != s:
             raise ValueError(
-                f"{path}: demonstrator ids {spelled[v]!r} and {s!r} are the same number; "
+                f"{path}: demonstrator ids {spelled[i]!r} and {s!r} are the same number; "
                 "write each demonstrator's id one way"
             )
     big = [s for v, s in zip(values, raw, strict=True) if not -(2**63) <= v < 2**63]
