@@ -623,7 +623,7 @@ def test_demonstrations_files_name_the_bad_value_and_keep_their_name(tmp_path):
         data.load(tmp_path / "nan.npz")
     (tmp_path / "e.npz").write_text("the user's")
     with pytest.raises(ValueError, match=r"\.npz"):
-        data.save(tmp_path / "e.csv", demos)  # once written to e.npz, replacing it
+        data.save(tmp_path / "e.csv", demos)  # never written to e.npz instead
     assert (tmp_path / "e.npz").read_text() == "the user's"
 
 
