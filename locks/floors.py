@@ -9,7 +9,8 @@ from pathlib import Path
 
 project = tomllib.loads(Path(sys.argv[1] if len(sys.argv) > 1 else "pyproject.toml").read_text())
 for requirement in project["project"]["dependencies"]:
-    floor = re.match(r"\s*([A-Za-z0-9_.\-]+)\s*(?:\[[^\]]*\])?\s*.*?>=\s*([0-9][^,;\s]*)", requirement)
+    pattern = r"\s*([A-Za-z0-9_.\-]+)\s*(?:\[[^\]]*\])?\s*.*?>=\s*([0-9][^,;\s]*)"
+    floor = re.match(pattern, requirement)
     if floor is None:
         sys.exit(f"no lower bound to test in {requirement!r}")
     print(f"{floor.group(1)}=={floor.group(2)}")
