@@ -75,6 +75,27 @@ def test_nan_actions_of_a_demonstrator_are_refused_naming_it():
         data.collect_partitions(K, 1, TRACK, {}, demonstrators=[dm], per_demonstrator=5, num_cars=2)
 
 
+def test_save_refuses_what_load_would_refuse(tmp_path):
+    """A hand-built Demonstrations with NaN (or inconsistent shapes) is refused before
+    anything is written, instead of a file that :func:`data.load` then refuses."""
+    x, y = np.zeros((4, 7)), np.tile([1.0, 0.0], (4, 1))
+    ids, modes = np.arange(4), np.zeros(4, int)
+    good = data.Demonstrations(x, y, ids, modes, mode_names=("safe",))
+    bad_x = x.copy()
+    bad_x[2, 3] = np.nan
+    for demos, match in [
+        (good.replace(x=bad_x), r"x\[2, 3\] is nan"),
+        (good.replace(y=y[:3]), "y must have shape"),
+        (good.replace(mode=modes + 1), "mode ids outside"),
+    ]:
+        path = tmp_path / "d.npz"
+        with pytest.raises(ValueError, match=match):
+            data.save(path, demos)
+        assert not path.exists()
+    data.save(tmp_path / "ok.npz", good)
+    assert data.load(tmp_path / "ok.npz").x.shape == (4, 7)
+
+
 def test_bad_demonstrator_arguments_are_refused_up_front():
     fn = keep_lane
 

@@ -24,12 +24,15 @@ def save(path: str | Path, demos: Demonstrations) -> Path:
     """Write ``demos`` to ``path`` atomically: a temporary file in the same folder, then
     a rename, so an existing file is never left half-written. ``path`` must end in
     ``.npz`` (a ``ValueError`` otherwise: another suffix is never swapped for it, which
-    would write a file not named)."""
+    would write a file not named), and ``demos`` must pass :func:`load`'s checks (finite
+    ``x`` and ``y``, consistent shapes and mode ids): a ``ValueError`` otherwise, and
+    nothing written."""
     path = Path(path)
     if path.suffix != ".npz":
         raise ValueError(f"path must end in .npz, got {path.name!r}")
     arrays = {k: np.asarray(getattr(demos, k)) for k in _FIELDS}
     names = np.asarray(demos.mode_names, dtype=np.str_)
+    _check_fields(f"demos (not saved to {path})", arrays | {"mode_names": names})
     return atomic_write(
         path,
         lambda f: np.savez(
@@ -60,6 +63,16 @@ def load(path: str | Path) -> Demonstrations:
         raise ValueError(
             f"{path}: schema_version must be the integer 1 or {SCHEMA_VERSION}, got {shown}"
         )
+    names = _check_fields(str(path), data)
+    return Demonstrations(
+        data["x"], data["y"], data["demonstrator"], data["mode"], mode_names=names
+    )
+
+
+def _check_fields(path: str, data: dict) -> tuple[str, ...]:
+    """The checks :func:`load` makes of a file's arrays (and :func:`save` of what it is
+    about to write, so that it never writes a file :func:`load` refuses); the mode
+    names. Messages start with ``path``."""
     for name, kind in _FIELDS.items():
         if name not in data:
             raise ValueError(f"{path}: missing field {name!r}")
@@ -86,7 +99,7 @@ def load(path: str | Path) -> Demonstrations:
         names
     ):
         raise ValueError(f"{path}: mode ids outside the {len(names)} mode_names")
-    return Demonstrations(x, y, data["demonstrator"], data["mode"], mode_names=names)
+    return names
 
 
 class Table(NamedTuple):
