@@ -133,6 +133,7 @@ def _blas_threads_now():
 def test_blas_threads_limits_inside_the_block_and_restores_after():
     from threadpoolctl import threadpool_limits
 
+    jax.block_until_ready(linalg.cholesky(4.0 * jnp.eye(5)))  # every BLAS library loaded
     with threadpool_limits(limits=2, user_api="blas"):  # a known starting point
         before = _blas_threads_now()
         assert before and set(before) == {2}, "numpy/scipy load at least one BLAS library"
