@@ -25,7 +25,7 @@ whole batch through the JAX simulator in one compiled call.
   ``collision_penalty`` on the step that collides or leaves the road.
 * **Termination** on a collision or leaving the road; **truncation** when the ego
   reaches the end of the track.
-* **Seeding**: ``reset(seed=s)`` (a Python or numpy integer) makes the episode sequence
+* **Seeding**: ``reset(seed=s)`` (a Python or numpy integer >= 0) makes the episode sequence
   reproducible; the vector env seeds sub-env ``i`` with ``s + i`` (Gymnasium's
   convention), so sub-env ``i`` sees exactly the episodes of a single env reset with ``s + i``.
 * **Autoreset** (vector env): ``AutoresetMode.NEXT_STEP`` — after a sub-env's episode
@@ -190,6 +190,8 @@ def _seed_value(seed):
         return None
     if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)):
         raise ValueError(f"seed must be an integer or None, got {seed!r}")
+    if seed < 0:  # gymnasium's seeding refuses it with its own error type
+        raise ValueError(f"seed must be >= 0, got {seed!r}")
     return int(seed)
 
 
@@ -305,7 +307,7 @@ class TrackDriveVectorEnv(VectorEnv):
         if seed is None:
             seeds = [None] * self.num_envs
         elif isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)):
-            seeds = [int(seed) + i for i in range(self.num_envs)]
+            seeds = [_seed_value(seed) + i for i in range(self.num_envs)]  # type: ignore[operator]
         else:
             try:
                 seeds = [_seed_value(s) for s in seed]  # type: ignore[union-attr]

@@ -14,7 +14,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from levjax import __version__, baselines, data, policies, selection, sim
+from levjax import __version__, _checks, baselines, data, policies, selection, sim
 from levjax._io import atomic_write, write_json
 from levjax._io import progress as progress_bar
 from levjax.experiment.cache import Cache, check_output_dir
@@ -205,7 +205,9 @@ def run_seeds(cfg: Config, seeds: Sequence[int], out: str | Path, **options: Any
     every leverage statistic and every score cell); ``options`` go to :func:`run`.
     Returns the summary dict.
     """
-    seeds = [int(s) for s in seeds]
+    if isinstance(seeds, (str, bytes)) or not hasattr(seeds, "__iter__"):
+        raise ValueError(f"seeds must be a non-empty list of distinct integers, got {seeds!r:.80}")
+    seeds = [_seed("seeds", s) for s in seeds]
     if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be a non-empty list of distinct integers, got {seeds}")
     out = check_output_dir(out)
@@ -217,6 +219,31 @@ def run_seeds(cfg: Config, seeds: Sequence[int], out: str | Path, **options: Any
     return summary
 
 
+#: the Config fields that are counts: integers >= 1 (bools and floats refused)
+_COUNT_FIELDS = (
+    "per_demonstrator",
+    "gp_partitions",
+    "dnn_partitions",
+    "grid",
+    "fit_points",
+    "fit_steps",
+    "epochs",
+    "inits",
+    "knn_k",
+    "robust_iters",
+    "runs",
+)
+
+
+def _seed(name: str, value) -> int:
+    """A seed ``jax.random.PRNGKey`` takes: an integer (not a bool) in ``SEED_RANGE``."""
+    lo, hi = policies.SEED_RANGE
+    ok = not isinstance(value, (bool, np.bool_)) and isinstance(value, (int, np.integer))
+    if not (ok and lo <= value < hi):
+        raise ValueError(f"{name} must be an integer in [-2**63, 2**63), got {value!r:.80}")
+    return int(value)
+
+
 def _check_config(cfg: Config) -> None:
     """What :func:`run` needs of the process and of ``cfg`` before any work."""
     if jax.numpy.result_type(float) != np.float64:
@@ -225,6 +252,17 @@ def _check_config(cfg: Config) -> None:
             "jax.config.update('jax_enable_x64', True) before calling run (the levjax "
             "command does)"
         )
+    _seed("seed", cfg.seed)
+    for name in _COUNT_FIELDS:
+        _checks.check_count(name, getattr(cfg, name))
+    for name in ("feature_sets", "policies"):
+        values = getattr(cfg, name)
+        if isinstance(values, str) or not values or len(set(values)) != len(values):
+            # results and files are keyed by name: a repeated one would be run twice
+            # and overwrite itself
+            raise ValueError(
+                f"{name} must be a non-empty sequence of distinct names, got {values!r}"
+            )
     for features in cfg.feature_sets:
         sim.feature_dim(features)
     if cfg.leverage_rule not in ("cv", "fit"):

@@ -1,0 +1,70 @@
+"""Hostile input at the seams between areas: the pipeline's Config and seeds, the
+Gymnasium envs' seeds, the recipes, saved policies of user learners (each test fails
+without its fix)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from levjax import experiment
+
+TINY = experiment.config_for(
+    "demo",
+    feature_sets=("front",),
+    policies=("knn",),
+    per_demonstrator=2,
+    gp_partitions=1,
+    dnn_partitions=1,
+    collect_cars=(2,),
+    car_counts=(2,),
+    trajectory_cars=2,
+    runs=1,
+    track_length=200.0,
+)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("seed", 1.5, "seed must be an integer"),
+        ("seed", True, "seed must be an integer"),
+        ("seed", 2**64, "seed must be an integer in"),
+        ("dnn_partitions", 2.5, "dnn_partitions must be an integer"),
+        ("gp_partitions", 0, "gp_partitions must be an integer >= 1"),
+        ("per_demonstrator", True, "per_demonstrator"),
+        ("epochs", 0, "epochs must be an integer >= 1"),
+        ("inits", 0, "inits must be an integer >= 1"),
+        ("runs", 2.0, "runs must be an integer"),
+        ("feature_sets", (), "feature_sets must be a non-empty"),
+        ("feature_sets", ("front", "front"), "feature_sets must be a non-empty .*distinct"),
+        ("policies", ("knn", "knn"), "policies must be a non-empty .*distinct"),
+    ],
+)
+def test_run_refuses_bad_config_fields_before_any_work(tmp_path, field, value, match):
+    cfg = dataclasses.replace(TINY, **{field: value})
+    with pytest.raises(ValueError, match=match):
+        experiment.run(cfg, tmp_path / "out", progress=False, plots=False)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    ("seeds", "match"),
+    [([1.5], "seeds must be an integer"), ([True, 2], "seeds must be an integer"), (3, "seeds")],
+)
+def test_run_seeds_refuses_non_integer_seeds(tmp_path, seeds, match):
+    with pytest.raises(ValueError, match=match):
+        experiment.run_seeds(TINY, seeds, tmp_path / "out", progress=False, plots=False)
+    assert not (tmp_path / "out").exists()
+
+
+def test_gym_reset_refuses_a_negative_seed():
+    lgym = pytest.importorskip("levjax.gym")
+    env = lgym.TrackDriveEnv(length=200.0, num_cars=2)
+    with pytest.raises(ValueError, match="seed must be >= 0"):
+        env.reset(seed=-1)
+    envs = lgym.TrackDriveVectorEnv(2, length=200.0, num_cars=2)
+    with pytest.raises(ValueError, match="seed must be >= 0"):
+        envs.reset(seed=-1)
+    with pytest.raises(ValueError, match="seed must be >= 0"):
+        envs.reset(seed=[0, np.int64(-3)])
