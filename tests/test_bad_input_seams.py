@@ -4,6 +4,9 @@ without its fix)."""
 
 import dataclasses
 
+import flax
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -68,3 +71,53 @@ def test_gym_reset_refuses_a_negative_seed():
         envs.reset(seed=-1)
     with pytest.raises(ValueError, match="seed must be >= 0"):
         envs.reset(seed=[0, np.int64(-3)])
+
+
+def _tanh_first_two(params, x):
+    return jnp.tanh(x[:, :2] + params["array"])
+
+
+@flax.struct.dataclass
+class _OnlyArray:
+    array: jax.Array
+
+
+def _only_array_fn(params, x):
+    return jnp.tanh(x[:, :2] + params.array)
+
+
+def _plain_fn(params, x):
+    return jnp.tanh(x[:, :2] * params["w"])
+
+
+@pytest.fixture(scope="module")
+def user_learners():
+    from levjax import policies
+
+    policies.register_policy_fn("seams_dict_array", _tanh_first_two)
+    policies.register_policy_fn("seams_only_array", _only_array_fn)
+    policies.register_policy_fn("seams_plain", _plain_fn)
+    policies.register_type(_OnlyArray)
+    x = np.random.default_rng(0).normal(size=(12, 4))
+    return policies, x, policies.make_card("seams", "front", {}, x=x, y=np.tanh(x[:, :2]))
+
+
+@pytest.mark.parametrize(
+    ("fn", "params"),
+    [(_tanh_first_two, {"array": np.zeros(2)}), (_only_array_fn, _OnlyArray(np.zeros(2)))],
+)
+def test_policy_round_trip_with_a_key_or_field_named_array(tmp_path, user_learners, fn, params):
+    policies, x, card = user_learners
+    fn2, params2, _ = policies.load(policies.save(tmp_path / "p.npz", fn, params, card))
+    np.testing.assert_array_equal(fn(params, x), fn2(params2, x))
+
+
+def test_policy_save_refuses_what_load_refuses(tmp_path, user_learners):
+    policies, _, card = user_learners
+    params = {"w": np.ones(2), "c": np.ones(2) * 1j}
+    with pytest.raises(ValueError, match="only bool, integer and float arrays.*complex128"):
+        policies.save(tmp_path / "p.npz", _plain_fn, params, card)
+    assert not (tmp_path / "p.npz").exists()
+    for name in (7, "", None):
+        with pytest.raises(ValueError, match="name must be a non-empty string"):
+            policies.register_policy_fn(name, lambda p, x: x[:, :2])

@@ -93,15 +93,22 @@ def _decode(node, arrays):
 
 
 def _references(node, found: list) -> list:
-    """Every ``{"array": i}`` index in the JSON tree ``node``, in order."""
-    if isinstance(node, dict):
-        if set(node) == {"array"}:
-            found.append(node["array"])
-        else:
-            for v in node.values():
-                _references(v, found)
-    elif isinstance(node, list):
-        for v in node:
+    """Every ``{"array": i}`` index in the JSON tree ``node``, in order, found by the
+    codec's tags (so that a dict key or a field named ``"array"`` is not taken for one);
+    a malformed node is skipped here and named by :func:`_decode`."""
+    if not (isinstance(node, dict) and node):
+        return found
+    tag, val = next(iter(node.items()))
+    if tag == "array" and len(node) == 1:
+        found.append(val)
+    elif tag == "dict" and isinstance(val, dict):
+        for v in val.values():
+            _references(v, found)
+    elif tag in ("list", "tuple") and isinstance(val, list):
+        for v in val:
+            _references(v, found)
+    elif tag == "type" and isinstance(node.get("fields"), dict):
+        for v in node["fields"].values():
             _references(v, found)
     return found
 
@@ -303,6 +310,9 @@ def save(path: str | Path, policy_fn: Callable[..., Any], params: Any, card: Pol
     members = {f"a{i}": a for i, a in enumerate(arrays)}
     if any(a.dtype == object for a in arrays):
         raise ValueError("params holds an object array, which cannot be saved without pickle")
+    odd = sorted({str(a.dtype) for a in arrays if a.dtype.kind not in "biuf"})
+    if odd:  # load reads only these kinds
+        raise ValueError(f"params may hold only bool, integer and float arrays, got {odd}")
     members["meta"] = np.frombuffer(dumps_json(meta).encode(), np.uint8)
 
     def write(f):

@@ -39,7 +39,10 @@ def known_types() -> dict:
 
 def register_policy_fn(name: str, fn: Callable[..., Any]) -> None:
     """Make ``fn`` savable under ``name`` (a module-level pure function of
-    ``(params, features)``). Registering the same function twice is a no-op."""
+    ``(params, features)``; ``name``, a non-empty string, is what files record).
+    Registering the same function twice is a no-op."""
+    if not (isinstance(name, str) and name):
+        raise ValueError(f"name must be a non-empty string, got {name!r:.60}")
     if not callable(fn):
         raise ValueError(f"fn must be callable, got {type(fn).__name__}")
     known = known_fns().get(name)
