@@ -213,7 +213,8 @@ def select_hyperparameters(
             ``γ = 1`` on at most ``fit_points`` points (:func:`levjax.gp.fit_hyperparameters`
             semantics: an evenly spread subset, ``fit_steps`` Adam steps).
         lengthscale_scales: ``(A,)`` multipliers of every lengthscale.
-        noise_scales: ``(B,)`` multipliers of the noise standard deviation.
+        noise_scales: ``(B,)`` multipliers of the noise standard deviation (both: a number
+            or a 1-d sequence of finite numbers > 0; bools, strings, 2-d arrays refused).
         num_groups, jitter: as :func:`group_cv_scores`.
         fit_points, fit_steps: integers >= 1 (bools and floats are refused).
         aggregate: ``"point"`` (default): the median over points of their held-out log
@@ -239,10 +240,12 @@ def select_hyperparameters(
     fit_points = _checks.check_count("fit_points", fit_points)
     fit_steps = _checks.check_count("fit_steps", fit_steps)
     x, y, g, G, index, mmask = _prepared(x, y, groups, num_groups)
-    a_s = np.asarray(lengthscale_scales, np.float64).reshape(-1)
-    b_s = np.asarray(noise_scales, np.float64).reshape(-1)
-    for name, v in (("lengthscale_scales", a_s), ("noise_scales", b_s)):
-        if v.size == 0 or not np.all(np.isfinite(v) & (v > 0)):
+    scales = {}
+    for name, raw in (("lengthscale_scales", lengthscale_scales), ("noise_scales", noise_scales)):
+        arr = np.asarray(_checks.as_array(name, raw, (0, 1)))
+        v = arr.astype(np.float64).reshape(-1)
+        scales[name] = v
+        if arr.dtype == bool or v.size == 0 or not np.all(np.isfinite(v) & (v > 0)):
             raise ValueError(f"{name} must be a non-empty list of positive numbers, got {v}")
     if base is None:
         base = gp.fit_hyperparameters(x, y, max_points=fit_points, steps=fit_steps, ard=True).params
@@ -250,6 +253,7 @@ def select_hyperparameters(
     base = base.astype(x.dtype)
     jit = gp.resolve_jitter(jitter, x.dtype)
     xs, ys, mm = to_slots(x, index), to_slots(y, index), jnp.asarray(mmask)
+    a_s, b_s = scales["lengthscale_scales"], scales["noise_scales"]
     aa, bb = np.meshgrid(a_s, b_s, indexing="ij")
     scores = np.asarray(
         _grid_scores(

@@ -121,3 +121,18 @@ def test_policy_save_refuses_what_load_refuses(tmp_path, user_learners):
     for name in (7, "", None):
         with pytest.raises(ValueError, match="name must be a non-empty string"):
             policies.register_policy_fn(name, lambda p, x: x[:, :2])
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("noise_scales", "1"), ("noise_scales", [[1.0]]), ("lengthscale_scales", [True, True])],
+)
+def test_select_hyperparameters_refuses_odd_scale_lists(field, value):
+    from levjax import gp, selection
+
+    x = np.random.default_rng(0).normal(size=(12, 2))
+    base = gp.GPParams.create(lengthscale=np.ones(2))
+    with pytest.raises(ValueError, match=field):
+        selection.select_hyperparameters(
+            x, np.sin(x[:, :1]), np.repeat(np.arange(3), 4), base=base, **{field: value}
+        )
