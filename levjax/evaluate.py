@@ -183,6 +183,9 @@ def evaluate(
     sim.check_params(sim_params)
     counts = list(car_counts(num_cars, track))
     R, C = _checks.check_count("runs", runs), len(counts)
+    for flag, value in (("members", members), ("return_trajectories", return_trajectories)):
+        if not isinstance(value, (bool, np.bool_)):
+            raise ValueError(f"{flag} must be True or False, got {value!r:.40}")
     scen = scenarios(key, track, counts, R)
     # padded: the straight and the curved track share one compiled rollout
     run = _runner(policy_fn, features)

@@ -136,3 +136,22 @@ def test_select_hyperparameters_refuses_odd_scale_lists(field, value):
         selection.select_hyperparameters(
             x, np.sin(x[:, :1]), np.repeat(np.arange(3), 4), base=base, **{field: value}
         )
+
+
+@pytest.mark.parametrize("flag", ["members", "return_trajectories"])
+def test_evaluate_refuses_a_non_bool_flag(flag):
+    from levjax import baselines, sim
+    from levjax import evaluate as ev
+
+    xs = np.random.default_rng(0).normal(size=(8, 4))
+    fn, prm = baselines.make_policy("knn", xs, np.tanh(xs[:, :2]), k=2)
+    with pytest.raises(ValueError, match=f"{flag} must be True or False"):
+        ev.evaluate(
+            fn,
+            prm,
+            sim.straight(200.0),
+            num_cars=(2,),
+            runs=1,
+            key=jax.random.PRNGKey(0),
+            **{flag: "yes"},
+        )
