@@ -225,10 +225,10 @@ def training_xy(x, y, *, lead: int = 0):
     return x, y
 
 
-def check_count(name: str, value, minimum: int = 1) -> int:
+def check_count(name: str, value, minimum: int = 1, maximum: int | None = None) -> int:
     """``value`` as a Python int: an integer (Python, NumPy, or a 0-d integer array) that
-    is at least ``minimum``. A bool, a float (even ``3.0``), a string or a smaller value
-    is a ``ValueError`` naming ``name``."""
+    is at least ``minimum`` (and at most ``maximum``, when given). A bool, a float (even
+    ``3.0``), a string or a value out of range is a ``ValueError`` naming ``name``."""
     bad = isinstance(value, (bool, np.bool_)) or np.dtype(getattr(value, "dtype", int)).kind == "b"
     try:
         n = None if bad else operator.index(value)
@@ -236,6 +236,8 @@ def check_count(name: str, value, minimum: int = 1) -> int:
         n = None
     if n is None or n < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r:.80}")
+    if maximum is not None and n > maximum:
+        raise ValueError(f"{name} must be at most {maximum:,}, got {n:,}")
     return n
 
 

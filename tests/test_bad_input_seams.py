@@ -155,3 +155,17 @@ def test_evaluate_refuses_a_non_bool_flag(flag):
             key=jax.random.PRNGKey(0),
             **{flag: "yes"},
         )
+
+
+def test_absurd_feature_counts_and_grids_are_refused_before_any_allocation():
+    """num_features = 10**12 hung for minutes and a grid of 10**9 + 1 candidates ran out
+    of memory inside XLA; both are refused by name before anything is allocated."""
+    from levjax import approx, leverage
+
+    with pytest.raises(ValueError, match="num_features must be at most 65,536"):
+        approx.RandomFeatures(jax.random.key(0), num_features=10**12).checked()
+    approx.RandomFeatures(jax.random.key(0), num_features=approx.MAX_NUM_FEATURES).checked()
+    for grid in (10**9 + 1, np.linspace(-1.0, 1.0, leverage.MAX_GRID + 2)):
+        with pytest.raises(ValueError, match="grid must be at most 10,001 candidates"):
+            leverage.make_grid(grid)
+    assert leverage.make_grid(leverage.MAX_GRID).shape == (leverage.MAX_GRID,)

@@ -34,7 +34,7 @@ from levjax._blr import (
     qr_factor,
     weight_precision,
 )
-from levjax.approx._features import RandomFeatures, feature_map, frequencies
+from levjax.approx._features import MAX_NUM_FEATURES, RandomFeatures, feature_map, frequencies
 from levjax.kernels import leverage_factor
 
 if TYPE_CHECKING:
@@ -42,6 +42,7 @@ if TYPE_CHECKING:
     from jax.typing import ArrayLike
 
 __all__ = [
+    "MAX_NUM_FEATURES",
     "FeaturePosterior",
     "RandomFeatures",
     "feature_map",

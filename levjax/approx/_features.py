@@ -28,7 +28,12 @@ from levjax import _checks
 if TYPE_CHECKING:
     from jax.typing import ArrayLike, DTypeLike
 
-__all__ = ["RandomFeatures", "feature_map", "frequencies"]
+__all__ = ["MAX_NUM_FEATURES", "RandomFeatures", "feature_map", "frequencies"]
+
+#: The most random features :meth:`RandomFeatures.checked` takes: the posterior holds
+#: ``(2D, 2D)`` matrices, 137 GB each in float64 at this ``D``; larger is refused before
+#: anything is allocated.
+MAX_NUM_FEATURES = 65_536
 
 
 @flax.struct.dataclass
@@ -59,9 +64,12 @@ class RandomFeatures:
 
     def checked(self) -> RandomFeatures:
         """Raise ``ValueError`` naming the field when an option is out of range:
-        ``num_features`` an even integer >= 2 and ``chunk_points`` an integer >= 1 (bools
-        and floats refused), ``orthogonal`` a bool, ``key`` one PRNG key (not a batch)."""
-        D = _checks.check_count("num_features", self.num_features, minimum=2)
+        ``num_features`` an even integer from 2 to :data:`MAX_NUM_FEATURES`,
+        ``chunk_points`` an integer >= 1 (bools and floats refused), ``orthogonal`` a bool,
+        ``key`` one PRNG key (not a batch)."""
+        D = _checks.check_count(
+            "num_features", self.num_features, minimum=2, maximum=MAX_NUM_FEATURES
+        )
         if D % 2:
             raise ValueError(f"num_features must be an even int >= 2, got {self.num_features}")
         _checks.check_count("chunk_points", self.chunk_points)

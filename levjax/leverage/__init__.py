@@ -69,6 +69,7 @@ from levjax import _checks, gp
 from levjax._groups import integer_ids, validate_groups
 from levjax.approx import RandomFeatures
 from levjax.leverage._ascent import (
+    MAX_GRID,
     AscentOptions,
     make_grid,
     optimize_jit,
@@ -93,6 +94,7 @@ if TYPE_CHECKING:
     from jax.typing import ArrayLike
 
 __all__ = [
+    "MAX_GRID",
     "AscentOptions",
     "LeverageResult",
     "canonical_leverages",

@@ -26,19 +26,28 @@ if TYPE_CHECKING:
     from jax import Array
     from jax.typing import DTypeLike
 
-__all__ = ["AscentOptions", "make_grid"]
+__all__ = ["MAX_GRID", "AscentOptions", "make_grid"]
+
+
+#: The most leverage candidates a grid may hold: every candidate of every group is one
+#: entry of each step's line-search table (and one small Cholesky); spaced 2e-4 apart at
+#: this size, far finer than the LML resolves, so more is an error, not a request.
+MAX_GRID = 10_001
 
 
 def make_grid(grid: int | Sequence[float], dtype: DTypeLike = jnp.float32) -> Array:
     """The candidate leverages: an int ``K`` gives ``linspace(-1, 1, K)``; arrays pass through.
 
-    Refused: a bool, a float or string in place of ``K``, an even or smaller ``K``, and a
-    candidate array that is not 1-d, is empty or leaves ``[-1, 1]``."""
+    Refused: a bool, a float or string in place of ``K``, an even or smaller ``K``, more
+    than :data:`MAX_GRID` candidates, and a candidate array that is not 1-d, is empty or
+    leaves ``[-1, 1]``."""
     if isinstance(grid, bool | np.bool_):
         raise ValueError(f"grid must be an odd int >= 3 or a 1-d array of candidates, got {grid!r}")
     if isinstance(grid, int | np.integer):
         if grid < 3 or grid % 2 == 0:
             raise ValueError(f"grid must be an odd int >= 3 (to include -1, 0, +1), got {grid}")
+        if grid > MAX_GRID:
+            raise ValueError(f"grid must be at most {MAX_GRID:,} candidates, got {grid:,}")
         return jnp.linspace(-1.0, 1.0, int(grid), dtype=dtype)
     if np.ndim(grid) == 0:
         raise ValueError(
@@ -47,6 +56,8 @@ def make_grid(grid: int | Sequence[float], dtype: DTypeLike = jnp.float32) -> Ar
     g = _checks.as_array("grid", grid, (1,), dtype)
     if g.shape[0] < 1:
         raise ValueError("grid must hold at least one value")
+    if g.shape[0] > MAX_GRID:
+        raise ValueError(f"grid must be at most {MAX_GRID:,} candidates, got {g.shape[0]:,}")
     _checks.check_leverage("grid", g)
     return g
 
