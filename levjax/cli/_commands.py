@@ -60,10 +60,9 @@ def check_count(option: str, value: int, lo: int, hi: int | None = None) -> None
 
 def check_seed(option: str, value: int) -> None:
     """A seed ``jax.random.PRNGKey`` takes: a 64-bit integer."""
-    from levjax.policies import SEED_RANGE
+    from levjax.policies import check_seed as seed
 
-    if not (isinstance(value, int) and SEED_RANGE[0] <= value < SEED_RANGE[1]):
-        raise ValueError(f"{option} must be an integer in [-2**63, 2**63), got {value!r}")
+    seed(option, value)
 
 
 def _check_seeds(option: str, seeds) -> None:

@@ -207,7 +207,7 @@ def run_seeds(cfg: Config, seeds: Sequence[int], out: str | Path, **options: Any
     """
     if isinstance(seeds, (str, bytes)) or not hasattr(seeds, "__iter__"):
         raise ValueError(f"seeds must be a non-empty list of distinct integers, got {seeds!r:.80}")
-    seeds = [_seed("seeds", s) for s in seeds]
+    seeds = [policies.check_seed("seeds", s) for s in seeds]
     if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be a non-empty list of distinct integers, got {seeds}")
     out = check_output_dir(out)
@@ -235,15 +235,6 @@ _COUNT_FIELDS = (
 )
 
 
-def _seed(name: str, value) -> int:
-    """A seed ``jax.random.PRNGKey`` takes: an integer (not a bool) in ``SEED_RANGE``."""
-    lo, hi = policies.SEED_RANGE
-    ok = not isinstance(value, (bool, np.bool_)) and isinstance(value, (int, np.integer))
-    if not (ok and lo <= value < hi):
-        raise ValueError(f"{name} must be an integer in [-2**63, 2**63), got {value!r:.80}")
-    return int(value)
-
-
 def _check_config(cfg: Config) -> None:
     """What :func:`run` needs of the process and of ``cfg`` before any work."""
     if jax.numpy.result_type(float) != np.float64:
@@ -252,7 +243,7 @@ def _check_config(cfg: Config) -> None:
             "jax.config.update('jax_enable_x64', True) before calling run (the levjax "
             "command does)"
         )
-    _seed("seed", cfg.seed)
+    policies.check_seed("seed", cfg.seed)
     for name in _COUNT_FIELDS:
         _checks.check_count(name, getattr(cfg, name))
     for name in ("feature_sets", "policies"):

@@ -30,6 +30,7 @@ __all__ = [
     "field_names",
     "is_int",
     "is_number",
+    "check_seed",
     "is_seed",
     "make_card",
 ]
@@ -48,6 +49,15 @@ MAX_RUNS = 100_000
 
 def is_int(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
+
+
+def check_seed(name: str, value) -> int:
+    """``value`` as a seed ``jax.random.PRNGKey`` takes: a Python or NumPy integer (not a
+    bool) in :data:`SEED_RANGE`; a ``ValueError`` naming ``name`` otherwise."""
+    ok = isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
+    if not (ok and SEED_RANGE[0] <= value < SEED_RANGE[1]):
+        raise ValueError(f"{name} must be an integer in [-2**63, 2**63), got {value!r:.80}")
+    return int(value)
 
 
 def is_seed(v) -> bool:
