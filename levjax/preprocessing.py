@@ -7,13 +7,14 @@ simulator's (or your) raw features.
 
 from __future__ import annotations
 
-import operator
 from typing import TYPE_CHECKING
 
 import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from levjax import _checks
 
 if TYPE_CHECKING:
     from jax import Array
@@ -67,7 +68,8 @@ def subsample(n: int, max_points: int, groups: ArrayLike | None = None) -> np.nd
         >>> idx = subsample(12, 6, g); idx.tolist(), np.bincount(g[idx]).tolist()
         ([0, 1, 2, 6, 7, 8], [2, 2, 2])
     """
-    n, m = _count("n", n, 0), _count("max_points", max_points, 1)
+    n = _checks.check_count("n", n, minimum=0)
+    m = _checks.check_count("max_points", max_points)
     if groups is None:
         if m >= n:
             return np.arange(n)
@@ -97,19 +99,6 @@ def subsample(n: int, max_points: int, groups: ArrayLike | None = None) -> np.nd
     owner = np.repeat(np.arange(G), quota)
     rank = np.arange(owner.size) - np.repeat(np.cumsum(quota) - quota, quota)
     return np.sort(rows[starts[owner] + (rank * counts[owner]) // quota[owner]])
-
-
-def _count(name: str, value, minimum: int) -> int:
-    """``value`` as an int >= ``minimum``; bools, floats and strings are refused."""
-    try:
-        if isinstance(value, (bool, np.bool_)):
-            raise TypeError
-        n = operator.index(value)
-    except TypeError:
-        n = None
-    if n is None or n < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r:.60}")
-    return n
 
 
 def _float_dtype(dtype) -> None:
