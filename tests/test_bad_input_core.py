@@ -3,8 +3,8 @@ features, baselines): every one is a ``ValueError`` naming the argument, or a re
 cannot be mistaken for a real one; never a dropped point, an invented leverage, a silent
 broadcast or a crash inside JAX.
 
-The float32 tests run in a fresh interpreter with x64 off (:func:`test_the_float32_pass`,
-as tests/test_float32.py does); the others in the suite's float64 process."""
+They run in the suite's float64 process; the float32 defects of the same kinds (the block
+ascent's drift with relabelled ids, an overflow to inf) are tested in tests/test_float32.py."""
 
 import jax
 import numpy as np
@@ -13,15 +13,7 @@ import pytest
 from levjax import approx, baselines, gp, kernels, linalg, recipes
 from levjax import leverage as lv
 
-X64 = jax.config.jax_enable_x64
-in_float32 = pytest.mark.skipif(X64, reason="runs in the float32 interpreter")
-in_float64 = pytest.mark.skipif(not X64, reason="runs in the suite's float64 process")
 P = gp.GPParams(amplitude=1.0, lengthscale=1.0, noise=0.1)
-
-
-@pytest.mark.skipif(not X64, reason="the float32 process itself")
-def test_the_float32_pass(float32_pass):
-    float32_pass(__file__)
 
 
 def _demos(G=4, m=15, seed=0):
@@ -45,7 +37,6 @@ def dense():
 # ------------------------------------------------------------------ ids of estimate_leverages
 
 
-@in_float64
 def test_a_demonstrator_id_of_minus_one_is_an_ordinary_id(dense):
     x, y, g = _demos()
     est = recipes.estimate_leverages(x, y, g - 1, **EST)
@@ -54,7 +45,6 @@ def test_a_demonstrator_id_of_minus_one_is_an_ordinary_id(dense):
     assert est.gamma[3] < 0 < est.gamma[:3].min()
 
 
-@in_float64
 def test_sparse_ids_get_one_leverage_each_never_invented_ones(dense):
     x, y, g = _demos()
     ids = np.array([0, 2, 5, 9])
@@ -68,7 +58,6 @@ def test_sparse_ids_get_one_leverage_each_never_invented_ones(dense):
         recipes.estimate_leverages(x, y, ids[g], num_groups=4, **EST)
 
 
-@in_float64
 def test_an_id_absent_from_a_partition_has_no_leverage_there():
     x, y, g = _demos(m=12)
     xp, yp, gp_ = np.stack([x, x[::-1]]), np.stack([y, y[::-1]]), np.stack([g, g[::-1]])
@@ -78,7 +67,6 @@ def test_an_id_absent_from_a_partition_has_no_leverage_there():
     assert np.isfinite(np.delete(est.gamma.reshape(-1), 5)).all()
 
 
-@in_float64
 def test_integral_float_ids_are_the_integers_they_equal(dense):
     x, y, g = _demos()
     est = recipes.estimate_leverages(x, y, g.astype(float), **EST)
@@ -95,79 +83,6 @@ def test_integral_float_ids_are_the_integers_they_equal(dense):
 
 
 # ------------------------------------------------------------------ order and id invariance
-
-
-def _noise_problem():
-    """4 x 25 points: groups 0-1 ``sin``, group 2 ``-sin``, group 3 N(0, 1) noise."""
-    rng = np.random.default_rng(0)
-    G, m = 4, 25
-    x = rng.uniform(-3, 3, (G * m, 1))
-    g = np.repeat(np.arange(G), m)
-    s = np.sin(x[:, 0])
-    y = np.where(g < 2, s, np.where(g == 2, -s, rng.normal(size=G * m)))[:, None]
-    y = y + 0.05 * rng.normal(size=y.shape) * (g < 3)[:, None]
-    return x, y, g, rng.permutation(G * m)
-
-
-def _three_orders(method):
-    x, y, g, shuffle = _noise_problem()
-    perm = np.array([2, 0, 3, 1])
-    runs = [
-        lv.optimize(P, x, y, g, grid=11, method=method),
-        lv.optimize(P, x, y, perm[g], grid=11, method=method),
-        lv.optimize(P, x[shuffle], y[shuffle], g[shuffle], grid=11, method=method),
-    ]
-    gammas = [np.asarray(runs[0].gamma), np.asarray(runs[1].gamma)[perm], np.asarray(runs[2].gamma)]
-    return runs, gammas
-
-
-@pytest.mark.parametrize("method", ["block", "naive"])
-def test_leverages_do_not_depend_on_the_ids_or_the_row_order(method):
-    """Relabelled ids and shuffled rows run the same computation: equal to the bit (in
-    float32 the block method gave the noise group -0.08 / -0.40 / +0.16)."""
-    runs, gammas = _three_orders(method)
-    for r, gam in zip(runs[1:], gammas[1:], strict=True):
-        np.testing.assert_array_equal(gam, gammas[0])
-        assert float(r.lml) == float(runs[0].lml)
-        assert int(r.num_iters) == int(runs[0].num_iters)
-    assert gammas[0][:2].min() > 0.9 and gammas[0][2] < -0.9 and abs(gammas[0][3]) < 0.3
-
-
-@in_float32
-def test_float32_block_ascent_agrees_with_naive_and_tracks_the_exact_lml():
-    (block, *_), (gb, *_) = _three_orders("block")
-    (naive, *_), (gn, *_) = _three_orders("naive")
-    np.testing.assert_allclose(gb, gn, atol=1e-6)
-    np.testing.assert_allclose(float(block.lml), float(naive.lml), rtol=1e-6)
-    # the history's last move is the exact LML (it drifted by 1.2-2.9 nats)
-    it = int(block.num_iters)
-    assert float(block.lml_history[it]) == pytest.approx(float(block.lml), abs=1e-3)
-    assert np.all(np.diff(np.asarray(block.lml_history)) >= 0)
-
-
-@in_float32
-def test_float32_block_table_is_as_accurate_as_the_naive_one():
-    """The block table in float32 was off by up to 77 nats (the explicit inverse cannot
-    resolve the noise level); compared with a float64 NumPy reference here."""
-    x, y, g, _ = _noise_problem()
-    grid = np.linspace(-1, 1, 11)
-
-    def lml64(gam):
-        gpt = gam[g]
-        k = np.exp(-0.5 * (x - x.T) ** 2) * np.cos(np.pi / 2 * (gpt[:, None] - gpt[None, :]))
-        k = k + (0.01 + 1e-6) * np.eye(x.shape[0])
-        chol = np.linalg.cholesky(k)
-        z = np.linalg.solve(chol, y)
-        return -0.5 * np.sum(z * z) - np.sum(np.log(np.diag(chol))) - 50 * np.log(2 * np.pi)
-
-    gam = np.array([1.0, 1.0, -1.0, -0.08])
-    ref = np.array([[lml64(np.where(np.arange(4) == b, v, gam)) for v in grid] for b in range(4)])
-    block = np.asarray(lv.line_search_table(P, x, y, g, gam, grid))
-    naive = np.asarray(lv.line_search_table(P, x, y, g, gam, grid, method="naive"))
-    near = ref > ref.max() - 50
-    assert np.abs(naive - ref)[near].max() < 0.1
-    assert np.abs(block - ref)[near].max() < 0.1, np.abs(block - ref).max()
-    assert np.abs(block - ref).max() < 0.5
 
 
 # ------------------------------------------------------------------ under jit
@@ -187,7 +102,6 @@ def test_jitted_optimize_with_unusable_data_gives_nan_leverages(bad):
     assert not bool(res.converged)
 
 
-@in_float64
 def test_jitted_random_feature_ascent_with_nan_gives_nan_leverages():
     x, y, g = _demos()
     y = y.copy()
@@ -197,7 +111,6 @@ def test_jitted_random_feature_ascent_with_nan_gives_nan_leverages():
     assert np.isnan(np.asarray(res.gamma)).all() and not bool(res.converged)
 
 
-@in_float64
 def test_under_jit_what_cannot_be_traced_is_a_named_error():
     x, y, g = _demos()
     with pytest.raises(ValueError, match="groups must be a concrete array"):
@@ -211,7 +124,6 @@ def test_under_jit_what_cannot_be_traced_is_a_named_error():
 # ------------------------------------------------------------------ numbers and counts
 
 
-@in_float64
 @pytest.mark.parametrize(
     "kwargs, match",
     [
@@ -239,7 +151,6 @@ def test_optimize_refuses_bad_numbers(kwargs, match):
         lv.optimize(P, x, y, g, **kwargs)
 
 
-@in_float64
 def test_arbitrary_large_ids_are_refused_before_anything_is_allocated():
     x, y, g = _demos()
     big = np.where(g == 3, 2**40, g)
@@ -251,7 +162,6 @@ def test_arbitrary_large_ids_are_refused_before_anything_is_allocated():
         lv.support_partitions(1.0, np.stack([x, x]), np.stack([g, g + 1]), num_groups=4)
 
 
-@in_float64
 def test_partitions_refuse_bad_numbers():
     x, y, g = _demos()
     xp, yp, gp_ = np.stack([x, x]), np.stack([y, y]), np.stack([g, g])
@@ -265,7 +175,6 @@ def test_partitions_refuse_bad_numbers():
         lv.optimize_partitions(P, xp, yp, np.stack([g, np.where(g >= 0, 0, 0)]), grid=5)
 
 
-@in_float64
 def test_recipe_counts_and_rule_are_checked_first():
     x, y, g = _demos()
     for kwargs, match in [
@@ -281,7 +190,6 @@ def test_recipe_counts_and_rule_are_checked_first():
         recipes.estimate_leverages(x, y, np.zeros_like(g), **EST)
 
 
-@in_float64
 def test_gp_functions_refuse_bad_numbers_and_shapes():
     x, y, _ = _demos()
     post = gp.posterior(P, x, y)
@@ -305,7 +213,6 @@ def test_gp_functions_refuse_bad_numbers_and_shapes():
         gp.GPParams.create(1.0, 1.0, "0.1")
 
 
-@in_float64
 def test_random_features_refuse_bad_options_and_key_batches():
     x, y, g = _demos()
     key = jax.random.key(0)
@@ -326,7 +233,6 @@ def test_random_features_refuse_bad_options_and_key_batches():
         lv.optimize(None, x, y, g, approx=rf, fit_points=2.5, fit_steps=2)
 
 
-@in_float64
 def test_support_and_the_convention_refuse_bad_inputs():
     x, _, g = _demos()
     with pytest.raises(ValueError, match="lengthscale must be positive and finite"):
@@ -341,7 +247,6 @@ def test_support_and_the_convention_refuse_bad_inputs():
         lv.canonical_leverages(np.ones(2), np.array([3, -1]))
 
 
-@in_float64
 def test_kernels_and_linalg_refuse_shapes_instead_of_broadcasting():
     x = np.zeros((4, 2))
     with pytest.raises(ValueError, match="gamma1 must have shape"):
@@ -361,7 +266,6 @@ def test_kernels_and_linalg_refuse_shapes_instead_of_broadcasting():
             pass
 
 
-@in_float64
 def test_policies_refuse_bad_counts_features_and_keys(policy_data):
     x, y, gamma = policy_data
     x, y, gamma = x[:40], y[:40], gamma[:40]
@@ -394,20 +298,6 @@ def test_policies_refuse_bad_counts_features_and_keys(policy_data):
 # ------------------------------------------------------------------ float32 overflow
 
 
-@in_float32
-def test_float32_overflow_is_named_as_such():
-    x, y, g = _demos()
-    for fn in (
-        lambda a: gp.log_marginal_likelihood(P, a, y),
-        lambda a: lv.optimize(P, a, y, g, grid=5),
-    ):
-        with pytest.raises(ValueError, match="x has values too large for float32"):
-            fn(x * 1e39)
-    with pytest.raises(ValueError, match="y has values too large for float32"):
-        recipes.estimate_leverages(x, y * 1e39, g, **EST)
-
-
-@in_float64
 def test_empty_widths_and_partitions_and_unknown_fit_options_are_named():
     x, y, g = _demos()
     with pytest.raises(ValueError, match="y must have at least one column"):
@@ -422,7 +312,6 @@ def test_empty_widths_and_partitions_and_unknown_fit_options_are_named():
         approx.frequencies(approx.RandomFeatures(jax.random.key(0), num_features=4), 2.5)
 
 
-@in_float64
 def test_a_gram_matrix_that_does_not_factorise_is_an_error_eagerly_and_nan_under_jit():
     x, y, g = _demos(m=10)
     same = np.zeros_like(x)  # identical inputs, no noise: a rank-one Gram matrix
@@ -440,7 +329,6 @@ def test_a_gram_matrix_that_does_not_factorise_is_an_error_eagerly_and_nan_under
     assert np.asarray(out.converged).tolist() == [True, False]
 
 
-@in_float64
 def test_predicting_a_variance_without_the_factor_is_named():
     x, y, _ = _demos()
     pol = baselines.make_policy("gp", x, y, params=gp.GPParams.create(1.0, 1.0, 0.1))[1]

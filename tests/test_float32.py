@@ -1,6 +1,9 @@
 """The main entry points with JAX's default float32 (x64 off), as a user without
 ``jax_enable_x64`` runs them: GP, leverage ascent, random features, every policy,
-evaluate, the data files (every doctest runs in float32 too: tests/test_doctests.py).
+evaluate, the data files, and the float32 cases of the hostile-input pass (the block
+ascent's drift with relabelled ids, an overflow to inf); every doctest runs in float32
+too (tests/test_doctests.py). One float32 interpreter for all of them: each costs an
+import and its own compilations.
 
 x64 is a process-wide setting, and switching it inside one process mixes programs traced
 under both; so the suite (float64) runs this module once more in a fresh interpreter with
@@ -16,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from levjax import approx, baselines, data, evaluate, experiment, gp, sim
+from levjax import approx, baselines, data, evaluate, experiment, gp, recipes, sim
 from levjax import leverage as lv
 
 EPS32 = float(np.finfo(np.float32).eps)
@@ -173,3 +176,96 @@ def test_pipeline_threads_compute_in_the_callers_float64():
     with jax.enable_x64(True):
         assert pipeline._in_threads(dtype, ["front", "front_back"], 2) == ["float64"] * 2
     assert pipeline._in_threads(dtype, ["front", "front_back"], 2) == ["float32"] * 2
+
+
+# ------------------------------------------------------------------ bad input in float32
+# (tests/test_bad_input_core.py has the float64 ones)
+
+P_NOISE = gp.GPParams(amplitude=1.0, lengthscale=1.0, noise=0.1)
+
+
+def _noise_problem():
+    """4 x 25 points: groups 0-1 ``sin``, group 2 ``-sin``, group 3 N(0, 1) noise."""
+    rng = np.random.default_rng(0)
+    G, m = 4, 25
+    x = rng.uniform(-3, 3, (G * m, 1))
+    g = np.repeat(np.arange(G), m)
+    s = np.sin(x[:, 0])
+    y = np.where(g < 2, s, np.where(g == 2, -s, rng.normal(size=G * m)))[:, None]
+    y = y + 0.05 * rng.normal(size=y.shape) * (g < 3)[:, None]
+    return x, y, g, rng.permutation(G * m)
+
+
+def _three_orders(method):
+    x, y, g, shuffle = _noise_problem()
+    perm = np.array([2, 0, 3, 1])
+    runs = [
+        lv.optimize(P_NOISE, x, y, g, grid=11, method=method),
+        lv.optimize(P_NOISE, x, y, perm[g], grid=11, method=method),
+        lv.optimize(P_NOISE, x[shuffle], y[shuffle], g[shuffle], grid=11, method=method),
+    ]
+    gammas = [np.asarray(runs[0].gamma), np.asarray(runs[1].gamma)[perm], np.asarray(runs[2].gamma)]
+    return runs, gammas
+
+
+@pytest.mark.parametrize("method", ["block", "naive"])
+def test_leverages_do_not_depend_on_the_ids_or_the_row_order(method):
+    """Relabelled ids and shuffled rows run the same computation: equal to the bit (in
+    float32 the block method gave the noise group -0.08 / -0.40 / +0.16). Runs in both
+    processes: float64 here, float32 in the float32 pass."""
+    runs, gammas = _three_orders(method)
+    for r, gam in zip(runs[1:], gammas[1:], strict=True):
+        np.testing.assert_array_equal(gam, gammas[0])
+        assert float(r.lml) == float(runs[0].lml)
+        assert int(r.num_iters) == int(runs[0].num_iters)
+    assert gammas[0][:2].min() > 0.9 and gammas[0][2] < -0.9 and abs(gammas[0][3]) < 0.3
+
+
+@in_float32
+def test_float32_block_ascent_agrees_with_naive_and_tracks_the_exact_lml():
+    (block, *_), (gb, *_) = _three_orders("block")
+    (naive, *_), (gn, *_) = _three_orders("naive")
+    np.testing.assert_allclose(gb, gn, atol=1e-6)
+    np.testing.assert_allclose(float(block.lml), float(naive.lml), rtol=1e-6)
+    # the history's last move is the exact LML (it drifted by 1.2-2.9 nats)
+    it = int(block.num_iters)
+    assert float(block.lml_history[it]) == pytest.approx(float(block.lml), abs=1e-3)
+    assert np.all(np.diff(np.asarray(block.lml_history)) >= 0)
+
+
+@in_float32
+def test_float32_block_table_is_as_accurate_as_the_naive_one():
+    """The block table in float32 was off by up to 77 nats (the explicit inverse cannot
+    resolve the noise level); compared with a float64 NumPy reference here."""
+    x, y, g, _ = _noise_problem()
+    grid = np.linspace(-1, 1, 11)
+
+    def lml64(gam):
+        gpt = gam[g]
+        k = np.exp(-0.5 * (x - x.T) ** 2) * np.cos(np.pi / 2 * (gpt[:, None] - gpt[None, :]))
+        k = k + (0.01 + 1e-6) * np.eye(x.shape[0])
+        chol = np.linalg.cholesky(k)
+        z = np.linalg.solve(chol, y)
+        return -0.5 * np.sum(z * z) - np.sum(np.log(np.diag(chol))) - 50 * np.log(2 * np.pi)
+
+    gam = np.array([1.0, 1.0, -1.0, -0.08])
+    ref = np.array([[lml64(np.where(np.arange(4) == b, v, gam)) for v in grid] for b in range(4)])
+    block = np.asarray(lv.line_search_table(P_NOISE, x, y, g, gam, grid))
+    naive = np.asarray(lv.line_search_table(P_NOISE, x, y, g, gam, grid, method="naive"))
+    near = ref > ref.max() - 50
+    assert np.abs(naive - ref)[near].max() < 0.1
+    assert np.abs(block - ref)[near].max() < 0.1, np.abs(block - ref).max()
+    assert np.abs(block - ref).max() < 0.5
+
+
+@in_float32
+def test_float32_overflow_is_named_as_such():
+    x, y, g, _ = _noise_problem()
+    for fn in (
+        lambda a: gp.log_marginal_likelihood(P_NOISE, a, y),
+        lambda a: lv.optimize(P_NOISE, a, y, g, grid=5),
+    ):
+        with pytest.raises(ValueError, match="x has values too large for float32"):
+            fn(x * 1e39)
+    with pytest.raises(ValueError, match="y has values too large for float32"):
+        recipes.estimate_leverages(x, y * 1e39, g, rule="fit", steps=10, grid=5)
