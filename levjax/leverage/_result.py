@@ -127,8 +127,10 @@ def canonical_leverages(gamma: ArrayLike, counts: ArrayLike) -> Array:
     return canonical_rows(gamma, counts)
 
 
+@jax.jit
 def canonical_rows(gamma, counts):
-    """:func:`canonical_leverages` without the checks (traceable; NaN stays NaN)."""
+    """:func:`canonical_leverages` without the checks (traceable; NaN stays NaN; one
+    compiled program)."""
     counts = jnp.broadcast_to(counts, gamma.shape)
     flat = jax.vmap(canonical)(
         gamma.reshape(-1, gamma.shape[-1]), counts.reshape(-1, gamma.shape[-1])
@@ -136,6 +138,7 @@ def canonical_rows(gamma, counts):
     return flat.reshape(gamma.shape)
 
 
+@jax.jit
 def canonical_result(res: LeverageResult, g, label=None) -> LeverageResult:
     """``res`` with its leverages in the convention of :func:`canonical_leverages`
     (``g`` ``(..., n)`` the group ids of ``res``'s groups, -1 padding; traceable).
@@ -143,7 +146,10 @@ def canonical_result(res: LeverageResult, g, label=None) -> LeverageResult:
     With ``label`` ``(..., G)`` (a canonical layout's, :func:`canonical_args`), ``res``
     holds the groups in canonical order and ``g`` canonical ids: the convention is applied
     in that order (its sums do not depend on the caller's numbering), and ``gamma`` comes
-    back in the caller's order (``gamma[..., i]`` for caller id ``i``)."""
+    back in the caller's order (``gamma[..., i]`` for caller id ``i``).
+
+    One compiled program (called eagerly, its dozen small operations each compiled one
+    by one for every new problem size)."""
     G = res.gamma.shape[-1]
     g = jnp.asarray(g)
     counts = jnp.sum(g[..., None] == jnp.arange(G), axis=-2)  # points per group (-1: none)
@@ -181,7 +187,13 @@ def canonical_args(x, y, g, G, m, grid):
     every point's canonical group id (-1 padding) and the candidate grid; plus ``label``,
     the caller's ids' canonical positions. ``x`` ``(..., n, d)``, ``y`` ``(..., n, p)``
     and ``g`` ``(..., n)`` may carry one leading partition axis."""
-    g = jnp.asarray(g, jnp.int32)
+    *slotted, label = _slot_args(x, y, jnp.asarray(g, jnp.int32), G, m)
+    return (*slotted, make_grid(grid, x.dtype)), label
+
+
+@partial(jax.jit, static_argnums=(3, 4))
+def _slot_args(x, y, g, G, m):
+    """:func:`canonical_args`' layout as one compiled program per problem size."""
     slots = partial(canonical_slots, num_groups=G, m=m)
     if g.ndim == 2:
         index, mmask, label = jax.vmap(slots)(x, y, g)
@@ -190,8 +202,7 @@ def canonical_args(x, y, g, G, m, grid):
         index, mmask, label = slots(x, y, g)
         xs, ys = to_slots(x, index), to_slots(y, index)
     per_point = jnp.take_along_axis(label, jnp.maximum(g, 0), axis=-1)
-    gc = jnp.where(g >= 0, per_point, -1)
-    return (xs, ys, mmask, gc, make_grid(grid, x.dtype)), label
+    return xs, ys, mmask, jnp.where(g >= 0, per_point, -1), label
 
 
 def to_canonical(values, label):
