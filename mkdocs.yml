@@ -11,6 +11,7 @@ nav:
   - Leverage fidelity study: leverage-fidelity.md
   - Leverages vs ILEED and DWBC: comparison.md
   - Where leverages matter: studies.md
+  - Where the network fails: diagnosis.md
   - Beyond the simulator: beyond.md
   - Performance: performance.md
   - Scaling past partitions: scaling.md
