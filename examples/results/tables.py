@@ -80,6 +80,46 @@ def _lunar() -> str:
     )
 
 
+def _diagnosis() -> str:
+    """Failing vs safe states of the networks at paper scale (examples/diagnose_networks.py)."""
+    result = _load("diagnosis/diagnosis.json")
+    names = {"leveraged_dnn": "eq. 10", "dwbc_oracle": "DWBC oracle"}
+
+    def cell(stat, digits=2):
+        if stat is None:
+            return "—"
+        return f"{stat['median']:.{digits}f} [{stat['p10']:.{digits}f}–{stat['p90']:.{digits}f}]"
+
+    head = (
+        "| seed | learner | track | max CR (GP) | failing states | distance, failing | "
+        "distance, safe | leverage of the 10 nearest, failing | aggressive share of the 10 "
+        "nearest, failing | departure from the GP, failing (rad) | departure from a safe "
+        "driver, failing (rad) | GP's action length, failing |"
+    )
+    lines = [head, "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    front = []
+    for seed, per_features in result["seeds"].items():
+        gp = per_features["front_back"]["learners"]["leveraged_gp"]["tracks"]
+        for name, label in names.items():
+            for track, rec in per_features["front_back"]["learners"][name]["tracks"].items():
+                fail, safe = rec["states"]["failing"], rec["states"]["safe"]
+                n = 0 if fail["distance"] is None else fail["distance"]["n"]
+                cr = f"{max(rec['collision_ratio']):.2f} ({max(gp[track]['collision_ratio']):.2f})"
+                cells = [cell(fail[k]) for k in ("distance",)] + [cell(safe["distance"])]
+                cells += [cell(fail[k]) for k in ("near_gamma", "near_aggressive")]
+                cells += [cell(fail[k]) for k in ("departure_gp", "departure_safe", "gp_norm")]
+                lines.append(
+                    f"| {seed} | {label} | {track} | {cr} | {n} | " + " | ".join(cells) + " |"
+                )
+            for rec in per_features["front"]["learners"][name]["tracks"].values():
+                front.append(max(rec["collision_ratio"]))
+    return (
+        f"4-d (`front`), every network, seed and track: max collision ratio at most "
+        f"{max(front):.2f}. 7-d (`front_back`), medians [10th–90th percentile]; distances in "
+        "data spacings:\n\n" + "\n".join(lines)
+    )
+
+
 #: table name -> the function that renders it from the committed files
 TABLES = {
     "demo": _demo,
@@ -88,6 +128,7 @@ TABLES = {
     "sweep-paper": lambda: _sweep("sweep-paper"),
     "curve": _curve,
     "lunar": _lunar,
+    "diagnosis": _diagnosis,
 }
 
 _BLOCK = re.compile(r"(<!-- table: ([\w-]+) -->\n)(.*?)(<!-- end table -->)", re.S)
@@ -110,7 +151,13 @@ def update(text: str) -> tuple[str, list[str]]:
 
 
 #: the files whose table blocks this script keeps current
-FILES = ("README.md", "docs/results.md", "docs/beyond.md", "docs/studies.md")
+FILES = (
+    "README.md",
+    "docs/results.md",
+    "docs/beyond.md",
+    "docs/studies.md",
+    "docs/diagnosis.md",
+)
 
 
 def main(argv=None) -> int:
