@@ -15,6 +15,11 @@ visited:
   diagnosis: no learner reads it);
 - where it is: track position, lateral offset, and the free distances ahead.
 
+It also records the leverages per partition and true mode (the GPs train on the first
+``gp_partitions`` partitions, the networks on all of them), and a control: eq. 10's
+network and the random-feature leveraged GP, each trained by the pipeline's recipe on the
+GP's partitions and on the networks', so that a learner and a training set are told apart.
+
 States are *failing* when they lie in the last ``--window`` seconds before a collision,
 *safe* when their episode drove the whole track. Writes ``OUT/diagnosis.json``,
 ``OUT/diagnosis.md`` and figures (``diagnosis_track.png``: where each learner collides;
@@ -28,6 +33,7 @@ Run: ``python examples/diagnose_networks.py --out examples/results/diagnosis``
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -37,6 +43,9 @@ import numpy as np
 
 from levjax import data, experiment, policies, sim
 from levjax import evaluate as ev
+from levjax.experiment import stages
+from levjax.experiment.cache import Cache
+from levjax.experiment.keys import num_inits
 
 LEARNERS = ("leveraged_gp", "leveraged_dnn", "dwbc_oracle")
 NETWORKS = ("leveraged_dnn", "dwbc_oracle")
@@ -128,6 +137,16 @@ def diagnose_feature_set(run_dir, res, cfg, features, window_s, rng):
     safe_driver = sim.DriverParams.typical("safe")
     window = int(round(window_s / float(sim.DEFAULT_PARAMS.dt)))
     out = {"training": {"points": int(len(X))}, "learners": {}}
+    # the leverages the learners train with, per partition and true mode: the GPs use
+    # the first gp_partitions partitions, the networks all dnn_partitions of them
+    modes = np.asarray(demos.mode[: cfg.dnn_partitions, :: cfg.per_demonstrator])
+    out["leverage"] = {
+        "gp_partitions": cfg.gp_partitions,
+        "per_partition": {
+            name: [np.round(gamma[p][modes[p] == i], 3).tolist() for p in range(cfg.dnn_partitions)]
+            for i, name in enumerate(demos.mode_names)
+        },
+    }
     for name in NETWORKS:
         fn, params = loaded[name]
         scaler = params.scaler
@@ -190,6 +209,41 @@ def diagnose_feature_set(run_dir, res, cfg, features, window_s, rng):
             "collision_ratio": np.asarray(scores.collision_ratio).tolist(),
             "_states": {"failing": failing[active], "s": states[:, 0], "d": states[:, 1]},
         }
+    return out
+
+
+def control(run_dir, cfg, features):
+    """The same learners on the same training set: eq. 10's network and the
+    random-feature leveraged GP, each trained by the pipeline's own recipe on the GP's
+    partitions (the first ``gp_partitions``) and on the networks' (all
+    ``dnn_partitions``), scored on the pipeline's scenarios: ``{partitions: {learner:
+    {track: collision ratio per car count}}}``."""
+    tracks = experiment.make_tracks(cfg.track_length)
+    cache = Cache(run_dir / "cache")
+    demos, _, demos_key = stages.collect_stage(cfg, features, tracks, cache, False)
+    lev, lev_key = stages.leverage_stage(cfg, features, demos, demos_key, cache)
+    out = {}
+    for parts in (cfg.gp_partitions, cfg.dnn_partitions):
+        sub = dataclasses.replace(cfg, dnn_partitions=parts)  # the training set's size only
+        out[str(parts)] = {}
+        for name in ("leveraged_dnn", "leveraged_gp_rf"):
+            trained = stages.train_policy(sub, features, name, demos, lev, lev_key, cache, False)
+            fn = trained[0]  # the first initialisation, as the pipeline scores
+            policy = stages.first_member(trained[1], num_inits(sub, name))
+            out[str(parts)][name] = {
+                t: np.asarray(
+                    ev.evaluate(
+                        fn,
+                        policy,
+                        track,
+                        key=experiment.evaluation_key(cfg.seed, t),
+                        num_cars=cfg.car_counts,
+                        runs=cfg.runs,
+                        features=features,
+                    ).collision_ratio
+                ).tolist()
+                for t, track in tracks.items()
+            }
     return out
 
 
@@ -373,6 +427,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--scale", default="paper", choices=sorted(experiment.SCALES))
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--features", nargs="+", default=["front", "front_back"])
+    ap.add_argument(
+        "--control", nargs="*", default=["front_back"], help="feature sets of the control"
+    )
     ap.add_argument("--window", type=float, default=1.0, help="seconds before a collision")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)  # the pipeline computes in float64
@@ -388,6 +445,8 @@ def main(argv=None) -> dict:
         report["seeds"][str(seed)] = {
             f: diagnose_feature_set(run_dir, res, cfg, f, args.window, rng) for f in args.features
         }
+        for f in args.control:
+            report["seeds"][str(seed)][f]["control"] = control(run_dir, cfg, f)
         write(report, args.out)  # after every seed: a long run shows what it has so far
     print(render(report))
     return report

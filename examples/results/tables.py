@@ -113,11 +113,46 @@ def _diagnosis() -> str:
                 )
             for rec in per_features["front"]["learners"][name]["tracks"].values():
                 front.append(max(rec["collision_ratio"]))
-    return (
+    text = (
         f"4-d (`front`), every network, seed and track: max collision ratio at most "
         f"{max(front):.2f}. 7-d (`front_back`), medians [10th–90th percentile]; distances in "
         "data spacings:\n\n" + "\n".join(lines)
     )
+    return text + "\n\n" + _diagnosis_control(result)
+
+
+def _diagnosis_control(result) -> str:
+    """The leverages the two training sets carry, and the control's scores."""
+    lines = [
+        "7-d, per seed: aggressive demonstrators given a leverage >= 0.5, in the GP's "
+        "partitions and in the networks' other partitions; and the max collision ratio "
+        "(straight / curved) of eq. 10's network and the random-feature leveraged GP, each "
+        "trained by the pipeline's recipe on either training set:",
+        "",
+        "| seed | aggressive at γ ≥ 0.5, GP's partitions | the other partitions | "
+        "eq. 10, GP's partitions | eq. 10, all partitions | random-feature GP, GP's "
+        "partitions | random-feature GP, all partitions |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for seed, per_features in result["seeds"].items():
+        rec = per_features["front_back"]
+        lev = rec["leverage"]
+        P = lev["gp_partitions"]
+        agg = lev["per_partition"]["aggressive"]
+        high = [sum(v >= 0.5 for v in part) for part in agg]
+        total = [len(part) for part in agg]
+        cells = [f"{sum(high[:P])} of {sum(total[:P])}", f"{sum(high[P:])} of {sum(total[P:])}"]
+        ctl = rec.get("control")
+        if ctl is None:
+            cells += ["—"] * 4
+        else:
+            small, full = sorted(ctl, key=int)
+            for name in ("leveraged_dnn", "leveraged_gp_rf"):
+                for parts in (small, full):
+                    tr = ctl[parts][name]
+                    cells.append(" / ".join(f"{max(tr[t]):.2f}" for t in ("straight", "curved")))
+        lines.append(f"| {seed} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 #: table name -> the function that renders it from the committed files
