@@ -741,7 +741,7 @@ def test_readme_tables_are_generated_from_the_committed_results():
 
 
 def test_feature_sets_in_threads_give_the_serial_results(tmp_path):
-    """``workers``: the feature sets run one thread each (the default on 2 cores) or one
+    """``workers``: the feature sets run one thread each (``workers=2``) or one
     after the other, with the same results, assembled in ``feature_sets`` order."""
     cfg = dataclasses.replace(
         TINY,
@@ -753,7 +753,7 @@ def test_feature_sets_in_threads_give_the_serial_results(tmp_path):
     )
     opts = dict(progress=False, plots=False, save=False)
     both = experiment.run(cfg, tmp_path / "both", workers=2, **opts)
-    serial = experiment.run(cfg, tmp_path / "serial", workers=1, **opts)
+    serial = experiment.run(cfg, tmp_path / "serial", **opts)  # the default: serial
 
     def untimed(tree):  # the wall times (train_s, eval_s, ...) aside
         if isinstance(tree, dict):

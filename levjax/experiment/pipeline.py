@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import os
 import platform
 import time
 from collections.abc import Sequence
@@ -80,9 +79,12 @@ def run(
         save: write the run's files (results, report, demonstrations, policies, figures);
             ``False`` writes only ``out/cache`` and returns the results (what a sweep of
             many configurations sharing one cache needs, :func:`~levjax.experiment.run_sweep`).
-        workers: feature sets run at the same time, one thread each (default: one per
-            feature set, at most the machine's cores; 1 runs them one after the other).
-            The results do not depend on it, only the wall time does. The threads run
+        workers: feature sets run at the same time, one thread each (default 1: one
+            after the other). Two threads running the leverage ascent at once have been
+            measured to corrupt one of them (docs/diagnosis.md: at paper scale a
+            partition's ascent stopped after 2 iterations at an LML 32,000 nats below
+            the one it reaches alone), so more than 1 is only for runs whose results
+            are checked against a serial one. The threads run
             with the caller's float64 setting; other thread-local JAX settings (e.g. a
             ``jax.default_device`` block) do not reach them: use 1 for those.
     """
@@ -181,10 +183,11 @@ def _enable_x64(value: bool):
 
 
 def _workers(workers: int | None, feature_sets: int) -> int:
-    """Threads for ``feature_sets`` feature sets: ``workers`` (default: the machine's
-    cores), at most one per feature set."""
+    """Threads for ``feature_sets`` feature sets: ``workers`` (default 1: concurrent
+    ascents were measured to corrupt each other, :func:`run`), at most one per feature
+    set."""
     if workers is None:
-        workers = os.cpu_count() or 1
+        workers = 1
     elif not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
         raise ValueError(f"workers must be a positive int or None, got {workers!r}")
     return max(1, min(workers, feature_sets))
