@@ -765,6 +765,11 @@ def test_feature_sets_in_threads_give_the_serial_results(tmp_path):
         assert json.dumps(untimed(both[field])) == json.dumps(untimed(serial[field]))
     assert both["cache_hits"] == serial["cache_hits"] == []
     assert (both["timings"]["workers"], serial["timings"]["workers"]) == (2, 1)
+    # leverages estimated beside another feature set are cached apart: a serial run never
+    # reads them (two ascents at once can corrupt one, docs/diagnosis.md)
+    from levjax.experiment.keys import leverage_key
+
+    assert leverage_key(cfg, "demos", threads=2) != leverage_key(cfg, "demos")
     assert "ran 2 at a time" in experiment.render_report(both)  # the rows overlap
     assert "at a time" not in experiment.render_report(serial)
     with pytest.raises(ValueError, match="workers must be a positive int"):

@@ -67,7 +67,10 @@ def collect_key(cfg: Config, features: str) -> str:
     )
 
 
-def leverage_key(cfg: Config, demos_key: str) -> str:
+def leverage_key(cfg: Config, demos_key: str, threads: int = 1) -> str:
+    """The leverage stage's key; ``threads``: feature sets the run computed at once (an
+    estimate made beside another may be corrupt, docs/diagnosis.md: it gets a key of
+    its own, which a serial run never reads)."""
     return digest(
         [
             "leverage",
@@ -80,6 +83,10 @@ def leverage_key(cfg: Config, demos_key: str) -> str:
             *([f"features={cfg.leverage_features}"] if cfg.leverage_features else []),
             # leverages in the convention of leverage.canonical_leverages
             "canonical",
+            # computed with the feature sets one after the other; entries of runs whose
+            # feature sets ran in threads (the default before) may hold leverages
+            # corrupted by the race of docs/diagnosis.md and are not read again
+            "serial" if threads == 1 else f"threads={threads}",
         ]
     )
 

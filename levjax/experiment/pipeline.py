@@ -106,7 +106,7 @@ def run(
     }
 
     def one(features):
-        return _feature_set(cfg, features, tracks, cache, out, progress, save)
+        return _feature_set(cfg, features, tracks, cache, out, progress, save, threads)
 
     # the feature sets are independent runs: one thread each, so that their compilations
     # and computations share the cores (XLA releases the GIL); every part is assembled in
@@ -132,7 +132,7 @@ def run(
     return results
 
 
-def _feature_set(cfg, features, tracks, cache, out, progress, save) -> dict:
+def _feature_set(cfg, features, tracks, cache, out, progress, save, threads=1) -> dict:
     """Every stage of one feature set: ``{results field: this feature set's entry}``."""
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -140,7 +140,7 @@ def _feature_set(cfg, features, tracks, cache, out, progress, save) -> dict:
     if save:
         data.save(out / "demonstrations" / f"{features}.npz", demos)
     timings["collect_s"] = time.perf_counter() - t0
-    lev, lev_key = leverage_stage(cfg, features, demos, demos_key, cache)
+    lev, lev_key = leverage_stage(cfg, features, demos, demos_key, cache, threads)
     timings["leverage_s"] = lev["seconds"]
     modes = np.asarray(demos.mode[:, :: cfg.per_demonstrator])
     record = _leverage_record(cfg, lev, modes, demos.mode_names)

@@ -114,10 +114,16 @@ def _leverage_approx(cfg: Config):
 
 
 def leverage_stage(
-    cfg: Config, features: str, demos: Demonstrations, demos_key: str, cache: Cache
+    cfg: Config,
+    features: str,
+    demos: Demonstrations,
+    demos_key: str,
+    cache: Cache,
+    threads: int = 1,
 ) -> tuple[dict, str]:
-    """Standardise, fit hyperparameters once, optimise all partitions' leverages."""
-    key = leverage_key(cfg, demos_key)
+    """Standardise, fit hyperparameters once, optimise all partitions' leverages
+    (``threads``: feature sets computed at once, part of the cache key)."""
+    key = leverage_key(cfg, demos_key, threads)
     fields = ("gamma", "lml", "num_iters", "mean", "std", "cv_scores", "cv_best")
     hit = cache.load_npz("leverage", key)
     if hit is not None:
