@@ -115,6 +115,14 @@ def training_set(demos, gamma, partitions):
     return x.reshape(-1, d), g.reshape(-1), mode.reshape(-1), glob.reshape(-1)
 
 
+def drive(fn, params, cfg, features, t_name, track):
+    """``(scores, trajectories)`` of a policy on the pipeline's evaluation scenarios of
+    ``track`` (every learner drives the same ones)."""
+    key = experiment.evaluation_key(cfg.seed, t_name)
+    grid = dict(num_cars=cfg.car_counts, runs=cfg.runs, features=features)
+    return ev.evaluate(fn, params, track, key=key, return_trajectories=True, **grid)
+
+
 def episode_masks(traj, window_steps):
     """``(active, failing, safe)`` masks ``(C, R, T)`` over a learner's rollouts."""
     active = np.asarray(traj.active)
@@ -154,9 +162,7 @@ def diagnose_feature_set(run_dir, res, cfg, features, window_s, rng):
         unit = spacing(z_train, IDS, rng)
         rec = {"spacing": unit, "tracks": {}}
         for t_name, track in tracks.items():
-            key = experiment.evaluation_key(cfg.seed, t_name)
-            grid = dict(num_cars=cfg.car_counts, runs=cfg.runs, features=features)
-            scores, traj = ev.evaluate(fn, params, track, key=key, return_trajectories=True, **grid)
+            scores, traj = drive(fn, params, cfg, features, t_name, track)
             active, failing, safe = episode_masks(traj, window)
             keep = sample_states(failing[active], safe[active], rng, SAFE_SAMPLE)
             feats = np.asarray(traj.features)[active][keep]
@@ -198,11 +204,7 @@ def diagnose_feature_set(run_dir, res, cfg, features, window_s, rng):
     gp_fn, gp_params = loaded["leveraged_gp"]
     out["learners"]["leveraged_gp"] = {"tracks": {}}
     for t_name, track in tracks.items():
-        key = experiment.evaluation_key(cfg.seed, t_name)
-        grid = dict(num_cars=cfg.car_counts, runs=cfg.runs, features=features)
-        scores, traj = ev.evaluate(
-            gp_fn, gp_params, track, key=key, return_trajectories=True, **grid
-        )
+        scores, traj = drive(gp_fn, gp_params, cfg, features, t_name, track)
         active, failing, safe = episode_masks(traj, window)
         states = np.asarray(traj.states)[active]
         out["learners"]["leveraged_gp"]["tracks"][t_name] = {
@@ -232,15 +234,7 @@ def control(run_dir, cfg, features):
             policy = stages.first_member(trained[1], num_inits(sub, name))
             out[str(parts)][name] = {
                 t: np.asarray(
-                    ev.evaluate(
-                        fn,
-                        policy,
-                        track,
-                        key=experiment.evaluation_key(cfg.seed, t),
-                        num_cars=cfg.car_counts,
-                        runs=cfg.runs,
-                        features=features,
-                    ).collision_ratio
+                    drive(fn, policy, cfg, features, t, track)[0].collision_ratio
                 ).tolist()
                 for t, track in tracks.items()
             }
@@ -352,54 +346,49 @@ def figures(report, out: Path) -> list[str]:
     axes[0, 0].legend(markerscale=3, fontsize=8)
     fig.tight_layout()
     paths.append(_save(fig, plt, out / "diagnosis_track.png"))
+
     # distance to the data, safe vs failing
-    fig, axes = plt.subplots(len(cells), 2, figsize=(10, 2.6 * len(cells)), squeeze=False)
-    for row, (seed, features, rec) in enumerate(cells):
-        for col, name in enumerate(NETWORKS):
-            ax = axes[row, col]
-            for t_name in experiment.TRACKS:
-                st = rec["learners"][name]["tracks"][t_name]["_states"]
-                for group, ls in (("safe", "-"), ("failing", "--")):
-                    v = st["distance"][st[group]]
-                    if v.size:
-                        bins = np.linspace(0, max(4.0, np.quantile(st["distance"], 0.99)), 60)
-                        ax.hist(
-                            v,
-                            bins=bins,
-                            density=True,
-                            histtype="step",
-                            ls=ls,
-                            label=f"{t_name} {group} ({v.size})",
-                        )
-            ax.set_title(f"seed {seed}, {features}, {name}")
-            ax.set_xlabel("distance to the nearest training point (x data spacing)")
-            ax.legend(fontsize=7)
-    fig.tight_layout()
+    def distances(ax, st, t_name):
+        bins = np.linspace(0, max(4.0, np.quantile(st["distance"], 0.99)), 60)
+        for group, ls in (("safe", "-"), ("failing", "--")):
+            v = st["distance"][st[group]]
+            if v.size:
+                label = f"{t_name} {group} ({v.size})"
+                ax.hist(v, bins=bins, density=True, histtype="step", ls=ls, label=label)
+        ax.set_xlabel("distance to the nearest training point (x data spacing)")
+
+    fig = _network_panels(plt, cells, distances)
     paths.append(_save(fig, plt, out / "diagnosis_distance.png"))
+
     # departure from the GP against distance
-    fig, axes = plt.subplots(len(cells), 2, figsize=(10, 2.6 * len(cells)), squeeze=False)
-    for row, (seed, features, rec) in enumerate(cells):
-        for col, name in enumerate(NETWORKS):
-            ax = axes[row, col]
-            for t_name in experiment.TRACKS:
-                st = rec["learners"][name]["tracks"][t_name]["_states"]
-                for group, colour in (("safe", "C0"), ("failing", "C3")):
-                    m = st[group]
-                    ax.scatter(
-                        st["distance"][m],
-                        st["departure_gp"][m],
-                        s=2,
-                        c=colour,
-                        alpha=0.3,
-                        label=f"{group}" if t_name == "straight" else None,
-                    )
-            ax.set_title(f"seed {seed}, {features}, {name}")
-            ax.set_xlabel("distance to data (x spacing)")
-            ax.set_ylabel("|θ_net − θ_GP| (rad)")
-            ax.legend(fontsize=7, markerscale=4)
-    fig.tight_layout()
+    def departures(ax, st, t_name):
+        for group, colour in (("safe", "C0"), ("failing", "C3")):
+            m = st[group]
+            label = group if t_name == "straight" else None
+            ax.scatter(
+                st["distance"][m], st["departure_gp"][m], s=2, c=colour, alpha=0.3, label=label
+            )
+        ax.set_xlabel("distance to data (x spacing)")
+        ax.set_ylabel("|θ_net − θ_GP| (rad)")
+
+    fig = _network_panels(plt, cells, departures)
     paths.append(_save(fig, plt, out / "diagnosis_departure.png"))
     return paths
+
+
+def _network_panels(plt, cells, draw):
+    """A figure with a row per (seed, feature set) and a panel per network, where
+    ``draw(ax, states, track)`` adds each track's states."""
+    fig, axes = plt.subplots(len(cells), 2, figsize=(10, 2.6 * len(cells)), squeeze=False)
+    for row, (seed, features, rec) in enumerate(cells):
+        for col, name in enumerate(NETWORKS):
+            ax = axes[row, col]
+            for t_name in experiment.TRACKS:
+                draw(ax, rec["learners"][name]["tracks"][t_name]["_states"], t_name)
+            ax.set_title(f"seed {seed}, {features}, {name}")
+            ax.legend(fontsize=7, markerscale=4)
+    fig.tight_layout()
+    return fig
 
 
 def _save(fig, plt, path: Path) -> str:
