@@ -96,6 +96,25 @@ def test_pipeline_writes_every_output(first_run):
     assert "Spread over initialisations" in report
 
 
+def _same_scores(got, want, where, params):
+    """A policy's scores from its file equal the pipeline's: the same collisions and car
+    counts exactly; lane deviations (means over every step) to round-off. The pipeline
+    scores an initialisation stacked with the others, the replay alone: programs of
+    other shapes, whose sums XLA may order otherwise. A sum of ``k`` terms carries at most
+    ``k`` roundings, and no sum in a policy is longer than its longest parameter axis
+    (a layer's fan-in, a GP's training points); the closed loop adds the step's error to
+    the next, so over ``num_steps`` steps the relative difference stays below
+    ``steps * k * eps``."""
+    assert got["collision_ratio"] == want["collision_ratio"], where
+    assert got["num_cars"] == want["num_cars"], where
+    steps = max(sim.num_steps(t) for t in experiment.make_tracks(TINY.track_length).values())
+    k = max(max(np.shape(a), default=1) for a in jax.tree_util.tree_leaves(params))
+    rtol = steps * k * np.finfo(float).eps
+    np.testing.assert_allclose(
+        got["lane_deviation"], want["lane_deviation"], rtol=rtol, err_msg=str(where)
+    )
+
+
 def _replay(root):
     """Every saved policy of the run in ``root`` scored from its file alone."""
     res = json.loads((root / "results.json").read_text())
@@ -104,7 +123,7 @@ def _replay(root):
     out = {}
     for name, rel in res["policies"]["front"].items():
         fn, params, card = policies.load(root / rel)
-        out[name] = {
+        out[name] = {"params": params} | {
             t: evaluate.evaluate(
                 fn,
                 params,
@@ -129,15 +148,13 @@ def test_saved_policies_reproduce_the_scores_without_the_cache(first_run, tmp_pa
     got = _replay(copy)  # the files alone: the copy has no cache
     for name, per_track in res["scores"]["front"].items():
         for t in experiment.TRACKS:
-            for field in ("collision_ratio", "lane_deviation", "num_cars"):
-                assert got[name][t][field] == per_track[t][field], (name, t, field)
+            _same_scores(got[name][t], per_track[t], (name, t), got[name]["params"])
     # the command gives the same numbers from the card's defaults
     path = copy / res["policies"]["front"]["leveraged_gp"]
     assert cli.main(["evaluate", str(path), "--track", "curved", "--json"]) == 0
     line = json.loads(capsys.readouterr().out)
     want = res["scores"]["front"]["leveraged_gp"]["curved"]
-    assert line["collision_ratio"] == want["collision_ratio"]
-    assert line["lane_deviation"] == want["lane_deviation"]
+    _same_scores(line, want, "levjax evaluate", got["leveraged_gp"]["params"])
     assert cli.main(["evaluate", str(path), "--json", "--cars", "1", "--runs", "3"]) == 0
     assert json.loads(capsys.readouterr().out)["num_cars"] == [1]
 
@@ -740,9 +757,11 @@ def test_readme_tables_are_generated_from_the_committed_results():
     assert tables.update(spoilt)[1] == ["demo"]
 
 
-def test_feature_sets_in_threads_give_the_serial_results(tmp_path):
+def test_feature_sets_in_threads_give_the_serial_results(tmp_path, monkeypatch):
     """``workers``: the feature sets run one thread each (``workers=2``) or one
-    after the other, with the same results, assembled in ``feature_sets`` order."""
+    after the other, with the same results, assembled in ``feature_sets`` order; threads
+    are refused under CPU async dispatch (JAX's default, where concurrent ascents
+    corrupt or hang)."""
     cfg = dataclasses.replace(
         TINY,
         feature_sets=("front_back", "front"),
@@ -752,6 +771,14 @@ def test_feature_sets_in_threads_give_the_serial_results(tmp_path):
         trajectory_cars=2,
     )
     opts = dict(progress=False, plots=False, save=False)
+    from levjax.experiment import pipeline
+
+    assert pipeline._cpu_async_dispatch()  # this suite runs JAX's default
+    with pytest.raises(ValueError, match="workers=2: .*async dispatch"):
+        experiment.run(cfg, tmp_path / "refused", workers=2, **opts)
+    assert not (tmp_path / "refused").exists()
+    # the threads' assembly, where they are allowed (a small run never showed the race)
+    monkeypatch.setattr(pipeline, "_cpu_async_dispatch", lambda: False)
     both = experiment.run(cfg, tmp_path / "both", workers=2, **opts)
     serial = experiment.run(cfg, tmp_path / "serial", **opts)  # the default: serial
 

@@ -80,12 +80,13 @@ def run(
             ``False`` writes only ``out/cache`` and returns the results (what a sweep of
             many configurations sharing one cache needs, :func:`~levjax.experiment.run_sweep`).
         workers: feature sets run at the same time, one thread each (default 1: one
-            after the other). Two threads running the leverage ascent at once have been
-            measured to corrupt one of them (docs/diagnosis.md: at paper scale a
-            partition's ascent stopped after 2 iterations at an LML 32,000 nats below
-            the one it reaches alone), so more than 1 is only for runs whose results
-            are checked against a serial one. The threads run
-            with the caller's float64 setting; other thread-local JAX settings (e.g. a
+            after the other). More than 1 is refused while JAX's CPU backend dispatches
+            asynchronously (its default): two threads running the leverage ascent at
+            once there corrupt one of them with jax 0.9 and hang with jax 0.10
+            (docs/diagnosis.md, "Concurrency"); with
+            ``jax.config.update("jax_cpu_enable_async_dispatch", False)`` set before JAX
+            starts, the threads give the serial results. The threads run with the
+            caller's float64 setting; other thread-local JAX settings (e.g. a
             ``jax.default_device`` block) do not reach them: use 1 for those.
     """
     _check_config(cfg)
@@ -183,14 +184,28 @@ def _enable_x64(value: bool):
 
 
 def _workers(workers: int | None, feature_sets: int) -> int:
-    """Threads for ``feature_sets`` feature sets: ``workers`` (default 1: concurrent
-    ascents were measured to corrupt each other, :func:`run`), at most one per feature
-    set."""
+    """Threads for ``feature_sets`` feature sets: ``workers`` (default 1), at most one
+    per feature set; more than one only where concurrent executions are safe
+    (:func:`run`)."""
     if workers is None:
         workers = 1
     elif not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
         raise ValueError(f"workers must be a positive int or None, got {workers!r}")
-    return max(1, min(workers, feature_sets))
+    threads = max(1, min(workers, feature_sets))
+    if threads > 1 and _cpu_async_dispatch():
+        raise ValueError(
+            f"workers={workers}: two threads running the leverage ascent at once on JAX's "
+            "CPU backend with async dispatch corrupt or hang it (docs/diagnosis.md); use "
+            "workers=1, or set jax.config.update('jax_cpu_enable_async_dispatch', False) "
+            "before JAX starts"
+        )
+    return threads
+
+
+def _cpu_async_dispatch() -> bool:
+    """Whether JAX computes on its CPU backend with asynchronous dispatch (the setting
+    is read when the backend starts; this reads it as configured)."""
+    return jax.default_backend() == "cpu" and bool(jax.config.read("jax_cpu_enable_async_dispatch"))
 
 
 def _saved(path, eval_key) -> bool:
