@@ -633,8 +633,9 @@ def test_scenario_layouts_are_unchanged():
 
 @pytest.mark.parametrize("make", [sim.straight, sim.curved])
 def test_padded_track_is_the_same_road(make):
-    """padded() only changes shapes: every track function and a whole rollout give the
-    same values, bit for bit, and a straight and a curved track share one shape."""
+    """padded() only changes shapes: every track function gives the same values, bit for
+    bit, a whole rollout the same to round-off, and a straight and a curved track share
+    one shape."""
     track = make(700.0)
     pad = trk.padded(track)
     assert pad.seg_start.shape == (trk.PADDED_SEGMENTS,)
@@ -653,7 +654,15 @@ def test_padded_track_is_the_same_road(make):
     drv = sim.DriverParams.typical("safe")
     a = sim.rollout_batch(sim.driver_policy, drv, sc, track)
     b = sim.rollout_batch(sim.driver_policy, drv, sc, pad)
-    np.testing.assert_array_equal(np.asarray(a.states), np.asarray(b.states))
+    # the same road, a program of other shapes: XLA may order a sum or fuse a product
+    # otherwise (at a low optimisation level it does), so the states agree to at most one
+    # rounding per step of each state's own scale, and every episode ends alike
+    steps = a.states.shape[1]
+    scale = np.max(np.abs(np.asarray(a.states)), axis=(0, 1))
+    tol = steps * np.finfo(np.asarray(a.states).dtype).eps * scale
+    assert np.all(np.abs(np.asarray(a.states) - np.asarray(b.states)) <= tol)
+    for field in ("collision", "off_road", "active"):
+        np.testing.assert_array_equal(np.asarray(getattr(a, field)), np.asarray(getattr(b, field)))
     with pytest.raises(ValueError, match="segments"):
         trk.padded(sim.curved(700.0), segments=2)
 
