@@ -1,5 +1,6 @@
-"""ILEED and DWBC: planted expertise is recovered, the discriminator separates planted
-expert and noisy data, vmap over seeds == one seed at a time, bad input raises."""
+"""ILEED, DWBC and BCND: planted expertise is recovered, the discriminator separates
+planted expert and noisy data, BCND's weights fall on a planted minority, vmap over
+seeds == one seed at a time, bad input raises."""
 
 import jax
 import jax.numpy as jnp
@@ -71,7 +72,40 @@ def test_dwbc_discriminator_separates_expert_from_noise():
     assert np.median(np.abs(np.arctan2(out[:, 1], out[:, 0]) - good)) < 0.05
 
 
-@pytest.mark.parametrize("learner", ["ileed", "dwbc_oracle"])
+def test_bcnd_weights_fall_on_the_minority_and_its_policy_follows_the_majority():
+    """Three demonstrators follow θ = 0.3 tanh(x0 - x1), a fourth steers 0.8 rad off it
+    everywhere. Plain behaviour cloning (one round) fits the mixture's mean, pulled
+    about a quarter of the way towards the bad one; BCND's later rounds weight the bad
+    demonstrator's actions by the previous ensemble's likelihood of them, which falls
+    well below the good ones', and its policy follows the good heading."""
+    x, _, g, good = planted()
+    th = np.where(g == 3, good + 0.8, good)
+    y = np.stack([np.cos(th), np.sin(th)], 1)
+    res = expertise.train_bcnd(jax.random.PRNGKey(0), x, y, members=3, rounds=3, **OPTS)
+    w = np.asarray(res.weights)
+    assert w.shape == (3, 400) and np.all(w[0] == 1.0) and np.isnan(res.sigma[0])
+    assert w[-1, g == 3].mean() < 0.1 * w[-1, g < 3].mean(), w[-1].reshape(4, -1).mean(1)
+
+    def err(policy_fn, policy):
+        out = np.asarray(policy_fn(policy, x[g < 3]))
+        return np.median(np.abs(np.arctan2(out[:, 1], out[:, 0]) - good[g < 3]))
+
+    bc = expertise.train_bcnd(jax.random.PRNGKey(0), x, y, members=3, rounds=1, **OPTS)
+    assert err(expertise.apply_bcnd, bc.policy) > 0.1  # the mixture's mean: ~0.2 off
+    assert err(expertise.apply_bcnd, res.policy) < 0.05
+    # the registry trains the same ensemble; the policy is the members' mean output
+    fn, pol = baselines.make_policy("bcnd", x, y, key=jax.random.PRNGKey(0), members=3, **OPTS)
+    np.testing.assert_allclose(fn(pol, x[:5]), expertise.apply_bcnd(res.policy, x[:5]), rtol=1e-6)
+    each = jax.vmap(nn.apply_mlp, (0, None))(res.policy.nets, x[:5])
+    np.testing.assert_allclose(fn(pol, x[:5]), each.mean(0), rtol=1e-6)
+    for bad, match in (({"members": 0}, "members"), ({"rounds": 1.5}, "rounds")):
+        with pytest.raises(ValueError, match=match):
+            expertise.train_bcnd(jax.random.PRNGKey(0), x, y, **OPTS, **bad)
+    with pytest.raises(ValueError, match="key"):
+        expertise.train_bcnd(jax.random.split(jax.random.PRNGKey(0), 2), x, y, **OPTS)
+
+
+@pytest.mark.parametrize("learner", ["ileed", "dwbc_oracle", "bcnd"])
 def test_learners_jit_and_drive(learner, trained):
     fn, params = trained[learner]
     scen = sim.make_scenario([(80.0, 1)], start_lane=1)

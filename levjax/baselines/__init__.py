@@ -27,6 +27,9 @@ heads``             demonstrator at ``γ`` fits ``cos(πγ/2) h₁ + sin(πγ/2)
                     ``groups=`` (demonstrator ids, no labels; :mod:`levjax.expertise`)
 ``dwbc_oracle``     DWBC (ICML 2022): discriminator-weighted BC, needs ``expert=`` — a
                     labelled expert mask, so an oracle (:mod:`levjax.expertise`)
+``bcnd``            BCND (ICLR 2021): an ensemble of BC networks reweighted by the
+                    previous ensemble's likelihood of each action, a few rounds; no
+                    ids, no labels (:mod:`levjax.expertise`)
 ==================  =============================================================
 
 All GP-based policies and KNN standardise the inputs with the training statistics

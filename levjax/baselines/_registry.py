@@ -236,6 +236,9 @@ def _register_builtins() -> None:
             name, train_network, nn.apply_mlp, net_types, leverages, None, True, net_opts
         )
 
+    def train_bcnd(x, y, gamma, *, key, **o):
+        return expertise.train_bcnd(key, x, y, **o).policy
+
     def expertise_learner(name, train, label):
         """ILEED or the DWBC oracle: MLP policies trained with ``label=`` (ids or labels)."""
 
@@ -263,6 +266,13 @@ def _register_builtins() -> None:
         network("bc", "eq10", leverages=False),
         expertise_learner("ileed", expertise.train_ileed, "groups"),
         expertise_learner("dwbc_oracle", expertise.train_dwbc, "expert"),
+        Learner(
+            "bcnd",
+            train_bcnd,
+            expertise.apply_bcnd,
+            (expertise.BCNDPolicy, *net_types),
+            options=_keyword_options(expertise.train_bcnd),
+        ),
         Learner("knn", train_knn, apply_knn, (KNNPolicy, Standardizer), options={"k": DEFAULT_K}),
         Learner(
             "robust_gp",

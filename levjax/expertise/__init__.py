@@ -1,4 +1,4 @@
-r"""Two later answers to "which demonstrations can I trust", as levjax learners.
+r"""Three later answers to "which demonstrations can I trust", as levjax learners.
 
 * **ILEED** — *Imitation Learning by Estimating Expertise of Demonstrators* (Beliaev,
   Shih, Ermon, Sadigh, Pedarsani; ICML 2022). Like leverages it needs only demonstrator
@@ -40,13 +40,20 @@ r"""Two later answers to "which demonstrations can I trust", as levjax learners.
   The discriminator is updated every step (the authors' code updates it every 100
   policy steps of a much longer run); the Gaussian policy is the same as ILEED's.
 
-Both train with Adam (the same step size, epochs and minibatches as the leveraged DNN
+* **BCND** — *Behavioral Cloning from Noisy Demonstrations* (Sasaki & Yamashina; ICLR
+  2021). It needs neither ids nor labels: an ensemble of networks is trained by
+  behaviour cloning, then again with every demonstrated action weighted by the previous
+  ensemble's likelihood of it, a few rounds (:func:`train_bcnd`). Its policy is the
+  ensemble's mean output (:class:`BCNDPolicy`, :func:`apply_bcnd`).
+
+ILEED and DWBC train with Adam (the same step size, epochs and minibatches as the leveraged DNN
 they are compared with), ``tanh`` MLPs as :class:`levjax.nn.MLP`, and return an
 :class:`levjax.nn.MLPPolicy` whose output ``(cos μ, sin μ)`` drives the simulator, so
 they save, load and evaluate like every other network (:func:`levjax.nn.apply_mlp`).
 A batch of keys trains one model per key in one ``vmap``.
 """
 
+from levjax.expertise._bcnd import BCNDPolicy, BCNDResult, apply_bcnd, train_bcnd
 from levjax.expertise._common import (
     ACTIONS,
     DWBC_ALPHA,
@@ -59,12 +66,16 @@ from levjax.expertise._ileed import ILEEDResult, train_ileed
 
 __all__ = [
     "ACTIONS",
+    "BCNDPolicy",
+    "BCNDResult",
     "DWBC_ALPHA",
     "DWBC_ETA",
     "DWBCResult",
     "ILEEDResult",
     "angle_log_density",
+    "apply_bcnd",
     "box_log_density",
+    "train_bcnd",
     "train_dwbc",
     "train_ileed",
 ]
