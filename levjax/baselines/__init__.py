@@ -17,6 +17,8 @@ learner             what
 ``leveraged_dnn_    the leveraged kernel's structure in a network: heads ``h₁, h₂``, a
 heads``             demonstrator at ``γ`` fits ``cos(πγ/2) h₁ + sin(πγ/2) h₂``, the
                     policy is ``h₂`` (:func:`levjax.nn.leveraged_heads_loss`)
+``leveraged_dnn_    an MLP taught by the leveraged GP on the demonstrated states and a
+distilled``         cloud around them at the GP's lengthscale (:func:`distilled_dnn_policy`)
 ``weighted_bc``     BC with every point weighted by ``max(γ, 0)``
                     (:func:`levjax.nn.weighted_bc_loss`)
 ``bc``              behaviour cloning: the same MLP with ``γ = 1`` (MSE) — not in the
@@ -40,6 +42,7 @@ lane deviation of about one metre, and one isotropic lengthscale cannot serve bo
 from __future__ import annotations
 
 from levjax.baselines._common import ensemble
+from levjax.baselines._distilled import distilled_dnn_policy
 from levjax.baselines._gp import (
     FIT_DEFAULTS,
     FeatureGPPolicy,
@@ -73,6 +76,7 @@ __all__ = [
     "apply_feature_gp",
     "apply_gp",
     "apply_knn",
+    "distilled_dnn_policy",
     "ensemble",
     "get_learner",
     "gp_policy",

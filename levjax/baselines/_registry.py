@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import jax
 
 from levjax import _checks, approx, expertise, gp, nn
+from levjax.baselines._distilled import distilled_dnn_policy
 from levjax.baselines._gp import (
     FIT_DEFAULTS,
     FeatureGPPolicy,
@@ -236,6 +237,14 @@ def _register_builtins() -> None:
             name, train_network, nn.apply_mlp, net_types, leverages, None, True, net_opts
         )
 
+    def train_distilled(x, y, gamma, *, key, **o):
+        return distilled_dnn_policy(x, y, gamma, key=key, **o)
+
+    distilled_opts = {
+        **{k: v for k, v in net_opts.items() if k != "validation"},
+        **_keyword_options(distilled_dnn_policy, drop=("key", "groups")),
+    }
+
     def train_bcnd(x, y, gamma, *, key, **o):
         return expertise.train_bcnd(key, x, y, **o).policy
 
@@ -262,6 +271,16 @@ def _register_builtins() -> None:
         ),
         network("leveraged_dnn", "eq10"),
         network("leveraged_dnn_heads", "heads"),
+        Learner(
+            "leveraged_dnn_distilled",
+            train_distilled,
+            nn.apply_mlp,
+            net_types,
+            True,
+            None,
+            True,
+            distilled_opts,
+        ),
         network("weighted_bc", "weighted"),
         network("bc", "eq10", leverages=False),
         expertise_learner("ileed", expertise.train_ileed, "groups"),

@@ -268,8 +268,9 @@ def _train_command(sub) -> None:
     tr.add_argument("--out", required=True, help="the policy file to write (.npz)")
     tr.add_argument(
         "--learner",
-        default="leveraged_dnn_heads",
-        help="a levjax.baselines.LEARNERS name (default: leveraged_dnn_heads)",
+        default="leveraged_dnn_distilled",
+        help="a levjax.baselines.LEARNERS name (default: leveraged_dnn_distilled, a network "
+        "taught by the leveraged GP)",
     )
     tr.add_argument(
         "--leverages", default=None, metavar="LEV.json", help="leverages from levjax leverages"

@@ -46,10 +46,11 @@ POLICY_COLOURS = {
     "knn": "tab:purple",
     "robust_gp": "tab:brown",
     "bc": "tab:olive",
-    "ileed": "tab:cyan",
+    "ileed": "darkcyan",
     "dwbc_oracle": "tab:pink",
     "leveraged_gp_rf": "tab:green",
     "leveraged_dnn_heads": "gold",
+    "leveraged_dnn_distilled": "tab:cyan",
 }
 
 

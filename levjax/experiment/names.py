@@ -32,6 +32,9 @@ POLICIES = {
     "leveraged_gp_rf": ("leveraged_gp_rf", "dnn"),
     # the leveraged kernel's two-head structure as a network (levjax.nn.leveraged_heads_loss)
     "leveraged_dnn_heads": ("leveraged_dnn_heads", "dnn"),
+    # an MLP taught by the leveraged GP on the networks' states and a cloud around them
+    # (levjax.baselines.distilled_dnn_policy): levjax's recommended leveraged network
+    "leveraged_dnn_distilled": ("leveraged_dnn_distilled", "dnn"),
 }
 #: the policies the pipeline trains unless told otherwise (``Config.policies``)
 DEFAULT_POLICIES = tuple(p for p in POLICIES if p not in ("leveraged_gp_rf", "leveraged_dnn_heads"))
@@ -48,6 +51,7 @@ LABELS = {
     "dwbc_oracle": "DWBC (oracle: uses labels)",
     "leveraged_gp_rf": "Leveraged GP (random features)",
     "leveraged_dnn_heads": "Leveraged DNN (two heads)",
+    "leveraged_dnn_distilled": "Leveraged DNN (taught by the GP)",
 }
 TRACKS = ("straight", "curved")
 

@@ -23,6 +23,7 @@ jitted ``lax.scan`` chunks.
 """
 
 from levjax._train import scan_epochs
+from levjax.nn._distill import distill, teacher_targets
 from levjax.nn._files import FORMAT, load, save
 from levjax.nn._model import (
     MLP,
@@ -44,12 +45,14 @@ __all__ = [
     "OBJECTIVES",
     "TrainHistory",
     "apply_mlp",
+    "distill",
     "init_mlp",
     "leveraged_heads_loss",
     "leveraged_loss",
     "load",
     "save",
     "scan_epochs",
+    "teacher_targets",
     "train",
     "weight_norm",
     "weighted_bc_loss",

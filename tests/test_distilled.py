@@ -1,0 +1,95 @@
+"""The leveraged network taught by the leveraged GP (levjax.baselines.distilled_dnn_policy,
+levjax.nn.distill): it keeps away from a planted low-leverage demonstrator's actions where
+eq. 10 does not, its initialisations vmapped equal one at a time, and bad options raise."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from levjax import baselines, nn
+
+NET = dict(hidden=(32, 32), epochs=500)
+
+
+def heading(a):
+    a = np.asarray(a)
+    return np.arctan2(a[..., 1], a[..., 0])
+
+
+@pytest.fixture(scope="module")
+def gap():
+    """Good demonstrators steer θ = 0.3 tanh(x) on [-2, -0.4] and [0.4, 2]; the gap
+    between them holds only a bad demonstrator (θ = -0.8) at leverage 0.15 — as the
+    aggressive drivers' estimates are at paper scale."""
+    rng = np.random.default_rng(0)
+    xg = np.concatenate([rng.uniform(-2, -0.4, 100), rng.uniform(0.4, 2, 100)])
+    x = np.concatenate([xg, rng.uniform(-0.4, 0.4, 60)])[:, None]
+    th = np.concatenate([0.3 * np.tanh(xg), np.full(60, -0.8)])
+    y = np.stack([np.cos(th), np.sin(th)], 1)
+    gamma = np.concatenate([np.ones(200), np.full(60, 0.15)])
+    return x, y, gamma, np.linspace(-0.3, 0.3, 7)[:, None]
+
+
+def test_it_keeps_away_from_a_planted_low_leverage_demonstrator(gap):
+    """In the gap the leveraged GP follows the good demonstrators (its kernel barely
+    correlates a point of leverage 0.15 with a γ* = 1 prediction), and so does the
+    network it teaches, every initialisation. Eq. 10 fits the bad one's shrunken action
+    0.15 y there: a short vector whose direction each initialisation gets wrong its own
+    way (more than 0.5 rad off at some probe, every one of them)."""
+    x, y, gamma, probe = gap
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    good = 0.3 * np.tanh(probe[:, 0])
+    fn, gp_policy = baselines.make_policy("leveraged_gp", x, y, gamma)
+    assert np.abs(heading(fn(gp_policy, probe)) - good).max() < 0.05
+    _, pupils = baselines.make_policy("leveraged_dnn_distilled", x, y, gamma, key=keys, **NET)
+    taught = heading(jax.vmap(nn.apply_mlp, (0, None))(pupils, probe))
+    assert np.abs(taught - good).max() < 0.1, taught
+    _, eq10 = baselines.make_policy("leveraged_dnn", x, y, gamma, key=keys, **NET)
+    paper = heading(jax.vmap(nn.apply_mlp, (0, None))(eq10, probe))
+    assert np.all(np.abs(paper - good).max(axis=1) > 0.5), paper
+
+
+def test_initialisations_vmapped_equal_one_at_a_time(gap):
+    """The teacher and the cloud do not depend on the networks' keys: each network of a
+    batch is the one its key alone trains (float64, where batched and single programs
+    differ by reduction order only; bound as in tests/test_expertise.py)."""
+    x, y, gamma, probe = gap
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    kw = dict(hidden=(8,), epochs=20, dtype=jnp.float64, teacher_steps=20)
+    both = baselines.distilled_dnn_policy(x, y, gamma, key=keys, **kw)
+    one = baselines.distilled_dnn_policy(x, y, gamma, key=keys[1], **kw)
+    second = jax.tree_util.tree_map(lambda a: a[1], both)
+    np.testing.assert_allclose(nn.apply_mlp(second, probe), nn.apply_mlp(one, probe), rtol=1e-8)
+
+
+def test_distill_follows_its_teacher_in_chunks_and_refuses_bad_options(gap):
+    x, y, gamma, _ = gap
+    fn, gp_policy = baselines.make_policy("leveraged_gp", x, y, gamma)
+    xs = np.linspace(-3, 3, 2 * nn._distill.CHUNK + 5)[:, None]  # three chunks, padded
+    # the same GP mean k*ᵀα from programs of other shapes: a sum of n terms, each at most
+    # amplitude² |α_j|, so the two differ by at most n ε amplitude² Σ|α_j| (summation bound)
+    post = gp_policy.posterior
+    n, eps = post.x.shape[0], np.finfo(post.x.dtype).eps
+    bound = n * eps * float(post.params.amplitude) ** 2 * np.abs(np.asarray(post.alpha)).sum(0)
+    got = np.asarray(nn.teacher_targets(fn, gp_policy, xs))
+    assert np.all(np.abs(got - np.asarray(fn(gp_policy, xs))) <= bound)
+    k = jax.random.PRNGKey(0)
+    for bad, match in (
+        (dict(scale=-1.0), "scale must be finite and >= 0"),
+        (dict(scale=np.array([0.1, 0.2])), r"scale must be a scalar or \(1,\)"),
+        (dict(scale=0.1, copies=-1), "copies"),
+        (dict(scale=0.1, copies=1.5), "copies"),
+        (dict(scale=0.1, objective="eq10"), "not taken"),
+        (dict(scale=0.1, groups=np.zeros(3)), r"groups must be \(260,\)"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            nn.distill(k, fn, gp_policy, x, epochs=1, **bad)
+    with pytest.raises(ValueError, match="not all finite"):
+        nn.distill(k, lambda p, s: jnp.full((s.shape[0], 2), jnp.nan), None, x, 0.1, epochs=1)
+    with pytest.raises(ValueError, match="teacher_points"):
+        baselines.make_policy("leveraged_dnn_distilled", x, y, gamma, teacher_points=0)
+    with pytest.raises(ValueError, match="gamma is required"):
+        baselines.make_policy("leveraged_dnn_distilled", x, y)
+    with pytest.raises(ValueError, match="unknown options"):
+        baselines.make_policy("leveraged_dnn_distilled", x, y, gamma, validation=(x, y, None))
