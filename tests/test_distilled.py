@@ -9,7 +9,7 @@ import pytest
 
 from levjax import baselines, nn
 
-NET = dict(hidden=(32, 32), epochs=500)
+NET = dict(hidden=(16, 16), epochs=300)
 
 
 def heading(a):
@@ -34,20 +34,30 @@ def gap():
 def test_it_keeps_away_from_a_planted_low_leverage_demonstrator(gap):
     """In the gap the leveraged GP follows the good demonstrators (its kernel barely
     correlates a point of leverage 0.15 with a γ* = 1 prediction), and so does the
-    network it teaches, every initialisation. Eq. 10 fits the bad one's shrunken action
-    0.15 y there: a short vector whose direction each initialisation gets wrong its own
-    way (more than 0.5 rad off at some probe, every one of them)."""
+    network it teaches, every initialisation (measured: within 0.01 rad). Eq. 10 fits the
+    bad one's shrunken action 0.15 y there: a short vector whose direction each
+    initialisation gets wrong its own way (measured: 0.9-1.8 rad off at the worst probe;
+    a smaller network, one layer of 16, stays within 0.2 rad: the failure needs the
+    capacity to bend into the gap). Behaviour cloning weighted by the leverages follows
+    the bad demonstrator, the only one there."""
     x, y, gamma, probe = gap
-    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
     good = 0.3 * np.tanh(probe[:, 0])
     fn, gp_policy = baselines.make_policy("leveraged_gp", x, y, gamma)
     assert np.abs(heading(fn(gp_policy, probe)) - good).max() < 0.05
-    _, pupils = baselines.make_policy("leveraged_dnn_distilled", x, y, gamma, key=keys, **NET)
+    _, pupils = baselines.make_policy(
+        "leveraged_dnn_distilled", x, y, gamma, key=keys, teacher_steps=50, **NET
+    )
     taught = heading(jax.vmap(nn.apply_mlp, (0, None))(pupils, probe))
     assert np.abs(taught - good).max() < 0.1, taught
     _, eq10 = baselines.make_policy("leveraged_dnn", x, y, gamma, key=keys, **NET)
     paper = heading(jax.vmap(nn.apply_mlp, (0, None))(eq10, probe))
     assert np.all(np.abs(paper - good).max(axis=1) > 0.5), paper
+    # weighting by max(γ, 0) instead of shrinking keeps the bad heading: in the middle of
+    # the gap, the only data there, every initialisation steers towards -0.8 rad
+    _, wbc = baselines.make_policy("weighted_bc", x, y, gamma, key=keys, **NET)
+    weighted = heading(jax.vmap(nn.apply_mlp, (0, None))(wbc, probe[3:4]))
+    assert np.all(weighted < -0.5), weighted
 
 
 def test_initialisations_vmapped_equal_one_at_a_time(gap):

@@ -155,6 +155,34 @@ def _diagnosis_control(result) -> str:
     return "\n".join(lines)
 
 
+def _inits() -> str:
+    """K initialisations of each network learner on the diagnosis runs' data
+    (examples/network_inits.py)."""
+    names = {"eq10": "eq. 10", "weighted": "weighted BC", "distilled": "taught by the GP"}
+    lines = [
+        "| features | seed | learner | max CR of each initialisation (straight / curved) | "
+        "worst of K | ensemble | lane deviation (m), mean of K | leveraged GP: max CR, lane "
+        "deviation |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for path in sorted((HERE / "diagnosis" / "inits").glob("k*-s*-*.json")):
+        seed, features = path.stem.split("-", 2)[1:]
+        for name, row in json.loads(path.read_text()).items():
+            st, cu = row["straight"], row["curved"]
+            each = ", ".join(
+                f"{a:.2f}/{b:.2f}" for a, b in zip(st["member_max"], cu["member_max"], strict=True)
+            )
+            lines.append(
+                f"| {features} | {seed[1:]} | {names[name]} | {each} | "
+                f"{max(st['worst'], cu['worst']):.2f} | "
+                f"{max(st['ensemble'], cu['ensemble']):.2f} | "
+                f"{st['lane']:.3f} / {cu['lane']:.3f} | "
+                f"{max(st['gp_max'], cu['gp_max']):.2f}, "
+                f"{st['gp_lane']:.3f} / {cu['gp_lane']:.3f} |"
+            )
+    return "\n".join(lines)
+
+
 #: table name -> the function that renders it from the committed files
 TABLES = {
     "demo": _demo,
@@ -164,6 +192,7 @@ TABLES = {
     "curve": _curve,
     "lunar": _lunar,
     "diagnosis": _diagnosis,
+    "inits": _inits,
 }
 
 _BLOCK = re.compile(r"(<!-- table: ([\w-]+) -->\n)(.*?)(<!-- end table -->)", re.S)

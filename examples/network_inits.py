@@ -1,0 +1,123 @@
+"""K initialisations of the leveraged networks on the diagnosis runs' own data.
+
+The diagnosis (``examples/diagnose_networks.py``) drives one network per learner; this
+trains ``K`` initialisations of each network learner named, with the pipeline's recipe
+(:func:`levjax.experiment.keys.net_options`, its early stopping on held-out
+demonstrators) on the pipeline's training set of a diagnosis run (its demonstrations and
+leverages, ``OUT/seed-S``), and scores every initialisation and their ensemble on the
+pipeline's evaluation scenarios, beside the run's leveraged GP:
+
+- ``eq10``: the paper's leveraged network (eq. 10, ``leveraged_dnn``);
+- ``weighted``: behaviour cloning weighted by ``max(γ, 0)`` (``weighted_bc``);
+- ``distilled``: the network taught by the leveraged GP (``leveraged_dnn_distilled``).
+
+Writes ``OUT/inits/k{K}-s{seed}-{features}.json`` (one file per seed and feature set,
+one entry per learner). Run, after the diagnosis::
+
+    python examples/network_inits.py --out examples/results/diagnosis --seeds 0 1 2 \
+        --features front_back --learners distilled eq10
+
+(~3-7 min per learner, seed and 7-d feature set with K = 5 on 2 cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from levjax import baselines, data, evaluate, experiment, nn
+from levjax.experiment import stages
+from levjax.experiment.keys import net_options, stopping_options
+
+LEARNERS = {
+    "eq10": "leveraged_dnn",
+    "weighted": "weighted_bc",
+    "distilled": "leveraged_dnn_distilled",
+}
+
+
+def run(root: Path, seed: int, features: str, K: int, learners) -> dict:
+    run_dir = root / f"seed-{seed}"
+    res = json.loads((run_dir / "results.json").read_text())
+    cfg = experiment.Config.from_dict(res["config"])
+    demos = data.load(run_dir / "demonstrations" / f"{features}.npz")
+    lev = {"gamma": np.asarray(res["leverage"][features]["gamma"])}
+    x, y, g = stages._training_set(demos, lev, "dnn", cfg)
+    ids = stages._global_ids(demos, cfg, "dnn")
+    tracks = experiment.make_tracks(cfg.track_length)
+    opts = net_options(cfg, features, "leveraged_dnn")
+    stop = stopping_options(cfg, "leveraged_dnn")
+    gp_scores = res["scores"][features]["leveraged_gp"]
+
+    def score(fn, params, members):
+        out = {}
+        for t in experiment.TRACKS:
+            s = evaluate.evaluate(
+                fn,
+                params,
+                tracks[t],
+                num_cars=cfg.car_counts,
+                runs=cfg.runs,
+                key=experiment.evaluation_key(cfg.seed, t),
+                features=features,
+                members=members,
+            )
+            cr, ld = np.asarray(s.collision_ratio), np.asarray(s.lane_deviation)
+            out[t] = (cr.max(axis=-1), ld.mean(axis=-1))
+        return out
+
+    keys = jax.random.split(jax.random.PRNGKey(2000 + seed), K)
+    rows = {}
+    for name in learners:
+        t0 = time.perf_counter()
+        mk = LEARNERS[name]
+        _, net = baselines.make_policy(mk, x, y, g, key=keys, groups=ids, **opts, **stop)
+        seconds = time.perf_counter() - t0
+        each = score(nn.apply_mlp, net, True)
+        ens = score(baselines.ensemble(nn.apply_mlp), net, False)
+        rows[name] = {
+            "learner": mk,
+            "train_s": seconds,
+            **{
+                t: {
+                    "member_max": np.round(each[t][0], 4).tolist(),
+                    "worst": float(each[t][0].max()),
+                    "median": float(np.median(each[t][0])),
+                    "ensemble": float(ens[t][0]),
+                    "lane": float(np.mean(each[t][1])),
+                    "gp_max": float(max(gp_scores[t]["collision_ratio"])),
+                    "gp_lane": float(np.mean(gp_scores[t]["lane_deviation"])),
+                }
+                for t in experiment.TRACKS
+            },
+        }
+        print(seed, features, name, f"train {seconds:.0f}s", json.dumps(rows[name]), flush=True)
+    return rows
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True, type=Path, help="the diagnosis folder")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--features", nargs="+", default=["front", "front_back"])
+    ap.add_argument("--learners", nargs="+", default=list(LEARNERS), choices=list(LEARNERS))
+    ap.add_argument("--inits", type=int, default=5)
+    args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    (args.out / "inits").mkdir(exist_ok=True)
+    for seed in args.seeds:
+        for features in args.features:
+            path = args.out / "inits" / f"k{args.inits}-s{seed}-{features}.json"
+            rows = json.loads(path.read_text()) if path.exists() else {}
+            rows |= run(args.out, seed, features, args.inits, args.learners)
+            path.write_text(json.dumps(rows, indent=1))
+            print("wrote", path, flush=True)
+
+
+if __name__ == "__main__":
+    main()
