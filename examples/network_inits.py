@@ -47,8 +47,8 @@ def run(root: Path, seed: int, features: str, K: int, learners) -> dict:
     cfg = experiment.Config.from_dict(res["config"])
     demos = data.load(run_dir / "demonstrations" / f"{features}.npz")
     lev = {"gamma": np.asarray(res["leverage"][features]["gamma"])}
-    x, y, g = stages._training_set(demos, lev, "dnn", cfg)
-    ids = stages._global_ids(demos, cfg, "dnn")
+    x, y, g = stages.training_set(demos, lev, "dnn", cfg)
+    ids = stages.global_ids(demos, cfg, "dnn")
     tracks = experiment.make_tracks(cfg.track_length)
     opts = net_options(cfg, features, "leveraged_dnn")
     stop = stopping_options(cfg, "leveraged_dnn")

@@ -36,12 +36,14 @@ if TYPE_CHECKING:
     from levjax.sim import Track
 
 __all__ = [
+    "global_ids",
     "ileed_expertise",
     "collect_stage",
     "collection_plan",
     "evaluate_stage",
     "leverage_stage",
     "make_tracks",
+    "training_set",
     "policy_card",
     "train_policy",
 ]
@@ -192,7 +194,7 @@ def policy_card(
 ) -> PolicyCard:
     """The :class:`levjax.policies.PolicyCard` of pipeline policy ``name``."""
     mk, which = POLICIES[name]
-    x, y, g = _training_set(demos, lev, which, cfg)
+    x, y, g = training_set(demos, lev, which, cfg)
     extra = {
         "pipeline_policy": name,
         "eval_key": eval_key,
@@ -205,7 +207,10 @@ def policy_card(
     return policies.make_card(mk, features, policy, x=x, y=y, gamma=gamma, extra=extra)
 
 
-def _training_set(demos, lev, which: str, cfg: Config):
+def training_set(demos, lev, which: str, cfg: Config):
+    """The flat ``(x, y, gamma)`` of training set ``which`` (``"gp"``: the first
+    ``gp_partitions`` partitions, ``"dnn"``: ``dnn_partitions``), every point carrying its
+    demonstrator's leverage from ``lev["gamma"]`` ``(P, D)``."""
     P = cfg.gp_partitions if which == "gp" else cfg.dnn_partitions
     x = np.asarray(demos.x[:P], np.float64)
     y = np.asarray(demos.y[:P], np.float64)
@@ -240,7 +245,7 @@ def train_policy(
     """Train (or load) policy ``name``; returns ``(policy_fn, params, seconds)`` (the
     network learners' params stacked over :func:`num_inits` initialisations when > 1)."""
     mk, which = POLICIES[name]
-    x, y, g = _training_set(demos, lev, which, cfg)
+    x, y, g = training_set(demos, lev, which, cfg)
     gamma = g if baselines.get_learner(mk).leverages else None
     t0 = time.perf_counter()
     if is_network(name):
@@ -254,7 +259,7 @@ def train_policy(
         K = num_inits(cfg, name)
         seed = member_keys(seed, K)
         if mk == "ileed":
-            res = expertise.train_ileed(seed, x, y, _global_ids(demos, cfg), **opts)
+            res = expertise.train_ileed(seed, x, y, global_ids(demos, cfg), **opts)
             # the members' mean expertise (one vector per demonstrator)
             e = np.asarray(res.expertise).reshape(K, -1).mean(axis=0)
             cache.save_json("expertise", key, e.tolist())
@@ -264,7 +269,7 @@ def train_policy(
             fn, policy = baselines.make_policy(mk, x, y, key=seed, expert=modes == sim.SAFE, **opts)
         else:
             if stop["holdout"]:
-                opts = {**opts, **stop, "groups": _global_ids(demos, cfg, which)}
+                opts = {**opts, **stop, "groups": global_ids(demos, cfg, which)}
             fn, policy = baselines.make_policy(mk, x, y, gamma, key=seed, progress=log, **opts)
         nn.save(cache.path("policy", key, ".msgpack"), policy)
         return fn, policy, time.perf_counter() - t0
@@ -279,7 +284,7 @@ def train_policy(
     return fn, policy, time.perf_counter() - t0
 
 
-def _global_ids(demos, cfg: Config, which: str = "dnn"):
+def global_ids(demos, cfg: Config, which: str = "dnn"):
     """Demonstrator ids unique across the partitions of training set ``which`` (``"dnn"``
     or ``"gp"``; partition-local ids offset by ``p * D``): ILEED gives every demonstrator
     its own embedding, and early stopping holds whole demonstrators out."""
