@@ -95,6 +95,8 @@ def test_distill_follows_its_teacher_in_chunks_and_refuses_bad_options(gap):
     ):
         with pytest.raises(ValueError, match=match):
             nn.distill(k, fn, gp_policy, x, epochs=1, **bad)
+    with pytest.raises(ValueError, match=r"must answer \(B, p\)"):
+        nn.distill(k, lambda p, s: s[:, 0], None, x, 0.1, epochs=1)  # (B,), not (B, p)
     with pytest.raises(ValueError, match="not all finite"):
         nn.distill(k, lambda p, s: jnp.full((s.shape[0], 2), jnp.nan), None, x, 0.1, epochs=1)
     with pytest.raises(ValueError, match="teacher_points"):

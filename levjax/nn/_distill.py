@@ -37,12 +37,14 @@ def teacher_targets(policy_fn: Callable[..., Any], params: Any, xs: ArrayLike) -
     (a GP teacher's cross-kernel never holds more than ``CHUNK x n_train``); a
     ``ValueError`` unless every answer is finite and of shape ``(n, p)``."""
     xs = _checks.as_array("xs", xs, (2,))
-    out = _answers(policy_fn, params, xs)
-    if out.ndim != 2 or out.shape[0] != xs.shape[0]:
+    chunk = jax.ShapeDtypeStruct((CHUNK, xs.shape[1]), xs.dtype)
+    one = jax.eval_shape(policy_fn, params, chunk)  # what one chunk's answer will be
+    if len(one.shape) != 2 or one.shape[0] != CHUNK:
         raise ValueError(
-            f"the teacher must answer (n, p) for (n, d) states, got {tuple(out.shape)} for "
-            f"{tuple(xs.shape)}"
+            f"the teacher must answer (B, p) for (B, d) states, got {tuple(one.shape)} for "
+            f"{(CHUNK, xs.shape[1])}"
         )
+    out = _answers(policy_fn, params, xs)
     if not bool(jnp.all(jnp.isfinite(out))):
         raise ValueError("the teacher's actions are not all finite (NaN or inf)")
     return out
