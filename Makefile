@@ -12,8 +12,9 @@ LOCK   := locks/levjax.txt
 # uv (itself locked, in locks/uv.txt) resolves and installs; it lives in its own venv
 TOOLS  := .venv-tools
 UV     := $(TOOLS)/bin/uv
-# the suite in two processes, whole files per process (module fixtures compile once)
-PYTEST_PROCS ?= -n 2 --dist loadfile
+# the suite in two processes, whole files per process (module fixtures compile once), the
+# longest files first (tests/conftest.py, LONGEST_FIRST) instead of xdist's order by test count
+PYTEST_PROCS ?= -n 2 --dist loadfile --no-loadscope-reorder
 PYTEST := OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q $(PYTEST_PROCS) --durations=15
 
 .PHONY: demo examples reproduce tables test test-all test-large test-newest test-oldest \
@@ -26,10 +27,13 @@ $(UV): locks/uv.txt
 	touch $(UV)
 
 # the venv from the lock: exactly its packages (uv pip sync removes anything else), then
-# levjax itself, editable, built with the lock's hatchling
-$(STAMP): $(LOCK) pyproject.toml $(UV)
+# levjax itself, editable, built with the lock's hatchling. Compiled to bytecode once, at
+# install, as pip does (uv does not by default): where PYTHONDONTWRITEBYTECODE is set, every
+# interpreter would otherwise compile jax, flax and numpy from source again (measured: an
+# import of levjax 3.5 -> 2.0 s; the suite starts 2 workers and ~12 interpreters)
+$(STAMP): $(LOCK) pyproject.toml Makefile $(UV)
 	test -x $(PY) || $(UV) venv --quiet --python $(PYTHON) $(VENV)
-	$(UV) pip sync --quiet --python $(PY) --require-hashes $(LOCK)
+	$(UV) pip sync --quiet --python $(PY) --require-hashes --compile-bytecode $(LOCK)
 	$(UV) pip install --quiet --python $(PY) --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
@@ -72,7 +76,7 @@ check:
 test-newest: $(UV)
 	rm -rf .venv-newest
 	$(UV) venv --quiet --python $(PYTHON) .venv-newest
-	$(UV) pip install --quiet --python .venv-newest/bin/python --upgrade \
+	$(UV) pip install --quiet --python .venv-newest/bin/python --upgrade --compile-bytecode \
 	  -e '.[$(EXTRAS)]'
 	$(MAKE) --no-print-directory check VENV=.venv-newest
 
@@ -83,7 +87,7 @@ test-oldest: $(UV)
 	rm -rf .venv-oldest
 	$(UV) venv --quiet --python $(PYTHON) .venv-oldest
 	$(PYTHON) locks/floors.py > .venv-oldest/floors.txt
-	$(UV) pip install --quiet --python .venv-oldest/bin/python -c .venv-oldest/floors.txt \
+	$(UV) pip install --quiet --python .venv-oldest/bin/python -c .venv-oldest/floors.txt --compile-bytecode \
 	  -e '.[$(EXTRAS)]'
 	OPENBLAS_NUM_THREADS=1 .venv-oldest/bin/python -m pytest -q $(PYTEST_PROCS)
 

@@ -74,6 +74,30 @@ def rerun_in_float32(path) -> None:
     assert " passed" in last and "failed" not in last, run.stdout[-500:]
 
 
+# The files that take longest (measured: `pytest --durations=0`, summed per file), started
+# first: `make test` hands whole files to two workers, and a long file started last keeps
+# one worker busy while the other has nothing left (longest-processing-time-first; the
+# Makefile turns off pytest-xdist's own order, by number of tests). A file not named here
+# runs after these, in the usual order; a stale list costs only balance, never a result.
+LONGEST_FIRST = (
+    "test_sim.py",
+    "test_experiment.py",
+    "test_doctests.py",
+    "test_leverage.py",
+    "test_float32.py",
+    "test_data.py",
+    "test_approx.py",
+    "test_linalg.py",
+    "test_expertise.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Order the suite's files by :data:`LONGEST_FIRST` (stable inside each file)."""
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
 @pytest.fixture(scope="session")
 def float32_pass():
     """:func:`rerun_in_float32`, for the modules whose tests run in float32."""
