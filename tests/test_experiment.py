@@ -729,11 +729,22 @@ def test_learning_curve_cells_are_the_pipelines_at_equal_size(first_run, tmp_pat
             assert rows[200]["scores"][p][t]["max_collision"] == max(cr), (p, t)
     sizes, per = experiment.tables.curve_values(cu, "front", "leveraged_gp", "lane_deviation")
     assert sizes == [100, 200] and len(per[0]) == 1 and per[1] == []
-    assert "| 4-d | Leveraged GP | " in (tmp_path / "curve.md").read_text()
+    md = (tmp_path / "curve.md").read_text()
+    assert "| 4-d | Leveraged GP | " in md and "Microseconds per action" in md
+    for row in rows.values():  # what each policy costs to use, measured with the cell
+        for c in row["costs"].values():
+            assert c["predict_one_s"] > 0 and c["predict_batch_s"] > 0 and c["bytes"] > 0
+    for p in ("leveraged_gp_rf", "leveraged_dnn", "leveraged_dnn_distilled", "bc"):
+        # D features or a network: the policy's size does not grow with the data
+        assert rows[100]["costs"][p]["bytes"] == rows[200]["costs"][p]["bytes"], p
     with pytest.raises(ValueError, match="multiples of the partition's 100"):
         experiment.run_curve(cfg, tmp_path, sizes=(150,), seeds=(0,))
     assert cli.main(["curve", "--sizes", "1500", "--out", str(tmp_path / "x")]) == 2
     assert "multiples" in capsys.readouterr().err
+    for bad in (["--policies", "nope"], ["--features", "lidar9"]):
+        assert cli.main(["curve", *bad, "--out", str(tmp_path / "x")]) == 2, bad
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and bad[1] in err, err
     assert not (tmp_path / "x").exists()
 
 

@@ -123,15 +123,17 @@ def study(args) -> int:
         for n in getattr(args, "sizes", None) or ():
             check_count("--sizes", n, 1)
         check_output_folder(Path(args.out))
+        only = {"policies": tuple(args.policies)} if args.policies else {}
+        if getattr(args, "features", None):
+            only["feature_sets"] = tuple(args.features)
         if args.command == "sweep":
-            only = {"policies": tuple(args.policies)} if args.policies else {}
             cfg = experiment.sweep_config(args.scale, **only)
             result = experiment.run_sweep(
                 cfg, args.out, studies=args.studies, plots=not args.no_plots, **opts
             )
             text, files = experiment.render_sweep(result), ["sweep.json", "sweep.md"]
         else:
-            cfg = experiment.curve_config(args.scale)
+            cfg = experiment.curve_config(args.scale, **only)
             sizes = args.sizes or experiment.CURVE_SIZES
             result = experiment.run_curve(
                 cfg, args.out, sizes=sizes, plots=not args.no_plots, **opts

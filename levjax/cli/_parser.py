@@ -94,6 +94,16 @@ def _study_options(p, default_out) -> None:
     _output_options(p, default_out)
 
 
+def _policies_option(p, default) -> None:
+    p.add_argument(
+        "--policies",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help=f"train and score only these pipeline policies (default: {default})",
+    )
+
+
 def _pipeline_commands(sub) -> None:
     demo = sub.add_parser(
         "demo",
@@ -141,24 +151,19 @@ def _study_commands(sub) -> None:
         help="which studies (default: both)",
     )
     _study_options(sw, "out/sweep")
-    sw.add_argument(
-        "--policies",
-        nargs="+",
-        default=None,
-        metavar="NAME",
-        help="train and score only these pipeline policies (default: the sweep's eight "
-        "learners, levjax.experiment.SWEEP_POLICIES)",
-    )
+    _policies_option(sw, "the sweep's learners, levjax.experiment.SWEEP_POLICIES")
 
     cu = sub.add_parser(
         "curve",
-        help="learning curve: the leveraged GP (exact, random features), DNN and BC "
-        "against the number of demonstrations",
+        help="learning curve: the leveraged GP (exact, random features), the leveraged "
+        "networks and BC against the number of demonstrations",
         description="Collect partitions of 1,000 demonstrations (the --scale's mix), "
         "optimise their leverages partition by partition and train the exact and the "
-        "random-feature leveraged GP, the leveraged DNN and BC on the first n / 1,000 "
-        "partitions for every size n (the exact GP up to 20,000); writes OUT/curve.json, "
-        "OUT/curve.md and OUT/curve.png. Finished stages are cached in OUT/cache.",
+        "random-feature leveraged GP, the leveraged DNN (eq. 10 and taught by the GP) and "
+        "BC on the first n / 1,000 partitions for every size n (the exact GP up to "
+        "20,000), timing each policy's training and its prediction (one state, 8,192 "
+        "states) and weighing its arrays; writes OUT/curve.json, OUT/curve.md and "
+        "OUT/curve.png. Finished stages are cached in OUT/cache.",
     )
     cu.add_argument("--scale", default="paper", help="'paper' (default) or 'demo'")
     cu.add_argument(
@@ -170,6 +175,14 @@ def _study_commands(sub) -> None:
         "8000 20000 50000)",
     )
     _study_options(cu, "out/curve")
+    _policies_option(cu, "levjax.experiment.CURVE_POLICIES")
+    cu.add_argument(
+        "--features",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="these feature sets only (default: the scale's, front and front_back)",
+    )
 
 
 def _evaluate_command(sub) -> None:

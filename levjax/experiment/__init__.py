@@ -99,6 +99,7 @@ _EXPORTS = {
     "sweep_config": "studies",
     "CURVE_POLICIES": "curves",
     "CURVE_SIZES": "curves",
+    "policy_costs": "curves",
     "EXACT_GP_MAX_POINTS": "curves",
     "curve_config": "curves",
     "curve_figure": "figures",

@@ -5,7 +5,9 @@ demonstrators x 50 steps, the configuration's mix), optimises their leverages pa
 by partition (the paper's divide and conquer), and trains every learner of
 :data:`CURVE_POLICIES` on the first ``n / 1,000`` partitions for every size ``n`` — the
 same demonstrations and leverages for every learner, nested across sizes — then scores it
-as the pipeline does; ``curve.json``, ``curve.md`` and ``curve.png``.
+as the pipeline does, and measures what each trained policy costs to use
+(:func:`policy_costs`: prediction time for one state and for a batch, the bytes of its
+arrays); ``curve.json``, ``curve.md`` and ``curve.png``.
 """
 
 from __future__ import annotations
@@ -17,7 +19,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from levjax._io import progress as progress_bar
-from levjax.experiment.names import check_policies
 from levjax.experiment.tables import render_curve
 
 if TYPE_CHECKING:
@@ -25,13 +26,26 @@ if TYPE_CHECKING:
 
 from levjax.experiment.studies import score_summary, write_study
 
-__all__ = ["CURVE_POLICIES", "CURVE_SIZES", "EXACT_GP_MAX_POINTS", "curve_config", "run_curve"]
+__all__ = [
+    "CURVE_POLICIES",
+    "CURVE_SIZES",
+    "EXACT_GP_MAX_POINTS",
+    "curve_config",
+    "policy_costs",
+    "run_curve",
+]
 
 
 #: the learning curve's training-set sizes (multiples of the 1,000-point partition)
 CURVE_SIZES = (1000, 2000, 4000, 8000, 20000, 50000)
 #: the learning curve's learners
-CURVE_POLICIES = ("leveraged_gp", "leveraged_gp_rf", "leveraged_dnn", "bc")
+CURVE_POLICIES = (
+    "leveraged_gp",
+    "leveraged_gp_rf",
+    "leveraged_dnn",
+    "leveraged_dnn_distilled",
+    "bc",
+)
 #: the largest training set of the exact leveraged GP (its n x n kernel and factor take
 #: 2 x 3.2 GB in float64 at 20,000 points; 50,000 would need 40 GB)
 EXACT_GP_MAX_POINTS = 20000
@@ -51,6 +65,38 @@ def curve_config(scale: str, **overrides: Any) -> Config:
         "per_demonstrator": _CURVE_PER_DEMONSTRATOR,
     }
     return config_for(scale, **(base | overrides))
+
+
+def policy_costs(fn, policy, dim: int, *, batch: int = 8192, repeats: int = 7) -> dict:
+    """What a trained policy costs to use: the seconds of one call of ``jax.jit(fn)`` on
+    one state and on ``batch`` states (the median of ``repeats`` calls after a compiling
+    one, results awaited), and the bytes of its arrays (what a saved policy holds).
+
+    Examples:
+        >>> import jax.numpy as jnp
+        >>> from levjax.experiment import policy_costs
+        >>> c = policy_costs(lambda w, x: x @ w, jnp.ones((3, 2)), 3, batch=16, repeats=3)
+        >>> sorted(c), c["bytes"] == 3 * 2 * jnp.ones(()).dtype.itemsize
+        (['bytes', 'predict_batch_s', 'predict_one_s'], True)
+    """
+    import jax
+    import numpy as np
+
+    run = jax.jit(fn)
+    dtype = jax.numpy.result_type(float)
+    out = {}
+    for name, n in (("predict_one_s", 1), ("predict_batch_s", int(batch))):
+        x = jax.random.normal(jax.random.PRNGKey(n), (n, int(dim)), dtype)
+        jax.block_until_ready(run(policy, x))
+        times = []
+        for _ in range(int(repeats)):
+            t0 = time.perf_counter()
+            jax.block_until_ready(run(policy, x))
+            times.append(time.perf_counter() - t0)
+        out[name] = float(np.median(times))
+    leaves = jax.tree_util.tree_leaves(policy)
+    out["bytes"] = int(sum(getattr(v, "nbytes", 0) for v in leaves))
+    return out
 
 
 def run_curve(
@@ -84,10 +130,11 @@ def run_curve(
     from levjax.experiment.cache import Cache, check_output_dir
     from levjax.experiment.keys import eval_key, num_inits
     from levjax.experiment.names import POLICIES
-    from levjax.experiment.pipeline import versions
+    from levjax.experiment.pipeline import check_config, versions
     from levjax.experiment.stages import (
         collect_stage,
         evaluate_stage,
+        first_member,
         leverage_stage,
         make_tracks,
         train_policy,
@@ -101,7 +148,7 @@ def run_curve(
             f"sizes must be positive multiples of the partition's {part} demonstrations "
             f"(per_demonstrator x demonstrators), got {bad or 'none'}"
         )
-    check_policies(cfg.policies)
+    check_config(cfg)
     seeds = [int(s) for s in seeds]
     if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be a non-empty list of distinct integers, got {seeds}")
@@ -143,9 +190,13 @@ def run_curve(
                 t1 = time.perf_counter()
                 hit = evaluate_stage(ck, f, fn, policy, tracks, num_inits(ck, name))
                 hit["train_s"], hit["eval_s"] = train_s, time.perf_counter() - t1
+                one = first_member(policy, num_inits(ck, name))  # one network of K
+                hit["costs"] = policy_costs(fn, one, demos.x.shape[-1])
                 cache.save_json("eval", ekey, hit)
             row["scores"][name] = score_summary(hit)
             row["seconds"][name] = {"train": hit["train_s"], "eval": hit["eval_s"]}
+            if "costs" in hit:  # absent from cells cached before costs were measured
+                row.setdefault("costs", {})[name] = hit["costs"]
         result["runs"].append(row)
     result["seconds"] = time.perf_counter() - t_start
     return write_study(out, "curve", result, render_curve, "curve_figure" if plots else None)

@@ -40,7 +40,7 @@ from levjax.experiment.stages import (
     train_policy,
 )
 
-__all__ = ["run", "run_seeds", "versions"]
+__all__ = ["check_config", "run", "run_seeds", "versions"]
 
 
 def versions() -> dict:
@@ -89,7 +89,7 @@ def run(
             caller's float64 setting; other thread-local JAX settings (e.g. a
             ``jax.default_device`` block) do not reach them: use 1 for those.
     """
-    _check_config(cfg)
+    check_config(cfg)
     threads = _workers(workers, len(cfg.feature_sets))
     out = check_output_dir(out)
     cache = Cache(out / "cache", enabled=not fresh)
@@ -253,8 +253,9 @@ _COUNT_FIELDS = (
 )
 
 
-def _check_config(cfg: Config) -> None:
-    """What :func:`run` needs of the process and of ``cfg`` before any work."""
+def check_config(cfg: Config) -> None:
+    """What :func:`run` (and the studies built on it) need of the process and of ``cfg``
+    before any work: a ``ValueError`` naming the field, before anything is written."""
     if jax.numpy.result_type(float) != np.float64:
         raise ValueError(
             "the pipeline computes in float64: enable it with "

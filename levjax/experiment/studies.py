@@ -31,7 +31,7 @@ import numpy as np
 from levjax import sim
 from levjax._io import atomic_write, write_json
 from levjax._io import progress as progress_bar
-from levjax.experiment.names import TRACKS, check_policies
+from levjax.experiment.names import TRACKS
 from levjax.experiment.report import auc
 from levjax.experiment.tables import breakdown_points, render_sweep
 
@@ -190,9 +190,10 @@ def run_sweep(
     seeds = [int(s) for s in seeds]
     if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be a non-empty list of distinct integers, got {seeds}")
-    check_policies(cfg.policies)
     from levjax.experiment.cache import check_output_dir
-    from levjax.experiment.pipeline import run, versions
+    from levjax.experiment.pipeline import check_config, run, versions
+
+    check_config(cfg)
 
     out = check_output_dir(out)
     cells = [

@@ -221,18 +221,27 @@ def render_curve(result: dict) -> str:
         lines += [f"## {title} against the training-set size", "", curve_table(result, metric), ""]
     header = "| features | learner | " + " | ".join(f"{n:,}" for n in sizes) + " |"
     rule = "|---|---|" + "---|" * len(sizes)
-    lines += ["## Seconds to train (median over seeds and feature sets)", "", header, rule]
-    for p in cfg["policies"]:
-        row = []
-        for n in sizes:
-            t = [
-                r["seconds"][p]["train"]
-                for r in result["runs"]
-                if r["size"] == n and p in r["seconds"]
-            ]
-            row.append(f"{np.median(t):.1f}" if t else "—")
-        lines.append(f"| all | {LABELS.get(p, p)} | " + " | ".join(row) + " |")
-    lines.append("")
+    costs = (
+        ("Seconds to train", "seconds", "train", 1.0, ".1f"),
+        ("Microseconds per action, one state", "costs", "predict_one_s", 1e6, ".0f"),
+        ("Milliseconds per batch of 8,192 states", "costs", "predict_batch_s", 1e3, ".1f"),
+        ("Policy size (MB of arrays)", "costs", "bytes", 1e-6, ".2f"),
+    )
+    for title, record, field, unit, fmt in costs:
+        if not any(record in r for r in result["runs"]):
+            continue  # a curve cached before its costs were measured
+        lines += [f"## {title} (median over seeds and feature sets)", "", header, rule]
+        for p in cfg["policies"]:
+            row = []
+            for n in sizes:
+                t = [
+                    r[record][p][field]
+                    for r in result["runs"]
+                    if r["size"] == n and p in r.get(record, {})
+                ]
+                row.append(f"{np.median(t) * unit:{fmt}}" if t else "—")
+            lines.append(f"| all | {LABELS.get(p, p)} | " + " | ".join(row) + " |")
+        lines.append("")
     return "\n".join(lines)
 
 
