@@ -14,6 +14,7 @@ nav:
   - Where the network fails: diagnosis.md
   - Beyond the simulator: beyond.md
   - Performance: performance.md
+  - Changelog (performance): changelog.md
   - Scaling past partitions: scaling.md
   - API reference:
       - levjax.kernels: api/kernels.md

@@ -72,7 +72,7 @@ def blas_threads(limit: int | None = 1) -> Iterator[None]:
     on top, and its threads keep spinning between calls: on a 2-core machine they took the
     cores from XLA's matrix products and made a 100 x 100 triangular solve take 2.5 ms
     instead of tens of microseconds. With one BLAS thread a leverage ascent ran 25-30 %
-    faster (``docs/performance.md``). The ``levjax`` command line, the test command and
+    faster (``docs/changelog.md``). The ``levjax`` command line, the test command and
     the benchmarks run under this limit; library functions never change it.
 
     Uses :mod:`threadpoolctl` (the limit applies to every BLAS library it finds and is

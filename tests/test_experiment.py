@@ -762,10 +762,10 @@ def test_readme_tables_are_generated_from_the_committed_results():
         _, changed = tables.update((root / name).read_text())
         assert changed == [], f"stale tables {changed} in {name}: run make tables"
     text = (root / "README.md").read_text()
-    assert "<!-- table: demo -->" in text
+    assert "<!-- table: paper-policies -->" in text
     # the blocks are really regenerated: a changed number is found
-    spoilt = text.replace("<!-- table: demo -->\n", "<!-- table: demo -->\nstale\n", 1)
-    assert tables.update(spoilt)[1] == ["demo"]
+    mark = "<!-- table: paper-policies -->\n"
+    assert tables.update(text.replace(mark, mark + "stale\n", 1))[1] == ["paper-policies"]
 
 
 def test_feature_sets_in_threads_give_the_serial_results(tmp_path, monkeypatch):

@@ -45,6 +45,15 @@ def _paper() -> str:
     return tables.headline_tables(_runs({s: f"paper/seed-{s}/results.json" for s in (0, 1, 2)}))
 
 
+def _paper_policies() -> str:
+    """The paper-scale scores alone (the README's one table): the block of
+    :func:`_paper` from its collision table to the blank line after it."""
+    text = _paper()
+    start = text.index("Max collision ratio")
+    end = text.find("\n\n", text.index("\n|", start))
+    return text[start : end if end >= 0 else len(text)]
+
+
 def _sweep(folder: str = "sweep-demo") -> str:
     return tables.breakdown_table(_load(f"{folder}/sweep.json"))
 
@@ -187,6 +196,7 @@ def _inits() -> str:
 TABLES = {
     "demo": _demo,
     "paper": _paper,
+    "paper-policies": _paper_policies,
     "sweep-demo": _sweep,
     "sweep-paper": lambda: _sweep("sweep-paper"),
     "curve": _curve,

@@ -11,7 +11,7 @@ rollouts (the pipeline's) are unchanged to the bit.
 Where the rollout step turns the policy's heading vector into an angle it keeps XLA's
 ``arctan2``: with a polynomial there, XLA fuses the whole cheap chain of the step into each
 of its consumers and recomputes it in every one, and the step ran at half the speed
-(measured; docs/performance.md, "Simulator").
+(measured; docs/changelog.md, "Simulator").
 tests/test_sim.py checks the functions and the rollouts built on them.
 """
 
