@@ -4,7 +4,7 @@ XLA fuses elementwise producers into their consumers, and where a consumer broad
 or gathers, the producer is re-evaluated inside it: the ``2n`` cosines of a leveraged
 Gram matrix end up evaluated ``n²`` times in the ``n x n`` loop, and a rollout step's
 dynamics are recomputed inside each of its consumers. ``lax.optimization_barrier`` is
-removed before fusion on CPU (measured, jax 0.9), a sort is never fused, so
+removed before fusion on CPU, a sort is never fused, so
 :func:`materialize` sorts its arrays by a constant key: the permutation is the identity,
 the values are untouched (bit for bit, gradients included), and they are computed once.
 """

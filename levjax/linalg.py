@@ -11,8 +11,8 @@ systems are blocked the same way.
 
 Explicit inverses (:func:`inv_lower`, :func:`cho_inverse`) are recursive 2 x 2 block
 inverses: the base blocks (``INV_BASE`` rows) are small LAPACK solves, everything else is
-XLA matrix products on every core — on 2 cores at n = 1,000-2,000 about 2-2.5x faster
-than one LAPACK ``trsm`` against the identity followed by the product ``L⁻ᵀ L⁻¹``.
+XLA matrix products on every core, faster than one LAPACK ``trsm`` against the identity
+followed by the product ``L⁻ᵀ L⁻¹`` (``docs/performance.md``).
 
 All functions are pure and jit-able; the block loop is unrolled at trace time over
 ``ceil(n / block_size)`` blocks (a handful), never over rows.
@@ -55,10 +55,8 @@ DIRECT_MAX = 8192
 #: Default block size of the blocked algorithms.
 BLOCK_SIZE = 2048
 #: Rows of the base blocks of :func:`inv_lower` and :func:`cho_inverse` (one LAPACK
-#: triangular solve each). Smaller blocks run a little faster and compile slower: the
-#: inverse at n = 1,000 / 2,000 on 2 cores took 23 / 165 ms with 128 rows, 31 / 183 ms
-#: with 512 (a LAPACK solve against the identity and the product: 64 / 450 ms), and
-#: compiled 0.4 / 0.7 s longer with 128 rows, about as fast as the LAPACK route with 512.
+#: triangular solve each). Smaller blocks run a little faster and compile slower; 512
+#: keeps the compile time near the plain LAPACK route's and the speed well above it.
 INV_BASE = 512
 
 

@@ -44,8 +44,8 @@ def apply_knn(
     accepted and ignored)."""
     x, single = rows(features, policy.z.shape[-1])
     z = policy.scaler(x).astype(policy.z.dtype)
-    # selection in float32: XLA's CPU top_k is ~80x slower on float64 keys (measured:
-    # 68 s against 0.8 s for 180 rollouts x 501 steps over 4,000 points)
+    # selection on float32 keys: XLA's CPU top_k is far slower on float64 ones (a
+    # closed-loop evaluation selects at every step)
     _, idx = jax.lax.top_k(-sq_dist(z, policy.z).astype(jnp.float32), policy.k)
     out = jnp.mean(policy.y[idx], axis=-2)
     return out[0] if single else out

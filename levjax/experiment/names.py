@@ -58,8 +58,8 @@ TRACKS = ("straight", "curved")
 #: The paper's training recipe (§IV: Adam at 0.01, full batch, 1,000 epochs). The
 #: pipeline's networks use a faster default (:class:`~levjax.experiment.Config`: 60
 #: epochs of minibatches of 512 at 3e-3 with a cosine decay, early stopping on 20 % of
-#: the demonstrators held out; measured to reach this recipe's held-out loss in 9-12 s
-#: instead of 321 s at 20,000 x 7-d, benchmarks/training.py); the policies named in
+#: the demonstrators held out, which reaches this recipe's held-out loss in a fraction of
+#: its time: benchmarks/training.py); the policies named in
 #: :data:`PAPER_RECIPE_POLICIES` are trained with this one, for comparison.
 PAPER_RECIPE = {
     "epochs": 1000,

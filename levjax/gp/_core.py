@@ -37,7 +37,7 @@ def noisy_gram(
     c, s = materialize(jnp.cos(half), jnp.sin(half))
     # u(γ)u(γ)ᵀ written out from two contiguous vectors (a matrix product with an inner
     # dimension of 2, or slices of an (n, 2) array, make XLA's CPU loop slow) and the
-    # diagonal added in place: the Gram is one fused pass over n x n (3x faster at n=4,000)
+    # diagonal added in place: the Gram is one fused pass over n x n
     k = se_kernel(x, x, params.amplitude, params.lengthscale) * (
         c[:, None] * c[None, :] + s[:, None] * s[None, :]
     )
@@ -110,9 +110,8 @@ def gram_lml(k, y2, num_points=None):
     (Rasmussen & Williams eq. 5.9) as a custom JVP rule, so forward mode (``jax.jvp``,
     ``jacfwd``) and reverse mode (``jax.grad``, by transposing it) both use it: one
     Cholesky and one inverse from it, where differentiating the factorisation itself
-    costs several triangular solves against ``n x n`` right-hand sides (1.6x slower at
-    ``n = 1,000-2,000``, ``benchmarks/gp_lml.py``). Any ``K(θ)`` upstream is then
-    differentiated by JAX as usual.
+    costs several triangular solves against ``n x n`` right-hand sides. Any ``K(θ)``
+    upstream is then differentiated by JAX as usual.
 
     Examples:
         >>> import jax, jax.numpy as jnp
@@ -134,8 +133,8 @@ def _gram_lml_jvp(primals, tangents):
     dk, dy = tangents[0], tangents[1]  # num_points counts points: no derivative
     chol = linalg.cholesky(k)
     lml, alpha = lml_from_chol(chol, linalg.chol_ok(chol), y2, num_points)
-    # K⁻¹ by two LAPACK triangular solves: measured 10x faster at n = 500 than
-    # linalg.cho_inverse's block recursion in the same program as the factorisation
+    # K⁻¹ by two LAPACK triangular solves: in the same program as the factorisation
+    # they run faster than linalg.cho_inverse's block recursion at these sizes
     kinv = linalg.cho_solve(chol, jnp.eye(chol.shape[0], dtype=chol.dtype))
     w = 0.5 * (alpha @ alpha.T - alpha.shape[1] * kinv)
     return lml, jnp.sum(w * dk) - jnp.sum(alpha * dy)
