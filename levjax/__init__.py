@@ -20,10 +20,9 @@ The library is a set of subpackages, each one concept, imported on first use
 * :mod:`levjax.gym` — Gymnasium environments (the ``gym`` extra; not imported here)
 * :mod:`levjax.experiment` — the paper's §IV pipeline, report and figures (not imported here)
 
-Arrows point one way, down the layers (lowest first; ``tests/test_layout.py`` enforces
-them): kernels, linalg, preprocessing -> gp -> approx -> leverage -> selection ->
-recipes, nn -> expertise -> baselines -> sim -> data, evaluate, policies, gym ->
-experiment -> cli; a package imports only lower layers.
+Imports point one way, along a graph of packages (the learning core imports neither
+the simulator nor a learner; ``docs/design.md`` draws the graph and
+``tests/test_layout.py`` enforces it).
 """
 
 from __future__ import annotations

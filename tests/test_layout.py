@@ -19,9 +19,10 @@ def module_name(path: Path) -> str:
 MODULES = {module_name(p): p for p in sorted(ROOT.rglob("*.py"))}
 
 
-def imports_of(name: str) -> set[str]:
-    """levjax modules that ``name`` imports at its top level or inside functions (not
-    those under ``if TYPE_CHECKING:``, which never run)."""
+def imports_of(name: str, *, typing: bool = False) -> set[str]:
+    """levjax modules that ``name`` imports at its top level or inside functions, relative
+    imports resolved; those under ``if TYPE_CHECKING:`` (which never run) only with
+    ``typing``."""
     tree = ast.parse(MODULES[name].read_text())
     typing_only = {
         id(n)
@@ -29,15 +30,20 @@ def imports_of(name: str) -> set[str]:
         if isinstance(node, ast.If) and getattr(node.test, "id", None) == "TYPE_CHECKING"
         for n in ast.walk(node)
     }
+    package = name if MODULES[name].name == "__init__.py" else name.rpartition(".")[0]
     out = set()
     for node in ast.walk(tree):
-        if id(node) in typing_only:
+        if id(node) in typing_only and not typing:
             continue
         if isinstance(node, ast.Import):
             out |= {a.name for a in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            out.add(node.module)
-            out |= {f"{node.module}.{a.name}" for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:  # from . import x / from ..m import x
+                up = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                base = ".".join(up + ([base] if base else []))
+            out.add(base)
+            out |= {f"{base}.{a.name}" for a in node.names}
     return {m for m in out if m in MODULES and m != name}
 
 
@@ -62,33 +68,53 @@ def find_cycle(graph: dict) -> list | None:
     return None
 
 
-#: The layer order (levjax/__init__.py, docs/design.md): a package imports only packages
-#: of lower layers and its own modules, never one of its own layer or above.
-LAYERS = (
-    ("_checks",),
-    ("_fusion", "_groups", "_io", "_sharding", "_train"),
-    ("kernels", "linalg", "preprocessing"),
-    ("_blr", "gp"),
-    ("approx",),
-    ("leverage",),
-    ("selection",),
-    ("recipes", "nn"),
-    ("expertise",),
-    ("baselines",),
-    ("sim",),
-    ("data", "evaluate", "policies", "gym"),
-    ("experiment",),
-    ("cli",),
-)
-LAYER = {pkg: i for i, layer in enumerate(LAYERS) for pkg in layer}
+#: The package graph, stated once: each levjax package and the levjax packages it may
+#: import directly (top-level and function-level imports alike; its own modules always).
+#: It must stay acyclic; docs/design.md renders it (:func:`render_graph`), and
+#: :func:`arrows_against_graph` finds every import it does not allow.
+GRAPH = {
+    "_checks": (),
+    "_fusion": (),
+    "_io": (),
+    "_sharding": (),
+    "_train": (),
+    "_groups": ("_checks",),
+    "kernels": ("_checks",),
+    "linalg": ("_checks",),
+    "preprocessing": ("_checks",),
+    "_blr": ("linalg",),
+    "gp": ("_checks", "_fusion", "_groups", "kernels", "linalg", "preprocessing"),
+    "approx": ("_blr", "_checks", "gp", "kernels", "linalg"),
+    "leverage": ("_blr", "_checks", "_groups", "_sharding", "approx", "gp", "kernels", "linalg"),
+    "selection": ("_checks", "_groups", "gp", "leverage", "linalg"),
+    "recipes": ("_checks", "_groups", "approx", "gp", "leverage", "preprocessing", "selection"),
+    "nn": ("_checks", "_groups", "_io", "_train", "kernels", "preprocessing"),
+    "expertise": ("_checks", "_train", "nn", "preprocessing"),
+    "baselines": (
+        *("_checks", "approx", "expertise", "gp", "kernels", "linalg", "nn", "preprocessing"),
+    ),
+    "sim": ("_checks", "_sharding"),
+    "data": ("_checks", "_io", "sim"),
+    "evaluate": ("_checks", "sim"),
+    "gym": ("_checks", "sim"),
+    "policies": ("_io", "baselines", "nn", "sim"),
+    "experiment": (
+        *("_checks", "_io", "approx", "baselines", "data", "evaluate", "expertise", "gp"),
+        *("nn", "policies", "preprocessing", "recipes", "selection", "sim"),
+    ),
+    "cli": (
+        *("_io", "approx", "baselines", "data", "evaluate", "experiment", "linalg"),
+        *("policies", "recipes", "sim"),
+    ),
+}
 
 
 def package_of(module: str) -> str:
     return module.split(".")[1] if "." in module else module
 
 
-def arrows_against_layers(graph: dict) -> list[tuple[str, str]]:
-    """``(importer, imported)`` module pairs whose packages break :data:`LAYERS`."""
+def arrows_against_graph(graph: dict, allowed: dict = GRAPH) -> list[tuple[str, str]]:
+    """``(importer, imported)`` module pairs whose packages' arrow ``allowed`` lacks."""
     bad = []
     for m, deps in graph.items():
         a = package_of(m)
@@ -96,29 +122,68 @@ def arrows_against_layers(graph: dict) -> list[tuple[str, str]]:
             b = package_of(dep)
             if b in ("levjax", a):
                 continue
-            if b not in LAYER or a not in LAYER or LAYER[b] >= LAYER[a]:
+            if b not in allowed.get(a, ()):
                 bad.append((m, dep))
     return bad
 
 
-def test_every_package_has_a_layer():
+def depths(allowed: dict = GRAPH) -> dict:
+    """Each package's depth in the graph: 0 without arrows, else one more than the
+    deepest package it may import (the layers a reader sees)."""
+    out: dict = {}
+
+    def depth(p):
+        if p not in out:
+            out[p] = 1 + max((depth(q) for q in allowed[p]), default=-1)
+        return out[p]
+
+    for p in allowed:
+        depth(p)
+    return out
+
+
+def render_graph(allowed: dict = GRAPH) -> str:
+    """The markdown table of ``allowed`` that docs/design.md carries: packages by depth,
+    each with the packages it may import."""
+    d = depths(allowed)
+    lines = ["| depth | package | may import |", "|---|---|---|"]
+    for p in sorted(allowed, key=lambda p: (d[p], p)):
+        deps = ", ".join(f"`{q}`" for q in sorted(allowed[p])) or "—"
+        lines.append(f"| {d[p]} | `{p}` | {deps} |")
+    return "\n".join(lines) + "\n"
+
+
+def test_every_package_is_in_the_graph_and_the_graph_is_acyclic():
     packages = {package_of(m) for m in MODULES} - {"levjax"}
-    assert packages <= set(LAYER), sorted(packages - set(LAYER))
+    assert packages == set(GRAPH), sorted(packages ^ set(GRAPH))
+    assert all(set(v) <= set(GRAPH) for v in GRAPH.values())
+    assert find_cycle({p: set(v) for p, v in GRAPH.items()}) is None
 
 
-def test_imports_follow_the_layers():
+def test_imports_follow_the_graph():
     graph = {m: imports_of(m) for m in MODULES}
-    assert arrows_against_layers(graph) == []
+    assert arrows_against_graph(graph) == []
 
 
-def test_layer_check_finds_a_planted_upward_import():
+def test_graph_check_finds_planted_imports():
     graph = {m: imports_of(m) for m in MODULES}
     graph["levjax.recipes"] = graph["levjax.recipes"] | {"levjax.baselines"}  # upward
-    graph["levjax.nn"] = graph["levjax.nn"] | {"levjax.recipes"}  # within one layer
-    assert set(arrows_against_layers(graph)) == {
+    graph["levjax.nn"] = graph["levjax.nn"] | {"levjax.recipes"}  # sideways
+    graph["levjax.sim.env"] = graph["levjax.sim.env"] | {"levjax.kernels"}  # not an arrow
+    assert set(arrows_against_graph(graph)) == {
         ("levjax.nn", "levjax.recipes"),
         ("levjax.recipes", "levjax.baselines"),
+        ("levjax.sim.env", "levjax.kernels"),
     }
+    assert find_cycle({p: set(v) for p, v in (GRAPH | {"_checks": ("cli",)}).items()})
+
+
+def test_design_doc_draws_the_graph():
+    text = (ROOT.parent / "docs" / "design.md").read_text()
+    start, end = "<!-- package graph -->\n", "<!-- end package graph -->"
+    assert start in text and end in text
+    drawn = text[text.index(start) + len(start) : text.index(end)]
+    assert drawn == render_graph(), "docs/design.md's package graph is stale:\n" + render_graph()
 
 
 def test_recipes_load_no_learner():
@@ -135,7 +200,8 @@ def test_cycle_finder_finds_a_planted_cycle():
 
 
 def test_no_import_cycle():
-    graph = {m: imports_of(m) for m in MODULES}
+    """None of any kind: imports that only type checkers follow count too."""
+    graph = {m: imports_of(m, typing=True) for m in MODULES}
     # importing a submodule also runs its packages' __init__ (except the packages that
     # contain the importer, which are already running): count those edges too
     for m in list(graph):

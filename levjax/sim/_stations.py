@@ -23,7 +23,7 @@ import levjax.sim._trig as _trig
 from levjax.sim.track import NUM_LANES, lane_centre, lane_of
 
 if TYPE_CHECKING:
-    from levjax.sim.env import Scenario, SimParams, State
+    from levjax.sim._types import Scenario, SimParams, State
 
 __all__ = [
     "Near",

@@ -28,13 +28,13 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-import flax.struct
 import jax
 import jax.numpy as jnp
 
 import levjax.sim._trig as _trig
 from levjax import _checks
 from levjax.sim._stations import half_extents
+from levjax.sim._types import DEFAULT_PARAMS, Scenario, SimParams, State, Trajectory
 from levjax.sim.track import (
     LANE_WIDTH,
     NUM_LANES,
@@ -101,22 +101,6 @@ FEATURE_CONVENTIONS = {
 }
 
 
-@flax.struct.dataclass
-class SimParams:
-    """Simulator constants (the paper's where it gives them, TrackDrive's otherwise)."""
-
-    speed: float = 20.0  # m/s (72 km/h)
-    dt: float = 0.1  # s (10 Hz control)
-    heading_gain: float = 4.0  # 1/s
-    max_omega: float = 1.0  # rad/s
-    sensor_range: float = 40.0  # m
-    car_length: float = 4.9  # m
-    car_width: float = 2.5  # m
-
-
-DEFAULT_PARAMS = SimParams()
-
-
 def check_params(params: SimParams, name: str = "sim_params") -> SimParams:
     """Raise a ``ValueError`` naming the field unless ``params`` is a :class:`SimParams`
     whose (concrete) fields are all finite and positive; traced fields pass unchecked."""
@@ -146,59 +130,6 @@ def check_action(action, who: str = "action") -> jax.Array:
         )
     _checks.check_values(who, a)
     return a
-
-
-@flax.struct.dataclass
-class Scenario:
-    """Static cars and the ego's start.
-
-    Attributes:
-        car_s: ``(max_cars,)`` arc length of each car's centre.
-        car_lane: ``(max_cars,)`` int lane of each car.
-        car_valid: ``(max_cars,)`` bool; invalid slots are ignored (so scenarios with
-            different numbers of cars batch together).
-        start_lane: int lane of the ego at ``s = 0``.
-        start_d: lateral offset (m) of the ego's start from that lane's centre (left > 0).
-        start_psi: heading (rad) of the ego's start relative to the lane.
-    """
-
-    car_s: jax.Array
-    car_lane: jax.Array
-    car_valid: jax.Array
-    start_lane: jax.Array
-    start_d: jax.Array
-    start_psi: jax.Array
-
-
-@flax.struct.dataclass
-class State:
-    """Ego state: Frenet pose, and whether the episode has ended (and why)."""
-
-    s: jax.Array
-    d: jax.Array
-    psi: jax.Array
-    done: jax.Array
-    collided: jax.Array
-    off_road: jax.Array
-
-
-@flax.struct.dataclass
-class Trajectory:
-    """A rollout, time-major: every field has leading axis ``T``.
-
-    ``states (T, 3)`` is ``(s, d, ψ)`` before each step; ``features (T, F)`` what the policy
-    saw; ``actions (T, 2)`` its ``(cos θ_dev, sin θ_dev)``; ``collision``/``off_road``
-    ``(T,)`` whether the step ended in one; ``lane_dev (T,)`` the signed deviation from
-    the current lane's centre; ``active (T,)`` whether the episode was still running.
-    """
-
-    states: jax.Array
-    features: jax.Array
-    actions: jax.Array
-    collision: jax.Array
-    off_road: jax.Array
-    lane_dev: jax.Array
-    active: jax.Array
 
 
 def num_steps(track: Track, params: SimParams = DEFAULT_PARAMS) -> int:
