@@ -117,3 +117,40 @@ def test_doctest_modules_collect_without_the_optional_extras(tmp_path):
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-2000:]
     assert "error" not in run.stdout.lower().splitlines()[-1], run.stdout[-2000:]
     assert "needs minari, gymnasium" in run.stdout, run.stdout[-2000:]
+
+
+def test_the_readme_tour_calls_the_api_as_it_is():
+    """README.md's tour (too slow for the suite to run: it collects and rates 4,000
+    demonstrations) calls only names that exist, with arguments their signatures bind,
+    and a learner only with options it takes: a renamed function or option fails here."""
+    import ast
+    import inspect
+    import re
+    from pathlib import Path
+
+    from levjax import baselines
+
+    text = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    code = re.search(r"```python\n(.*?)```", text, re.S).group(1)
+    tree = ast.parse(code)
+    modules = {
+        a.asname or a.name: importlib.import_module(f"levjax.{a.name}")
+        for node in ast.walk(tree)
+        if isinstance(node, ast.ImportFrom) and node.module == "levjax"
+        for a in node.names
+    }
+    checked = 0
+    for node in ast.walk(tree):
+        if not (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)):
+            continue
+        owner = node.func.value
+        if not (isinstance(owner, ast.Name) and owner.id in modules):
+            continue
+        fn = getattr(modules[owner.id], node.func.attr)  # AttributeError: renamed
+        kwargs = {k.arg: None for k in node.keywords if k.arg}
+        inspect.signature(fn).bind(*[None] * len(node.args), **kwargs)  # TypeError: changed
+        if fn is baselines.make_policy and isinstance(node.args[0], ast.Constant):
+            spec = baselines.get_learner(node.args[0].value)
+            assert set(kwargs) - {"key"} <= set(spec.options), kwargs
+        checked += 1
+    assert checked >= 6
