@@ -1,4 +1,4 @@
-r"""Random Fourier features of the SE kernel and the leveraged feature map.
+r"""Random Fourier features of a stationary kernel and the leveraged feature map.
 
 With frequencies :math:`\omega_j \sim N(0, I_d)` (``j = 1 .. D/2``),
 
@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from levjax import _checks
+from levjax.kernels import SquaredExponential, Stationary
 
 if TYPE_CHECKING:
     from jax.typing import ArrayLike, DTypeLike
@@ -83,18 +84,38 @@ class RandomFeatures:
         return self
 
 
-def frequencies(approx: RandomFeatures, d: int, dtype: DTypeLike | None = None) -> jax.Array:
-    """The ``(d, D/2)`` unit-lengthscale frequencies of ``approx`` for ``d``-dim inputs.
+def frequencies(
+    approx: RandomFeatures, d: int, dtype: DTypeLike | None = None, *, kernel: Any = None
+) -> jax.Array:
+    """The ``(d, D/2)`` unit-lengthscale frequencies of ``approx`` for ``d``-dim inputs,
+    drawn from the spectral density of ``kernel`` (a :class:`levjax.kernels.Stationary`
+    value; default the squared exponential's, :math:`N(0, I)`): each Gaussian frequency
+    times the kernel's :meth:`~levjax.kernels.Stationary.spectral_scale`.
 
     Examples:
         >>> import jax
+        >>> from levjax import kernels
         >>> from levjax.approx import RandomFeatures, frequencies
-        >>> frequencies(RandomFeatures(jax.random.key(0), num_features=10), 3).shape
-        (3, 5)
+        >>> rf = RandomFeatures(jax.random.key(0), num_features=10)
+        >>> frequencies(rf, 3).shape, frequencies(rf, 3, kernel=kernels.Matern32()).shape
+        ((3, 5), (3, 5))
     """
     approx.checked()
     d = _checks.check_count("d", d)
     dtype = dtype or jnp.result_type(float)
+    omega = _gaussian_frequencies(approx, d, dtype)
+    if kernel is None or isinstance(kernel, SquaredExponential):
+        return omega
+    if not isinstance(kernel, Stationary):
+        raise ValueError(
+            "kernel must be a stationary levjax.kernels kernel (random features sample "
+            f"its spectral density), got {type(kernel).__name__}"
+        )
+    key = jax.random.fold_in(approx.key, 1)  # independent of the Gaussian draws
+    return omega * kernel.spectral_scale(key, (omega.shape[1],), dtype)
+
+
+def _gaussian_frequencies(approx, d, dtype):
     half = int(approx.num_features) // 2
     if not approx.orthogonal:
         return jax.random.normal(approx.key, (d, half), dtype)
@@ -109,8 +130,10 @@ def frequencies(approx: RandomFeatures, d: int, dtype: DTypeLike | None = None) 
 
 
 def feature_map(params: Any, omega: ArrayLike, x: ArrayLike) -> jax.Array:
-    r"""``(n, D)`` features :math:`\phi(x)` of the SE kernel with ``params``' amplitude and
-    lengthscale (scalar or per dimension); ``omega`` from :func:`frequencies`.
+    r"""``(n, D)`` features :math:`\phi(x)` of a stationary kernel with ``params``'
+    amplitude and lengthscale (scalar or per dimension; ``params`` a :class:`GPParams` or
+    a :class:`levjax.kernels.Stationary` value); ``omega`` from :func:`frequencies`, drawn
+    for that kernel.
 
     Examples:
         The feature inner product approximates the SE kernel:

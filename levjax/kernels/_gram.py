@@ -1,17 +1,5 @@
-r"""The squared-exponential kernel and the leveraged kernel of the paper (eq. 3-4).
-
-The leveraged kernel multiplies any PSD kernel by :math:`\cos(\tfrac{\pi}{2}(\gamma_i-\gamma_j))`.
-Identity 1 (docs/design.md) writes that factor as an inner product of two-vectors,
-
-.. math::
-
-    \cos\!\big(\tfrac{\pi}{2}(\gamma_i - \gamma_j)\big) = u(\gamma_i)^\top u(\gamma_j),
-    \qquad u(\gamma) = \big(\cos\tfrac{\pi\gamma}{2}, \sin\tfrac{\pi\gamma}{2}\big),
-
-so the leveraged Gram matrix is :math:`K_{SE} \circ (U_1 U_2^\top)`: PSD for every
-:math:`\gamma` by construction (a Schur product of PSD matrices), and it needs ``n``
-cosines instead of ``n1 * n2``.
-"""
+"""Gram matrices of the squared-exponential and the leveraged kernel as functions of
+arrays (the kernel values of :mod:`levjax.kernels._values` build on them)."""
 
 from __future__ import annotations
 
@@ -26,14 +14,26 @@ if TYPE_CHECKING:
     from jax import Array
     from jax.typing import ArrayLike
 
-__all__ = ["leverage_factor", "leverage_gram", "leveraged_gram", "se_kernel", "sq_dist"]
+__all__ = [
+    "DIRECT_DIMS",
+    "check_kernel_params",
+    "checked_leverages",
+    "far_sq_dist",
+    "gram_inputs",
+    "leverage_factor",
+    "leverage_gram",
+    "leveraged_gram",
+    "scaled",
+    "se_kernel",
+    "sq_dist",
+]
 
 
-def _scaled(x, lengthscale):
+def scaled(x, lengthscale):
     return x / jnp.asarray(lengthscale, x.dtype)
 
 
-def _inputs(x1, x2):
+def gram_inputs(x1, x2):
     """``x1`` ``(n1, d)`` and ``x2`` ``(n2, d)`` as arrays of one floating dtype: shapes
     checked always, values (NaN/inf) when concrete."""
     x1 = _checks.as_array("x1", x1, (2,))
@@ -50,7 +50,7 @@ def _inputs(x1, x2):
     return x1, x2
 
 
-def _kernel_params(amplitude, lengthscale, d):
+def check_kernel_params(amplitude, lengthscale, d):
     if jnp.ndim(amplitude) != 0:
         raise ValueError(f"amplitude must be a scalar, got shape {jnp.shape(amplitude)}")
     ls_shape = jnp.shape(lengthscale)
@@ -75,7 +75,7 @@ def sq_dist(x1: ArrayLike, x2: ArrayLike) -> Array:
     ``x1`` ``(n1, d)`` and ``x2`` ``(n2, d)``: other shapes, or NaN/inf in concrete
     inputs, are refused.
     """
-    x1, x2 = _inputs(x1, x2)
+    x1, x2 = gram_inputs(x1, x2)
     if x1.shape[-1] <= DIRECT_DIMS:
         return jnp.sum(jnp.square(x1[:, None, :] - x2[None, :, :]), axis=-1)
     n1 = jnp.sum(x1 * x1, axis=-1)
@@ -104,15 +104,15 @@ def se_kernel(x1: ArrayLike, x2: ArrayLike, amplitude: ArrayLike, lengthscale: A
         ValueError: inputs of other shapes, a non-positive ``amplitude`` or
             ``lengthscale``, NaN/inf (values are checked when concrete).
     """
-    x1, x2 = _inputs(x1, x2)
-    _kernel_params(amplitude, lengthscale, x1.shape[1])
-    d2 = sq_dist(_scaled(x1, lengthscale), _scaled(x2, lengthscale))
+    x1, x2 = gram_inputs(x1, x2)
+    check_kernel_params(amplitude, lengthscale, x1.shape[1])
+    d2 = sq_dist(scaled(x1, lengthscale), scaled(x2, lengthscale))
     return jnp.asarray(amplitude, x1.dtype) ** 2 * jnp.where(
-        d2 > _far_sq_dist(d2.dtype), 0.0, jnp.exp(-0.5 * d2)
+        d2 > far_sq_dist(d2.dtype), 0.0, jnp.exp(-0.5 * d2)
     )
 
 
-def _far_sq_dist(dtype) -> float:
+def far_sq_dist(dtype) -> float:
     """The scaled squared distance beyond which :func:`se_kernel` is exactly 0:
     ``exp(-d²/2) < sqrt(tiny)`` (1.5e-154 in float64, 1.1e-19 in float32).
 
@@ -143,11 +143,11 @@ def leverage_gram(gamma1: ArrayLike, gamma2: ArrayLike) -> Array:
     r"""The leverage factor matrix :math:`\cos(\tfrac{\pi}{2}(\gamma_i-\gamma_j))` ``(n1, n2)``,
     computed as :math:`U_1 U_2^\top` (identity 1); ``gamma1`` ``(n1,)`` and ``gamma2``
     ``(n2,)`` in ``[-1, 1]``."""
-    gamma1, gamma2 = _leverages(gamma1, gamma2)
+    gamma1, gamma2 = checked_leverages(gamma1, gamma2)
     return leverage_factor(gamma1) @ leverage_factor(gamma2).T
 
 
-def _leverages(gamma1, gamma2, n1=None, n2=None):
+def checked_leverages(gamma1, gamma2, n1=None, n2=None):
     out = []
     for name, g, n in (("gamma1", gamma1, n1), ("gamma2", gamma2, n2)):
         g = _checks.as_array(name, g, (1,))
@@ -197,8 +197,8 @@ def leveraged_gram(
         >>> (np.round(np.asarray(K), 3) + 0.0).tolist()
         [[1.0, -1.0, 0.0], [-1.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
     """
-    x1, x2 = _inputs(x1, x2)
-    gamma1, gamma2 = _leverages(gamma1, gamma2, x1.shape[0], x2.shape[0])
+    x1, x2 = gram_inputs(x1, x2)
+    gamma1, gamma2 = checked_leverages(gamma1, gamma2, x1.shape[0], x2.shape[0])
     return leverage_gram(gamma1, gamma2).astype(x1.dtype) * se_kernel(
         x1, x2, amplitude, lengthscale
     )
