@@ -134,3 +134,59 @@ def test_cli_leverages_and_train_on_a_minari_dataset(pendulum, tmp_path, capsys)
     assert not (tmp_path / "q.npz").exists()
     assert cli.main(["leverages", "x.csv", "--out", str(out), "--demonstrator", "k"]) == 2
     assert "minari: data only" in capsys.readouterr().err
+
+
+class _Misrecorded(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Pendulum recorded wrongly: ``kind`` "shape" declares 2-d observations and returns
+    3-d ones, "nan" returns NaN observations after the first step; infos under "driver"."""
+
+    def __init__(self, env, kind):
+        gym.utils.RecordConstructorArgs.__init__(self, kind=kind)
+        gym.Wrapper.__init__(self, env)
+        self.kind = kind
+        if kind == "shape":
+            self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
+
+    def reset(self, **kw):
+        obs, info = self.env.reset(**kw)
+        return obs, info | {"driver": 0}
+
+    def step(self, action):
+        obs, r, term, trunc, info = self.env.step(action)
+        if self.kind == "nan":
+            obs = np.full_like(obs, np.nan)
+        return obs, r, term, trunc, info | {"driver": 1}
+
+
+def test_cli_refuses_misrecorded_datasets_in_one_line_and_writes_nothing(
+    pendulum, tmp_path, capsys
+):
+    """Observations of another shape than the dataset's space, NaN observations from
+    the environment, a dataset recorded without ids, and ids under another key than the
+    one named: each one line from `levjax leverages` and `levjax train`, exit status 2,
+    nothing written."""
+    made = {}
+    for kind, infos in (("shape", True), ("nan", True), ("plain", False)):
+        env = minari.DataCollector(_Misrecorded(gym.make("Pendulum-v1"), kind), record_infos=infos)
+        for ep in range(2):
+            env.reset(seed=ep)
+            for _ in range(3):
+                env.step(env.action_space.sample())
+        made[kind] = env.create_dataset(
+            f"test/misrecorded-{kind}-v0", algorithm_name="x", ref_min_score=0.0,
+            ref_max_score=1.0, description="d",
+        )  # fmt: skip
+    cases = (
+        ("shape", "driver", "does not fit the dataset's space Box"),
+        ("nan", "driver", "observations hold NaN or inf (first at step 1)"),
+        ("plain", "who", "has no such infos key (recorded: [])"),
+        ("nan", "who", "has no such infos key (recorded: ['driver'])"),
+    )
+    for kind, who, message in cases:
+        src = f"minari:test/misrecorded-{kind}-v0"
+        for cmd, out in (("leverages", "lev.json"), ("train", "p.npz")):
+            args = [cmd, src, "--out", str(tmp_path / out), "--demonstrator", who]
+            assert cli.main(args) == 2, (kind, who, cmd)
+            err = capsys.readouterr().err
+            assert err.count("\n") == 1 and message in err, (kind, cmd, err)
+    assert list(tmp_path.iterdir()) == []

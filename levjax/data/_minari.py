@@ -54,6 +54,19 @@ def _box(space, what: str) -> int:
     return int(np.prod(shape))
 
 
+def _steps(values, rows: int, width: int, what: str, ds) -> np.ndarray:
+    """``values`` as ``(rows, width)`` float64, or a ``ValueError`` naming ``what`` and the
+    dataset's space when they do not fit it (a recorder that wrote other shapes)."""
+    v = np.asarray(values, np.float64)
+    if v.size != rows * width or v.shape[:1] != (rows,):
+        space = ds.observation_space if "observation" in what else ds.action_space
+        raise ValueError(
+            f"{what} have shape {v.shape}, which does not fit the dataset's space {space} "
+            f"({rows} steps of {width} values expected)"
+        )
+    return v.reshape(rows, width)
+
+
 def from_minari(dataset: Any, *, demonstrator: str = "episode") -> Table:
     """The demonstrations of a Minari dataset as the arrays levjax's learners take.
 
@@ -75,7 +88,9 @@ def from_minari(dataset: Any, *, demonstrator: str = "episode") -> Table:
     Labels are integers or strings (bytes, as ``infos`` store text, come back decoded
     as ``str``; an integral number like ``2.0`` is ``2``), the same kind in every
     episode. Raises ``ValueError`` naming the problem for a dataset that is not
-    continuous (``Box``) in both spaces, an unknown ``infos`` key, labels of the wrong
+    continuous (``Box``) in both spaces, observations or actions that do not fit those
+    spaces (an episode recorded with other shapes), an unknown ``infos`` key (a dataset
+    recorded without the ids, or with them under another key), labels of the wrong
     length, labels that are NaN, non-integral numbers (``0.5``) or blank, NaN or inf in
     the data, or fewer than two demonstrators.
 
@@ -105,8 +120,8 @@ def from_minari(dataset: Any, *, demonstrator: str = "episode") -> Table:
         T = len(ep)
         if T == 0:
             continue
-        obs = np.asarray(ep.observations, np.float64).reshape(T + 1, d)[:T]
-        act = np.asarray(ep.actions, np.float64).reshape(T, p)
+        obs = _steps(ep.observations, T + 1, d, f"episode {ep.id}'s observations", ds)[:T]
+        act = _steps(ep.actions, T, p, f"episode {ep.id}'s actions", ds)
         if demonstrator == "episode":
             lab = np.full(T, ep.id)
         elif isinstance(demonstrator, str):
@@ -139,12 +154,16 @@ def from_minari(dataset: Any, *, demonstrator: str = "episode") -> Table:
         xs.append(obs)
         ys.append(act)
         who.append(lab)
+        for what, v in (("observations", obs), ("actions", act)):
+            if not np.all(np.isfinite(v)):
+                step = int(np.argwhere(~np.isfinite(v))[0, 0])
+                raise ValueError(
+                    f"episode {ep.id}'s {what} hold NaN or inf (first at step {step}): "
+                    "non-finite data from the environment or its recorder"
+                )
     if not xs:
         raise ValueError("the dataset holds no steps")
     x, y, labels_per_step = np.concatenate(xs), np.concatenate(ys), np.concatenate(who)
-    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
-        bad = "observations" if not np.all(np.isfinite(x)) else "actions"
-        raise ValueError(f"the dataset's {bad} hold NaN or inf")
     labels, groups = np.unique(labels_per_step, return_inverse=True)
     if labels.size < 2:
         raise ValueError(
