@@ -30,7 +30,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from levjax import baselines, data, evaluate, experiment, nn
+from levjax import baselines, data, evaluate, experiment, nn, policies
 from levjax.experiment import stages
 from levjax.experiment.keys import net_options, stopping_options
 
@@ -41,7 +41,7 @@ LEARNERS = {
 }
 
 
-def run(root: Path, seed: int, features: str, K: int, learners) -> dict:
+def run(root: Path, seed: int, features: str, K: int, learners, radius=None, teacher=None):
     run_dir = root / f"seed-{seed}"
     res = json.loads((run_dir / "results.json").read_text())
     cfg = experiment.Config.from_dict(res["config"])
@@ -76,12 +76,20 @@ def run(root: Path, seed: int, features: str, K: int, learners) -> dict:
     for name in learners:
         t0 = time.perf_counter()
         mk = LEARNERS[name]
-        _, net = baselines.make_policy(mk, x, y, g, key=keys, groups=ids, **opts, **stop)
+        extra, row = {}, name
+        if name == "distilled" and radius is not None:
+            extra["radius"], row = radius, f"{row}-r{radius:g}"
+        if name == "distilled" and teacher == "pipeline":  # the run's own leveraged GP
+            gp_file = run_dir / "policies" / f"{features}-leveraged_gp.npz"
+            extra["teacher"], row = policies.load(gp_file)[1], f"{row}-gp"
+        _, net = baselines.make_policy(mk, x, y, g, key=keys, groups=ids, **opts, **stop, **extra)
         seconds = time.perf_counter() - t0
         each = score(nn.apply_mlp, net, True)
         ens = score(baselines.ensemble(nn.apply_mlp), net, False)
-        rows[name] = {
+        rows[row] = {
             "learner": mk,
+            **{k: v for k, v in extra.items() if k != "teacher"},
+            **({"teacher": "the run's leveraged GP"} if "teacher" in extra else {}),
             "train_s": seconds,
             **{
                 t: {
@@ -96,7 +104,7 @@ def run(root: Path, seed: int, features: str, K: int, learners) -> dict:
                 for t in experiment.TRACKS
             },
         }
-        print(seed, features, name, f"train {seconds:.0f}s", json.dumps(rows[name]), flush=True)
+        print(seed, features, row, f"train {seconds:.0f}s", json.dumps(rows[row]), flush=True)
     return rows
 
 
@@ -107,6 +115,19 @@ def main(argv=None) -> None:
     ap.add_argument("--features", nargs="+", default=["front", "front_back"])
     ap.add_argument("--learners", nargs="+", default=list(LEARNERS), choices=list(LEARNERS))
     ap.add_argument("--inits", type=int, default=5)
+    ap.add_argument(
+        "--radius",
+        type=float,
+        default=None,
+        help="the taught network's cloud radius (its rows are then named distilled-rR)",
+    )
+    ap.add_argument(
+        "--teacher",
+        choices=("fit", "pipeline"),
+        default="fit",
+        help="the taught network's teacher: fitted by the learner (default) or the run's "
+        "own leveraged GP (OUT/seed-S/policies; its rows are then named distilled-gp)",
+    )
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     (args.out / "inits").mkdir(exist_ok=True)
@@ -114,7 +135,9 @@ def main(argv=None) -> None:
         for features in args.features:
             path = args.out / "inits" / f"k{args.inits}-s{seed}-{features}.json"
             rows = json.loads(path.read_text()) if path.exists() else {}
-            rows |= run(args.out, seed, features, args.inits, args.learners)
+            rows |= run(
+                args.out, seed, features, args.inits, args.learners, args.radius, args.teacher
+            )
             path.write_text(json.dumps(rows, indent=1))
             print("wrote", path, flush=True)
 

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from levjax import baselines, nn
+from levjax import baselines, gp, nn
 
 NET = dict(hidden=(16, 16), epochs=300)
 
@@ -101,7 +101,65 @@ def test_distill_follows_its_teacher_in_chunks_and_refuses_bad_options(gap):
         nn.distill(k, lambda p, s: jnp.full((s.shape[0], 2), jnp.nan), None, x, 0.1, epochs=1)
     with pytest.raises(ValueError, match="teacher_points"):
         baselines.make_policy("leveraged_dnn_distilled", x, y, gamma, teacher_points=0)
+    for radius in (0.0, -1.0, float("nan"), True, "1"):
+        with pytest.raises(ValueError, match="radius must be a finite number > 0"):
+            baselines.make_policy("leveraged_dnn_distilled", x, y, gamma, radius=radius)
     with pytest.raises(ValueError, match="gamma is required"):
         baselines.make_policy("leveraged_dnn_distilled", x, y)
     with pytest.raises(ValueError, match="unknown options"):
         baselines.make_policy("leveraged_dnn_distilled", x, y, gamma, validation=(x, y, None))
+
+
+def test_the_cloud_lies_radius_lengthscales_away_in_any_dimension(monkeypatch):
+    """The perturbations' scale is the teacher's raw lengthscale x radius / sqrt(d), so
+    their root-mean-square distance from the state, in lengthscales, is ``radius`` (here
+    in 3-d, ARD lengthscales)."""
+    from levjax.baselines import _distilled
+
+    seen = {}
+
+    def spy(key, fn, teacher, x, scale, **options):
+        seen.update(teacher=teacher, scale=np.asarray(scale), x=np.asarray(x))
+        raise StopIteration  # the scale is all this test needs
+
+    monkeypatch.setattr(_distilled.nn, "distill", spy)
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(40, 3)) * np.array([1.0, 5.0, 0.2])
+    th = 0.3 * np.tanh(x[:, 0])
+    y, gamma = np.stack([np.cos(th), np.sin(th)], 1), np.ones(40)
+    params = gp.GPParams.create(1.0, np.array([0.5, 1.0, 2.0]), 0.1, dtype=jnp.float64)
+    with pytest.raises(StopIteration):  # the default: one lengthscale per feature
+        baselines.distilled_dnn_policy(
+            x, y, gamma, key=jax.random.PRNGKey(0), teacher_params=params
+        )
+    t = seen["teacher"]
+    ell = np.asarray(t.posterior.params.lengthscale) * np.asarray(t.scaler.std)
+    np.testing.assert_array_equal(seen["scale"], ell)
+    for radius in (1.0, 2.5):
+        with pytest.raises(StopIteration):
+            baselines.distilled_dnn_policy(
+                x, y, gamma, key=jax.random.PRNGKey(0), radius=radius, teacher_params=params
+            )
+        t = seen["teacher"]
+        ell = np.asarray(t.posterior.params.lengthscale) * np.asarray(t.scaler.std)
+        np.testing.assert_allclose(seen["scale"], ell * radius / np.sqrt(3), rtol=1e-12)
+        # the mean squared distance in lengthscales, E Σ_k (s_k ε_k / ell_k)², is radius²
+        np.testing.assert_allclose(np.sum((seen["scale"] / ell) ** 2), radius**2, rtol=1e-12)
+
+
+def test_a_given_teacher_teaches_as_the_same_teacher_fitted_inside(gap):
+    """teacher= takes a trained leveraged GP policy: the network equals, bit for bit, the
+    one taught by the same GP fitted inside (all points, the same hyperparameters)."""
+    x, y, gamma, _ = gap
+    params = gp.GPParams.create(0.8, 0.5, 0.05, dtype=jnp.float64)
+    _, teacher = baselines.make_policy("leveraged_gp", x, y, gamma, params=params)
+    opts = dict(key=jax.random.PRNGKey(1), hidden=(8,), epochs=20)
+    a = baselines.distilled_dnn_policy(x, y, gamma, teacher=teacher, **opts)
+    b = baselines.distilled_dnn_policy(x, y, gamma, teacher_params=params, **opts)
+    for u, v in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
+    with pytest.raises(ValueError, match="teacher must be a leveraged GP policy"):
+        baselines.distilled_dnn_policy(x, y, gamma, teacher=a, **opts)
+    _, wide = baselines.make_policy("leveraged_gp", np.hstack([x, x]), y, gamma, params=params)
+    with pytest.raises(ValueError, match="teacher takes 2 features, the data has 1"):
+        baselines.distilled_dnn_policy(x, y, gamma, teacher=wide, **opts)

@@ -608,6 +608,27 @@ def test_every_config_field_changes_exactly_the_stages_that_read_it():
         assert changed == want, (field, sorted(changed ^ want))
 
 
+def test_a_changed_learner_default_changes_exactly_that_learners_keys(monkeypatch):
+    """The keys hash the learner's own defaults too: a new default (here the taught
+    network's cloud radius) recomputes that policy and its scores, and nothing else."""
+    from levjax.experiment import keys
+
+    base = experiment.config_for("paper")
+    before = keys.stage_keys(base)
+    real = keys.baselines.get_learner
+
+    def changed(name):
+        spec = real(name)
+        if name != "leveraged_dnn_distilled":
+            return spec
+        return spec._replace(options=spec.options | {"radius": 2.0})
+
+    monkeypatch.setattr(keys.baselines, "get_learner", changed)
+    after = keys.stage_keys(base)
+    diff = {k for k in before if before[k] != after[k]}
+    assert diff and diff == {k for k in before if k[2:3] == ("leveraged_dnn_distilled",)}
+
+
 SWEEP_STUDY = experiment.Study("aggressive", (1, 2), (("inexperienced", 1),), total=5)
 
 

@@ -9,7 +9,7 @@ import jax
 import numpy as np
 
 from levjax import _checks, gp, nn
-from levjax.baselines._gp import apply_gp, leveraged_gp_policy
+from levjax.baselines._gp import GPPolicy, apply_gp, leveraged_gp_policy
 from levjax.preprocessing import subsample
 
 if TYPE_CHECKING:
@@ -27,7 +27,9 @@ def distilled_dnn_policy(
     teacher_points: int = 4000,
     teacher_params: gp.GPParams | None = None,
     teacher_steps: int | None = None,
+    teacher: Any = None,
     copies: int = 1,
+    radius: float | None = None,
     groups: ArrayLike | None = None,
     **train_options: Any,
 ) -> nn.MLPPolicy:
@@ -38,8 +40,11 @@ def distilled_dnn_policy(
        evenly spread over them (and over the demonstrators, with ``groups``), with
        ``teacher_params`` or hyperparameters fitted on them.
     2. **The pupil**: an MLP trained (:func:`levjax.nn.distill`) on the teacher's actions
-       at every demonstrated state and at ``copies`` perturbations of each, drawn with
-       the teacher's own (per-feature) lengthscale.
+       at every demonstrated state and at ``copies`` Gaussian perturbations of each: by
+       default every feature perturbed by one of the teacher's own per-feature
+       lengthscales (so a perturbation lies about ``sqrt(d)`` lengthscales away), with
+       ``radius`` scaled to lie about ``radius`` lengthscales away in any dimension
+       ``d``.
 
     Why: a network fitted to the demonstrations themselves (eq. 10, or behaviour cloning
     weighted by the leverages) is pinned only at the demonstrated states; between and
@@ -58,7 +63,14 @@ def distilled_dnn_policy(
         teacher_params: the teacher's hyperparameters for its standardised inputs
             (default: fitted, :data:`levjax.baselines.FIT_DEFAULTS`).
         teacher_steps: the steps of that fit (default: :data:`~levjax.baselines.FIT_DEFAULTS`'s).
+        teacher: a trained leveraged GP policy (what ``make_policy("leveraged_gp", ...)``
+            returns second) to teach the network instead of one fitted here (then
+            ``teacher_points``, ``teacher_params`` and ``teacher_steps`` are unused): e.g.
+            the leveraged GP a pipeline already trained and scored.
         copies: perturbed copies of every state (an integer >= 0).
+        radius: the perturbations' root-mean-square distance from their state, in the
+            teacher's lengthscales (finite, > 0; default ``sqrt(d)``: one lengthscale per
+            feature).
         groups: ``(n,)`` demonstrator ids: the teacher's points are spread over them, and
             :func:`levjax.nn.train`'s ``holdout`` holds whole demonstrators out.
         train_options: :func:`levjax.nn.train`'s network options (``hidden``,
@@ -86,10 +98,23 @@ def distilled_dnn_policy(
     n = x.shape[0]
     if groups is not None and np.shape(groups) != (n,):
         raise ValueError(f"groups must be ({n},) (one id per point), got {np.shape(groups)}")
-    fit = {} if teacher_steps is None else {"steps": teacher_steps}
-    idx = subsample(n, min(teacher_points, n), groups)
-    teacher = leveraged_gp_policy(x[idx], y[idx], gamma[idx], params=teacher_params, **fit)
-    scale = np.asarray(teacher.posterior.params.lengthscale) * np.asarray(teacher.scaler.std)
+    if radius is not None:
+        radius = _checks.check_real("radius", radius, 0.0, lo_open=True)
+    if teacher is None:
+        fit = {} if teacher_steps is None else {"steps": teacher_steps}
+        idx = subsample(n, min(teacher_points, n), groups)
+        teacher = leveraged_gp_policy(x[idx], y[idx], gamma[idx], params=teacher_params, **fit)
+    elif not isinstance(teacher, GPPolicy):
+        raise ValueError(
+            "teacher must be a leveraged GP policy (make_policy('leveraged_gp', ...)), got "
+            f"{type(teacher).__name__}"
+        )
+    elif teacher.posterior.x.shape[1] != x.shape[1]:
+        raise ValueError(
+            f"teacher takes {teacher.posterior.x.shape[1]} features, the data has {x.shape[1]}"
+        )
+    lengthscale = np.asarray(teacher.posterior.params.lengthscale) * np.asarray(teacher.scaler.std)
+    scale = lengthscale if radius is None else lengthscale * radius / np.sqrt(x.shape[1])
     policy, _ = nn.distill(
         key, apply_gp, teacher, x, scale, copies=copies, groups=groups, **train_options
     )

@@ -25,6 +25,7 @@ __all__ = [
     "collect_options",
     "eval_key",
     "evaluation_key",
+    "hashed_options",
     "is_network",
     "leverage_key",
     "net_options",
@@ -164,9 +165,19 @@ def policy_options(cfg: Config, features: str, name: str) -> dict:
 CONFIG_OPTIONS = {"k": "knn_k", "iters": "robust_iters"}
 
 
+def hashed_options(cfg: Config, features: str, name: str) -> dict:
+    """What the cache keys of policy ``name`` hash of its options: :func:`policy_options`
+    and the learner's own defaults for every option the pipeline leaves to it (so a
+    changed default is a new key, never a stale cached policy)."""
+    opts = policy_options(cfg, features, name)
+    spec = baselines.get_learner(POLICIES[name][0])
+    left = {k: v for k, v in spec.options.items() if k not in opts}
+    return opts | {"learner_defaults": left}
+
+
 def policy_key(cfg: Config, features: str, name: str, lev_key: str) -> str:
     """Cache key of a trained network policy (and of ILEED's expertise)."""
-    opts = policy_options(cfg, features, name)
+    opts = hashed_options(cfg, features, name)
     if opts.get("holdout"):  # held-out demonstrators drawn in content order (nn.train)
         opts = opts | {"holdout_order": "content"}
     return digest(["policy", lev_key, name, training_partitions(cfg, name), opts, cfg.seed])
@@ -192,7 +203,7 @@ def eval_key(cfg: Config, lev_key: str, features: str, name: str) -> str:
             lev_key,
             name,
             training_partitions(cfg, name),
-            policy_options(cfg, features, name),
+            hashed_options(cfg, features, name),
             cfg.seed,
             list(cfg.car_counts),
             cfg.runs,
