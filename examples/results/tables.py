@@ -167,7 +167,13 @@ def _diagnosis_control(result) -> str:
 def _inits() -> str:
     """K initialisations of each network learner on the diagnosis runs' data
     (examples/network_inits.py)."""
-    names = {"eq10": "eq. 10", "weighted": "weighted BC", "distilled": "taught by the GP"}
+    names = {
+        "eq10": "eq. 10",
+        "weighted": "weighted BC",
+        "distilled": "taught by the GP",
+        "distilled-r1": "taught by the GP, cloud radius 1",
+        "distilled-gp": "taught by the run's leveraged GP",
+    }
     lines = [
         "| features | seed | learner | max CR of each initialisation (straight / curved) | "
         "worst of K | ensemble | lane deviation (m), mean of K | leveraged GP: max CR, lane "
@@ -176,7 +182,9 @@ def _inits() -> str:
     ]
     for path in sorted((HERE / "diagnosis" / "inits").glob("k*-s*-*.json")):
         seed, features = path.stem.split("-", 2)[1:]
-        for name, row in json.loads(path.read_text()).items():
+        rows = json.loads(path.read_text())
+        for name in sorted(rows, key=lambda n: list(names).index(n)):
+            row = rows[name]
             st, cu = row["straight"], row["curved"]
             each = ", ".join(
                 f"{a:.2f}/{b:.2f}" for a, b in zip(st["member_max"], cu["member_max"], strict=True)
