@@ -70,6 +70,21 @@ def _curve() -> str:
     )
 
 
+def _cost() -> str:
+    """What a network buys over the random-feature GP: one learning-curve run at 8,000 /
+    20,000 / 50,000 points with each policy's safety, lane deviation and costs."""
+    result = _load("cost/curve.json")
+    return "\n\n".join(
+        [
+            "Max collision ratio (worst car count and track):",
+            tables.curve_table(result, "max_collision"),
+            "Lane deviation (m, mean over car counts and tracks):",
+            tables.curve_table(result, "lane_deviation"),
+            tables.cost_tables(result).replace("## ", "").strip(),
+        ]
+    )
+
+
 def _lunar() -> str:
     """Solved ratio of every learner at each bad share (examples/lunar_lander.py)."""
     result = _load("lunar/lunar.json")
@@ -208,6 +223,7 @@ TABLES = {
     "sweep-demo": _sweep,
     "sweep-paper": lambda: _sweep("sweep-paper"),
     "curve": _curve,
+    "cost": _cost,
     "lunar": _lunar,
     "diagnosis": _diagnosis,
     "inits": _inits,
