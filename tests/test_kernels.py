@@ -57,6 +57,10 @@ def test_leverage_factor_shape_and_values():
     np.testing.assert_allclose(u[0, 1], [1.0, 0.0], atol=1e-15)
 
 
+#: one compiled program per shape (eagerly, every operation compiles per shape)
+LEVERAGED_GRAM = jax.jit(kernels.leveraged_gram)
+
+
 @settings(max_examples=25, deadline=None)
 @given(
     n=st.integers(1, 12),
@@ -68,7 +72,7 @@ def test_leveraged_gram_identity1_symmetric_psd(n, seed, amp, ls):
     rng = np.random.default_rng(seed)
     x = rng.normal(size=(n, 2))
     g = rng.uniform(-1, 1, size=n)
-    k = np.asarray(kernels.leveraged_gram(jnp.asarray(x), jnp.asarray(g), x, g, amp, ls))
+    k = np.asarray(LEVERAGED_GRAM(jnp.asarray(x), jnp.asarray(g), x, g, amp, ls))
     np.testing.assert_allclose(k, direct_leveraged(x, g, x, g, amp, ls), rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(k, k.T, rtol=0, atol=1e-14)
     assert np.linalg.eigvalsh(k).min() >= -1e-10 * np.trace(k)

@@ -13,6 +13,7 @@ from levjax.experiment.report import FEATURE_LABELS, auc, md_table, spread_text
 __all__ = [
     "breakdown_points",
     "breakdown_table",
+    "cost_tables",
     "curve_table",
     "curve_values",
     "curves",
@@ -200,7 +201,6 @@ def curve_table(result: dict, metric: str = "max_collision") -> str:
 def render_curve(result: dict) -> str:
     """The markdown tables of a :func:`run_curve` dict."""
     cfg = result["config"]
-    sizes = result["sizes"]
     lines = [
         f"# Learning curve — scale `{cfg['scale']}`, seeds {result['seeds']}",
         "",
@@ -219,6 +219,17 @@ def render_curve(result: dict) -> str:
         ("lane_deviation", "Lane deviation (m)"),
     ):
         lines += [f"## {title} against the training-set size", "", curve_table(result, metric), ""]
+    lines.append(cost_tables(result))
+    return "\n".join(lines)
+
+
+def cost_tables(result: dict) -> str:
+    """The markdown tables of what every policy of a :func:`run_curve` dict costs against
+    the size (medians over seeds and feature sets): seconds to train, microseconds per
+    action for one state, milliseconds per batch of 8,192 and the policy's megabytes
+    (the last three absent from curves measured before costs were)."""
+    cfg, sizes = result["config"], result["sizes"]
+    lines: list[str] = []
     header = "| features | learner | " + " | ".join(f"{n:,}" for n in sizes) + " |"
     rule = "|---|---|" + "---|" * len(sizes)
     costs = (
