@@ -782,13 +782,16 @@ def test_learning_curve_cells_are_the_pipelines_at_equal_size(first_run, tmp_pat
     training set, leverages and scenarios, so its scores are first_run's; smaller sizes
     train on a prefix; the exact GP stops at ``exact_gp_max``; bad sizes are refused."""
     _, res = first_run
-    cfg = dataclasses.replace(TINY, policies=experiment.CURVE_POLICIES)
+    # the curve's learners but the taught network (its training is the pipeline's own,
+    # test_the_taught_network_learns_from_the_pipelines_own_leveraged_gp)
+    curve = tuple(p for p in experiment.CURVE_POLICIES if p != "leveraged_dnn_distilled")
+    cfg = dataclasses.replace(TINY, policies=curve)
     cu = experiment.run_curve(cfg, tmp_path, sizes=(200, 100), seeds=(0,), exact_gp_max=100)
     for name in ("curve.json", "curve.md", "curve.png"):
         assert (tmp_path / name).stat().st_size > 0, name
     assert cu["sizes"] == [100, 200] and cu["partition_points"] == 100
     rows = {r["size"]: r for r in cu["runs"]}
-    assert set(rows[100]["scores"]) == set(experiment.CURVE_POLICIES)
+    assert set(rows[100]["scores"]) == set(curve)
     assert "leveraged_gp" not in rows[200]["scores"]  # above exact_gp_max
     for p in ("leveraged_dnn", "bc"):  # the networks' 2 partitions
         for t in experiment.TRACKS:
@@ -801,7 +804,7 @@ def test_learning_curve_cells_are_the_pipelines_at_equal_size(first_run, tmp_pat
     for row in rows.values():  # what each policy costs to use, measured with the cell
         for c in row["costs"].values():
             assert c["predict_one_s"] > 0 and c["predict_batch_s"] > 0 and c["bytes"] > 0
-    for p in ("leveraged_gp_rf", "leveraged_dnn", "leveraged_dnn_distilled", "bc"):
+    for p in ("leveraged_gp_rf", "leveraged_dnn", "bc"):
         # D features or a network: the policy's size does not grow with the data
         assert rows[100]["costs"][p]["bytes"] == rows[200]["costs"][p]["bytes"], p
     with pytest.raises(ValueError, match="multiples of the partition's 100"):
