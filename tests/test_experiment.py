@@ -608,40 +608,6 @@ def test_every_config_field_changes_exactly_the_stages_that_read_it():
         assert changed == want, (field, sorted(changed ^ want))
 
 
-def test_the_taught_network_learns_from_the_pipelines_own_leveraged_gp(first_run, monkeypatch):
-    """The pipeline's leveraged_dnn_distilled is taught by the pipeline's leveraged GP
-    (experiment.TEACHERS: the same partitions, leverages and hyperparameters), not by a GP
-    the learner fits itself."""
-    from levjax.experiment import keys, stages
-    from levjax.experiment.cache import Cache
-
-    out, _ = first_run
-    cache = Cache(out / "cache")
-    tracks = experiment.make_tracks(TINY.track_length)
-    demos, _, dkey = stages.collect_stage(TINY, "front", tracks, cache, False)
-    lev, lkey = stages.leverage_stage(TINY, "front", demos, dkey, cache)
-    args = (demos, lev, lkey)
-    _, gp_policy, _ = stages.train_policy(TINY, "front", "leveraged_gp", *args, cache, False)
-    real, seen = stages.baselines.make_policy, {}
-
-    def spy(kind, *a, **options):
-        if kind != "leveraged_dnn_distilled":
-            return real(kind, *a, **options)
-        seen.update(options)
-        raise StopIteration  # the options are all this test needs
-
-    monkeypatch.setattr(stages.baselines, "make_policy", spy)
-    off = Cache(out / "cache", enabled=False)  # the trained network would be read back
-    with pytest.raises(StopIteration):
-        stages.train_policy(TINY, "front", "leveraged_dnn_distilled", *args, off, False)
-    got, want = seen["teacher"].posterior, gp_policy.posterior
-    np.testing.assert_array_equal(np.asarray(got.alpha), np.asarray(want.alpha))
-    np.testing.assert_array_equal(np.asarray(got.x), np.asarray(want.x))
-    assert keys.teacher_config(TINY, "leveraged_dnn_distilled") == TINY  # 2 partitions fit
-    big = dataclasses.replace(TINY, gp_partitions=60)  # 6,000 points: the teacher takes 40
-    assert keys.teacher_config(big, "leveraged_dnn_distilled").gp_partitions == 40
-
-
 def test_a_changed_learner_default_changes_exactly_that_learners_keys(monkeypatch):
     """The keys hash the learner's own defaults too: a new default (here the taught
     network's cloud radius) recomputes that policy and its scores, and nothing else."""
@@ -661,18 +627,6 @@ def test_a_changed_learner_default_changes_exactly_that_learners_keys(monkeypatc
     after = keys.stage_keys(base)
     diff = {k for k in before if before[k] != after[k]}
     assert diff and diff == {k for k in before if k[2:3] == ("leveraged_dnn_distilled",)}
-
-    def teacher_changed(name):  # the teacher's default: the teacher and its pupil
-        spec = real(name)
-        if name != "leveraged_gp":
-            return spec
-        return spec._replace(options=spec.options | {"steps": 7})
-
-    monkeypatch.setattr(keys.baselines, "get_learner", teacher_changed)
-    after = keys.stage_keys(base)
-    diff = {k for k in before if before[k] != after[k]}
-    taught = ("leveraged_gp", "leveraged_dnn_distilled")
-    assert diff and diff == {k for k in before if k[2:3] and k[2] in taught}
 
 
 SWEEP_STUDY = experiment.Study("aggressive", (1, 2), (("inexperienced", 1),), total=5)

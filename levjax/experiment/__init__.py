@@ -59,7 +59,6 @@ _EXPORTS = {
     "DEFAULT_POLICIES": "names",
     "PAPER_RECIPE": "names",
     "PAPER_RECIPE_POLICIES": "names",
-    "TEACHERS": "names",
     "LABELS": "names",
     "TRACKS": "names",
     "Config": "config",

@@ -7,7 +7,6 @@ others (tests/test_experiment.py changes every field in turn).
 
 from __future__ import annotations
 
-import dataclasses
 from typing import TYPE_CHECKING
 
 import jax
@@ -15,13 +14,7 @@ import jax
 from levjax import baselines, data
 from levjax.experiment.cache import digest
 from levjax.experiment.config import Config
-from levjax.experiment.names import (
-    PAPER_RECIPE,
-    PAPER_RECIPE_POLICIES,
-    POLICIES,
-    TEACHERS,
-    TRACKS,
-)
+from levjax.experiment.names import PAPER_RECIPE, PAPER_RECIPE_POLICIES, POLICIES, TRACKS
 
 if TYPE_CHECKING:
     from jax import Array
@@ -38,7 +31,6 @@ __all__ = [
     "net_options",
     "num_inits",
     "policy_key",
-    "teacher_config",
     "policy_options",
     "stage_keys",
     "stopping_options",
@@ -174,27 +166,13 @@ CONFIG_OPTIONS = {"k": "knn_k", "iters": "robust_iters"}
 
 
 def hashed_options(cfg: Config, features: str, name: str) -> dict:
-    """What the cache keys of policy ``name`` hash of its options: :func:`policy_options`,
-    the learner's own defaults for every option the pipeline leaves to it (so a changed
-    default is a new key, never a stale cached policy), and its teacher's partitions and
-    options where another pipeline policy teaches it (:data:`TEACHERS`)."""
+    """What the cache keys of policy ``name`` hash of its options: :func:`policy_options`
+    and the learner's own defaults for every option the pipeline leaves to it (so a
+    changed default is a new key, never a stale cached policy)."""
     opts = policy_options(cfg, features, name)
     spec = baselines.get_learner(POLICIES[name][0])
     left = {k: v for k, v in spec.options.items() if k not in opts}
-    out = opts | {"learner_defaults": left}
-    if name in TEACHERS:  # what its teacher trains on and with
-        tc, teacher = teacher_config(cfg, name), TEACHERS[name][0]
-        out["teacher"] = [teacher, tc.gp_partitions, hashed_options(tc, features, teacher)]
-    return out
-
-
-def teacher_config(cfg: Config, name: str) -> Config:
-    """The configuration the teacher of pipeline policy ``name`` (:data:`TEACHERS`) trains
-    with: ``cfg`` with at most as many GP partitions as the teacher's points allow (at
-    least one)."""
-    _, most = TEACHERS[name]
-    part = int(cfg.per_demonstrator) * sum(int(c) for _, c in cfg.mix)
-    return dataclasses.replace(cfg, gp_partitions=max(1, min(cfg.gp_partitions, most // part)))
+    return opts | {"learner_defaults": left}
 
 
 def policy_key(cfg: Config, features: str, name: str, lev_key: str) -> str:

@@ -11,7 +11,6 @@ __all__ = [
     "PAPER_RECIPE",
     "PAPER_RECIPE_POLICIES",
     "POLICIES",
-    "TEACHERS",
     "TRACKS",
 ]
 
@@ -55,13 +54,6 @@ LABELS = {
     "leveraged_dnn_distilled": "Leveraged DNN (taught by the GP)",
 }
 TRACKS = ("straight", "curved")
-#: pipeline policies taught by another pipeline policy: name -> (the teacher, the most
-#: points it trains on). The taught network learns from the pipeline's own leveraged GP
-#: (the first partitions up to that many points, the leverage stage's hyperparameters),
-#: not from a GP fitted on a subsample spread over all its data: on the diagnosis runs'
-#: 7-d data the spread subsample's GP drove further from the lane centre and taught
-#: networks that collided (docs/diagnosis.md, "Initialisations")
-TEACHERS = {"leveraged_dnn_distilled": ("leveraged_gp", 4000)}
 
 #: The paper's training recipe (§IV: Adam at 0.01, full batch, 1,000 epochs). The
 #: pipeline's networks use a faster default (:class:`~levjax.experiment.Config`: 60

@@ -27,9 +27,8 @@ from levjax.experiment.keys import (
     policy_key,
     policy_options,
     stopping_options,
-    teacher_config,
 )
-from levjax.experiment.names import POLICIES, TEACHERS, TRACKS
+from levjax.experiment.names import POLICIES, TRACKS
 
 if TYPE_CHECKING:
     from levjax.data import Demonstrations
@@ -246,7 +245,6 @@ def train_policy(
     """Train (or load) policy ``name``; returns ``(policy_fn, params, seconds)`` (the
     network learners' params stacked over :func:`num_inits` initialisations when > 1)."""
     mk, which = POLICIES[name]
-    args = (demos, lev, lev_key, cache, False)
     x, y, g = training_set(demos, lev, which, cfg)
     gamma = g if baselines.get_learner(mk).leverages else None
     t0 = time.perf_counter()
@@ -272,10 +270,6 @@ def train_policy(
         else:
             if stop["holdout"]:
                 opts = {**opts, **stop, "groups": global_ids(demos, cfg, which)}
-            if name in TEACHERS:  # the pipeline's own policy teaches this one
-                tc = teacher_config(cfg, name)
-                _, teacher, _ = train_policy(tc, features, TEACHERS[name][0], *args)
-                opts["teacher"] = teacher.without_factor()
             fn, policy = baselines.make_policy(mk, x, y, gamma, key=seed, progress=log, **opts)
         nn.save(cache.path("policy", key, ".msgpack"), policy)
         return fn, policy, time.perf_counter() - t0
