@@ -736,8 +736,8 @@ def test_learning_curve_cells_are_the_pipelines_at_equal_size(first_run, tmp_pat
     training set, leverages and scenarios, so its scores are first_run's; smaller sizes
     train on a prefix; the exact GP stops at ``exact_gp_max``; bad sizes are refused."""
     _, res = first_run
-    # the curve's learners but the taught network (its training is the pipeline's own,
-    # test_the_taught_network_learns_from_the_pipelines_own_leveraged_gp)
+    # the curve's learners but the taught network (trained by the same train_policy as
+    # every network, which first_run's pipeline runs for it)
     curve = tuple(p for p in experiment.CURVE_POLICIES if p != "leveraged_dnn_distilled")
     cfg = dataclasses.replace(TINY, policies=curve)
     cu = experiment.run_curve(cfg, tmp_path, sizes=(200, 100), seeds=(0,), exact_gp_max=100)
