@@ -12,8 +12,8 @@ import jax
 import numpy as np
 import pytest
 
-# float64 for the suite; tests/test_float32.py and tests/test_doctests.py rerun their own
-# module in a fresh interpreter with LEVJAX_TEST_X64=0, where the float32 tests and every
+# float64 for the suite; tests/test_float32.py reruns itself and tests/test_doctests.py in
+# one fresh interpreter with LEVJAX_TEST_X64=0, where the float32 tests and every
 # doctest run (x64 off for that whole process: toggling it inside one process mixes
 # programs traced under both settings)
 X64 = os.environ.get("LEVJAX_TEST_X64", "1") != "0"
@@ -59,11 +59,11 @@ os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".
 from levjax import baselines  # noqa: E402
 
 
-def rerun_in_float32(path) -> None:
-    """Run the test module ``path`` in a fresh interpreter with x64 off (JAX's default);
-    fail with its output unless every test there passed."""
+def rerun_in_float32(*paths) -> None:
+    """Run the test modules ``paths`` in one fresh interpreter with x64 off (JAX's
+    default); fail with its output unless every test there passed."""
     run = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(path)],
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *map(str, paths)],
         capture_output=True,
         text=True,
         env=dict(os.environ, LEVJAX_TEST_X64="0"),
@@ -80,11 +80,10 @@ def rerun_in_float32(path) -> None:
 # Makefile turns off pytest-xdist's own order, by number of tests). A file not named here
 # runs after these, in the usual order; a stale list costs only balance, never a result.
 LONGEST_FIRST = (
+    "test_float32.py",
     "test_sim.py",
     "test_experiment.py",
-    "test_doctests.py",
     "test_leverage.py",
-    "test_float32.py",
     "test_data.py",
     "test_approx.py",
     "test_linalg.py",

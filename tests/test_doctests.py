@@ -1,8 +1,8 @@
 """The examples in the public docstrings run and print what they say, in float32: JAX's
 default, as a reader who pastes them runs them. The suite's process is float64, so
-:func:`test_the_doctests_in_float32` reruns this module in a fresh interpreter with x64
-off, where the examples run (once: their float64 run would only repeat the
-compilations).
+``tests/test_float32.py::test_the_float32_pass`` reruns this module (with that one) in a
+fresh interpreter with x64 off, where the examples run (once: their float64 run would
+only repeat the compilations).
 
 Every module of the package is searched (no hand list to forget one); the main modules
 must hold examples."""
@@ -62,11 +62,6 @@ def _absent(names) -> list[str]:
 
 
 MODULES = _with_examples()
-
-
-@pytest.mark.skipif(not jax.config.jax_enable_x64, reason="the float32 process itself")
-def test_the_doctests_in_float32(float32_pass):
-    float32_pass(__file__)
 
 
 @pytest.mark.skipif(jax.config.jax_enable_x64, reason="runs in the float32 interpreter")

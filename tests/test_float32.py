@@ -2,17 +2,20 @@
 ``jax_enable_x64`` runs them: GP, leverage ascent, random features, every policy,
 evaluate, the data files, and the float32 cases of the hostile-input pass (the block
 ascent's drift with relabelled ids, an overflow to inf); every doctest runs in float32
-too (tests/test_doctests.py). One float32 interpreter for all of them: each costs an
-import and its own compilations.
+too (tests/test_doctests.py). One float32 interpreter for all of them, both modules: each
+interpreter costs an import and its own compilations.
 
 x64 is a process-wide setting, and switching it inside one process mixes programs traced
-under both; so the suite (float64) runs this module once more in a fresh interpreter with
+under both; so the suite (float64) runs this module and tests/test_doctests.py once
+more in one fresh interpreter with
 ``LEVJAX_TEST_X64=0`` (:func:`test_the_float32_pass`), where the tests below run; in the
 float64 process they are skipped.
 
 Tolerances follow from the computation: a float32 Cholesky-based result carries a
 relative error of about ``κ ε₃₂`` (``κ`` the Gram matrix's condition number, computed
 here in float64 NumPy), so the LML is compared within a small multiple of that."""
+
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -30,7 +33,10 @@ in_float32 = pytest.mark.skipif(
 
 @pytest.mark.skipif(not jax.config.jax_enable_x64, reason="the float32 process itself")
 def test_the_float32_pass(float32_pass):
-    float32_pass(__file__)
+    """This module's float32 tests and every doctest (tests/test_doctests.py) in one
+    float32 interpreter: they share its imports and compiled programs (measured: 112 s
+    together against 153 s in two interpreters)."""
+    float32_pass(__file__, Path(__file__).with_name("test_doctests.py"))
 
 
 @pytest.fixture(scope="module")
