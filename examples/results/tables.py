@@ -58,31 +58,19 @@ def _sweep(folder: str = "sweep-demo") -> str:
     return tables.breakdown_table(_load(f"{folder}/sweep.json"))
 
 
-def _curve() -> str:
-    result = _load("curve/curve.json")
-    return "\n\n".join(
-        [
-            "Max collision ratio (worst car count and track):",
-            tables.curve_table(result, "max_collision"),
-            "Lane deviation (m, mean over car counts and tracks):",
-            tables.curve_table(result, "lane_deviation"),
-        ]
-    )
-
-
-def _cost() -> str:
-    """What a network buys over the random-feature GP: one learning-curve run at 8,000 /
-    20,000 / 50,000 points with each policy's safety, lane deviation and costs."""
-    result = _load("cost/curve.json")
-    return "\n\n".join(
-        [
-            "Max collision ratio (worst car count and track):",
-            tables.curve_table(result, "max_collision"),
-            "Lane deviation (m, mean over car counts and tracks):",
-            tables.curve_table(result, "lane_deviation"),
-            tables.cost_tables(result).replace("## ", "").strip(),
-        ]
-    )
+def _curve(path: str = "curve/curve.json", costs: bool = False) -> str:
+    """A learning curve's collision and lane tables, and with ``costs`` what each policy
+    costs (the cost study: examples/results/cost/)."""
+    result = _load(path)
+    parts = [
+        "Max collision ratio (worst car count and track):",
+        tables.curve_table(result, "max_collision"),
+        "Lane deviation (m, mean over car counts and tracks):",
+        tables.curve_table(result, "lane_deviation"),
+    ]
+    if costs:
+        parts.append(tables.cost_tables(result).replace("## ", "").strip())
+    return "\n\n".join(parts)
 
 
 def _lunar() -> str:
@@ -223,7 +211,7 @@ TABLES = {
     "sweep-demo": _sweep,
     "sweep-paper": lambda: _sweep("sweep-paper"),
     "curve": _curve,
-    "cost": _cost,
+    "cost": lambda: _curve("cost/curve.json", costs=True),
     "lunar": _lunar,
     "diagnosis": _diagnosis,
     "inits": _inits,

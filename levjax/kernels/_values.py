@@ -237,9 +237,8 @@ class RationalQuadratic(Stationary):
         return jnp.sqrt(jax.random.gamma(key, alpha, shape, dtype) / alpha)
 
 
-@flax.struct.dataclass
-class Sum(Kernel):
-    """``k1(x, x') + k2(x, x')``."""
+class _Pair(Kernel):
+    """Two kernels combined entry by entry (``k1``, ``k2``: fields of the subclass)."""
 
     k1: Kernel
     k2: Kernel
@@ -247,21 +246,25 @@ class Sum(Kernel):
     def check(self, d):
         self.k1.check(d)
         self.k2.check(d)
+
+
+@flax.struct.dataclass
+class Sum(_Pair):
+    """``k1(x, x') + k2(x, x')``."""
+
+    k1: Kernel
+    k2: Kernel
 
     def gram(self, x1, x2):
         return self.k1.gram(x1, x2) + self.k2.gram(x1, x2)
 
 
 @flax.struct.dataclass
-class Product(Kernel):
+class Product(_Pair):
     """``k1(x, x') * k2(x, x')`` (PSD by the Schur product theorem)."""
 
     k1: Kernel
     k2: Kernel
-
-    def check(self, d):
-        self.k1.check(d)
-        self.k2.check(d)
 
     def gram(self, x1, x2):
         return self.k1.gram(x1, x2) * self.k2.gram(x1, x2)
