@@ -27,6 +27,7 @@ import numpy as np
 from levjax import _checks, gp, leverage, preprocessing, selection
 from levjax._groups import integer_ids
 from levjax.approx import RandomFeatures
+from levjax.kernels import Kernel, Stationary
 
 if TYPE_CHECKING:
     from jax.typing import ArrayLike
@@ -53,6 +54,8 @@ class LeverageEstimate(NamedTuple):
         support: ``(P, G)`` (or ``(G,)``) :func:`levjax.leverage.support` of every
             demonstrator in its partition: near 0, nobody else visits its states and its
             leverage is not identified by the data (it stays near its start, +1).
+            Measured with the fitted lengthscale for any stationary kernel; ``None``
+            for a kernel without one.
         ids: ``(G,)`` the demonstrator id of each column of ``gamma`` and ``support``
             (the distinct ids of ``groups``, ascending).
     """
@@ -79,10 +82,12 @@ def leverage_hyperparameters(
     max_points: int,
     steps: int,
     ard: bool = True,
+    kernel: Kernel | None = None,
 ) -> tuple[gp.GPParams, np.ndarray, tuple[int, int]]:
     """The leverage ascent's hyperparameters for centred outputs ``yc`` by ``rule``
-    (``"cv"`` or ``"fit"``); returns ``(params, cv score grid, chosen (a, b))`` (the grid
-    is empty for ``"fit"``)."""
+    (``"cv"`` or ``"fit"``) for the kernel family ``kernel`` (default the squared
+    exponential); returns ``(params, cv score grid, chosen (a, b))`` (the grid is empty
+    for ``"fit"``)."""
     if not isinstance(rule, str) or rule not in RULES:
         raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
     max_points = _checks.check_count("max_points", max_points)
@@ -93,7 +98,7 @@ def leverage_hyperparameters(
     # grouped by demonstrator), at most max_points in all
     idx = preprocessing.subsample(z.shape[0], max_points, groups)
     zs, ys, gs = np.asarray(z)[idx], np.asarray(yc)[idx], groups[idx]
-    base = gp.fit_hyperparameters(zs, ys, steps=steps, ard=ard).params
+    base = gp.fit_hyperparameters(zs, ys, steps=steps, ard=ard, kernel=kernel).params
     if rule == "fit":
         return base, np.zeros((0, 0)), (0, 0)
     _, dense = np.unique(gs, return_inverse=True)
@@ -112,6 +117,8 @@ def estimate_leverages(
     steps: int = 200,
     grid: int = 21,
     approx: RandomFeatures | None = None,
+    kernel: Kernel | None = None,
+    ard: bool | None = None,
 ) -> LeverageEstimate:
     """Per-demonstrator leverages of demonstrations ``x``, ``y`` with no labels of quality.
 
@@ -136,6 +143,13 @@ def estimate_leverages(
             demonstrator id is then ``(partition, id)`` (ids local to partitions stay
             distinct demonstrators), and ``lml`` / ``num_iters`` are the one model's,
             repeated for every partition.
+        kernel: the base kernel family (a :class:`levjax.kernels.Kernel` value; default
+            the squared exponential): its hyperparameters are fitted as ``rule`` says,
+            starting from the median heuristic's amplitude and lengthscale for a
+            stationary kernel. Random features (``approx``) need a stationary one.
+        ard: one lengthscale per input dimension (True) or one for all (False), for
+            a stationary ``kernel``; default True for a stationary kernel and False
+            for any other (whose fields are fitted as they are given).
 
     Returns:
         :class:`LeverageEstimate`; ``gamma`` near 1 marks a demonstrator that agrees with
@@ -200,8 +214,17 @@ def estimate_leverages(
     z = (xn - mean) / std
     y_mean = yn.reshape(-1, yn.shape[-1]).mean(0)
     yc = yn - y_mean
+    if ard is None:
+        ard = kernel is None or isinstance(kernel, Stationary)
     params, scores, best = leverage_hyperparameters(
-        z[0], yc[0], dense[0], rule=rule, max_points=max_points, steps=steps
+        z[0],
+        yc[0],
+        dense[0],
+        rule=rule,
+        max_points=max_points,
+        steps=steps,
+        ard=ard,
+        kernel=kernel,
     )
     if approx is None:
         res = leverage.optimize_partitions(params, z, yc, dense, num_groups=G, grid=grid)
@@ -210,7 +233,9 @@ def estimate_leverages(
         gamma, lml, iters = _one_model(params, z, yc, dense, G, grid, approx)
     present = (dense[..., None] == np.arange(G)).any(axis=1)  # (P, G)
     gamma = np.where(present, gamma, np.nan)  # an id without points here: no leverage
-    sup = leverage.support_partitions(params.lengthscale, z, dense, num_groups=G)
+    sup = None
+    if isinstance(params.kernel, Stationary):
+        sup = leverage.support_partitions(params.lengthscale, z, dense, num_groups=G)
     pick = (lambda a: np.asarray(a)) if partitioned else (lambda a: np.asarray(a)[0])
     return LeverageEstimate(
         gamma=pick(gamma),
@@ -222,7 +247,7 @@ def estimate_leverages(
         cv_scores=np.asarray(scores),
         cv_best=tuple(int(b) for b in np.asarray(best).tolist()),
         seconds=time.perf_counter() - t0,
-        support=pick(sup),
+        support=None if sup is None else pick(sup),
         ids=ids,
     )
 

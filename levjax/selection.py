@@ -36,7 +36,6 @@ only if the joint LML rises (so it never falls).
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Sequence
 from functools import partial
 from typing import TYPE_CHECKING, Any, NamedTuple
@@ -271,8 +270,8 @@ def select_hyperparameters(
     ).reshape(aa.shape)
     flat = int(np.argmax(np.where(np.isfinite(scores), scores, -np.inf)))
     best = (flat // b_s.size, flat % b_s.size)
-    chosen = dataclasses.replace(
-        base, lengthscale=base.lengthscale * a_s[best[0]], noise=base.noise * b_s[best[1]]
+    chosen = base.replace(
+        lengthscale=base.lengthscale * a_s[best[0]], noise=base.noise * b_s[best[1]]
     )
     return Selection(chosen, base, a_s, b_s, scores, best)
 

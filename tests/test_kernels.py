@@ -254,5 +254,5 @@ def test_kernel_values_refuse_bad_hyperparameters_and_operands():
     from levjax import approx
 
     rf = approx.RandomFeatures(jax.random.key(0), num_features=8)
-    with pytest.raises(ValueError, match="kernel must be a stationary"):
+    with pytest.raises(ValueError, match="random features need a stationary"):
         approx.frequencies(rf, 2, kernel=kernels.Matern32() + kernels.Matern12())

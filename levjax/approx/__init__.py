@@ -34,7 +34,13 @@ from levjax._blr import (
     qr_factor,
     weight_precision,
 )
-from levjax.approx._features import MAX_NUM_FEATURES, RandomFeatures, feature_map, frequencies
+from levjax.approx._features import (
+    MAX_NUM_FEATURES,
+    RandomFeatures,
+    feature_map,
+    frequencies,
+    stationary_kernel,
+)
 from levjax.kernels import leverage_factor
 
 if TYPE_CHECKING:
@@ -80,6 +86,7 @@ def _prepare(params, x, y, gamma, approx):
     if g is None:
         g = jnp.ones(x.shape[:1], x.dtype)
     gp.check_params(params, x.shape[1])
+    stationary_kernel(params)
     if not isinstance(approx, RandomFeatures):
         raise ValueError(f"approx must be a RandomFeatures, got {type(approx).__name__}")
     approx.checked()
@@ -90,7 +97,7 @@ def _core_stats(params, x, y2, gamma, approx, jitter):
     """Frequencies, statistics, noise variance and the factor of the weight precision:
     a Cholesky of the normal equations in float64, a streamed QR otherwise (float32:
     :func:`levjax._blr.qr_factor` says why)."""
-    omega = frequencies(approx, x.shape[1], x.dtype)
+    omega = frequencies(approx, x.shape[1], x.dtype, kernel=params.kernel)
     u = leverage_factor(gamma).astype(x.dtype)
     mask = jnp.ones(x.shape[:1], bool)
     featurize = partial(feature_map, params, omega)

@@ -29,7 +29,13 @@ from levjax.kernels import SquaredExponential, Stationary
 if TYPE_CHECKING:
     from jax.typing import ArrayLike, DTypeLike
 
-__all__ = ["MAX_NUM_FEATURES", "RandomFeatures", "feature_map", "frequencies"]
+__all__ = [
+    "MAX_NUM_FEATURES",
+    "RandomFeatures",
+    "feature_map",
+    "frequencies",
+    "stationary_kernel",
+]
 
 #: The most random features :meth:`RandomFeatures.checked` takes: the posterior holds
 #: ``(2D, 2D)`` matrices, 137 GB each in float64 at this ``D``; larger is refused before
@@ -104,15 +110,25 @@ def frequencies(
     d = _checks.check_count("d", d)
     dtype = dtype or jnp.result_type(float)
     omega = _gaussian_frequencies(approx, d, dtype)
-    if kernel is None or isinstance(kernel, SquaredExponential):
+    if kernel is None:
         return omega
-    if not isinstance(kernel, Stationary):
-        raise ValueError(
-            "kernel must be a stationary levjax.kernels kernel (random features sample "
-            f"its spectral density), got {type(kernel).__name__}"
-        )
+    kernel = stationary_kernel(kernel)
+    if isinstance(kernel, SquaredExponential):
+        return omega
     key = jax.random.fold_in(approx.key, 1)  # independent of the Gaussian draws
     return omega * kernel.spectral_scale(key, (omega.shape[1],), dtype)
+
+
+def stationary_kernel(params: Any) -> Stationary:
+    """The stationary kernel random features approximate: ``params.kernel`` of a
+    :class:`levjax.gp.GPParams`, or ``params`` itself (``ValueError`` for any other)."""
+    kernel = getattr(params, "kernel", params)
+    if not isinstance(kernel, Stationary):
+        raise ValueError(
+            "random features need a stationary levjax.kernels kernel (they sample its "
+            f"spectral density), got {type(kernel).__name__}"
+        )
+    return kernel
 
 
 def _gaussian_frequencies(approx, d, dtype):
@@ -155,7 +171,8 @@ def feature_map(params: Any, omega: ArrayLike, x: ArrayLike) -> jax.Array:
             f"x must be (n, d) and omega (d, D/2) with the same d, got shapes "
             f"{tuple(x.shape)} and {tuple(omega.shape)}"
         )
+    kernel = stationary_kernel(params)
     dtype = x.dtype
-    z = (x / jnp.asarray(params.lengthscale, dtype)) @ omega.astype(dtype)
-    scale = jnp.asarray(params.amplitude, dtype) * jnp.sqrt(2.0 / (2 * omega.shape[1]))
+    z = (x / jnp.asarray(kernel.lengthscale, dtype)) @ omega.astype(dtype)
+    scale = jnp.asarray(kernel.amplitude, dtype) * jnp.sqrt(2.0 / (2 * omega.shape[1]))
     return scale.astype(dtype) * jnp.concatenate([jnp.cos(z), jnp.sin(z)], axis=-1)

@@ -13,7 +13,6 @@ import numpy as np
 
 from levjax import _checks, approx, gp, linalg
 from levjax.baselines._common import prepare, rows
-from levjax.kernels import se_kernel
 from levjax.preprocessing import Standardizer
 
 if TYPE_CHECKING:
@@ -142,7 +141,7 @@ FIT_DEFAULTS = {"max_points": 1000, "steps": 200, "ard": True}
 
 
 #: The options of :func:`levjax.gp.fit_hyperparameters` a policy's fit passes on.
-FIT_OPTIONS = ("init", "steps", "learning_rate", "max_points", "strata", "ard")
+FIT_OPTIONS = ("init", "steps", "learning_rate", "max_points", "strata", "ard", "kernel")
 
 
 def _fit(z, y, gamma, fit_options) -> gp.GPParams:
@@ -198,8 +197,8 @@ def leveraged_gp_policy(
 def _robust_core(params, z, y2, dof, iters, jitter):
     n, p = y2.shape
     dtype = z.dtype
-    kse = se_kernel(z, z, params.amplitude, params.lengthscale)
-    eps = jitter * params.amplitude**2
+    kse = params.kernel.gram(z, z)
+    eps = jitter * params.kernel.variance()
     eye = jnp.eye(n, dtype=dtype)
 
     def factor(w, s2):
@@ -211,7 +210,7 @@ def _robust_core(params, z, y2, dof, iters, jitter):
         w, s2 = carry
         chol, noise = factor(w, s2)
         alpha = linalg.cho_solve(chol, y2)
-        f = y2 - noise[:, None] * alpha  # K_SE α = y - D α
+        f = y2 - noise[:, None] * alpha  # K_b α = y - D α
         linv = linalg.solve_lower(chol, eye)
         kinv_diag = jnp.sum(linv * linv, axis=0)
         var_f = jnp.maximum(noise - noise**2 * kinv_diag, 0.0)  # posterior variance of f_i

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 
-from levjax import _checks, approx, expertise, gp, nn
+from levjax import _checks, approx, expertise, gp, kernels, nn
 from levjax.baselines._distilled import distilled_dnn_policy
 from levjax.baselines._gp import (
     FIT_DEFAULTS,
@@ -207,8 +207,19 @@ def _keyword_options(fn, drop=()) -> dict:
 
 
 def _register_builtins() -> None:
-    gp_types = (GPPolicy, gp.GPPosterior, gp.GPParams, Standardizer)
-    fit = {"params": None, "jitter": None, **FIT_DEFAULTS}
+    # the kernel values a GP policy file may hold (FeatureMap's map is a function, not
+    # a file's content)
+    kernel_types = (
+        kernels.SquaredExponential,
+        kernels.Matern12,
+        kernels.Matern32,
+        kernels.Matern52,
+        kernels.RationalQuadratic,
+        kernels.Sum,
+        kernels.Product,
+    )
+    gp_types = (GPPolicy, gp.GPPosterior, gp.GPParams, Standardizer, *kernel_types)
+    fit = {"params": None, "jitter": None, "kernel": None, **FIT_DEFAULTS}
 
     def train_gp(x, y, gamma, *, key, **o):
         return gp_policy(x, y, **o)
@@ -265,7 +276,7 @@ def _register_builtins() -> None:
             "leveraged_gp_rf",
             train_rf,
             apply_feature_gp,
-            (FeatureGPPolicy, approx.FeaturePosterior, gp.GPParams, Standardizer),
+            (FeatureGPPolicy, approx.FeaturePosterior, gp.GPParams, Standardizer, *kernel_types),
             True,
             options=rf_opts,
         ),

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 from levjax import linalg
 from levjax._fusion import materialize
 from levjax.gp._params import GPParams, GPPosterior, noise_variance
-from levjax.kernels import leverage_factor, se_kernel
+from levjax.kernels import leverage_factor
 
 if TYPE_CHECKING:
     from jax import Array
@@ -27,7 +27,8 @@ def noisy_gram(
     jitter: float | None,
     mask: ArrayLike | None = None,
 ) -> Array:
-    """``K_lev(x, x) + (σ² + ε g²) I`` — the matrix every GP quantity factorises.
+    """``K_lev(x, x) + (σ² + ε v) I`` — the matrix every GP quantity factorises (``K`` the
+    base kernel ``params.kernel``, ``v`` its variance).
 
     ``mask`` (``(n,)`` bool, optional) marks real points; a padding point (False) gets a
     unit diagonal and no covariance with anything, so it decouples exactly.
@@ -38,9 +39,7 @@ def noisy_gram(
     # u(γ)u(γ)ᵀ written out from two contiguous vectors (a matrix product with an inner
     # dimension of 2, or slices of an (n, 2) array, make XLA's CPU loop slow) and the
     # diagonal added in place: the Gram is one fused pass over n x n
-    k = se_kernel(x, x, params.amplitude, params.lengthscale) * (
-        c[:, None] * c[None, :] + s[:, None] * s[None, :]
-    )
+    k = params.kernel.gram(x, x) * (c[:, None] * c[None, :] + s[:, None] * s[None, :])
     n = x.shape[0]
     diag = jnp.broadcast_to(noise_variance(params, jitter), (n,)).astype(x.dtype)
     if mask is not None:
@@ -158,7 +157,7 @@ def _cross_kernel(post, x_star, gamma_star):
     p = post.params
     u_star = leverage_factor(gamma_star).astype(x_star.dtype)
     u = leverage_factor(post.gamma).astype(x_star.dtype)
-    return se_kernel(x_star, post.x, p.amplitude, p.lengthscale) * (u_star @ u.T)
+    return p.kernel.gram(x_star, post.x) * (u_star @ u.T)
 
 
 @partial(jax.jit, static_argnames=("include_noise", "vector_output"))
@@ -167,7 +166,7 @@ def predict_jit(post, x_star, gamma_star, include_noise, vector_output):
     k_star = _cross_kernel(post, x_star, gamma_star)
     mean = k_star @ post.alpha
     v = linalg.solve_lower(post.chol, k_star.T)
-    var = p.amplitude**2 - jnp.sum(v * v, axis=0)
+    var = p.kernel.gram_diag(x_star) - jnp.sum(v * v, axis=0)
     if include_noise:
         var = var + p.noise**2
     var = jnp.maximum(var, 0.0)

@@ -13,6 +13,7 @@ from levjax import _checks
 from levjax._groups import integer_ids
 from levjax.gp._core import masked_lml
 from levjax.gp._params import FitResult, GPParams, prepare, resolve_jitter
+from levjax.kernels import Kernel, Stationary
 from levjax.preprocessing import subsample
 
 if TYPE_CHECKING:
@@ -22,13 +23,25 @@ if TYPE_CHECKING:
 __all__: list[str] = []
 
 
-def median_heuristic(x: ArrayLike, y: ArrayLike, *, max_points: int = 512) -> GPParams:
+def median_heuristic(
+    x: ArrayLike, y: ArrayLike, *, max_points: int = 512, kernel: Kernel | None = None
+) -> GPParams:
     """Initial hyperparameters from the data.
 
     ``lengthscale`` = median pairwise distance (on at most ``max_points`` evenly strided
     points), ``amplitude`` = standard deviation of ``y``, ``noise`` = 0.1 x amplitude.
     ``x`` ``(n, d)`` or ``(n,)``, ``y`` ``(n,)`` or ``(n, p)``: finite, ``n >= 1``;
-    ``max_points`` an integer ``>= 1``.
+    ``max_points`` an integer ``>= 1``. ``kernel``: the kernel family (default the
+    squared exponential); a stationary kernel gets the heuristic's amplitude and
+    lengthscale (its other fields kept), any other kernel is kept as given.
+
+    Examples:
+        >>> import numpy as np
+        >>> from levjax import gp, kernels
+        >>> x = np.linspace(0.0, 1.0, 11)[:, None]
+        >>> p = gp.median_heuristic(x, np.sin(x[:, 0]), kernel=kernels.Matern32())
+        >>> type(p.kernel).__name__, round(float(p.lengthscale), 2)
+        ('Matern32', 0.4)
     """
     max_points = _checks.check_count("max_points", max_points)
     x, y = _checks.training_xy(x, y)
@@ -41,7 +54,14 @@ def median_heuristic(x: ArrayLike, y: ArrayLike, *, max_points: int = 512) -> GP
     ls = float(np.median(dist[dist > 0])) if np.any(dist > 0) else 1.0
     amp = float(np.std(y))
     amp = amp if amp > 0 else 1.0
-    return GPParams.create(amp, ls, 0.1 * amp)
+    params = GPParams.create(amp, ls, 0.1 * amp)
+    if kernel is None:
+        return params
+    if not isinstance(kernel, Kernel):
+        raise ValueError(f"kernel must be a levjax.kernels.Kernel, got {type(kernel).__name__}")
+    if isinstance(kernel, Stationary):
+        kernel = kernel.replace(amplitude=params.amplitude, lengthscale=params.lengthscale)
+    return GPParams.create(noise=params.noise, kernel=kernel)
 
 
 def fit_core(
@@ -89,6 +109,20 @@ def fit_core(
 fit_jit = jax.jit(fit_core, static_argnames=("steps",))
 
 
+def check_log_leaves(params: GPParams) -> None:
+    """Refuse (``ValueError`` naming the leaf) a concrete kernel leaf that is not a
+    positive finite number: the fit moves every leaf in log space."""
+    leaves = jax.tree_util.tree_leaves_with_path(params.kernel)
+    for path, leaf in leaves:
+        if _checks.is_concrete(leaf):
+            v = np.asarray(leaf)
+            if v.dtype.kind not in "iuf" or not np.all(np.isfinite(v) & (v > 0)):
+                raise ValueError(
+                    f"init.kernel{jax.tree_util.keystr(path)} must be positive and finite: "
+                    "the fit moves every hyperparameter of the kernel in log space"
+                )
+
+
 def fit_hyperparameters(
     x: ArrayLike,
     y: ArrayLike,
@@ -101,6 +135,7 @@ def fit_hyperparameters(
     max_points: int | None = None,
     strata: ArrayLike | None = None,
     ard: bool = False,
+    kernel: Kernel | None = None,
 ) -> FitResult:
     """Maximise the LML over ``(amplitude, lengthscale, noise)`` with Adam in log space.
 
@@ -121,6 +156,10 @@ def fit_hyperparameters(
             every one of, in proportion to their sizes.
         ard: one lengthscale per input dimension (a scalar starting lengthscale is
             repeated ``d`` times).
+        kernel: the kernel family to fit when ``init`` is ``None`` (default the squared
+            exponential): its amplitude and lengthscale start at the median heuristic's
+            (:func:`median_heuristic`), every other field where it is given. Every leaf
+            of the kernel is fitted (in log space: each must be positive).
 
     Returns:
         :class:`FitResult` with the fitted params and the LML trace ``(steps + 1,)``.
@@ -155,15 +194,18 @@ def fit_hyperparameters(
         raise ValueError("strata needs max_points (it says which points a subset keeps)")
     if init is not None and not isinstance(init, GPParams):
         raise ValueError(f"init must be a GPParams or None, got {type(init).__name__}")
+    if init is not None and kernel is not None:
+        raise ValueError("pass init= or kernel= (init holds its own kernel), not both")
     if init is None:
         _checks.check_finite("x", np.asarray(x, dtype=np.float64))
         _checks.check_finite("y", np.asarray(y, dtype=np.float64))
-        init = median_heuristic(x, y)
+        init = median_heuristic(x, y, kernel=kernel)
     if ard:
         d = 1 if np.ndim(x) == 1 else np.shape(x)[1]
         ls = np.broadcast_to(np.asarray(init.lengthscale, np.float64), (d,))
-        init = GPParams.create(init.amplitude, ls.copy(), init.noise)
+        init = init.replace(lengthscale=ls.copy())
     params, x, y2, gamma, _ = prepare(init, x, y, gamma)
+    check_log_leaves(params)
     if y2 is None:
         raise ValueError("y must be an array, got None")
     fitted, hist = fit_jit(

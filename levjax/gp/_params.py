@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, NamedTuple
+import dataclasses
+from typing import TYPE_CHECKING, ClassVar, NamedTuple
 
 import flax.struct
 import jax
@@ -10,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from levjax import _checks
+from levjax.kernels import Kernel, SquaredExponential, Stationary
 
 if TYPE_CHECKING:
     from jax import Array
@@ -22,32 +24,106 @@ class NotPositiveDefiniteError(ValueError):
     """The noisy Gram matrix could not be Cholesky-factorised even with jitter."""
 
 
-@flax.struct.dataclass
+@dataclasses.dataclass(frozen=True, init=False)
 class GPParams:
-    """Hyperparameters of the (leveraged) SE-kernel GP.
+    """Hyperparameters of the (leveraged) GP: a base kernel value and the noise level.
+
+    ``GPParams(amplitude, lengthscale, noise)`` is the paper's squared-exponential GP
+    (``kernel=SquaredExponential(amplitude, lengthscale)``); ``GPParams(kernel=k,
+    noise=s)`` takes any :class:`levjax.kernels.Kernel` value (a Matérn kernel, one
+    lengthscale per dimension, a sum or product, a kernel over a feature map, a kernel
+    of one's own). The leveraged kernel multiplies it by the leverage factor.
 
     Attributes:
-        amplitude: ``g`` — the kernel's standard deviation, ``k(x, x) = g**2``; scalar.
-        lengthscale: ``l`` — scalar, or ``(d,)`` for one lengthscale per input dimension.
+        kernel: the base kernel value (a pytree: its fields are hyperparameters).
         noise: ``σ_w`` — the observation noise *standard deviation*; scalar.
+        amplitude, lengthscale: the kernel's, for a stationary kernel (read-only
+            properties; ``replace(amplitude=..., lengthscale=...)`` replaces them in
+            the kernel).
+
+    Examples:
+        >>> from levjax import gp, kernels
+        >>> p = gp.GPParams(amplitude=1.0, lengthscale=2.0, noise=0.1)
+        >>> type(p.kernel).__name__, float(p.lengthscale)
+        ('SquaredExponential', 2.0)
+        >>> m = gp.GPParams(kernel=kernels.Matern32(amplitude=1.0, lengthscale=2.0), noise=0.1)
+        >>> type(m.replace(lengthscale=3.0).kernel).__name__
+        'Matern32'
     """
 
-    amplitude: jax.Array
-    lengthscale: jax.Array
+    kernel: Kernel
     noise: jax.Array
+    #: the fields of policy files written before GPParams held a kernel value
+    legacy_fields: ClassVar[tuple[tuple[str, ...], ...]] = (("amplitude", "lengthscale", "noise"),)
+
+    def __init__(self, amplitude=None, lengthscale=None, noise=None, *, kernel=None):
+        # the pytree machinery rebuilds a GPParams as GPParams(kernel=..., noise=...)
+        # with whatever leaves a transformation carries: nothing is converted here
+        if kernel is None:
+            kernel = SquaredExponential(
+                1.0 if amplitude is None else amplitude,
+                1.0 if lengthscale is None else lengthscale,
+            )
+        elif amplitude is not None or lengthscale is not None:
+            raise ValueError(
+                "GPParams takes a kernel= or an amplitude and lengthscale (the squared "
+                "exponential's), not both: put them in the kernel"
+            )
+        object.__setattr__(self, "kernel", kernel)
+        object.__setattr__(self, "noise", 0.1 if noise is None else noise)
+
+    @property
+    def amplitude(self):
+        return self._stationary("amplitude").amplitude
+
+    @property
+    def lengthscale(self):
+        return self._stationary("lengthscale").lengthscale
+
+    def _stationary(self, name: str) -> Stationary:
+        if not isinstance(self.kernel, Stationary):
+            raise ValueError(
+                f"params.{name} is a stationary kernel's; params.kernel is a "
+                f"{type(self.kernel).__name__} (read its own fields)"
+            )
+        return self.kernel
+
+    def replace(self, **updates) -> GPParams:
+        """A copy with fields replaced; ``amplitude=`` and ``lengthscale=`` replace the
+        (stationary) kernel's."""
+        inner = {k: updates.pop(k) for k in ("amplitude", "lengthscale") if k in updates}
+        kernel = updates.pop("kernel", self.kernel)
+        if inner:
+            kernel = GPParams(kernel=kernel)._stationary(next(iter(inner))).replace(**inner)
+        unknown = set(updates) - {"noise"}
+        if unknown:
+            raise ValueError(f"GPParams has no field {sorted(unknown)[0]!r}")
+        return GPParams(kernel=kernel, noise=updates.get("noise", self.noise))
 
     @classmethod
-    def create(cls, amplitude=1.0, lengthscale=1.0, noise=0.1, dtype=None) -> GPParams:
-        """Build params from Python numbers or arrays (``dtype`` defaults to JAX's float)."""
+    def create(
+        cls, amplitude=1.0, lengthscale=1.0, noise=0.1, dtype=None, *, kernel=None
+    ) -> GPParams:
+        """Build params from Python numbers or arrays (``dtype`` defaults to JAX's float):
+        a squared exponential of ``amplitude`` and ``lengthscale``, or ``kernel`` (a
+        kernel value, its leaves converted to ``dtype``) with ``noise``."""
         dtype = dtype or jnp.result_type(float)
-        fields = {"amplitude": amplitude, "lengthscale": lengthscale, "noise": noise}
+        fields = {"noise": noise}
+        if kernel is None:
+            fields.update(amplitude=amplitude, lengthscale=lengthscale)
+        elif not isinstance(kernel, Kernel):
+            raise ValueError(f"kernel must be a levjax.kernels.Kernel, got {type(kernel).__name__}")
         for name, value in fields.items():
             if _checks.is_concrete(value) and np.asarray(value).dtype.kind not in "iuf":
                 raise ValueError(f"{name} must be a positive number, got {value!r:.60}")
-        return cls(**{k: jnp.asarray(v, dtype) for k, v in fields.items()})
+        arrays = {k: jnp.asarray(v, dtype) for k, v in fields.items()}
+        if kernel is None:
+            return cls(**arrays)
+        return cls(kernel=kernel, noise=arrays["noise"]).astype(dtype)
 
     def to_unconstrained(self) -> GPParams:
-        """Log-space copy: every field unconstrained on the real line (for optimisers)."""
+        """Log-space copy: every leaf unconstrained on the real line (for optimisers;
+        every leaf of the kernel must be a positive hyperparameter)."""
         return jax.tree_util.tree_map(jnp.log, self)
 
     @classmethod
@@ -57,6 +133,9 @@ class GPParams:
 
     def astype(self, dtype: DTypeLike) -> GPParams:
         return jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype), self)
+
+
+jax.tree_util.register_dataclass(GPParams, data_fields=["kernel", "noise"], meta_fields=[])
 
 
 @flax.struct.dataclass
@@ -106,25 +185,33 @@ def default_jitter(dtype: DTypeLike) -> float:
 
 
 def check_params(params: GPParams, d: int | None = None) -> None:
-    """Validate hyperparameter shapes (always) and values (when concrete): every field a
-    real, finite, positive number (bools and strings refused)."""
+    """Validate hyperparameter shapes (always) and values (when concrete): the noise, and
+    the kernel's own fields (a stationary kernel's amplitude and lengthscale by the names
+    ``params.amplitude`` and ``params.lengthscale``): real, finite, positive numbers."""
     if not isinstance(params, GPParams):
         raise ValueError(f"params must be a GPParams, got {type(params).__name__}")
-    for name in ("amplitude", "noise"):
-        if jnp.ndim(getattr(params, name)) != 0:
-            raise ValueError(
-                f"params.{name} must be a scalar, got shape {jnp.shape(getattr(params, name))}"
-            )
-    ls_shape = jnp.shape(params.lengthscale)
-    if len(ls_shape) > 1 or (len(ls_shape) == 1 and d is not None and ls_shape[0] != d):
+    if not isinstance(params.kernel, Kernel):
         raise ValueError(
-            f"params.lengthscale must be a scalar or have shape ({d},), got shape {ls_shape}"
+            f"params.kernel must be a levjax.kernels.Kernel, got {type(params.kernel).__name__}"
         )
-    for name in ("amplitude", "lengthscale", "noise"):
-        value = getattr(params, name)
+    named = {"noise": params.noise}
+    if isinstance(params.kernel, Stationary):
+        named = {"amplitude": params.amplitude, **named, "lengthscale": params.lengthscale}
+    for name in ("amplitude", "noise"):
+        if name in named and jnp.ndim(named[name]) != 0:
+            raise ValueError(f"params.{name} must be a scalar, got shape {jnp.shape(named[name])}")
+    if "lengthscale" in named:
+        ls_shape = jnp.shape(params.lengthscale)
+        if len(ls_shape) > 1 or (len(ls_shape) == 1 and d is not None and ls_shape[0] != d):
+            raise ValueError(
+                f"params.lengthscale must be a scalar or have shape ({d},), got shape {ls_shape}"
+            )
+    for name, value in named.items():
         if _checks.is_concrete(value) and np.asarray(value).dtype.kind not in "iuf":
             raise ValueError(f"params.{name} must be positive and finite, got {value!r:.60}")
         _checks.check_positive(f"params.{name}", value)
+    if d is not None:
+        params.kernel.check(d)
 
 
 def prepare(params, x, y=None, gamma=None):
@@ -157,8 +244,10 @@ def resolve_jitter(jitter: float | None, dtype: DTypeLike) -> float:
 
 
 def noise_variance(params: GPParams, jitter: float | None) -> Array:
-    """The diagonal every noisy Gram matrix adds: ``σ² + ε g²`` (``ε`` the relative jitter)."""
-    return params.noise**2 + jitter * params.amplitude**2
+    """The diagonal every noisy Gram matrix adds: ``σ² + ε v`` (``ε`` the relative jitter,
+    ``v`` the kernel's :meth:`~levjax.kernels.Kernel.variance`, ``g²`` for a stationary
+    kernel)."""
+    return params.noise**2 + jitter * params.kernel.variance()
 
 
 def raise_if_failed(ok: ArrayLike, what: str) -> None:

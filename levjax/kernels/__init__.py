@@ -29,6 +29,7 @@ from levjax.kernels._gram import (
     sq_dist,
 )
 from levjax.kernels._values import (
+    STATIONARY_KERNELS,
     FeatureMap,
     Kernel,
     Matern12,
@@ -43,6 +44,7 @@ from levjax.kernels._values import (
 
 __all__ = [
     "DIRECT_DIMS",
+    "STATIONARY_KERNELS",
     "FeatureMap",
     "Kernel",
     "Matern12",

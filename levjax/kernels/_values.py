@@ -23,6 +23,7 @@ how random features of any of them are drawn (:func:`levjax.approx.frequencies`)
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
@@ -39,6 +40,7 @@ if TYPE_CHECKING:
     from jax.typing import ArrayLike, DTypeLike
 
 __all__ = [
+    "STATIONARY_KERNELS",
     "FeatureMap",
     "Kernel",
     "Matern12",
@@ -66,6 +68,19 @@ class Kernel:
         """Raise a ``ValueError`` naming the field when a (concrete) hyperparameter does
         not fit ``d``-dimensional inputs; traced values pass unchecked."""
 
+    def gram_diag(self, x: Array) -> Array:
+        """``k(x_i, x_i)`` for every row of ``(n, d)`` inputs, ``(n,)`` (traceable, no
+        checks): what a GP's predictive variance starts from. By default one ``1 x 1``
+        Gram per row; stationary kernels return their amplitude squared."""
+        return jax.vmap(lambda row: self.gram(row[None], row[None])[0, 0])(x)
+
+    def variance(self) -> Array:
+        """A scalar typical ``k(x, x)``: the scale a GP's relative diagonal jitter is
+        multiplied by (``ε * variance()``). Exact for stationary kernels (``a²``), summed
+        and multiplied through sums and products; 1 for a kernel that does not say
+        (a kernel of one's own whose ``k(x, x)`` is far from 1 should define it)."""
+        return jnp.asarray(1.0)
+
     def __call__(self, x1: ArrayLike, x2: ArrayLike) -> Array:
         x1, x2 = gram_inputs(x1, x2)
         self.check(x1.shape[1])
@@ -75,7 +90,15 @@ class Kernel:
         """``k(x_i, x_i)`` for every row, ``(n,)``, without the ``n x n`` matrix."""
         x, _ = gram_inputs(x, x)
         self.check(x.shape[1])
-        return jax.vmap(lambda row: self.gram(row[None], row[None])[0, 0])(x)
+        return self.gram_diag(x)
+
+    def fields(self) -> dict[str, Any]:
+        """The kernel's fields by name (its hyperparameters, and any static ones)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}  # type: ignore[arg-type]
+
+    def replace(self, **updates: Any) -> Any:
+        """A copy with the named fields replaced."""
+        return dataclasses.replace(self, **updates)  # type: ignore[type-var]
 
     def __add__(self, other: Kernel) -> Sum:
         return Sum(self, _kernel("other", other))
@@ -110,6 +133,12 @@ class Stationary(Kernel):
 
     def check(self, d: int) -> None:
         check_kernel_params(self.amplitude, self.lengthscale, d)
+
+    def variance(self) -> Array:
+        return jnp.asarray(self.amplitude) ** 2
+
+    def gram_diag(self, x: Array) -> Array:
+        return jnp.broadcast_to(jnp.asarray(self.amplitude, x.dtype) ** 2, x.shape[:1])
 
     def gram(self, x1: Array, x2: Array) -> Array:
         ls = self.lengthscale
@@ -258,6 +287,12 @@ class Sum(_Pair):
     def gram(self, x1, x2):
         return self.k1.gram(x1, x2) + self.k2.gram(x1, x2)
 
+    def gram_diag(self, x):
+        return self.k1.gram_diag(x) + self.k2.gram_diag(x)
+
+    def variance(self):
+        return self.k1.variance() + self.k2.variance()
+
 
 @flax.struct.dataclass
 class Product(_Pair):
@@ -268,6 +303,12 @@ class Product(_Pair):
 
     def gram(self, x1, x2):
         return self.k1.gram(x1, x2) * self.k2.gram(x1, x2)
+
+    def gram_diag(self, x):
+        return self.k1.gram_diag(x) * self.k2.gram_diag(x)
+
+    def variance(self):
+        return self.k1.variance() * self.k2.variance()
 
 
 @flax.struct.dataclass
@@ -291,8 +332,25 @@ class FeatureMap(Kernel):
     def gram(self, x1, x2):
         return self.kernel.gram(self.fn(self.params, x1), self.fn(self.params, x2))
 
+    def gram_diag(self, x):
+        return self.kernel.gram_diag(self.fn(self.params, x))
+
+    def variance(self):
+        return self.kernel.variance()
+
     def __call__(self, x1, x2):
         x1, x2 = gram_inputs(x1, x2)
         z1, z2 = gram_inputs(self.fn(self.params, x1), self.fn(self.params, x2))
         self.kernel.check(z1.shape[1])
         return self.kernel.gram(z1, z2)
+
+
+#: The stationary kernel families by name (what a JSON configuration, e.g. the
+#: pipeline's ``Config.kernel``, names a kernel by).
+STATIONARY_KERNELS: dict[str, type[Stationary]] = {
+    "squared_exponential": SquaredExponential,
+    "matern12": Matern12,
+    "matern32": Matern32,
+    "matern52": Matern52,
+    "rational_quadratic": RationalQuadratic,
+}

@@ -13,7 +13,7 @@ Two exact ways to compute the table (identity 3, derived in ``docs/design.md``):
     (bounded memory, LAPACK speed): the reference.
 ``method="block"`` (default)
     with :math:`M = K^{-1}`, :math:`T_u = W_u M`, :math:`T_v = W_v M` (``W_u``, ``W_v`` the
-    cross-group SE kernel scaled by the other points' ``cos``/``sin`` factors), the Schur
+    cross-group base kernel scaled by the other points' ``cos``/``sin`` factors), the Schur
     complement of the group's block gives every candidate from one ``m x m`` Cholesky.
     Inside :func:`optimize` a move changes only the moved group's rows and columns of
     ``K`` (rank ``2m``), so ``M``, ``T_u``, ``T_v`` and ``α = M y`` are updated exactly

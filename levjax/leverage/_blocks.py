@@ -1,7 +1,7 @@
 r"""The block line search (identity 3) and the ``O(n² m)`` state update after a move.
 
-Notation (slot layout, group ``g`` owns the slots ``B_g``): ``K_c`` is the SE Gram with its
-within-group blocks zeroed, ``c``/``s`` the per-slot leverage factors, and
+Notation (slot layout, group ``g`` owns the slots ``B_g``): ``K_c`` is the base kernel's
+Gram with its within-group blocks zeroed, ``c``/``s`` the per-slot leverage factors, and
 :math:`A_{u,g} = \operatorname{diag}(c) K_c[:, B_g]`, :math:`A_{v,g} = \operatorname{diag}(s)
 K_c[:, B_g]` (``n x m``): a candidate leverage ``(c_g, s_g)`` of group ``g`` makes the
 off-block columns ``K[:, B_g] = c_g A_{u,g} + s_g A_{v,g}``. With :math:`M = K^{-1}`, the
@@ -54,7 +54,7 @@ def swap_last(a):
 
 
 def own_blocks(prob: Problem):
-    """Each group's own block ``K_SE[B_g, B_g] + σ²I`` (identity on padding slots),
+    """Each group's own block ``K_b[B_g, B_g] + σ²I`` (identity on padding slots),
     ``(G, m, m)``: the block-diagonal part of every Gram matrix, whatever the leverages."""
     G, m = prob.member_mask.shape
     mm2 = prob.member_mask[:, :, None] & prob.member_mask[:, None, :]
@@ -74,7 +74,7 @@ def block_init(prob: Problem, gamma_groups, *, shortcut: bool = True) -> BlockSt
     n = G * m
     _, c, s = point_factors(prob, gamma_groups)
     # Both n x n matrices are symmetric: handing LAPACK (column-major) their transposes
-    # lets XLA keep the Gram, K_SE and M row-major, as every product of the moves reads
+    # lets XLA keep the Gram, K_b and M row-major, as every product of the moves reads
     # them, instead of copying them between layouts at every move.
     chol = linalg.cholesky(slot_gram(prob, c, s).T)
     # M = L⁻ᵀ L⁻¹ by 2 x 2 blocks in XLA products on every core: 9-11 % of a whole
@@ -107,7 +107,7 @@ def uniform_blocks(prob: Problem, minv, c, s):
     r"""``q`` and ``t`` of the state when every slot has the same factors ``(c, s)``.
 
     Then ``K = κ K_c + B`` with ``κ = c² + s²`` and ``B`` block diagonal (each group's own
-    block ``K_SE[B_g, B_g] + σ²I``), so ``κ K_c M = I - B M`` and
+    block ``K_b[B_g, B_g] + σ²I``), so ``κ K_c M = I - B M`` and
     ``κ² K_c M K_c = K_c κ - B + B M B`` restricted to the diagonal blocks, where
     ``K_c`` is zero:
 
@@ -258,10 +258,10 @@ def block_move(prob: Problem, st: BlockState, gamma_groups, b, new) -> BlockStat
         return lax.dynamic_slice_in_dim(a, start, m, axis=0)
 
     outside = (prob.slot_group != b).astype(dtype)[:, None]
-    # Columns ``B`` of the symmetric ``K_SE`` and ``M`` are read as transposed rows: a row
+    # Columns ``B`` of the symmetric ``K_b`` and ``M`` are read as transposed rows: a row
     # slice is contiguous, and slicing columns made XLA keep both n x n matrices
     # column-major and copy them to row-major at every move (three n x n copies).
-    kse_b = swap_last(rows(prob.kse))  # K_SE[:, B]
+    kse_b = swap_last(rows(prob.kse))  # K_b[:, B]
     kcols = kse_b * outside  # K_c[:, B] (zero rows at B and at padding)
     k = (u_new[0] * c + u_new[1] * s)[:, None] * kcols  # K_new[:, B] off-block
     minv = st.minv
@@ -284,7 +284,7 @@ def block_move(prob: Problem, st: BlockState, gamma_groups, b, new) -> BlockStat
 
     # Y = [A_uᵀ U, A_vᵀ U] for every group: rows of K_c [c ⊙ U, s ⊙ U] (old factors).
     cu = jnp.concatenate([c[:, None] * um, s[:, None] * um], axis=1)  # (n, 4m)
-    kbb_g = diag_blocks(prob.kse, G, m)  # K_c = K_SE minus these blocks
+    kbb_g = diag_blocks(prob.kse, G, m)  # K_c = K_b minus these blocks
     y_all = (prob.kse @ cu).reshape(G, m, 4 * m) - kbb_g @ cu.reshape(G, m, 4 * m)
     yu, yv = y_all[..., : 2 * m], y_all[..., 2 * m :]  # (G, m, 2m)
     ub = rows(um)  # U_B (m, 2m)

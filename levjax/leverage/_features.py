@@ -226,7 +226,7 @@ def optimize_features_core(
 ):
     """Random-feature ascent of one problem in slot layout; returns the fields of
     :class:`levjax.leverage.LeverageResult` (plus the number of group moves)."""
-    omega = frequencies(approx, x.shape[1], x.dtype)
+    omega = frequencies(approx, x.shape[1], x.dtype, kernel=params.kernel)
     nv = gp.noise_variance(params, jitter)
     max_iters = options.max_iters if options.max_iters is not None else 100
     gamma, lml, hist, it, done, moves = feature_ascent(

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from levjax import gp, linalg
-from levjax.kernels import leverage_factor, se_kernel
+from levjax.kernels import leverage_factor
 
 __all__: list[str] = []
 
@@ -29,7 +29,7 @@ class Problem(NamedTuple):
     x: jax.Array  # (G*m, d)
     y: jax.Array  # (G*m, p), zero at padding slots
     member_mask: jax.Array  # (G, m) bool: real slots
-    kse: jax.Array  # (G*m, G*m) SE Gram, zero rows/cols at padding slots
+    kse: jax.Array  # (G*m, G*m) base-kernel Gram, zero rows/cols at padding slots
     diag: jax.Array  # (G*m,) noise + jitter on real slots, 1 at padding slots
 
     @property
@@ -45,7 +45,7 @@ class Problem(NamedTuple):
 def make_problem(params, x, y2, member_mask, jitter):
     mask = member_mask.reshape(-1)
     mf = mask.astype(x.dtype)
-    kse = se_kernel(x, x, params.amplitude, params.lengthscale) * mf[:, None] * mf[None, :]
+    kse = params.kernel.gram(x, x) * mf[:, None] * mf[None, :]
     nd = gp.noise_variance(params, jitter)
     diag = jnp.where(mask, nd, 1.0).astype(x.dtype)
     y2 = jnp.where(mask[:, None], y2, 0.0)

@@ -83,6 +83,11 @@ def _decode(node, arrays):
             raise ValueError(f"unknown type {val!r} (register it with register_type)")
         fields = node["fields"]
         want = set(field_names(cls))
+        # a type whose fields changed names the sets files written before may hold
+        # (e.g. GPParams: amplitude, lengthscale, noise) and accepts them as keywords
+        earlier = [set(f) for f in getattr(cls, "legacy_fields", ())]
+        if isinstance(fields, dict) and set(fields) in earlier:
+            want = set(fields)
         if not isinstance(fields, dict) or set(fields) != want:
             got = sorted(fields) if isinstance(fields, dict) else fields
             raise ValueError(
