@@ -469,6 +469,41 @@ def test_leverage_stage_one_random_feature_model(first_run, tmp_path):
         experiment.run(dataclasses.replace(TINY, leverage_features=3), tmp_path, progress=False)
 
 
+def test_leverage_stage_with_another_kernel_keeps_it_through_the_cache(first_run, tmp_path):
+    """``kernel``/``ard``: the leverage stage fits that kernel family (one lengthscale for
+    all features when ``ard`` is off), writes it to its own cache entry and reads the
+    same hyperparameters back; a kernel levjax does not name is refused before work."""
+    from levjax import kernels
+    from levjax.experiment import stages
+    from levjax.experiment.cache import Cache
+    from levjax.experiment.report import params_dict
+
+    out, _ = first_run
+    tracks = stages.make_tracks(TINY.track_length)
+    demos, _, dkey = stages.collect_stage(TINY, "front", tracks, Cache(out / "cache"), False)
+    cfg = dataclasses.replace(TINY, kernel="rational_quadratic", ard=False)
+    lev, key = stages.leverage_stage(cfg, "front", demos, dkey, Cache(tmp_path))
+    assert key != experiment.keys.leverage_key(TINY, dkey)
+    for p in (lev["params"], lev["leverage_params"]):
+        assert isinstance(p.kernel, kernels.RationalQuadratic) and np.ndim(p.lengthscale) == 0
+    again, _ = stages.leverage_stage(cfg, "front", demos, dkey, Cache(tmp_path))
+    for name in ("params", "leverage_params"):
+        got, want = (jax.tree_util.tree_leaves(d[name]) for d in (again, lev))
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(again["gamma"], lev["gamma"])
+    assert params_dict(lev["params"])["kernel"] == "RationalQuadratic"
+    with pytest.raises(ValueError, match="kernel must be one of"):
+        experiment.run(dataclasses.replace(TINY, kernel="cosine"), tmp_path, progress=False)
+
+
+def test_cli_kernel_names_are_the_kernels_package_names():
+    from levjax import kernels
+    from levjax.cli._parser import KERNEL_NAMES
+
+    assert set(KERNEL_NAMES) == set(kernels.STATIONARY_KERNELS)
+
+
 def test_cli_rejects_negative_blas_threads(capsys):
     with pytest.raises(SystemExit) as err:
         cli.main(["--blas-threads", "-1", "demo"])
@@ -573,6 +608,8 @@ def _key_changes():
         "fit_steps": (150, after_collect),
         "leverage_rule": ("fit", after_collect),
         "leverage_features": (100, after_collect),
+        "kernel": ("matern32", after_collect),
+        "ard": (False, after_collect),
         "hidden_front": ((128, 128), _keys_touched(trained, {"front"})),
         "hidden_front_back": ((128, 128), _keys_touched(trained, {"front_back"})),
         "epochs": (50, _keys_touched(trained - paper)),

@@ -87,7 +87,10 @@ GRAPH = {
     "approx": ("_blr", "_checks", "gp", "kernels", "linalg"),
     "leverage": ("_blr", "_checks", "_groups", "_sharding", "approx", "gp", "kernels", "linalg"),
     "selection": ("_checks", "_groups", "gp", "leverage", "linalg"),
-    "recipes": ("_checks", "_groups", "approx", "gp", "leverage", "preprocessing", "selection"),
+    "recipes": (
+        *("_checks", "_groups", "approx", "gp", "kernels", "leverage", "preprocessing"),
+        "selection",
+    ),
     "nn": ("_checks", "_groups", "_io", "_train", "kernels", "preprocessing"),
     "expertise": ("_checks", "_train", "nn", "preprocessing"),
     "baselines": (
@@ -100,11 +103,11 @@ GRAPH = {
     "policies": ("_io", "baselines", "nn", "sim"),
     "experiment": (
         *("_checks", "_io", "approx", "baselines", "data", "evaluate", "expertise", "gp"),
-        *("nn", "policies", "preprocessing", "recipes", "selection", "sim"),
+        *("kernels", "nn", "policies", "preprocessing", "recipes", "selection", "sim"),
     ),
     "cli": (
-        *("_io", "approx", "baselines", "data", "evaluate", "experiment", "linalg"),
-        *("policies", "recipes", "sim"),
+        *("_io", "approx", "baselines", "data", "evaluate", "experiment", "kernels"),
+        *("linalg", "policies", "recipes", "sim"),
     ),
 }
 

@@ -86,7 +86,9 @@ def run_pipeline(scale: str, args) -> int:
         check_seed("--seed", args.seed)
         _check_seeds("--seeds", seeds)
         check_output_folder(Path(args.out))
-        cfg = experiment.config_for(scale, seed=args.seed)
+        cfg = experiment.config_for(
+            scale, seed=args.seed, kernel=args.kernel, ard=not args.isotropic
+        )
         if args.policies:
             cfg = dataclasses.replace(cfg, policies=tuple(args.policies))
         if seeds:
@@ -278,7 +280,7 @@ def leverages(args) -> int:
 
     jax.config.update("jax_enable_x64", True)
 
-    from levjax import recipes
+    from levjax import kernels, recipes
     from levjax._io import dumps_json, write_json
 
     out = Path(args.out)
@@ -298,6 +300,8 @@ def leverages(args) -> int:
             steps=args.steps,
             grid=args.grid,
             approx=rf,
+            kernel=kernels.STATIONARY_KERNELS[args.kernel](),
+            ard=not args.isotropic,
         )
         labels = label_list(table.labels)
         result = _leverages_record(args, table, est, labels, rf)
@@ -399,9 +403,15 @@ def _leverages_record(args, table, est, labels, rf) -> dict:
         "rule": args.rule,
         "model": f"random features, D = {args.random_features}" if rf else "exact GP",
         "hyperparameters": {
+            "kernel": args.kernel,
             "amplitude": float(est.params.amplitude),
             "lengthscale": np.atleast_1d(np.asarray(est.params.lengthscale)).tolist(),
             "noise": float(est.params.noise),
+            **(
+                {"alpha": float(est.params.kernel.alpha)}
+                if args.kernel == "rational_quadratic"
+                else {}
+            ),
             "note": "for standardised inputs and centred outputs",
         },
         "support": np.asarray(est.support, np.float64).ravel().tolist(),

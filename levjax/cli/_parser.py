@@ -4,7 +4,25 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["build_parser"]
+__all__ = ["KERNEL_NAMES", "build_parser"]
+
+#: ``--kernel``'s choices: the names of levjax.kernels.STATIONARY_KERNELS (spelled out so
+#: that building the parser imports no jax; a test checks they agree)
+KERNEL_NAMES = ("squared_exponential", "matern12", "matern32", "matern52", "rational_quadratic")
+
+
+def _kernel_options(p) -> None:
+    p.add_argument(
+        "--kernel",
+        choices=KERNEL_NAMES,
+        default="squared_exponential",
+        help="the base kernel of the leveraged GP (default: squared_exponential)",
+    )
+    p.add_argument(
+        "--isotropic",
+        action="store_true",
+        help="one lengthscale for all features (default: one per feature)",
+    )
 
 
 class Parser(argparse.ArgumentParser):
@@ -80,6 +98,7 @@ def _run_options(p, default_out) -> None:
         help="train and score only these pipeline policies (levjax.experiment.POLICIES; "
         "e.g. leveraged_dnn leveraged_dnn_heads, which is not in the default list)",
     )
+    _kernel_options(p)
 
 
 def _study_options(p, default_out) -> None:
@@ -246,6 +265,7 @@ def _leverages_command(sub) -> None:
     )
     lv.add_argument("--out", required=True, help="the JSON file to write")
     lv.add_argument("--rule", choices=("cv", "fit"), default="cv", help="hyperparameter rule")
+    _kernel_options(lv)
     lv.add_argument(
         "--max-points", type=int, default=1000, help="points for the rule (1 to 10,000,000)"
     )

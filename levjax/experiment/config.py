@@ -55,6 +55,11 @@ class Config:
     # demonstrators of all partitions in one random-feature leveraged GP with D features
     # (levjax.approx), every demonstrator judged against all the others.
     leverage_features: int = 0
+    # The base kernel of the leverage ascent and of the GP policies (a name of
+    # levjax.kernels.STATIONARY_KERNELS) and whether it has one lengthscale per feature
+    # (ard) or one for all.
+    kernel: str = "squared_exponential"
+    ard: bool = True
     hidden_front: tuple = (256, 256)
     hidden_front_back: tuple = (512, 512)
     # The networks' training recipe: minibatches with a cosine decay and early stopping

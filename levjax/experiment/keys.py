@@ -80,8 +80,10 @@ def leverage_key(cfg: Config, demos_key: str, threads: int = 1) -> str:
             cfg.fit_points,
             cfg.fit_steps,
             cfg.leverage_rule,
-            # (absent for the default, so caches of the exact estimate stay valid)
+            # (absent for the defaults, so caches of the default estimate stay valid)
             *([f"features={cfg.leverage_features}"] if cfg.leverage_features else []),
+            *([f"kernel={cfg.kernel}"] if cfg.kernel != "squared_exponential" else []),
+            *(["isotropic"] if not cfg.ard else []),
             # leverages in the convention of leverage.canonical_leverages
             "canonical",
             # computed with the feature sets one after the other; entries of runs whose

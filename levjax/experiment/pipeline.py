@@ -13,7 +13,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from levjax import __version__, _checks, baselines, data, policies, selection, sim
+from levjax import __version__, _checks, baselines, data, kernels, policies, selection, sim
 from levjax._io import atomic_write, write_json
 from levjax._io import progress as progress_bar
 from levjax.experiment.cache import Cache, check_output_dir
@@ -275,6 +275,12 @@ def check_config(cfg: Config) -> None:
             )
     for features in cfg.feature_sets:
         sim.feature_dim(features)
+    if cfg.kernel not in kernels.STATIONARY_KERNELS:
+        raise ValueError(
+            f"kernel must be one of {sorted(kernels.STATIONARY_KERNELS)}, got {cfg.kernel!r}"
+        )
+    if not isinstance(cfg.ard, bool):
+        raise ValueError(f"ard must be true or false, got {cfg.ard!r}")
     if cfg.leverage_rule not in ("cv", "fit"):
         raise ValueError(f"leverage_rule must be 'cv' or 'fit', got {cfg.leverage_rule!r}")
     lf = cfg.leverage_features

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from levjax.experiment.names import LABELS, TRACKS
+from levjax.kernels import SquaredExponential
 
 if TYPE_CHECKING:
     from jax.typing import ArrayLike
@@ -151,11 +152,18 @@ def render_seed_summary(summary: dict) -> str:
 
 
 def params_dict(p: GPParams) -> dict:
-    return {
+    """A stationary kernel's hyperparameters as JSON (``kernel``: its class, and its
+    other fields, only when it is not the squared exponential)."""
+    out = {
         "amplitude": float(p.amplitude),
         "lengthscale": np.asarray(p.lengthscale).tolist(),
         "noise": float(p.noise),
     }
+    if not isinstance(p.kernel, SquaredExponential):
+        out["kernel"] = type(p.kernel).__name__
+        for name, value in p.kernel.fields().items():
+            out.setdefault(name, np.asarray(value).tolist())
+    return out
 
 
 def _per_car_count(values) -> str:

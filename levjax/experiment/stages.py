@@ -10,7 +10,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from levjax import baselines, data, expertise, gp, nn, policies, preprocessing, recipes, sim
+from levjax import (
+    baselines,
+    data,
+    expertise,
+    gp,
+    kernels,
+    nn,
+    policies,
+    preprocessing,
+    recipes,
+    sim,
+)
 from levjax import evaluate as ev
 from levjax._io import progress as progress_bar
 from levjax.approx import RandomFeatures
@@ -130,8 +141,8 @@ def leverage_stage(
     hit = cache.load_npz("leverage", key)
     if hit is not None:
         try:
-            params = gp.GPParams.create(hit["amplitude"], hit["lengthscale"], hit["noise"])
-            lev_params = gp.GPParams.create(*(hit[f"lev_{k}"] for k in _PARAM_FIELDS))
+            params = _params_from(cfg, hit, "")
+            lev_params = _params_from(cfg, hit, "lev_")
             return {k: hit[k] for k in fields} | {
                 "params": params,
                 "leverage_params": lev_params,
@@ -151,12 +162,14 @@ def leverage_stage(
         steps=cfg.fit_steps,
         grid=cfg.grid,
         approx=_leverage_approx(cfg),
+        kernel=kernel_of(cfg),
+        ard=cfg.ard,
     )
     # the policies' hyperparameters (GP family): fitted at γ = 1 on the raw outputs
     z0 = est.scaler(np.asarray(demos.x[0], np.float64))
     y0 = np.asarray(demos.y[0], np.float64)
     params = gp.fit_hyperparameters(
-        z0, y0, max_points=cfg.fit_points, steps=cfg.fit_steps, ard=True
+        z0, y0, max_points=cfg.fit_points, steps=cfg.fit_steps, ard=cfg.ard, kernel=kernel_of(cfg)
     ).params
     lev_params = est.params
     out = {
@@ -172,15 +185,30 @@ def leverage_stage(
     cache.save_npz(
         "leverage",
         key,
-        **{k: np.asarray(getattr(params, k)) for k in _PARAM_FIELDS},
-        **{f"lev_{k}": np.asarray(getattr(lev_params, k)) for k in _PARAM_FIELDS},
+        **_param_arrays(params, ""),
+        **_param_arrays(lev_params, "lev_"),
         seconds=np.asarray(seconds),
         **out,
     )
     return out | {"params": params, "leverage_params": lev_params, "seconds": seconds}, key
 
 
-_PARAM_FIELDS = ("amplitude", "lengthscale", "noise")
+def kernel_of(cfg: Config) -> kernels.Stationary:
+    """The kernel family of ``cfg`` (its hyperparameters are fitted)."""
+    return kernels.STATIONARY_KERNELS[cfg.kernel]()
+
+
+def _param_arrays(p: gp.GPParams, prefix: str) -> dict:
+    """``p`` as the leverage cache's arrays: the noise and every kernel field."""
+    fields = {**p.kernel.fields(), "noise": p.noise}
+    return {f"{prefix}{k}": np.asarray(v) for k, v in fields.items()}
+
+
+def _params_from(cfg: Config, hit, prefix: str) -> gp.GPParams:
+    """The inverse of :func:`_param_arrays` (``KeyError`` for a missing array)."""
+    kernel = kernel_of(cfg)
+    kernel = kernel.replace(**{k: hit[prefix + k] for k in kernel.fields()})
+    return gp.GPParams.create(noise=hit[prefix + "noise"], kernel=kernel)
 
 
 def policy_card(
