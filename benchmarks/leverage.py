@@ -15,7 +15,11 @@ Rows (float64, p = 2 outputs, K = 21 grid values), for each problem size:
 then, at the first size:
 4. the per-datum table (every point its own group, m = 1); the naive side is measured on
    the first rows of the table and scaled linearly (it is a sequential ``lax.map``);
-5. ``optimize_partitions`` over 10 partitions in one call vs a Python loop of ``optimize``.
+5. ``optimize_partitions`` over 10 partitions in one call vs a Python loop of ``optimize``;
+6. per base kernel (squared exponential, Matérn 3/2): the line-search table against
+   tinygp computing the same ``G x K`` LMLs (its ``GaussianProcess`` with the leveraged
+   kernel ``g² k(x) × Cosine(γ, period 4)``, one ``log_probability`` per output,
+   ``lax.map`` over the entries; the ``bench`` extra), and one full ``optimize``.
 Compile time is excluded from every run time and printed apart.
 
 BLAS threads: levjax's rows run under ``levjax.linalg.blas_threads(N)`` (``--blas-threads``,
@@ -40,7 +44,7 @@ from jax import lax
 sys.path.insert(0, os.path.dirname(__file__))
 from _util import limited, table, timeit  # noqa: E402
 
-from levjax import gp  # noqa: E402
+from levjax import gp, kernels  # noqa: E402
 from levjax import leverage as lv  # noqa: E402
 
 
@@ -94,6 +98,7 @@ def main(argv=None):
     ap.add_argument("--partitions-only", action="store_true", help="only the last row")
     ap.add_argument("--skip-partitions", action="store_true", help="no optimize_partitions rows")
     ap.add_argument("--skip-per-datum", action="store_true", help="no per-datum row")
+    ap.add_argument("--skip-kernels", action="store_true", help="no per-kernel rows")
     ap.add_argument(
         "--blas-threads",
         type=int,
@@ -118,6 +123,8 @@ def main(argv=None):
         per_datum_row(rows, params, n_datum, K, args.quick, blas)
     if not args.skip_partitions:
         partitions_rows(rows, params, G, m, K, args.vectorize, blas)
+    if not (args.partitions_only or args.skip_kernels):
+        kernel_rows(rows, *sizes[-1], K, blas)
     when = time.strftime("%Y-%m-%d")
     print(
         f"leverage optimisation, float64, p=2, K={K}, jax {jax.__version__}, "
@@ -275,6 +282,72 @@ def partitions_rows(rows, params, G, m, K, strategies, blas):
                 f"{t_loop / t_batched:.2f}x",
                 f"same leverages: {same}; moves {iters.min()}-{iters.max()}; "
                 f"compile {ct_p:.1f} s; {jax.device_count()} device(s)",
+            ]
+        )
+
+
+def tinygp_table_fn(family):
+    """The line-search table by tinygp (None when it is not installed): entry ``(g, k)``
+    is the LML with group ``g``'s leverage set to ``grid[k]``, the others at ``gamma``."""
+    try:
+        import tinygp
+    except ImportError:
+        return None
+    from gp_lml import tinygp_kernel
+
+    @jax.jit
+    def table_(x, y, groups, gamma, grid, amplitude, lengthscale, noise_var):
+        G, K = gamma.shape[0], grid.shape[0]
+        kernel = tinygp_kernel(tinygp, amplitude, lengthscale, family)
+
+        def one(gk):
+            g_pts = jnp.where(jnp.arange(G) == gk[0], grid[gk[1]], gamma)[groups]
+            gp_ = tinygp.GaussianProcess(
+                kernel, jnp.concatenate([x, g_pts[:, None]], 1), diag=noise_var
+            )
+            return sum(gp_.log_probability(y[:, j]) for j in range(y.shape[1]))
+
+        gk = jnp.stack(jnp.meshgrid(jnp.arange(G), jnp.arange(K), indexing="ij"), -1)
+        return lax.map(one, gk.reshape(-1, 2)).reshape(G, K)
+
+    return table_
+
+
+def kernel_rows(rows, G, m, K, blas):
+    """Row 6: the table against tinygp's, and one optimize, per base kernel."""
+    x, y, groups = demonstrations(0, G, m)
+    gamma = np.linspace(1.0, 0.5, G)  # not all ones: every entry's Gram differs
+    grid = np.asarray(lv.make_grid(K, jnp.float64))
+    for name, cls, family in (
+        ("SE", kernels.SquaredExponential, "ExpSquared"),
+        ("Matérn 3/2", kernels.Matern32, "Matern32"),
+    ):
+        params = gp.GPParams.create(noise=0.1, kernel=cls(1.0, 1.5), dtype=jnp.float64)
+        ours = limited(lambda p=params: lv.line_search_table(p, x, y, groups, gamma, K), blas)
+        ct_b, t_block = first_and_rest(ours)
+        tiny = tinygp_table_fn(family)
+        note = f"compile {ct_b:.1f} s"
+        if tiny is None:
+            t_tiny, ratio = "not installed", "-"
+        else:
+            nv = float(gp.noise_variance(params, gp.default_jitter(jnp.float64)))
+            args = (x, y, groups, gamma, grid, 1.0, 1.5, nv)
+            _, t = first_and_rest(tiny, *args)
+            np.testing.assert_allclose(ours(), tiny(*args), rtol=1e-8)
+            t_tiny, ratio = f"{t:.2f} (tinygp)", f"{t / t_block:.1f}x"
+            note += "; tables agree to 1e-8"
+        rows.append([f"{name}: table, n={G * m}, G={G}", t_tiny, f"{t_block:.3f}", ratio, note])
+        opt = limited(lambda p=params: lv.optimize(p, x, y, groups, grid=K), blas)
+        ct_o, t_opt = first_and_rest(opt, repeat=3)
+        res = opt()
+        rows.append(
+            [
+                f"{name}: one full optimize, n={G * m}, G={G}",
+                "-",
+                f"{t_opt:.2f}",
+                "-",
+                f"{int(res.num_iters)} moves, compile {ct_o:.1f} s, "
+                f"leverages {np.round(np.asarray(res.gamma), 1).tolist()}",
             ]
         )
 
