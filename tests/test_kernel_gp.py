@@ -203,6 +203,20 @@ def test_gp_learners_take_a_kernel_and_their_files_keep_it(tmp_path):
         np.testing.assert_array_equal(np.asarray(fn2(pol2, x[:5])), np.asarray(fn(pol, x[:5])))
 
 
+def test_a_users_kernel_saves_in_a_policy_file_once_registered(tmp_path):
+    rng = np.random.default_rng(7)
+    x, y = rng.uniform(-1, 1, (30, 2)), rng.normal(size=(30, 2))
+    params = gp.GPParams(kernel=Laplace(1.0, 0.8), noise=0.2)
+    fn, pol = baselines.make_policy("leveraged_gp", x, y, np.ones(30), params=params)
+    card = policies.make_card("leveraged_gp", "custom", pol, x=x, y=y)
+    with pytest.raises(ValueError, match="Laplace, which is not a registered type"):
+        policies.save(tmp_path / "p.npz", fn, pol, card)
+    policies.register_type(Laplace)
+    fn2, pol2, _ = policies.load(policies.save(tmp_path / "p.npz", fn, pol, card))
+    assert isinstance(pol2.posterior.params.kernel, Laplace)
+    np.testing.assert_array_equal(np.asarray(fn2(pol2, x[:4])), np.asarray(fn(pol, x[:4])))
+
+
 def test_a_policy_file_written_before_kernel_values_still_loads(tmp_path):
     """GPParams' fields were ``amplitude, lengthscale, noise``: such files load as the
     squared exponential they were."""
