@@ -147,7 +147,8 @@ def evaluate(
             1,000 m tracks (:func:`levjax.sim.sample_scenarios`).
         runs: random scenarios per car count.
         key: PRNG key for the scenarios.
-        features: the policy's feature set, ``"front"`` or ``"front_back"``.
+        features: the policy's feature set, ``"front"``, ``"front_back"`` or any
+            registered one (:func:`levjax.sim.register_feature_set`).
         sim_params: simulator constants.
         return_trajectories: also return the :class:`levjax.sim.Trajectory` batch
             (leading axes ``(C, R, T)``).

@@ -12,8 +12,9 @@ whole batch through the JAX simulator in one compiled call.
 
 * **Episode**: a random scenario of ``num_cars`` static cars on the chosen track
   (:func:`levjax.sim.sample_scenarios`), the ego at the start of its lane's centre.
-* **Observation**: the feature vector of ``features`` (``"front"`` 4-d or
-  ``"front_back"`` 7-d, :data:`levjax.sim.FEATURE_NAMES`), float32.
+* **Observation**: the feature vector of ``features`` (``"front"`` 4-d,
+  ``"front_back"`` 7-d, or any set registered with :func:`levjax.sim.register_feature_set`;
+  :data:`levjax.sim.FEATURE_NAMES`), float32.
 * **Action**: the desired heading ``θ`` (rad) relative to the lane, positive to the left,
   a ``(1,)`` array (or a scalar; ``(N, 1)`` or ``(N,)`` for the vector env) in
   ``[-π/2, π/2]`` (clipped); the simulator's heading controller turns it into an angular

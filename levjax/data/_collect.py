@@ -231,7 +231,9 @@ def collect_partitions(
             "aggressive": 3}`` (may be empty when ``demonstrators`` is not).
         demonstrators: user-defined :class:`Demonstrator` types driving beside them.
         per_demonstrator: samples per demonstrator.
-        features: ``"front"`` (4-d) or ``"front_back"`` (7-d) features.
+        features: ``"front"`` (4-d), ``"front_back"`` (7-d) or any registered feature
+            set (:func:`levjax.sim.register_feature_set`; the built-in demonstrators
+            need one that starts with the front distances and the deviation).
         num_cars: cars per scenario, or a list of counts: then every demonstrator drives
             episodes at each of them in turn (at least one episode per count), so each
             demonstrator's data span the same traffic densities.
@@ -298,6 +300,12 @@ def collect_partitions(
         raise ValueError(f"mix must be a dict of counts per mode, got {type(mix).__name__}")
     mix = {m: _checks.check_count(f"mix[{m!r}]", v, 0) for m, v in mix.items()}
     mix = {m: v for m, v in mix.items() if v != 0 or m not in sim.MODES}
+    if mix and not sim.get_feature_set(features).drivable:
+        raise ValueError(
+            f"features={features!r} does not start with the front distances and the "
+            "deviation (d_L^F, d_C^F, d_R^F, d_dev), which the built-in demonstrators "
+            "read: collect it with demonstrators= of your own, or mix={}"
+        )
     if mix or not demonstrators:
         demo0 = sim.sample_demonstrators(
             jax.random.PRNGKey(0), mix, inexperienced_offset=offset, tie_break=tie_break

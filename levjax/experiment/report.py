@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from levjax import sim
 from levjax.experiment.names import LABELS, TRACKS
 from levjax.kernels import SquaredExponential
 
@@ -18,7 +19,7 @@ if TYPE_CHECKING:
     from levjax.gp import GPParams
 
 __all__ = [
-    "FEATURE_LABELS",
+    "feature_label",
     "auc",
     "md_table",
     "params_dict",
@@ -30,8 +31,25 @@ __all__ = [
 ]
 
 
-#: how the tables name the simulator's feature sets
-FEATURE_LABELS = {"front": "4-d", "front_back": "7-d"}
+def feature_label(features: str) -> str:
+    """What the tables call the feature set ``features``: its record's display name
+    (``"4-d"``, ``"7-d"``), or ``features`` itself for a name no record has."""
+    known = features in sim.FEATURE_SETS
+    return sim.get_feature_set(features).display if known else features
+
+
+def __getattr__(name: str):
+    if name == "FEATURE_LABELS":  # before the feature-set records
+        import warnings
+
+        warnings.warn(
+            "levjax.experiment.report.FEATURE_LABELS is deprecated: use feature_label(name) "
+            "(or levjax.sim.get_feature_set(name).display)",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return {f: feature_label(f) for f in sim.FEATURE_SETS}
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def auc(scores: ArrayLike, positive: ArrayLike) -> float:

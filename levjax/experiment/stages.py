@@ -87,7 +87,7 @@ def collect_stage(
     if demos is not None and ended is not None:
         return demos, ended, key
     plan = collection_plan(cfg)
-    k = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 1 if features == "front" else 2)
+    k = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), sim.get_feature_set(features).key_salt)
     parts, ended = {}, {}
     cells = list(dict.fromkeys(plan))  # first-appearance order
     for i, name in enumerate(progress_bar(cells, desc=f"collect {features}", enabled=log)):

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from levjax.experiment.names import LABELS, TRACKS
-from levjax.experiment.report import FEATURE_LABELS, auc, md_table, spread_text
+from levjax.experiment.report import auc, feature_label, md_table, spread_text
 
 __all__ = [
     "breakdown_points",
@@ -146,9 +146,7 @@ def breakdown_table(result: dict, studies: Sequence[str] | None = None) -> str:
         feats = sorted({f for c in st["cells"] for f in c["features"]})
         cols += [(name, f) for f in feats]
     one = len(names) == 1
-    heads = [
-        FEATURE_LABELS.get(f, f) if one else f"{n} {FEATURE_LABELS.get(f, f)}" for n, f in cols
-    ]
+    heads = [feature_label(f) if one else f"{n} {feature_label(f)}" for n, f in cols]
     lines = ["| learner | " + " | ".join(heads) + " |", "|---|" + "---|" * len(cols)]
     first = result["studies"][names[0]]["cells"][0]["features"]
     for p in first[next(iter(first))]["scores"]:
@@ -194,7 +192,7 @@ def curve_table(result: dict, metric: str = "max_collision") -> str:
         for p in result["config"]["policies"]:
             _, per = curve_values(result, f, p, metric)
             cells = " | ".join(map(spread_text, per))
-            lines.append(f"| {FEATURE_LABELS.get(f, f)} | {LABELS.get(p, p)} | {cells} |")
+            lines.append(f"| {feature_label(f)} | {LABELS.get(p, p)} | {cells} |")
     return "\n".join(lines)
 
 
@@ -275,7 +273,7 @@ def headline_tables(runs: dict) -> str:
             auc(np.ravel(lv["gamma"]), np.ravel(lv["mode"]) == 0)  # mode 0: safe
             for lv in levs
         ]
-        rows.append([FEATURE_LABELS.get(f, f), *cells, spread_text(aucs)])
+        rows.append([feature_label(f), *cells, spread_text(aucs)])
     lines = [
         f"Seeds {list(runs)}; each cell: mean over seeds [min–max].",
         "",
@@ -288,8 +286,8 @@ def headline_tables(runs: dict) -> str:
     counts = "/".join(str(c) for c in res[0]["config"]["car_counts"])
     headers = ["policy"]
     for f in feats:
-        headers += [f"{FEATURE_LABELS.get(f, f)} {t}" for t in TRACKS]
-    headers += [f"{FEATURE_LABELS.get(f, f)} lane dev. (m)" for f in feats]
+        headers += [f"{feature_label(f)} {t}" for t in TRACKS]
+    headers += [f"{feature_label(f)} lane dev. (m)" for f in feats]
     rows = []
     for name in res[0]["scores"][feats[0]]:
         row = [LABELS.get(name, name)]
@@ -327,7 +325,7 @@ def headline_tables(runs: dict) -> str:
                 members.append((m.mean(), m.max(), ens, len(m)))
             per = np.asarray(members)
             rows.append(
-                [LABELS.get(name, name), FEATURE_LABELS.get(f, f), int(per[0, 3]),
+                [LABELS.get(name, name), feature_label(f), str(int(per[0, 3])),
                  spread_text(per[:, 0]), spread_text(per[:, 1]), spread_text(per[:, 2])]
             )  # fmt: skip
     if rows:

@@ -37,6 +37,7 @@ from levjax.sim.env import (
     reset,
     step,
 )
+from levjax.sim.feature_sets import FeatureSet, Perception, get_feature_set, register_feature_set
 from levjax.sim.rollouts import PolicyFn, make_batched_rollout, rollout, rollout_batch
 from levjax.sim.scenarios import make_scenario, max_rows, sample_scenarios
 from levjax.sim.track import (
@@ -59,6 +60,8 @@ __all__ = [
     "FEATURE_CONVENTIONS",
     "FEATURE_NAMES",
     "FEATURE_SETS",
+    "FeatureSet",
+    "Perception",
     "INEXPERIENCED",
     "INEXPERIENCED_OFFSET",
     "LANE_WIDTH",
@@ -81,6 +84,8 @@ __all__ = [
     "curved",
     "driver_policy",
     "feature_dim",
+    "get_feature_set",
+    "register_feature_set",
     "features",
     "from_segments",
     "lane_centre",

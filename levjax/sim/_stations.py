@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from jax import lax
 
 import levjax.sim._trig as _trig
+from levjax.sim.feature_sets import Perception, feature_vector
 from levjax.sim.track import NUM_LANES, lane_centre, lane_of
 
 if TYPE_CHECKING:
@@ -107,11 +108,9 @@ def features_near(state: State, near: Near, params: SimParams, features: str):
     rng = jnp.asarray(params.sensor_range, state.d.dtype)
     front = jnp.clip(near.ahead[li] - state.s - params.car_length, 0.0, rng)
     front = jnp.where(exists, front, 0.0)
-    if features == "front":
-        return jnp.concatenate([front, dev[None]]).astype(state.d.dtype)
     behind = -(near.behind[li] - state.s) - params.car_length  # no car: +inf
     back = jnp.where(exists, jnp.clip(behind, 0.0, rng), 0.0)
-    return jnp.concatenate([front, dev[None], back]).astype(state.d.dtype)
+    return feature_vector(features, Perception(front, back, dev, state.psi, lane))
 
 
 def collides_near(state: State, near: Near, params: SimParams):

@@ -35,6 +35,14 @@ import levjax.sim._trig as _trig
 from levjax import _checks
 from levjax.sim._stations import half_extents
 from levjax.sim._types import DEFAULT_PARAMS, Scenario, SimParams, State, Trajectory
+from levjax.sim.feature_sets import (
+    FEATURE_CONVENTIONS,
+    FEATURE_NAMES,
+    FEATURE_SETS,
+    Perception,
+    feature_dim,
+    feature_vector,
+)
 from levjax.sim.track import (
     LANE_WIDTH,
     NUM_LANES,
@@ -72,33 +80,6 @@ __all__ = [
     "reset",
     "step",
 ]
-
-FEATURE_SETS = {"front": 4, "front_back": 7}
-
-#: The features of each set, in the order :func:`features` returns them.
-FEATURE_NAMES = {
-    "front": ("d_L^F", "d_C^F", "d_R^F", "d_dev"),
-    "front_back": ("d_L^F", "d_C^F", "d_R^F", "d_dev", "d_L^B", "d_C^B", "d_R^B"),
-}
-
-#: Units and sign conventions of every feature, and of a policy's output (saved with
-#: every policy file, :mod:`levjax.policies`).
-FEATURE_CONVENTIONS = {
-    "d_L^F": "m; free distance (bumper to bumper) to the nearest car ahead in the lane to "
-    "the left of the ego's lane, capped at sensor_range; 0 where that lane does not exist",
-    "d_C^F": "m; the same in the ego's own lane",
-    "d_R^F": "m; the same in the lane to the right",
-    "d_dev": "m; signed lateral deviation of the ego's centre from its lane's centre, "
-    "positive to the left",
-    "d_L^B": "m; free distance to the nearest car behind in the left lane (capped; 0 where "
-    "the lane does not exist)",
-    "d_C^B": "m; the same behind in the ego's own lane",
-    "d_R^B": "m; the same behind in the lane to the right",
-    "output": "(cos θ, sin θ) of the desired heading θ relative to the lane direction, "
-    "θ > 0 to the left; only the angle is used",
-    "distances": "'ahead' = larger arc length s along the centreline; lanes 0 (right), "
-    "1 (centre), 2 (left), lateral offset d positive to the left",
-}
 
 
 def check_params(params: SimParams, name: str = "sim_params") -> SimParams:
@@ -150,17 +131,12 @@ def reset(scenario: Scenario, dtype: DTypeLike = jnp.float32) -> State:
     return State(z, d, jnp.asarray(scenario.start_psi, dtype), f, f, f)
 
 
-def feature_dim(features: str) -> int:
-    """Length of the feature vector of the feature set ``features`` (4 or 7)."""
-    if not isinstance(features, str) or features not in FEATURE_SETS:
-        raise ValueError(f"features must be one of {sorted(FEATURE_SETS)}, got {features!r}")
-    return FEATURE_SETS[features]
-
-
 def features(
     state: State, scenario: Scenario, params: SimParams = DEFAULT_PARAMS, features: str = "front"
 ) -> Array:
-    """Policy inputs, relative to the ego's current lane (conventions: docs/design.md).
+    """Policy inputs, relative to the ego's current lane (conventions: docs/design.md):
+    the registered feature set ``features`` (:mod:`levjax.sim.feature_sets`) of the ego's
+    :class:`~levjax.sim.feature_sets.Perception`.
 
     ``"front"`` (4-d): ``(d_L^F, d_C^F, d_R^F, d_dev)`` — the free distance to the nearest car
     ahead in the left / current / right lane (bumper to bumper, capped at the sensor
@@ -178,11 +154,9 @@ def features(
     front = jnp.clip(jnp.min(ahead, axis=1, initial=jnp.inf), 0.0, rng)  # no car: range
     exists = (lane + jnp.array([1, 0, -1]) >= 0) & (lane + jnp.array([1, 0, -1]) < NUM_LANES)
     front = jnp.where(exists, front, 0.0)
-    if features == "front":
-        return jnp.concatenate([front, dev[None]]).astype(state.d.dtype)
     behind = jnp.where(in_lane & (gap <= 0), -gap - params.car_length, jnp.inf)
     back = jnp.where(exists, jnp.clip(jnp.min(behind, axis=1, initial=jnp.inf), 0.0, rng), 0.0)
-    return jnp.concatenate([front, dev[None], back]).astype(state.d.dtype)
+    return feature_vector(features, Perception(front, back, dev, state.psi, lane))
 
 
 def collides(state: State, scenario: Scenario, params: SimParams = DEFAULT_PARAMS) -> Array:

@@ -63,7 +63,8 @@ def rollout(
             norm: only its angle is used).
         policy_params: a pytree passed through to ``policy_fn``.
         scenario, track, params: the world.
-        features: the feature set, ``"front"`` (4-d) or ``"front_back"`` (7-d).
+        features: the feature set, ``"front"`` (4-d), ``"front_back"`` (7-d) or any
+            registered one (:func:`levjax.sim.register_feature_set`).
         key: PRNG key for execution noise (required when ``exec_noise > 0``).
         exec_noise: standard deviation (rad) of a perturbation added to the *executed*
             heading; the trajectory records the policy's intended action (DART-style data

@@ -1,0 +1,235 @@
+"""Feature sets as records: what a policy sees of the simulator, one value per set.
+
+A :class:`FeatureSet` holds everything levjax needs to know about an observation type:
+its name, the name of every feature (their number is its dimension), a traceable
+function from the ego's :class:`Perception` to the feature vector, the units and sign
+conventions of its features (saved with every policy file) and the name tables and
+figures show. :func:`register_feature_set` adds one; from then on every function that
+takes ``features=`` — rollouts, :func:`levjax.data.collect_partitions`, the Gymnasium
+environments, :func:`levjax.evaluate.evaluate`, policy cards and the pipeline — accepts
+its name. The built-in sets are the paper's, ``"front"`` (4-d) and ``"front_back"`` (7-d).
+
+The built-in demonstrators (:func:`levjax.sim.driver_policy`) read the first four
+features as the front distances and the lane deviation: a feature set they can drive
+with starts with ``d_L^F, d_C^F, d_R^F, d_dev`` (:attr:`FeatureSet.drivable`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import zlib
+from collections.abc import Callable, Mapping
+from types import MappingProxyType
+from typing import TYPE_CHECKING, NamedTuple
+
+import jax.numpy as jnp
+
+if TYPE_CHECKING:
+    from jax import Array
+
+__all__ = [
+    "FEATURE_CONVENTIONS",
+    "FEATURE_NAMES",
+    "FEATURE_SETS",
+    "FeatureSet",
+    "Perception",
+    "feature_dim",
+    "feature_vector",
+    "get_feature_set",
+    "register_feature_set",
+]
+
+
+class Perception(NamedTuple):
+    """What the ego perceives at one step (every field traced; the feature functions'
+    only input).
+
+    Attributes:
+        front: ``(3,)`` free distance (bumper to bumper) to the nearest car ahead in the
+            lane to the left of the ego's, its own and the one to the right, capped at
+            the sensor range; 0 where that lane does not exist.
+        back: ``(3,)`` the same behind.
+        dev: signed lateral deviation of the ego's centre from its lane's centre (m,
+            positive to the left).
+        psi: the ego's heading relative to the lane direction (rad, positive to the left).
+        lane: the ego's lane (0 right, 1 centre, 2 left; int).
+    """
+
+    front: Array
+    back: Array
+    dev: Array
+    psi: Array
+    lane: Array
+
+
+@dataclasses.dataclass(frozen=True)
+class FeatureSet:
+    """One observation type (the docs of :mod:`levjax.sim.feature_sets`).
+
+    Attributes:
+        name: the name every ``features=`` argument takes.
+        names: the features' names, in the order ``fn`` returns them.
+        fn: ``fn(p: Perception) -> (len(names),)``, traceable.
+        conventions: units and signs of every feature whose name the registry does not
+            know yet (saved with every policy file).
+        label: what tables and figures call it (default ``"<dimension>-d"``).
+        salt: the integer the pipeline folds into its PRNG key for this set's
+            demonstrations (default: a checksum of ``name``).
+    """
+
+    name: str
+    names: tuple[str, ...]
+    fn: Callable[[Perception], Array]
+    conventions: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    label: str | None = None
+    salt: int | None = None
+
+    @property
+    def dim(self) -> int:
+        return len(self.names)
+
+    @property
+    def display(self) -> str:
+        return self.label or f"{self.dim}-d"
+
+    @property
+    def key_salt(self) -> int:
+        return zlib.crc32(self.name.encode()) if self.salt is None else int(self.salt)
+
+    @property
+    def drivable(self) -> bool:
+        """Whether the built-in demonstrators can drive on it (its first four features
+        are the front distances and the deviation)."""
+        return self.names[:4] == _FRONT
+
+
+_FRONT = ("d_L^F", "d_C^F", "d_R^F", "d_dev")
+_BACK = ("d_L^B", "d_C^B", "d_R^B")
+
+#: Units and sign conventions of every registered feature, and of a policy's output.
+_CONVENTIONS = {
+    "d_L^F": "m; free distance (bumper to bumper) to the nearest car ahead in the lane to "
+    "the left of the ego's lane, capped at sensor_range; 0 where that lane does not exist",
+    "d_C^F": "m; the same in the ego's own lane",
+    "d_R^F": "m; the same in the lane to the right",
+    "d_dev": "m; signed lateral deviation of the ego's centre from its lane's centre, "
+    "positive to the left",
+    "d_L^B": "m; free distance to the nearest car behind in the left lane (capped; 0 where "
+    "the lane does not exist)",
+    "d_C^B": "m; the same behind in the ego's own lane",
+    "d_R^B": "m; the same behind in the lane to the right",
+    "output": "(cos θ, sin θ) of the desired heading θ relative to the lane direction, "
+    "θ > 0 to the left; only the angle is used",
+    "distances": "'ahead' = larger arc length s along the centreline; lanes 0 (right), "
+    "1 (centre), 2 (left), lateral offset d positive to the left",
+}
+_REGISTRY: dict[str, FeatureSet] = {}
+_DIMS: dict[str, int] = {}
+_NAMES: dict[str, tuple[str, ...]] = {}
+
+#: name -> dimension of every registered feature set (read-only view).
+FEATURE_SETS: Mapping[str, int] = MappingProxyType(_DIMS)
+#: name -> the feature names of every registered set, in order (read-only view).
+FEATURE_NAMES: Mapping[str, tuple[str, ...]] = MappingProxyType(_NAMES)
+#: feature name -> its units and signs; also ``"output"`` and ``"distances"`` (read-only).
+FEATURE_CONVENTIONS: Mapping[str, str] = MappingProxyType(_CONVENTIONS)
+
+
+def register_feature_set(fs: FeatureSet) -> FeatureSet:
+    """Add ``fs`` to the registry (registering the same record again is a no-op).
+
+    Refused (``ValueError``): not a :class:`FeatureSet`; an empty or non-string name, a
+    name taken by another record; feature names that are not distinct non-empty
+    strings; a feature whose convention is neither known nor given; a ``fn`` that is
+    not callable.
+
+    Examples:
+        >>> import jax.numpy as jnp
+        >>> from levjax import sim
+        >>> heading = sim.FeatureSet(
+        ...     "front_psi", ("d_L^F", "d_C^F", "d_R^F", "d_dev", "psi"),
+        ...     lambda p: jnp.concatenate([p.front, p.dev[None], p.psi[None]]),
+        ...     conventions={"psi": "rad; heading relative to the lane, positive left"},
+        ... )
+        >>> sim.register_feature_set(heading).dim, sim.feature_dim("front_psi")
+        (5, 5)
+    """
+    if not isinstance(fs, FeatureSet):
+        raise ValueError(f"fs must be a levjax.sim.FeatureSet, got {type(fs).__name__}")
+    if not (isinstance(fs.name, str) and fs.name):
+        raise ValueError(f"a feature set's name must be a non-empty string, got {fs.name!r:.40}")
+    known = _REGISTRY.get(fs.name)
+    if known is not None:
+        if known == fs:
+            return known
+        raise ValueError(f"a different feature set is already registered as {fs.name!r}")
+    names = fs.names
+    if not (
+        isinstance(names, tuple)
+        and names
+        and all(isinstance(n, str) and n for n in names)
+        and len(set(names)) == len(names)
+    ):
+        raise ValueError(
+            f"feature set {fs.name!r}: names must be a tuple of distinct non-empty strings, "
+            f"got {names!r:.80}"
+        )
+    if not callable(fs.fn):
+        raise ValueError(f"feature set {fs.name!r}: fn must be callable")
+    conv = dict(fs.conventions)
+    missing = [n for n in names if n not in _CONVENTIONS and n not in conv]
+    if missing:
+        raise ValueError(
+            f"feature set {fs.name!r}: give the conventions (units, signs) of {missing}"
+        )
+    clash = [n for n, c in conv.items() if n in _CONVENTIONS and _CONVENTIONS[n] != c]
+    if clash:
+        raise ValueError(
+            f"feature set {fs.name!r}: features {clash} are registered with other conventions"
+        )
+    _CONVENTIONS.update(conv)
+    _REGISTRY[fs.name] = fs
+    _DIMS[fs.name] = fs.dim
+    _NAMES[fs.name] = names
+    return fs
+
+
+def get_feature_set(features: str) -> FeatureSet:
+    """The registered record named ``features`` (``ValueError`` naming the known ones)."""
+    if not isinstance(features, str) or features not in _REGISTRY:
+        raise ValueError(f"features must be one of {sorted(_REGISTRY)}, got {features!r:.60}")
+    return _REGISTRY[features]
+
+
+def feature_dim(features: str) -> int:
+    """Length of the feature vector of the feature set ``features`` (4 or 7 built in)."""
+    return get_feature_set(features).dim
+
+
+def feature_vector(features: str, p: Perception) -> Array:
+    """The feature vector of ``features`` from ``p`` (traceable; its shape is checked
+    against the record's names)."""
+    fs = get_feature_set(features)
+    out = jnp.asarray(fs.fn(p))
+    if out.shape != (fs.dim,):
+        raise ValueError(
+            f"feature set {fs.name!r}: fn returned shape {out.shape}, expected ({fs.dim},) "
+            f"for its names {list(fs.names)}"
+        )
+    return out.astype(p.dev.dtype)
+
+
+register_feature_set(
+    FeatureSet(
+        "front", _FRONT, lambda p: jnp.concatenate([p.front, p.dev[None]]), label="4-d", salt=1
+    )
+)
+register_feature_set(
+    FeatureSet(
+        "front_back",
+        _FRONT + _BACK,
+        lambda p: jnp.concatenate([p.front, p.dev[None], p.back]),
+        label="7-d",
+        salt=2,
+    )
+)
