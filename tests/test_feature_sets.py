@@ -83,3 +83,11 @@ def test_the_registry_refuses_what_it_cannot_use(registered):
     scen = sim.make_scenario([])
     with pytest.raises(ValueError, match=r"fn returned shape \(3,\), expected \(2,\)"):
         sim.features(sim.reset(scen), scen, features=wrong.name)
+
+
+def test_tables_name_a_feature_set_by_its_record():
+    from levjax.experiment import report
+
+    assert report.feature_label("front_back") == "7-d" and report.feature_label("raw") == "raw"
+    with pytest.warns(DeprecationWarning, match="feature_label"):
+        assert report.FEATURE_LABELS["front"] == "4-d"
