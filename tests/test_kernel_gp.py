@@ -263,3 +263,42 @@ def test_gp_params_keep_their_old_constructor_and_name_misuse():
         gp.log_marginal_likelihood(
             gp.GPParams(kernel="se", noise=0.1), np.zeros((3, 1)), np.zeros(3)
         )
+
+
+def test_the_kernel_study_table_reads_every_variant_and_seed():
+    """examples/kernel_study.py's table from a hand-made study: AUC, aggressive
+    leverage, worst collision ratio, lane deviation, seconds, each over seeds."""
+    import importlib.util
+    from pathlib import Path
+
+    from levjax.experiment import tables
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "kernel_study.py"
+    spec = importlib.util.spec_from_file_location("kernel_study", path)
+    study_mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study_mod)
+
+    def run(g_bad, cr, seconds):
+        score = {"collision_ratio": [0.0, cr], "lane_deviation": [0.1, 0.3]}
+        lev = {"gamma": [[1.0, 0.9, g_bad]], "mode": [[0, 0, 2]], "mode_names": ["safe"]}
+        lev |= {"params": {}, "leverage_params": {}}
+        results = {
+            "leverage": {"front": lev},
+            "scores": {"front": {"leveraged_gp": {"straight": score, "curved": score}}},
+            "timings": {"front": {"leverage_s": seconds}},
+        }
+        return study_mod.trimmed(results | {"config": {}})
+
+    study = {
+        "seeds": [0, 1],
+        "labels": {"se_ard": "SE"},
+        "variants": {"se_ard": {"0": run(-0.45, 0.1, 10.0), "1": run(0.95, 0.3, 20.0)}},
+    }
+    text = tables.kernel_table(study)
+    row = next(line for line in text.splitlines() if line.startswith("| SE"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    # seed 0 ranks the aggressive one last (AUC 1), seed 1 between the safe ones (0.5)
+    assert cells == [
+        "SE", "4-d", "0.75 [0.50–1.00]", "0.25 [-0.45–0.95]", "0.20 [0.10–0.30]",
+        "0.20 [0.20–0.20]", "15.00 [10.00–20.00]",
+    ]  # fmt: skip

@@ -105,6 +105,7 @@ _EXPORTS = {
     "curve_figure": "figures",
     "render_curve": "tables",
     "headline_tables": "tables",
+    "kernel_table": "tables",
     "run_curve": "curves",
 }
 

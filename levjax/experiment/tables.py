@@ -18,6 +18,7 @@ __all__ = [
     "curve_values",
     "curves",
     "headline_tables",
+    "kernel_table",
     "render_curve",
     "render_sweep",
 ]
@@ -252,6 +253,48 @@ def cost_tables(result: dict) -> str:
             lines.append(f"| all | {LABELS.get(p, p)} | " + " | ".join(row) + " |")
         lines.append("")
     return "\n".join(lines)
+
+
+def kernel_table(study: dict) -> str:
+    """The kernel study's table (examples/kernel_study.py): per base-kernel variant and
+    feature set, over seeds (mean [min–max]), the leverage AUC (safe against the rest),
+    the aggressive demonstrators' mean leverage, the leveraged GP's max collision ratio
+    (worst car count and track), its lane deviation (mean over car counts and tracks)
+    and the leverage stage's seconds."""
+    rows = []
+    for name, per_seed in study["variants"].items():
+        runs = list(per_seed.values())
+        for f in runs[0]["leverage"]:
+            levs = [r["leverage"][f] for r in runs]
+            aucs = [auc(np.ravel(lv["gamma"]), np.ravel(lv["mode"]) == 0) for lv in levs]
+            agg = [float(np.mean(np.ravel(lv["gamma"])[np.ravel(lv["mode"]) == 2])) for lv in levs]
+            sc = [r["scores"][f]["leveraged_gp"] for r in runs]
+            cr = [max(max(s[t]["collision_ratio"]) for t in TRACKS) for s in sc]
+            lane = [float(np.mean([s[t]["lane_deviation"] for t in TRACKS])) for s in sc]
+            secs = [r["timings"][f]["leverage_s"] for r in runs]
+            rows.append(
+                [
+                    study["labels"][name],
+                    feature_label(f),
+                    spread_text(aucs),
+                    spread_text(agg),
+                    spread_text(cr),
+                    spread_text(lane),
+                    spread_text(np.round(secs)),
+                ]
+            )
+    head = [
+        "base kernel",
+        "features",
+        "leverage AUC, safe vs rest",
+        "aggressive: mean leverage",
+        "leveraged GP: max collision ratio",
+        "lane deviation (m)",
+        "leverage stage (s)",
+    ]
+    return f"Seeds {study['seeds']}; each cell: mean over seeds [min–max].\n\n" + md_table(
+        head, rows
+    )
 
 
 def headline_tables(runs: dict) -> str:
