@@ -24,7 +24,6 @@ import json
 from pathlib import Path
 
 from levjax import experiment
-from levjax._io import write_json
 from levjax.experiment import tables
 
 #: variant -> (Config.kernel, Config.ard, label)
@@ -66,7 +65,7 @@ def main(argv=None) -> None:
             experiment.run(dataclasses.replace(cfg, seed=s), folder, plots=False)
             per_seed[str(s)] = trimmed(json.loads((folder / "results.json").read_text()))
         study["variants"][name] = per_seed
-    write_json(out / "kernels.json", study)
+    (out / "kernels.json").write_text(json.dumps(study, indent=1))
     print(tables.kernel_table(study))
 
 
