@@ -151,6 +151,14 @@ def test_leverage_estimation_takes_any_kernel_value(kernel):
     est = recipes.estimate_leverages(x, y, groups, rule="fit", steps=30, kernel=kernel)
     assert est.gamma[-1] < -0.5 and np.all(est.gamma[:-1] > 0.9)
     assert isinstance(est.params.kernel, type(kernel))
+    # the random-feature ascent samples the kernel's own spectral density
+    rf = approx.RandomFeatures(jax.random.key(2), num_features=400)
+    if isinstance(kernel, kernels.Stationary):
+        res = leverage.optimize(params, x, y, groups, approx=rf)
+        assert float(res.gamma[-1]) < -0.5 and np.all(np.asarray(res.gamma[:-1]) > 0.9)
+    else:
+        with pytest.raises(ValueError, match="random features need a stationary"):
+            leverage.optimize(params, x, y, groups, approx=rf)
 
 
 def test_partitions_jit_and_vmap_with_a_matern_kernel_equal_one_at_a_time():
