@@ -197,12 +197,15 @@ def test_cli_leverages_on_a_hand_written_csv(tmp_path, capsys):
     assert min(g["ann"], g["bob"], g["cat"]) > 0.9 and g["dan"] < 0.1
     assert got["points"] == [30, 30, 30, 30]
     assert "ann" in capsys.readouterr().out
-    # the same with one random-feature model
+    assert got["hyperparameters"]["kernel"] == "squared_exponential"
+    # the same with one random-feature model of a Matérn 3/2 kernel
     rf = tmp_path / "out" / "rf.json"
     more = ["--grid", "11", "--no-plot", "--random-features", "300"]
+    more += ["--kernel", "matern32", "--isotropic"]
     assert cli.main(args[:3] + [str(rf)] + args[4:] + more) == 0
     got = json.loads(rf.read_text())
     assert got["model"] == "random features, D = 300"
+    assert got["hyperparameters"]["kernel"] == "matern32"
     g = dict(zip(got["demonstrator"], got["leverage"], strict=True))
     assert min(g["ann"], g["bob"], g["cat"]) > 0.5 and g["dan"] < min(g["ann"], g["bob"], g["cat"])
     assert cli.main(args + ["--random-features", "7", "--no-plot"]) == 2
