@@ -40,7 +40,14 @@ def trimmed(results: dict) -> dict:
         f: {k: v[k] for k in ("gamma", "mode", "mode_names", "params", "leverage_params")}
         for f, v in results["leverage"].items()
     }
-    scores = {f: {"leveraged_gp": v["leveraged_gp"]} for f, v in results["scores"].items()}
+    keep = ("collision_ratio", "lane_deviation")  # per car count
+
+    def scores_of(v):
+        return {t: (s if isinstance(s, float) else {k: s[k] for k in keep}) for t, s in v.items()}
+
+    scores = {
+        f: {"leveraged_gp": scores_of(v["leveraged_gp"])} for f, v in results["scores"].items()
+    }
     return {"leverage": lev, "scores": scores, "timings": results["timings"]}
 
 
@@ -65,7 +72,7 @@ def main(argv=None) -> None:
             experiment.run(dataclasses.replace(cfg, seed=s), folder, plots=False)
             per_seed[str(s)] = trimmed(json.loads((folder / "results.json").read_text()))
         study["variants"][name] = per_seed
-    (out / "kernels.json").write_text(json.dumps(study, indent=1))
+    (out / "kernels.json").write_text(json.dumps(study))
     print(tables.kernel_table(study))
 
 

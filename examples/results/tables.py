@@ -204,6 +204,11 @@ def _inits() -> str:
 
 
 #: table name -> the function that renders it from the committed files
+def _kernels() -> str:
+    """The base kernel at paper scale (examples/kernel_study.py)."""
+    return tables.kernel_table(_load("kernels/kernels.json"))
+
+
 TABLES = {
     "demo": _demo,
     "paper": _paper,
@@ -215,6 +220,7 @@ TABLES = {
     "lunar": _lunar,
     "diagnosis": _diagnosis,
     "inits": _inits,
+    "kernels": _kernels,
 }
 
 _BLOCK = re.compile(r"(<!-- table: ([\w-]+) -->\n)(.*?)(<!-- end table -->)", re.S)
