@@ -263,6 +263,10 @@ def test_gp_params_keep_their_old_constructor_and_name_misuse():
     assert float(p.replace(lengthscale=3.0).lengthscale) == 3.0
     with pytest.raises(ValueError, match="not both"):
         gp.GPParams(amplitude=1.0, kernel=MATERN)
+    with pytest.raises(TypeError, match=r"missing \['noise'\]"):
+        gp.GPParams(1.0, 1.0)
+    masks = jax.tree_util.tree_map(lambda _: None, p)  # a tree of Nones stays one
+    assert jax.tree_util.tree_leaves(masks) == [] and masks.noise is None
     with pytest.raises(ValueError, match="no field 'width'"):
         p.replace(width=1.0)
     with pytest.raises(ValueError, match="params.amplitude is a stationary kernel's"):

@@ -60,17 +60,25 @@ class GPParams:
         # the pytree machinery rebuilds a GPParams as GPParams(kernel=..., noise=...)
         # with whatever leaves a transformation carries: nothing is converted here
         if kernel is None:
-            kernel = SquaredExponential(
-                1.0 if amplitude is None else amplitude,
-                1.0 if lengthscale is None else lengthscale,
-            )
+            missing = [
+                k
+                for k, v in (
+                    ("amplitude", amplitude),
+                    ("lengthscale", lengthscale),
+                    ("noise", noise),
+                )
+                if v is None
+            ]
+            if missing:
+                raise TypeError(f"GPParams() is missing {missing} (or pass kernel= and noise=)")
+            kernel = SquaredExponential(amplitude, lengthscale)
         elif amplitude is not None or lengthscale is not None:
             raise ValueError(
                 "GPParams takes a kernel= or an amplitude and lengthscale (the squared "
                 "exponential's), not both: put them in the kernel"
             )
         object.__setattr__(self, "kernel", kernel)
-        object.__setattr__(self, "noise", 0.1 if noise is None else noise)
+        object.__setattr__(self, "noise", noise)
 
     @property
     def amplitude(self):
