@@ -407,11 +407,11 @@ def _leverages_record(args, table, est, labels, rf) -> dict:
             "amplitude": float(est.params.amplitude),
             "lengthscale": np.atleast_1d(np.asarray(est.params.lengthscale)).tolist(),
             "noise": float(est.params.noise),
-            **(
-                {"alpha": float(est.params.kernel.alpha)}
-                if args.kernel == "rational_quadratic"
-                else {}
-            ),
+            **{  # every other field of the kernel (the rational quadratic's alpha)
+                k: np.asarray(v).tolist()
+                for k, v in est.params.kernel.fields().items()
+                if k not in ("amplitude", "lengthscale")
+            },
             "note": "for standardised inputs and centred outputs",
         },
         "support": np.asarray(est.support, np.float64).ravel().tolist(),

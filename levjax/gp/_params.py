@@ -24,6 +24,16 @@ class NotPositiveDefiniteError(ValueError):
     """The noisy Gram matrix could not be Cholesky-factorised even with jitter."""
 
 
+def _stationary(kernel: Kernel, name: str) -> Stationary:
+    """``kernel``, which must be stationary to have the field ``name``."""
+    if not isinstance(kernel, Stationary):
+        raise ValueError(
+            f"params.{name} is a stationary kernel's; params.kernel is a "
+            f"{type(kernel).__name__} (read its own fields)"
+        )
+    return kernel
+
+
 @dataclasses.dataclass(frozen=True, init=False)
 class GPParams:
     """Hyperparameters of the (leveraged) GP: a base kernel value and the noise level.
@@ -82,19 +92,11 @@ class GPParams:
 
     @property
     def amplitude(self):
-        return self._stationary("amplitude").amplitude
+        return _stationary(self.kernel, "amplitude").amplitude
 
     @property
     def lengthscale(self):
-        return self._stationary("lengthscale").lengthscale
-
-    def _stationary(self, name: str) -> Stationary:
-        if not isinstance(self.kernel, Stationary):
-            raise ValueError(
-                f"params.{name} is a stationary kernel's; params.kernel is a "
-                f"{type(self.kernel).__name__} (read its own fields)"
-            )
-        return self.kernel
+        return _stationary(self.kernel, "lengthscale").lengthscale
 
     def replace(self, **updates) -> GPParams:
         """A copy with fields replaced; ``amplitude=`` and ``lengthscale=`` replace the
@@ -102,7 +104,7 @@ class GPParams:
         inner = {k: updates.pop(k) for k in ("amplitude", "lengthscale") if k in updates}
         kernel = updates.pop("kernel", self.kernel)
         if inner:
-            kernel = GPParams(kernel=kernel)._stationary(next(iter(inner))).replace(**inner)
+            kernel = _stationary(kernel, next(iter(inner))).replace(**inner)
         unknown = set(updates) - {"noise"}
         if unknown:
             raise ValueError(f"GPParams has no field {sorted(unknown)[0]!r}")

@@ -124,13 +124,31 @@ _CONVENTIONS = {
     "1 (centre), 2 (left), lateral offset d positive to the left",
 }
 _REGISTRY: dict[str, FeatureSet] = {}
-_DIMS: dict[str, int] = {}
-_NAMES: dict[str, tuple[str, ...]] = {}
+
+
+class _RegistryView(Mapping):
+    """A read-only mapping of every registered name to one field of its record."""
+
+    def __init__(self, field: str):
+        self._field = field
+
+    def __getitem__(self, name):
+        return getattr(_REGISTRY[name], self._field)
+
+    def __iter__(self):
+        return iter(_REGISTRY)
+
+    def __len__(self):
+        return len(_REGISTRY)
+
+    def __repr__(self):
+        return repr(dict(self))
+
 
 #: name -> dimension of every registered feature set (read-only view).
-FEATURE_SETS: Mapping[str, int] = MappingProxyType(_DIMS)
+FEATURE_SETS: Mapping[str, int] = _RegistryView("dim")
 #: name -> the feature names of every registered set, in order (read-only view).
-FEATURE_NAMES: Mapping[str, tuple[str, ...]] = MappingProxyType(_NAMES)
+FEATURE_NAMES: Mapping[str, tuple[str, ...]] = _RegistryView("names")
 #: feature name -> its units and signs; also ``"output"`` and ``"distances"`` (read-only).
 FEATURE_CONVENTIONS: Mapping[str, str] = MappingProxyType(_CONVENTIONS)
 
@@ -189,8 +207,6 @@ def register_feature_set(fs: FeatureSet) -> FeatureSet:
         )
     _CONVENTIONS.update(conv)
     _REGISTRY[fs.name] = fs
-    _DIMS[fs.name] = fs.dim
-    _NAMES[fs.name] = names
     return fs
 
 
