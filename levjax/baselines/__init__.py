@@ -61,7 +61,11 @@ from levjax.baselines._registry import (
     Learner,
     get_learner,
     make_policy,
+    policy_fns,
+    policy_types,
     register_learner,
+    register_policy_fn,
+    register_type,
 )
 
 __all__ = [
@@ -84,6 +88,10 @@ __all__ = [
     "leveraged_gp_policy",
     "leveraged_gp_rf_policy",
     "make_policy",
+    "policy_fns",
+    "policy_types",
     "register_learner",
+    "register_policy_fn",
+    "register_type",
     "robust_gp_policy",
 ]

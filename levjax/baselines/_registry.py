@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 from collections.abc import Callable, Mapping
 from types import MappingProxyType
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, Any, Literal, NamedTuple, overload
 
 import jax
 
@@ -34,7 +35,11 @@ __all__ = [
     "Learner",
     "get_learner",
     "make_policy",
+    "policy_fns",
+    "policy_types",
     "register_learner",
+    "register_policy_fn",
+    "register_type",
 ]
 
 
@@ -60,6 +65,13 @@ class Learner(NamedTuple):
             initialisations of those in one vmapped call).
         options: every option ``train`` accepts, with its default (``inspect.Parameter.
             empty`` for a required one); :func:`make_policy` refuses any other.
+        expertise: for a learner that also rates every demonstrator (its ``requires`` is
+            ``"groups"``): ``expertise(x, y, gamma, *, key, **options) -> (params,
+            scores)`` with one score per demonstrator id (``(K, G)`` for ``K`` keys);
+            ``make_policy(..., return_expertise=True)`` calls it. ``None`` otherwise.
+        cubic: whether training costs grow with the cube of the number of points (an
+            exact GP): the learning curve stops it at
+            :data:`levjax.experiment.EXACT_GP_MAX_POINTS`.
     """
 
     name: str
@@ -70,6 +82,8 @@ class Learner(NamedTuple):
     requires: str | None = None
     network: bool = False
     options: Mapping[str, Any] = MappingProxyType({})
+    expertise: Callable[..., Any] | None = None
+    cubic: bool = False
 
 
 #: name -> :class:`Learner`, the built-in ones first (:func:`register_learner` adds more).
@@ -109,10 +123,54 @@ def register_learner(learner: Learner, *, replace: bool = False) -> Learner:
             f"learner {learner.name!r} requires {learner.requires!r}, which is not one of "
             f"its options {sorted(learner.options)}"
         )
+    if learner.expertise is not None and not callable(learner.expertise):
+        raise ValueError(f"learner {learner.name!r}: expertise must be callable or None")
     if learner.name in LEARNERS and not replace:
         raise ValueError(f"a learner {learner.name!r} is already registered (replace=True)")
     LEARNERS[learner.name] = learner
     return learner
+
+
+# Policy functions and pytree classes a policy file may name beyond the learners' own
+# (register_policy_fn / register_type: a hand-written controller, a user's params class).
+_EXTRA_FNS: dict[str, Callable[..., Any]] = {}
+_EXTRA_TYPES: dict[str, type] = {}
+
+
+def policy_fns() -> dict:
+    """Every policy function a policy file may name: each registered learner's ``apply``
+    and every :func:`register_policy_fn` (name -> function)."""
+    return {spec.apply.__name__: spec.apply for spec in LEARNERS.values()} | _EXTRA_FNS
+
+
+def policy_types() -> dict:
+    """Every pytree class a policy file may hold: each learner's ``types`` and every
+    :func:`register_type` (class name -> class)."""
+    return {t.__name__: t for spec in LEARNERS.values() for t in spec.types} | _EXTRA_TYPES
+
+
+def register_policy_fn(name: str, fn: Callable[..., Any]) -> None:
+    """Make ``fn`` savable under ``name`` (a module-level pure function of
+    ``(params, features)``; ``name``, a non-empty string, is what files record) without
+    registering a learner. Registering the same function twice is a no-op."""
+    if not (isinstance(name, str) and name):
+        raise ValueError(f"name must be a non-empty string, got {name!r:.60}")
+    if not callable(fn):
+        raise ValueError(f"fn must be callable, got {type(fn).__name__}")
+    known = policy_fns().get(name)
+    if known is not None and known is not fn:
+        raise ValueError(f"a different policy function is already registered as {name!r}")
+    _EXTRA_FNS[name] = fn
+
+
+def register_type(cls) -> None:
+    """Make instances of the ``flax.struct`` dataclass ``cls`` savable inside ``params``."""
+    if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)):
+        raise ValueError(f"cls must be a (flax.struct) dataclass class, got {cls!r}")
+    known = policy_types().get(cls.__name__)
+    if known is not None and known is not cls:
+        raise ValueError(f"a different class is already registered as {cls.__name__!r}")
+    _EXTRA_TYPES[cls.__name__] = cls
 
 
 def get_learner(name: str) -> Learner:
@@ -122,6 +180,7 @@ def get_learner(name: str) -> Learner:
     return LEARNERS[name]
 
 
+@overload
 def make_policy(
     learner: str,
     x: ArrayLike,
@@ -129,8 +188,34 @@ def make_policy(
     gamma: ArrayLike | None = None,
     *,
     key: ArrayLike | None = None,
+    return_expertise: Literal[False] = False,
     **options: Any,
-) -> tuple[Callable[..., Any], Any]:
+) -> tuple[Callable[..., Any], Any]: ...
+
+
+@overload
+def make_policy(
+    learner: str,
+    x: ArrayLike,
+    y: ArrayLike,
+    gamma: ArrayLike | None = None,
+    *,
+    key: ArrayLike | None = None,
+    return_expertise: Literal[True],
+    **options: Any,
+) -> tuple[Callable[..., Any], Any, Any]: ...
+
+
+def make_policy(
+    learner: str,
+    x: ArrayLike,
+    y: ArrayLike,
+    gamma: ArrayLike | None = None,
+    *,
+    key: ArrayLike | None = None,
+    return_expertise: bool = False,
+    **options: Any,
+) -> tuple[Callable[..., Any], Any] | tuple[Callable[..., Any], Any, Any]:
     """Train a policy of any :data:`LEARNERS` on demonstrations.
 
     Args:
@@ -149,9 +234,13 @@ def make_policy(
             :func:`robust_gp_policy` (``dof``, ``iters``, ...),
             :func:`knn_policy` (``k``), :func:`levjax.expertise.train_ileed` (``groups``,
             ...), :func:`levjax.expertise.train_dwbc` (``expert``, ...).
+        return_expertise: also return the learner's score of every demonstrator (a
+            learner with :attr:`Learner.expertise`, e.g. ``"ileed"``; refused for others).
 
     Returns:
-        ``(policy_fn, policy_params)`` with ``policy_fn(policy_params, features)``.
+        ``(policy_fn, policy_params)`` with ``policy_fn(policy_params, features)``;
+        with ``return_expertise``, ``(policy_fn, policy_params, scores)``: ``scores``
+        ``(G,)`` per demonstrator id (``(K, G)`` for a batch of ``K`` keys).
 
     Examples:
         Every learner returns ``(policy_fn, params)`` with the same call:
@@ -169,6 +258,13 @@ def make_policy(
         (5, 2)
     """
     spec = get_learner(learner)
+    if not isinstance(return_expertise, bool):
+        raise ValueError(f"return_expertise must be a bool, got {return_expertise!r}")
+    if return_expertise and spec.expertise is None:
+        raise ValueError(
+            f"learner {learner!r} does not rate demonstrators (return_expertise=True is for "
+            f"{sorted(n for n, s in LEARNERS.items() if s.expertise is not None)})"
+        )
     if spec.leverages and gamma is None:
         raise ValueError(f"gamma is required for learner {learner!r}")
     if not spec.leverages and gamma is not None:
@@ -186,6 +282,9 @@ def make_policy(
         key = _one_or_batch(key)  # network learners train one network per key
     else:
         key = _checks.check_key("key", key)
+    if return_expertise:
+        params, scores = spec.expertise(x, y, gamma, key=key, **options)  # type: ignore[misc]
+        return spec.apply, params, scores
     return spec.apply, spec.train(x, y, gamma, key=key, **options)
 
 
@@ -259,19 +358,39 @@ def _register_builtins() -> None:
     def train_bcnd(x, y, gamma, *, key, **o):
         return expertise.train_bcnd(key, x, y, **o).policy
 
-    def expertise_learner(name, train, label):
-        """ILEED or the DWBC oracle: MLP policies trained with ``label=`` (ids or labels)."""
+    def expertise_learner(name, train, label, rates=False):
+        """ILEED or the DWBC oracle: MLP policies trained with ``label=`` (ids or labels);
+        ``rates``: the result's ``expertise`` (one score per demonstrator) is reported."""
+
+        def fit(x, y, gamma, *, key, **o):
+            labels = o.pop(label)
+            return train(key, x, y, labels, **o)
 
         def train_expertise(x, y, gamma, *, key, **o):
-            labels = o.pop(label)
-            return train(key, x, y, labels, **o).policy
+            return fit(x, y, gamma, key=key, **o).policy
+
+        def with_scores(x, y, gamma, *, key, **o):
+            res = fit(x, y, gamma, key=key, **o)
+            return res.policy, res.expertise
 
         options = {label: inspect.Parameter.empty, **_keyword_options(train)}
-        return Learner(name, train_expertise, nn.apply_mlp, net_types, False, label, True, options)
+        return Learner(
+            name,
+            train_expertise,
+            nn.apply_mlp,
+            net_types,
+            False,
+            label,
+            True,
+            options,
+            expertise=with_scores if rates else None,
+        )
 
     builtins = [
-        Learner("gp", train_gp, apply_gp, gp_types, options=fit),
-        Learner("leveraged_gp", train_leveraged_gp, apply_gp, gp_types, True, options=fit),
+        Learner("gp", train_gp, apply_gp, gp_types, options=fit, cubic=True),
+        Learner(
+            "leveraged_gp", train_leveraged_gp, apply_gp, gp_types, True, options=fit, cubic=True
+        ),
         Learner(
             "leveraged_gp_rf",
             train_rf,
@@ -294,7 +413,7 @@ def _register_builtins() -> None:
         ),
         network("weighted_bc", "weighted"),
         network("bc", "eq10", leverages=False),
-        expertise_learner("ileed", expertise.train_ileed, "groups"),
+        expertise_learner("ileed", expertise.train_ileed, "groups", rates=True),
         expertise_learner("dwbc_oracle", expertise.train_dwbc, "expert"),
         Learner(
             "bcnd",
@@ -310,6 +429,7 @@ def _register_builtins() -> None:
             apply_gp,
             gp_types,
             options={**fit, **_keyword_options(robust_gp_policy, drop=("params", "jitter"))},
+            cubic=True,
         ),
     ]
     for learner in builtins:
