@@ -18,6 +18,7 @@ The library is a set of subpackages, each one concept, imported on first use
 * :mod:`levjax.policies` — trained policies as files, with their contract (a card)
 * :mod:`levjax.recipes` — the pipeline's leverage recipe for anyone's data
 * :mod:`levjax.gym` — Gymnasium environments (the ``gym`` extra; not imported here)
+* :mod:`levjax.variants` — the pipeline's policies as records (learner, data, label, colour)
 * :mod:`levjax.experiment` — the paper's §IV pipeline, report and figures (not imported here)
 
 Imports point one way, along a graph of packages (the learning core imports neither
@@ -48,6 +49,7 @@ SUBPACKAGES = (
     "recipes",
     "selection",
     "sim",
+    "variants",
 )
 
 __all__ = ["SUBPACKAGES", "__version__", *SUBPACKAGES]

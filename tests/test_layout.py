@@ -74,6 +74,7 @@ def find_cycle(graph: dict) -> list | None:
 #: :func:`arrows_against_graph` finds every import it does not allow.
 GRAPH = {
     "_checks": (),
+    "variants": (),
     "_fusion": (),
     "_io": (),
     "_sharding": (),
@@ -104,10 +105,11 @@ GRAPH = {
     "experiment": (
         *("_checks", "_io", "approx", "baselines", "data", "evaluate", "expertise", "gp"),
         *("kernels", "nn", "policies", "preprocessing", "recipes", "selection", "sim"),
+        "variants",
     ),
     "cli": (
         *("_io", "approx", "baselines", "data", "evaluate", "experiment", "kernels"),
-        *("linalg", "policies", "recipes", "sim"),
+        *("linalg", "policies", "recipes", "sim", "variants"),
     ),
 }
 

@@ -40,11 +40,12 @@ Stages, per feature kind (``front`` 4-d, ``front_back`` 7-d):
    the robust leave-one-demonstrator-out rule of :mod:`levjax.selection`, no hand-set
    factor), then every partition's demonstrator leverages are optimised in one
    :func:`levjax.leverage.optimize_partitions` call;
-3. **train** every policy of :data:`POLICIES` (the GP-family and KNN on the first
-   ``gp_partitions`` partitions, the leveraged DNN and BC on the first
-   ``dnn_partitions``, the DNN-small on the GP's data; the networks with the
-   :class:`Config` recipe — minibatches, early stopping on held-out demonstrators — and
-   ``leveraged_dnn_paper`` with :data:`PAPER_RECIPE`);
+3. **train** every policy of ``Config.policies`` (each a registered
+   :class:`levjax.variants.Variant`: a learner, its training set, recipe, label and
+   colour; by default the GP-family and KNN on the first ``gp_partitions`` partitions,
+   the leveraged DNN and BC on the first ``dnn_partitions``, the DNN-small on the GP's
+   data; the networks with the :class:`Config` recipe — minibatches, early stopping
+   on held-out demonstrators — and ``leveraged_dnn_paper`` with :data:`PAPER_RECIPE`);
 4. **evaluate** each policy on both tracks over ``car_counts`` x ``runs`` random
    scenarios (the same scenarios for every policy).
 """
@@ -60,7 +61,9 @@ _EXPORTS = {
     "PAPER_RECIPE": "names",
     "PAPER_RECIPE_POLICIES": "names",
     "LABELS": "names",
+    "COLOURS": "names",
     "TRACKS": "names",
+    "in_study": "names",
     "Config": "config",
     "SCALES": "config",
     "config_for": "config",
@@ -73,6 +76,7 @@ _EXPORTS = {
     "collection_plan": "stages",
     "auc": "report",
     "ileed_expertise": "stages",
+    "policy_expertise": "stages",
     "evaluate_stage": "stages",
     "evaluation_key": "keys",
     "policy_card": "stages",

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from levjax._io import progress as progress_bar
+from levjax.experiment.names import in_study
 from levjax.experiment.tables import render_curve
 
 if TYPE_CHECKING:
@@ -38,14 +39,8 @@ __all__ = [
 
 #: the learning curve's training-set sizes (multiples of the 1,000-point partition)
 CURVE_SIZES = (1000, 2000, 4000, 8000, 20000, 50000)
-#: the learning curve's learners
-CURVE_POLICIES = (
-    "leveraged_gp",
-    "leveraged_gp_rf",
-    "leveraged_dnn",
-    "leveraged_dnn_distilled",
-    "bc",
-)
+#: the learning curve's learners: the built-in variants that list ``"curve"``
+CURVE_POLICIES = in_study("curve")
 #: the largest training set of the exact leveraged GP (its n x n kernel and factor take
 #: 2 x 3.2 GB in float64 at 20,000 points; 50,000 would need 40 GB)
 EXACT_GP_MAX_POINTS = 20000
@@ -128,8 +123,7 @@ def run_curve(
     Returns the curve dict (``curve.json``).
     """
     from levjax.experiment.cache import Cache, check_output_dir
-    from levjax.experiment.keys import eval_key, num_inits
-    from levjax.experiment.names import POLICIES
+    from levjax.experiment.keys import eval_key, learner_of, num_inits
     from levjax.experiment.pipeline import check_config, versions
     from levjax.experiment.stages import (
         collect_stage,
@@ -179,7 +173,7 @@ def run_curve(
         ck = dataclasses.replace(c, gp_partitions=k, dnn_partitions=k)
         row: dict[str, Any] = {"seed": s, "features": f, "size": n, "scores": {}, "seconds": {}}
         for name in cfg.policies:
-            if POLICIES[name][0] == "leveraged_gp" and n > exact_gp_max:
+            if learner_of(name).cubic and n > exact_gp_max:
                 continue
             ekey = eval_key(ck, lkey, f, name)
             hit = cache.load_json("eval", ekey)

@@ -18,7 +18,7 @@ import numpy as np
 
 from levjax import sim
 from levjax._io import atomic_write
-from levjax.experiment.names import LABELS, TRACKS
+from levjax.experiment.names import COLOURS, LABELS, TRACKS
 
 if TYPE_CHECKING:
     from jax.typing import ArrayLike
@@ -37,21 +37,8 @@ __all__ = [
 ]
 
 MODE_COLOURS = {"safe": "tab:blue", "inexperienced": "tab:green", "aggressive": "tab:red"}
-POLICY_COLOURS = {
-    "original_gp": "tab:gray",
-    "leveraged_gp": "tab:blue",
-    "leveraged_dnn": "tab:red",
-    "leveraged_dnn_small": "tab:orange",
-    "leveraged_dnn_paper": "darkred",
-    "knn": "tab:purple",
-    "robust_gp": "tab:brown",
-    "bc": "tab:olive",
-    "ileed": "darkcyan",
-    "dwbc_oracle": "tab:pink",
-    "leveraged_gp_rf": "tab:green",
-    "leveraged_dnn_heads": "gold",
-    "leveraged_dnn_distilled": "tab:cyan",
-}
+#: pipeline policy -> its colour (a read-only view of :data:`levjax.variants.VARIANTS`)
+POLICY_COLOURS = COLOURS
 
 
 def _plt():

@@ -14,7 +14,8 @@ import jax
 from levjax import baselines, data
 from levjax.experiment.cache import digest
 from levjax.experiment.config import Config
-from levjax.experiment.names import PAPER_RECIPE, PAPER_RECIPE_POLICIES, POLICIES, TRACKS
+from levjax.experiment.names import TRACKS
+from levjax.variants import get_variant
 
 if TYPE_CHECKING:
     from jax import Array
@@ -27,6 +28,7 @@ __all__ = [
     "evaluation_key",
     "hashed_options",
     "is_network",
+    "learner_of",
     "leverage_key",
     "net_options",
     "num_inits",
@@ -114,8 +116,14 @@ def stage_keys(cfg: Config) -> dict:
     return keys
 
 
-def net_options(cfg: Config, features: str, name: str = "leveraged_dnn") -> dict:
-    """The optimiser settings of network policy ``name`` (ILEED and DWBC take them too)."""
+def learner_of(name: str) -> baselines.Learner:
+    """The registered learner of pipeline policy ``name`` (its variant's)."""
+    return baselines.get_learner(get_variant(name).learner)
+
+
+def net_options(cfg: Config, features: str, name: str | None = None) -> dict:
+    """The optimiser settings of network policy ``name``: ``cfg``'s, replaced by its
+    variant's ``recipe`` (``None``: ``cfg``'s own)."""
     opts = dict(
         hidden=cfg.hidden(features),
         epochs=cfg.epochs,
@@ -123,22 +131,23 @@ def net_options(cfg: Config, features: str, name: str = "leveraged_dnn") -> dict
         batch_size=cfg.batch_size,
         schedule=cfg.schedule,
     )
-    if name in PAPER_RECIPE_POLICIES:
-        opts.update({k: v for k, v in PAPER_RECIPE.items() if k in opts})
+    recipe = get_variant(name).recipe if name is not None else {}
+    opts.update({k: v for k, v in recipe.items() if k in opts})
     return opts
 
 
 def stopping_options(cfg: Config, name: str) -> dict:
-    """:func:`levjax.nn.train`'s early-stopping options of network policy ``name``."""
-    if "holdout" not in baselines.get_learner(POLICIES[name][0]).options:  # ILEED, DWBC
+    """:func:`levjax.nn.train`'s early-stopping options of network policy ``name``
+    (none for a learner without them)."""
+    if "holdout" not in learner_of(name).options:
         return {"holdout": 0.0, "patience": None}
-    if name in PAPER_RECIPE_POLICIES:
-        return {"holdout": PAPER_RECIPE["holdout"], "patience": PAPER_RECIPE["patience"]}
-    return {"holdout": cfg.holdout, "patience": cfg.patience}
+    opts = {"holdout": cfg.holdout, "patience": cfg.patience}
+    recipe = get_variant(name).recipe
+    return {k: recipe.get(k, v) for k, v in opts.items()}
 
 
 def is_network(name: str) -> bool:
-    return baselines.get_learner(POLICIES[name][0]).network
+    return learner_of(name).network
 
 
 def num_inits(cfg: Config, name: str) -> int:
@@ -150,7 +159,6 @@ def num_inits(cfg: Config, name: str) -> int:
 def policy_options(cfg: Config, features: str, name: str) -> dict:
     """Exactly the :class:`Config` options the training of pipeline policy ``name``
     reads (beyond its data): what its cache keys hash."""
-    mk = POLICIES[name][0]
     if is_network(name):
         stop = stopping_options(cfg, name)
         K = num_inits(cfg, name)  # (absent for one, so those caches stay valid)
@@ -159,7 +167,7 @@ def policy_options(cfg: Config, features: str, name: str) -> dict:
             | (stop if stop["holdout"] else {})
             | ({"inits": K} if K > 1 else {})
         )
-    options = baselines.get_learner(mk).options
+    options = learner_of(name).options
     return {o: getattr(cfg, f) for o, f in CONFIG_OPTIONS.items() if o in options}
 
 
@@ -172,8 +180,7 @@ def hashed_options(cfg: Config, features: str, name: str) -> dict:
     and the learner's own defaults for every option the pipeline leaves to it (so a
     changed default is a new key, never a stale cached policy)."""
     opts = policy_options(cfg, features, name)
-    spec = baselines.get_learner(POLICIES[name][0])
-    left = {k: v for k, v in spec.options.items() if k not in opts}
+    left = {k: v for k, v in learner_of(name).options.items() if k not in opts}
     return opts | {"learner_defaults": left}
 
 
@@ -187,7 +194,7 @@ def policy_key(cfg: Config, features: str, name: str, lev_key: str) -> str:
 
 def training_partitions(cfg: Config, name: str) -> int:
     """How many partitions policy ``name`` trains on (its training set)."""
-    return cfg.gp_partitions if POLICIES[name][1] == "gp" else cfg.dnn_partitions
+    return cfg.gp_partitions if get_variant(name).training_set == "gp" else cfg.dnn_partitions
 
 
 def evaluation_key(seed: int, track: str) -> Array:

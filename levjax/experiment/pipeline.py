@@ -19,7 +19,7 @@ from levjax._io import progress as progress_bar
 from levjax.experiment.cache import Cache, check_output_dir
 from levjax.experiment.config import Config
 from levjax.experiment.flow import flow_fields
-from levjax.experiment.keys import eval_key, num_inits
+from levjax.experiment.keys import eval_key, learner_of, num_inits
 from levjax.experiment.metrics import leverage_summary
 from levjax.experiment.names import check_policies
 from levjax.experiment.report import (
@@ -33,12 +33,13 @@ from levjax.experiment.stages import (
     collect_stage,
     evaluate_stage,
     first_member,
-    ileed_expertise,
     leverage_stage,
     make_tracks,
     policy_card,
+    policy_expertise,
     train_policy,
 )
+from levjax.variants import get_variant
 
 __all__ = ["check_config", "run", "run_seeds", "versions"]
 
@@ -150,9 +151,11 @@ def _feature_set(cfg, features, tracks, cache, out, progress, save, threads=1) -
         stage = (cfg, features, name, demos, lev, lev_key, cache, progress)
         scores[name], path = _policy_stages(*stage, tracks, out, save)
         paths[name] = str(path.relative_to(out))
-    if "ileed" in cfg.policies:
-        e = ileed_expertise(cfg, features, demos, lev, lev_key, cache, progress)
-        record["ileed"] = _ileed_record(e, np.asarray(lev["gamma"]), modes, demos.mode_names)
+    for name in cfg.policies:  # the learners that rate every demonstrator themselves
+        if learner_of(name).expertise is not None:
+            e = policy_expertise(cfg, features, name, demos, lev, lev_key, cache, progress)
+            gamma = np.asarray(lev["gamma"])
+            record[name] = _expertise_record(e, gamma, modes, demos.mode_names)
     part = {"collection": ended, "leverage": record, "scores": scores, "timings": timings}
     return part | ({"policies": paths} if save else {})
 
@@ -293,6 +296,21 @@ def check_config(cfg: Config) -> None:
             "with that many cars"
         )
     check_policies(cfg.policies)
+    for name in cfg.policies:
+        v = get_variant(name)
+        if v.learner not in baselines.LEARNERS:
+            raise ValueError(
+                f"policy {name!r}: its learner {v.learner!r} is not registered; use one of "
+                f"{sorted(baselines.LEARNERS)} or levjax.baselines.register_learner"
+            )
+        spec = baselines.get_learner(v.learner)
+        if v.recipe and not spec.network:
+            raise ValueError(f"policy {name!r}: a recipe is for network learners only")
+        if spec.requires not in (None, "groups", "expert"):
+            raise ValueError(
+                f"policy {name!r}: its learner {v.learner!r} requires {spec.requires!r}, "
+                "which the pipeline cannot supply (it supplies 'groups' and 'expert')"
+            )
 
 
 def _leverage_record(cfg: Config, lev: dict, modes, mode_names) -> dict:
@@ -340,8 +358,9 @@ def _policy_stages(cfg, features, name, demos, lev, lev_key, cache, progress, tr
     return hit, path
 
 
-def _ileed_record(expertise, gamma, modes, mode_names) -> dict:
-    """ILEED's expertise beside the leverages of the same demonstrators, per mode."""
+def _expertise_record(expertise, gamma, modes, mode_names) -> dict:
+    """A learner's per-demonstrator scores beside the leverages of the same
+    demonstrators, per mode (``results["leverage"][features][policy]``)."""
     P = expertise.shape[0]
     g, m = gamma[:P], modes[:P]
     safe = m == sim.SAFE

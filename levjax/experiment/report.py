@@ -12,6 +12,7 @@ import numpy as np
 from levjax import sim
 from levjax.experiment.names import LABELS, TRACKS
 from levjax.kernels import SquaredExponential
+from levjax.variants import VARIANTS
 
 if TYPE_CHECKING:
     from jax.typing import ArrayLike
@@ -21,6 +22,7 @@ if TYPE_CHECKING:
 __all__ = [
     "feature_label",
     "auc",
+    "expertise_records",
     "md_table",
     "params_dict",
     "render_report",
@@ -62,6 +64,12 @@ def auc(scores: ArrayLike, positive: ArrayLike) -> float:
     return float(np.mean((a[:, None] > b[None]) + 0.5 * (a[:, None] == b[None])))
 
 
+def expertise_records(lev: dict) -> dict:
+    """The records in a feature set's ``results["leverage"]`` entry of the policies whose
+    learners rate every demonstrator themselves (``{policy: record}``)."""
+    return {k: v for k, v in lev.items() if isinstance(v, dict) and "auc_expertise" in v}
+
+
 def _spread(values) -> dict:
     a = np.asarray(values, np.float64)
     return {"mean": a.mean(0).tolist(), "min": a.min(0).tolist(), "max": a.max(0).tolist()}
@@ -81,9 +89,11 @@ def summarize_seeds(runs: dict) -> dict:
             "mode_recovered": _spread([lv["mode_recovered"] for lv in levs]),
             "good_vs_bad": _spread([lv["good_vs_bad"] for lv in levs]),
         }
-        if all("ileed" in lv for lv in levs):
-            il = [lv["ileed"] for lv in levs]
-            out["leverage"][kind]["ileed"] = {
+        for name in expertise_records(levs[0]):
+            if not all(name in lv for lv in levs):
+                continue
+            il = [lv[name] for lv in levs]
+            out["leverage"][kind][name] = {
                 "per_mode": {
                     mode: _spread([x["per_mode"][mode]["expertise"] for x in il])
                     for mode in il[0]["per_mode"]
@@ -141,12 +151,12 @@ def render_seed_summary(summary: dict) -> str:
     lines += [md_table(["features", "mode", "mean γ"], rows), ""]
     rows = []
     for kind, lev in summary["leverage"].items():
-        if "ileed" in lev:
-            il = lev["ileed"]
+        for name, il in expertise_records(lev).items():
+            label = LABELS.get(name, name)
             for mode, sp in il["per_mode"].items():
-                rows.append([kind, f"ILEED expertise, {mode}", cell(sp)])
+                rows.append([kind, f"{label} expertise, {mode}", cell(sp)])
             rows.append([kind, "AUC safe vs not: leverage", cell(il["auc_leverage"])])
-            rows.append([kind, "AUC safe vs not: ILEED", cell(il["auc_expertise"])])
+            rows.append([kind, f"AUC safe vs not: {label}", cell(il["auc_expertise"])])
     if rows:
         lines += [md_table(["features", "statistic", "value"], rows), ""]
     rows = [
@@ -271,8 +281,8 @@ def inits_section(results) -> list[str]:
 
 
 def leverage_section(results) -> list[str]:
-    """The report's leverages: per true mode, the modes recovered, against ILEED's
-    expertise, and the hyperparameters of the ascent."""
+    """The report's leverages: per true mode, the modes recovered, against the expertise
+    of every learner that rates demonstrators, and the hyperparameters of the ascent."""
     lines = ["## Leverages per true mode", ""]
     rows = []
     for kind, lev in results["leverage"].items():
@@ -290,22 +300,26 @@ def leverage_section(results) -> list[str]:
         md_table(["features", "modes recovered (thresholds 0.25 / 0.75)", "safe vs not"], rows),
         "",
     ]
-    rows = []
-    for kind, lev in results["leverage"].items():
-        il = lev.get("ileed")
-        if il is None:
-            continue
-        for mode, v in il["per_mode"].items():
-            rows.append([kind, mode, f"{v['leverage']:.2f}", f"{v['expertise']:.2f}"])
-        rows.append(
-            [kind, "AUC safe vs not", f"{il['auc_leverage']:.2f}", f"{il['auc_expertise']:.2f}"]
-        )
-    if rows:
+    names = dict.fromkeys(n for lev in results["leverage"].values() for n in expertise_records(lev))
+    for name in names:
+        label = LABELS.get(name, name)
+        rows = []
+        for kind, lev in results["leverage"].items():
+            il = lev.get(name)
+            if il is None:
+                continue
+            for mode, v in il["per_mode"].items():
+                rows.append([kind, mode, f"{v['leverage']:.2f}", f"{v['expertise']:.2f}"])
+            rows.append(
+                [kind, "AUC safe vs not", f"{il['auc_leverage']:.2f}", f"{il['auc_expertise']:.2f}"]
+            )
+        v = VARIANTS.get(name)
+        part = "GP" if v is not None and v.training_set == "gp" else "DNN"
         lines += [
-            "Leverages against ILEED's expertise (mean over each true mode, on the DNN "
+            f"Leverages against {label}'s expertise (mean over each true mode, on the {part} "
             "partitions; AUC: how well each score ranks safe demonstrators above the others):",
             "",
-            md_table(["features", "mode", "mean leverage", "mean ILEED expertise"], rows),
+            md_table(["features", "mode", "mean leverage", f"mean {label} expertise"], rows),
             "",
         ]
     rows = []

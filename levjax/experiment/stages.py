@@ -13,7 +13,6 @@ import numpy as np
 from levjax import (
     baselines,
     data,
-    expertise,
     gp,
     kernels,
     nn,
@@ -32,14 +31,17 @@ from levjax.experiment.keys import (
     collect_options,
     evaluation_key,
     is_network,
+    learner_of,
     leverage_key,
     net_options,
     num_inits,
     policy_key,
     policy_options,
     stopping_options,
+    training_partitions,
 )
-from levjax.experiment.names import POLICIES, TRACKS
+from levjax.experiment.names import TRACKS
+from levjax.variants import get_variant
 
 if TYPE_CHECKING:
     from levjax.data import Demonstrations
@@ -49,6 +51,7 @@ if TYPE_CHECKING:
 __all__ = [
     "global_ids",
     "ileed_expertise",
+    "policy_expertise",
     "collect_stage",
     "collection_plan",
     "evaluate_stage",
@@ -221,8 +224,8 @@ def policy_card(
     eval_key: str,
 ) -> PolicyCard:
     """The :class:`levjax.policies.PolicyCard` of pipeline policy ``name``."""
-    mk, which = POLICIES[name]
-    x, y, g = training_set(demos, lev, which, cfg)
+    v = get_variant(name)
+    x, y, g = training_set(demos, lev, v.training_set, cfg)
     extra = {
         "pipeline_policy": name,
         "eval_key": eval_key,
@@ -231,8 +234,8 @@ def policy_card(
         "car_counts": list(cfg.car_counts),
         "runs": cfg.runs,
     }
-    gamma = g if baselines.get_learner(mk).leverages else None
-    return policies.make_card(mk, features, policy, x=x, y=y, gamma=gamma, extra=extra)
+    gamma = g if learner_of(name).leverages else None
+    return policies.make_card(v.learner, features, policy, x=x, y=y, gamma=gamma, extra=extra)
 
 
 def training_set(demos, lev, which: str, cfg: Config):
@@ -272,44 +275,68 @@ def train_policy(
 ) -> tuple[Callable[..., Any], Any, float]:
     """Train (or load) policy ``name``; returns ``(policy_fn, params, seconds)`` (the
     network learners' params stacked over :func:`num_inits` initialisations when > 1)."""
-    mk, which = POLICIES[name]
-    x, y, g = training_set(demos, lev, which, cfg)
-    gamma = g if baselines.get_learner(mk).leverages else None
+    v, spec = get_variant(name), learner_of(name)
+    x, y, g = training_set(demos, lev, v.training_set, cfg)
+    gamma = g if spec.leverages else None
+    # the variant's PRNG key: initialisations, random features
+    seed = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 100 + v.seed_salt())
     t0 = time.perf_counter()
+    key = policy_key(cfg, features, name, lev_key)
     if is_network(name):
-        opts = net_options(cfg, features, name)
-        stop = stopping_options(cfg, name)
-        key = policy_key(cfg, features, name, lev_key)
         policy = cache.load("policy", key, ".msgpack", nn.load)
         if policy is not None:
-            return nn.apply_mlp, policy, 0.0
-        seed = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 100 + list(POLICIES).index(name))
+            return spec.apply, policy, 0.0
+        opts = net_options(cfg, features, name) | supplied_options(demos, cfg, name)
+        stop = stopping_options(cfg, name)
+        if stop["holdout"]:
+            opts = {**opts, **stop, "groups": global_ids(demos, cfg, v.training_set)}
+        if "progress" in spec.options:
+            opts["progress"] = log
         K = num_inits(cfg, name)
-        seed = member_keys(seed, K)
-        if mk == "ileed":
-            res = expertise.train_ileed(seed, x, y, global_ids(demos, cfg), **opts)
-            # the members' mean expertise (one vector per demonstrator)
-            e = np.asarray(res.expertise).reshape(K, -1).mean(axis=0)
-            cache.save_json("expertise", key, e.tolist())
-            fn, policy = nn.apply_mlp, res.policy
-        elif mk == "dwbc_oracle":
-            modes = np.asarray(demos.mode[: cfg.dnn_partitions]).reshape(-1)
-            fn, policy = baselines.make_policy(mk, x, y, key=seed, expert=modes == sim.SAFE, **opts)
-        else:
-            if stop["holdout"]:
-                opts = {**opts, **stop, "groups": global_ids(demos, cfg, which)}
-            fn, policy = baselines.make_policy(mk, x, y, gamma, key=seed, progress=log, **opts)
+        fn, policy = _fit(v.learner, x, y, gamma, member_keys(seed, K), opts, cache, key, K)
         nn.save(cache.path("policy", key, ".msgpack"), policy)
         return fn, policy, time.perf_counter() - t0
     # the GP family shares the hyperparameters fitted in the leverage stage
     opts = policy_options(cfg, features, name)  # exactly what its cache keys hash
-    if "params" in baselines.get_learner(mk).options:
+    if "params" in spec.options:
         opts["params"] = _rescale_params(lev, x)
-    # the random features' frequencies are drawn from the run's seed
-    k = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 100 + list(POLICIES).index(name))
-    fn, policy = baselines.make_policy(mk, x, y, gamma, key=k, **opts)
+    opts |= supplied_options(demos, cfg, name)
+    fn, policy = _fit(v.learner, x, y, gamma, seed, opts, cache, key, 1)
     jax.block_until_ready(policy)
     return fn, policy, time.perf_counter() - t0
+
+
+def _fit(learner, x, y, gamma, key, opts, cache, cache_key, K):
+    """``make_policy``; for a learner that rates demonstrators, its scores (the mean over
+    ``K`` initialisations, one per demonstrator) saved as ``expertise`` under
+    ``cache_key``."""
+    if baselines.get_learner(learner).expertise is None:
+        return baselines.make_policy(learner, x, y, gamma, key=key, **opts)
+    fn, policy, scores = baselines.make_policy(
+        learner, x, y, gamma, key=key, return_expertise=True, **opts
+    )
+    e = np.asarray(scores).reshape(K, -1).mean(axis=0)
+    cache.save_json("expertise", cache_key, e.tolist())
+    return fn, policy
+
+
+def supplied_options(demos, cfg: Config, name: str) -> dict:
+    """The option a pipeline policy's learner ``requires``, from the demonstrations:
+    ``groups``, the demonstrator ids (unique across partitions); ``expert``, the mask of
+    the safe drivers (labels: an oracle)."""
+    need = learner_of(name).requires
+    which = get_variant(name).training_set
+    if need is None:
+        return {}
+    if need == "groups":
+        return {"groups": global_ids(demos, cfg, which)}
+    if need == "expert":
+        P = training_partitions(cfg, name)
+        return {"expert": np.asarray(demos.mode[:P]).reshape(-1) == sim.SAFE}
+    raise ValueError(
+        f"policy {name!r}: its learner {get_variant(name).learner!r} requires {need!r}, "
+        "which the pipeline cannot supply (it supplies 'groups' and 'expert')"
+    )
 
 
 def global_ids(demos, cfg: Config, which: str = "dnn"):
@@ -322,22 +349,39 @@ def global_ids(demos, cfg: Config, which: str = "dnn"):
     return (g + D * np.arange(g.shape[0])[:, None]).reshape(-1)
 
 
-def ileed_expertise(
+def policy_expertise(
     cfg: Config,
     features: str,
+    name: str,
     demos: Demonstrations,
     lev: dict,
     lev_key: str,
     cache: Cache,
     log: bool,
 ) -> np.ndarray:
-    """ILEED's per-demonstrator expertise ``(dnn_partitions, D)`` (trained, or cached)."""
-    key = policy_key(cfg, features, "ileed", lev_key)
+    """The per-demonstrator scores ``(P, D)`` (``P``: its training partitions) of policy
+    ``name``, whose learner rates demonstrators (:attr:`levjax.baselines.Learner.
+    expertise`; trained, or cached)."""
+    if learner_of(name).expertise is None:
+        raise ValueError(f"policy {name!r}: its learner does not rate demonstrators")
+    key = policy_key(cfg, features, name, lev_key)
     hit = cache.load_json("expertise", key)
     if hit is None:
-        train_policy(cfg, features, "ileed", demos, lev, lev_key, cache, log)
+        train_policy(cfg, features, name, demos, lev, lev_key, cache, log)
         hit = cache.load_json("expertise", key)
-    return np.asarray(hit).reshape(cfg.dnn_partitions, -1)
+    return np.asarray(hit).reshape(training_partitions(cfg, name), -1)
+
+
+def ileed_expertise(cfg, features, demos, lev, lev_key, cache, log) -> np.ndarray:
+    """Deprecated: ``policy_expertise(cfg, features, "ileed", ...)``."""
+    import warnings
+
+    warnings.warn(
+        "ileed_expertise is deprecated; use policy_expertise(cfg, features, name, ...)",
+        DeprecationWarning,
+        stacklevel=2,
+    )
+    return policy_expertise(cfg, features, "ileed", demos, lev, lev_key, cache, log)
 
 
 def _rescale_params(lev, x):

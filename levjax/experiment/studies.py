@@ -31,7 +31,7 @@ import numpy as np
 from levjax import sim
 from levjax._io import atomic_write, write_json
 from levjax._io import progress as progress_bar
-from levjax.experiment.names import TRACKS
+from levjax.experiment.names import TRACKS, in_study
 from levjax.experiment.report import auc
 from levjax.experiment.tables import breakdown_points, render_sweep
 
@@ -53,18 +53,10 @@ __all__ = [
 #: a learner has broken down once its max collision ratio exceeds this
 BREAKDOWN = 0.1
 
-#: the learners a sweep scores (every pipeline learner but the ones that only repeat
-#: another with other sizes or another recipe)
-SWEEP_POLICIES = (
-    "original_gp",
-    "leveraged_gp",
-    "leveraged_dnn",
-    "bc",
-    "robust_gp",
-    "knn",
-    "ileed",
-    "dwbc_oracle",
-)
+#: the learners a sweep scores: the built-in variants that list ``"sweep"`` (every
+#: pipeline learner but the ones that only repeat another with other sizes or another
+#: recipe)
+SWEEP_POLICIES = in_study("sweep")
 
 
 class Study(NamedTuple):

@@ -255,6 +255,13 @@ def cost_tables(result: dict) -> str:
     return "\n".join(lines)
 
 
+def _only(per_policy: dict) -> dict:
+    """The one entry of ``per_policy`` (a ``ValueError`` for more or none)."""
+    if len(per_policy) != 1:
+        raise ValueError(f"expected the scores of one policy, got {sorted(per_policy)}")
+    return next(iter(per_policy.values()))
+
+
 def kernel_table(study: dict) -> str:
     """The kernel study's table (examples/kernel_study.py): per base-kernel variant and
     feature set, over seeds (mean [min–max]), the leverage AUC (safe against the rest),
@@ -268,7 +275,8 @@ def kernel_table(study: dict) -> str:
             levs = [r["leverage"][f] for r in runs]
             aucs = [auc(np.ravel(lv["gamma"]), np.ravel(lv["mode"]) == 0) for lv in levs]
             agg = [float(np.mean(np.ravel(lv["gamma"])[np.ravel(lv["mode"]) == 2])) for lv in levs]
-            sc = [r["scores"][f]["leveraged_gp"] for r in runs]
+            # the study's one policy (each variant of it trains only that one)
+            sc = [_only(r["scores"][f]) for r in runs]
             cr = [max(max(s[t]["collision_ratio"]) for t in TRACKS) for s in sc]
             lane = [float(np.mean([s[t]["lane_deviation"] for t in TRACKS])) for s in sc]
             secs = [r["timings"][f]["leverage_s"] for r in runs]
