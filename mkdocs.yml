@@ -33,6 +33,7 @@ nav:
       - levjax.policies: api/policies.md
       - levjax.recipes: api/recipes.md
       - levjax.gym: api/gym.md
+      - levjax.variants: api/variants.md
       - levjax.experiment: api/experiment.md
 plugins:
   - search
