@@ -81,13 +81,16 @@ def rerun_in_float32(*paths) -> None:
 # runs after these, in the usual order; a stale list costs only balance, never a result.
 LONGEST_FIRST = (
     "test_float32.py",
-    "test_sim.py",
     "test_experiment.py",
+    "test_sim.py",
     "test_leverage.py",
     "test_data.py",
     "test_approx.py",
-    "test_linalg.py",
     "test_expertise.py",
+    "test_linalg.py",
+    "test_kernel_gp.py",
+    "test_nn.py",
+    "test_baselines.py",
 )
 
 

@@ -149,9 +149,11 @@ def test_closed_form_lml_gradient_equals_autodiff_through_the_cholesky(data):
         y2 = jnp.where(mask[:, None], y, 0.0)
         return gp.lml_from_chol(chol, True, y2, jnp.sum(mask).astype(y2.dtype))[0]
 
+    # compiled: eager autodiff through the factorisation dispatches thousands of ops
+    closed_vg, auto_vg = jax.jit(jax.value_and_grad(closed)), jax.jit(jax.value_and_grad(autodiff))
     for ls in (0.3, jnp.array([0.7, 2.0])):
         raw = gp.GPParams.create(AMP, ls, NOISE, dtype=jnp.float64).to_unconstrained()
-        (v1, g1), (v2, g2) = jax.value_and_grad(closed)(raw), jax.value_and_grad(autodiff)(raw)
+        (v1, g1), (v2, g2) = closed_vg(raw), auto_vg(raw)
         np.testing.assert_allclose(v1, v2, rtol=1e-12)
         # each component of the gradient is a sum of n² terms of size |LML|/n²
         scale = 1e-10 * abs(float(v2))
@@ -159,7 +161,7 @@ def test_closed_form_lml_gradient_equals_autodiff_through_the_cholesky(data):
             np.testing.assert_allclose(a, b, atol=scale)
         # forward mode uses the same rule: a directional derivative = <gradient, direction>
         ones = jax.tree_util.tree_map(jnp.ones_like, raw)
-        _, fwd = jax.jvp(closed, (raw,), (ones,))
+        _, fwd = jax.jit(lambda r, t: jax.jvp(closed, (r,), (t,)))(raw, ones)
         total = sum(float(jnp.sum(v)) for v in jax.tree_util.tree_leaves(g2))
         np.testing.assert_allclose(fwd, total, atol=scale * 4)
 

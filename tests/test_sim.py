@@ -13,7 +13,6 @@ from levjax.sim import env, scenarios
 from levjax.sim import track as trk
 
 P = sim.SimParams()
-STEP = jax.jit(env.step)
 
 
 def const_policy(angle):
@@ -40,13 +39,17 @@ def test_curved_frenet_matches_cartesian_unicycle():
         rng = np.random.default_rng(0)
         omegas = 0.05 * np.sin(np.arange(300) / 9.0) + curv_ff(t, rng)
         state = env.reset(sim.make_scenario([], 1, max_cars=1), jnp.float64)
-        x, y, th = (float(v) for v in trk.to_cartesian(t, state.s, state.d, state.psi))
+        # the library's step and conversion compiled once (300 eager calls of each would
+        # spend seconds dispatching single operations)
+        integrate = jax.jit(lambda st, w: env.integrate(st, w, t, P))
+        cartesian = jax.jit(lambda s, d, psi: trk.to_cartesian(t, s, d, psi))
+        x, y, th = (float(v) for v in cartesian(state.s, state.d, state.psi))
         ref = [(x, y, th)]
         poses = [(x, y, th)]
         for w in omegas:  # test-side reference integration, not library code
-            nxt = env.integrate(state, jnp.float64(w), t, P)
+            nxt = integrate(state, jnp.float64(w))
             state = env.State(nxt[0], nxt[1], nxt[2], state.done, state.collided, state.off_road)
-            poses.append(tuple(float(v) for v in trk.to_cartesian(t, *nxt)))
+            poses.append(tuple(float(v) for v in cartesian(*nxt)))
             # exact Cartesian unicycle at constant speed and angular velocity over dt
             x, y, th = ref[-1]
             h = P.dt
@@ -212,17 +215,16 @@ def test_scenarios_follow_the_layout_rule():
         sim.sample_scenarios(jax.random.PRNGKey(0), 2, 100, t)
 
 
-def _planner_pass(t, sc):
-    """A planner with perfect knowledge of the layout (so it reads the state, and the test
-    drives ``env.step`` itself): it plans one open lane per row, each reachable from the
-    previous with at most one lane change, and steers to the next row's lane once it has
-    passed the current row."""
+def _planner_plan(sc):
+    """A planner with perfect knowledge of one layout: one open lane per row, each
+    reachable from the previous with at most one lane change (any feasible path, by
+    dynamic programming backwards). Returns the rows' positions (then ``inf``) and the
+    lane to steer to before each (then the last again)."""
     s_all, lane_all, valid = (np.asarray(a) for a in (sc.car_s, sc.car_lane, sc.car_valid))
     order = np.argsort(np.where(valid, s_all, np.inf))
     ss, ll = s_all[order][valid[order]], lane_all[order][valid[order]]
     groups = np.split(np.arange(ss.size), np.flatnonzero(np.diff(ss) > 10.0) + 1) if ss.size else []
     rows = [(ss[g].mean(), {0, 1, 2} - set(ll[g].tolist())) for g in groups]
-    # choose a lane per row by dynamic programming backwards (any feasible path)
     feasible = [set(o) for _, o in rows]
     for k in range(len(rows) - 2, -1, -1):
         feasible[k] = {a for a in feasible[k] if any(abs(a - b) <= 1 for b in feasible[k + 1])}
@@ -232,24 +234,43 @@ def _planner_pass(t, sc):
         lanes.append(cur)
     row_s = np.array([r[0] for r in rows] + [np.inf])
     target = np.array(lanes + [lanes[-1] if lanes else int(sc.start_lane)], float)
+    return row_s, target
 
-    state = env.reset(sc)
-    for _ in range(env.num_steps(t, P)):  # the planner reads the state: a test-side loop
-        k = int(np.searchsorted(row_s + 6.0, float(state.s)))  # next row not yet passed
-        goal = (target[k] - 1) * trk.LANE_WIDTH
-        theta = np.clip(np.arctan2(goal - float(state.d), 10.0), -0.5, 0.5)
-        state = STEP(state, jnp.array([np.cos(theta), np.sin(theta)]), sc, t, P)
-        if bool(state.done):
-            break
-    return not bool(state.collided) and not bool(state.off_road)
+
+def _planners_pass(t, sc):
+    """Every layout of the batch ``sc`` driven by its planner (:func:`_planner_plan`),
+    which reads the state (so the test drives ``env.step`` itself, all layouts in one
+    compiled loop) and steers to the next row's lane once it has passed the current row;
+    whether each got through without a collision or leaving the road."""
+    n = sc.car_s.shape[0]
+    plans = [_planner_plan(jax.tree_util.tree_map(lambda a, i=i: a[i], sc)) for i in range(n)]
+    width = max(len(r) for r, _ in plans)
+    row_s = np.stack([np.pad(r, (0, width - len(r)), constant_values=np.inf) for r, _ in plans])
+    target = np.stack([np.pad(g, (0, width - len(g)), mode="edge") for _, g in plans])
+
+    def one(sc, row_s, target):
+        def step(state, _):
+            k = jnp.searchsorted(row_s + 6.0, state.s)  # the next row not yet passed
+            goal = (target[k] - 1) * trk.LANE_WIDTH
+            theta = jnp.clip(jnp.arctan2(goal - state.d, 10.0), -0.5, 0.5)
+            nxt = env.step(state, jnp.stack([jnp.cos(theta), jnp.sin(theta)]), sc, t, P)
+            # an ended episode stays as it ended
+            keep = lambda a, b: jnp.where(state.done, a, b)  # noqa: E731
+            return jax.tree_util.tree_map(keep, state, nxt), None
+
+        start = env.reset(sc, jnp.float64)
+        last, _ = jax.lax.scan(step, start, None, length=env.num_steps(t, P))
+        return ~last.collided & ~last.off_road
+
+    return np.asarray(jax.jit(jax.vmap(one))(sc, jnp.asarray(row_s), jnp.asarray(target)))
 
 
 @pytest.mark.parametrize("make_track", [sim.straight, sim.curved])
 def test_perfect_planner_passes_every_layout(make_track):
     t = make_track(1000.0)
     sc = sim.sample_scenarios(jax.random.PRNGKey(5), 30, 30, t)
-    for i in range(30):
-        assert _planner_pass(t, jax.tree_util.tree_map(lambda a, i=i: a[i], sc)), i
+    passed = _planners_pass(t, sc)
+    assert passed.all(), np.flatnonzero(~passed)
 
 
 @pytest.fixture(scope="module", params=["straight", "curved"])
