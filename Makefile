@@ -7,7 +7,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.levjax-installed
 OUT    ?= out
-EXTRAS := plot,progress,dev,docs,gym,bench,minari,box2d
+EXTRAS := plot,progress,dev,docs,gym,bench,minari,box2d,highway
 LOCK   := locks/levjax.txt
 # uv (itself locked, in locks/uv.txt) resolves and installs; it lives in its own venv
 TOOLS  := .venv-tools
