@@ -1,8 +1,9 @@
 """A vectorised track-driving simulator (paper §IV), pure JAX.
 
 Straight and curved 3-lane tracks in Frenet coordinates, static cars, a unicycle ego at
-20 m/s with 10 Hz heading control, features of the paper (4-d front, 7-d front+back),
-collisions and off-road, and batched ``lax.scan`` rollouts.
+20 m/s with 10 Hz heading control, features of the paper (4-d front, 7-d front+back) and
+highway-env's lidar (:mod:`levjax.sim.lidar`), collisions and off-road, and batched
+``lax.scan`` rollouts.
 """
 
 from levjax.sim.drivers import (
@@ -38,6 +39,7 @@ from levjax.sim.env import (
     step,
 )
 from levjax.sim.feature_sets import FeatureSet, Perception, get_feature_set, register_feature_set
+from levjax.sim.lidar import lidar_scan
 from levjax.sim.rollouts import PolicyFn, make_batched_rollout, rollout, rollout_batch
 from levjax.sim.scenarios import make_scenario, max_rows, sample_scenarios
 from levjax.sim.track import (
@@ -78,6 +80,7 @@ __all__ = [
     "Track",
     "Trajectory",
     "car_box",
+    "lidar_scan",
     "check_action",
     "check_params",
     "collides",

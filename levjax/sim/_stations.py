@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from jax import lax
 
 import levjax.sim._trig as _trig
-from levjax.sim.feature_sets import Perception, feature_vector
+from levjax.sim.feature_sets import Perception, feature_vector, get_feature_set
 from levjax.sim.track import NUM_LANES, lane_centre, lane_of
 
 if TYPE_CHECKING:
@@ -35,6 +35,7 @@ __all__ = [
     "lane_stations",
     "near_at",
     "near_cars",
+    "perception",
     "seek_cars",
 ]
 
@@ -98,8 +99,9 @@ def seek_cars(stations, near: Near, s):
     return lax.while_loop(lambda n: jnp.any(moves(n) != 0), body, body(near))
 
 
-def features_near(state: State, near: Near, params: SimParams, features: str):
-    """:func:`features` from the :class:`Near` cars (bit-identical)."""
+def features_near(state: State, near: Near, params: SimParams, features: str, scenario=None):
+    """:func:`features` from the :class:`Near` cars (bit-identical); a feature set that
+    reads every car gets them from ``scenario``."""
     lane = lane_of(state.d)
     dev = state.d - lane_centre(lane)
     rel = lane + jnp.array([1, 0, -1])
@@ -110,7 +112,25 @@ def features_near(state: State, near: Near, params: SimParams, features: str):
     front = jnp.where(exists, front, 0.0)
     behind = -(near.behind[li] - state.s) - params.car_length  # no car: +inf
     back = jnp.where(exists, jnp.clip(behind, 0.0, rng), 0.0)
-    return feature_vector(features, Perception(front, back, dev, state.psi, lane))
+    return feature_vector(
+        features, perception(front, back, dev, state, lane, scenario, params, features)
+    )
+
+
+def perception(front, back, dev, state, lane, scenario, params, features: str) -> Perception:
+    """The :class:`Perception` of ``state``: every car of ``scenario`` too when the
+    feature set ``features`` reads them (``cars=True``)."""
+    if not get_feature_set(features).cars:
+        return Perception(front, back, dev, state.psi, lane)
+    if scenario is None:
+        raise ValueError(f"feature set {features!r} reads every car: pass the scenario")
+    dtype = state.d.dtype
+    rel = jnp.stack(
+        [scenario.car_s - state.s, lane_centre(scenario.car_lane).astype(dtype) - state.d], -1
+    )
+    size = jnp.asarray([params.car_length, params.car_width], dtype)
+    speed = jnp.asarray(params.speed, dtype)
+    return Perception(front, back, dev, state.psi, lane, rel, scenario.car_valid, size, speed)
 
 
 def collides_near(state: State, near: Near, params: SimParams):

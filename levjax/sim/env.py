@@ -33,13 +33,12 @@ import jax.numpy as jnp
 
 import levjax.sim._trig as _trig
 from levjax import _checks
-from levjax.sim._stations import half_extents
+from levjax.sim._stations import half_extents, perception
 from levjax.sim._types import DEFAULT_PARAMS, Scenario, SimParams, State, Trajectory
 from levjax.sim.feature_sets import (
     FEATURE_CONVENTIONS,
     FEATURE_NAMES,
     FEATURE_SETS,
-    Perception,
     feature_dim,
     feature_vector,
 )
@@ -156,7 +155,9 @@ def features(
     front = jnp.where(exists, front, 0.0)
     behind = jnp.where(in_lane & (gap <= 0), -gap - params.car_length, jnp.inf)
     back = jnp.where(exists, jnp.clip(jnp.min(behind, axis=1, initial=jnp.inf), 0.0, rng), 0.0)
-    return feature_vector(features, Perception(front, back, dev, state.psi, lane))
+    return feature_vector(
+        features, perception(front, back, dev, state, lane, scenario, params, features)
+    )
 
 
 def collides(state: State, scenario: Scenario, params: SimParams = DEFAULT_PARAMS) -> Array:

@@ -7,7 +7,10 @@ conventions of its features (saved with every policy file) and the name tables a
 figures show. :func:`register_feature_set` adds one; from then on every function that
 takes ``features=`` — rollouts, :func:`levjax.data.collect_partitions`, the Gymnasium
 environments, :func:`levjax.evaluate.evaluate`, policy cards and the pipeline — accepts
-its name. The built-in sets are the paper's, ``"front"`` (4-d) and ``"front_back"`` (7-d).
+its name. The built-in sets are the paper's, ``"front"`` (4-d) and ``"front_back"`` (7-d),
+and highway-env's lidar (:mod:`levjax.sim.lidar`): ``"lidar"`` (32-d: 16 cells of
+distance and closing speed) and ``"front_lidar"`` (36-d: the front distances and the
+deviation, then the lidar), which the built-in demonstrators can drive with.
 
 The built-in demonstrators (:func:`levjax.sim.driver_policy`) read the first four
 features as the front distances and the lane deviation: a feature set they can drive
@@ -24,6 +27,9 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import jax.numpy as jnp
 
+from levjax.sim.lidar import CELLS, MAX_RANGE, lidar_scan
+from levjax.sim.track import LANE_WIDTH, NUM_LANES, lane_centre
+
 if TYPE_CHECKING:
     from jax import Array
 
@@ -36,6 +42,7 @@ __all__ = [
     "feature_dim",
     "feature_vector",
     "get_feature_set",
+    "lidar_features",
     "register_feature_set",
 ]
 
@@ -53,6 +60,11 @@ class Perception(NamedTuple):
             positive to the left).
         psi: the ego's heading relative to the lane direction (rad, positive to the left).
         lane: the ego's lane (0 right, 1 centre, 2 left; int).
+        cars: ``(C, 2)`` every car's centre relative to the ego's, ``(Δs, Δd)`` (arc
+            length ahead, lateral offset to the left), and car_valid ``(C,)`` which of
+            them exist: given only to a feature set with ``cars=True`` (else ``None``).
+        car_size: ``(2,)`` a car's length and width (m); speed: the ego's speed (m/s);
+            with ``cars`` only.
     """
 
     front: Array
@@ -60,6 +72,10 @@ class Perception(NamedTuple):
     dev: Array
     psi: Array
     lane: Array
+    cars: Array | None = None
+    car_valid: Array | None = None
+    car_size: Array | None = None
+    speed: Array | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,6 +91,8 @@ class FeatureSet:
         label: what tables and figures call it (default ``"<dimension>-d"``).
         salt: the integer the pipeline folds into its PRNG key for this set's
             demonstrations (default: a checksum of ``name``).
+        cars: whether ``fn`` reads every car (:attr:`Perception.cars`; the rollouts then
+            pass all of the scenario's cars, not only the nearest per lane).
     """
 
     name: str
@@ -83,6 +101,7 @@ class FeatureSet:
     conventions: Mapping[str, str] = dataclasses.field(default_factory=dict)
     label: str | None = None
     salt: int | None = None
+    cars: bool = False
 
     @property
     def dim(self) -> int:
@@ -194,6 +213,8 @@ def register_feature_set(fs: FeatureSet) -> FeatureSet:
         )
     if not callable(fs.fn):
         raise ValueError(f"feature set {fs.name!r}: fn must be callable")
+    if not isinstance(fs.cars, bool):
+        raise ValueError(f"feature set {fs.name!r}: cars must be True or False")
     conv = dict(fs.conventions)
     missing = [n for n in names if n not in _CONVENTIONS and n not in conv]
     if missing:
@@ -235,6 +256,52 @@ def feature_vector(features: str, p: Perception) -> Array:
     return out.astype(p.dev.dtype)
 
 
+def lidar_features(p: Perception) -> Array:
+    """highway-env's ``LidarObservation`` (16 cells, 60 m, normalised) of the ego in the
+    road's frame, with the road's edges as walls (:mod:`levjax.sim.lidar`), flattened
+    cell by cell: ``(distance_0, velocity_0, distance_1, ...)``."""
+    if p.cars is None or p.car_valid is None or p.car_size is None or p.speed is None:
+        raise ValueError("a lidar feature set needs Perception.cars (register it with cars=True)")
+    dtype = p.dev.dtype
+    ego_d = lane_centre(p.lane).astype(dtype) + p.dev  # from the road's centre, left
+    half = NUM_LANES * LANE_WIDTH / 2
+    # the lidar frame: x along the road, y to the right of it (highway-env's y)
+    centres = jnp.stack([p.cars[:, 0], -p.cars[:, 1]], -1)
+    velocity = p.speed * jnp.stack([jnp.cos(p.psi), -jnp.sin(p.psi)])
+    C = centres.shape[0]
+    scan = lidar_scan(
+        jnp.zeros(2, dtype),
+        velocity,
+        centres,
+        jnp.zeros(C, dtype),
+        jnp.full(C, p.car_size[0], dtype),
+        jnp.full(C, p.car_size[1], dtype),
+        jnp.zeros((C, 2), dtype),
+        p.car_valid,
+        edges=jnp.stack([ego_d - half, ego_d + half]),  # y of the left and right edges
+    )
+    return scan.reshape(-1)
+
+
+_LIDAR = tuple(f"lidar_{k}_{c}" for k in range(CELLS) for c in ("dist", "vel"))
+_LIDAR_CONVENTIONS = {
+    f"lidar_{k}_dist": (
+        f"distance / {MAX_RANGE:g} m along the ray at {k} x 22.5 deg clockwise from the lane "
+        "direction (highway-env's cell order: y to the right) to the nearest car box or road "
+        "edge; 1 where nothing is in range"
+        if k == 0
+        else "the same for the next cell clockwise"
+    )
+    for k in range(CELLS)
+}
+_LIDAR_CONVENTIONS |= {
+    f"lidar_{k}_vel": (
+        f"velocity of what the ray hits relative to the ego, projected on the ray, / "
+        f"{MAX_RANGE:g} m (negative: closing); 1 where nothing is in range"
+    )
+    for k in range(CELLS)
+}
+
 register_feature_set(
     FeatureSet(
         "front", _FRONT, lambda p: jnp.concatenate([p.front, p.dev[None]]), label="4-d", salt=1
@@ -247,5 +314,26 @@ register_feature_set(
         lambda p: jnp.concatenate([p.front, p.dev[None], p.back]),
         label="7-d",
         salt=2,
+    )
+)
+register_feature_set(
+    FeatureSet(
+        "lidar",
+        _LIDAR,
+        lidar_features,
+        conventions=_LIDAR_CONVENTIONS,
+        label="lidar (32-d)",
+        salt=3,
+        cars=True,
+    )
+)
+register_feature_set(
+    FeatureSet(
+        "front_lidar",
+        _FRONT + _LIDAR,
+        lambda p: jnp.concatenate([p.front, p.dev[None], lidar_features(p)]),
+        label="front + lidar (36-d)",
+        salt=4,
+        cars=True,
     )
 )

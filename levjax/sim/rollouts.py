@@ -156,7 +156,7 @@ def rollout(
 
     def body(carry, inputs):
         (state, prev, near), (k, t) = carry, inputs
-        feat = features_near(state, near, params, features)
+        feat = features_near(state, near, params, features, scenario)
         if step_info:
             act = policy_fn(
                 policy_params, feat, key=jax.random.fold_in(k, 1), step=t, **per_episode
