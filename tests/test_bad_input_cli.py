@@ -594,11 +594,10 @@ def test_the_exact_gp_refuses_more_points_than_fit(tmp_path, capsys):
     np.savez(tmp_path / "big.npz", x=np.zeros((n, 1)), y=np.zeros((n, 1)),
              demonstrator=np.arange(n) % 2)  # fmt: skip
     args = ["leverages", str(tmp_path / "big.npz"), "--out", str(tmp_path / "o.json")]
-    _refused(capsys, args, "--random-features")
+    _refused(capsys, [*args, "--random-features", "0"], "--random-features")
     _refused(capsys, [*args, "--random-features", "40000"], "--random-features")
     assert not (tmp_path / "o.json").exists()
     train = ["train", str(tmp_path / "big.npz"), "--out", str(tmp_path / "p.npz")]
-    _refused(capsys, train, "estimating the leverages")
     lev = tmp_path / "lev.json"
     lev.write_text(json.dumps({"demonstrator": [0, 1], "leverage": [1, 1]}))
     _refused(capsys, [*train, "--leverages", str(lev), "--learner", "gp"], "--learner gp")

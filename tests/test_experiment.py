@@ -211,6 +211,49 @@ def test_cli_leverages_on_a_hand_written_csv(tmp_path, capsys):
     assert cli.main(args + ["--random-features", "7", "--no-plot"]) == 2
 
 
+def test_cli_leverages_deals_a_large_table_into_partitions(tmp_path, capsys, monkeypatch):
+    """Without --random-features the exact GP estimates a small table as it is and a
+    larger one dealt into partitions (the command says so; a demonstrator's leverage is
+    its mean over them); --random-features 0 forces one exact GP of every step."""
+    from levjax.cli import _commands
+
+    src = _separable_csv(tmp_path / "mine.csv")  # 4 demonstrators x 30 steps
+    args = ["leverages", str(src), "--rule", "fit", "--steps", "30", "--grid", "11", "--no-plot"]
+    monkeypatch.setattr(_commands, "PARTITION_POINTS", 40)
+    for limit, flag, model in ((200, [], "exact GP"), (100, [], "exact GP on 3 dealt partitions"),
+                               (100, ["--random-features", "0"], "exact GP")):  # fmt: skip
+        monkeypatch.setattr(_commands, "AUTO_EXACT_POINTS", limit)
+        out = tmp_path / f"lev-{limit}-{len(flag)}.json"
+        assert cli.main([*args[:2], "--out", str(out), *args[2:], *flag]) == 0
+        got = json.loads(out.read_text())
+        assert got["model"].startswith(model)
+        assert ("dealt" in got["model"]) == ("3 partitions" in capsys.readouterr().err)
+        g = dict(zip(got["demonstrator"], got["leverage"], strict=True))
+        good = min(g["ann"], g["bob"], g["cat"])
+        # (10 steps of each per dealt partition rate the reversed one less sharply)
+        assert good > 0.9 and g["dan"] < (0.1 if limit == 200 or flag else good - 0.3), g
+
+
+def test_dealt_partitions_hold_every_demonstrator_in_recorded_order():
+    from levjax import data
+    from levjax.cli._commands import dealt
+
+    rng = np.random.default_rng(0)
+    groups = rng.permutation(np.repeat(np.arange(4), [7, 9, 12, 5]))
+    x = np.arange(groups.size, dtype=float)[:, None]  # a step's index
+    t = data.Table(x, x.copy(), groups, np.array(["a", "b", "c", "d"]))
+    parts = dealt(t, 3)
+    assert parts.x.shape == (3, 7 // 3 + 9 // 3 + 12 // 3 + 5 // 3, 1)
+    for j, n in enumerate((7, 9, 12, 5)):
+        mine = np.flatnonzero(groups == j)[: n // 3 * 3]  # its first n_j // 3 * 3 steps
+        got = [parts.x[p, parts.groups[p] == j, 0] for p in range(3)]
+        assert all(len(s) == n // 3 for s in got)
+        np.testing.assert_array_equal(np.sort(np.concatenate(got)), mine)
+        for p in range(3):  # dealt in turn: partition p takes its steps p, p + 3, ...
+            np.testing.assert_array_equal(got[p], mine[p::3])
+    assert dealt(t, 1) is t
+
+
 @pytest.mark.parametrize(
     "text, match",
     [

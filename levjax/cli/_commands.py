@@ -39,6 +39,16 @@ LIMITS = {
 MAX_RUN_STEPS = 10_000_000
 #: the exact GP of ``levjax leverages`` holds an n x n matrix per partition
 MAX_EXACT_POINTS = 20_000
+#: without ``--random-features``, ``levjax leverages`` (and ``levjax train`` when it
+#: estimates) use the exact GP on one flat table of at most this many steps; a larger
+#: one is dealt into partitions of about PARTITION_POINTS steps (each demonstrator's
+#: steps to the partitions in turn, so every partition holds every demonstrator), the
+#: exact GP estimates every partition in one vmapped call, and a demonstrator's leverage
+#: is its mean over them (the paper's divide and conquer). Measured on 8,806 steps of
+#: 25-d highway-env recordings (2 cores): all of them in one exact GP 894 s and 8.7 GB;
+#: 9 dealt partitions 36 s, 0.8 GB, AUC 1.00; 200 random features over all 61 s, 2.5 GB,
+#: AUC 0.50; 1,000 features more than 12 min and 3 GB (docs/beyond.md)
+AUTO_EXACT_POINTS, PARTITION_POINTS = 2_000, 1_000
 #: the random-feature model holds an n x D matrix (float64)
 MAX_FEATURE_ENTRIES = 500_000_000
 #: network sizes ``levjax train`` builds (parameters; layers)
@@ -289,11 +299,12 @@ def leverages(args) -> int:
     try:
         D = _leverages_arguments(args, out, png)
         table = read_demonstrations(args.data, args.demonstrator)
-        rf = _leverage_model(args.data, table, D)
+        rf, parts = _leverage_model(args.data, table, D)
+        used = dealt(table, parts)
         est = recipes.estimate_leverages(
-            table.x,
-            table.y,
-            table.groups,
+            used.x,
+            used.y,
+            used.groups,
             num_groups=len(table.labels) // (table.x.shape[0] if table.x.ndim == 3 else 1),
             rule=args.rule,
             max_points=args.max_points,
@@ -304,7 +315,7 @@ def leverages(args) -> int:
             ard=not args.isotropic,
         )
         labels = label_list(table.labels)
-        result = _leverages_record(args, table, est, labels, rf)
+        result = _leverages_record(args, table, est, labels, rf, parts)
         dumps_json(result)  # a value JSON cannot hold fails here, before any file is written
         if not args.no_plot:
             from levjax.experiment.figures import leverage_histogram
@@ -357,51 +368,96 @@ def _leverages_arguments(args, out: Path, png: Path) -> int:
         raise ValueError(f"--grid must be an odd number >= 3 (to hold -1, 0, +1), got {args.grid}")
     check_count("--grid", args.grid, 3)
     D = args.random_features
-    if D:
+    if D:  # None: chosen by the data's size (leverage_model); 0: the exact GP
         if D < 2 or D % 2:
             raise ValueError(f"--random-features must be an even D >= 2, got {D}")
         check_count("--random-features", D, 2)
     return D
 
 
-def _leverage_model(source: str, table, D: int):
-    """The :class:`levjax.approx.RandomFeatures` of ``--random-features D`` (None: the
-    exact GP), once the data's size shows the model fits in memory."""
+def _leverage_model(source: str, table, D: int | None):
+    """``(rf, parts)``: the :class:`levjax.approx.RandomFeatures` of ``--random-features
+    D`` (None: the exact GP), once the data's size shows the model fits in memory, and
+    the number of partitions a flat table is dealt into (1: as it is). ``D`` None
+    chooses by size (:data:`AUTO_EXACT_POINTS`; said on stderr)."""
     import jax
+    import numpy as np
 
     from levjax import approx
 
     n = table.x.shape[-2]
+    if D is None:
+        if table.x.ndim == 3 or n <= AUTO_EXACT_POINTS:
+            return _leverage_model(source, table, 0)
+        fewest = int(np.bincount(np.asarray(table.groups)).min())
+        parts = max(1, min(-(-n // PARTITION_POINTS), fewest))
+        print(
+            f"levjax: {source}: {n:,} steps; estimating with the exact GP on {parts} "
+            f"partitions of about {n // parts:,} (each demonstrator's steps dealt to them in "
+            "turn), each demonstrator's leverage the mean over them (--random-features 0: "
+            "one exact GP of every step; D: D random features)",
+            file=sys.stderr,
+        )
+        return None, parts
     if not D:
         if n > MAX_EXACT_POINTS:
             raise ValueError(
                 f"{source}: {n:,} steps in one partition; the exact GP holds an n x n "
                 f"matrix and takes at most {MAX_EXACT_POINTS:,}: use --random-features D "
-                "(e.g. 1000)"
+                "(e.g. 1000), or leave it out (the exact GP on partitions)"
             )
-        return None
+        return None, 1
     N = table.x.size // table.x.shape[-1]
     if N * D > MAX_FEATURE_ENTRIES:
         raise ValueError(
             f"--random-features {D} on {N:,} steps holds {N * D:,} features, more than "
             f"{MAX_FEATURE_ENTRIES:,} (about 4 GB); use a smaller D"
         )
-    return approx.RandomFeatures(jax.random.key(0), num_features=D)
+    return approx.RandomFeatures(jax.random.key(0), num_features=D), 1
 
 
-def _leverages_record(args, table, est, labels, rf) -> dict:
+def dealt(table, parts: int):
+    """The flat ``table`` as ``parts`` partitions ``(parts, m, ...)``: each demonstrator's
+    steps, in recorded order, dealt to the partitions in turn (its last ``n_j mod parts``
+    steps left out, so that every partition holds ``n_j // parts`` of each demonstrator
+    ``j``); itself for one."""
+    import numpy as np
+
+    if parts == 1:
+        return table
+    g = np.asarray(table.groups)
+    order = np.argsort(g, kind="stable")  # by demonstrator, recorded order within
+    counts = np.bincount(g)
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    rank = np.arange(g.size) - np.repeat(first, counts)  # place among its own steps
+    usable = rank < (counts // parts * parts)[g[order]]
+    take = order[usable]
+    part = rank[usable] % parts
+    idx = np.stack([take[part == p] for p in range(parts)])
+    return table._replace(x=table.x[idx], y=table.y[idx], groups=g[idx])
+
+
+def _leverages_record(args, table, est, labels, rf, parts: int = 1) -> dict:
     """The JSON ``levjax leverages`` writes."""
     import numpy as np
 
     G = est.gamma.shape[-1]
+    gamma, support = np.asarray(est.gamma, np.float64), np.asarray(est.support, np.float64)
+    if parts > 1:  # dealt partitions of one table: a demonstrator's mean over them
+        gamma, support = gamma.mean(axis=0), support.mean(axis=0)
     g = table.groups.reshape(-1, table.groups.shape[-1])
     points = np.stack([np.bincount(r, minlength=G) for r in g]).ravel()
     result = {
         "demonstrator": labels,
-        "leverage": np.asarray(est.gamma, np.float64).ravel().tolist(),
+        "leverage": gamma.ravel().tolist(),
         "points": points.tolist(),
         "rule": args.rule,
-        "model": f"random features, D = {args.random_features}" if rf else "exact GP",
+        "model": (
+            f"random features, D = {rf.num_features}"
+            if rf
+            else "exact GP"
+            + (f" on {parts} dealt partitions, leverages their mean" if parts > 1 else "")
+        ),
         "hyperparameters": {
             "kernel": args.kernel,
             "amplitude": float(est.params.amplitude),
@@ -414,7 +470,7 @@ def _leverages_record(args, table, est, labels, rf) -> dict:
             },
             "note": "for standardised inputs and centred outputs",
         },
-        "support": np.asarray(est.support, np.float64).ravel().tolist(),
+        "support": support.ravel().tolist(),
         "lml": np.asarray(est.lml).tolist(),
         "num_iters": np.asarray(est.num_iters).tolist(),
         "source": str(args.data),
@@ -546,7 +602,7 @@ def train(args) -> int:
             raise ValueError(f"{args.data}: a partitioned file; train on a flat table")
         if spec.network:
             _check_network_size(table.x.shape[1], args.hidden, table.y.shape[1])
-        exact = [] if by_label is not None else ["estimating the leverages (exact GP)"]
+        exact = []
         if any(t.__name__ == "GPPosterior" for t in spec.types):
             exact.append(f"--learner {args.learner} (an exact GP)")
         D = spec.options.get("num_features")
@@ -566,8 +622,11 @@ def train(args) -> int:
         if lev_path is not None and by_label is not None:
             per_demo = _leverages_for(lev_path, by_label, labels)
         else:
-            est = recipes.estimate_leverages(table.x, table.y, table.groups)
-            per_demo = np.asarray(est.gamma, np.float64).ravel()
+            rf, parts = _leverage_model(args.data, table, None)  # as levjax leverages does
+            used = dealt(table, parts)
+            G = len(table.labels)
+            est = recipes.estimate_leverages(used.x, used.y, used.groups, num_groups=G, approx=rf)
+            per_demo = np.asarray(est.gamma, np.float64).reshape(-1, G).mean(axis=0)
         gamma = per_demo[table.groups]
         key = jax.random.PRNGKey(args.seed)
         opts = {}

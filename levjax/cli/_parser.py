@@ -256,7 +256,8 @@ def _leverages_command(sub) -> None:
         "histogram PNG beside it (if matplotlib is installed): OUT.png, replaced only when "
         "an earlier run with the same --out wrote it (the JSON records it). --out may not "
         "be DATA (nor a link to it, nor inside a Minari dataset folder). The exact GP "
-        "takes at most 20,000 steps per partition (beyond: --random-features).",
+        "estimates partitions of up to 2,000 steps; beyond, it uses every k-th step (k the "
+        "smallest that fits) unless --random-features says otherwise.",
     )
     lv.add_argument(
         "data",
@@ -276,10 +277,12 @@ def _leverages_command(sub) -> None:
     lv.add_argument(
         "--random-features",
         type=int,
-        default=0,
+        default=None,
         metavar="D",
         help="estimate every demonstrator (all partitions) in one random-feature model with "
-        "D features (levjax.approx; even, 2 to 100,000) instead of the exact GP per partition",
+        "D features (levjax.approx; even, 2 to 100,000) instead of the exact GP per "
+        "partition; 0: the exact GP on every step (at most 20,000 per partition); default: "
+        "the exact GP on at most 2,000 steps per partition (every k-th step beyond)",
     )
     lv.add_argument("--no-plot", action="store_true", help="skip the histogram")
     _demonstrator_option(lv)
