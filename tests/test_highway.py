@@ -1,0 +1,48 @@
+"""examples/highway_demos.py end to end on short episodes: highway-env's drivers recorded
+into a Minari dataset with their ids, read back by levjax, and flown (the ``highway`` and
+``minari`` extras; skipped without them)."""
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.skipif(
+    not (importlib.util.find_spec("highway_env") and importlib.util.find_spec("minari")),
+    reason="needs the highway and minari extras",
+)
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def demos():
+    sys.path.insert(0, str(ROOT / "examples"))
+    try:
+        import highway_demos
+    finally:
+        sys.path.pop(0)
+    return highway_demos
+
+
+def test_record_then_read_and_fly(demos, tmp_path, capsys, monkeypatch):
+    from levjax import data
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))  # record sets it; restored after
+    demos.main(["record", "--out", str(tmp_path), "--good", "2", "--reckless", "1",
+                "--sloppy", "1", "--episodes", "1", "--duration", "3"])  # fmt: skip
+    plan = json.loads((tmp_path / "plan-kinematics.json").read_text())
+    assert plan["kinds"] == ["good", "good", "reckless", "sloppy"]
+    table = data.from_minari(plan["dataset"], demonstrator="who")
+    assert table.labels.tolist() == [0, 1, 2, 3]
+    assert table.x.shape[1] == 25 and table.y.shape[1] == 2
+    assert np.all(np.abs(table.y) <= 1.0)  # the continuous action's scale
+    # the two good drivers act alike where they are; the sloppy one's steering is noisy
+    steer = {k: table.y[table.groups == k, 1].std() for k in range(4)}
+    assert steer[3] > 2 * max(steer[0], steer[1])
+    capsys.readouterr()
+    demos.main(["fly", "--expert", "--episodes", "2", "--duration", "3"])
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["episodes"] == 2 and out["crash_share"] == 0.0 and out["mean_speed"] > 15
