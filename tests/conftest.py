@@ -89,8 +89,10 @@ LONGEST_FIRST = (
     "test_expertise.py",
     "test_linalg.py",
     "test_kernel_gp.py",
+    "test_lidar.py",
     "test_nn.py",
     "test_baselines.py",
+    "test_variants.py",
 )
 
 
