@@ -38,6 +38,9 @@ if XLA_CACHE.strip().lower() != "none" and importlib.util.find_spec("filelock"):
         os.environ[name.upper()] = str(value)  # the interpreters tests start
         jax.config.update(name, value)
 os.environ["LEVJAX_COMPILE_CACHE"] = "none"
+# nor does the leverage cache of `levjax train` write to the user's folder (its own test
+# points it at a temporary one)
+os.environ["LEVJAX_LEVERAGE_CACHE"] = "none"
 # Most of the suite's time is XLA compiling small programs once each. XLA's classic CPU
 # emitters and LLVM optimisation level 1 compile them in about half the time (measured,
 # 2 cores: the float32 doctests 95 -> 64 s, the whole suite 690 -> 390 s), and without

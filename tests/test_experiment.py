@@ -234,6 +234,40 @@ def test_cli_leverages_deals_a_large_table_into_partitions(tmp_path, capsys, mon
         assert good > 0.9 and g["dan"] < (0.1 if limit == 200 or flag else good - 0.3), g
 
 
+def test_cli_train_reuses_the_leverages_it_estimated_for_the_same_data(
+    tmp_path, capsys, monkeypatch
+):
+    """A second `levjax train` of the same data reads the leverages the first estimated
+    (the same card); other data, or a damaged entry, are estimated afresh."""
+    monkeypatch.setenv("LEVJAX_LEVERAGE_CACHE", str(tmp_path / "cache"))
+    src = _separable_csv(tmp_path / "mine.csv")
+    args = ["train", str(src), "--learner", "leveraged_gp"]
+    cards = []
+    for i in range(2):
+        out = tmp_path / f"p{i}.npz"
+        assert cli.main([*args, "--out", str(out)]) == 0
+        assert ("reusing the leverages" in capsys.readouterr().out) == (i == 1)
+        cards.append(policies.load(out)[2].extra["leverages"])
+    assert cards[0] == cards[1] and len(list((tmp_path / "cache").iterdir())) == 1
+    entry = next((tmp_path / "cache").iterdir())
+    entry.write_text('{"leverage": [2.0]}')  # damaged: estimated again, and rewritten
+    assert cli.main([*args, "--out", str(tmp_path / "p2.npz")]) == 0
+    assert "reusing" not in capsys.readouterr().out
+    assert json.loads(entry.read_text())["leverage"] == list(cards[0].values())
+    other = tmp_path / "other.csv"
+    other.write_text(
+        src.read_text().replace("\n", "\n", 1) + src.read_text().splitlines()[1] + "\n"
+    )
+    assert (
+        cli.main(
+            ["train", str(other), "--learner", "leveraged_gp", "--out", str(tmp_path / "p3.npz")]
+        )
+        == 0
+    )
+    assert "reusing" not in capsys.readouterr().out
+    assert len(list((tmp_path / "cache").iterdir())) == 2
+
+
 def test_dealt_partitions_hold_every_demonstrator_in_recorded_order():
     from levjax import data
     from levjax.cli._commands import dealt

@@ -623,10 +623,19 @@ def train(args) -> int:
             per_demo = _leverages_for(lev_path, by_label, labels)
         else:
             rf, parts = _leverage_model(args.data, table, None)  # as levjax leverages does
-            used = dealt(table, parts)
             G = len(table.labels)
-            est = recipes.estimate_leverages(used.x, used.y, used.groups, num_groups=G, approx=rf)
-            per_demo = np.asarray(est.gamma, np.float64).reshape(-1, G).mean(axis=0)
+            model = f"rf={rf.num_features if rf else 0}, parts={parts}"
+            cached = leverage_cache(table, model)
+            per_demo = read_cached_leverages(cached, G)
+            if per_demo is None:
+                used = dealt(table, parts)
+                est = recipes.estimate_leverages(
+                    used.x, used.y, used.groups, num_groups=G, approx=rf
+                )
+                per_demo = np.asarray(est.gamma, np.float64).reshape(-1, G).mean(axis=0)
+                write_cached_leverages(cached, per_demo)
+            else:
+                print(f"levjax: reusing the leverages estimated before for this data ({cached})")
         gamma = per_demo[table.groups]
         key = jax.random.PRNGKey(args.seed)
         opts = {}
@@ -652,6 +661,67 @@ def train(args) -> int:
     print(f"{args.learner} on {table.x.shape[0]} steps of {len(labels)} demonstrators")
     print(f"wrote {out}")
     return 0
+
+
+#: what the leverage cache's key hashes beyond the data: levjax leverages' defaults (rule,
+#: points, steps, grid, kernel) and the format; a change here is a new key
+_CACHE_SETTINGS = {"rule": "cv", "max_points": 1000, "steps": 200, "grid": 21,
+                   "kernel": "squared_exponential", "ard": True, "format": 1}  # fmt: skip
+
+
+def leverage_cache(table, model: str) -> Path | None:
+    """Where ``levjax train`` keeps the leverages it estimated for ``table`` (with the
+    estimation ``model``): a file named by a hash of the data and the settings, in
+    ``$LEVJAX_LEVERAGE_CACHE`` (``none``: no cache), else the user's cache folder
+    (``$XDG_CACHE_HOME`` or ``~/.cache``) under ``levjax/leverages``."""
+    import hashlib
+    import os
+
+    value = os.environ.get("LEVJAX_LEVERAGE_CACHE")
+    if value is not None and value.strip().lower() in ("", "none", "off"):
+        return None
+    if value:
+        root = Path(value)
+    else:
+        xdg = os.environ.get("XDG_CACHE_HOME")
+        try:
+            root = (Path(xdg) if xdg else Path.home() / ".cache") / "levjax" / "leverages"
+        except RuntimeError:  # no home folder
+            return None
+    h = hashlib.sha256()
+    for a in (table.x, table.y, table.groups):
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    h.update(json.dumps([label_list(table.labels), _CACHE_SETTINGS, model]).encode())
+    return root / f"{h.hexdigest()[:40]}.json"
+
+
+def read_cached_leverages(path: Path | None, G: int):
+    """The ``(G,)`` leverages cached at ``path``, or ``None`` (none there, or not a
+    valid entry: then they are estimated again)."""
+    if path is None or not path.is_file():
+        return None
+    try:
+        values = np.asarray(json.loads(path.read_text())["leverage"], np.float64)
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    ok = values.shape == (G,) and np.all(np.isfinite(values)) and np.all(np.abs(values) <= 1)
+    return values if ok else None
+
+
+def write_cached_leverages(path: Path | None, values) -> None:
+    """Keep ``values`` at ``path`` for the next ``levjax train`` of the same data (a
+    folder that cannot be written only costs the reuse: one line on stderr)."""
+    if path is None:
+        return
+    from levjax._io import write_json
+
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_json(path, {"leverage": np.asarray(values, np.float64).tolist()})
+    except OSError as err:
+        print(f"levjax: could not keep the leverages in {path.parent}: {err}", file=sys.stderr)
 
 
 def _check_network_size(inputs: int, hidden, outputs: int) -> None:
