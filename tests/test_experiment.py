@@ -238,34 +238,30 @@ def test_cli_train_reuses_the_leverages_it_estimated_for_the_same_data(
     tmp_path, capsys, monkeypatch
 ):
     """A second `levjax train` of the same data reads the leverages the first estimated
-    (the same card); other data, or a damaged entry, are estimated afresh."""
+    (the same card); a damaged entry is not read, and other data have another entry."""
+    from levjax import data
+    from levjax.cli import _commands
+
     monkeypatch.setenv("LEVJAX_LEVERAGE_CACHE", str(tmp_path / "cache"))
     src = _separable_csv(tmp_path / "mine.csv")
-    args = ["train", str(src), "--learner", "leveraged_gp"]
+    args = ["train", str(src), "--learner", "knn"]
     cards = []
     for i in range(2):
         out = tmp_path / f"p{i}.npz"
         assert cli.main([*args, "--out", str(out)]) == 0
         assert ("reusing the leverages" in capsys.readouterr().out) == (i == 1)
         cards.append(policies.load(out)[2].extra["leverages"])
-    assert cards[0] == cards[1] and len(list((tmp_path / "cache").iterdir())) == 1
-    entry = next((tmp_path / "cache").iterdir())
-    entry.write_text('{"leverage": [2.0]}')  # damaged: estimated again, and rewritten
-    assert cli.main([*args, "--out", str(tmp_path / "p2.npz")]) == 0
-    assert "reusing" not in capsys.readouterr().out
-    assert json.loads(entry.read_text())["leverage"] == list(cards[0].values())
-    other = tmp_path / "other.csv"
-    other.write_text(
-        src.read_text().replace("\n", "\n", 1) + src.read_text().splitlines()[1] + "\n"
-    )
-    assert (
-        cli.main(
-            ["train", str(other), "--learner", "leveraged_gp", "--out", str(tmp_path / "p3.npz")]
-        )
-        == 0
-    )
-    assert "reusing" not in capsys.readouterr().out
-    assert len(list((tmp_path / "cache").iterdir())) == 2
+    assert cards[0] == cards[1]
+    (entry,) = (tmp_path / "cache").iterdir()
+    assert _commands.read_cached_leverages(entry, 4).tolist() == list(cards[0].values())
+    for damaged in ('{"leverage": [2.0, 1, 1, 1]}', '{"leverage": [1, 1]}', "not json"):
+        entry.write_text(damaged)
+        assert _commands.read_cached_leverages(entry, 4) is None
+    table = data.load_table(str(src))
+    other = table._replace(y=table.y[::-1].copy())
+    model = "rf=0, parts=1"
+    assert _commands.leverage_cache(table, model) == entry
+    assert _commands.leverage_cache(other, model) != entry
 
 
 def test_dealt_partitions_hold_every_demonstrator_in_recorded_order():
