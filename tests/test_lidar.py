@@ -121,6 +121,26 @@ def test_rotating_the_scene_by_one_cell_shifts_the_scan_by_one_cell():
         np.testing.assert_allclose(got, np.roll(base, 1, axis=0), atol=1e-9)
 
 
+@pytest.mark.parametrize(
+    "field, value, match",
+    [
+        ("centres", np.zeros((3, 3)), "centres must have shape"),
+        ("headings", np.zeros(2), "headings must have shape"),
+        ("origin", np.zeros(3), "origin must have shape"),
+        ("lengths", np.array([1.0, np.nan, 1.0]), "lengths contains NaN"),
+        ("velocity", np.array([np.inf, 0.0]), "velocity contains NaN"),
+    ],
+)
+def test_bad_scenes_are_clear_errors(field, value, match):
+    sc = _scene(np.random.default_rng(0), 3)
+    with pytest.raises(ValueError, match=match):
+        lidar.lidar_scan(**(sc | {field: value}))
+    for kw, match in (({"cells": 0}, "cells"), ({"max_range": -1.0}, "max_range"),
+                      ({"edges": np.zeros((2, 2))}, "edges")):  # fmt: skip
+        with pytest.raises(ValueError, match=match):
+            lidar.lidar_scan(**sc, **kw)
+
+
 def test_vmapped_scenes_equal_one_at_a_time():
     rng = np.random.default_rng(4)
     scenes = [_scene(rng, 5) for _ in range(4)]

@@ -28,6 +28,8 @@ from typing import TYPE_CHECKING
 
 import jax.numpy as jnp
 
+from levjax import _checks
+
 if TYPE_CHECKING:
     from jax import Array
     from jax.typing import ArrayLike
@@ -107,7 +109,26 @@ def lidar_scan(
         >>> [float(v) for v in scan[8]]  # nothing behind: (range, range)
         [60.0, 60.0]
     """
+    cells = _checks.check_count("cells", cells, 1)
+    if not (isinstance(max_range, (int, float)) and 0 < max_range < float("inf")):
+        raise ValueError(f"max_range must be a positive finite number, got {max_range!r:.40}")
     origin, velocity = jnp.asarray(origin), jnp.asarray(velocity)
+    C = jnp.shape(centres)[0] if jnp.ndim(centres) else -1
+    shapes = {"origin": (origin, (2,)), "velocity": (velocity, (2,)),
+              "centres": (centres, (C, 2)), "velocities": (velocities, (C, 2)),
+              "headings": (headings, (C,)), "lengths": (lengths, (C,)),
+              "widths": (widths, (C,)), "valid": (valid, (C,))}  # fmt: skip
+    for name, (a, want) in shapes.items():
+        if jnp.shape(a) != want:
+            raise ValueError(
+                f"{name} must have shape {want} (C = len(centres)), got {jnp.shape(a)}"
+            )
+        if name != "valid":
+            _checks.check_finite(name, a)
+    if edges is not None:
+        if jnp.ndim(edges) != 1:
+            raise ValueError(f"edges must be a 1-d array of y values, got shape {jnp.shape(edges)}")
+        _checks.check_finite("edges", edges)
     dtype = jnp.result_type(origin, velocity, centres, float)
     origin, velocity = origin.astype(dtype), velocity.astype(dtype)
     centres = jnp.asarray(centres, dtype)
