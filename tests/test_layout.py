@@ -79,6 +79,7 @@ GRAPH = {
     "_io": (),
     "_sharding": (),
     "_train": (),
+    "_views": (),
     "_groups": ("_checks",),
     "kernels": ("_checks",),
     "linalg": ("_checks",),
@@ -97,7 +98,7 @@ GRAPH = {
     "baselines": (
         *("_checks", "approx", "expertise", "gp", "kernels", "linalg", "nn", "preprocessing"),
     ),
-    "sim": ("_checks", "_sharding"),
+    "sim": ("_checks", "_sharding", "_views"),
     "data": ("_checks", "_io", "sim"),
     "evaluate": ("_checks", "sim"),
     "gym": ("_checks", "sim"),
@@ -105,7 +106,7 @@ GRAPH = {
     "experiment": (
         *("_checks", "_io", "approx", "baselines", "data", "evaluate", "expertise", "gp"),
         *("kernels", "nn", "policies", "preprocessing", "recipes", "selection", "sim"),
-        "variants",
+        *("_views", "variants"),
     ),
     "cli": (
         *("_io", "approx", "baselines", "data", "evaluate", "experiment", "kernels"),

@@ -3,10 +3,10 @@ nothing, so the figures read them without loading a learner)."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from typing import Any
+from collections.abc import Mapping, Sequence
 
-from levjax.variants import PAPER_RECIPE, VARIANTS, Variant
+from levjax._views import RegistryView
+from levjax.variants import PAPER_RECIPE, VARIANTS
 
 __all__ = [
     "COLOURS",
@@ -21,32 +21,15 @@ __all__ = [
 ]
 
 
-class _VariantView(Mapping):
-    """A read-only mapping of every registered variant's name to ``fn(variant)``."""
-
-    def __init__(self, fn: Callable[[Variant], Any]):
-        self._fn = fn
-
-    def __getitem__(self, name):
-        return self._fn(VARIANTS[name])
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(VARIANTS)
-
-    def __len__(self) -> int:
-        return len(VARIANTS)
-
-    def __repr__(self) -> str:
-        return repr(dict(self))
-
-
 #: name -> (learner, training set: "gp" (gp_partitions) or "dnn" (dnn_partitions)) of
 #: every registered variant (a read-only view of :data:`levjax.variants.VARIANTS`)
-POLICIES: Mapping[str, tuple[str, str]] = _VariantView(lambda v: (v.learner, v.training_set))
+POLICIES: Mapping[str, tuple[str, str]] = RegistryView(
+    VARIANTS, lambda v: (v.learner, v.training_set)
+)
 #: name -> what tables and figures call it (read-only view)
-LABELS: Mapping[str, str] = _VariantView(lambda v: v.label)
+LABELS: Mapping[str, str] = RegistryView(VARIANTS, lambda v: v.label)
 #: name -> its colour in figures, ``None`` for matplotlib's cycle (read-only view)
-COLOURS: Mapping[str, str | None] = _VariantView(lambda v: v.colour)
+COLOURS: Mapping[str, str | None] = RegistryView(VARIANTS, lambda v: v.colour)
 TRACKS = ("straight", "curved")
 
 

@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import jax.numpy as jnp
 
+from levjax._views import RegistryView
 from levjax.sim.lidar import CELLS, MAX_RANGE, lidar_scan
 from levjax.sim.track import LANE_WIDTH, NUM_LANES, lane_centre
 
@@ -145,29 +146,10 @@ _CONVENTIONS = {
 _REGISTRY: dict[str, FeatureSet] = {}
 
 
-class _RegistryView(Mapping):
-    """A read-only mapping of every registered name to one field of its record."""
-
-    def __init__(self, field: str):
-        self._field = field
-
-    def __getitem__(self, name):
-        return getattr(_REGISTRY[name], self._field)
-
-    def __iter__(self):
-        return iter(_REGISTRY)
-
-    def __len__(self):
-        return len(_REGISTRY)
-
-    def __repr__(self):
-        return repr(dict(self))
-
-
 #: name -> dimension of every registered feature set (read-only view).
-FEATURE_SETS: Mapping[str, int] = _RegistryView("dim")
+FEATURE_SETS: Mapping[str, int] = RegistryView(_REGISTRY, lambda fs: fs.dim)
 #: name -> the feature names of every registered set, in order (read-only view).
-FEATURE_NAMES: Mapping[str, tuple[str, ...]] = _RegistryView("names")
+FEATURE_NAMES: Mapping[str, tuple[str, ...]] = RegistryView(_REGISTRY, lambda fs: fs.names)
 #: feature name -> its units and signs; also ``"output"`` and ``"distances"`` (read-only).
 FEATURE_CONVENTIONS: Mapping[str, str] = MappingProxyType(_CONVENTIONS)
 
