@@ -30,6 +30,7 @@ from levjax.experiment.report import (
     summarize_seeds,
 )
 from levjax.experiment.stages import (
+    check_supplied,
     collect_stage,
     evaluate_stage,
     first_member,
@@ -306,11 +307,7 @@ def check_config(cfg: Config) -> None:
         spec = baselines.get_learner(v.learner)
         if v.recipe and not spec.network:
             raise ValueError(f"policy {name!r}: a recipe is for network learners only")
-        if spec.requires not in (None, "groups", "expert"):
-            raise ValueError(
-                f"policy {name!r}: its learner {v.learner!r} requires {spec.requires!r}, "
-                "which the pipeline cannot supply (it supplies 'groups' and 'expert')"
-            )
+        check_supplied(name)
 
 
 def _leverage_record(cfg: Config, lev: dict, modes, mode_names) -> dict:

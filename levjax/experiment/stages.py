@@ -52,6 +52,8 @@ __all__ = [
     "global_ids",
     "ileed_expertise",
     "policy_expertise",
+    "check_supplied",
+    "supplied_options",
     "collect_stage",
     "collection_plan",
     "evaluate_stage",
@@ -320,23 +322,29 @@ def _fit(learner, x, y, gamma, key, opts, cache, cache_key, K):
     return fn, policy
 
 
+def check_supplied(name: str) -> None:
+    """A ``ValueError`` unless the pipeline can supply what policy ``name``'s learner
+    ``requires`` (nothing, ``groups`` or ``expert``)."""
+    need = learner_of(name).requires
+    if need not in (None, "groups", "expert"):
+        raise ValueError(
+            f"policy {name!r}: its learner {get_variant(name).learner!r} requires {need!r}, "
+            "which the pipeline cannot supply (it supplies 'groups' and 'expert')"
+        )
+
+
 def supplied_options(demos, cfg: Config, name: str) -> dict:
     """The option a pipeline policy's learner ``requires``, from the demonstrations:
     ``groups``, the demonstrator ids (unique across partitions); ``expert``, the mask of
     the safe drivers (labels: an oracle)."""
+    check_supplied(name)
     need = learner_of(name).requires
-    which = get_variant(name).training_set
-    if need is None:
-        return {}
     if need == "groups":
-        return {"groups": global_ids(demos, cfg, which)}
+        return {"groups": global_ids(demos, cfg, get_variant(name).training_set)}
     if need == "expert":
         P = training_partitions(cfg, name)
         return {"expert": np.asarray(demos.mode[:P]).reshape(-1) == sim.SAFE}
-    raise ValueError(
-        f"policy {name!r}: its learner {get_variant(name).learner!r} requires {need!r}, "
-        "which the pipeline cannot supply (it supplies 'groups' and 'expert')"
-    )
+    return {}
 
 
 def global_ids(demos, cfg: Config, which: str = "dnn"):
