@@ -9,7 +9,11 @@ pipeline's evaluation scenarios, beside the run's leveraged GP:
 
 - ``eq10``: the paper's leveraged network (eq. 10, ``leveraged_dnn``);
 - ``weighted``: behaviour cloning weighted by ``max(γ, 0)`` (``weighted_bc``);
-- ``distilled``: the network taught by the leveraged GP (``leveraged_dnn_distilled``).
+- ``distilled``: the network taught by the leveraged GP (``leveraged_dnn_distilled``);
+- ``ensemble`` / ``distilled_ensemble``: deep ensembles of ``--members`` of those
+  networks (``leveraged_dnn_ensemble`` / ``leveraged_dnn_distilled_ensemble``): each of
+  the ``K`` initialisations is then a whole ensemble, and "their ensemble" is the mean of
+  all ``K x members`` networks.
 
 Writes ``OUT/inits/k{K}-s{seed}-{features}.json`` (one file per seed and feature set,
 one entry per learner). Run, after the diagnosis::
@@ -30,7 +34,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from levjax import baselines, data, evaluate, experiment, nn, policies
+from levjax import baselines, data, evaluate, experiment, policies
 from levjax.experiment import stages
 from levjax.experiment.keys import net_options, stopping_options
 
@@ -38,10 +42,14 @@ LEARNERS = {
     "eq10": "leveraged_dnn",
     "weighted": "weighted_bc",
     "distilled": "leveraged_dnn_distilled",
+    "ensemble": "leveraged_dnn_ensemble",
+    "distilled_ensemble": "leveraged_dnn_distilled_ensemble",
 }
 
 
-def run(root: Path, seed: int, features: str, K: int, learners, radius=None, teacher=None):
+def run(
+    root: Path, seed: int, features: str, K: int, learners, radius=None, teacher=None, members=5
+):
     run_dir = root / f"seed-{seed}"
     res = json.loads((run_dir / "results.json").read_text())
     cfg = experiment.Config.from_dict(res["config"])
@@ -77,15 +85,19 @@ def run(root: Path, seed: int, features: str, K: int, learners, radius=None, tea
         t0 = time.perf_counter()
         mk = LEARNERS[name]
         extra, row = {}, name
-        if name == "distilled" and radius is not None:
+        taught = name.startswith("distilled")
+        if taught and radius is not None:
             extra["radius"], row = radius, f"{row}-r{radius:g}"
-        if name == "distilled" and teacher == "pipeline":  # the run's own leveraged GP
+        if "members" in baselines.get_learner(mk).options:
+            extra["members"], row = members, f"{row}-m{members}"
+        if taught and teacher == "pipeline":  # the run's own leveraged GP
             gp_file = run_dir / "policies" / f"{features}-leveraged_gp.npz"
             extra["teacher"], row = policies.load(gp_file)[1], f"{row}-gp"
         _, net = baselines.make_policy(mk, x, y, g, key=keys, groups=ids, **opts, **stop, **extra)
         seconds = time.perf_counter() - t0
-        each = score(nn.apply_mlp, net, True)
-        ens = score(baselines.ensemble(nn.apply_mlp), net, False)
+        apply = baselines.get_learner(mk).apply
+        each = score(apply, net, True)
+        ens = score(baselines.ensemble(apply), net, False)
         rows[row] = {
             "learner": mk,
             **{k: v for k, v in extra.items() if k != "teacher"},
@@ -116,6 +128,12 @@ def main(argv=None) -> None:
     ap.add_argument("--learners", nargs="+", default=list(LEARNERS), choices=list(LEARNERS))
     ap.add_argument("--inits", type=int, default=5)
     ap.add_argument(
+        "--members",
+        type=int,
+        default=5,
+        help="networks in each ensemble of the ensemble learners (their rows are named -mM)",
+    )
+    ap.add_argument(
         "--radius",
         type=float,
         default=None,
@@ -136,7 +154,14 @@ def main(argv=None) -> None:
             path = args.out / "inits" / f"k{args.inits}-s{seed}-{features}.json"
             rows = json.loads(path.read_text()) if path.exists() else {}
             rows |= run(
-                args.out, seed, features, args.inits, args.learners, args.radius, args.teacher
+                args.out,
+                seed,
+                features,
+                args.inits,
+                args.learners,
+                args.radius,
+                args.teacher,
+                args.members,
             )
             path.write_text(json.dumps(rows, indent=1))
             print("wrote", path, flush=True)

@@ -148,8 +148,10 @@ def trained(policy_data):
             opts = NN | {"groups": np.arange(160) // 20}
         if kind == "dwbc_oracle":
             opts = NN | {"expert": np.arange(160) < 60}
-        if kind == "leveraged_dnn_distilled":
+        if kind.startswith("leveraged_dnn_distilled"):
             opts = NN | {"teacher_steps": 50}
+        if "members" in spec.options and spec.network:  # the deep ensembles
+            opts = opts | {"members": 2}
         if kind == "bcnd":
             opts = NN | {"members": 2, "rounds": 2}
         out[kind] = baselines.make_policy(

@@ -124,8 +124,12 @@ def test_every_policy_trains_and_drives_in_float32(learner, policy_data):
         opts = {"hidden": (8,), "epochs": 5, "groups": np.arange(160) // 20}
     if learner == "dwbc_oracle":
         opts = {"hidden": (8,), "epochs": 5, "expert": np.arange(160) < 60}
-    if learner == "leveraged_dnn_distilled":
+    if learner.startswith("leveraged_dnn_distilled"):
         opts = {"hidden": (8,), "epochs": 5, "teacher_steps": 10}
+    if learner == "leveraged_dnn_ensemble":
+        opts = {"hidden": (8,), "epochs": 5}
+    if learner.endswith("_ensemble"):
+        opts["members"] = 2
     if learner == "bcnd":
         opts = {"hidden": (8,), "epochs": 5, "members": 2, "rounds": 2}
     fn, params = baselines.make_policy(

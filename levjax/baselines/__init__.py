@@ -19,6 +19,11 @@ heads``             demonstrator at ``γ`` fits ``cos(πγ/2) h₁ + sin(πγ/2)
                     policy is ``h₂`` (:func:`levjax.nn.leveraged_heads_loss`)
 ``leveraged_dnn_    an MLP taught by the leveraged GP on the demonstrated states and a
 distilled``         cloud around them at the GP's lengthscale (:func:`distilled_dnn_policy`)
+``leveraged_dnn_    a deep ensemble of ``members`` (default 5) eq. 10 networks, their
+ensemble``          mean output (:func:`ensemble_learner`, :func:`apply_mlp_ensemble`)
+``leveraged_dnn_    a deep ensemble of ``members`` networks taught by one leveraged GP
+distilled_          teacher (the same teacher and cloud for all of them)
+ensemble``
 ``weighted_bc``     BC with every point weighted by ``max(γ, 0)``
                     (:func:`levjax.nn.weighted_bc_loss`)
 ``bc``              behaviour cloning: the same MLP with ``γ = 1`` (MSE) — not in the
@@ -41,7 +46,7 @@ lane deviation of about one metre, and one isotropic lengthscale cannot serve bo
 
 from __future__ import annotations
 
-from levjax.baselines._common import ensemble
+from levjax.baselines._common import apply_mlp_ensemble, ensemble
 from levjax.baselines._distilled import distilled_dnn_policy
 from levjax.baselines._gp import (
     FIT_DEFAULTS,
@@ -57,8 +62,10 @@ from levjax.baselines._gp import (
 from levjax.baselines._knn import DEFAULT_K, KNNPolicy, apply_knn, knn_policy
 from levjax.baselines._registry import (
     BUILTIN_LEARNERS,
+    ENSEMBLE_MEMBERS,
     LEARNERS,
     Learner,
+    ensemble_learner,
     get_learner,
     make_policy,
     policy_fns,
@@ -71,6 +78,7 @@ from levjax.baselines._registry import (
 __all__ = [
     "BUILTIN_LEARNERS",
     "DEFAULT_K",
+    "ENSEMBLE_MEMBERS",
     "LEARNERS",
     "Learner",
     "FIT_DEFAULTS",
@@ -80,8 +88,10 @@ __all__ = [
     "apply_feature_gp",
     "apply_gp",
     "apply_knn",
+    "apply_mlp_ensemble",
     "distilled_dnn_policy",
     "ensemble",
+    "ensemble_learner",
     "get_learner",
     "gp_policy",
     "knn_policy",

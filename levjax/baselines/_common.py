@@ -7,10 +7,10 @@ from functools import lru_cache
 import jax
 import jax.numpy as jnp
 
-from levjax import _checks
+from levjax import _checks, nn
 from levjax.preprocessing import standardize
 
-__all__ = ["ensemble", "prepare", "rows"]
+__all__ = ["apply_mlp_ensemble", "ensemble", "prepare", "rows"]
 
 
 def rows(x, features: int | None = None):
@@ -57,3 +57,22 @@ def ensemble(policy_fn):
         return jnp.mean(jax.vmap(lambda p: policy_fn(p, features, **kwargs))(stacked), axis=0)
 
     return mean_policy
+
+
+def apply_mlp_ensemble(params, features):
+    """The policy of the ensemble learners (``leveraged_dnn_ensemble``,
+    ``leveraged_dnn_distilled_ensemble``): the mean output of the networks stacked on
+    the leading axis of ``params`` (:func:`ensemble` of :func:`levjax.nn.apply_mlp`),
+    ``(F,) -> (p,)``, ``(B, F) -> (B, p)``.
+
+    Examples:
+        >>> import jax, jax.numpy as jnp
+        >>> from levjax import baselines
+        >>> x = jnp.linspace(-1, 1, 32)[:, None]
+        >>> y = jnp.concatenate([jnp.cos(x), jnp.sin(x)], 1)
+        >>> fn, nets = baselines.make_policy("leveraged_dnn_ensemble", x, y, jnp.ones(32),
+        ...     members=3, hidden=(8,), epochs=20)
+        >>> fn is baselines.apply_mlp_ensemble, fn(nets, x).shape, fn(nets, x[0]).shape
+        (True, (32, 2), (2,))
+    """
+    return ensemble(nn.apply_mlp)(params, features)

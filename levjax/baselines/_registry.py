@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Any, Literal, NamedTuple, overload
 import jax
 
 from levjax import _checks, approx, expertise, gp, kernels, nn
+from levjax.baselines._common import apply_mlp_ensemble
 from levjax.baselines._distilled import distilled_dnn_policy
 from levjax.baselines._gp import (
     FIT_DEFAULTS,
@@ -31,8 +32,10 @@ if TYPE_CHECKING:
 
 __all__ = [
     "BUILTIN_LEARNERS",
+    "ENSEMBLE_MEMBERS",
     "LEARNERS",
     "Learner",
+    "ensemble_learner",
     "get_learner",
     "make_policy",
     "policy_fns",
@@ -296,6 +299,45 @@ def _one_or_batch(key):
         return _checks.check_key("key", key, batch=True)
 
 
+#: Networks in one member of an ensemble learner unless its ``members`` option says.
+ENSEMBLE_MEMBERS = 5
+
+
+def ensemble_learner(name: str, base: Learner, members: int = ENSEMBLE_MEMBERS) -> Learner:
+    """A deep ensemble of network learner ``base``: ``members`` networks trained by
+    ``base.train`` from keys split off each key (one vmapped call for all of them), stacked
+    on a leading axis (``(members, ...)``; ``(K, members, ...)`` for a batch of ``K``
+    keys, one ensemble each) and applied by :func:`apply_mlp_ensemble`, their mean
+    output. It takes ``base``'s options and ``members`` (an integer >= 1)."""
+    if not base.network or base.apply is not nn.apply_mlp:
+        raise ValueError(f"an ensemble learner needs an MLP network learner, got {base.name!r}")
+
+    def train_ensemble(x, y, gamma, *, key, members=members, **o):
+        m = _checks.check_count("members", members)
+        one = _is_one_key(key)
+        keys = key[None] if one else key
+        split = jax.vmap(lambda k: jax.random.split(k, m))(keys)  # (K, m, ...)
+        flat = split.reshape((-1,) + split.shape[2:])
+        nets = base.train(x, y, gamma, key=flat, **o)
+        nets = jax.tree_util.tree_map(lambda a: a.reshape(split.shape[:2] + a.shape[1:]), nets)
+        return jax.tree_util.tree_map(lambda a: a[0], nets) if one else nets
+
+    return base._replace(
+        name=name,
+        train=train_ensemble,
+        apply=apply_mlp_ensemble,
+        options={**base.options, "members": members},
+    )
+
+
+def _is_one_key(key) -> bool:
+    try:
+        _checks.check_key("key", key)
+    except ValueError:
+        return False
+    return True
+
+
 def _keyword_options(fn, drop=()) -> dict:
     """``fn``'s keyword parameters and their defaults (the options a learner passes on)."""
     return {
@@ -431,6 +473,11 @@ def _register_builtins() -> None:
             options={**fit, **_keyword_options(robust_gp_policy, drop=("params", "jitter"))},
             cubic=True,
         ),
+    ]
+    by_name = {learner.name: learner for learner in builtins}
+    builtins += [
+        ensemble_learner("leveraged_dnn_ensemble", by_name["leveraged_dnn"]),
+        ensemble_learner("leveraged_dnn_distilled_ensemble", by_name["leveraged_dnn_distilled"]),
     ]
     for learner in builtins:
         register_learner(learner)

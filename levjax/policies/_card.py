@@ -279,6 +279,22 @@ def data_hash(x: ArrayLike, y: ArrayLike, gamma: ArrayLike | None = None) -> str
     return h.hexdigest()[:16]
 
 
+def _shared_scaler(scaler) -> dict:
+    """The card's ``scaler``: one row of features, also for networks stacked on a leading
+    axis (an ensemble's members, standardised by the same training data)."""
+    out = {}
+    for k in ("mean", "std"):
+        v = np.asarray(getattr(scaler, k))
+        rows = v.reshape(-1, v.shape[-1]) if v.ndim > 1 else v[None]
+        if not np.array_equal(rows, np.broadcast_to(rows[:1], rows.shape)):
+            raise ValueError(
+                f"params.scaler.{k} differs between the stacked members; a card records one "
+                "standardisation (save each member in its own file)"
+            )
+        out[k] = rows[0].tolist()
+    return out
+
+
 def make_card(
     learner: str,
     features: str,
@@ -317,9 +333,7 @@ def make_card(
         feature_names=tuple(names),
         conventions=conventions,
         sim_params={k: float(getattr(sp, k)) for k in field_names(sp)},
-        scaler={}
-        if scaler is None
-        else {"mean": np.asarray(scaler.mean).tolist(), "std": np.asarray(scaler.std).tolist()},
+        scaler={} if scaler is None else _shared_scaler(scaler),
         dtype=str(np.result_type(*floats)) if floats else "float32",
         levjax_version=__version__,
         data_hash=data_hash(x, y, gamma),
