@@ -20,6 +20,11 @@ Then, from the shell::
         --leverages out/highway/lev.json --out out/highway/policy.npz
     python examples/highway_demos.py fly out/highway/policy.npz --obs kinematics
 
+``study`` does all of it over several recording seeds (14 good drivers, 3 reckless and 3
+sloppy by default: 30 % bad) and writes one table, ``OUT/study-{obs}.md``::
+
+    python examples/highway_demos.py study --out out/highway-study --seeds 0 1 2
+
 ``bc-good`` trains BC on the good demonstrators alone (the reference: what a learner
 that knew the labels would do); ``fly`` drives a levjax policy file (or highway-env's
 own driver, ``--expert``) in the same environment on held-out seeds and prints its
@@ -192,7 +197,13 @@ def good_bc(args) -> None:
         table.labels[table.groups], [i for i, k in enumerate(plan["kinds"]) if k == "good"]
     )
     x, y = table.x[good], table.y[good]
-    opts = dict(hidden=(256, 256), epochs=60, batch_size=256, learning_rate=3e-3, schedule="cosine")
+    opts = dict(
+        hidden=(256, 256),
+        epochs=60,
+        batch_size=min(256, len(x)),
+        learning_rate=3e-3,
+        schedule="cosine",
+    )
     fn, params = baselines.make_policy("bc", x, y, key=jax.random.PRNGKey(0), **opts)
     card = policies.make_card("bc", "custom", params, x=x, y=y, extra={"source": "good only"})
     target = Path(args.out) / f"bc-good-{args.obs}.npz"
@@ -200,43 +211,176 @@ def good_bc(args) -> None:
     print(f"wrote {target}")
 
 
-def fly(args) -> None:
-    """Held-out episodes with a policy file (or the expert): crash share, speed, lane changes."""
-    env = make_env(args.obs, args.duration)
-    if args.expert:
+def flight(policy, obs: str, episodes: int = 30, duration: float = 30.0) -> dict:
+    """Held-out episodes (seeds 10,000,000 + i, never recorded) with a policy file, or
+    highway-env's own driver for ``policy=None``: crash share, speed, lane changes."""
+    expert = policy is None
+    env = make_env(obs, duration)
+    if expert:
         driver = Driver("good", np.random.default_rng(0))
     else:
+        import jax
+
         from levjax import policies
 
-        fn, params, _ = policies.load(args.policy)
+        fn, params, _ = policies.load(policy)
+        act = jax.jit(fn)  # one compiled program for every step
     crashes, speeds, changes = [], [], []
-    for ep in range(args.episodes):
-        obs, _ = env.reset(seed=10_000_000 + ep)
-        if args.expert:
+    for ep in range(episodes):
+        obs_, _ = env.reset(seed=10_000_000 + ep)
+        if expert:
             driver.reset()
         done, crashed, lanes, v = False, False, [], []
         while not done:
-            if args.expert:
+            if expert:
                 a = driver.act(env)
             else:
-                a = np.clip(np.asarray(fn(params, np.asarray(obs, np.float64).ravel())), -1, 1)
-            obs, _, term, trunc, info = env.step(a)
+                a = np.clip(np.asarray(act(params, np.asarray(obs_, np.float64).ravel())), -1, 1)
+            obs_, _, term, trunc, info = env.step(a)
             done, crashed = term or trunc, bool(info["crashed"])
             lanes.append(env.unwrapped.vehicle.lane_index[2])
             v.append(env.unwrapped.vehicle.speed)
         crashes.append(crashed)
         speeds.append(float(np.mean(v)))
         changes.append(int(np.sum(np.diff(lanes) != 0)))
+    return {
+        "episodes": episodes,
+        "crash_share": float(np.mean(crashes)),
+        "mean_speed": float(np.mean(speeds)),
+        "lane_changes_per_episode": float(np.mean(changes)),
+    }
+
+
+def fly(args) -> None:
+    """Held-out episodes with a policy file (or the expert): crash share, speed, lane changes."""
     print(
         json.dumps(
-            {
-                "episodes": args.episodes,
-                "crash_share": float(np.mean(crashes)),
-                "mean_speed": float(np.mean(speeds)),
-                "lane_changes_per_episode": float(np.mean(changes)),
-            }
+            flight(None if args.expert else args.policy, args.obs, args.episodes, args.duration)
         )
     )
+
+
+def _levjax(*argv: str) -> float:
+    """Run the levjax command line (as a user would) and return its seconds."""
+    import subprocess
+    import sys
+    import time
+
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "levjax", *argv], check=True)
+    return time.perf_counter() - t0
+
+
+def study(args) -> None:
+    """The whole path on ``--seeds`` recordings: record each (unless its folder has one),
+    ``levjax leverages`` (AUC of the good drivers against the rest, mean leverage per
+    kind), ``levjax train --leverages`` with every ``--learners`` and BC on the good
+    drivers alone, each flown on the same held-out episodes, and highway-env's own
+    driver; writes ``OUT/study-{obs}.json`` and ``.md`` (mean [min-max] over seeds)."""
+    from levjax.experiment import auc
+
+    root = Path(args.out)
+    runs = []
+    for seed in args.seeds:
+        d = root / f"seed-{seed}"
+        plan_file = d / f"plan-{args.obs}.json"
+        if not plan_file.exists():
+            record(argparse.Namespace(**{**vars(args), "out": str(d), "seed": seed}))
+        plan = json.loads(plan_file.read_text())
+        dataset = f"minari:{plan['dataset']}"
+        lev_file = d / f"leverages-{args.obs}.json"
+        lev_s = _levjax(
+            "leverages", dataset, "--demonstrator", "who", "--out", str(lev_file), "--no-plot"
+        )
+        lev = json.loads(lev_file.read_text())
+        gamma = dict(zip(lev["demonstrator"], lev["leverage"], strict=True))
+        kinds = plan["kinds"]
+        g = np.array([gamma[i] for i in range(len(kinds))])
+        good = np.array([k == "good" for k in kinds])
+        run = {
+            "seed": seed,
+            "kinds": kinds,
+            "recorded_crash_share": plan["crash_share"],
+            "leverage_s": lev_s,
+            "auc": auc(g, good),
+            "leverage_by_kind": {k: g[np.array(kinds) == k].tolist() for k in KINDS if k in kinds},
+            "flights": {},
+        }
+        for learner in args.learners:
+            pol = d / f"{learner}-{args.obs}.npz"
+            train_s = _levjax(
+                "train",
+                dataset,
+                "--demonstrator",
+                "who",
+                "--leverages",
+                str(lev_file),
+                "--learner",
+                learner,
+                "--out",
+                str(pol),
+            )
+            run["flights"][learner] = {
+                "train_s": train_s,
+                **flight(str(pol), args.obs, args.flights, args.duration),
+            }
+        good_bc(argparse.Namespace(out=str(d), obs=args.obs))
+        run["flights"]["bc-good"] = flight(
+            str(d / f"bc-good-{args.obs}.npz"), args.obs, args.flights
+        )
+        runs.append(run)
+        print(json.dumps(run), flush=True)
+    expert = flight(None, args.obs, args.flights, args.duration)
+    out = {"obs": args.obs, "episodes": args.flights, "runs": runs, "expert": expert}
+    (root / f"study-{args.obs}.json").write_text(json.dumps(out, indent=1))
+    (root / f"study-{args.obs}.md").write_text(study_table(out))
+    print((root / f"study-{args.obs}.md").read_text())
+
+
+def study_table(out: dict) -> str:
+    """The study's markdown: leverages, then every driver's flights (mean [min-max])."""
+
+    def spread(values, fmt="{:.2f}"):
+        a = np.asarray(values, np.float64)
+        if a.size == 1:
+            return fmt.format(a[0])
+        return f"{fmt.format(a.mean())} [{fmt.format(a.min())}–{fmt.format(a.max())}]"
+
+    runs = out["runs"]
+    seeds = [r["seed"] for r in runs]
+    kinds = runs[0]["leverage_by_kind"]
+    lines = [
+        f"# highway-env's drivers through levjax: {out['obs']} observations, seeds {seeds}",
+        "",
+        f"Demonstrators {dict((k, runs[0]['kinds'].count(k)) for k in kinds)}, "
+        f"{out['episodes']} held-out episodes per driver; mean over seeds [min–max].",
+        "",
+        "| | "
+        + " | ".join(f"mean leverage: {k}" for k in kinds)
+        + " | AUC (good vs the rest) | seconds |",
+        "|---|" + "---|" * (len(kinds) + 2),
+        "| leverages | "
+        + " | ".join(spread([np.mean(r["leverage_by_kind"][k]) for r in runs]) for k in kinds)
+        + f" | {spread([r['auc'] for r in runs])} | "
+        + f"{spread([r['leverage_s'] for r in runs], '{:.0f}')} |",
+        "",
+        "| driver | crash share | mean speed (m/s) | lane changes per episode | train (s) |",
+        "|---|---|---|---|---|",
+    ]
+    for name in runs[0]["flights"]:
+        f = [r["flights"][name] for r in runs]
+        train = spread([x["train_s"] for x in f], "{:.0f}") if "train_s" in f[0] else "—"
+        lines.append(
+            f"| {name} | {spread([x['crash_share'] for x in f])} | "
+            f"{spread([x['mean_speed'] for x in f], '{:.1f}')} | "
+            f"{spread([x['lane_changes_per_episode'] for x in f], '{:.1f}')} | {train} |"
+        )
+    e = out["expert"]
+    lines.append(
+        f"| highway-env's IDM/MOBIL | {e['crash_share']:.2f} | {e['mean_speed']:.1f} | "
+        f"{e['lane_changes_per_episode']:.1f} | — |"
+    )
+    return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> None:
@@ -260,10 +404,25 @@ def main(argv=None) -> None:
     f.add_argument("--episodes", type=int, default=30)
     f.add_argument("--expert", action="store_true", help="highway-env's own driver instead")
     f.add_argument("--duration", type=float, default=30.0, help="seconds per episode")
+    st = sub.add_parser("study", help="record seeds, estimate, train, fly: one table")
+    st.add_argument("--out", default="out/highway-study")
+    st.add_argument("--obs", choices=list(OBS), default="kinematics")
+    st.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    st.add_argument("--good", type=int, default=14)
+    st.add_argument("--reckless", type=int, default=3)
+    st.add_argument("--sloppy", type=int, default=3)
+    st.add_argument("--episodes", type=int, default=4, help="recorded per demonstrator")
+    st.add_argument("--duration", type=float, default=30.0, help="seconds per episode")
+    st.add_argument("--flights", type=int, default=30, help="held-out episodes per driver")
+    st.add_argument(
+        "--learners",
+        nargs="+",
+        default=["leveraged_dnn_distilled", "leveraged_dnn_distilled_ensemble", "bc"],
+    )
     args = ap.parse_args(argv)
     if args.command == "fly" and not (args.expert or args.policy):
         ap.error("fly needs a policy file or --expert")
-    {"record": record, "bc-good": good_bc, "fly": fly}[args.command](args)
+    {"record": record, "bc-good": good_bc, "fly": fly, "study": study}[args.command](args)
 
 
 if __name__ == "__main__":

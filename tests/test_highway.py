@@ -46,3 +46,30 @@ def test_record_then_read_and_fly(demos, tmp_path, capsys, monkeypatch):
     demos.main(["fly", "--expert", "--episodes", "2", "--duration", "3"])
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["episodes"] == 2 and out["crash_share"] == 0.0 and out["mean_speed"] > 15
+
+
+def test_the_study_writes_one_table_over_seeds(demos, tmp_path, monkeypatch):
+    """``study`` on a tiny recording: its leverages, AUC and every driver's flights in one
+    JSON and one markdown table (the levjax commands called in this process, with fewer
+    fit steps and a smaller network: the plumbing is under test here, not the numbers)."""
+    from levjax.cli import main
+
+    def levjax(*argv):
+        quick = {"leverages": ["--steps", "10"], "train": ["--epochs", "2", "--hidden", "8"]}
+        assert main([*argv, *quick[argv[0]]]) == 0
+        return 0.0
+
+    monkeypatch.setattr(demos, "_levjax", levjax)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    demos.main(["study", "--out", str(tmp_path), "--seeds", "3", "--good", "2", "--reckless",
+                "1", "--sloppy", "1", "--episodes", "1", "--duration", "2", "--flights", "1",
+                "--learners", "bc"])  # fmt: skip
+    out = json.loads((tmp_path / "study-kinematics.json").read_text())
+    (run,) = out["runs"]
+    assert run["seed"] == 3 and run["kinds"] == ["good", "good", "reckless", "sloppy"]
+    assert 0.0 <= run["auc"] <= 1.0 and set(run["leverage_by_kind"]) == set(demos.KINDS)
+    assert set(run["flights"]) == {"bc", "bc-good"}
+    assert all(0.0 <= f["crash_share"] <= 1.0 for f in run["flights"].values())
+    table = (tmp_path / "study-kinematics.md").read_text()
+    for row in ("| leverages |", "| bc |", "| bc-good |", "| highway-env's IDM/MOBIL |"):
+        assert row in table

@@ -256,8 +256,10 @@ def _leverages_command(sub) -> None:
         "histogram PNG beside it (if matplotlib is installed): OUT.png, replaced only when "
         "an earlier run with the same --out wrote it (the JSON records it). --out may not "
         "be DATA (nor a link to it, nor inside a Minari dataset folder). The exact GP "
-        "estimates partitions of up to 2,000 steps; beyond, it uses every k-th step (k the "
-        "smallest that fits) unless --random-features says otherwise.",
+        "estimates a table of up to 2,000 steps as it is; a larger one is dealt into "
+        "partitions of about 1,000 (each demonstrator's steps to them in turn), all "
+        "estimated in one call, a demonstrator's leverage the mean over them, unless "
+        "--random-features says otherwise (the command says which it chose).",
     )
     lv.add_argument(
         "data",
@@ -282,7 +284,8 @@ def _leverages_command(sub) -> None:
         help="estimate every demonstrator (all partitions) in one random-feature model with "
         "D features (levjax.approx; even, 2 to 100,000) instead of the exact GP per "
         "partition; 0: the exact GP on every step (at most 20,000 per partition); default: "
-        "the exact GP on at most 2,000 steps per partition (every k-th step beyond)",
+        "the exact GP on the table as it is up to 2,000 steps, on dealt partitions of about "
+        "1,000 beyond",
     )
     lv.add_argument("--no-plot", action="store_true", help="skip the histogram")
     _demonstrator_option(lv)
