@@ -212,13 +212,29 @@ def _register_builtins() -> None:
             "gold",
             studies=(),
         ),
-        # levjax's recommended leveraged network (levjax.baselines.distilled_dnn_policy)
+        # one network taught by the leveraged GP (levjax.baselines.distilled_dnn_policy)
         Variant(
             "leveraged_dnn_distilled",
             "leveraged_dnn_distilled",
             "Leveraged DNN (taught by the GP)",
             "tab:cyan",
+            studies=(),
+        ),
+        # levjax's recommended leveraged network: an ensemble of those, one teacher
+        Variant(
+            "leveraged_dnn_distilled_ensemble",
+            "leveraged_dnn_distilled_ensemble",
+            "Leveraged DNN (taught, ensemble of 5)",
+            "navy",
             studies=("pipeline", "curve"),
+        ),
+        # the deep ensemble of eq. 10's networks (a peer: averaging without a teacher)
+        Variant(
+            "leveraged_dnn_ensemble",
+            "leveraged_dnn_ensemble",
+            "Leveraged DNN (eq. 10, ensemble of 5)",
+            "salmon",
+            studies=(),
         ),
     ]
     # the built-ins' PRNG salts are their positions (what the pipeline has always used)

@@ -732,14 +732,14 @@ def test_a_changed_learner_default_changes_exactly_that_learners_keys(monkeypatc
 
     def changed(name):
         spec = real(name)
-        if name != "leveraged_dnn_distilled":
+        if name != "leveraged_dnn_distilled_ensemble":
             return spec
         return spec._replace(options=spec.options | {"radius": 2.0})
 
     monkeypatch.setattr(keys.baselines, "get_learner", changed)
     after = keys.stage_keys(base)
     diff = {k for k in before if before[k] != after[k]}
-    assert diff and diff == {k for k in before if k[2:3] == ("leveraged_dnn_distilled",)}
+    assert diff and diff == {k for k in before if k[2:3] == ("leveraged_dnn_distilled_ensemble",)}
 
 
 SWEEP_STUDY = experiment.Study("aggressive", (1, 2), (("inexperienced", 1),), total=5)
@@ -849,9 +849,11 @@ def test_learning_curve_cells_are_the_pipelines_at_equal_size(first_run, tmp_pat
     training set, leverages and scenarios, so its scores are first_run's; smaller sizes
     train on a prefix; the exact GP stops at ``exact_gp_max``; bad sizes are refused."""
     _, res = first_run
-    # the curve's learners but the taught network (trained by the same train_policy as
-    # every network, which first_run's pipeline runs for it)
-    curve = tuple(p for p in experiment.CURVE_POLICIES if p != "leveraged_dnn_distilled")
+    # the curve's learners but the taught networks (trained by the same train_policy as
+    # every network, which first_run's pipeline runs for them)
+    curve = tuple(
+        p for p in experiment.CURVE_POLICIES if not p.startswith("leveraged_dnn_distilled")
+    )
     cfg = dataclasses.replace(TINY, policies=curve)
     cu = experiment.run_curve(cfg, tmp_path, sizes=(200, 100), seeds=(0,), exact_gp_max=100)
     for name in ("curve.json", "curve.md", "curve.png"):

@@ -120,7 +120,7 @@ def test_cli_leverages_and_train_on_a_minari_dataset(pendulum, tmp_path, capsys)
     args = ["train", src, "--out", str(pol), "--demonstrator", "who", "--epochs", "20"]
     assert cli.main(args + ["--hidden", "8", "--leverages", str(out)]) == 0
     fn, params, card = policies.load(pol)
-    assert card.learner == "leveraged_dnn_distilled" and card.features == "custom"
+    assert card.learner == "leveraged_dnn_distilled_ensemble" and card.features == "custom"
     assert card.extra["minari"]["dataset"] == "test/pendulum-mixed-v0"
     assert "Box" in card.extra["minari"]["action_space"]
     want = {str(k): v for k, v in zip([0, 1, 2], lev["leverage"], strict=True)}

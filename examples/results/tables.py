@@ -176,6 +176,7 @@ def _inits() -> str:
         "distilled": "taught by the GP",
         "distilled-r1": "taught by the GP, cloud radius 1",
         "distilled-gp": "taught by the run's leveraged GP",
+        "distilled_ensemble-m5": "ensembles of 5 taught by the GP (K = 3)",
     }
     lines = [
         "| features | seed | learner | max CR of each initialisation (straight / curved) | "
@@ -183,23 +184,24 @@ def _inits() -> str:
         "deviation |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for path in sorted((HERE / "diagnosis" / "inits").glob("k*-s*-*.json")):
+    found = []
+    for path in (HERE / "diagnosis" / "inits").glob("k*-s*-*.json"):
         seed, features = path.stem.split("-", 2)[1:]
-        rows = json.loads(path.read_text())
-        for name in sorted(rows, key=lambda n: list(names).index(n)):
-            row = rows[name]
-            st, cu = row["straight"], row["curved"]
-            each = ", ".join(
-                f"{a:.2f}/{b:.2f}" for a, b in zip(st["member_max"], cu["member_max"], strict=True)
-            )
-            lines.append(
-                f"| {features} | {seed[1:]} | {names[name]} | {each} | "
-                f"{max(st['worst'], cu['worst']):.2f} | "
-                f"{max(st['ensemble'], cu['ensemble']):.2f} | "
-                f"{st['lane']:.3f} / {cu['lane']:.3f} | "
-                f"{max(st['gp_max'], cu['gp_max']):.2f}, "
-                f"{st['gp_lane']:.3f} / {cu['gp_lane']:.3f} |"
-            )
+        for name, row in json.loads(path.read_text()).items():
+            found.append((features, int(seed[1:]), list(names).index(name), seed, name, row))
+    for features, _, _, seed, name, row in sorted(found, key=lambda f: f[:3]):
+        st, cu = row["straight"], row["curved"]
+        each = ", ".join(
+            f"{a:.2f}/{b:.2f}" for a, b in zip(st["member_max"], cu["member_max"], strict=True)
+        )
+        lines.append(
+            f"| {features} | {seed[1:]} | {names[name]} | {each} | "
+            f"{max(st['worst'], cu['worst']):.2f} | "
+            f"{max(st['ensemble'], cu['ensemble']):.2f} | "
+            f"{st['lane']:.3f} / {cu['lane']:.3f} | "
+            f"{max(st['gp_max'], cu['gp_max']):.2f}, "
+            f"{st['gp_lane']:.3f} / {cu['gp_lane']:.3f} |"
+        )
     return "\n".join(lines)
 
 

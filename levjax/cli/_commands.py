@@ -616,7 +616,8 @@ def train(args) -> int:
             raise ValueError(
                 f"{args.data}: {table.x.shape[0]:,} steps; {' and '.join(exact)} holds an "
                 f"n x n matrix and takes at most {MAX_EXACT_POINTS:,} (pass --leverages from "
-                "levjax leverages --random-features, and a learner such as leveraged_dnn_distilled)"
+                "levjax leverages --random-features, and a learner whose GP subsamples, such "
+                "as the default)"
             )
         labels = label_list(table.labels)
         if lev_path is not None and by_label is not None:

@@ -307,9 +307,9 @@ def _train_command(sub) -> None:
     tr.add_argument("--out", required=True, help="the policy file to write (.npz)")
     tr.add_argument(
         "--learner",
-        default="leveraged_dnn_distilled",
-        help="a levjax.baselines.LEARNERS name (default: leveraged_dnn_distilled, a network "
-        "taught by the leveraged GP)",
+        default="leveraged_dnn_distilled_ensemble",
+        help="a levjax.baselines.LEARNERS name (default: leveraged_dnn_distilled_ensemble, "
+        "five networks taught by one leveraged GP, their mean output)",
     )
     tr.add_argument(
         "--leverages", default=None, metavar="LEV.json", help="leverages from levjax leverages"
