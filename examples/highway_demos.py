@@ -267,7 +267,7 @@ def _levjax(*argv: str) -> float:
     import time
 
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "levjax", *argv], check=True)
+    subprocess.run([sys.executable, "-m", "levjax.cli", *argv], check=True)
     return time.perf_counter() - t0
 
 
