@@ -59,6 +59,7 @@ def test_the_study_writes_one_table_over_seeds(demos, tmp_path, monkeypatch):
         assert main([*argv, *quick[argv[0]]]) == 0
         return 0.0
 
+    assert demos._levjax("--help") > 0  # the real one runs the command (a subprocess)
     monkeypatch.setattr(demos, "_levjax", levjax)
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
     demos.main(["study", "--out", str(tmp_path), "--seeds", "3", "--good", "2", "--reckless",
