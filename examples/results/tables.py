@@ -177,6 +177,7 @@ def _inits() -> str:
         "distilled-r1": "taught by the GP, cloud radius 1",
         "distilled-gp": "taught by the run's leveraged GP",
         "distilled_ensemble-m5": "ensembles of 5 taught by the GP (K = 3)",
+        "ensemble-m5": "ensembles of 5 eq. 10 networks (K = 3)",
     }
     lines = [
         "| features | seed | learner | max CR of each initialisation (straight / curved) | "
