@@ -44,11 +44,13 @@ MAX_EXACT_POINTS = 20_000
 #: one is dealt into partitions of about PARTITION_POINTS steps (each demonstrator's
 #: steps to the partitions in turn, so every partition holds every demonstrator), the
 #: exact GP estimates every partition in one vmapped call, and a demonstrator's leverage
-#: is its mean over them (the paper's divide and conquer). Measured on 8,806 steps of
-#: 25-d highway-env recordings (2 cores): all of them in one exact GP 894 s and 8.7 GB;
-#: 9 dealt partitions 36 s, 0.8 GB, AUC 1.00; 200 random features over all 61 s, 2.5 GB,
-#: AUC 0.50; 1,000 features more than 12 min and 3 GB (docs/beyond.md)
-AUTO_EXACT_POINTS, PARTITION_POINTS = 2_000, 1_000
+#: is its mean over them (the paper's divide and conquer). A partition is as large as the
+#: largest table estimated whole. Measured on 25-d highway-env recordings (2 cores): 8,806
+#: steps in one exact GP 894 s and 8.7 GB; 200 random features over all 61 s, 2.5 GB, AUC
+#: 0.50. Three recordings of 11,200-11,400 steps at 30 % bad: partitions of about 1,900
+#: AUC 0.95 / 0.90 / 0.95 (1.0 GB, 137 s beside two other jobs), of about 950 AUC 1.00 /
+#: 0.75 / 1.00 (docs/beyond.md)
+AUTO_EXACT_POINTS = PARTITION_POINTS = 2_000
 #: the random-feature model holds an n x D matrix (float64)
 MAX_FEATURE_ENTRIES = 500_000_000
 #: network sizes ``levjax train`` builds (parameters; layers)

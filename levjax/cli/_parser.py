@@ -257,7 +257,7 @@ def _leverages_command(sub) -> None:
         "an earlier run with the same --out wrote it (the JSON records it). --out may not "
         "be DATA (nor a link to it, nor inside a Minari dataset folder). The exact GP "
         "estimates a table of up to 2,000 steps as it is; a larger one is dealt into "
-        "partitions of about 1,000 (each demonstrator's steps to them in turn), all "
+        "partitions of about 2,000 (each demonstrator's steps to them in turn), all "
         "estimated in one call, a demonstrator's leverage the mean over them, unless "
         "--random-features says otherwise (the command says which it chose).",
     )
@@ -285,7 +285,7 @@ def _leverages_command(sub) -> None:
         "D features (levjax.approx; even, 2 to 100,000) instead of the exact GP per "
         "partition; 0: the exact GP on every step (at most 20,000 per partition); default: "
         "the exact GP on the table as it is up to 2,000 steps, on dealt partitions of about "
-        "1,000 beyond",
+        "2,000 beyond",
     )
     lv.add_argument("--no-plot", action="store_true", help="skip the histogram")
     _demonstrator_option(lv)
