@@ -93,7 +93,9 @@ LONGEST_FIRST = (
     "test_linalg.py",
     "test_kernel_gp.py",
     "test_lidar.py",
+    "test_highway.py",
     "test_nn.py",
+    "test_ensembles.py",
     "test_baselines.py",
     "test_variants.py",
 )
