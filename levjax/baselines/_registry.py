@@ -299,7 +299,7 @@ def _one_or_batch(key):
         return _checks.check_key("key", key, batch=True)
 
 
-#: Networks in one member of an ensemble learner unless its ``members`` option says.
+#: Networks in one ensemble of an ensemble learner unless its ``members`` option says.
 ENSEMBLE_MEMBERS = 5
 
 
@@ -308,7 +308,21 @@ def ensemble_learner(name: str, base: Learner, members: int = ENSEMBLE_MEMBERS) 
     ``base.train`` from keys split off each key (one vmapped call for all of them), stacked
     on a leading axis (``(members, ...)``; ``(K, members, ...)`` for a batch of ``K``
     keys, one ensemble each) and applied by :func:`apply_mlp_ensemble`, their mean
-    output. It takes ``base``'s options and ``members`` (an integer >= 1)."""
+    output. It takes ``base``'s options and ``members`` (an integer >= 1).
+
+    Examples:
+        A deep ensemble of behaviour cloning, registered as a user's learner:
+
+        >>> import jax.numpy as jnp
+        >>> from levjax import baselines
+        >>> spec = baselines.ensemble_learner("bc_ensemble", baselines.get_learner("bc"))
+        >>> _ = baselines.register_learner(spec, replace=True)
+        >>> x = jnp.linspace(-1.0, 1.0, 16)[:, None]
+        >>> y = jnp.concatenate([jnp.cos(x), jnp.sin(x)], axis=1)
+        >>> fn, nets = baselines.make_policy("bc_ensemble", x, y, members=2, hidden=(4,), epochs=2)
+        >>> nets.params["Dense_0"]["kernel"].shape, fn(nets, x).shape
+        ((2, 1, 4), (16, 2))
+    """
     if not base.network or base.apply is not nn.apply_mlp:
         raise ValueError(f"an ensemble learner needs an MLP network learner, got {base.name!r}")
 
