@@ -52,7 +52,7 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 
-from levjax import _checks, sim
+from levjax import _checks, _trees, sim
 from levjax.sim.scenarios import check_car_count
 
 __all__ = ["ENV_ID", "MAX_HEADING", "TrackDriveEnv", "TrackDriveVectorEnv"]
@@ -79,7 +79,7 @@ def _observation_space(features: str, params: sim.SimParams) -> spaces.Box:
 
 
 def _reset(key, *, track, params, features, num_cars):
-    scen = jax.tree_util.tree_map(lambda a: a[0], sim.sample_scenarios(key, 1, num_cars, track))
+    scen = _trees.index(sim.sample_scenarios(key, 1, num_cars, track), 0)
     state = sim.reset(scen)
     return state, scen, sim.features(state, scen, params, features)
 

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any, Literal, NamedTuple, overload
 
 import jax
 
-from levjax import _checks, approx, expertise, gp, kernels, nn
+from levjax import _checks, _trees, approx, expertise, gp, kernels, nn
 from levjax.baselines._common import apply_mlp_ensemble
 from levjax.baselines._distilled import distilled_dnn_policy
 from levjax.baselines._gp import (
@@ -334,7 +334,7 @@ def ensemble_learner(name: str, base: Learner, members: int = ENSEMBLE_MEMBERS) 
         flat = split.reshape((-1,) + split.shape[2:])
         nets = base.train(x, y, gamma, key=flat, **o)
         nets = jax.tree_util.tree_map(lambda a: a.reshape(split.shape[:2] + a.shape[1:]), nets)
-        return jax.tree_util.tree_map(lambda a: a[0], nets) if one else nets
+        return _trees.index(nets, 0) if one else nets
 
     return base._replace(
         name=name,

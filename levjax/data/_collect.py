@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from levjax import _checks, sim
+from levjax import _checks, _trees, sim
 from levjax.data._types import (
     Demonstrations,
     Demonstrator,
@@ -175,7 +175,7 @@ def collect(
         ((30, 4), [0, 1, 2], [0, 0, 2])
     """
     parts = collect_partitions(key, 1, track, mix, **options)
-    return jax.tree_util.tree_map(lambda a: a[0], parts)  # a pair's leaves too
+    return _trees.index(parts, 0)  # a pair's leaves too
 
 
 def _scenarios(key, P, D, E, counts, track, start_offset, start_heading):
@@ -193,9 +193,17 @@ def _scenarios(key, P, D, E, counts, track, start_offset, start_heading):
         )
         for j, c in enumerate(counts)
     ]
-    which = jnp.tile(jnp.arange(E) % len(counts), P * D)
+    return _interleave(per_count, P, D * E, E)
+
+
+@partial(jax.jit, static_argnums=(1, 2, 3))
+def _interleave(per_count, P: int, DE: int, E: int):
+    """One batch of ``(P, DE)`` scenarios from one batch of ``P * DE`` per car count: episode
+    ``e`` of each demonstrator from car count ``e % len(per_count)`` (one program for the
+    whole tree, not one eager operation per leaf)."""
+    which = jnp.tile(jnp.arange(E) % len(per_count), P * DE // E)
     return jax.tree_util.tree_map(
-        lambda *a: jnp.stack(a)[which, jnp.arange(P * D * E)].reshape((P, D * E) + a[0].shape[1:]),
+        lambda *a: jnp.stack(a)[which, jnp.arange(P * DE)].reshape((P, DE) + a[0].shape[1:]),
         *per_count,
     )
 

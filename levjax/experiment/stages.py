@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from levjax import (
+    _trees,
     baselines,
     data,
     gp,
@@ -262,7 +263,7 @@ def member_keys(key, K: int):
 
 def first_member(policy, K: int):
     """The first of ``K`` stacked policies (``policy`` itself for one)."""
-    return policy if K == 1 else jax.tree_util.tree_map(lambda a: a[0], policy)
+    return policy if K == 1 else _trees.index(policy, 0)
 
 
 def train_policy(
@@ -436,8 +437,7 @@ def evaluate_stage(
                 "collision_ratio": np.asarray(both.collision_ratio).tolist(),
                 "lane_deviation": np.asarray(both.lane_deviation).tolist(),
             }
-            s = jax.tree_util.tree_map(lambda a: a[0], s)
-            traj = jax.tree_util.tree_map(lambda a: a[0], traj)
+            s, traj = _trees.index((s, traj), 0)
         # the grid's layouts again (same key; the sampler is compiled already)
         scen = ev.scenarios(k, tracks[t_name], cfg.car_counts, R)
         valid = np.asarray(scen.car_valid[c * R])

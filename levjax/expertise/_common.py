@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from levjax import _checks
+from levjax import _checks, _trees
 from levjax.nn import MLPPolicy
 
 if TYPE_CHECKING:
@@ -131,7 +131,7 @@ def finish_result(cls, batched, keys, scaler, hidden, policy_params, **fields):
     d = scaler.mean.shape[-1]
     sc = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (S, d)), scaler)
     out = cls(MLPPolicy(policy_params, sc, hidden), **fields)
-    return out if batched else jax.tree_util.tree_map(lambda a: a[0], out)
+    return out if batched else _trees.index(out, 0)
 
 
 # --------------------------------------------------------------------------------------

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from levjax import _checks, _io
+from levjax import _checks, _io, _trees
 from levjax._groups import canonical_slots
 from levjax._train import key_batch, make_optimizer, scan_epochs
 from levjax.nn._model import MLP, OBJECTIVES, MLPPolicy, init_mlp
@@ -332,8 +332,7 @@ def train(
     policy = MLPPolicy(carry[0] if val is None else carry[1], batch, tuple(hidden), heads)
     check_converged(policy.params, hist.loss, learning_rate, hist.best_epoch)
     if not batched:
-        policy = jax.tree_util.tree_map(lambda a: a[0], policy)
-        hist = jax.tree_util.tree_map(lambda a: a[0], hist)
+        policy, hist = _trees.index((policy, hist), 0)
     return policy, hist
 
 
@@ -456,7 +455,9 @@ def _held_out(key, x, y, gamma, groups, holdout, validation):
             "(NaN, inf, fractions and other types are refused)"
         )
     held = _holdout_split(jax.random.fold_in(key, 7), groups, float(holdout), x, y, gamma)
-    return (x[~held], y[~held], gamma[~held]), (x[held], y[held], gamma[held])
+    return _trees.rows((x, y, gamma), np.flatnonzero(~held)), _trees.rows(
+        (x, y, gamma), np.flatnonzero(held)
+    )
 
 
 def _epochs(run, carry, validate: bool, epochs, chunk, patience, progress, desc):

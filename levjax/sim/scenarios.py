@@ -88,6 +88,13 @@ def car_counts(num_cars, track: Track, name: str = "num_cars") -> tuple[int, ...
     return tuple(check_car_count(name, v, track) for v in values)
 
 
+@partial(jax.jit, static_argnums=(1, 2))
+def _cut(out, num: int, max_cars: int):
+    """The first ``num`` scenarios and ``max_cars`` cars of a bucketed batch (one program
+    for the whole tree, not one eager slice per leaf)."""
+    return jax.tree_util.tree_map(lambda a: a[:num, :max_cars] if a.ndim == 2 else a[:num], out)
+
+
 def sample_scenarios(
     key: ArrayLike,
     num: int,
@@ -159,7 +166,7 @@ def sample_scenarios(
         size(max_cars, 8),
         size(max(R_max, 1), 8),  # a track without rows: one masked row (no car is valid)
     )
-    return jax.tree_util.tree_map(lambda a: a[:num, :max_cars] if a.ndim == 2 else a[:num], out)
+    return _cut(out, num, max_cars)
 
 
 def _bucket(n: int, least: int) -> int:
