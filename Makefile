@@ -15,7 +15,11 @@ UV     := $(TOOLS)/bin/uv
 # the suite in two processes, whole files per process (module fixtures compile once), the
 # longest files first (tests/conftest.py, LONGEST_FIRST) instead of xdist's order by test count
 PYTEST_PROCS ?= -n 2 --dist loadfile --no-loadscope-reorder
-PYTEST := OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q $(PYTEST_PROCS) --durations=15
+# Python writes bytecode even where the environment says not to (PYTHONDONTWRITEBYTECODE,
+# which some machines set): otherwise every interpreter the suite starts compiles levjax's
+# sources and pytest rewrites every test module again (measured: collection 8.8 -> 5.8 s a
+# process); the files go to the checkout's __pycache__/ folders, which git ignores
+PYTEST := OPENBLAS_NUM_THREADS=1 PYTHONDONTWRITEBYTECODE= $(PY) -m pytest -q $(PYTEST_PROCS) --durations=15
 
 .PHONY: demo examples reproduce tables test test-all test-large test-newest test-oldest \
 	check bench docs lint format lock clean

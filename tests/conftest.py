@@ -2,7 +2,6 @@
 compilation cache shared by the run's processes, and the policies every learner trains
 once for all the tests that need one."""
 
-import importlib.util
 import os
 import subprocess
 import sys
@@ -20,20 +19,27 @@ X64 = os.environ.get("LEVJAX_TEST_X64", "1") != "0"
 jax.config.update("jax_enable_x64", X64)
 # One persistent compilation cache for every process of a run (both pytest-xdist workers
 # and the interpreters tests start: the float32 pass, the two-device and two-process
-# checks): a program another process compiled is read back in milliseconds. It lives in
-# .pytest_cache/ (content-addressed: a changed program or jax version is a new entry;
-# `make clean` deletes it) and is locked (filelock), so two writers never tear an entry.
-# LEVJAX_TEST_XLA_CACHE=none runs without it. The levjax command that tests call in this
-# process leaves the setting alone (LEVJAX_COMPILE_CACHE=none); the one test of its own
-# cache runs the command in subprocesses with their own folder.
+# checks) and for the runs after it: a program another process or an earlier run compiled
+# is read back in about a millisecond. Every program, as the levjax command's own cache
+# keeps them: most of the suite's ~7,500 compilations are single operations that a test
+# or the library runs eagerly (20-30 ms each to compile on 2 cores). Unbounded (max size
+# -1, JAX's default): a bounded cache takes a lock and scans the whole folder on every
+# write to evict the oldest entries, and writes a file on every read. A torn entry (two
+# processes writing one key at once) is reported by JAX as a warning and compiled again.
+# It lives in .pytest_cache/ (content-addressed: a changed program or jax version is a new
+# entry; `make clean` deletes it). LEVJAX_TEST_XLA_CACHE=none runs without it. The levjax
+# command that tests call in this process leaves the setting alone
+# (LEVJAX_COMPILE_CACHE=none); the one test of its own cache runs the command in
+# subprocesses with their own folder.
 XLA_CACHE = os.environ.setdefault(
     "LEVJAX_TEST_XLA_CACHE", str(Path(__file__).resolve().parent.parent / ".pytest_cache" / "xla")
 )
-if XLA_CACHE.strip().lower() != "none" and importlib.util.find_spec("filelock"):
+if XLA_CACHE.strip().lower() != "none":
     for name, value in (
         ("jax_compilation_cache_dir", XLA_CACHE),
-        ("jax_persistent_cache_min_compile_time_secs", 0.1),
-        ("jax_compilation_cache_max_size", 16 << 30),  # > 0: entries written under a lock
+        ("jax_persistent_cache_min_compile_time_secs", 0.0),
+        ("jax_persistent_cache_min_entry_size_bytes", 0),
+        ("jax_compilation_cache_max_size", -1),
     ):
         os.environ[name.upper()] = str(value)  # the interpreters tests start
         jax.config.update(name, value)

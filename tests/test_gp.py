@@ -2,8 +2,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from sklearn.gaussian_process import GaussianProcessRegressor
-from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
 from levjax import gp
 
@@ -26,6 +24,10 @@ def params():
 
 
 def sklearn_gpr(x, y):
+    # imported here: scikit-learn takes ~2 s to import, in every worker that collects
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+
     jitter = gp.default_jitter(jnp.float64) * AMP**2
     kernel = ConstantKernel(AMP**2, "fixed") * RBF(LS, "fixed") + WhiteKernel(NOISE**2, "fixed")
     return GaussianProcessRegressor(kernel, alpha=jitter, optimizer=None).fit(x, y)
