@@ -48,7 +48,15 @@ LEARNERS = {
 
 
 def run(
-    root: Path, seed: int, features: str, K: int, learners, radius=None, teacher=None, members=5
+    root: Path,
+    seed: int,
+    features: str,
+    K: int,
+    learners,
+    radius=None,
+    teacher=None,
+    members=5,
+    start=0,
 ):
     run_dir = root / f"seed-{seed}"
     res = json.loads((run_dir / "results.json").read_text())
@@ -79,7 +87,9 @@ def run(
             out[t] = (cr.max(axis=-1), ld.mean(axis=-1))
         return out
 
-    keys = jax.random.split(jax.random.PRNGKey(2000 + seed), K)
+    # split() is prefix-stable (threefry's partitionable counters): the first S of K keys
+    # are the K = S run's keys, so --start S measures only initialisations S .. K-1
+    keys = jax.random.split(jax.random.PRNGKey(2000 + seed), K)[start:]
     rows = {}
     for name in learners:
         t0 = time.perf_counter()
@@ -100,6 +110,7 @@ def run(
         ens = score(baselines.ensemble(apply), net, False)
         rows[row] = {
             "learner": mk,
+            "inits": [start, K],
             **{k: v for k, v in extra.items() if k != "teacher"},
             **({"teacher": "the run's leveraged GP"} if "teacher" in extra else {}),
             "train_s": seconds,
@@ -120,6 +131,32 @@ def run(
     return rows
 
 
+def merge(first: dict, rest: dict) -> dict:
+    """One row of K initialisations from the row of the first S (an earlier run with
+    ``--inits S``) and the row of the others (``--start S``): every initialisation's
+    scores, their worst, median and mean lane deviation over all K. "Their ensemble" of
+    all K would need every network at once; the merged row keeps none (``None``)."""
+    S = first.get("inits", [0, len(first["straight"]["member_max"])])[1]
+    K = rest["inits"][1]
+    if rest["inits"][0] != S:
+        raise ValueError(
+            f"the earlier row has {S} initialisations, this run starts at {rest['inits'][0]}"
+        )
+    out = {**rest, "inits": [0, K], "train_s": first["train_s"] + rest["train_s"]}
+    for t in experiment.TRACKS:
+        a, b = first[t], rest[t]
+        each = a["member_max"] + b["member_max"]
+        out[t] = {
+            **b,
+            "member_max": each,
+            "worst": max(each),
+            "median": float(np.median(each)),
+            "ensemble": None,
+            "lane": (S * a["lane"] + (K - S) * b["lane"]) / K,
+        }
+    return out
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True, type=Path, help="the diagnosis folder")
@@ -127,6 +164,13 @@ def main(argv=None) -> None:
     ap.add_argument("--features", nargs="+", default=["front", "front_back"])
     ap.add_argument("--learners", nargs="+", default=list(LEARNERS), choices=list(LEARNERS))
     ap.add_argument("--inits", type=int, default=5)
+    ap.add_argument(
+        "--start",
+        type=int,
+        default=0,
+        help="measure only initialisations START .. INITS-1 and merge them with the first "
+        "START (OUT/inits/kSTART-*.json, an earlier run's) into the rows of kINITS-*.json",
+    )
     ap.add_argument(
         "--members",
         type=int,
@@ -153,7 +197,7 @@ def main(argv=None) -> None:
         for features in args.features:
             path = args.out / "inits" / f"k{args.inits}-s{seed}-{features}.json"
             rows = json.loads(path.read_text()) if path.exists() else {}
-            rows |= run(
+            new = run(
                 args.out,
                 seed,
                 features,
@@ -162,7 +206,13 @@ def main(argv=None) -> None:
                 args.radius,
                 args.teacher,
                 args.members,
+                args.start,
             )
+            if args.start:
+                first = args.out / "inits" / f"k{args.start}-s{seed}-{features}.json"
+                earlier = json.loads(first.read_text())
+                new = {name: merge(earlier[name], row) for name, row in new.items()}
+            rows |= new
             path.write_text(json.dumps(rows, indent=1))
             print("wrote", path, flush=True)
 

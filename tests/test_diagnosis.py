@@ -1,6 +1,6 @@
 """examples/diagnose_networks.py's pieces: the nearest training points equal a brute-force
 search, the failing window ends at the collision, the safe states are those of episodes
-that drove the whole track."""
+that drove the whole track; examples/network_inits.py's extension of K initialisations."""
 
 import importlib.util
 import sys
@@ -9,6 +9,7 @@ from types import SimpleNamespace
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 _path = Path(__file__).resolve().parent.parent / "examples" / "diagnose_networks.py"
 _spec = importlib.util.spec_from_file_location("diagnose_networks", _path)
@@ -55,3 +56,28 @@ def test_every_failing_state_is_kept_and_the_safe_ones_sampled():
     safe = ~failing
     keep = diag.sample_states(failing, safe, np.random.default_rng(0), most=2)
     assert keep[failing].all() and keep.sum() == 4
+
+
+def test_extending_k_initialisations_merges_them_with_the_first_ones():
+    """examples/network_inits.py --start S: the rows of initialisations S..K-1 joined to
+    an earlier run's first S are one row of K: every score kept in order, the worst and
+    median over all K, the lane deviation their mean; no ensemble of all K is claimed."""
+    path = Path(__file__).resolve().parent.parent / "examples" / "network_inits.py"
+    spec = importlib.util.spec_from_file_location("network_inits", path)
+    inits = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(inits)
+
+    def row(each, lane, inits_=None):
+        track = {"member_max": each, "worst": max(each), "ensemble": 0.0, "lane": lane}
+        out = {"train_s": 10.0 * len(each), "straight": track, "curved": dict(track)}
+        return out | ({"inits": inits_} if inits_ else {})
+
+    merged = inits.merge(row([0.0, 0.2, 0.0], 0.1), row([0.5, 0.0], 0.2, [3, 5]))
+    for t in ("straight", "curved"):
+        assert merged[t]["member_max"] == [0.0, 0.2, 0.0, 0.5, 0.0]
+        assert merged[t]["worst"] == 0.5 and merged[t]["median"] == 0.0
+        assert merged[t]["ensemble"] is None
+        assert np.isclose(merged[t]["lane"], (3 * 0.1 + 2 * 0.2) / 5)
+    assert merged["inits"] == [0, 5] and merged["train_s"] == 50.0
+    with pytest.raises(ValueError, match="3 initialisations"):
+        inits.merge(row([0.0, 0.2, 0.0], 0.1), row([0.5], 0.2, [4, 5]))

@@ -176,8 +176,8 @@ def _inits() -> str:
         "distilled": "taught by the GP",
         "distilled-r1": "taught by the GP, cloud radius 1",
         "distilled-gp": "taught by the run's leveraged GP",
-        "distilled_ensemble-m5": "ensembles of 5 taught by the GP (K = 3)",
-        "ensemble-m5": "ensembles of 5 eq. 10 networks (K = 3)",
+        "distilled_ensemble-m5": "ensembles of 5 taught by the GP",
+        "ensemble-m5": "ensembles of 5 eq. 10 networks",
     }
     lines = [
         "| features | seed | learner | max CR of each initialisation (straight / curved) | "
@@ -185,20 +185,26 @@ def _inits() -> str:
         "deviation |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    found = []
+    # a learner's row with the most initialisations (a run extended by --start holds
+    # the earlier run's initialisations too)
+    found: dict = {}
     for path in (HERE / "diagnosis" / "inits").glob("k*-s*-*.json"):
         seed, features = path.stem.split("-", 2)[1:]
         for name, row in json.loads(path.read_text()).items():
-            found.append((features, int(seed[1:]), list(names).index(name), seed, name, row))
-    for features, _, _, seed, name, row in sorted(found, key=lambda f: f[:3]):
+            K = len(row["straight"]["member_max"])
+            at = (features, int(seed[1:]), list(names).index(name))
+            if at not in found or found[at][0] < K:
+                found[at] = (K, seed, name, row)
+    for (features, _, _), (_, seed, name, row) in sorted(found.items()):
         st, cu = row["straight"], row["curved"]
         each = ", ".join(
             f"{a:.2f}/{b:.2f}" for a, b in zip(st["member_max"], cu["member_max"], strict=True)
         )
+        both = (st["ensemble"], cu["ensemble"])
         lines.append(
             f"| {features} | {seed[1:]} | {names[name]} | {each} | "
             f"{max(st['worst'], cu['worst']):.2f} | "
-            f"{max(st['ensemble'], cu['ensemble']):.2f} | "
+            f"{'—' if None in both else f'{max(both):.2f}'} | "
             f"{st['lane']:.3f} / {cu['lane']:.3f} | "
             f"{max(st['gp_max'], cu['gp_max']):.2f}, "
             f"{st['gp_lane']:.3f} / {cu['gp_lane']:.3f} |"
