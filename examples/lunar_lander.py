@@ -3,22 +3,30 @@
 The good demonstrators fly ``LunarLander-v3`` (continuous: main and side engine throttles
 in [-1, 1]) with Gymnasium's own ``heuristic`` controller; three bad kinds fly beside
 them: *noisy* (the heuristic plus heavy Gaussian noise), *sluggish* (half the heuristic's
-throttle, three steps late) and *negated* (the side engine reversed: it tilts, falls and
-crashes — a demonstrator that mostly visits its own states). Every flight is recorded as
+throttle, three steps late), *negated* (the side engine reversed: it tilts, falls and
+crashes — a demonstrator that mostly visits its own states), and two kinds added after
+the study's first results, so never used in developing the learners: *biased* (the
+heuristic with a constant +0.5 on the side engine: smooth, consistent and wrong) and
+*hovering* (the heuristic with the main engine never below 0.6: it climbs instead of
+landing). Every flight is recorded as
 a Minari dataset (``minari.DataCollector``, the demonstrator in ``infos``), read back
 with :func:`levjax.data.from_minari`, rated by :func:`levjax.recipes.estimate_leverages`
 with no labels, and every learner is trained on the same data and flown on held-out
 episode seeds:
 
-* the leveraged DNN of eq. 10 (``leveraged_dnn``) and the two-head leveraged network
-  (``leveraged_dnn_heads``: the leveraged kernel's structure, :mod:`levjax.nn`);
+* the leveraged DNN of eq. 10 (``leveraged_dnn``), its deep ensemble of five
+  (``leveraged_dnn_ensemble``), the two-head leveraged network (``leveraged_dnn_heads``:
+  the leveraged kernel's structure, :mod:`levjax.nn`), the network taught by the
+  leveraged GP (``leveraged_dnn_distilled``) and ``levjax train``'s default, an ensemble
+  of five of them (``leveraged_dnn_distilled_ensemble``);
 * the leveraged GP (exact), plain BC on the mixture, BC on the demonstrators the
   leverages rate ``>= 0.75`` (thresholded), BC weighted by ``max(γ, 0)``, ILEED
-  (demonstrator ids, no labels), and two oracles that know the labels: BC on the good
-  ones only and DWBC.
+  (demonstrator ids, no labels), BCND (no ids, no labels), and two oracles that know the
+  labels: BC on the good ones only and DWBC.
 
-``python examples/lunar_lander.py --out out/lunar`` runs seeds 1-3 at 15 % and 40 % bad
-demonstrators (about 15 min on 2 cores) and writes ``lunar.json``, ``lunar.md`` and
+``python examples/lunar_lander.py --out out/lunar`` runs seeds 1-3 at 15 %, 30 % and 40 %
+bad demonstrators (the bad ones dealt over the five bad kinds in turn; about 45 min on 2
+cores) and writes ``lunar.json``, ``lunar.md`` and
 ``lunar.png``; ``--quick`` one seed at 15 %. Needs the ``box2d`` and ``minari`` extras.
 """
 
@@ -38,7 +46,7 @@ import numpy as np
 from levjax import baselines, data, recipes
 from levjax.experiment.report import auc
 
-KINDS = ("good", "noisy", "sluggish", "negated")
+KINDS = ("good", "noisy", "sluggish", "negated", "biased", "hovering")
 #: the learners flown, with what they train on
 LEARNERS = (
     "bc_oracle",
@@ -46,9 +54,13 @@ LEARNERS = (
     "weighted_bc",
     "bc",
     "leveraged_dnn",
+    "leveraged_dnn_ensemble",
     "leveraged_dnn_heads",
+    "leveraged_dnn_distilled",
+    "leveraged_dnn_distilled_ensemble",
     "leveraged_gp",
     "ileed",
+    "bcnd",
     "dwbc_oracle",
 )
 LABELS = {
@@ -57,9 +69,13 @@ LABELS = {
     "weighted_bc": "BC weighted by max(γ, 0)",
     "bc": "BC on the mixture",
     "leveraged_dnn": "Leveraged DNN (eq. 10)",
+    "leveraged_dnn_ensemble": "Leveraged DNN (eq. 10, ensemble of 5)",
     "leveraged_dnn_heads": "Leveraged DNN (two heads)",
+    "leveraged_dnn_distilled": "Leveraged DNN (taught by the leveraged GP)",
+    "leveraged_dnn_distilled_ensemble": "Leveraged DNN (taught, ensemble of 5; levjax's default)",
     "leveraged_gp": "Leveraged GP",
     "ileed": "ILEED (ids, no labels)",
+    "bcnd": "BCND (no ids, no labels)",
     "dwbc_oracle": "DWBC (oracle: labels)",
 }
 SOLVED = 200.0
@@ -90,6 +106,10 @@ class Demonstrator(gym.Wrapper, gym.utils.RecordConstructorArgs):
             a = self.queue.pop(0) if len(self.queue) > 3 else np.zeros(2)
         elif self.kind == "negated":
             a = a * np.array([1.0, -1.0])
+        elif self.kind == "biased":
+            a = a + np.array([0.0, 0.5])
+        elif self.kind == "hovering":
+            a[0] = max(a[0], 0.6)
         return np.clip(a, -1.0, 1.0).astype(np.float32)
 
     def reset(self, **kw):
@@ -103,10 +123,10 @@ class Demonstrator(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
 
 def mix(bad_share: float, total: int = 20) -> list[str]:
-    """The kind of every demonstrator: ``round(bad_share * total)`` bad ones spread over
-    the three bad kinds, the rest good."""
+    """The kind of every demonstrator: ``round(bad_share * total)`` bad ones dealt over
+    the bad kinds in turn (:data:`KINDS` after ``"good"``), the rest good."""
     bad = round(bad_share * total)
-    kinds = ["good"] * (total - bad) + [KINDS[1 + i % 3] for i in range(bad)]
+    kinds = ["good"] * (total - bad) + [KINDS[1 + i % (len(KINDS) - 1)] for i in range(bad)]
     return kinds
 
 
@@ -169,10 +189,12 @@ def train(name, x, y, groups, gamma_per_demo, good_mask, key):
         return baselines.make_policy("bc", x[keep], y[keep], key=key, **NET)
     if name == "bc":
         return baselines.make_policy("bc", x, y, key=key, **NET)
-    if name in ("leveraged_dnn", "leveraged_dnn_heads", "weighted_bc"):
-        return baselines.make_policy(name, x, y, g, key=key, **NET)
-    if name == "leveraged_gp":
+    if baselines.get_learner(name).leverages:  # the networks; the GP on its own
+        if name != "leveraged_gp":
+            return baselines.make_policy(name, x, y, g, key=key, groups=groups, **NET)
         return baselines.make_policy("leveraged_gp", x, y, g)
+    if name == "bcnd":
+        return baselines.make_policy("bcnd", x, y, key=key, **NET)
     if name == "ileed":  # box actions: a diagonal Gaussian, the random action uniform
         return baselines.make_policy("ileed", x, y, key=key, groups=groups, actions="box", **NET)
     if name == "dwbc_oracle":
@@ -318,7 +340,7 @@ def figure(result: dict, path: Path):
         ax.set_title(f"{s:.0%} bad demonstrators")
         ax.set_ylabel("solved ratio (seed mean; dots: seeds)")
     fig.suptitle(
-        "LunarLander-v3 with Gymnasium's heuristic among noisy, sluggish and negated demonstrators"
+        "LunarLander-v3 with Gymnasium's heuristic among " + ", ".join(KINDS[1:]) + " demonstrators"
     )
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
@@ -329,7 +351,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="out/lunar")
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
-    ap.add_argument("--shares", type=float, nargs="+", default=[0.15, 0.4])
+    ap.add_argument("--shares", type=float, nargs="+", default=[0.15, 0.3, 0.4])
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--per-demonstrator", type=int, default=150)
     ap.add_argument("--quick", action="store_true", help="one seed at 15 %%, 20 episodes")

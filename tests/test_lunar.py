@@ -28,18 +28,23 @@ _spec.loader.exec_module(lunar)
 def test_mix_spreads_the_bad_share_over_the_bad_kinds():
     kinds = lunar.mix(0.4)
     assert len(kinds) == 20 and kinds.count("good") == 12
-    assert sorted(set(kinds) - {"good"}) == ["negated", "noisy", "sluggish"]
+    bad = [k for k in kinds if k != "good"]
+    assert bad == [*lunar.KINDS[1:], *lunar.KINDS[1:4]]  # dealt in turn
     assert lunar.mix(0.15).count("good") == 17
 
 
-def test_recorded_actions_are_the_heuristic_and_its_negation(tmp_path, monkeypatch):
+def test_recorded_actions_are_the_heuristic_and_its_bad_variants(tmp_path, monkeypatch):
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
-    ds = lunar.collect(0, ["good", "negated"], per_demonstrator=30)
+    ds = lunar.collect(0, ["good", "negated", "biased", "hovering"], per_demonstrator=30)
     table = data.from_minari(ds, demonstrator="demonstrator")
-    assert table.labels.tolist() == [0, 1]
+    assert table.labels.tolist() == [0, 1, 2, 3]
     env = types.SimpleNamespace(unwrapped=types.SimpleNamespace(continuous=True))
-    expected = np.stack([heuristic(env, s) for s in table.x])
-    expected = np.where((table.groups == 1)[:, None], expected * [1.0, -1.0], expected)
+    h = np.stack([heuristic(env, s) for s in table.x])
+    expected = np.select(
+        [(table.groups == i)[:, None] for i in (1, 2, 3)],
+        [h * [1.0, -1.0], h + [0.0, 0.5], np.stack([np.maximum(h[:, 0], 0.6), h[:, 1]], 1)],
+        h,
+    )
     np.testing.assert_allclose(table.y, np.clip(expected, -1, 1), atol=1e-6)
     assert np.bincount(table.groups).min() >= 30
 
