@@ -25,8 +25,8 @@ episode seeds:
   labels: BC on the good ones only and DWBC.
 
 ``python examples/lunar_lander.py --out out/lunar`` runs seeds 1-3 at 15 %, 30 % and 40 %
-bad demonstrators (the bad ones dealt over the five bad kinds in turn; about 45 min on 2
-cores) and writes ``lunar.json``, ``lunar.md`` and
+bad demonstrators (the bad ones dealt over the five bad kinds in turn; 1 h 55 min on 2
+cores shared with two other jobs) and writes ``lunar.json``, ``lunar.md`` and
 ``lunar.png``; ``--quick`` one seed at 15 %. Needs the ``box2d`` and ``minari`` extras.
 """
 
