@@ -455,9 +455,8 @@ def _held_out(key, x, y, gamma, groups, holdout, validation):
             "(NaN, inf, fractions and other types are refused)"
         )
     held = _holdout_split(jax.random.fold_in(key, 7), groups, float(holdout), x, y, gamma)
-    return _trees.rows((x, y, gamma), np.flatnonzero(~held)), _trees.rows(
-        (x, y, gamma), np.flatnonzero(held)
-    )
+    data = (x, y, gamma)
+    return _trees.rows(data, np.flatnonzero(~held)), _trees.rows(data, np.flatnonzero(held))
 
 
 def _epochs(run, carry, validate: bool, epochs, chunk, patience, progress, desc):
