@@ -236,6 +236,8 @@ def _register_builtins() -> None:
             "salmon",
             studies=(),
         ),
+        # BCND (Sasaki & Yamashina, 2021): a peer that needs no demonstrator ids
+        Variant("bcnd", "bcnd", "BCND (no ids)", "sienna", studies=()),
     ]
     # the built-ins' PRNG salts are their positions (what the pipeline has always used)
     for i, v in enumerate(builtins):

@@ -91,6 +91,23 @@ def test_the_pipeline_views_are_the_registry():
     assert v.seed_salt() == variants.Variant("anything", "bc", "Other").seed_salt() >= 10_000
 
 
+def test_every_built_in_variant_takes_the_options_the_pipeline_passes():
+    """What the training stage hands a built-in variant's learner (its optimiser settings,
+    early stopping with the demonstrator ids, its progress bar, the option it requires)
+    is a subset of that learner's options: a variant is never first refused at scale."""
+    from levjax.experiment import keys
+
+    for name in variants.BUILTIN_VARIANTS:
+        spec = keys.learner_of(name)
+        passed = set(keys.policy_options(TINY, "front", name))
+        if spec.network:
+            passed = set(keys.net_options(TINY, "front", name))
+            if keys.stopping_options(TINY, name)["holdout"]:
+                passed |= {"holdout", "patience", "groups"}
+        passed |= {spec.requires} - {None}
+        assert passed <= set(spec.options), (name, passed - set(spec.options))
+
+
 @pytest.mark.parametrize(
     "field, value, match",
     [
