@@ -10,7 +10,7 @@ from typing import Any
 
 import jax
 
-__all__ = ["index", "rows"]
+__all__ = ["index", "rows", "split_leading"]
 
 
 @functools.partial(jax.jit, static_argnums=1)
@@ -38,3 +38,16 @@ def rows(tree: Any, idx: jax.Array) -> Any:
                [0, 1]], dtype=int32))
     """
     return jax.tree_util.tree_map(lambda a: a[idx], tree)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def split_leading(tree: Any, shape: tuple) -> Any:
+    """Every leaf's leading axis reshaped to ``shape`` (``a.reshape(shape + a.shape[1:])``).
+
+    Examples:
+        >>> import jax.numpy as jnp
+        >>> from levjax import _trees
+        >>> _trees.split_leading({"w": jnp.arange(6)}, (2, 3))["w"].shape
+        (2, 3)
+    """
+    return jax.tree_util.tree_map(lambda a: a.reshape(tuple(shape) + a.shape[1:]), tree)

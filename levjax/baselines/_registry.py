@@ -282,7 +282,7 @@ def make_policy(
     if key is None:
         key = jax.random.PRNGKey(0)
     elif spec.network or learner not in BUILTIN_LEARNERS:
-        key = _one_or_batch(key)  # network learners train one network per key
+        key, _ = _one_or_batch(key)  # network learners train one network per key
     else:
         key = _checks.check_key("key", key)
     if return_expertise:
@@ -291,12 +291,13 @@ def make_policy(
     return spec.apply, spec.train(x, y, gamma, key=key, **options)
 
 
-def _one_or_batch(key):
-    """A PRNG key or a non-empty batch of them (``ValueError`` naming ``key`` otherwise)."""
+def _one_or_batch(key) -> tuple:
+    """``(key, one)``: a PRNG key (``one`` true) or a non-empty batch of them, checked
+    (``ValueError`` naming ``key`` otherwise)."""
     try:
-        return _checks.check_key("key", key)
+        return _checks.check_key("key", key), True
     except ValueError:
-        return _checks.check_key("key", key, batch=True)
+        return _checks.check_key("key", key, batch=True), False
 
 
 #: Networks in one ensemble of an ensemble learner unless its ``members`` option says.
@@ -328,12 +329,11 @@ def ensemble_learner(name: str, base: Learner, members: int = ENSEMBLE_MEMBERS) 
 
     def train_ensemble(x, y, gamma, *, key, members=members, **o):
         m = _checks.check_count("members", members)
-        one = _is_one_key(key)
+        key, one = _one_or_batch(key)
         keys = key[None] if one else key
         split = jax.vmap(lambda k: jax.random.split(k, m))(keys)  # (K, m, ...)
         flat = split.reshape((-1,) + split.shape[2:])
-        nets = base.train(x, y, gamma, key=flat, **o)
-        nets = jax.tree_util.tree_map(lambda a: a.reshape(split.shape[:2] + a.shape[1:]), nets)
+        nets = _trees.split_leading(base.train(x, y, gamma, key=flat, **o), split.shape[:2])
         return _trees.index(nets, 0) if one else nets
 
     return base._replace(
@@ -342,14 +342,6 @@ def ensemble_learner(name: str, base: Learner, members: int = ENSEMBLE_MEMBERS) 
         apply=apply_mlp_ensemble,
         options={**base.options, "members": members},
     )
-
-
-def _is_one_key(key) -> bool:
-    try:
-        _checks.check_key("key", key)
-    except ValueError:
-        return False
-    return True
 
 
 def _keyword_options(fn, drop=()) -> dict:
