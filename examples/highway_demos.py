@@ -337,15 +337,124 @@ def study(args) -> None:
     print((root / f"study-{args.obs}.md").read_text())
 
 
+def overlap(table, kinds, lengthscale=None, chunk: int = 2048) -> dict:
+    """Where each kind of demonstrator can be told from the good ones, from the recording
+    alone (no learner): in the inputs standardised over every step (as levjax's learners
+    see them), each step's nearest step of a *good* demonstrator other than its own.
+
+    ``lengthscale`` (the leverage GP's, for standardised inputs, as ``levjax leverages``
+    writes it) divides the standardised inputs: distances in that kernel's own metric.
+    ``radius`` is the 95th percentile of the good drivers' own nearest-other-good
+    distances. Per kind: ``unseen``, its share of steps farther than ``radius`` from every
+    good step (states no good driver showed: a leverage cannot be identified there), and
+    ``action_gap`` / ``action_gap_unseen``, the mean distance between its action and that
+    nearest good step's action among its steps within / beyond ``radius`` (for ``good``
+    itself, the gap between two good drivers: the noise floor).
+
+    Examples:
+        >>> import numpy as np
+        >>> from types import SimpleNamespace
+        >>> x = np.r_[np.zeros((4, 1)), np.ones((4, 1)) * 0.1, np.ones((2, 1)) * 5]
+        >>> y = np.r_[np.zeros((8, 1)), np.ones((2, 1))]
+        >>> who = np.repeat([0, 1, 2], [4, 4, 2])
+        >>> t = SimpleNamespace(x=x, y=y, labels=np.arange(3), groups=who)
+        >>> o = overlap(t, ["good", "good", "reckless"])
+        >>> o["reckless"]["unseen"], o["good"]["unseen"]
+        (1.0, 0.0)
+    """
+    x = np.asarray(table.x, np.float64)
+    x = (x - x.mean(0)) / np.where(x.std(0) > 0, x.std(0), 1.0)
+    if lengthscale is not None:
+        x = x / np.asarray(lengthscale, np.float64)
+    y = np.asarray(table.y, np.float64)
+    who = np.asarray(table.labels)[np.asarray(table.groups)].astype(int)
+    kind = np.asarray(kinds)[who]
+    g = np.flatnonzero(kind == "good")
+    xg, sq_g = x[g], (x[g] ** 2).sum(1)
+    near = np.empty(len(x), np.int64)
+    dist = np.empty(len(x))
+    for lo in range(0, len(x), chunk):
+        rows = slice(lo, lo + chunk)
+        d2 = (x[rows] ** 2).sum(1)[:, None] - 2 * x[rows] @ xg.T + sq_g[None]
+        d2[who[rows, None] == who[g][None]] = np.inf  # never the demonstrator itself
+        j = d2.argmin(1)
+        near[rows], dist[rows] = g[j], np.sqrt(np.maximum(d2[np.arange(len(j)), j], 0.0))
+    radius = float(np.percentile(dist[g], 95))
+    gap = np.linalg.norm(y - y[near], axis=1)
+    out = {"radius": radius}
+    for k in dict.fromkeys(kinds):
+        m = kind == k
+        seen = m & (dist <= radius)
+        out[k] = {
+            "steps": int(m.sum()),
+            "unseen": float(np.mean(dist[m] > radius)),
+            "action_gap": _mean(gap[seen]),
+            "action_gap_unseen": _mean(gap[m & ~seen]),
+        }
+    return out
+
+
+def _mean(a) -> float:
+    return float(a.mean()) if a.size else float("nan")
+
+
+def overlaps(args) -> None:
+    """:func:`overlap` for each seed's recording under ``OUT/seed-N`` (as ``study``
+    wrote them): ``OUT/overlap-{obs}.json`` and a markdown table beside it."""
+    from levjax import data
+
+    root, runs = Path(args.out), []
+    for seed in args.seeds:
+        plan = json.loads((root / f"seed-{seed}" / f"plan-{args.obs}.json").read_text())
+        table = data.from_minari(plan["dataset"], demonstrator="who")
+        run = {"seed": seed, **overlap(table, plan["kinds"])}
+        lev = root / f"seed-{seed}" / f"leverages-{args.obs}.json"
+        if lev.exists():  # the same in the leverage GP's metric
+            ls = json.loads(lev.read_text())["hyperparameters"]["lengthscale"]
+            run["kernel"] = overlap(table, plan["kinds"], lengthscale=ls)
+        runs.append(run)
+    kinds = [k for k in KINDS if k in runs[0]]
+    lines = [
+        f"# Where the kinds differ from the good drivers: {args.obs}, seeds {args.seeds}",
+        "",
+        "Per kind, mean over seeds [min–max]: the share of its steps farther from every "
+        "good step than the good drivers' own 95th-percentile nearest-neighbour distance "
+        "(standardised inputs), and the action distance to the nearest good step within "
+        "and beyond that radius (good: between two good drivers).",
+        "",
+        "| kind | steps | unseen by good drivers | action gap, shared states | "
+        "action gap, unseen states |",
+        "|---|---|---|---|---|",
+    ]
+    metrics = [("standardised", lambda r: r)]
+    if all("kernel" in r for r in runs):
+        metrics.append(("leverage GP's lengthscales", lambda r: r["kernel"]))
+    for metric, pick in metrics:
+        for k in kinds:
+            got = [pick(r)[k] for r in runs]
+            col = [_spread([g[f] for g in got]) for f in ("unseen", "action_gap")]
+            col.append(_spread([g["action_gap_unseen"] for g in got]))
+            steps = _spread([g["steps"] for g in got], "{:.0f}")
+            lines.append(f"| {k} ({metric}) | {steps} | " + " | ".join(col) + " |")
+    (root / f"overlap-{args.obs}.json").write_text(json.dumps(runs, indent=1))
+    (root / f"overlap-{args.obs}.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+def _spread(values, fmt="{:.2f}") -> str:
+    """``mean [min–max]`` of the finite ``values`` (one value: itself; none: —)."""
+    a = np.asarray(values, np.float64)
+    a = a[np.isfinite(a)]
+    if a.size == 0:
+        return "—"
+    if a.size == 1:
+        return fmt.format(a[0])
+    return f"{fmt.format(a.mean())} [{fmt.format(a.min())}–{fmt.format(a.max())}]"
+
+
 def study_table(out: dict) -> str:
     """The study's markdown: leverages, then every driver's flights (mean [min-max])."""
-
-    def spread(values, fmt="{:.2f}"):
-        a = np.asarray(values, np.float64)
-        if a.size == 1:
-            return fmt.format(a[0])
-        return f"{fmt.format(a.mean())} [{fmt.format(a.min())}–{fmt.format(a.max())}]"
-
+    spread = _spread
     runs = out["runs"]
     seeds = [r["seed"] for r in runs]
     kinds = runs[0]["leverage_by_kind"]
@@ -419,10 +528,16 @@ def main(argv=None) -> None:
         nargs="+",
         default=["leveraged_dnn_distilled", "leveraged_dnn_distilled_ensemble", "bc"],
     )
+    o = sub.add_parser("overlap", help="where each kind's states and actions differ")
+    o.add_argument("--out", default="out/highway-study", help="the study's folder")
+    o.add_argument("--obs", choices=list(OBS), default="kinematics")
+    o.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     args = ap.parse_args(argv)
     if args.command == "fly" and not (args.expert or args.policy):
         ap.error("fly needs a policy file or --expert")
-    {"record": record, "bc-good": good_bc, "fly": fly, "study": study}[args.command](args)
+    commands = {"record": record, "bc-good": good_bc, "fly": fly, "study": study}
+    commands["overlap"] = overlaps
+    commands[args.command](args)
 
 
 if __name__ == "__main__":

@@ -74,3 +74,40 @@ def test_the_study_writes_one_table_over_seeds(demos, tmp_path, monkeypatch):
     table = (tmp_path / "study-kinematics.md").read_text()
     for row in ("| leverages |", "| bc |", "| bc-good |", "| highway-env's IDM/MOBIL |"):
         assert row in table
+    demos.main(["overlap", "--out", str(tmp_path), "--seeds", "3"])
+    (got,) = json.loads((tmp_path / "overlap-kinematics.json").read_text())
+    for metric in (got, got["kernel"]):  # standardised, and the leverage GP's lengthscales
+        assert metric["good"]["steps"] + metric["reckless"]["steps"] + metric["sloppy"][
+            "steps"
+        ] == len(data_table(demos, tmp_path))
+        assert all(0.0 <= metric[k]["unseen"] <= 1.0 for k in demos.KINDS)
+    assert (
+        "| sloppy (leverage GP's lengthscales) |"
+        in (tmp_path / "overlap-kinematics.md").read_text()
+    )
+
+
+def data_table(demos, root):
+    from levjax import data
+
+    plan = json.loads((root / "seed-3" / "plan-kinematics.json").read_text())
+    return data.from_minari(plan["dataset"], demonstrator="who").x
+
+
+def test_overlap_finds_states_no_good_driver_showed(demos):
+    """Two good drivers side by side and a third kind far away: the third's steps are all
+    unseen, the good ones' own share is the 5 % the radius leaves out at most, and the
+    action gap is measured between different drivers (never a step and itself)."""
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(0)
+    x = np.r_[rng.normal(0, 1, (40, 2)), rng.normal(0, 1, (40, 2)), rng.normal([8, 0], 1, (10, 2))]
+    y = np.r_[np.zeros((80, 1)), np.ones((10, 1))]
+    who = np.repeat([0, 1, 2], [40, 40, 10])
+    t = SimpleNamespace(x=x, y=y, labels=np.arange(3), groups=who)
+    o = demos.overlap(t, ["good", "good", "reckless"], chunk=16)
+    assert o["reckless"]["unseen"] == 1.0 and o["good"]["unseen"] <= 0.05 + 1 / 80
+    assert o["good"]["action_gap"] == 0.0 and o["reckless"]["action_gap_unseen"] == 1.0
+    # the kernel's metric: a huge lengthscale on the axis that separates them hides the kind
+    far = demos.overlap(t, ["good", "good", "reckless"], lengthscale=[1e6, 1.0])
+    assert far["reckless"]["unseen"] <= 0.3
