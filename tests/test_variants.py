@@ -93,8 +93,9 @@ def test_the_pipeline_views_are_the_registry():
 
 def test_every_built_in_variant_takes_the_options_the_pipeline_passes():
     """What the training stage hands a built-in variant's learner (its optimiser settings,
-    early stopping with the demonstrator ids, its progress bar, the option it requires)
-    is a subset of that learner's options: a variant is never first refused at scale."""
+    early stopping with the demonstrator ids, the option it requires) is a subset of that
+    learner's options, and includes every network setting the learner has (BCND, not a
+    levjax.nn network learner, was once trained at its own 1,000 full-batch epochs)."""
     from levjax.experiment import keys
 
     for name in variants.BUILTIN_VARIANTS:
@@ -106,6 +107,10 @@ def test_every_built_in_variant_takes_the_options_the_pipeline_passes():
                 passed |= {"holdout", "patience", "groups"}
         passed |= {spec.requires} - {None}
         assert passed <= set(spec.options), (name, passed - set(spec.options))
+        # and a learner that trains networks is never left at its own defaults for them
+        trains = set(spec.options) & set(keys.net_options(TINY, "front", name))
+        assert trains <= passed, (name, trains - passed)
+    assert keys.policy_options(TINY, "front", "bcnd")["epochs"] == TINY.epochs
 
 
 @pytest.mark.parametrize(

@@ -168,7 +168,9 @@ def policy_options(cfg: Config, features: str, name: str) -> dict:
             | ({"inits": K} if K > 1 else {})
         )
     options = learner_of(name).options
-    return {o: getattr(cfg, f) for o, f in CONFIG_OPTIONS.items() if o in options}
+    # a learner that trains networks of its own (BCND) gets the networks' settings too
+    nets = {k: v for k, v in net_options(cfg, features, name).items() if k in options}
+    return {o: getattr(cfg, f) for o, f in CONFIG_OPTIONS.items() if o in options} | nets
 
 
 #: learner option -> the :class:`Config` field the pipeline sets it from (GP family, KNN)
