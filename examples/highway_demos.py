@@ -419,8 +419,9 @@ def overlaps(args) -> None:
         "",
         "Per kind, mean over seeds [min–max]: the share of its steps farther from every "
         "good step than the good drivers' own 95th-percentile nearest-neighbour distance "
-        "(standardised inputs), and the action distance to the nearest good step within "
-        "and beyond that radius (good: between two good drivers).",
+        "(standardised inputs; then again with them divided by the leverage GP's "
+        "lengthscales, the kernel's own metric), and the action distance to the nearest "
+        "good step within and beyond that radius (good: between two good drivers).",
         "",
         "| kind | steps | unseen by good drivers | action gap, shared states | "
         "action gap, unseen states |",
