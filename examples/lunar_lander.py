@@ -231,7 +231,23 @@ def fly(fn, params, seeds) -> dict:
     }
 
 
-def run_cell(seed: int, bad_share: float, episodes: int, per_demonstrator: int) -> dict:
+def without(table, kind_of, drop):
+    """``table`` without the steps of the demonstrators whose kind is in ``drop`` (an
+    ablation: the leverages are still those estimated on every demonstrator; the ids
+    keep their values, so ``gamma[groups]`` still picks each step's leverage)."""
+    keep = ~np.isin(np.asarray(kind_of)[table.groups], list(drop))
+    return table._replace(x=table.x[keep], y=table.y[keep], groups=table.groups[keep])
+
+
+def run_cell(
+    seed: int,
+    bad_share: float,
+    episodes: int,
+    per_demonstrator: int,
+    learners=None,
+    drop=(),
+) -> dict:
+    learners = LEARNERS if learners is None else learners
     kinds = mix(bad_share)
     t0 = time.perf_counter()
     ds = collect(seed, kinds, per_demonstrator)
@@ -259,12 +275,14 @@ def run_cell(seed: int, bad_share: float, episodes: int, per_demonstrator: int) 
             if (kind_of == k).any()
         },
         "steps": int(table.x.shape[0]),
+        "dropped": list(drop),
         "scores": {},
     }
     flights = [10_000 + 1000 * seed + e for e in range(episodes)]  # never used for data
-    for name in LEARNERS:
+    used = without(table, kind_of, drop)
+    for name in learners:
         key = jax.random.fold_in(jax.random.PRNGKey(seed), LEARNERS.index(name))
-        fn, params = train(name, table.x, table.y, table.groups, gamma, good, key)
+        fn, params = train(name, used.x, used.y, used.groups, gamma, good, key)
         cell["scores"][name] = fly(fn, params, flights)
     cell["seconds"] = time.perf_counter() - t0
     return cell
@@ -306,7 +324,7 @@ def render(result: dict) -> str:
         + " |"
     ]
     lines += ["|---|" + "---|---|" * len(shares)]
-    for name in LEARNERS:
+    for name in result.get("learners", LEARNERS):
         parts = []
         for s in shares:
             cs = [c for c in cells if c["bad_share"] == s]
@@ -329,12 +347,13 @@ def figure(result: dict, path: Path):
     fig, axes = plt.subplots(1, len(shares), figsize=(6 * len(shares), 3.8), squeeze=False)
     for ax, s in zip(axes[0], shares, strict=True):
         cs = [c for c in cells if c["bad_share"] == s]
-        vals = [[c["scores"][n]["solved"] for c in cs] for n in LEARNERS]
-        ax.bar(range(len(LEARNERS)), [np.mean(v) for v in vals], color="tab:blue", alpha=0.6)
+        names = result.get("learners", LEARNERS)
+        vals = [[c["scores"][n]["solved"] for c in cs] for n in names]
+        ax.bar(range(len(names)), [np.mean(v) for v in vals], color="tab:blue", alpha=0.6)
         for i, v in enumerate(vals):
             ax.plot([i] * len(v), v, "k.", ms=5)
         ax.set_xticks(
-            range(len(LEARNERS)), [LABELS[n] for n in LEARNERS], rotation=35, ha="right", fontsize=7
+            range(len(names)), [LABELS[n] for n in names], rotation=35, ha="right", fontsize=7
         )
         ax.set_ylim(0, 1.05)
         ax.set_title(f"{s:.0%} bad demonstrators")
@@ -355,6 +374,15 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--per-demonstrator", type=int, default=150)
     ap.add_argument("--quick", action="store_true", help="one seed at 15 %%, 20 episodes")
+    ap.add_argument("--learners", nargs="+", choices=LEARNERS, default=list(LEARNERS))
+    ap.add_argument(
+        "--drop",
+        nargs="+",
+        choices=KINDS[1:],
+        default=[],
+        help="train every learner without these kinds' demonstrators (an ablation; the "
+        "leverages are still estimated on all of them)",
+    )
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     if args.quick:
@@ -369,11 +397,13 @@ def main(argv=None) -> int:
         "per_demonstrator": args.per_demonstrator,
         "network": {k: list(v) if isinstance(v, tuple) else v for k, v in NET.items()},
         "labels": LABELS,  # what the tables call each learner (examples/results/tables.py)
+        "learners": args.learners,
+        "drop": args.drop,
         "cells": [],
     }
     for s in args.seeds:
         for b in args.shares:
-            cell = run_cell(s, b, args.episodes, args.per_demonstrator)
+            cell = run_cell(s, b, args.episodes, args.per_demonstrator, args.learners, args.drop)
             result["cells"].append(cell)
             solved = {k: v["solved"] for k, v in cell["scores"].items()}
             print(

@@ -55,3 +55,17 @@ def test_flights_score_returns_and_fail_non_finite_actions():
     assert np.all(np.isfinite(idle["returns"]))
     nan = lunar.fly(lambda p, obs: jnp.full((obs.shape[0], 2), jnp.nan), None, [1, 2])
     assert nan["non_finite"] == 2 and nan["solved"] == 0.0 and nan["mean_return"] is None
+
+
+def test_without_drops_only_the_named_kinds_and_keeps_the_ids():
+    """The ablation's training set: every step of the dropped kinds goes, every other step
+    stays in order, and the ids keep their values (``gamma[groups]`` still indexes the
+    leverages estimated on all demonstrators)."""
+    groups = np.array([0, 1, 2, 2, 1, 0, 3])
+    table = data.Table(
+        x=np.arange(7.0)[:, None], y=np.zeros((7, 2)), groups=groups, labels=np.arange(4)
+    )
+    kinds = ["good", "hovering", "biased", "good"]
+    out = lunar.without(table, kinds, ["hovering", "biased"])
+    assert out.groups.tolist() == [0, 0, 3] and out.x[:, 0].tolist() == [0.0, 5.0, 6.0]
+    assert lunar.without(table, kinds, []).groups.tolist() == groups.tolist()
