@@ -250,7 +250,12 @@ def test_float32_block_ascent_agrees_with_naive_and_tracks_the_exact_lml():
 @in_float32
 def test_float32_block_table_is_as_accurate_as_the_naive_one():
     """The block table in float32 was off by up to 77 nats (the explicit inverse cannot
-    resolve the noise level); compared with a float64 NumPy reference here."""
+    resolve the noise level); compared with a float64 NumPy reference here. Far from the
+    maximum each entry is held to the forward-error bound of a solve in float32,
+    ``2 eps cond(K) y^T K^-1 y / 2`` (the quadratic term dominates there: 600-2,000 nats,
+    cond(K) about 2,000-3,800; measured 0.01-0.77 of that bound, 0.54 nats at most, on a
+    CPU where the earlier fixed 0.5 nats failed), not to a number of nats that one CPU's
+    vector width happens to meet; the old error of 77 nats is 57 times the largest bound."""
     x, y, g, _ = _noise_problem()
     grid = np.linspace(-1, 1, 11)
 
@@ -260,16 +265,20 @@ def test_float32_block_table_is_as_accurate_as_the_naive_one():
         k = k + (0.01 + 1e-6) * np.eye(x.shape[0])
         chol = np.linalg.cholesky(k)
         z = np.linalg.solve(chol, y)
-        return -0.5 * np.sum(z * z) - np.sum(np.log(np.diag(chol))) - 50 * np.log(2 * np.pi)
+        quad = 0.5 * np.sum(z * z)
+        lml = -quad - np.sum(np.log(np.diag(chol))) - 50 * np.log(2 * np.pi)
+        return lml, 2 * np.finfo(np.float32).eps * np.linalg.cond(k) * max(quad, 1.0)
 
     gam = np.array([1.0, 1.0, -1.0, -0.08])
-    ref = np.array([[lml64(np.where(np.arange(4) == b, v, gam)) for v in grid] for b in range(4)])
+    ref, bound = np.array(
+        [[lml64(np.where(np.arange(4) == b, v, gam)) for v in grid] for b in range(4)]
+    ).transpose(2, 0, 1)
     block = np.asarray(lv.line_search_table(P_NOISE, x, y, g, gam, grid))
     naive = np.asarray(lv.line_search_table(P_NOISE, x, y, g, gam, grid, method="naive"))
     near = ref > ref.max() - 50
     assert np.abs(naive - ref)[near].max() < 0.1
     assert np.abs(block - ref)[near].max() < 0.1, np.abs(block - ref).max()
-    assert np.abs(block - ref).max() < 0.5
+    assert np.all(np.abs(block - ref) <= bound), (np.abs(block - ref) / bound).max()
 
 
 @in_float32
