@@ -253,9 +253,9 @@ def test_float32_block_table_is_as_accurate_as_the_naive_one():
     resolve the noise level); compared with a float64 NumPy reference here. Far from the
     maximum each entry is held to the forward-error bound of a solve in float32,
     ``2 eps cond(K) y^T K^-1 y / 2`` (the quadratic term dominates there: 600-2,000 nats,
-    cond(K) about 2,000-3,800; measured 0.01-0.77 of that bound, 0.54 nats at most, on a
-    CPU where the earlier fixed 0.5 nats failed), not to a number of nats that one CPU's
-    vector width happens to meet; the old error of 77 nats is 57 times the largest bound."""
+    cond(K) about 2,000-3,800): measured up to 0.77 of that bound with the suite's XLA
+    flags, 0.38 with XLA's defaults (0.54 nats at most, on a CPU where an earlier fixed
+    0.5 nats failed); the old error of 77 nats is 52 times the largest bound."""
     x, y, g, _ = _noise_problem()
     grid = np.linspace(-1, 1, 11)
 
