@@ -602,6 +602,24 @@ def test_compile_cache_folder_rules(monkeypatch, tmp_path):
     assert cli._compile_cache_dir(None) == tmp_path / "home" / ".cache" / "levjax" / "xla"
 
 
+def test_processor_tag_names_the_instruction_sets():
+    """One cache folder per processor: the same flags give the same tag, in any order of
+    the other lines and on every core; another flag, model or ARM feature, another tag."""
+    x86 = "processor : 0\nmodel name : EPYC\nflags : fpu sse avx2\n\nprocessor : 1\n"
+    same = "model name : EPYC\nprocessor : 7\nflags : fpu  sse avx2\nflags : other\n"
+    assert cli._processor_tag(x86) == cli._processor_tag(same)
+    others = [
+        x86.replace("avx2", "avx2 avx512f"),
+        x86.replace("EPYC", "Xeon"),
+        "CPU part : 0xd0c\nFeatures : fp asimd\n",
+        "CPU part : 0xd0c\nFeatures : fp asimd sve\n",
+    ]
+    tags = {cli._processor_tag(t) for t in [x86, *others]}
+    assert len(tags) == 5
+    assert all(t.count("-") >= 1 and "/" not in t for t in tags)
+    assert cli._processor_tag() == cli._processor_tag()  # this machine's, stable
+
+
 def test_unwritable_compile_cache_is_one_line_and_no_setting(tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
@@ -613,8 +631,10 @@ def test_unwritable_compile_cache_is_one_line_and_no_setting(tmp_path, capsys):
 
 
 def test_compile_cache_is_filled_then_read_with_the_same_result(tmp_path):
-    """Two processes with one cache folder: the first writes the programs, the second
-    reads them back (JAX logs each cache hit) and writes the same leverages."""
+    """Two processes with one cache folder: the first writes the programs (into this
+    processor's folder), the second reads them back (JAX logs each cache hit) and writes
+    the same leverages; neither prints XLA's C++ log lines (on AVX-512 machines jaxlib
+    logs two false SIGILL warnings for every program read back)."""
     src = _separable_csv(tmp_path / "mine.csv")
     cache = tmp_path / "xla"
     outs, logs = [], []
@@ -623,6 +643,7 @@ def test_compile_cache_is_filled_then_read_with_the_same_result(tmp_path):
         args = ["--compile-cache", str(cache), "leverages", str(src), "--out", str(target)]
         args += ["--rule", "fit", "--steps", "20", "--grid", "7", "--no-plot"]
         env = dict(os.environ, JAX_LOG_COMPILES="1")  # logs every cache hit
+        env.pop("TF_CPP_MIN_LOG_LEVEL", None)  # jax's import here set it; a shell has not
         run = subprocess.run(
             [sys.executable, "-m", "levjax.cli", *args],
             capture_output=True,
@@ -634,8 +655,10 @@ def test_compile_cache_is_filled_then_read_with_the_same_result(tmp_path):
         outs.append(json.loads(target.read_text()))
         logs.append(run.stderr)
         if i == 0:
-            assert any(cache.iterdir())
+            assert [p.name for p in cache.iterdir()] == [cli._processor_tag()]
+            assert any((cache / cli._processor_tag()).iterdir())
     assert outs[0]["leverage"] == outs[1]["leverage"]
+    assert not any("cpu_aot_loader" in log or "pjrt_executable" in log for log in logs)
     hit = "Persistent compilation cache hit"
     assert hit not in logs[0] and hit in logs[1]
 

@@ -32,10 +32,15 @@ __all__ = ["main"]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    # XLA's C++ warnings (a warm compilation cache logs "Assume version compatibility"
-    # for every program it reads back) are not the user's business; set before jaxlib
-    # loads, and a user's own TF_CPP_MIN_LOG_LEVEL wins
-    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    # XLA's C++ log lines are not the user's business: a warm compilation cache logs a
+    # warning for every program it reads back ("Assume version compatibility"), and on
+    # AVX-512 machines an error too ("Target machine feature +prefer-no-gather is not
+    # supported ... could lead to SIGILL": jaxlib compares LLVM's tuning preferences
+    # with the host's instruction sets, jax-ml/jax#38445; the program loads and runs).
+    # The cache keeps one folder per processor (_processor_tag), so that a program never
+    # meets a processor it was not compiled for. A failure that matters reaches Python as
+    # an exception. Set before jaxlib loads; a user's own TF_CPP_MIN_LOG_LEVEL wins
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
     parser = build_parser()
     args = parser.parse_args(argv)
     if not 0 <= args.blas_threads <= 4096:
@@ -61,14 +66,48 @@ def _compile_cache_dir(option: str | None) -> Path | None:
         return None
 
 
+def _processor_tag(cpuinfo: str | None = None) -> str:
+    """This machine's processor as a folder name: its architecture and a digest of its
+    model and instruction-set flags (the first ``model name``/``flags`` lines of
+    ``/proc/cpuinfo``, or ARM's ``CPU part``/``Features``; ``cpuinfo`` replaces the file).
+
+    XLA compiles CPU programs for the processor it runs on, and JAX's cache key does not
+    say which: a cache in a home folder that several machines share would hand a program
+    with AVX-512 instructions to a processor without them (SIGILL). One folder per tag
+    keeps them apart.
+
+    >>> _processor_tag("model name : A\\nflags : sse avx2\\n").split("-")[1]
+    'e8cc85759711'
+    """
+    import hashlib
+    import platform
+
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text(errors="replace")
+        except OSError:  # not Linux: the processor's name is what Python knows
+            cpuinfo = platform.processor()
+    seen: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip()
+        if key in ("model name", "flags", "CPU part", "Features") and key not in seen:
+            seen[key] = " ".join(value.split())
+    text = "\n".join(f"{k}={seen[k]}" for k in sorted(seen)) or cpuinfo
+    digest = hashlib.sha256(text.encode()).hexdigest()[:12]
+    return f"{platform.machine() or 'cpu'}-{digest}"
+
+
 def _use_compile_cache(path: Path | None) -> None:
-    """Point JAX's persistent compilation cache at ``path`` for this process (a process
-    setting, like x64, so only the command sets it). A folder that cannot be created or
-    written only costs the speed-up: one line on stderr, and the run goes on."""
+    """Point JAX's persistent compilation cache at ``path``'s folder for this processor
+    (:func:`_processor_tag`) for this process (a process setting, like x64, so only the
+    command sets it). A folder that cannot be created or written only costs the speed-up:
+    one line on stderr, and the run goes on."""
     if path is None:
         return
     from levjax.experiment.cache import check_output_dir
 
+    path = path / _processor_tag()
     try:
         check_output_dir(path, what="compile cache", marker=False)
     except OSError as err:

@@ -56,7 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="folder of XLA programs compiled by earlier runs (JAX's persistent compilation "
         "cache), so a second run skips most compilation; default: $LEVJAX_COMPILE_CACHE, "
-        "else $XDG_CACHE_HOME/levjax/xla (~/.cache/levjax/xla); 'none' turns it off",
+        "else $XDG_CACHE_HOME/levjax/xla (~/.cache/levjax/xla), one folder in it per "
+        "processor; 'none' turns it off",
     )
     sub = ap.add_subparsers(dest="command", required=True, metavar="command")
     _pipeline_commands(sub)
