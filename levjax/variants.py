@@ -237,7 +237,7 @@ def _register_builtins() -> None:
             studies=(),
         ),
         # BCND (Sasaki & Yamashina, 2021): a peer that needs no demonstrator ids
-        Variant("bcnd", "bcnd", "BCND (no ids)", "sienna", studies=()),
+        Variant("bcnd", "bcnd", "BCND (no ids)", "black", studies=()),
     ]
     # the built-ins' PRNG salts are their positions (what the pipeline has always used)
     for i, v in enumerate(builtins):

@@ -174,7 +174,7 @@ def metrics_figure(results: dict, plt: Any) -> Any:
             axes[1, col].set_xlabel("number of cars")
     axes[0, 0].set_ylabel("collision ratio")
     axes[1, 0].set_ylabel("lane deviation (m)")
-    axes[0, -1].legend(fontsize=7, loc="upper left")
+    axes[0, -1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))  # beside
     fig.suptitle("Fig. 6: collision ratio and lane deviation against the number of cars")
     return fig, "fig6_metrics.png"
 
