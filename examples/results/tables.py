@@ -226,6 +226,7 @@ TABLES = {
     "sweep-paper": lambda: _sweep("sweep-paper"),
     "curve": _curve,
     "cost": lambda: _curve("cost/curve.json", costs=True),
+    "cost-4d": lambda: _curve("cost-4d/curve.json"),
     "lunar": _lunar,
     "diagnosis": _diagnosis,
     "inits": _inits,
