@@ -1,16 +1,9 @@
 """examples/bcnd_weights.py's pieces: the per-mode summary and the heading error."""
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
+from _scripts import load_script
 
-_path = Path(__file__).resolve().parent.parent / "examples" / "bcnd_weights.py"
-_spec = importlib.util.spec_from_file_location("bcnd_weights", _path)
-bw = importlib.util.module_from_spec(_spec)
-sys.modules["bcnd_weights"] = bw
-_spec.loader.exec_module(bw)
+bw = load_script("examples/bcnd_weights.py")
 
 
 def test_heading_error_wraps_around_pi():

@@ -2,20 +2,14 @@
 search, the failing window ends at the collision, the safe states are those of episodes
 that drove the whole track; examples/network_inits.py's extension of K initialisations."""
 
-import importlib.util
-import sys
-from pathlib import Path
 from types import SimpleNamespace
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _scripts import load_script
 
-_path = Path(__file__).resolve().parent.parent / "examples" / "diagnose_networks.py"
-_spec = importlib.util.spec_from_file_location("diagnose_networks", _path)
-diag = importlib.util.module_from_spec(_spec)
-sys.modules["diagnose_networks"] = diag
-_spec.loader.exec_module(diag)
+diag = load_script("examples/diagnose_networks.py")
 
 
 def test_nearest_points_equal_a_brute_force_search():
@@ -62,10 +56,7 @@ def test_extending_k_initialisations_merges_them_with_the_first_ones():
     """examples/network_inits.py --start S: the rows of initialisations S..K-1 joined to
     an earlier run's first S are one row of K: every score kept in order, the worst and
     median over all K, the lane deviation their mean; no ensemble of all K is claimed."""
-    path = Path(__file__).resolve().parent.parent / "examples" / "network_inits.py"
-    spec = importlib.util.spec_from_file_location("network_inits", path)
-    inits = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(inits)
+    inits = load_script("examples/network_inits.py")
 
     def row(each, lane, inits_=None):
         track = {"member_max": each, "worst": max(each), "ensemble": 0.0, "lane": lane}

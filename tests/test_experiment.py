@@ -8,6 +8,7 @@ import sys
 import jax
 import numpy as np
 import pytest
+from _scripts import load_script
 
 from levjax import cli, evaluate, experiment, policies, sim
 
@@ -913,13 +914,10 @@ def test_learning_curve_cells_are_the_pipelines_at_equal_size(first_run, tmp_pat
 def test_readme_tables_are_generated_from_the_committed_results():
     """Every result table in README.md and the docs is examples/results/tables.py's
     output for the committed results: a typed number or a stale table fails here."""
-    import importlib.util
     from pathlib import Path
 
     root = Path(__file__).resolve().parent.parent
-    spec = importlib.util.spec_from_file_location("tables", root / "examples/results/tables.py")
-    tables = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tables)
+    tables = load_script("examples/results/tables.py")
     for name in tables.FILES:
         _, changed = tables.update((root / name).read_text())
         assert changed == [], f"stale tables {changed} in {name}: run make tables"

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _scripts import load_script
 
 from levjax import approx, baselines, gp, kernels, leverage, policies, recipes
 
@@ -280,15 +281,10 @@ def test_gp_params_keep_their_old_constructor_and_name_misuse():
 def test_the_kernel_study_table_reads_every_variant_and_seed():
     """examples/kernel_study.py's table from a hand-made study: AUC, aggressive
     leverage, worst collision ratio, lane deviation, seconds, each over seeds."""
-    import importlib.util
-    from pathlib import Path
 
     from levjax.experiment import tables
 
-    path = Path(__file__).resolve().parents[1] / "examples" / "kernel_study.py"
-    spec = importlib.util.spec_from_file_location("kernel_study", path)
-    study_mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(study_mod)
+    study_mod = load_script("examples/kernel_study.py")
 
     def run(g_bad, cr, seconds):
         score = {"collision_ratio": [0.0, cr], "lane_deviation": [0.1, 0.3]}

@@ -1,14 +1,12 @@
 """examples/lunar_lander.py's pieces: the demonstrators are Gymnasium's heuristic and its
 bad variants, recorded through Minari; flights count non-finite actions as failures."""
 
-import importlib.util
-import sys
 import types
-from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _scripts import load_script
 
 pytest.importorskip("Box2D")
 pytest.importorskip("minari")
@@ -18,11 +16,7 @@ from gymnasium.envs.box2d.lunar_lander import heuristic  # noqa: E402
 
 from levjax import data  # noqa: E402
 
-_path = Path(__file__).resolve().parent.parent / "examples" / "lunar_lander.py"
-_spec = importlib.util.spec_from_file_location("lunar_lander", _path)
-lunar = importlib.util.module_from_spec(_spec)
-sys.modules["lunar_lander"] = lunar  # minari re-creates the env from its wrapper's path
-_spec.loader.exec_module(lunar)
+lunar = load_script("examples/lunar_lander.py")  # minari finds its env wrapper by name
 
 
 def test_mix_spreads_the_bad_share_over_the_bad_kinds():
