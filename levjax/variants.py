@@ -226,7 +226,7 @@ def _register_builtins() -> None:
             "leveraged_dnn_distilled_ensemble",
             "Leveraged DNN (taught, ensemble of 5)",
             "navy",
-            studies=("pipeline", "curve"),
+            studies=("pipeline", "curve", "sweep"),
         ),
         # the deep ensemble of eq. 10's networks (a peer: averaging without a teacher)
         Variant(

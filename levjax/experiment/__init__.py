@@ -96,6 +96,7 @@ _EXPORTS = {
     "sweep_figures": "figures",
     "BREAKDOWN": "studies",
     "STUDIES": "studies",
+    "SWEEP_POLICIES": "studies",
     "Study": "studies",
     "breakdown_points": "tables",
     "render_sweep": "tables",
