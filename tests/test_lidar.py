@@ -200,14 +200,46 @@ def test_rollout_lidar_equals_the_lidar_of_every_car(make):
 
 def test_demonstrations_on_the_lidar_sets():
     """The built-in demonstrators drive on "front_lidar" (its first four features are
-    theirs) and are refused on the pure "lidar" set, naming it."""
+    theirs) and on the pure "lidar" set too, reading the front four beside it: for the
+    same key "lidar"'s data are "front_lidar"'s last 32 columns, bit for bit, with the
+    same actions, ids and modes. A set holding the front features out of place is
+    refused, naming it."""
     t = sim.straight(400.0)
-    demos = data.collect(
-        jax.random.PRNGKey(0), t, {"safe": 2, "aggressive": 1}, per_demonstrator=10,
-        num_cars=6, features="front_lidar",
+    kw = dict(per_demonstrator=10, num_cars=6)
+    mix = {"safe": 2, "inexperienced": 1, "aggressive": 1}
+    both = data.collect(jax.random.PRNGKey(0), t, mix, features="front_lidar", **kw)
+    assert both.x.shape == (40, 36) and np.all(np.isfinite(both.x))
+    assert np.all((both.x[:, 4::2] >= 0) & (both.x[:, 4::2] <= 1))
+    assert not sim.get_feature_set("lidar").drivable
+    lidar = data.collect(jax.random.PRNGKey(0), t, mix, features="lidar", **kw)
+    np.testing.assert_array_equal(lidar.x, both.x[:, 4:])
+    for field in ("y", "demonstrator", "mode"):
+        np.testing.assert_array_equal(getattr(lidar, field), getattr(both, field))
+    assert (lidar.x[:, ::2] < 1).any()  # the cars are in the scans
+    odd = sim.FeatureSet(
+        "test_dev_last", ("psi_test", "d_dev"), lambda p: jnp.stack([p.psi, p.dev]),
+        conventions={"psi_test": "rad; heading relative to the lane"},
     )  # fmt: skip
-    assert demos.x.shape == (30, 36) and np.all(np.isfinite(demos.x))
-    assert np.all((demos.x[:, 4::2] >= 0) & (demos.x[:, 4::2] <= 1))
-    assert sim.get_feature_set("lidar").dim == 32 and not sim.get_feature_set("lidar").drivable
-    with pytest.raises(ValueError, match="lidar"):
-        data.collect(jax.random.PRNGKey(0), t, {"safe": 2}, per_demonstrator=5, features="lidar")
+    sim.register_feature_set(odd)
+    with pytest.raises(ValueError, match="test_dev_last"):
+        data.collect(jax.random.PRNGKey(0), t, {"safe": 2}, features="test_dev_last", **kw)
+
+
+def test_the_lidar_study_runs_the_paper_pipeline_it_names(monkeypatch, tmp_path):
+    """examples/lidar_study.py: the paper scale on the chosen lidar set, the leverages
+    from the set it names, a configuration the pipeline accepts."""
+    from _scripts import load_script
+
+    from levjax import experiment
+    from levjax.experiment.pipeline import check_config
+
+    script = load_script("examples/lidar_study.py")
+    seen = {}
+    monkeypatch.setattr(experiment, "run_seeds", lambda cfg, seeds, out: seen.update(cfg=cfg))
+    argv = ["--features", "lidar", "--leverages-from", "front", "--seeds", "4", "5"]
+    script.main([*argv, "--out", str(tmp_path)])
+    cfg = seen["cfg"]
+    assert cfg.scale == "paper" and cfg.feature_sets == ("lidar",)
+    assert cfg.leverages_from == "front" and cfg.policies == script.POLICIES
+    assert "leveraged_dnn_distilled_ensemble" in cfg.policies  # levjax's default
+    check_config(cfg)  # the suite runs in float64, as the script does

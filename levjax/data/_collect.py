@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from functools import partial
@@ -42,6 +43,36 @@ def _episodes(per_demonstrator: int, num_counts: int = 1) -> int:
     # at least 4: an aggressive driver under correlated DART noise can end 3 episodes
     # within 50 steps (measured: the demo scale's 50 samples failed with 3)
     return max(4, math.ceil(per_demonstrator / 20), int(num_counts))
+
+
+@functools.cache
+def _driving_view(features: str) -> str:
+    """The name of a feature set the built-in demonstrators drive with whose features
+    after its first four are ``features``'s: ``features`` itself when it starts with the
+    front distances and the deviation, else ``"front+<features>"`` (registered once: the
+    front four, then ``features``'s own). The demonstrators read the front four; the
+    collection records the rest."""
+    fs = sim.get_feature_set(features)
+    if fs.drivable:
+        return features
+    front = sim.FEATURE_NAMES["front"]
+    clash = [n for n in fs.names if n in front]
+    if clash:
+        raise ValueError(
+            f"features={features!r} holds {clash} but does not start with {list(front)}: "
+            "put the front distances and the deviation first, or collect it with "
+            "demonstrators= of your own"
+        )
+    base = fs.fn
+    view = sim.FeatureSet(
+        f"front+{features}",
+        front + fs.names,
+        lambda p: jnp.concatenate([p.front, p.dev[None], jnp.asarray(base(p)).astype(p.dev.dtype)]),
+        label=f"front + {fs.display}",
+        salt=fs.key_salt,
+        cars=fs.cars,
+    )
+    return sim.register_feature_set(view).name
 
 
 def _drive(
@@ -106,9 +137,19 @@ def _collect_core(key, scen, scen_c, track, sim_params, noise, custom, *, groups
         params = jax.tree_util.tree_map(lambda a: jnp.repeat(a, E, axis=0), demos)
         keys = jax.random.split(k_noise, D * E)
         gate = params.threshold if own else jnp.broadcast_to(noise[2], (D * E,))
+        view = _driving_view(static["features"])
         traj = drive(
-            sim.driver_policy, params, scen, keys, params.noise * noise[0], gate, info=False
+            sim.driver_policy,
+            params,
+            scen,
+            keys,
+            params.noise * noise[0],
+            gate,
+            info=False,
+            features=view,
         )
+        if view != static["features"]:  # the demonstrators' front four: not recorded
+            traj = traj.replace(features=traj.features[..., len(sim.FEATURE_NAMES["front"]) :])
         x, y, ok = _pick(k_pick, traj, D, per)
         xs, ys, modes, oks = [x], [y], [jnp.repeat(demos.mode, per)], [ok]
         ends, dmodes, fins = [_episode_outcomes(traj, D)], [demos.mode], [_finite(traj)]
@@ -240,8 +281,12 @@ def collect_partitions(
         demonstrators: user-defined :class:`Demonstrator` types driving beside them.
         per_demonstrator: samples per demonstrator.
         features: ``"front"`` (4-d), ``"front_back"`` (7-d) or any registered feature
-            set (:func:`levjax.sim.register_feature_set`; the built-in demonstrators
-            need one that starts with the front distances and the deviation).
+            set (:func:`levjax.sim.register_feature_set`): what is recorded. The
+            built-in demonstrators drive by the front distances and the deviation; for a
+            set that does not start with them (e.g. ``"lidar"``) they read them beside
+            it and only the set's own features are recorded, so the data are the same
+            drives, step for step, as those of a set that adds the front four to it
+            (``"lidar"``'s are ``"front_lidar"``'s last 32 columns, for the same key).
         num_cars: cars per scenario, or a list of counts: then every demonstrator drives
             episodes at each of them in turn (at least one episode per count), so each
             demonstrator's data span the same traffic densities.
@@ -308,12 +353,8 @@ def collect_partitions(
         raise ValueError(f"mix must be a dict of counts per mode, got {type(mix).__name__}")
     mix = {m: _checks.check_count(f"mix[{m!r}]", v, 0) for m, v in mix.items()}
     mix = {m: v for m, v in mix.items() if v != 0 or m not in sim.MODES}
-    if mix and not sim.get_feature_set(features).drivable:
-        raise ValueError(
-            f"features={features!r} does not start with the front distances and the "
-            "deviation (d_L^F, d_C^F, d_R^F, d_dev), which the built-in demonstrators "
-            "read: collect it with demonstrators= of your own, or mix={}"
-        )
+    if mix:
+        _driving_view(features)  # a feature set they cannot drive with: refused here
     if mix or not demonstrators:
         demo0 = sim.sample_demonstrators(
             jax.random.PRNGKey(0), mix, inexperienced_offset=offset, tie_break=tie_break
