@@ -766,6 +766,49 @@ def test_a_changed_learner_default_changes_exactly_that_learners_keys(monkeypatc
     assert diff and diff == {k for k in before if k[2:3] == ("leveraged_dnn_distilled_ensemble",)}
 
 
+def test_leverages_from_another_feature_set_of_the_same_drives(tmp_path, monkeypatch):
+    """With ``leverages_from``, a feature set's policies train with the leverages
+    estimated on another set's features of the very same drives: the source is
+    collected with the target's salt (its front four are the target's first four
+    columns, its actions the same), its leverage estimate is the one used and recorded,
+    and the target's own estimate is kept beside it; drives that differ are refused."""
+    from levjax.experiment import stages
+
+    cfg = dataclasses.replace(
+        TINY, feature_sets=("front_back",), policies=("knn",), leverages_from="front"
+    )
+    res = experiment.run(cfg, tmp_path, progress=False, plots=False)
+    rec = res["leverage"]["front_back"]
+    assert rec["from"] == "front"
+    cache, tracks = experiment.Cache(tmp_path / "cache"), experiment.make_tracks(400.0)
+    target, _, tkey = stages.collect_stage(cfg, "front_back", tracks, cache, False)
+    salt = sim.get_feature_set("front_back").key_salt
+    source, _, skey = stages.collect_stage(cfg, "front", tracks, cache, False, salt=salt)
+    assert len(cache.hits) == 4  # both collections (demos, episodes) from the run's cache
+    np.testing.assert_array_equal(source.x, target.x[..., :4])
+    np.testing.assert_array_equal(source.y, target.y)
+    borrowed = stages.leverage_stage(cfg, "front", source, skey, cache)[0]["gamma"]
+    own = stages.leverage_stage(cfg, "front_back", target, tkey, cache)[0]["gamma"]
+    np.testing.assert_array_equal(rec["gamma"], borrowed)
+    np.testing.assert_array_equal(rec["own"]["gamma"], own)
+    assert not np.array_equal(borrowed, own)  # 4 features rate them otherwise than 7
+    assert "front_back (leverages from front)" in (tmp_path / "report.md").read_text()
+
+    real = stages.collect_stage
+
+    def other_drives(c, features, *args, **kw):
+        demos, ended, key = real(c, features, *args, **kw)
+        if features == "front":
+            demos = demos.replace(y=demos.y[:, ::-1])
+        return demos, ended, key
+
+    monkeypatch.setattr(stages, "collect_stage", other_drives)
+    with pytest.raises(ValueError, match="leverages_from='front'.*same simulator states"):
+        stages.policy_leverages(cfg, "front_back", target, tkey, tracks, cache, False)
+    with pytest.raises(ValueError, match="leverages_from"):
+        experiment.run(dataclasses.replace(cfg, leverages_from="nope"), tmp_path / "x")
+
+
 SWEEP_STUDY = experiment.Study("aggressive", (1, 2), (("inexperienced", 1),), total=5)
 
 

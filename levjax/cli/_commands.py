@@ -140,6 +140,8 @@ def study(args) -> int:
         only = {"policies": tuple(args.policies)} if args.policies else {}
         if getattr(args, "features", None):
             only["feature_sets"] = tuple(args.features)
+        if getattr(args, "leverages_from", ""):
+            only["leverages_from"] = args.leverages_from
         if args.command == "sweep":
             cfg = experiment.sweep_config(args.scale, **only)
             result = experiment.run_sweep(

@@ -203,6 +203,13 @@ def _study_commands(sub) -> None:
         metavar="NAME",
         help="these feature sets only (default: the scale's, front and front_back)",
     )
+    cu.add_argument(
+        "--leverages-from",
+        default="",
+        metavar="NAME",
+        help="estimate the leverages on this feature set's features of the same drives "
+        "(e.g. front for --features lidar; default: each feature set's own)",
+    )
 
 
 def _evaluate_command(sub) -> None:

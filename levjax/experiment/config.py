@@ -60,6 +60,11 @@ class Config:
     # (ard) or one for all.
     kernel: str = "squared_exponential"
     ard: bool = True
+    # "" : every feature set's leverages are estimated on its own features. A feature
+    # set's name: they are estimated on that set's features of the same drives (the
+    # same demonstrators, noise and steps, recorded through it), e.g. "front" for the
+    # "lidar" policies; the GP policies' hyperparameters are still each set's own.
+    leverages_from: str = ""
     hidden_front: tuple = (256, 256)
     hidden_front_back: tuple = (512, 512)
     # The networks' training recipe: minibatches with a cosine decay and early stopping

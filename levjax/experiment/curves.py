@@ -129,8 +129,8 @@ def run_curve(
         collect_stage,
         evaluate_stage,
         first_member,
-        leverage_stage,
         make_tracks,
+        policy_leverages,
         train_policy,
     )
 
@@ -167,7 +167,7 @@ def run_curve(
         if (s, f) not in data_of:
             data_of.clear()  # one collection in memory at a time
             demos, _, dkey = collect_stage(c, f, tracks, cache, False)
-            data_of[s, f] = (demos, *leverage_stage(c, f, demos, dkey, cache))
+            data_of[s, f] = (demos, *policy_leverages(c, f, demos, dkey, tracks, cache, False)[:2])
         demos, lev, lkey = data_of[s, f]
         k = n // part
         ck = dataclasses.replace(c, gp_partitions=k, dnn_partitions=k)

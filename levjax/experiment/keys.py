@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 
 import jax
 
-from levjax import baselines, data
+from levjax import baselines, data, sim
 from levjax.experiment.cache import digest
 from levjax.experiment.config import Config
 from levjax.experiment.names import TRACKS
@@ -54,7 +54,9 @@ def collect_options(cfg: Config) -> dict:
     )
 
 
-def collect_key(cfg: Config, features: str) -> str:
+def collect_key(cfg: Config, features: str, salt: int | None = None) -> str:
+    """The collection's key; ``salt``: another feature set's PRNG salt (its drives)."""
+    own = salt is None or salt == sim.get_feature_set(features).key_salt
     return digest(
         [
             "collect",
@@ -66,6 +68,7 @@ def collect_key(cfg: Config, features: str) -> str:
             cfg.track_length,
             data.SCHEMA_VERSION,
             sorted(collect_options(cfg).items()),
+            *([] if own else [f"salt={salt}"]),
         ]
     )
 

@@ -34,10 +34,10 @@ from levjax.experiment.stages import (
     collect_stage,
     evaluate_stage,
     first_member,
-    leverage_stage,
     make_tracks,
     policy_card,
     policy_expertise,
+    policy_leverages,
     train_policy,
 )
 from levjax.variants import get_variant
@@ -143,10 +143,17 @@ def _feature_set(cfg, features, tracks, cache, out, progress, save, threads=1) -
     if save:
         data.save(out / "demonstrations" / f"{features}.npz", demos)
     timings["collect_s"] = time.perf_counter() - t0
-    lev, lev_key = leverage_stage(cfg, features, demos, demos_key, cache, threads)
+    lev, lev_key, own = policy_leverages(
+        cfg, features, demos, demos_key, tracks, cache, progress, threads
+    )
     timings["leverage_s"] = lev["seconds"]
     modes = np.asarray(demos.mode[:, :: cfg.per_demonstrator])
     record = _leverage_record(cfg, lev, modes, demos.mode_names)
+    if own is not None:  # borrowed: what this set's own features would have given
+        record["from"] = cfg.leverages_from
+        record["own"] = leverage_summary(own["gamma"], modes, demos.mode_names) | {
+            "gamma": np.asarray(own["gamma"]).tolist()
+        }
     scores, paths = {}, {}
     for name in progress_bar(cfg.policies, desc=f"policies {features}", enabled=progress):
         stage = (cfg, features, name, demos, lev, lev_key, cache, progress)
@@ -279,6 +286,13 @@ def check_config(cfg: Config) -> None:
             )
     for features in cfg.feature_sets:
         sim.feature_dim(features)
+    if not isinstance(cfg.leverages_from, str):
+        raise ValueError(f"leverages_from must be '' or a feature set, got {cfg.leverages_from!r}")
+    if cfg.leverages_from:
+        try:
+            sim.feature_dim(cfg.leverages_from)
+        except ValueError as err:
+            raise ValueError(f"leverages_from: {err}") from None
     if cfg.kernel not in kernels.STATIONARY_KERNELS:
         raise ValueError(
             f"kernel must be one of {sorted(kernels.STATIONARY_KERNELS)}, got {cfg.kernel!r}"

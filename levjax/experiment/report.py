@@ -23,6 +23,7 @@ __all__ = [
     "feature_label",
     "auc",
     "expertise_records",
+    "leverage_rows",
     "md_table",
     "params_dict",
     "render_report",
@@ -70,6 +71,19 @@ def expertise_records(lev: dict) -> dict:
     return {k: v for k, v in lev.items() if isinstance(v, dict) and "auc_expertise" in v}
 
 
+def leverage_rows(leverage: dict) -> list[tuple[str, dict]]:
+    """``(label, record)`` of every leverage estimate of ``results["leverage"]`` (or a
+    seed summary's): one per feature set, labelled with the set its leverages were
+    estimated on when borrowed (``Config.leverages_from``), then that set's own."""
+    rows = []
+    for kind, lev in leverage.items():
+        source = lev.get("from")
+        rows.append((f"{kind} (leverages from {source})" if source else kind, lev))
+        if "own" in lev:
+            rows.append((f"{kind} (its own leverages)", lev["own"]))
+    return rows
+
+
 def _spread(values) -> dict:
     a = np.asarray(values, np.float64)
     return {"mean": a.mean(0).tolist(), "min": a.min(0).tolist(), "max": a.max(0).tolist()}
@@ -81,14 +95,12 @@ def summarize_seeds(runs: dict) -> dict:
     out = {"seeds": list(runs), "config": first["config"], "leverage": {}, "scores": {}}
     for kind in first["leverage"]:
         levs = [r["leverage"][kind] for r in runs.values()]
-        out["leverage"][kind] = {
-            "per_mode": {
-                mode: _spread([lv["per_mode"][mode]["mean"] for lv in levs])
-                for mode in levs[0]["per_mode"]
-            },
-            "mode_recovered": _spread([lv["mode_recovered"] for lv in levs]),
-            "good_vs_bad": _spread([lv["good_vs_bad"] for lv in levs]),
-        }
+        out["leverage"][kind] = _leverage_spread(levs)
+        if all("own" in lv for lv in levs):
+            out["leverage"][kind] |= {
+                "from": levs[0]["from"],
+                "own": _leverage_spread([lv["own"] for lv in levs]),
+            }
         for name in expertise_records(levs[0]):
             if not all(name in lv for lv in levs):
                 continue
@@ -120,6 +132,18 @@ def summarize_seeds(runs: dict) -> dict:
     return out
 
 
+def _leverage_spread(levs: list) -> dict:
+    """Mean / min / max over seeds of the leverage summaries ``levs``."""
+    return {
+        "per_mode": {
+            mode: _spread([lv["per_mode"][mode]["mean"] for lv in levs])
+            for mode in levs[0]["per_mode"]
+        },
+        "mode_recovered": _spread([lv["mode_recovered"] for lv in levs]),
+        "good_vs_bad": _spread([lv["good_vs_bad"] for lv in levs]),
+    }
+
+
 #: The collection statistics the seed summary spreads.
 _COLLECTION_STATS = ("crashed", "median_progress")
 
@@ -143,7 +167,7 @@ def render_seed_summary(summary: dict) -> str:
         "",
     ]
     rows = []
-    for kind, lev in summary["leverage"].items():
+    for kind, lev in leverage_rows(summary["leverage"]):
         for mode, sp in lev["per_mode"].items():
             rows.append([kind, mode, cell(sp)])
         rows.append([kind, "modes recovered", cell(lev["mode_recovered"])])
@@ -285,7 +309,7 @@ def leverage_section(results) -> list[str]:
     of every learner that rates demonstrators, and the hyperparameters of the ascent."""
     lines = ["## Leverages per true mode", ""]
     rows = []
-    for kind, lev in results["leverage"].items():
+    for kind, lev in leverage_rows(results["leverage"]):
         for mode, st in lev["per_mode"].items():
             rows.append(
                 [kind, mode, st["count"], f"{st['mean']:.2f}", f"{st['std']:.2f}",
@@ -294,7 +318,7 @@ def leverage_section(results) -> list[str]:
     lines += [md_table(["features", "mode", "n", "mean γ", "std", "min", "max"], rows), ""]
     rows = [
         [k, f"{v['mode_recovered']:.2f}", f"{v['good_vs_bad']:.2f}"]
-        for k, v in results["leverage"].items()
+        for k, v in leverage_rows(results["leverage"])
     ]
     lines += [
         md_table(["features", "modes recovered (thresholds 0.25 / 0.75)", "safe vs not"], rows),
@@ -334,7 +358,8 @@ def leverage_section(results) -> list[str]:
                 f"noise x {rule['noise_scales'][j]:g}"
             )
         ls = " ".join(f"{v:.2f}" for v in np.atleast_1d(p["lengthscale"]))
-        rows.append([kind, rule.get("name", "-"), choice, ls, f"{p['noise']:.4f}"])
+        label = f"{kind} (on {lev['from']})" if lev.get("from") else kind
+        rows.append([label, rule.get("name", "-"), choice, ls, f"{p['noise']:.4f}"])
     lines += [
         "Hyperparameters of the leverage ascent (standardised inputs, centred outputs; "
         "the rule's multipliers apply to the LML fit at γ = 1):",

@@ -25,7 +25,7 @@ from levjax import (
 from levjax import evaluate as ev
 from levjax._io import progress as progress_bar
 from levjax.approx import RandomFeatures
-from levjax.experiment.cache import Cache, CacheError, damaged_message
+from levjax.experiment.cache import Cache, CacheError, damaged_message, digest
 from levjax.experiment.config import Config
 from levjax.experiment.keys import (
     collect_key,
@@ -60,6 +60,7 @@ __all__ = [
     "evaluate_stage",
     "leverage_stage",
     "make_tracks",
+    "policy_leverages",
     "training_set",
     "policy_card",
     "train_policy",
@@ -82,18 +83,26 @@ def collection_plan(cfg: Config) -> list[str]:
 
 
 def collect_stage(
-    cfg: Config, features: str, tracks: dict[str, Track], cache: Cache, log: bool
+    cfg: Config,
+    features: str,
+    tracks: dict[str, Track],
+    cache: Cache,
+    log: bool,
+    salt: int | None = None,
 ) -> tuple[Demonstrations, dict, str]:
     """Demonstrations ``(P, n, ...)`` following :func:`collection_plan`, how their
     episodes ended (per track, :meth:`levjax.data.Episodes.summary`) and the stage's
-    cache key."""
-    key = collect_key(cfg, features)
+    cache key. ``salt``: drive as another feature set's collection does (its PRNG salt,
+    :attr:`levjax.sim.FeatureSet.key_salt`) and record ``features`` of those drives."""
+    key = collect_key(cfg, features, salt)
     demos = cache.load("demos", key, ".npz", data.load)
     ended = cache.load_json("collection", key)
     if demos is not None and ended is not None:
         return demos, ended, key
     plan = collection_plan(cfg)
-    k = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), sim.get_feature_set(features).key_salt)
+    if salt is None:
+        salt = sim.get_feature_set(features).key_salt
+    k = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), salt)
     parts, ended = {}, {}
     cells = list(dict.fromkeys(plan))  # first-appearance order
     for i, name in enumerate(progress_bar(cells, desc=f"collect {features}", enabled=log)):
@@ -197,6 +206,45 @@ def leverage_stage(
         **out,
     )
     return out | {"params": params, "leverage_params": lev_params, "seconds": seconds}, key
+
+
+def policy_leverages(
+    cfg: Config,
+    features: str,
+    demos: Demonstrations,
+    demos_key: str,
+    tracks: dict[str, Track],
+    cache: Cache,
+    log: bool,
+    threads: int = 1,
+) -> tuple[dict, str, dict | None]:
+    """The leverages ``features``'s policies train with: :func:`leverage_stage`'s, or,
+    with ``cfg.leverages_from`` naming another feature set, those estimated on that
+    set's features of the same drives (collected with ``features``'s salt and checked to
+    be the same actions, demonstrators and modes), with ``features``'s own
+    standardisation and GP hyperparameters. Returns ``(lev, key, own)``: ``own`` is the
+    estimate on ``features`` itself when the leverages were borrowed (else ``None``)."""
+    lev, key = leverage_stage(cfg, features, demos, demos_key, cache, threads)
+    source = cfg.leverages_from
+    if not source or source == features:
+        return lev, key, None
+    salt = sim.get_feature_set(features).key_salt
+    src, _, src_key = collect_stage(cfg, source, tracks, cache, log, salt=salt)
+    same = all(
+        np.array_equal(np.asarray(getattr(src, f)), np.asarray(getattr(demos, f)))
+        for f in ("y", "demonstrator", "mode")
+    )
+    if not same:
+        raise ValueError(
+            f"leverages_from={source!r}: its collection of {features!r}'s drives differs "
+            f"from {features!r}'s (other actions or demonstrators): the two feature sets "
+            "must be recorded from the same simulator states"
+        )
+    src_lev, src_lev_key = leverage_stage(cfg, source, src, src_key, cache, threads)
+    fields = ("gamma", "lml", "num_iters", "cv_scores", "cv_best", "leverage_params")
+    borrowed = lev | {f: src_lev[f] for f in fields}
+    borrowed["seconds"] = lev["seconds"] + src_lev["seconds"]
+    return borrowed, digest([key, "leverages from", source, src_lev_key]), lev
 
 
 def kernel_of(cfg: Config) -> kernels.Stationary:
