@@ -710,6 +710,8 @@ def _key_changes():
         "leverage_features": (100, after_collect),
         "kernel": ("matern32", after_collect),
         "ard": (False, after_collect),
+        # front's own are still front's; front_back's policies read front's of its drives
+        "leverages_from": ("front", lambda k: k[0] != "collect" and k[1] == "front_back"),
         "hidden_front": ((128, 128), _keys_touched(trained, {"front"})),
         "hidden_front_back": ((128, 128), _keys_touched(trained, {"front_back"})),
         "epochs": (50, _keys_touched(trained - paper)),

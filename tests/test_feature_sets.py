@@ -73,10 +73,13 @@ def test_the_registry_refuses_what_it_cannot_use(registered):
     back = sim.register_feature_set(
         sim.FeatureSet("back_only_test", ("d_L^B", "d_C^B", "d_R^B"), lambda p: p.back)
     )
-    with pytest.raises(ValueError, match="built-in demonstrators read"):
-        data.collect_partitions(
-            jax.random.PRNGKey(0), 1, sim.straight(400.0), MIX, features=back.name
-        )
+    # a set without the front four: the demonstrators read them beside it, unrecorded
+    kw = dict(num_cars=6, per_demonstrator=5)
+    only = data.collect_partitions(jax.random.PRNGKey(0), 1, sim.straight(400.0), MIX,
+                                   features=back.name, **kw)  # fmt: skip
+    full = data.collect_partitions(jax.random.PRNGKey(0), 1, sim.straight(400.0), MIX,
+                                   features="front_back", **kw)  # fmt: skip
+    np.testing.assert_array_equal(only.x, full.x[..., 4:])
     wrong = sim.register_feature_set(
         sim.FeatureSet("wrong_shape_test", ("d_dev", "d_C^F"), lambda p: p.front)
     )

@@ -99,6 +99,17 @@ def leverage_key(cfg: Config, demos_key: str, threads: int = 1) -> str:
     )
 
 
+def policy_leverage_key(cfg: Config, features: str, lev_key: str, threads: int = 1) -> str:
+    """The key of the leverages ``features``'s policies train with: the leverage stage's
+    ``lev_key``, or, with ``cfg.leverages_from`` naming another feature set, one that
+    hashes that set's estimate on the same drives too."""
+    source = cfg.leverages_from
+    if not source or source == features:
+        return lev_key
+    drives = collect_key(cfg, source, sim.get_feature_set(features).key_salt)
+    return digest([lev_key, "leverages from", source, leverage_key(cfg, drives, threads)])
+
+
 def stage_keys(cfg: Config) -> dict:
     """The cache key of every stage the pipeline runs for ``cfg``: ``("collect", f)``,
     ``("leverage", f)``, ``("policy", f, name)`` (trained networks and ILEED's expertise)
@@ -111,7 +122,10 @@ def stage_keys(cfg: Config) -> dict:
     keys: dict[tuple, str] = {}
     for f in cfg.feature_sets:
         keys["collect", f] = collect_key(cfg, f)
-        keys["leverage", f] = lev = leverage_key(cfg, keys["collect", f])
+        # the leverages its policies read (another set's with cfg.leverages_from)
+        keys["leverage", f] = lev = policy_leverage_key(
+            cfg, f, leverage_key(cfg, keys["collect", f])
+        )
         for name in cfg.policies:
             if is_network(name):
                 keys["policy", f, name] = policy_key(cfg, f, name, lev)

@@ -25,7 +25,7 @@ from levjax import (
 from levjax import evaluate as ev
 from levjax._io import progress as progress_bar
 from levjax.approx import RandomFeatures
-from levjax.experiment.cache import Cache, CacheError, damaged_message, digest
+from levjax.experiment.cache import Cache, CacheError, damaged_message
 from levjax.experiment.config import Config
 from levjax.experiment.keys import (
     collect_key,
@@ -37,6 +37,7 @@ from levjax.experiment.keys import (
     net_options,
     num_inits,
     policy_key,
+    policy_leverage_key,
     policy_options,
     stopping_options,
     training_partitions,
@@ -240,11 +241,11 @@ def policy_leverages(
             f"from {features!r}'s (other actions or demonstrators): the two feature sets "
             "must be recorded from the same simulator states"
         )
-    src_lev, src_lev_key = leverage_stage(cfg, source, src, src_key, cache, threads)
+    src_lev, _ = leverage_stage(cfg, source, src, src_key, cache, threads)
     fields = ("gamma", "lml", "num_iters", "cv_scores", "cv_best", "leverage_params")
     borrowed = lev | {f: src_lev[f] for f in fields}
     borrowed["seconds"] = lev["seconds"] + src_lev["seconds"]
-    return borrowed, digest([key, "leverages from", source, src_lev_key]), lev
+    return borrowed, policy_leverage_key(cfg, features, key, threads), lev
 
 
 def kernel_of(cfg: Config) -> kernels.Stationary:
