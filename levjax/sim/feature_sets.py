@@ -13,8 +13,10 @@ distance and closing speed) and ``"front_lidar"`` (36-d: the front distances and
 deviation, then the lidar), which the built-in demonstrators can drive with.
 
 The built-in demonstrators (:func:`levjax.sim.driver_policy`) read the first four
-features as the front distances and the lane deviation: a feature set they can drive
-with starts with ``d_L^F, d_C^F, d_R^F, d_dev`` (:attr:`FeatureSet.drivable`).
+features as the front distances and the lane deviation: a feature set they drive with
+directly starts with ``d_L^F, d_C^F, d_R^F, d_dev`` (:attr:`FeatureSet.drivable`); for
+any other, :func:`levjax.data.collect_partitions` computes those four beside it for them
+and records only the set's own features.
 """
 
 from __future__ import annotations
@@ -118,8 +120,9 @@ class FeatureSet:
 
     @property
     def drivable(self) -> bool:
-        """Whether the built-in demonstrators can drive on it (its first four features
-        are the front distances and the deviation)."""
+        """Whether the built-in demonstrators drive on its own features (its first four
+        are the front distances and the deviation; for another set the collection
+        computes those four beside it)."""
         return self.names[:4] == _FRONT
 
 
