@@ -16,7 +16,9 @@ get wrong. Finished stages are cached in ``OUT/seed-S/cache``. Run::
     python examples/lidar_study.py --features lidar --leverages-from front \\
         --out examples/results/lidar-only --seeds 0 1 2
 
-(10-25 min per seed on 2 cores). Writes ``OUT/seed-S/`` (each run's results and
+(10-25 min per seed on 2 cores). ``--kernel`` (a name of
+``levjax.kernels.STATIONARY_KERNELS``) and ``--isotropic`` choose the leveraged GP's
+kernel, for the leverages and the GP policies. Writes ``OUT/seed-S/`` (each run's results and
 report) and ``OUT/summary.{json,md}`` (mean and spread over seeds).
 """
 
@@ -41,6 +43,8 @@ def main(argv=None) -> None:
     ap.add_argument("--features", choices=("front_lidar", "lidar"), default="front_lidar")
     ap.add_argument("--leverages-from", default="", metavar="FEATURES")
     ap.add_argument("--policies", nargs="+", default=list(POLICIES), metavar="NAME")
+    ap.add_argument("--kernel", default="squared_exponential", help="the GP's base kernel")
+    ap.add_argument("--isotropic", action="store_true", help="one lengthscale for all")
     args = ap.parse_args(argv)
     import jax
 
@@ -52,6 +56,8 @@ def main(argv=None) -> None:
         feature_sets=(args.features,),
         policies=tuple(args.policies),
         leverages_from=args.leverages_from,
+        kernel=args.kernel,
+        ard=not args.isotropic,
     )
     experiment.run_seeds(cfg, args.seeds, args.out)
 

@@ -236,10 +236,12 @@ def test_the_lidar_study_runs_the_paper_pipeline_it_names(monkeypatch, tmp_path)
     script = load_script("examples/lidar_study.py")
     seen = {}
     monkeypatch.setattr(experiment, "run_seeds", lambda cfg, seeds, out: seen.update(cfg=cfg))
-    argv = ["--features", "lidar", "--leverages-from", "front", "--seeds", "4", "5"]
+    argv = ["--features", "lidar", "--leverages-from", "front", "--seeds", "4", "5",
+            "--kernel", "matern32", "--isotropic"]  # fmt: skip
     script.main([*argv, "--out", str(tmp_path)])
     cfg = seen["cfg"]
     assert cfg.scale == "paper" and cfg.feature_sets == ("lidar",)
     assert cfg.leverages_from == "front" and cfg.policies == script.POLICIES
+    assert cfg.kernel == "matern32" and cfg.ard is False
     assert "leveraged_dnn_distilled_ensemble" in cfg.policies  # levjax's default
     check_config(cfg)  # the suite runs in float64, as the script does
