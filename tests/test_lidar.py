@@ -245,3 +245,31 @@ def test_the_lidar_study_runs_the_paper_pipeline_it_names(monkeypatch, tmp_path)
     assert cfg.kernel == "matern32" and cfg.ard is False
     assert "leveraged_dnn_distilled_ensemble" in cfg.policies  # levjax's default
     check_config(cfg)  # the suite runs in float64, as the script does
+
+
+def test_observability_tells_an_observation_that_decides_from_one_that_does_not():
+    """examples/lidar_observability.py on a planted problem: the action is a step in
+    the own lane's free distance, which the "front" features hold and the "lidar" ones
+    (noise) do not; the front's neighbours predict every turn and never mix a blocked
+    lane with a free one, the noise's miss most turns and mix them as often as chance."""
+    from _scripts import load_script
+
+    obs = load_script("examples/lidar_observability.py")
+    rng = np.random.default_rng(0)
+    n = 600
+    d_c = rng.uniform(10.0, 40.0, n)
+    front = np.stack([np.zeros(n), d_c, np.full(n, 40.0), np.zeros(n)], axis=1)
+    theta = np.where(d_c < 13.0, 0.3, 0.0)  # a turn in a tenth of the states
+    y = np.stack([np.cos(theta), np.sin(theta)], axis=1)
+    lidar = np.concatenate([np.ones((n, 1)), rng.normal(size=(n, 31))], axis=1)
+    r = obs.observability(front, lidar, y, k=5)
+    assert r["points"] == n and r["turning"] == int((d_c < 13.0).sum())
+    assert r["front"]["turning_missed"] < 0.02 and r["front"]["median"] < 1e-9
+    assert r["front"]["blocked_neighbours_free"] == 0.0
+    assert r["lidar"]["turning_missed"] > 0.1
+    chance = np.mean(d_c > 36.0)  # ~0.13
+    assert abs(r["lidar"]["blocked_neighbours_free"] - chance) < 0.05
+    assert r["free_lane"]["forward_cell_sees_a_car"] == 0.0  # cell 0 holds 1: nothing
+    assert "| lidar |" in obs.render({"seeds": [0], "k": 5, "per_seed": {"0": r}})
+    near = obs.neighbours(np.array([[0.0], [1.0], [3.0], [10.0]]), k=2)  # its docstring's
+    assert near.tolist() == [[1, 2], [0, 2], [1, 0], [2, 1]]
