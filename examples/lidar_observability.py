@@ -28,6 +28,7 @@ Reads (or makes) the two collections with the pipeline's stages in
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from functools import partial
 from pathlib import Path
@@ -191,8 +192,6 @@ def main(argv=None) -> None:
     ap.add_argument("--k", type=int, default=10)
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
-    from levjax._io import atomic_write, write_json
-
     t0 = time.perf_counter()
     per_seed = {}
     for s in args.seeds:
@@ -200,9 +199,10 @@ def main(argv=None) -> None:
     result = {"seeds": args.seeds, "k": args.k, "per_seed": per_seed}
     result["seconds"] = time.perf_counter() - t0
     out = Path(args.out)
-    write_json(out / "observability.json", result)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "observability.json").write_text(json.dumps(result, indent=1) + "\n")
     text = render(result)
-    atomic_write(out / "observability.md", lambda f: f.write(text.encode()))
+    (out / "observability.md").write_text(text)
     print(text)
 
 
