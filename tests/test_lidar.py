@@ -217,8 +217,8 @@ def test_demonstrations_on_the_lidar_sets():
         np.testing.assert_array_equal(getattr(lidar, field), getattr(both, field))
     assert (lidar.x[:, ::2] < 1).any()  # the cars are in the scans
     odd = sim.FeatureSet(
-        "test_dev_last", ("psi_test", "d_dev"), lambda p: jnp.stack([p.psi, p.dev]),
-        conventions={"psi_test": "rad; heading relative to the lane"},
+        "test_dev_last", ("heading_dev_last_test", "d_dev"), lambda p: jnp.stack([p.psi, p.dev]),
+        conventions={"heading_dev_last_test": "rad; heading relative to the lane"},
     )  # fmt: skip
     sim.register_feature_set(odd)
     with pytest.raises(ValueError, match="test_dev_last"):
