@@ -284,9 +284,10 @@ def collect_partitions(
             set (:func:`levjax.sim.register_feature_set`): what is recorded. The
             built-in demonstrators drive by the front distances and the deviation; for a
             set that does not start with them (e.g. ``"lidar"``) they read them beside
-            it and only the set's own features are recorded, so the data are the same
-            drives, step for step, as those of a set that adds the front four to it
-            (``"lidar"``'s are ``"front_lidar"``'s last 32 columns, for the same key).
+            it (through a set ``"front+<features>"`` registered on first use) and only
+            the set's own features are recorded, so the data are the same drives, step
+            for step, as those of a set that adds the front four to it (``"lidar"``'s
+            are ``"front_lidar"``'s last 32 columns, for the same key).
         num_cars: cars per scenario, or a list of counts: then every demonstrator drives
             episodes at each of them in turn (at least one episode per count), so each
             demonstrator's data span the same traffic densities.
