@@ -12,7 +12,9 @@ front four features of the same drives instead of on the lidar (the policies sti
 only ``--features``): it separates what the leverages get wrong from what the learners
 get wrong. Finished stages are cached in ``OUT/seed-S/cache``. Run::
 
-    python examples/lidar_study.py --out examples/results/lidar --seeds 0 1 2
+    python examples/lidar_study.py --out examples/results/lidar --seeds 0 1 2 \
+        --policies leveraged_gp leveraged_gp_rf leveraged_dnn leveraged_dnn_distilled \
+        bc dwbc_oracle
     python examples/lidar_study.py --features lidar --leverages-from front \\
         --out examples/results/lidar-only --seeds 0 1 2
 
