@@ -163,3 +163,38 @@ def test_a_given_teacher_teaches_as_the_same_teacher_fitted_inside(gap):
     _, wide = baselines.make_policy("leveraged_gp", np.hstack([x, x]), y, gamma, params=params)
     with pytest.raises(ValueError, match="teacher takes 2 features, the data has 1"):
         baselines.distilled_dnn_policy(x, y, gamma, teacher=wide, **opts)
+
+
+def test_a_random_feature_teacher_teaches_its_own_actions(gap, monkeypatch):
+    """teacher= takes the random-feature leveraged GP too: in the planted gap the network
+    follows the good heading as that teacher does; the teacher answers through
+    apply_feature_gp, the cloud's scale is its raw lengthscale, and a teacher of other
+    features is refused."""
+    from levjax.baselines import _distilled
+
+    x, y, gamma, probe = gap
+    params = gp.GPParams.create(0.8, 0.5, 0.05, dtype=jnp.float64)
+    fn, rf = baselines.make_policy(
+        "leveraged_gp_rf", x, y, gamma, key=jax.random.PRNGKey(3), num_features=300, params=params
+    )
+    good = 0.3 * np.tanh(probe[:, 0])
+    assert np.abs(heading(fn(rf, probe)) - good).max() < 0.05
+    net = baselines.distilled_dnn_policy(x, y, gamma, teacher=rf, key=jax.random.PRNGKey(1), **NET)
+    assert np.abs(heading(nn.apply_mlp(net, probe)) - good).max() < 0.1
+    _, wide = baselines.make_policy(
+        "leveraged_gp_rf", np.hstack([x, x]), y, gamma, num_features=50, params=params
+    )
+    with pytest.raises(ValueError, match="teacher takes 2 features, the data has 1"):
+        baselines.distilled_dnn_policy(x, y, gamma, teacher=wide, key=jax.random.PRNGKey(1))
+    seen = {}
+
+    def spy(key, policy_fn, teacher, xs, scale, **options):
+        seen.update(fn=policy_fn, scale=np.asarray(scale))
+        raise StopIteration
+
+    monkeypatch.setattr(_distilled.nn, "distill", spy)
+    with pytest.raises(StopIteration):
+        baselines.distilled_dnn_policy(x, y, gamma, teacher=rf, key=jax.random.PRNGKey(1))
+    assert seen["fn"] is baselines.apply_feature_gp
+    ell = np.asarray(rf.posterior.params.lengthscale) * np.asarray(rf.scaler.std)
+    np.testing.assert_array_equal(seen["scale"], ell)

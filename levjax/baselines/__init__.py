@@ -47,7 +47,7 @@ lane deviation of about one metre, and one isotropic lengthscale cannot serve bo
 from __future__ import annotations
 
 from levjax.baselines._common import apply_mlp_ensemble, ensemble
-from levjax.baselines._distilled import distilled_dnn_policy
+from levjax.baselines._distilled import distillation_teacher, distilled_dnn_policy
 from levjax.baselines._gp import (
     FIT_DEFAULTS,
     FeatureGPPolicy,
@@ -89,6 +89,7 @@ __all__ = [
     "apply_gp",
     "apply_knn",
     "apply_mlp_ensemble",
+    "distillation_teacher",
     "distilled_dnn_policy",
     "ensemble",
     "ensemble_learner",

@@ -46,12 +46,15 @@ from levjax.experiment.names import TRACKS
 from levjax.variants import get_variant
 
 if TYPE_CHECKING:
+    from jax.typing import ArrayLike
+
     from levjax.data import Demonstrations
     from levjax.policies import PolicyCard
     from levjax.sim import Track
 
 __all__ = [
     "global_ids",
+    "policy_params",
     "ileed_expertise",
     "policy_expertise",
     "check_supplied",
@@ -351,7 +354,7 @@ def train_policy(
     # the GP family shares the hyperparameters fitted in the leverage stage
     opts = policy_options(cfg, features, name)  # exactly what its cache keys hash
     if "params" in spec.options:
-        opts["params"] = _rescale_params(lev, x)
+        opts["params"] = policy_params(lev, x)
     opts |= supplied_options(demos, cfg, name)
     fn, policy = _fit(v.learner, x, y, gamma, seed, opts, cache, key, 1)
     jax.block_until_ready(policy)
@@ -442,9 +445,10 @@ def ileed_expertise(cfg, features, demos, lev, lev_key, cache, log) -> np.ndarra
     return policy_expertise(cfg, features, "ileed", demos, lev, lev_key, cache, log)
 
 
-def _rescale_params(lev, x):
-    """The leverage stage's hyperparameters (for globally standardised features) in the
-    units of this training set's own standardisation."""
+def policy_params(lev: dict, x: ArrayLike) -> gp.GPParams:
+    """The GP family's hyperparameters for training set ``x`` ``(n, d)``: the leverage
+    stage's (``lev["params"]``, fitted on globally standardised features) in the units
+    of ``x``'s own standardisation (what :func:`train_policy` gives those learners)."""
     _, std = preprocessing.input_stats(x)
     p = lev["params"]
     return p.replace(lengthscale=jnp.asarray(p.lengthscale) * jnp.asarray(lev["std"] / std))
