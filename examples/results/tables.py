@@ -213,6 +213,43 @@ def _inits() -> str:
 
 
 #: table name -> the function that renders it from the committed files
+def _sweep_diagnosis() -> str:
+    """levjax's default, its teacher and the GPs on the 7-d cells looked at by
+    examples/sweep_diagnosis.py (the paper sweep's and the paper runs')."""
+    cells = list(_load("sweep-diagnosis/sweep-paper/sweep-diagnosis.json")["cells"])
+    for s in (0, 1, 2):
+        cells += _load(f"sweep-diagnosis/paper-seed-{s}/sweep-diagnosis.json")["cells"]
+    names = {
+        "leveraged_gp": "Leveraged GP (the pipeline's: first 2 partitions)",
+        "rf_gp_all_partitions": "Random-feature leveraged GP, all 10 partitions",
+        "teacher": "The default's teacher alone",
+        "leveraged_dnn_distilled_ensemble": "levjax's default (taught ensemble of 5)",
+        "taught_by_rf_gp": "The default taught by the random-feature GP instead",
+    }
+    head = [
+        f"{c['mix']['aggressive'] / sum(c['mix'].values()):.0%} aggr., "
+        + ("sweep" if c["study"] else "paper run")
+        + f" seed {c['seed']}"
+        for c in cells
+    ]
+    rows = ["| 7-d, max collision (straight / curved) | " + " | ".join(head) + " |"]
+    rows.append("|---" * (len(cells) + 1) + "|")
+    feats = [c["features"]["front_back"] for c in cells]
+    for key, label in names.items():
+        vals = [
+            " / ".join(f"{v['max_collision']:.2f}" for v in f["learners"][key].values())
+            for f in feats
+        ]
+        rows.append(f"| {label} | " + " | ".join(vals) + " |")
+    for key, label in (("gp_partitions", "the GP's 2 partitions"), ("all", "all 10")):
+        vals = [f"{f['leverage_auc'][key]:.2f}" for f in feats]
+        rows.append(f"| leverage AUC, {label} | " + " | ".join(vals) + " |")
+    for key, label in (("teacher", "the teacher's own fit"), ("pipeline", "the leverage stage's")):
+        vals = [f"{f['hyperparameters'][key]['noise']:.3f}" for f in feats]
+        rows.append(f"| noise σ_w, {label} | " + " | ".join(vals) + " |")
+    return "\n".join(rows) + "\n"
+
+
 def _kernels() -> str:
     """The base kernel at paper scale (examples/kernel_study.py)."""
     return tables.kernel_table(_load("kernels/kernels.json"))
@@ -231,6 +268,7 @@ TABLES = {
     "diagnosis": _diagnosis,
     "inits": _inits,
     "kernels": _kernels,
+    "sweep-diagnosis": _sweep_diagnosis,
 }
 
 _BLOCK = re.compile(r"(<!-- table: ([\w-]+) -->\n)(.*?)(<!-- end table -->)", re.S)
