@@ -282,6 +282,29 @@ POLICY_CASES = {
 }
 
 
+def test_a_learner_without_leverages_estimates_none(files, tmp_path, capsys, monkeypatch):
+    """levjax train with a learner that does not read leverages (knn) estimates none:
+    the policy equals one trained with any leverages given, its card holds none."""
+    from levjax import recipes
+
+    out, given = tmp_path / "p.npz", tmp_path / "q.npz"
+    lev = tmp_path / "lev.json"
+    lev.write_text(json.dumps({"demonstrator": [9, 5, 7], "leverage": [0, 1, -1]}))
+    base = ["train", str(files["npz"]), "--learner", "knn"]
+    assert cli.main([*base, "--out", str(given), "--leverages", str(lev)]) == 0
+
+    def never(*a, **k):
+        raise AssertionError("estimated for a learner that does not read them")
+
+    monkeypatch.setattr(recipes, "estimate_leverages", never)
+    assert cli.main([*base, "--out", str(out)]) == 0
+    assert "does not read leverages; none estimated" in capsys.readouterr().out
+    (fn, params, card), (_, params2, _) = policies.load(out), policies.load(given)
+    assert "leverages" not in card.extra
+    x = np.random.default_rng(0).normal(size=(5, len(card.feature_names)))
+    np.testing.assert_array_equal(np.asarray(fn(params, x)), np.asarray(fn(params2, x)))
+
+
 @pytest.mark.parametrize("case", sorted(POLICY_CASES))
 def test_a_policy_file_must_match_its_arrays(case, files, tmp_path, capsys):
     learner, change, drop, words = POLICY_CASES[case]

@@ -624,8 +624,12 @@ def train(args) -> int:
                 "as the default)"
             )
         labels = label_list(table.labels)
+        uses = spec.leverages
+        per_demo = None
         if lev_path is not None and by_label is not None:
             per_demo = _leverages_for(lev_path, by_label, labels)
+        elif not uses:  # nothing to estimate for a learner that does not read them
+            print(f"levjax: --learner {args.learner} does not read leverages; none estimated")
         else:
             rf, parts = _leverage_model(args.data, table, None)  # as levjax leverages does
             G = len(table.labels)
@@ -641,19 +645,19 @@ def train(args) -> int:
                 write_cached_leverages(cached, per_demo)
             else:
                 print(f"levjax: reusing the leverages estimated before for this data ({cached})")
-        gamma = per_demo[table.groups]
+        gamma = None if per_demo is None else per_demo[table.groups]
         key = jax.random.PRNGKey(args.seed)
         opts = {}
         if spec.network:
             opts = dict(hidden=tuple(args.hidden), epochs=args.epochs, batch_size=256,
                         learning_rate=3e-3, schedule="cosine")  # fmt: skip
             opts["batch_size"] = min(256, table.x.shape[0])
-        uses = spec.leverages
         fn, params = baselines.make_policy(
             args.learner, table.x, table.y, gamma if uses else None, key=key, **opts
         )
-        per_label = dict(zip(map(str, labels), per_demo.tolist(), strict=True))
-        extra = {"source": args.data, "leverages": per_label}
+        extra: dict = {"source": args.data}
+        if per_demo is not None:
+            extra["leverages"] = dict(zip(map(str, labels), per_demo.tolist(), strict=True))
         if args.data.startswith("minari:"):
             extra["minari"] = data.minari_summary(args.data[len("minari:") :])
         card = policies.make_card(

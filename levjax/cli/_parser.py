@@ -309,7 +309,9 @@ def _train_command(sub) -> None:
         "spaces, and every demonstrator's leverage); levjax.policies.load reads it. "
         "--out may not be DATA or --leverages (nor a link to either). A --leverages file "
         "must give every demonstrator of DATA exactly one finite leverage in [-1, 1] and "
-        "no demonstrator DATA does not have; with it nothing is estimated.",
+        "no demonstrator DATA does not have; with it nothing is estimated, nor for a "
+        "learner that does not read leverages (e.g. knn, bc: its card then holds those "
+        "of --leverages only).",
     )
     tr.add_argument("data", help="as for levjax leverages (.npz, .csv or minari:ID-OR-FOLDER)")
     tr.add_argument("--out", required=True, help="the policy file to write (.npz)")
