@@ -245,7 +245,7 @@ def test_cli_train_reuses_the_leverages_it_estimated_for_the_same_data(
 
     monkeypatch.setenv("LEVJAX_LEVERAGE_CACHE", str(tmp_path / "cache"))
     src = _separable_csv(tmp_path / "mine.csv")
-    args = ["train", str(src), "--learner", "knn"]
+    args = ["train", str(src), "--learner", "leveraged_gp"]  # a learner that reads them
     cards = []
     for i in range(2):
         out = tmp_path / f"p{i}.npz"
