@@ -9,32 +9,17 @@ import shutil
 import numpy as np
 import pytest
 from _scripts import load_script
+from test_experiment import TINY as EXPERIMENT_TINY
 
 from levjax import baselines, experiment, gp
 from levjax.experiment.studies import Study
 
 sd = load_script("examples/sweep_diagnosis.py")
 
-TINY = experiment.Config(
-    scale="tiny",
-    feature_sets=("front",),
-    mix=(("safe", 3), ("inexperienced", 1), ("aggressive", 1)),
-    per_demonstrator=20,
-    collect_cars=(6, 3),
-    gp_partitions=2,
-    dnn_partitions=3,
-    track_length=400.0,
-    fit_points=60,
-    fit_steps=5,
-    hidden_front=(8, 8),
-    epochs=5,
-    batch_size=32,
-    robust_iters=2,
-    inits=1,
-    car_counts=(2, 4),
-    runs=2,
-    trajectory_cars=4,
-    policies=("leveraged_gp", sd.DEFAULT),
+# the pipeline tests' tiny configuration, with three partitions for the networks (so
+# the per-partition AUCs differ from the GP's two), one initialisation and two learners
+TINY = dataclasses.replace(
+    EXPERIMENT_TINY, dnn_partitions=3, inits=1, policies=("leveraged_gp", sd.DEFAULT)
 )
 STUDY = {"aggressive": Study("aggressive", (1,), (("inexperienced", 1),), total=5)}
 
