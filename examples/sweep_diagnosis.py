@@ -157,7 +157,10 @@ def diagnose_cell(cfg, features, cache, pupils, rng) -> dict:
             f"{features}: run the sweep with it first"
         )
     x, y, g = stages.training_set(demos, lev, "dnn", cfg)
-    groups = stages.global_ids(demos, cfg, "dnn")
+    stop = stopping_options(cfg, DEFAULT)
+    # the pipeline passes the demonstrator ids only with early stopping (train_policy):
+    # with them the teacher's points are spread over the demonstrators too
+    groups = stages.global_ids(demos, cfg, "dnn") if stop["holdout"] else None
     gp_fn, gp_pol, _ = stages.train_policy(
         cfg, features, "leveraged_gp", demos, lev, lkey, cache, False
     )
@@ -185,9 +188,11 @@ def diagnose_cell(cfg, features, cache, pupils, rng) -> dict:
         "rf_gp_all_partitions": scores(cfg, features, baselines.apply_feature_gp, rf, tracks),
     }
     if pupils:
-        opts = net_options(cfg, features, DEFAULT) | stopping_options(cfg, DEFAULT)
+        opts = net_options(cfg, features, DEFAULT)
+        if stop["holdout"]:  # as train_policy passes them
+            opts |= stop | {"groups": groups}
         pfn, pupil = baselines.make_policy(
-            DEFAULT, x, y, g, key=jax.random.PRNGKey(cfg.seed), teacher=rf, groups=groups, **opts
+            DEFAULT, x, y, g, key=jax.random.PRNGKey(cfg.seed), teacher=rf, **opts
         )
         learners["taught_by_rf_gp"] = scores(cfg, features, pfn, pupil, tracks)
     ell = np.asarray(teacher.posterior.params.lengthscale) * std
